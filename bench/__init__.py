@@ -1,0 +1,1 @@
+"""Benchmarks (``make bench``): numbers printed and saved, never asserted in tests."""

@@ -1,0 +1,1 @@
+"""Running a site: loop, clocks, codec, links, safety, monitoring, config, CLI."""

@@ -1,0 +1,1 @@
+"""Pure control math: no I/O, no clocks; formulas take an explicit dt."""

@@ -1,0 +1,1 @@
+"""Device interface, error tree, registry and real device drivers."""

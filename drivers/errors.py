@@ -1,0 +1,133 @@
+"""The one exception tree of hapbridge.
+
+Every class also inherits the builtin it refines (python-can's habit:
+``CanTimeoutError(CanError, TimeoutError)``), so callers may catch either the
+project's class or the builtin. Messages name the field, the value and the rule.
+"""
+
+from __future__ import annotations
+
+
+class HapbridgeError(Exception):
+    """Root of every error raised on purpose by hapbridge."""
+
+
+class ConfigError(HapbridgeError, ValueError):
+    """A configuration or scenario value breaks a rule.
+
+    Parameters
+    ----------
+    key : str
+        Dotted path of the offending key, e.g. ``"channel.alpha_f"``.
+    value : object
+        The value found.
+    rule : str
+        The rule it breaks, in words.
+    """
+
+    def __init__(self, key: str, value: object, rule: str) -> None:
+        self.key = key
+        self.value = value
+        self.rule = rule
+        super().__init__(f"{key} = {value!r}: {rule}")
+
+
+# --- devices -----------------------------------------------------------------
+
+
+class DeviceError(HapbridgeError):
+    """Anything that goes wrong with a device."""
+
+
+class UnknownDeviceTypeError(DeviceError, LookupError):
+    """The registry has no device type by that name."""
+
+
+class DeviceStateError(DeviceError, RuntimeError):
+    """A call made in the wrong lifecycle state (e.g. a force while not active)."""
+
+
+class DeviceCommandError(DeviceError, ValueError):
+    """A command that cannot be applied at all (non-finite, wrong shape)."""
+
+
+class DeviceDataError(DeviceError, ValueError):
+    """A reading from the device that is non-finite, out of range or stale."""
+
+
+class DeviceFaultError(DeviceError, RuntimeError):
+    """The device or its vendor library reported a fault.
+
+    Parameters
+    ----------
+    message : str
+        What happened.
+    code : int, optional
+        The vendor's error code, when there is one.
+    vendor_message : str, optional
+        The vendor's text for that code.
+    """
+
+    def __init__(self, message: str, code: int | None = None, vendor_message: str | None = None) -> None:
+        self.code = code
+        self.vendor_message = vendor_message
+        detail = ""
+        if code is not None:
+            detail = f" (vendor code 0x{code:04x}"
+            detail += f": {vendor_message})" if vendor_message else ")"
+        super().__init__(message + detail)
+
+
+class DeviceIOError(DeviceError, OSError):
+    """Bytes could not be moved to or from the device."""
+
+
+class DeviceNotFoundError(DeviceIOError, FileNotFoundError):
+    """The device, port or library is not there."""
+
+
+class DevicePermissionError(DeviceIOError, PermissionError):
+    """The operating system refused access (udev rule missing, group)."""
+
+
+class DeviceBusyError(DeviceIOError, BlockingIOError):
+    """Another driver or process holds the device."""
+
+
+class DeviceDisconnectedError(DeviceIOError, ConnectionError):
+    """The device went away while in use (unplugged, port closed, bus gone)."""
+
+
+class DeviceTimeoutError(DeviceIOError, TimeoutError):
+    """The device did not answer in time."""
+
+
+class ProtocolError(DeviceError, ValueError):
+    """Bytes from a device do not follow its protocol (framing, checksum)."""
+
+
+# --- links and the bridge ----------------------------------------------------
+
+
+class LinkError(HapbridgeError, ConnectionError):
+    """The network link between sites failed."""
+
+
+class FrameError(HapbridgeError, ValueError):
+    """A wire frame was rejected by the decoder.
+
+    Parameters
+    ----------
+    reason : str
+        A short, stable reason key used in counters (``"crc"``, ``"version"``...).
+    detail : str
+        Human-readable detail.
+    """
+
+    def __init__(self, reason: str, detail: str = "") -> None:
+        self.reason = reason
+        super().__init__(f"{reason}: {detail}" if detail else reason)
+
+
+class SafetyError(HapbridgeError, RuntimeError):
+    """A safety rule refused to go on (e.g. delay rate above the configured bound)."""

@@ -1,0 +1,1 @@
+"""Doubles implementing the device interface, and simulated robots."""

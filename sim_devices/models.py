@@ -1,0 +1,258 @@
+"""Operator and environment models for the point-mass doubles (tables 3.1, 3.3).
+
+An *external force model* is anything with ``force(t_s, x_m, v_m) -> ndarray``
+giving the force it exerts on the device's end-effector (N), plus
+``contact_force(t_s, x_m, v_m)`` for what a load cell between them would read.
+
+- Operators: a spring-damper hand pulling the device toward a reference
+  ``x_h(t)`` (ramp, sine, step or a CSV trace).
+- Environments: free space, or a wall ``f_e = K_w (x - x_w) + B_w v`` while
+  ``x > x_w`` along one axis (3.29, 3.44), never pulling (clamped at zero).
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Protocol
+
+import numpy as np
+
+from ..drivers.errors import ConfigError
+
+
+class ForceModel(Protocol):
+    def force(self, t_s: float, x_m: np.ndarray, v_m: np.ndarray) -> np.ndarray: ...
+
+    def contact_force(self, t_s: float, x_m: np.ndarray, v_m: np.ndarray) -> np.ndarray: ...
+
+
+# --- references ----------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Ramp:
+    """``x_h(t) = slope * t``."""
+
+    slope_m_per_s: float
+
+    def __call__(self, t_s: float) -> float:
+        return self.slope_m_per_s * t_s
+
+
+@dataclass(frozen=True)
+class Sine:
+    """``x_h(t) = amplitude * sin(omega t)``."""
+
+    amplitude_m: float
+    omega_rad_per_s: float
+
+    def __call__(self, t_s: float) -> float:
+        return self.amplitude_m * math.sin(self.omega_rad_per_s * t_s)
+
+
+@dataclass(frozen=True)
+class Step:
+    """``x_h(t) = value`` for ``t >= at_s`` else 0."""
+
+    value_m: float
+    at_s: float = 0.0
+
+    def __call__(self, t_s: float) -> float:
+        return self.value_m if t_s >= self.at_s else 0.0
+
+
+class Trace:
+    """A reference read from a CSV file of ``t_s,x_m`` rows, linearly interpolated
+    and held constant outside its time range."""
+
+    def __init__(self, file: str | Path) -> None:
+        path = Path(file)
+        try:
+            rows = [r for r in csv.reader(path.open()) if r and not r[0].lstrip().startswith("#")]
+        except OSError as exc:
+            raise ConfigError("reference.file", str(file), f"cannot be read ({exc.strerror})") from None
+        try:
+            if rows and not _is_number(rows[0][0]):
+                rows = rows[1:]
+            data = np.array([[float(r[0]), float(r[1])] for r in rows])
+        except (ValueError, IndexError):
+            raise ConfigError("reference.file", str(file), "must hold two numeric columns t_s,x_m") from None
+        if len(data) < 2 or not np.all(np.diff(data[:, 0]) > 0) or not np.isfinite(data).all():
+            raise ConfigError("reference.file", str(file), "needs >= 2 finite rows with increasing t_s")
+        self.t = data[:, 0]
+        self.x = data[:, 1]
+
+    def __call__(self, t_s: float) -> float:
+        return float(np.interp(t_s, self.t, self.x))
+
+
+def _is_number(s: str) -> bool:
+    try:
+        float(s)
+    except ValueError:
+        return False
+    return True
+
+
+def make_reference(cfg: Mapping[str, Any], *, base_dir: Path | None = None, key: str = "reference"):
+    """Build a reference from its table: ``{kind = "sine", amplitude_m, omega_rad_per_s}``,
+    ``ramp (slope_m_per_s)``, ``step (value_m, at_s)`` or ``trace (file)``."""
+    kinds = {"ramp": Ramp, "sine": Sine, "step": Step, "trace": Trace}
+    if not isinstance(cfg, Mapping) or "kind" not in cfg:
+        raise ConfigError(key, cfg, f"must be a table with kind one of {sorted(kinds)}")
+    kind = cfg["kind"]
+    if kind not in kinds:
+        raise ConfigError(f"{key}.kind", kind, f"must be one of {sorted(kinds)}")
+    args = {k: v for k, v in cfg.items() if k != "kind"}
+    if kind == "trace" and "file" in args and base_dir is not None:
+        args["file"] = str((base_dir / args["file"]).resolve()) if not Path(args["file"]).is_absolute() else args["file"]
+    try:
+        ref = kinds[kind](**args)
+    except TypeError as exc:
+        raise ConfigError(key, dict(cfg), f"wrong fields for kind {kind!r}: {exc}") from None
+    for k, v in args.items():
+        if k != "file" and not (isinstance(v, (int, float)) and math.isfinite(v)):
+            raise ConfigError(f"{key}.{k}", v, "must be a finite number")
+    return ref
+
+
+# --- operator --------------------------------------------------------------------
+
+
+class SpringDamperOperator:
+    """A hand modelled as a spring-damper pulling the device toward ``x_h(t)``
+    along ``axis`` (table 3.1: 75 N/m, 50 Ns/m):
+
+        f_h = K_h (x_h(t) - x) - B_h v
+
+    Parameters
+    ----------
+    stiffness_n_per_m, damping_ns_per_m : float
+    reference : callable
+        ``x_h(t_s)`` in metres.
+    axis : int
+        Axis the reference moves along; the hand holds the other axes at 0.
+    """
+
+    def __init__(self, stiffness_n_per_m: float, damping_ns_per_m: float, reference, axis: int = 0) -> None:
+        if stiffness_n_per_m < 0 or damping_ns_per_m < 0:
+            raise ConfigError("operator", (stiffness_n_per_m, damping_ns_per_m), "stiffness and damping must be >= 0")
+        self.k = float(stiffness_n_per_m)
+        self.b = float(damping_ns_per_m)
+        self.reference = reference
+        self.axis = axis
+
+    def target(self, t_s: float, dof: int) -> np.ndarray:
+        xh = np.zeros(dof)
+        xh[self.axis] = self.reference(t_s)
+        return xh
+
+    def force(self, t_s: float, x_m: np.ndarray, v_m: np.ndarray) -> np.ndarray:
+        return self.k * (self.target(t_s, x_m.shape[0]) - x_m) - self.b * v_m
+
+    contact_force = force
+
+
+# --- environments ---------------------------------------------------------------
+
+
+class FreeSpace:
+    """No environment force."""
+
+    def force(self, t_s: float, x_m: np.ndarray, v_m: np.ndarray) -> np.ndarray:
+        return np.zeros_like(x_m)
+
+    contact_force = force
+
+
+class Wall:
+    """A unilateral wall at ``position_m`` along ``axis`` (3.29):
+
+        f_e = max(0, K_w (x - x_w) + B_w v)   while x > x_w, else 0
+
+    ``force`` returns the force on the device (``-f_e`` along the axis);
+    ``contact_force`` returns ``f_e`` (what a load cell reads, >= 0 pressing).
+    """
+
+    PRESETS: dict[str, dict[str, float]] = {
+        # the thesis' simulated wall (tables 3.1, 3.3)
+        "thesis-wall": {"stiffness_n_per_m": 30000.0, "damping_ns_per_m": 0.0},
+        # experiment set 1 (foam): soft and lossy; figures read off the thesis' plots
+        "foam": {"stiffness_n_per_m": 300.0, "damping_ns_per_m": 5.0},
+        # experiment set 2 (aluminium plate): stiff, little loss
+        "aluminium-plate": {"stiffness_n_per_m": 20000.0, "damping_ns_per_m": 1.0},
+    }
+
+    def __init__(self, position_m: float, stiffness_n_per_m: float, damping_ns_per_m: float = 0.0, axis: int = 0) -> None:
+        for name, v in (("position_m", position_m), ("stiffness_n_per_m", stiffness_n_per_m), ("damping_ns_per_m", damping_ns_per_m)):
+            if not math.isfinite(v):
+                raise ConfigError(f"environment.{name}", v, "must be finite")
+        if stiffness_n_per_m < 0:
+            raise ConfigError("environment.stiffness_n_per_m", stiffness_n_per_m, "must be >= 0")
+        if damping_ns_per_m < 0:
+            raise ConfigError("environment.damping_ns_per_m", damping_ns_per_m, "must be >= 0")
+        self.x_w = float(position_m)
+        self.k = float(stiffness_n_per_m)
+        self.b = float(damping_ns_per_m)
+        self.axis = axis
+
+    def normal_force(self, x: float, v: float) -> float:
+        """``f_e`` along the axis for scalar position and velocity (N, >= 0)."""
+        pen = x - self.x_w
+        if pen <= 0.0:
+            return 0.0
+        f = self.k * pen + self.b * v
+        return f if f > 0.0 else 0.0
+
+    def contact_force(self, t_s: float, x_m: np.ndarray, v_m: np.ndarray) -> np.ndarray:
+        f = np.zeros_like(x_m)
+        f[self.axis] = self.normal_force(float(x_m[self.axis]), float(v_m[self.axis]))
+        return f
+
+    def force(self, t_s: float, x_m: np.ndarray, v_m: np.ndarray) -> np.ndarray:
+        return -self.contact_force(t_s, x_m, v_m)
+
+
+def make_environment(cfg: Mapping[str, Any] | None, *, key: str = "environment"):
+    """Build an environment from ``{kind = "free"}`` or
+    ``{kind = "wall", position_m, stiffness_n_per_m, damping_ns_per_m, preset}``."""
+    if cfg is None:
+        return FreeSpace()
+    kind = cfg.get("kind", "free")
+    if kind == "free":
+        extra = set(cfg) - {"kind"}
+        if extra:
+            raise ConfigError(f"{key}.{sorted(extra)[0]}", cfg[sorted(extra)[0]], "unknown key for kind 'free'")
+        return FreeSpace()
+    if kind != "wall":
+        raise ConfigError(f"{key}.kind", kind, "must be 'free' or 'wall'")
+    args = {k: v for k, v in cfg.items() if k not in ("kind", "preset")}
+    if "preset" in cfg:
+        preset = cfg["preset"]
+        if preset not in Wall.PRESETS:
+            raise ConfigError(f"{key}.preset", preset, f"must be one of {sorted(Wall.PRESETS)}")
+        args = {**Wall.PRESETS[preset], **args}
+    allowed = {"position_m", "stiffness_n_per_m", "damping_ns_per_m", "axis"}
+    for k in args:
+        if k not in allowed:
+            raise ConfigError(f"{key}.{k}", args[k], f"unknown key for kind 'wall'; allowed: {sorted(allowed | {'preset'})}")
+    if "position_m" not in args or "stiffness_n_per_m" not in args:
+        raise ConfigError(key, dict(cfg), "a wall needs position_m and stiffness_n_per_m (or a preset)")
+    return Wall(**args)
+
+
+def make_operator(cfg: Mapping[str, Any], *, base_dir: Path | None = None, key: str = "operator") -> SpringDamperOperator:
+    """Build a spring-damper operator from ``{stiffness_n_per_m, damping_ns_per_m, reference}``."""
+    allowed = {"stiffness_n_per_m", "damping_ns_per_m", "reference", "axis"}
+    for k in cfg:
+        if k not in allowed:
+            raise ConfigError(f"{key}.{k}", cfg[k], f"unknown key; allowed: {sorted(allowed)}")
+    for k in ("stiffness_n_per_m", "damping_ns_per_m", "reference"):
+        if k not in cfg:
+            raise ConfigError(f"{key}.{k}", None, "is required")
+    ref = make_reference(cfg["reference"], base_dir=base_dir, key=f"{key}.reference")
+    return SpringDamperOperator(cfg["stiffness_n_per_m"], cfg["damping_ns_per_m"], ref, cfg.get("axis", 0))
