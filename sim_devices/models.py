@@ -181,9 +181,11 @@ class Wall:
     PRESETS: dict[str, dict[str, float]] = {
         # the thesis' simulated wall (tables 3.1, 3.3)
         "thesis-wall": {"stiffness_n_per_m": 30000.0, "damping_ns_per_m": 0.0},
-        # experiment set 1 (foam): soft and lossy; figures read off the thesis' plots
+        # The thesis' experiments (section 3.3.2) give no stiffness for the foam
+        # or the aluminium plate; these are our choices, relative to the slave's
+        # P gain of 370 N/m: foam is softer than the controller and lossy...
         "foam": {"stiffness_n_per_m": 300.0, "damping_ns_per_m": 5.0},
-        # experiment set 2 (aluminium plate): stiff, little loss
+        # ...and the plate ~50x stiffer than it, with little loss.
         "aluminium-plate": {"stiffness_n_per_m": 20000.0, "damping_ns_per_m": 1.0},
     }
 
