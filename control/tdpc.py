@@ -1,0 +1,677 @@
+"""Switching time-domain passivity control (TDPC) for n masters x m slaves.
+
+Implements ``/work/shared/spec/tdpc.md`` (thesis chapter 3, equations
+3.19-3.44). Pure math: no I/O, no clocks; every stateful step takes ``dt``.
+
+Conventions (tdpc.md)
+---------------------
+- Master i: ``m a = f_h - f_m``; the port returns the displayed force
+  ``f_m = f_mc + f_pc`` (so the master's actuator command is ``-f_m``).
+- Slave j: ``m a = f_s - f_e``; the port returns the slave-controller force
+  ``f_s`` (actuator command ``+f_s``).
+- Channel (3.30), (3.31)::
+
+      v_sc[j] = sum_i alpha_v[j][i] * v_m[i](t - T_m,ji)     alpha_v: n_s x n_m
+      f_mc[i] = sum_j alpha_f[i][j] * f_s[j](t - T_s,ij)     alpha_f: n_m x n_s
+
+- Channel power (3.8), (3.26), positive when the channel absorbs::
+
+      P* = sum_i v_m[i] f_m[i] - sum_j v_s[j] f_s[j],   v_s = v_sc - v_pc
+
+Passivity observers, with ``eps >= |dT/dt|`` (eps = 0: constant delay,
+3.19/3.20; eps > 0: 3.39/3.40)::
+
+    P_obs,m = f_mc^2/b - (f_mc - b v_m)^2/(2b) - eps f_mc^2/(2b)
+    P_obs,s = b v_sc^2 - (f_s + b v_sc)^2/(2b) - b eps v_sc^2/2
+
+Switching passivity controllers, division-free (3.22, 3.23, 3.42, 3.43)::
+
+    f_pc = b v_m      if P_obs,m < 0 else 0
+    v_pc = f_s / b    if P_obs,s < 0 else 0
+
+and when active the port identities (Theorem 1, 3.26-3.27) hold with the
+applied force::
+
+    P_obs,m + v_m f_pc = (f_mc + b v_m)^2/(2b) - eps f_mc^2/(2b)
+    P_obs,s + v_pc f_s = (f_s - b v_sc)^2/(2b) - b eps v_sc^2/2
+
+The slave-side algebraic loop (``f_s`` depends on ``v_pc = f_s/b`` through the
+PD law on ``v_sc - v_pc``) is resolved exactly as tdpc.md prescribes: the
+tentative force ``f_tent`` (v_pc = 0) is observed; if the observer is negative
+the applied force is ``f_s = f_tent / (1 + K_d/b)`` and ``v_pc = f_s/b``; the
+reported ``p_obs`` is then re-evaluated with the applied ``f_s`` so the identity
+above holds exactly. ``x_cmd`` integrates ``v_cmd = v_sc - v_pc``.
+
+Baselines: ``mode="none"`` (observers computed, never acting, thesis case 0)
+and ``mode="conventional"``, the division-based PCs (3.24), (3.25)
+``f_pc = -P_obs,m / v_m``, ``v_pc = -P_obs,s / f_tent``, evaluated with IEEE
+semantics (a zero divisor gives +-inf or nan, never an exception) so the
+hazard is reported rather than hidden; the slave then applies the PD law to
+``v_sc - v_pc`` (``f_s = f_tent - K_d v_pc``), so its port identity does not
+hold in general.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..drivers.errors import ConfigError
+
+MODES = ("none", "switching", "conventional")
+"""Passivity-controller modes of a port."""
+
+
+# --- formulas ------------------------------------------------------------------
+
+
+def master_observer(v_m: float, f_mc: float, b: float, eps: float = 0.0) -> float:
+    """Master passivity observer (3.19), or (3.39) when ``eps > 0``.
+
+    Parameters
+    ----------
+    v_m : float
+        Master velocity (m/s).
+    f_mc : float
+        Force command received from the channel (N).
+    b : float
+        Port damping (Ns/m), > 0.
+    eps : float
+        Bound on the delay rate ``|dT/dt|`` (dimensionless), 0 <= eps < 2.
+
+    Returns
+    -------
+    float
+        ``f_mc^2/b - (f_mc - b v_m)^2/(2b) - eps f_mc^2/(2b)`` (W).
+    """
+    d = f_mc - b * v_m
+    return (f_mc * f_mc * (2.0 - eps) - d * d) / (2.0 * b)
+
+
+def slave_observer(v_sc: float, f_s: float, b: float, eps: float = 0.0) -> float:
+    """Slave passivity observer (3.20), or (3.40) when ``eps > 0``.
+
+    Parameters
+    ----------
+    v_sc : float
+        Velocity command received from the channel (m/s).
+    f_s : float
+        Slave-controller force (N).
+    b : float
+        Port damping (Ns/m), > 0.
+    eps : float
+        Bound on the delay rate, 0 <= eps < 2.
+
+    Returns
+    -------
+    float
+        ``b v_sc^2 - (f_s + b v_sc)^2/(2b) - b eps v_sc^2/2`` (W).
+    """
+    s = f_s + b * v_sc
+    return 0.5 * b * v_sc * v_sc * (2.0 - eps) - s * s / (2.0 * b)
+
+
+def ieee_div(num: float, den: float) -> float:
+    """``num / den`` with IEEE-754 semantics: ``x/0`` is ``+-inf``, ``0/0`` is nan.
+
+    Used only by the conventional (division-based) baseline so that its
+    zero-division hazard shows up as a non-finite value instead of an exception.
+    """
+    if den != 0.0:
+        return num / den
+    if num == 0.0 or math.isnan(num):
+        return math.nan
+    return math.copysign(math.inf, num) * math.copysign(1.0, den)
+
+
+def weighted_sum(alpha_row: Sequence[float], values: Sequence[float]) -> float:
+    """One row of the weighted channel (3.30) or (3.31): ``sum_k alpha_row[k] values[k]``.
+
+    Parameters
+    ----------
+    alpha_row : sequence of float, shape (n,)
+    values : sequence of float, shape (n,)
+
+    Returns
+    -------
+    float
+    """
+    if len(alpha_row) != len(values):
+        raise ValueError(f"weighted_sum: {len(alpha_row)} weights for {len(values)} values")
+    s = 0.0
+    for a, x in zip(alpha_row, values):
+        s += a * x
+    return s
+
+
+def _check_port_params(b: float, eps: float, mode: str, where: str) -> tuple[float, float]:
+    if not (isinstance(b, (int, float)) and math.isfinite(b) and b > 0):
+        raise ConfigError(f"{where}.b_ns_per_m", b, "must be a finite number > 0")
+    if not (isinstance(eps, (int, float)) and math.isfinite(eps) and 0.0 <= eps < 2.0):
+        raise ConfigError(f"{where}.eps", eps, "must be in [0, 2): with eps >= 2 both observers are negative "
+                          "for any nonzero signal and the controllers never switch off")
+    if mode not in MODES:
+        raise ConfigError(f"{where}.mode", mode, f"must be one of {list(MODES)}")
+    return float(b), float(eps)
+
+
+# --- ports ---------------------------------------------------------------------
+
+
+class MasterPort:
+    """Master-side observer and passivity controller of one master.
+
+    Parameters
+    ----------
+    b_ns_per_m : float
+        Damping ``b`` of this port (Ns/m).
+    eps : float
+        Delay-rate bound of (3.39); 0 for constant delay.
+    mode : {"none", "switching", "conventional"}
+
+    Attributes (after :meth:`step`)
+    -------------------------------
+    f_mc, f_pc, f_m : float
+        Received force command, PC force, displayed force (N).
+    p_obs : float
+        Observer value with the received ``f_mc`` (W).
+    active : bool
+        The PC acted this step.
+    dissipated_j : float
+        Cumulative energy removed by the PC, ``sum v_m f_pc dt`` (J).
+    """
+
+    __slots__ = ("b", "eps", "mode", "f_mc", "f_pc", "f_m", "v_m", "p_obs", "active", "dissipated_j")
+
+    def __init__(self, b_ns_per_m: float = 2.5, eps: float = 0.0, mode: str = "switching") -> None:
+        self.b, self.eps = _check_port_params(b_ns_per_m, eps, mode, "master")
+        self.mode = mode
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the PC's state (cumulative dissipation back to 0)."""
+        self.f_mc = self.f_pc = self.f_m = self.v_m = self.p_obs = 0.0
+        self.active = False
+        self.dissipated_j = 0.0
+
+    def step(self, v_m: float, f_mc: float, dt: float) -> float:
+        """One control step: observe, switch, return the displayed force.
+
+        Parameters
+        ----------
+        v_m : float
+            Master velocity now (m/s).
+        f_mc : float
+            Force command received now, ``sum_j alpha_f[i][j] f_s,j(t - T)`` (N).
+        dt : float
+            Control period (s).
+
+        Returns
+        -------
+        float
+            ``f_m = f_mc + f_pc`` (N), the force the master displays against
+            the hand (actuator command ``-f_m``).
+        """
+        b = self.b
+        d = f_mc - b * v_m
+        p = (f_mc * f_mc * (2.0 - self.eps) - d * d) / (2.0 * b)
+        f_pc = 0.0
+        active = False
+        if p < 0.0:
+            if self.mode == "switching":
+                f_pc = b * v_m
+                active = True
+            elif self.mode == "conventional":
+                f_pc = ieee_div(-p, v_m)
+                active = True
+        f_m = f_mc + f_pc
+        self.v_m, self.f_mc, self.f_pc, self.f_m, self.p_obs, self.active = v_m, f_mc, f_pc, f_m, p, active
+        self.dissipated_j += v_m * f_pc * dt
+        return f_m
+
+
+class SlavePort:
+    """Slave-side PD controller, observer and passivity controller of one slave.
+
+    The SC is ``f_s = K_d (v_cmd - v_s) + K_p (x_cmd - x_s)`` with
+    ``v_cmd = v_sc - v_pc`` and ``x_cmd`` its integral. See the module
+    docstring for the exact algebraic-loop resolution.
+
+    Parameters
+    ----------
+    b_ns_per_m : float
+        Damping ``b`` of this port (Ns/m).
+    eps : float
+        Delay-rate bound of (3.40); 0 for constant delay.
+    mode : {"none", "switching", "conventional"}
+    p_n_per_m, d_ns_per_m : float
+        PD gains K_p (N/m) and K_d (Ns/m) (table 3.1: 370, 2.5).
+    x_cmd_m : float
+        Initial commanded position (m).
+
+    Attributes (after :meth:`step`)
+    -------------------------------
+    v_sc, v_pc, v_cmd : float
+        Received velocity command, PC velocity, commanded velocity (m/s).
+    x_cmd : float
+        Commanded position after the step (m).
+    f_tent, f_s : float
+        Tentative (v_pc = 0) and applied SC force (N).
+    p_obs : float
+        Observer value with the applied ``f_s`` (W).
+    active : bool
+    dissipated_j : float
+        Cumulative ``sum v_pc f_s dt`` (J).
+    """
+
+    __slots__ = ("b", "eps", "mode", "kp", "kd", "gain", "v_sc", "v_pc", "v_cmd", "x_cmd", "f_tent", "f_s",
+                 "p_obs", "active", "dissipated_j")
+
+    def __init__(self, b_ns_per_m: float = 2.5, eps: float = 0.0, mode: str = "switching",
+                 p_n_per_m: float = 370.0, d_ns_per_m: float = 2.5, x_cmd_m: float = 0.0) -> None:
+        self.b, self.eps = _check_port_params(b_ns_per_m, eps, mode, "slave")
+        for key, v in (("p_n_per_m", p_n_per_m), ("d_ns_per_m", d_ns_per_m)):
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
+                raise ConfigError(f"slave.controller.{key}", v, "must be a finite number >= 0")
+        self.mode = mode
+        self.kp = float(p_n_per_m)
+        self.kd = float(d_ns_per_m)
+        self.gain = 1.0 / (1.0 + self.kd / self.b)
+        self.dissipated_j = 0.0
+        self.reset(x_cmd_m)
+
+    def reset(self, x_s: float = 0.0) -> None:
+        """Re-base the commanded position on ``x_s`` (m) and zero the outputs."""
+        self.x_cmd = float(x_s)
+        self.v_sc = self.v_pc = self.v_cmd = self.f_tent = self.f_s = self.p_obs = 0.0
+        self.active = False
+
+    def step(self, v_sc: float, x_s: float, v_s: float, dt: float) -> float:
+        """One control step of SC + PO + PC.
+
+        Parameters
+        ----------
+        v_sc : float
+            Velocity command received now, ``sum_i alpha_v[j][i] v_m,i(t - T)`` (m/s).
+        x_s, v_s : float
+            Slave position (m) and velocity (m/s) now.
+        dt : float
+            Control period (s).
+
+        Returns
+        -------
+        float
+            The applied SC force ``f_s`` (N), actuator command ``+f_s``.
+        """
+        b = self.b
+        f_tent = self.kd * (v_sc - v_s) + self.kp * (self.x_cmd - x_s)
+        s = f_tent + b * v_sc
+        k = 0.5 * b * v_sc * v_sc * (2.0 - self.eps)
+        p = k - s * s / (2.0 * b)
+        f_s = f_tent
+        v_pc = 0.0
+        active = False
+        if p < 0.0:
+            if self.mode == "switching":
+                f_s = f_tent * self.gain
+                v_pc = f_s / b
+                s = f_s + b * v_sc
+                p = k - s * s / (2.0 * b)
+                active = True
+            elif self.mode == "conventional":
+                v_pc = ieee_div(-p, f_tent)
+                f_s = f_tent - self.kd * v_pc
+                active = True
+        v_cmd = v_sc - v_pc
+        self.v_sc, self.v_pc, self.v_cmd, self.f_tent, self.f_s, self.p_obs, self.active = (
+            v_sc, v_pc, v_cmd, f_tent, f_s, p, active)
+        self.x_cmd += v_cmd * dt
+        self.dissipated_j += v_pc * f_s * dt
+        return f_s
+
+
+# --- weighting check -----------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class WeightCheck:
+    """Outcome of :func:`check_weights`.
+
+    Attributes
+    ----------
+    per_port_ok : bool
+        Every port meets its own condition (tdpc.md, (3.12) as an inequality).
+    aggregate_ok : bool
+        The thesis' summed condition (3.36) holds (weaker, not sufficient).
+    per_port_values : dict
+        ``{"masters": [...], "slaves": [...]}``; each must be <= 1.
+    aggregate_values : dict
+        ``{"masters": (lhs, rhs), "slaves": (lhs, rhs)}`` of (3.36), lhs <= rhs.
+    violations : list of (str, float)
+        Ports failing the per-port test, e.g. ``("slave 2", 1.02)``.
+    message : str
+    """
+
+    per_port_ok: bool
+    aggregate_ok: bool
+    per_port_values: dict
+    aggregate_values: dict
+    violations: list = field(default_factory=list)
+    message: str = ""
+
+
+def check_weights(alpha_v, alpha_f, b_masters, b_slaves, *, tol: float = 1e-9) -> WeightCheck:
+    """Check the channel weights against the per-port and the aggregate conditions.
+
+    Per port (tdpc.md; Cauchy-Schwarz in (3.10)-(3.14), (3.34)-(3.35))::
+
+        slave j:   n_s * sum_i alpha_f[i][j]^2 * b_j / b_i <= 1
+        master i:  n_m * sum_j alpha_v[j][i]^2 * b_i / b_j <= 1
+
+    Aggregate, thesis (3.36) (the per-port conditions summed with the weights
+    1/(2 b_j) and b_i/2)::
+
+        sum_j (1/b_j) * value_j <= sum_j 1/b_j,   sum_i b_i * value_i <= sum_i b_i
+
+    Parameters
+    ----------
+    alpha_v : array_like, shape (n_s, n_m)
+    alpha_f : array_like, shape (n_m, n_s)
+    b_masters : array_like, shape (n_m,)
+        Damping of each master port (Ns/m).
+    b_slaves : array_like, shape (n_s,)
+    tol : float
+        Floating-point tolerance on the inequalities.
+
+    Returns
+    -------
+    WeightCheck
+    """
+    av = np.asarray(alpha_v, dtype=float)
+    af = np.asarray(alpha_f, dtype=float)
+    bm = np.asarray(b_masters, dtype=float).reshape(-1)
+    bs = np.asarray(b_slaves, dtype=float).reshape(-1)
+    n_m, n_s = bm.size, bs.size
+    if av.shape != (n_s, n_m):
+        raise ConfigError("channel.alpha_v", av.tolist(), f"must be {n_s} rows (slaves) x {n_m} columns (masters)")
+    if af.shape != (n_m, n_s):
+        raise ConfigError("channel.alpha_f", af.tolist(), f"must be {n_m} rows (masters) x {n_s} columns (slaves)")
+    # slave j: n_s * sum_i af[i, j]^2 * bs[j] / bm[i]
+    val_s = n_s * ((af ** 2) / bm[:, None]).sum(axis=0) * bs
+    # master i: n_m * sum_j av[j, i]^2 * bm[i] / bs[j]
+    val_m = n_m * ((av ** 2) / bs[:, None]).sum(axis=0) * bm
+    violations = [(f"master {i + 1}", float(v)) for i, v in enumerate(val_m) if v > 1.0 + tol]
+    violations += [(f"slave {j + 1}", float(v)) for j, v in enumerate(val_s) if v > 1.0 + tol]
+    agg_s = (float((val_s / bs).sum()), float((1.0 / bs).sum()))
+    agg_m = (float((val_m * bm).sum()), float(bm.sum()))
+    aggregate_ok = agg_s[0] <= agg_s[1] * (1.0 + tol) and agg_m[0] <= agg_m[1] * (1.0 + tol)
+    per_port_ok = not violations
+    if per_port_ok:
+        msg = "weights meet the per-port passivity condition"
+    else:
+        msg = ("weights fail the per-port passivity condition (must be <= 1): "
+               + ", ".join(f"{name} gives {v:.4g}" for name, v in violations)
+               + ("; they meet only the thesis' aggregate condition (3.36), which is not sufficient"
+                  if aggregate_ok else "; they fail the aggregate condition (3.36) too"))
+    return WeightCheck(
+        per_port_ok=per_port_ok, aggregate_ok=aggregate_ok,
+        per_port_values={"masters": [float(v) for v in val_m], "slaves": [float(v) for v in val_s]},
+        aggregate_values={"masters": agg_m, "slaves": agg_s},
+        violations=violations, message=msg,
+    )
+
+
+# --- the whole channel, for all-in-one simulation ------------------------------
+
+
+class Channel:
+    """All ports of an n_m x n_s TDPC channel plus its energy account.
+
+    The caller supplies, each step, the signals the ports see now: the
+    master velocities, the slave states, and the delayed values the channel
+    delivered (delay lines live outside, in :mod:`hapbridge.bridge.delay`).
+
+    Parameters
+    ----------
+    alpha_v : array_like, shape (n_s, n_m)
+    alpha_f : array_like, shape (n_m, n_s)
+    b_masters : float or array_like, shape (n_m,)
+    b_slaves : float or array_like, shape (n_s,)
+    eps : float
+        Delay-rate bound (0 = constant-delay observers).
+    mode : {"none", "switching", "conventional"}
+    p_n_per_m, d_ns_per_m : float or array_like, shape (n_s,)
+        Slave PD gains.
+    vectorised : bool, optional
+        Use the numpy path (default: when ``n_m * n_s > 16``). Both paths
+        implement the same formulas; the scalar path is faster for small n.
+
+    Attributes (after :meth:`step`, lists or arrays)
+    -----------------------------------------------
+    f_mc, f_pc, f_m, p_obs_m, active_m, dissipated_m_j : shape (n_m,)
+    v_sc, v_pc, v_cmd, x_cmd, f_s, p_obs_s, active_s, dissipated_s_j : shape (n_s,)
+    power_w : float
+        ``P*`` of this step (3.26).
+    energy_j : float
+        ``E = sum P* dt`` (J), E(0) = 0.
+    """
+
+    def __init__(self, alpha_v, alpha_f, b_masters=2.5, b_slaves=2.5, *, eps: float = 0.0, mode: str = "switching",
+                 p_n_per_m=370.0, d_ns_per_m=2.5, vectorised: bool | None = None) -> None:
+        av = np.asarray(alpha_v, dtype=float)
+        af = np.asarray(alpha_f, dtype=float)
+        if av.ndim != 2 or af.ndim != 2 or af.shape != av.shape[::-1]:
+            raise ConfigError("channel.alpha_f", af.tolist(), f"must be the shape of alpha_v transposed ({av.shape[::-1]})")
+        self.n_s, self.n_m = av.shape
+        n_m, n_s = self.n_m, self.n_s
+        bm = np.broadcast_to(np.asarray(b_masters, dtype=float), (n_m,)).copy()
+        bs = np.broadcast_to(np.asarray(b_slaves, dtype=float), (n_s,)).copy()
+        kp = np.broadcast_to(np.asarray(p_n_per_m, dtype=float), (n_s,)).copy()
+        kd = np.broadcast_to(np.asarray(d_ns_per_m, dtype=float), (n_s,)).copy()
+        # Validate through the port constructors (one rule, one message).
+        self.masters = [MasterPort(float(b), eps, mode) for b in bm]
+        self.slaves = [SlavePort(float(bs[j]), eps, mode, float(kp[j]), float(kd[j])) for j in range(n_s)]
+        self.alpha_v, self.alpha_f = av, af
+        self.b_m, self.b_s, self.kp, self.kd = bm, bs, kp, kd
+        self.eps = float(eps)
+        self.mode = mode
+        self.vectorised = (n_m * n_s > 16) if vectorised is None else bool(vectorised)
+        # scalar-path copies as plain lists
+        self._av = av.tolist()
+        self._af = af.tolist()
+        self._bm = bm.tolist()
+        self._bs = bs.tolist()
+        self._kp = kp.tolist()
+        self._kd = kd.tolist()
+        self._gain = (1.0 / (1.0 + kd / bs)).tolist()
+        self._gain_np = 1.0 / (1.0 + kd / bs)
+        self.reset()
+
+    def reset(self, x_s=None) -> None:
+        """Zero every port and the energy account; re-base ``x_cmd`` on ``x_s``."""
+        n_m, n_s = self.n_m, self.n_s
+        x0 = [0.0] * n_s if x_s is None else [float(x) for x in np.broadcast_to(np.asarray(x_s, float), (n_s,))]
+        if self.vectorised:
+            z_m, z_s = np.zeros(n_m), np.zeros(n_s)
+            self.f_mc, self.f_pc, self.f_m, self.p_obs_m, self.dissipated_m_j = (z_m.copy() for _ in range(5))
+            self.active_m = np.zeros(n_m, dtype=bool)
+            self.v_sc, self.v_pc, self.v_cmd, self.f_s, self.f_tent, self.p_obs_s, self.dissipated_s_j = (
+                z_s.copy() for _ in range(7))
+            self.active_s = np.zeros(n_s, dtype=bool)
+            self.x_cmd = np.array(x0)
+        else:
+            self.f_mc, self.f_pc, self.f_m, self.p_obs_m, self.dissipated_m_j = ([0.0] * n_m for _ in range(5))
+            self.active_m = [False] * n_m
+            self.v_sc, self.v_pc, self.v_cmd, self.f_s, self.f_tent, self.p_obs_s, self.dissipated_s_j = (
+                [0.0] * n_s for _ in range(7))
+            self.active_s = [False] * n_s
+            self.x_cmd = x0
+        self.power_w = 0.0
+        self.energy_j = 0.0
+
+    def step(self, v_m, f_s_delayed, x_s, v_s, v_m_delayed, dt: float):
+        """Advance every port by one control step.
+
+        Parameters
+        ----------
+        v_m : sequence, shape (n_m,)
+            Master velocities now (m/s).
+        f_s_delayed : sequence, shape (n_s,) or (n_m, n_s)
+            Slave forces as delivered at the masters, ``f_s,j(t - T_s,ij)`` (N);
+            a vector when every pair has the same delay.
+        x_s, v_s : sequence, shape (n_s,)
+            Slave positions (m) and velocities (m/s) now.
+        v_m_delayed : sequence, shape (n_m,) or (n_s, n_m)
+            Master velocities as delivered at the slaves, ``v_m,i(t - T_m,ji)``.
+        dt : float
+            Control period (s).
+
+        Returns
+        -------
+        f_m : list or ndarray, shape (n_m,)
+            Displayed master forces (actuator command ``-f_m``).
+        f_s : list or ndarray, shape (n_s,)
+            Applied slave forces (actuator command ``+f_s``).
+        """
+        if self.vectorised:
+            return self._step_np(v_m, f_s_delayed, x_s, v_s, v_m_delayed, dt)
+        return self._step_py(v_m, f_s_delayed, x_s, v_s, v_m_delayed, dt)
+
+    def _step_py(self, v_m, f_s_delayed, x_s, v_s, v_m_delayed, dt):
+        mode = self.mode
+        switching = mode == "switching"
+        conventional = mode == "conventional"
+        c = 2.0 - self.eps
+        power = 0.0
+        # masters
+        f_m_out = self.f_m
+        af = self._af
+        per_pair_f = isinstance(f_s_delayed[0], (list, tuple, np.ndarray))
+        for i, b in enumerate(self._bm):
+            row = af[i]
+            fd = f_s_delayed[i] if per_pair_f else f_s_delayed
+            f_mc = 0.0
+            for a, x in zip(row, fd):
+                f_mc += a * x
+            v = v_m[i]
+            d = f_mc - b * v
+            p = (f_mc * f_mc * c - d * d) / (2.0 * b)
+            f_pc = 0.0
+            act = False
+            if p < 0.0:
+                if switching:
+                    f_pc = b * v
+                    act = True
+                elif conventional:
+                    f_pc = ieee_div(-p, v)
+                    act = True
+            fm = f_mc + f_pc
+            self.f_mc[i] = f_mc
+            self.f_pc[i] = f_pc
+            f_m_out[i] = fm
+            self.p_obs_m[i] = p
+            self.active_m[i] = act
+            self.dissipated_m_j[i] += v * f_pc * dt
+            power += v * fm
+        # slaves
+        av = self._av
+        per_pair_v = isinstance(v_m_delayed[0], (list, tuple, np.ndarray))
+        f_s_out = self.f_s
+        x_cmd = self.x_cmd
+        for j, b in enumerate(self._bs):
+            row = av[j]
+            vd = v_m_delayed[j] if per_pair_v else v_m_delayed
+            v_sc = 0.0
+            for a, x in zip(row, vd):
+                v_sc += a * x
+            kd = self._kd[j]
+            f_tent = kd * (v_sc - v_s[j]) + self._kp[j] * (x_cmd[j] - x_s[j])
+            s = f_tent + b * v_sc
+            k = 0.5 * b * v_sc * v_sc * c
+            p = k - s * s / (2.0 * b)
+            fs = f_tent
+            v_pc = 0.0
+            act = False
+            if p < 0.0:
+                if switching:
+                    fs = f_tent * self._gain[j]
+                    v_pc = fs / b
+                    s = fs + b * v_sc
+                    p = k - s * s / (2.0 * b)
+                    act = True
+                elif conventional:
+                    v_pc = ieee_div(-p, f_tent)
+                    fs = f_tent - kd * v_pc
+                    act = True
+            v_cmd = v_sc - v_pc
+            self.v_sc[j] = v_sc
+            self.v_pc[j] = v_pc
+            self.v_cmd[j] = v_cmd
+            self.f_tent[j] = f_tent
+            f_s_out[j] = fs
+            self.p_obs_s[j] = p
+            self.active_s[j] = act
+            x_cmd[j] += v_cmd * dt
+            self.dissipated_s_j[j] += v_pc * fs * dt
+            power -= v_cmd * fs
+        self.power_w = power
+        self.energy_j += power * dt
+        return f_m_out, f_s_out
+
+    def _step_np(self, v_m, f_s_delayed, x_s, v_s, v_m_delayed, dt):
+        v_m = np.asarray(v_m, dtype=float)
+        fd = np.asarray(f_s_delayed, dtype=float)
+        vd = np.asarray(v_m_delayed, dtype=float)
+        x_s = np.asarray(x_s, dtype=float)
+        v_s = np.asarray(v_s, dtype=float)
+        c = 2.0 - self.eps
+        # masters (3.31), (3.39), (3.42)
+        f_mc = self.alpha_f @ fd if fd.ndim == 1 else np.einsum("ij,ij->i", self.alpha_f, fd)
+        b = self.b_m
+        d = f_mc - b * v_m
+        p = (f_mc * f_mc * c - d * d) / (2.0 * b)
+        neg = p < 0.0
+        if self.mode == "switching":
+            f_pc = np.where(neg, b * v_m, 0.0)
+        elif self.mode == "conventional":
+            with np.errstate(divide="ignore", invalid="ignore"):
+                f_pc = np.where(neg, -p / v_m, 0.0)
+        else:
+            f_pc = np.zeros_like(p)
+            neg = np.zeros_like(neg)
+        f_m = f_mc + f_pc
+        self.f_mc, self.f_pc, self.f_m, self.p_obs_m, self.active_m = f_mc, f_pc, f_m, p, neg
+        self.dissipated_m_j = self.dissipated_m_j + v_m * f_pc * dt
+        power = float(v_m @ f_m)
+        # slaves (3.30), (3.40), (3.43)
+        v_sc = self.alpha_v @ vd if vd.ndim == 1 else np.einsum("ij,ij->i", self.alpha_v, vd)
+        b = self.b_s
+        f_tent = self.kd * (v_sc - v_s) + self.kp * (self.x_cmd - x_s)
+        k = 0.5 * b * v_sc * v_sc * c
+        s = f_tent + b * v_sc
+        p = k - s * s / (2.0 * b)
+        neg = p < 0.0
+        if self.mode == "switching":
+            f_s = np.where(neg, f_tent * self._gain_np, f_tent)
+            v_pc = np.where(neg, f_s / b, 0.0)
+            s = f_s + b * v_sc
+            p = np.where(neg, k - s * s / (2.0 * b), p)
+        elif self.mode == "conventional":
+            with np.errstate(divide="ignore", invalid="ignore"):
+                v_pc = np.where(neg, -p / f_tent, 0.0)
+            f_s = f_tent - self.kd * v_pc
+        else:
+            f_s, v_pc = f_tent, np.zeros_like(f_tent)
+            neg = np.zeros_like(neg)
+        v_cmd = v_sc - v_pc
+        self.v_sc, self.v_pc, self.v_cmd, self.f_tent, self.f_s, self.p_obs_s, self.active_s = (
+            v_sc, v_pc, v_cmd, f_tent, f_s, p, neg)
+        self.x_cmd = self.x_cmd + v_cmd * dt
+        self.dissipated_s_j = self.dissipated_s_j + v_pc * f_s * dt
+        power -= float(v_cmd @ f_s)
+        self.power_w = power
+        self.energy_j += power * dt
+        return f_m, f_s

@@ -1,0 +1,183 @@
+"""Port identities, weighting checks and channel energy of control/tdpc.py."""
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from hapbridge.control import tdpc
+from hapbridge.drivers.errors import ConfigError
+
+finite = st.floats(min_value=-50.0, max_value=50.0, allow_nan=False)
+small = st.floats(min_value=-2.0, max_value=2.0, allow_nan=False)
+b_vals = st.floats(min_value=0.1, max_value=20.0)
+eps_vals = st.sampled_from([0.0, 0.3, 1.0, 1.5])
+
+
+@settings(max_examples=300, deadline=None)
+@given(v_m=small, f_mc=finite, b=b_vals, eps=eps_vals)
+def test_master_identity_after_every_step(v_m, f_mc, b, eps):
+    mp = tdpc.MasterPort(b_ns_per_m=b, eps=eps, mode="switching")
+    f_m = mp.step(v_m, f_mc, 0.001)
+    assert f_m == mp.f_mc + mp.f_pc
+    assert mp.p_obs == pytest.approx(tdpc.master_observer(v_m, f_mc, b, eps), rel=1e-12, abs=1e-12)
+    if mp.active:
+        assert mp.p_obs < 0
+        assert mp.f_pc == b * v_m
+        rhs = (f_mc + b * v_m) ** 2 / (2 * b) - eps * f_mc ** 2 / (2 * b)
+        scale = 1e-9 * (1 + f_mc ** 2 / b + b * v_m ** 2)
+        assert mp.p_obs + v_m * mp.f_pc == pytest.approx(rhs, abs=scale)
+        assert mp.dissipated_j >= 0
+    else:
+        assert mp.p_obs >= 0 and mp.f_pc == 0.0
+
+
+@settings(max_examples=300, deadline=None)
+@given(v_sc=small, x_err=st.floats(-0.2, 0.2), v_s=small, b=b_vals, eps=eps_vals,
+       kp=st.floats(0.0, 1000.0), kd=st.floats(0.0, 20.0))
+def test_slave_identity_with_applied_force(v_sc, x_err, v_s, b, eps, kp, kd):
+    sp = tdpc.SlavePort(b_ns_per_m=b, eps=eps, mode="switching", p_n_per_m=kp, d_ns_per_m=kd)
+    sp.reset(0.0)
+    f_s = sp.step(v_sc, -x_err, v_s, 0.001)
+    f_tent = kd * (v_sc - v_s) + kp * x_err
+    assert sp.f_tent == pytest.approx(f_tent, rel=1e-12, abs=1e-12)
+    # The applied force is what the PD law gives on the commanded velocity (exact loop resolution).
+    assert f_s == pytest.approx(kd * (sp.v_cmd - v_s) + kp * x_err, rel=1e-9, abs=1e-9)
+    assert sp.p_obs == pytest.approx(tdpc.slave_observer(v_sc, f_s, b, eps), rel=1e-9, abs=1e-9)
+    assert sp.x_cmd == pytest.approx(sp.v_cmd * 0.001, rel=1e-12, abs=1e-15)
+    scale = 1e-9 * (1 + f_s ** 2 / b + b * v_sc ** 2)
+    if sp.active:
+        assert sp.v_pc == f_s / b
+        rhs = (f_s - b * v_sc) ** 2 / (2 * b) - b * eps * v_sc ** 2 / 2
+        assert sp.p_obs + sp.v_pc * f_s == pytest.approx(rhs, abs=scale)
+        assert sp.dissipated_j >= 0
+    else:
+        assert sp.p_obs >= 0 and sp.v_pc == 0.0 and f_s == sp.f_tent
+
+
+def test_slave_loop_resolution_keeps_drive():
+    # The trap named in tdpc.md: recomputing from v_sc - f_tent/b cancels the drive.
+    sp = tdpc.SlavePort(b_ns_per_m=2.5, mode="switching", p_n_per_m=370.0, d_ns_per_m=2.5)
+    f = sp.step(0.0, -0.01, 0.0, 0.001)        # x_cmd - x_s = 0.01, v_sc = 0: observer < 0
+    assert sp.active
+    assert f == pytest.approx(3.7 / (1 + 2.5 / 2.5))
+    assert sp.v_pc == pytest.approx(f / 2.5)
+
+
+def test_none_mode_never_acts_but_observes():
+    mp = tdpc.MasterPort(2.5, 0.0, "none")
+    f = mp.step(1.0, 0.5, 0.001)
+    assert f == 0.5 and not mp.active and mp.p_obs < 0 and mp.dissipated_j == 0.0
+
+
+def test_conventional_cancels_observer_and_shows_division_hazard():
+    mp = tdpc.MasterPort(2.5, 0.0, "conventional")
+    mp.step(1.0, 0.5, 0.001)
+    assert mp.active and mp.p_obs + 1.0 * mp.f_pc == pytest.approx(0.0, abs=1e-12)
+    # near zero velocity with eps > 1 the observer stays negative and the
+    # division-based PC force grows like 1/v_m; at v_m = 0 it is not finite.
+    mp = tdpc.MasterPort(2.5, 1.5, "conventional")
+    forces = [abs(mp.step(v, 1.0, 0.001) - 1.0) for v in (1e-2, 1e-4, 1e-6)]
+    assert forces[1] > 50 * forces[0] and forces[2] > 50 * forces[1]
+    mp.step(0.0, 1.0, 0.001)
+    assert not math.isfinite(mp.f_pc)
+    sw = tdpc.MasterPort(2.5, 1.5, "switching")
+    assert math.isfinite(sw.step(0.0, 1.0, 0.001)) and sw.f_pc == 0.0
+
+
+def test_ieee_div():
+    assert tdpc.ieee_div(1.0, 0.0) == math.inf
+    assert tdpc.ieee_div(-1.0, 0.0) == -math.inf
+    assert tdpc.ieee_div(1.0, -0.0) == -math.inf
+    assert math.isnan(tdpc.ieee_div(0.0, 0.0))
+    assert tdpc.ieee_div(3.0, 2.0) == 1.5
+
+
+@pytest.mark.parametrize("kw", [dict(b_ns_per_m=0.0), dict(b_ns_per_m=-1.0), dict(eps=2.0), dict(eps=-0.1),
+                                dict(mode="bogus"), dict(b_ns_per_m=math.nan)])
+def test_port_rejects_bad_parameters(kw):
+    with pytest.raises(ConfigError):
+        tdpc.MasterPort(**kw)
+    with pytest.raises(ConfigError):
+        tdpc.SlavePort(**kw)
+
+
+def test_weighted_sum():
+    assert tdpc.weighted_sum([0.3, 0.7], [1.0, 2.0]) == pytest.approx(1.7)
+    with pytest.raises(ValueError):
+        tdpc.weighted_sum([0.3], [1.0, 2.0])
+
+
+def test_check_weights_thesis_2m3s_fails_per_port_passes_aggregate():
+    av = [[0.3, 0.3], [0.4, 0.4], [0.5, 0.5]]
+    af = [[0.3, 0.3, 0.4], [0.4, 0.5, 0.5]]
+    c = tdpc.check_weights(av, af, [2.5] * 2, [2.5] * 3)
+    assert not c.per_port_ok and c.aggregate_ok
+    assert c.per_port_values["slaves"] == pytest.approx([0.75, 1.02, 1.23])
+    assert c.per_port_values["masters"] == pytest.approx([1.0, 1.0])
+    assert [n for n, _ in c.violations] == ["slave 2", "slave 3"]
+    assert "slave 2" in c.message and "1.02" in c.message and "1.23" in c.message
+
+
+@pytest.mark.parametrize("a,o", [(0.5, 0.5), (0.7, 0.1)])
+def test_check_weights_thesis_2x2_examples_pass(a, o):
+    w = [[a, o], [o, a]]
+    c = tdpc.check_weights(w, w, [2.5, 2.5], [2.5, 2.5])
+    assert c.per_port_ok and c.aggregate_ok
+    assert c.per_port_values["masters"] == pytest.approx([1.0, 1.0])
+
+
+def test_check_weights_unequal_b_and_shapes():
+    # slave 1 with b = 5 against masters with b = 2.5: 2 * 2 * 0.25 * 2 = 2 > 1
+    c = tdpc.check_weights([[0.5, 0.5], [0.5, 0.5]], [[0.5, 0.5], [0.5, 0.5]], [2.5, 2.5], [5.0, 2.5])
+    assert not c.per_port_ok and ("slave 1", pytest.approx(2.0)) in [(n, v) for n, v in c.violations]
+    with pytest.raises(ConfigError, match="alpha_v"):
+        tdpc.check_weights([[0.5, 0.5]], [[0.5], [0.5]], [2.5, 2.5], [2.5, 2.5])
+
+
+def _random_channel_run(rng, n_m, n_s, mode, vectorised, steps=400, delay_steps=7):
+    av = rng.uniform(0, 1, (n_s, n_m))
+    af = rng.uniform(0, 1, (n_m, n_s))
+    av /= np.sqrt(n_m * (av ** 2).sum(axis=0, keepdims=True))  # column sums -> per-port value 1
+    af /= np.sqrt(n_s * (af ** 2).sum(axis=0, keepdims=True))
+    ch = tdpc.Channel(av, af, 2.5, 2.5, eps=0.0, mode=mode, vectorised=vectorised)
+    vm_hist = rng.normal(0, 0.3, (steps, n_m))
+    xs = rng.normal(0, 0.05, (steps, n_s))
+    vs = rng.normal(0, 0.3, (steps, n_s))
+    fs_hist = np.zeros((steps, n_s))
+    energy = []
+    out_m = []
+    for k in range(steps):
+        kd = k - delay_steps
+        fd = fs_hist[kd] if kd >= 0 else np.zeros(n_s)
+        vd = vm_hist[kd] if kd >= 0 else np.zeros(n_m)
+        f_m, f_s = ch.step(list(vm_hist[k]), list(fd), list(xs[k]), list(vs[k]), list(vd), 0.001)
+        fs_hist[k] = f_s
+        out_m.append(np.array(f_m, dtype=float))
+        energy.append(ch.energy_j)
+    return np.array(energy), np.array(out_m), fs_hist, ch
+
+
+@pytest.mark.parametrize("n_m,n_s", [(1, 1), (2, 3), (4, 2)])
+def test_scalar_and_vectorised_paths_agree(n_m, n_s):
+    for mode in tdpc.MODES:
+        e1, m1, s1, c1 = _random_channel_run(np.random.default_rng(3), n_m, n_s, mode, False)
+        e2, m2, s2, c2 = _random_channel_run(np.random.default_rng(3), n_m, n_s, mode, True)
+        np.testing.assert_allclose(m1, m2, rtol=1e-10, atol=1e-10)
+        np.testing.assert_allclose(s1, s2, rtol=1e-10, atol=1e-10)
+        np.testing.assert_allclose(e1, e2, rtol=1e-9, atol=1e-12)
+        np.testing.assert_allclose(c1.dissipated_s_j, c2.dissipated_s_j, rtol=1e-9, atol=1e-15)
+        assert list(c1.active_s) == list(c2.active_s)
+
+
+@pytest.mark.parametrize("n_m,n_s", [(1, 1), (2, 2), (3, 2), (4, 4)])
+def test_channel_energy_nonnegative_for_arbitrary_port_signals(n_m, n_s):
+    # Any master velocities and slave states (not even a physical plant): with
+    # an integer-sample constant delay and per-port weights, E >= 0 exactly in
+    # discrete time (telescoping stored-energy sum). Without PCs it goes negative.
+    e, _, _, _ = _random_channel_run(np.random.default_rng(n_m * 10 + n_s), n_m, n_s, "switching", None, steps=1500)
+    assert e.min() >= -1e-12
+    e0, _, _, _ = _random_channel_run(np.random.default_rng(n_m * 10 + n_s), n_m, n_s, "none", None, steps=1500)
+    assert e0.min() < -1e-3
