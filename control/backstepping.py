@@ -1,0 +1,208 @@
+"""Two-stage adaptive backstepping for a nonholonomic mobile manipulator (chapter 5).
+
+Stage 1 (kinematic, (5.11)-(5.25)): the output
+``Psi = [x_dot, y_dot, x_EE, y_EE, z_EE]`` of one robot has the "decoupling
+matrix" ``Delta = d f / d q H(q)`` (5.18), shape (5, 4) for ``eta = [alpha,
+q_a_dot]``. The virtual velocity is
+
+    eta_c = Delta^+ (r)        with   Delta^+ = Delta^T (Delta Delta^T + k^2 I)^{-1}   (5.23), (5.25)
+
+Deviation (see docs/mobile_control.md and spec/mobile.md): the printed
+``Psi_dot_d + K e`` mixes velocity and position rows -- the first two entries
+of ``Psi`` are already velocities. The target used here is
+
+    r = [x_d_dot, y_d_dot,  p_d_dot + K (p_d - p)]
+
+i.e. the base rows are velocity targets and the end-effector rows are the
+position-tracking law of (5.23).
+
+Stage 2 (adaptive torque, (5.27)-(5.38)): with ``eta_e = eta - eta_c`` (5.28)
+
+    tau_bar   = Y(q, q_dot, eta_c, eta_c_dot) p_hat - K_1 eta_e          (5.35), (5.38)
+    p_hat_dot = -Gamma^{-1} Y^T eta_e                                  (5.38)
+
+where ``Y p = M_bar eta_c_dot + C_bar eta_c + G_bar`` (property 3, (4.30)).
+``eta_c_dot`` is not available in closed form through the damped inverse; it is
+the backward difference of ``eta_c`` over the explicit step ``dt``, smoothed by
+a first-order filter of time constant ``tau_f_s`` (0 = raw difference).
+
+Pure math: numpy arrays in, numpy arrays out; no clocks, explicit ``dt``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+
+from .adaptive import projected_gradient_step
+
+
+def dls_inverse(delta: np.ndarray, damping: float) -> np.ndarray:
+    """Damped least-squares inverse ``Delta^T (Delta Delta^T + k^2 I)^{-1}`` (5.25).
+
+    Parameters
+    ----------
+    delta : ndarray, shape (m, n)
+    damping : float
+        ``k`` (same unit as the entries of ``Delta``); ``k = 0`` gives the
+        Moore-Penrose right inverse when ``Delta`` has full row rank.
+
+    Returns
+    -------
+    ndarray, shape (n, m)
+    """
+    m = delta.shape[0]
+    a = delta @ delta.T + (damping * damping) * np.eye(m)
+    return np.linalg.solve(a, delta).T  # (A^{-1} Delta)^T = Delta^T A^{-1}, A symmetric
+
+
+def decoupling_matrix(h: np.ndarray, j_ee_q: np.ndarray) -> np.ndarray:
+    """``Delta = d f / d q H(q)`` (5.18) for ``Psi = [x_dot, y_dot, p_EE]``.
+
+    Parameters
+    ----------
+    h : ndarray, shape (n_q, n_eta)
+        ``H(q)`` of ``q_dot = H eta`` (4.24); rows 0 and 1 are ``x_dot, y_dot``
+        of the base.
+    j_ee_q : ndarray, shape (3, n_q)
+        End-effector position Jacobian with respect to ``q`` (m per unit of q).
+
+    Returns
+    -------
+    ndarray, shape (5, n_eta)
+        The base-velocity rows are ``H[0:2]`` (``x_dot = v cos theta``,
+        ``y_dot = v sin theta``); the end-effector rows are ``J_EE H``.
+    """
+    return np.vstack((h[0:2], j_ee_q @ h))
+
+
+def kinematic_target(base_vel_d, p_ee_d, p_ee_d_dot, p_ee, gain: float) -> np.ndarray:
+    """The corrected right-hand side of (5.23), shape (5,).
+
+    ``r = [x_d_dot, y_d_dot, p_d_dot + K (p_d - p)]`` (m/s).
+
+    Parameters
+    ----------
+    base_vel_d : ndarray, shape (2,)
+        Desired base velocity (m/s).
+    p_ee_d, p_ee_d_dot, p_ee : ndarray, shape (3,)
+        Desired end-effector position (m), its velocity (m/s) and the actual
+        position (m).
+    gain : float
+        ``K`` (1/s).
+    """
+    return np.concatenate((np.asarray(base_vel_d, float),
+                           np.asarray(p_ee_d_dot, float) + gain * (np.asarray(p_ee_d, float) - np.asarray(p_ee, float))))
+
+
+def kinematic_control(delta: np.ndarray, target: np.ndarray, damping: float) -> np.ndarray:
+    """Virtual velocity ``eta_c = Delta^+ r`` (5.23) with the DLS inverse (5.25), shape (n_eta,)."""
+    m = delta.shape[0]
+    a = delta @ delta.T + (damping * damping) * np.eye(m)
+    return delta.T @ np.linalg.solve(a, target)
+
+
+def adaptive_torque(y: np.ndarray, p_hat: np.ndarray, eta_e: np.ndarray, k1: np.ndarray) -> np.ndarray:
+    """``tau_bar = Y p_hat - K_1 eta_e`` (5.35)/(5.38), shape (n_eta,).
+
+    Parameters
+    ----------
+    y : ndarray, shape (n_eta, p)
+        Regressor ``Y(q, q_dot, eta_c, eta_c_dot)``.
+    p_hat : ndarray, shape (p,)
+    eta_e : ndarray, shape (n_eta,)
+        ``eta - eta_c`` (5.28).
+    k1 : ndarray, shape (n_eta, n_eta)
+        ``K_1``, positive definite.
+    """
+    return y @ p_hat - k1 @ eta_e
+
+
+@dataclass
+class BacksteppingGains:
+    """Gains of chapter 5 (section 5.3 values as defaults).
+
+    Attributes
+    ----------
+    damping : float
+        DLS damping ``k`` (5.25).
+    kinematic_gain : float
+        ``K`` (1/s) in (5.23).
+    k1 : float
+        ``K_1 = k1 I`` (N s/m, N m s/rad) in (5.35).
+    gamma : float
+        ``Gamma = gamma I`` in (5.38) (the law uses ``Gamma^{-1}``).
+    eta_c_filter_s : float
+        Time constant (s) of the filter on the differentiated ``eta_c``.
+    """
+
+    damping: float = 1.01
+    kinematic_gain: float = 250.0
+    k1: float = 80.0
+    gamma: float = 10.0
+    eta_c_filter_s: float = 0.0
+
+
+class BacksteppingController:
+    """Memory of the chapter-5 controller for one robot: ``p_hat`` and ``eta_c``.
+
+    Parameters
+    ----------
+    p_hat0 : ndarray, shape (p,)
+        Initial (wrong) parameter estimate.
+    gains : BacksteppingGains
+    bounds : (ndarray, ndarray), optional
+        Projection box for ``p_hat`` (see :mod:`hapbridge.control.adaptive`);
+        default unbounded, i.e. exactly (5.38).
+    """
+
+    def __init__(self, p_hat0, gains: BacksteppingGains, bounds=None) -> None:
+        self.p_hat = np.array(p_hat0, dtype=float)
+        self.gains = gains
+        n = self.p_hat.size
+        self.lower, self.upper = bounds if bounds is not None else (np.full(n, -np.inf), np.full(n, np.inf))
+        self.eta_c_prev: np.ndarray | None = None
+        self.eta_c_dot = None
+        self.eta_c = None
+        self.eta_e = None
+
+    def step(self, *, delta: np.ndarray, target: np.ndarray, eta: np.ndarray,
+             regressor: Callable[[np.ndarray, np.ndarray], np.ndarray], dt_s: float) -> np.ndarray:
+        """One control period: returns ``tau_bar`` (n_eta,) and updates ``p_hat``.
+
+        Parameters
+        ----------
+        delta : ndarray, shape (5, n_eta)
+            ``Delta(q)`` (5.18).
+        target : ndarray, shape (5,)
+            :func:`kinematic_target`.
+        eta : ndarray, shape (n_eta,)
+            Measured reduced velocity ``[alpha, q_a_dot]``.
+        regressor : callable (xi, xi_dot) -> ndarray, shape (n_eta, p)
+            ``Y`` at the current ``(q, q_dot)`` such that ``Y p = M_bar xi_dot
+            + C_bar xi + G_bar``.
+        dt_s : float
+            Control period (s).
+        """
+        g = self.gains
+        eta_c = kinematic_control(delta, target, g.damping)
+        if self.eta_c_prev is None:
+            eta_c_dot = np.zeros_like(eta_c)
+        else:
+            raw = (eta_c - self.eta_c_prev) / dt_s
+            if g.eta_c_filter_s > 0 and self.eta_c_dot is not None:
+                a = dt_s / (g.eta_c_filter_s + dt_s)
+                eta_c_dot = self.eta_c_dot + a * (raw - self.eta_c_dot)
+            else:
+                eta_c_dot = raw
+        self.eta_c_prev = eta_c
+        self.eta_c = eta_c
+        self.eta_c_dot = eta_c_dot
+        eta_e = eta - eta_c
+        self.eta_e = eta_e
+        y = regressor(eta_c, eta_c_dot)
+        tau = y @ self.p_hat - g.k1 * eta_e
+        self.p_hat = projected_gradient_step(self.p_hat, y, eta_e, 1.0 / g.gamma, dt_s, self.lower, self.upper)
+        return tau

@@ -1,0 +1,310 @@
+"""Cooperative control of networked mobile manipulators holding one object (chapter 6).
+
+Per agent ``i`` (reduced velocity ``eta``, shape (n,), n = 4 here):
+
+Operational/null-space decoupling (6.29)-(6.39)
+    ``J_o = M^{-1} J^T (J M^{-1} J^T)^{-1}`` (6.31) is the dynamically
+    consistent inverse of the end-effector Jacobian ``J`` (m x n, m = 3); its
+    null-space projector ``N = I - J_o J``; null-space torques ``N^T tau_0``
+    produce no end-effector acceleration (``J M^{-1} N^T = 0``) -- the
+    decoupling (6.34)-(6.39). :func:`decoupled_torque` is (6.36).
+
+Load distribution and force reference (6.47)-(6.55)
+    ``h_o = G h`` (6.50), ``h^d = G^+ h_o^d`` (6.51) (the Moore-Penrose inverse:
+    the distribution with no internal force), ``h_o^d = M_o X_o_dd^d + C_o``
+    (6.49 with ``M_o^d = M_o`` and no environment), ``X_ma^d = X_o^d + sigma_i``
+    and the force-feedback reference velocity
+    ``v_r = X_ma_d_dot - k_a (X_ma - X_ma^d) - k_b (h_i - h_i^d)`` (6.55).
+
+Coordination (6.20)-(6.23), (6.56)-(6.57)
+    Sliding vector ``e_x = X_ma_dot - v_r`` (``delta_i`` of 6.56), the delayed
+    synchronisation term ``tau_sm = sum_j (w_ij/d_i) [e_xj(t-T_d) - e_xi(t)]``
+    (6.23)/(6.57), adaptive compensation ``Y Theta_hat`` with
+    ``Theta_hat_dot = -Gamma^{-1} Y^T s`` (6.22).
+
+Null-space platform control (6.40)-(6.44)
+    Platform reference velocity ``X_p_d_dot + k_bp (X_p_d - X_p)`` (the
+    velocity form of the tracking law after (6.43)) or the delayed velocity
+    consensus ``sum_j (w_ij/d_i) X_pj_dot(t - T_d)`` (6.44), resolved through
+    the platform Jacobian and projected with ``N``.
+
+How these are assembled into one torque -- and where that departs from the
+printed equations -- is in :class:`CooperativeController` and
+docs/mobile_control.md.
+
+Pure math: numpy arrays in and out; explicit ``dt``; no clocks, no I/O.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..drivers.errors import ConfigError
+from .adaptive import projected_gradient_step
+
+
+# --- decoupling --------------------------------------------------------------
+
+
+def dynamically_consistent_inverse(m: np.ndarray, j: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``J_o = M^{-1} J^T Lambda`` with ``Lambda = (J M^{-1} J^T)^{-1}`` (6.31).
+
+    Parameters
+    ----------
+    m : ndarray, shape (n, n)
+        Reduced inertia ``M_eta`` (symmetric positive definite).
+    j : ndarray, shape (k, n)
+        Task Jacobian, full row rank.
+
+    Returns
+    -------
+    j_o : ndarray, shape (n, k)
+    lam : ndarray, shape (k, k)
+        Operational-space inertia ``M_x^o = J_o^T M J_o = Lambda`` (6.35).
+    """
+    minv_jt = np.linalg.solve(m, j.T)
+    lam = np.linalg.inv(j @ minv_jt)
+    return minv_jt @ lam, lam
+
+
+def null_space_projector(j_o: np.ndarray, j: np.ndarray) -> np.ndarray:
+    """``N = I - J_o J`` (after (6.32)), shape (n, n)."""
+    return np.eye(j.shape[1]) - j_o @ j
+
+
+def decoupled_torque(m, j, jdot_eta, bias, u_o, u_n, x_dot, f_e=None) -> np.ndarray:
+    """The decoupling control input (6.36), shape (n,).
+
+    ``tau = J^T Lambda (u_O - J_dot eta) + (C eta + G) + J^T F_e
+    + N^T M (u_N + J_o X_dot)``.
+
+    With the exact model it gives ``X_dd = u_O`` (6.37) and a null-space
+    motion driven by ``u_N`` only (6.39).
+
+    Parameters
+    ----------
+    m : ndarray, shape (n, n)
+    j : ndarray, shape (k, n)
+    jdot_eta : ndarray, shape (k,)
+        ``J_dot eta``.
+    bias : ndarray, shape (n,)
+        ``C eta + G``.
+    u_o : ndarray, shape (k,)
+        Operational-space acceleration command (m/s^2).
+    u_n : ndarray, shape (n,)
+        Null-space acceleration command.
+    x_dot : ndarray, shape (k,)
+        Operational velocity (the ``J_o X_dot`` term of (6.36)).
+    f_e : ndarray, shape (k,), optional
+        Known external operational force ``F_e^o``.
+    """
+    j_o, lam = dynamically_consistent_inverse(m, j)
+    n_proj = null_space_projector(j_o, j)
+    tau = j.T @ (lam @ (u_o - jdot_eta)) + bias + n_proj.T @ (m @ (u_n + j_o @ x_dot))
+    if f_e is not None:
+        tau = tau + j.T @ f_e
+    return tau
+
+
+# --- object and load distribution -------------------------------------------
+
+
+def grasp_matrix(grasp_points_m, yaw: float = 0.0) -> np.ndarray:
+    """Grasp matrix of point grasps for the object wrench ``[f_x, f_y, f_z, m_z]`` (6.50).
+
+    Parameters
+    ----------
+    grasp_points_m : ndarray, shape (N, 3)
+        Grasp points in the object frame (m).
+    yaw : float
+        Object yaw (rad): the points are rotated into the world frame.
+
+    Returns
+    -------
+    ndarray, shape (4, 3N)
+        ``h_o = G h`` with ``h = [f_1, ..., f_N]`` (forces on the object, N).
+    """
+    r = np.asarray(grasp_points_m, dtype=float)
+    c, s = np.cos(yaw), np.sin(yaw)
+    rw = np.column_stack((c * r[:, 0] - s * r[:, 1], s * r[:, 0] + c * r[:, 1], r[:, 2]))
+    n = r.shape[0]
+    g = np.zeros((4, 3 * n))
+    for i in range(n):
+        g[0:3, 3 * i:3 * i + 3] = np.eye(3)
+        g[3, 3 * i] = -rw[i, 1]  # m_z = r_x f_y - r_y f_x
+        g[3, 3 * i + 1] = rw[i, 0]
+    return g
+
+
+def check_grasp(grasp_points_m, *, key: str = "object.grasp_points_m") -> None:
+    """Refuse a grasp whose matrix cannot produce every object wrench (6.51).
+
+    Raises
+    ------
+    ConfigError
+        When ``rank G < 4`` (e.g. one grasp point, or all points on the
+        vertical through the centre: no yaw moment).
+    """
+    g = grasp_matrix(grasp_points_m)
+    if np.linalg.matrix_rank(g, tol=1e-9) < 4:
+        raise ConfigError(key, np.asarray(grasp_points_m).tolist(),
+                          "grasp is singular: the grasp matrix must have rank 4 (fx, fy, fz, mz)")
+
+
+def object_desired_wrench(mass_kg: float, inertia_kgm2: float, accel_d, gravity_mps2: float) -> np.ndarray:
+    """``h_o^d = M_o X_o_dd^d + C_o`` (6.47)/(6.49), shape (4,).
+
+    ``M_o = diag(m, m, m, I)``; ``C_o = [0, 0, m g, 0]`` (weight, no rotation
+    about other axes); no environment wrench.
+    """
+    a = np.asarray(accel_d, dtype=float)
+    return np.array([mass_kg * a[0], mass_kg * a[1], mass_kg * (a[2] + gravity_mps2), inertia_kgm2 * a[3]])
+
+
+def load_distribution(g: np.ndarray, h_o_d: np.ndarray) -> np.ndarray:
+    """``h^d = G^+ h_o^d`` (6.51): per-grasp forces with no internal part, shape (3N,)."""
+    return np.linalg.pinv(g) @ h_o_d
+
+
+def force_feedback_reference(x_d_dot, x, x_d, h, h_d, k_a: float, k_b: float) -> np.ndarray:
+    """Reference velocity ``v_r = X_d_dot - k_a (X - X_d) - k_b (h - h^d)`` (6.55), shape (k,)."""
+    return np.asarray(x_d_dot) - k_a * (np.asarray(x) - np.asarray(x_d)) - k_b * (np.asarray(h) - np.asarray(h_d))
+
+
+def platform_tracking_velocity(xp_d_dot, xp_d, xp, k_bp: float) -> np.ndarray:
+    """Platform reference velocity ``X_p_d_dot + k_bp (X_p_d - X_p)``, shape (2,).
+
+    The velocity-level form of ``u_p = X_p_dd^d + k_pv (X_p_d_dot - X_p_dot)
+    + k_bp (X_p^d - X_p)`` (after (6.43)): tracking this velocity with the
+    damping ``k_pv`` of the null-space loop gives the same second-order error
+    dynamics.
+    """
+    return np.asarray(xp_d_dot) + k_bp * (np.asarray(xp_d) - np.asarray(xp))
+
+
+# --- the assembled controller --------------------------------------------------
+
+
+@dataclass
+class CooperativeGains:
+    """Gains of chapter 6 (section 6.4 values where the thesis gives them).
+
+    Attributes
+    ----------
+    k : float
+        ``K_i`` (N s/m) on the sliding vector (6.20).
+    gamma : float
+        ``Gamma_i = gamma I`` (6.22).
+    k_a : float
+        Position gain (1/s) of the reference velocity (6.55).
+    k_b : float
+        Force gain (m/(N s)) of (6.55) -- see docs/mobile_control.md for why
+        the scenarios do not use the printed 8.
+    k_bp : float
+        Platform position gain (1/s).
+    k_null : float
+        Null-space velocity gain (1/s), the ``k_pv`` role.
+    sync_gain : float
+        Scale of ``tau_sm`` (N s/m); the thesis adds (6.23) with unit weight.
+    ref_filter_s : float
+        Time constant (s) of the filter on the differentiated reference.
+    """
+
+    k: float = 100.0
+    gamma: float = 20.0
+    k_a: float = 2.0
+    k_b: float = 8.0
+    k_bp: float = 1.0
+    k_null: float = 5.0
+    sync_gain: float = 1.0
+    ref_filter_s: float = 0.01
+
+
+class CooperativeController:
+    """Memory of one agent's chapter-6 controller: ``Theta_hat`` and the reference.
+
+    The law (one torque, all terms in the reduced ``eta`` space, n = 4)::
+
+        v_r   = X_ma_d_dot - k_a (X_ma - X_ma^d) - k_b (h - h^d)          (6.55)
+        e_x   = J eta - v_r                                              (6.56) delta_i
+        eta_r = J_o v_r + N J_p^+ v_p                                    (6.29), (6.31), (6.44)
+        s     = eta - eta_r
+        tau   = Y(q, eta_r, eta_r_dot) Theta_hat
+                - J^T (K e_x - g_sm tau_sm - h^d) - N^T k_null M_hat N s   (6.20), (6.23), (6.51)
+        Theta_hat_dot = -Gamma^{-1} Y^T s                                  (6.22)
+
+    ``J_o``, ``N`` use the controller's own (nominal, wrong) inertia ``M_hat``.
+    This is (6.20) written in joint space (``tau_eta = J^T tau_x``) with the
+    Slotine-Li sliding variable ``s``, whose operational part is ``J s = e_x``,
+    and the null-space loop of (6.39)-(6.44) as the ``N``-part of ``s``.
+
+    Parameters
+    ----------
+    theta_hat0 : ndarray, shape (p,)
+    gains : CooperativeGains
+    bounds : (ndarray, ndarray), optional
+        Projection box for ``Theta_hat``.
+    """
+
+    def __init__(self, theta_hat0, gains: CooperativeGains, bounds=None) -> None:
+        self.theta_hat = np.array(theta_hat0, dtype=float)
+        self.gains = gains
+        n = self.theta_hat.size
+        self.lower, self.upper = bounds if bounds is not None else (np.full(n, -np.inf), np.full(n, np.inf))
+        self.eta_r_prev: np.ndarray | None = None
+        self.eta_r_dot: np.ndarray | None = None
+        self.e_x = None
+        self.s = None
+
+    def step(self, *, eta, j, jp, m_hat, x_ma, x_ma_d, x_ma_d_dot, h, h_d, vp_ref, tau_sm,
+             regressor, dt_s: float) -> np.ndarray:
+        """One control period: returns ``tau_bar`` (n,) and updates ``Theta_hat``.
+
+        Parameters
+        ----------
+        eta : ndarray, shape (n,)
+        j : ndarray, shape (3, n)
+            End-effector Jacobian in ``eta`` (``X_ma_dot = J eta``).
+        jp : ndarray, shape (2, n)
+            Platform Jacobian (``X_p_dot = J_p eta``).
+        m_hat : ndarray, shape (n, n)
+            The controller's inertia estimate (weights ``J_o``).
+        x_ma, x_ma_d, x_ma_d_dot : ndarray, shape (3,)
+            End-effector position, desired position and velocity (m, m/s).
+        h, h_d : ndarray, shape (3,)
+            Measured and desired force of the end-effector on the object (N).
+        vp_ref : ndarray, shape (2,)
+            Platform reference velocity (tracking or consensus) (m/s).
+        tau_sm : ndarray, shape (3,)
+            Synchronisation term (6.23) computed from the delayed neighbours'
+            ``e_x`` (see :func:`hapbridge.control.graph.consensus_term`).
+        regressor : callable (xi, xi_dot) -> ndarray, shape (n, p)
+            ``Y`` at the current ``q``: ``Y p = M xi_dot + C(q, xi) xi + G``.
+        dt_s : float
+        """
+        g = self.gains
+        v_r = force_feedback_reference(x_ma_d_dot, x_ma, x_ma_d, h, h_d, g.k_a, g.k_b)
+        e_x = j @ eta - v_r
+        j_o, _ = dynamically_consistent_inverse(m_hat, j)
+        n_proj = null_space_projector(j_o, j)
+        eta_r = j_o @ v_r + n_proj @ (np.linalg.pinv(jp) @ vp_ref)
+        if self.eta_r_prev is None:
+            eta_r_dot = np.zeros_like(eta_r)
+        else:
+            raw = (eta_r - self.eta_r_prev) / dt_s
+            a = dt_s / (g.ref_filter_s + dt_s) if g.ref_filter_s > 0 else 1.0
+            eta_r_dot = self.eta_r_dot + a * (raw - self.eta_r_dot)
+        self.eta_r_prev = eta_r
+        self.eta_r_dot = eta_r_dot
+        s = eta - eta_r
+        self.e_x = e_x
+        self.s = s
+        y = regressor(eta_r, eta_r_dot)
+        s_null = n_proj @ s
+        tau = (y @ self.theta_hat
+               - j.T @ (g.k * e_x - g.sync_gain * np.asarray(tau_sm) - np.asarray(h_d))
+               - n_proj.T @ (g.k_null * (m_hat @ s_null)))
+        self.theta_hat = projected_gradient_step(self.theta_hat, y, s, 1.0 / g.gamma, dt_s, self.lower, self.upper)
+        return tau

@@ -1,0 +1,243 @@
+"""Communication graphs between cooperating agents and delayed neighbour signals.
+
+A graph of ``N`` agents is held as a weighted adjacency matrix ``W`` (``W[i, j]
+= w_ij > 0`` when agent ``i`` hears agent ``j``), its in-degrees ``d_i`` and one
+constant delay ``T_d`` per edge (chapter 6 assumes the same delay on every
+link, assumption 4; per-edge delays are allowed here). The Laplacian of section
+6.4 is ``L = D - W``; :func:`graph_from_laplacian` reads one.
+
+The synchronisation terms of chapter 6 -- (6.23), (6.44), (6.57) -- are all
+
+    u_i = sum_j (w_ij / d_i) [s_j(t - T_ij) - s_i(t)]
+
+for some shared signal ``s``; :func:`consensus_term` evaluates it and
+:class:`DelayedSignals` keeps the history it needs (a fixed ring buffer per
+agent, explicit ``dt``, no clock).
+
+Pure math: no I/O, no clocks.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..drivers.errors import ConfigError
+
+
+@dataclass(frozen=True)
+class Graph:
+    """A directed weighted communication graph.
+
+    Attributes
+    ----------
+    weights : ndarray, shape (N, N)
+        ``weights[i, j] = w_ij`` >= 0, nonzero when agent ``i`` receives the
+        signal of agent ``j``; the diagonal is zero.
+    in_degree : ndarray, shape (N,)
+        ``d_i`` > 0, the normalisation of agent ``i``'s term (section 6.4 uses
+        ``d_i = sum_j w_ij = 1``).
+    delay_s : ndarray, shape (N, N)
+        Delay ``T_ij`` (s) of the edge ``j -> i``; ignored where there is no edge.
+    """
+
+    weights: np.ndarray
+    in_degree: np.ndarray
+    delay_s: np.ndarray
+
+    @property
+    def n_agents(self) -> int:
+        return int(self.weights.shape[0])
+
+    def laplacian(self) -> np.ndarray:
+        """``L = diag(sum_j w_ij) - W``, shape (N, N)."""
+        return np.diag(self.weights.sum(axis=1)) - self.weights
+
+    def neighbours(self, i: int) -> np.ndarray:
+        """Indices ``j`` with ``w_ij > 0`` (the agents ``i`` hears)."""
+        return np.flatnonzero(self.weights[i] > 0)
+
+    def max_delay_s(self) -> float:
+        mask = self.weights > 0
+        return float(self.delay_s[mask].max()) if mask.any() else 0.0
+
+
+def is_strongly_connected(weights: np.ndarray) -> bool:
+    """True when every agent is reachable from every other along edges ``j -> i``.
+
+    Parameters
+    ----------
+    weights : ndarray, shape (N, N)
+        Adjacency (nonzero = edge).
+    """
+    a = np.asarray(weights) != 0
+    n = a.shape[0]
+    for adj in (a, a.T):  # reachability from agent 0 forwards and backwards
+        seen = np.zeros(n, dtype=bool)
+        seen[0] = True
+        frontier = [0]
+        while frontier:
+            k = frontier.pop()
+            for m in np.flatnonzero(adj[:, k]):
+                if not seen[m]:
+                    seen[m] = True
+                    frontier.append(int(m))
+        if not seen.all():
+            return False
+    return True
+
+
+def make_graph(weights, *, delay_s=0.0, in_degree=None, key: str = "graph") -> Graph:
+    """Validate a weighted adjacency and build a :class:`Graph`.
+
+    Parameters
+    ----------
+    weights : array_like, shape (N, N)
+        ``w_ij`` >= 0, zero diagonal.
+    delay_s : float or array_like, shape (N, N)
+        Edge delays ``T_ij`` (s), >= 0.
+    in_degree : array_like, shape (N,), optional
+        ``d_i``; default ``sum_j w_ij``.
+    key : str
+        Dotted scenario key named in errors.
+
+    Raises
+    ------
+    ConfigError
+        Wrong shape, negative or non-finite entries, self loops, an agent that
+        hears nobody, or a graph that is not strongly connected (Theorem 1 of
+        chapter 6 needs it).
+    """
+    w = np.asarray(weights, dtype=float)
+    if w.ndim != 2 or w.shape[0] != w.shape[1] or w.shape[0] < 1:
+        raise ConfigError(f"{key}.weights", weights, "must be a square N x N matrix")
+    n = w.shape[0]
+    if not np.all(np.isfinite(w)) or np.any(w < 0):
+        raise ConfigError(f"{key}.weights", weights, "entries must be finite and >= 0")
+    if np.any(np.diag(w) != 0):
+        raise ConfigError(f"{key}.weights", weights, "must have a zero diagonal (no self loops)")
+    d = np.broadcast_to(np.asarray(delay_s, dtype=float), (n, n)).copy()
+    if not np.all(np.isfinite(d)) or np.any(d < 0):
+        raise ConfigError(f"{key}.delay_s", delay_s, "delays must be finite and >= 0")
+    if n > 1:
+        silent = [i for i in range(n) if not np.any(w[i] > 0)]
+        if silent:
+            raise ConfigError(f"{key}.weights", weights, f"agent {silent[0] + 1} hears nobody (zero row)")
+        if not is_strongly_connected(w):
+            raise ConfigError(f"{key}.weights", weights, "graph must be strongly connected (chapter 6, Theorem 1)")
+    if in_degree is None:
+        deg = w.sum(axis=1) if n > 1 else np.ones(1)
+    else:
+        deg = np.asarray(in_degree, dtype=float)
+        if deg.shape != (n,) or not np.all(np.isfinite(deg)) or np.any(deg <= 0):
+            raise ConfigError(f"{key}.in_degree", in_degree, f"must be {n} finite numbers > 0")
+    return Graph(weights=w, in_degree=deg, delay_s=d)
+
+
+def graph_from_laplacian(laplacian, *, delay_s=0.0, in_degree=None, key: str = "graph") -> Graph:
+    """Build a :class:`Graph` from a Laplacian ``L = D - W`` (section 6.4).
+
+    Raises
+    ------
+    ConfigError
+        When ``L`` is not square, has positive off-diagonal entries or rows that
+        do not sum to zero, or the graph is not strongly connected.
+    """
+    lap = np.asarray(laplacian, dtype=float)
+    if lap.ndim != 2 or lap.shape[0] != lap.shape[1]:
+        raise ConfigError(f"{key}.laplacian", laplacian, "must be a square N x N matrix")
+    off = lap - np.diag(np.diag(lap))
+    if np.any(off > 0):
+        raise ConfigError(f"{key}.laplacian", laplacian, "off-diagonal entries must be <= 0")
+    if not np.allclose(lap.sum(axis=1), 0.0, atol=1e-9):
+        raise ConfigError(f"{key}.laplacian", laplacian, "rows must sum to zero (L = D - W)")
+    g = make_graph(-off, delay_s=delay_s, in_degree=in_degree, key=key)
+    # errors about the weights are really about the Laplacian the user wrote
+    return g
+
+
+def consensus_term(graph: Graph, i: int, own, delayed_neighbours) -> np.ndarray:
+    """The delayed synchronisation input of agent ``i``, (6.23) / (6.44) / (6.57).
+
+    ``u_i = sum_j (w_ij / d_i) [s_j(t - T_ij) - s_i(t)]``
+
+    Parameters
+    ----------
+    graph : Graph
+    i : int
+        Agent index (0-based).
+    own : ndarray, shape (m,)
+        ``s_i(t)``.
+    delayed_neighbours : mapping j -> ndarray, shape (m,)
+        ``s_j(t - T_ij)`` for every neighbour ``j`` of ``i``.
+
+    Returns
+    -------
+    ndarray, shape (m,)
+    """
+    own = np.asarray(own, dtype=float)
+    u = np.zeros_like(own)
+    for j in graph.neighbours(i):
+        u += graph.weights[i, j] * (np.asarray(delayed_neighbours[int(j)], dtype=float) - own)
+    return u / graph.in_degree[i]
+
+
+class DelayedSignals:
+    """History of one vector signal per agent, read back ``T`` seconds late.
+
+    A ring buffer of ``ceil(max_delay / dt) + 1`` samples per agent; reads
+    interpolate linearly between stored samples. Before a delayed sample exists
+    the oldest stored sample is returned (the agents start at rest, so this is
+    the initial value; a real link delivers nothing and the receiver holds its
+    initial knowledge).
+
+    Parameters
+    ----------
+    n_agents : int
+    dim : int
+        Signal length ``m``.
+    dt_s : float
+        Sample period (s); :meth:`push` must be called once per period.
+    max_delay_s : float
+        Largest delay that will be read.
+    """
+
+    def __init__(self, n_agents: int, dim: int, dt_s: float, max_delay_s: float) -> None:
+        if not dt_s > 0:
+            raise ValueError(f"dt_s = {dt_s!r}: must be > 0")
+        if not max_delay_s >= 0:
+            raise ValueError(f"max_delay_s = {max_delay_s!r}: must be >= 0")
+        self.dt_s = float(dt_s)
+        self.size = int(np.ceil(max_delay_s / dt_s - 1e-9)) + 2
+        self.buf = np.zeros((self.size, n_agents, dim))
+        self.count = 0  # samples pushed so far
+        self.head = -1  # index of the newest sample
+
+    def push(self, values) -> None:
+        """Store the current sample of every agent, shape (N, m)."""
+        self.head = (self.head + 1) % self.size
+        self.buf[self.head] = values
+        self.count += 1
+
+    def read(self, agent: int, delay_s: float) -> np.ndarray:
+        """``s_agent(t - delay_s)``, where ``t`` is the time of the newest push."""
+        if self.count == 0:
+            raise RuntimeError("no sample pushed yet")
+        lag = delay_s / self.dt_s
+        k = int(np.floor(lag + 1e-9))
+        frac = lag - k
+        if frac < 1e-9:
+            frac = 0.0
+        available = min(self.count, self.size) - 1
+        if k >= available:
+            return self.buf[(self.head - available) % self.size, agent].copy()
+        a = self.buf[(self.head - k) % self.size, agent]
+        if frac == 0.0:
+            return a.copy()
+        b = self.buf[(self.head - k - 1) % self.size, agent]
+        return (1.0 - frac) * a + frac * b
+
+    def neighbours_of(self, graph: Graph, i: int) -> dict[int, np.ndarray]:
+        """``{j: s_j(t - T_ij)}`` for the neighbours of agent ``i``."""
+        return {int(j): self.read(int(j), float(graph.delay_s[i, j])) for j in graph.neighbours(i)}
