@@ -1,0 +1,371 @@
+"""Delay profiles and delay lines, shared by the scenario runner and the daemon.
+
+Delay-profile schema (one TOML table, e.g. ``[channel.delay.forward]``)::
+
+    kind = "constant"                      # T(t) = value_s
+    value_s = 0.5
+
+    kind = "sines"                         # T(t) = offset_s + sum_k a_k sin(omega_k t)
+    offset_s = 0.15
+    terms = [[0.02, 8.0], [0.06, 7.0]]     # [amplitude_s, omega_rad_per_s]
+
+    kind = "trace"                         # T(t) read from a CSV file of t_s,delay_s rows,
+    file = "delay.csv"                     # linearly interpolated, held outside its range
+
+A profile is callable, ``profile(t_s) -> delay_s``, vectorised by
+:meth:`DelayProfile.values`, and knows a bound on its rate
+(:meth:`DelayProfile.max_rate`, the ``eps`` of thesis (3.39)/(3.40) must be
+at least this) and its minimum. A delay below zero anywhere is rejected with a
+:class:`~hapbridge.drivers.errors.ConfigError`.
+
+A :class:`DelayLine` is the receiver side of a delayed signal: it stores
+time-stamped samples (uniform or not) in a ring buffer and returns the value
+at ``t - T(t)`` by linear interpolation between the two neighbouring samples,
+holding the first value before the history starts and the newest after it
+ends (a receiver cannot see the future).
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..drivers.errors import ConfigError
+from .scenario import Table, check_number
+
+KINDS = ("constant", "sines", "trace")
+
+
+class DelayProfile:
+    """Base of the delay profiles: ``T(t)`` in seconds, ``T >= 0`` everywhere."""
+
+    kind = ""
+
+    def __call__(self, t_s: float) -> float:
+        raise NotImplementedError
+
+    def values(self, t_s: np.ndarray) -> np.ndarray:
+        """``T(t)`` for an array of times (s), shape preserved."""
+        return np.array([self(float(t)) for t in np.asarray(t_s, dtype=float).ravel()]).reshape(np.shape(t_s))
+
+    def max_rate(self) -> float:
+        """An upper bound on ``|dT/dt|`` over all t (dimensionless)."""
+        raise NotImplementedError
+
+    def min_delay_s(self) -> float:
+        """A lower bound on ``T(t)`` over all t (s); >= 0 for a valid profile."""
+        raise NotImplementedError
+
+    def describe(self) -> dict[str, Any]:
+        """The profile as a plain dict (for summaries)."""
+        raise NotImplementedError
+
+
+class ConstantDelay(DelayProfile):
+    """``T(t) = value_s``."""
+
+    kind = "constant"
+
+    def __init__(self, value_s: float, *, key: str = "delay") -> None:
+        self.value_s = check_number(f"{key}.value_s", value_s, nonneg=True)
+
+    def __call__(self, t_s: float) -> float:
+        return self.value_s
+
+    def values(self, t_s: np.ndarray) -> np.ndarray:
+        return np.full(np.shape(t_s), self.value_s)
+
+    def max_rate(self) -> float:
+        return 0.0
+
+    def min_delay_s(self) -> float:
+        return self.value_s
+
+    def describe(self) -> dict[str, Any]:
+        return {"kind": self.kind, "value_s": self.value_s}
+
+
+class SinesDelay(DelayProfile):
+    """``T(t) = offset_s + sum_k amplitude_k sin(omega_k t)`` (thesis, table 3.3).
+
+    Rate bound ``sum_k |amplitude_k omega_k|``; minimum bound
+    ``offset_s - sum_k |amplitude_k|``, which must be >= 0 (a conservative
+    test: the profile is refused when it *could* go negative; the thesis'
+    ``T_m`` meets it with equality, so rounding below zero is clipped to 0).
+    """
+
+    kind = "sines"
+
+    def __init__(self, offset_s: float, terms: Sequence[Sequence[float]], *, key: str = "delay") -> None:
+        self.offset_s = check_number(f"{key}.offset_s", offset_s)
+        if not isinstance(terms, (list, tuple)) or any(not isinstance(t, (list, tuple)) or len(t) != 2 for t in terms):
+            raise ConfigError(f"{key}.terms", terms, "must be a list of [amplitude_s, omega_rad_per_s] pairs")
+        self.terms = [(check_number(f"{key}.terms", a), check_number(f"{key}.terms", w)) for a, w in terms]
+        self._a = np.array([a for a, _ in self.terms], dtype=float)
+        self._w = np.array([w for _, w in self.terms], dtype=float)
+        if self.min_delay_s() < -1e-12:
+            raise ConfigError(f"{key}.offset_s", offset_s,
+                              f"offset_s - sum|amplitude_s| = {self.min_delay_s():.6g} s: the delay could become < 0")
+
+    def __call__(self, t_s: float) -> float:
+        T = self.offset_s
+        for a, w in self.terms:
+            T += a * math.sin(w * t_s)
+        return T if T > 0.0 else 0.0
+
+    def values(self, t_s: np.ndarray) -> np.ndarray:
+        t = np.asarray(t_s, dtype=float)
+        return np.maximum(self.offset_s + (self._a * np.sin(np.multiply.outer(t, self._w))).sum(axis=-1), 0.0)
+
+    def rate(self, t_s: np.ndarray) -> np.ndarray:
+        """``dT/dt`` (dimensionless)."""
+        t = np.asarray(t_s, dtype=float)
+        return (self._a * self._w * np.cos(np.multiply.outer(t, self._w))).sum(axis=-1)
+
+    def max_rate(self) -> float:
+        return float(np.abs(self._a * self._w).sum())
+
+    def min_delay_s(self) -> float:
+        m = self.offset_s - float(np.abs(self._a).sum())
+        return 0.0 if -1e-12 < m < 0.0 else m
+
+    def describe(self) -> dict[str, Any]:
+        return {"kind": self.kind, "offset_s": self.offset_s, "terms": [list(t) for t in self.terms]}
+
+
+class TraceDelay(DelayProfile):
+    """``T(t)`` from samples ``(t_s, delay_s)``, linearly interpolated, held outside."""
+
+    kind = "trace"
+
+    def __init__(self, t_s: Sequence[float], delay_s: Sequence[float], *, key: str = "delay", file: str = "") -> None:
+        t = np.asarray(t_s, dtype=float)
+        d = np.asarray(delay_s, dtype=float)
+        where = f"{key}.file" if file else key
+        what = file or "trace"
+        if t.ndim != 1 or t.shape != d.shape or t.size < 2:
+            raise ConfigError(where, what, "needs >= 2 rows of t_s,delay_s")
+        if not (np.isfinite(t).all() and np.isfinite(d).all()):
+            raise ConfigError(where, what, "must hold finite numbers only")
+        if not np.all(np.diff(t) > 0):
+            raise ConfigError(where, what, "t_s must be strictly increasing")
+        if d.min() < 0:
+            i = int(np.argmin(d))
+            raise ConfigError(where, what, f"delay_s must be >= 0 everywhere; row {i + 1} has {d[i]:.6g} s")
+        self.t, self.d, self.file = t, d, file
+
+    @classmethod
+    def from_csv(cls, file: str | Path, *, key: str = "delay") -> "TraceDelay":
+        """Read ``t_s,delay_s`` rows (an optional header row and ``#`` comments are skipped)."""
+        path = Path(file)
+        try:
+            with path.open() as fh:
+                rows = [r for r in csv.reader(fh) if r and not r[0].lstrip().startswith("#")]
+        except OSError as exc:
+            raise ConfigError(f"{key}.file", str(file), f"cannot be read ({exc.strerror})") from None
+        try:
+            if rows:
+                try:
+                    float(rows[0][0])
+                except ValueError:
+                    rows = rows[1:]
+            data = [(float(r[0]), float(r[1])) for r in rows]
+        except (ValueError, IndexError):
+            raise ConfigError(f"{key}.file", str(file), "must hold two numeric columns t_s,delay_s") from None
+        if not data:
+            raise ConfigError(f"{key}.file", str(file), "holds no rows")
+        t, d = zip(*data)
+        return cls(t, d, key=key, file=str(file))
+
+    def __call__(self, t_s: float) -> float:
+        return float(np.interp(t_s, self.t, self.d))
+
+    def values(self, t_s: np.ndarray) -> np.ndarray:
+        return np.interp(np.asarray(t_s, dtype=float), self.t, self.d)
+
+    def max_rate(self) -> float:
+        return float(np.abs(np.diff(self.d) / np.diff(self.t)).max())
+
+    def min_delay_s(self) -> float:
+        return float(self.d.min())
+
+    def describe(self) -> dict[str, Any]:
+        return {"kind": self.kind, "file": self.file, "rows": int(self.t.size)}
+
+
+def profile_from_table(table: Table, *, base_dir: Path | None = None) -> DelayProfile:
+    """Build a profile from its (strict) table; unknown keys are refused.
+
+    Parameters
+    ----------
+    table : Table
+        E.g. ``root.table("channel").table("delay").table("forward")``.
+    base_dir : Path, optional
+        Folder a relative trace ``file`` is resolved against (the scenario's).
+    """
+    kind = table.string("kind", choices=KINDS)
+    key = table.path or "delay"
+    if kind == "constant":
+        prof: DelayProfile = ConstantDelay(table.number("value_s", nonneg=True), key=key)
+    elif kind == "sines":
+        prof = SinesDelay(table.number("offset_s", nonneg=True), table.raw("terms", required=True), key=key)
+    else:
+        file = table.string("file")
+        path = Path(file)
+        if not path.is_absolute() and base_dir is not None:
+            path = base_dir / path
+        prof = TraceDelay.from_csv(path, key=key)
+    table.reject_unknown()
+    return prof
+
+
+def make_profile(cfg: Mapping[str, Any], *, key: str = "delay", base_dir: Path | None = None) -> DelayProfile:
+    """:func:`profile_from_table` on a plain mapping."""
+    return profile_from_table(Table(cfg, key), base_dir=base_dir)
+
+
+class DelayLine:
+    """Receiver-side delay line: time-stamped samples in a ring buffer,
+    read back at ``t - T`` with linear interpolation.
+
+    Parameters
+    ----------
+    capacity : int
+        Samples kept; must cover the largest delay at the sample rate
+        (e.g. 1.5 s at 1 kHz -> >= 1501). Older samples are overwritten.
+    width : int, optional
+        None for scalar samples; n for vectors of shape (n,).
+    initial : float or array_like
+        What :meth:`at` returns before any sample was pushed.
+
+    Notes
+    -----
+    Samples must come in nondecreasing time order; a sample older than the
+    newest is dropped and counted in :attr:`dropped` (a real-time receiver
+    drops rather than blocks). A sample with the newest time replaces it.
+    A query before the oldest kept sample returns the oldest one (the
+    first value is held before history starts); a query after the newest
+    returns the newest.
+    """
+
+    def __init__(self, capacity: int, *, width: int | None = None, initial: Any = 0.0) -> None:
+        if not (isinstance(capacity, int) and capacity >= 1):
+            raise ConfigError("delay_line.capacity", capacity, "must be an integer >= 1")
+        self.capacity = capacity
+        self.width = width
+        shape = (capacity,) if width is None else (capacity, width)
+        self._t = [0.0] * capacity
+        self._v = np.zeros(shape)
+        self._start = 0
+        self._n = 0
+        self._initial = float(initial) if width is None else np.broadcast_to(np.asarray(initial, float), (width,)).copy()
+        self.dropped = 0
+
+    def __len__(self) -> int:
+        return self._n
+
+    def clear(self) -> None:
+        self._start = 0
+        self._n = 0
+
+    def push(self, t_s: float, value: Any) -> bool:
+        """Append a sample taken at ``t_s``; returns False when it was dropped."""
+        cap = self.capacity
+        if self._n:
+            last = (self._start + self._n - 1) % cap
+            t_last = self._t[last]
+            if t_s < t_last:
+                self.dropped += 1
+                return False
+            if t_s == t_last:
+                self._v[last] = value
+                return True
+        if self._n < cap:
+            i = (self._start + self._n) % cap
+            self._n += 1
+        else:
+            i = self._start
+            self._start = (self._start + 1) % cap
+        self._t[i] = float(t_s)
+        self._v[i] = value
+        return True
+
+    def newest_time_s(self) -> float:
+        """Time stamp of the newest sample (nan when empty)."""
+        if not self._n:
+            return math.nan
+        return self._t[(self._start + self._n - 1) % self.capacity]
+
+    def at(self, t_s: float):
+        """Value at time ``t_s`` (linear interpolation between neighbours)."""
+        n = self._n
+        if n == 0:
+            return self._initial if self.width is None else self._initial.copy()
+        cap, start, ts = self.capacity, self._start, self._t
+        first = ts[start]
+        if t_s <= first:
+            return self._get(start)
+        last_i = (start + n - 1) % cap
+        if t_s >= ts[last_i]:
+            return self._get(last_i)
+        # binary search for the last logical index k with t[k] <= t_s
+        lo, hi = 0, n - 1
+        while hi - lo > 1:
+            mid = (lo + hi) >> 1
+            if ts[(start + mid) % cap] <= t_s:
+                lo = mid
+            else:
+                hi = mid
+        i0, i1 = (start + lo) % cap, (start + hi) % cap
+        t0, t1 = ts[i0], ts[i1]
+        w = (t_s - t0) / (t1 - t0)
+        v = self._v[i0] * (1.0 - w) + self._v[i1] * w
+        return float(v) if self.width is None else v
+
+    def delayed(self, t_now_s: float, delay_s: float):
+        """Value at ``t_now_s - delay_s``."""
+        return self.at(t_now_s - delay_s)
+
+    def _get(self, i: int):
+        v = self._v[i]
+        return float(v) if self.width is None else v.copy()
+
+
+def delay_lookup_indices(t_s: np.ndarray, delay_s: np.ndarray, dt_s: float, *, min_lag: int = 1):
+    """Vectorised :meth:`DelayLine.at` for a uniformly sampled history.
+
+    For samples ``x[k]`` taken at ``k dt`` and queried at step ``k`` for time
+    ``t_k - T(t_k)``, return ``(i0, w)`` so that the delayed value is
+    ``(1 - w) x[i0] + w x[i0 + 1]``. The query is clamped to
+    ``[0, k - min_lag]`` (the first sample is held before history starts and a
+    receiver at step k holds at most samples up to ``k - min_lag``).
+    Indices within 1e-9 of an integer are snapped, so integer-sample constant
+    delays are exact.
+
+    Parameters
+    ----------
+    t_s : ndarray, shape (n,)
+        Step times ``k dt`` (s).
+    delay_s : ndarray, shape (n,)
+        ``T(t_k)`` (s).
+    dt_s : float
+    min_lag : int
+
+    Returns
+    -------
+    i0 : ndarray of int, shape (n,)
+    w : ndarray of float, shape (n,), in [0, 1)
+    """
+    k = np.arange(len(t_s))
+    q = (np.asarray(t_s, float) - np.asarray(delay_s, float)) / dt_s
+    r = np.round(q)
+    q = np.where(np.abs(q - r) < 1e-9, r, q)
+    q = np.clip(q, 0.0, np.maximum(k - min_lag, 0).astype(float))
+    i0 = np.floor(q).astype(np.int64)
+    w = q - i0
+    return i0, w
