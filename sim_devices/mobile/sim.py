@@ -1,0 +1,547 @@
+"""Constrained multi-robot simulator: N nonholonomic mobile manipulators,
+optionally holding one object rigidly at their end-effectors.
+
+This is the slave-site physics of thesis chapters 5-7, kept separate from the
+controllers' model (:mod:`hapbridge.control.mobile_model` only supplies the
+geometry). All robots and the object live in ONE Pinocchio model so each step
+costs a handful of C++ calls:
+
+- robot i: ``q_i = [x, y, theta_b, theta_1, theta_2]``, reduced velocity
+  ``eta_i = [v, omega, theta_1_dot, theta_2_dot]``, ``q_i_dot = H(q_i) eta_i``
+  (4.24), so the nonholonomic constraint (4.13) holds by construction;
+- the object: a body with position ``[x, y, z]`` and yaw ``psi`` (roll and
+  pitch are held level: a 2-link arm cannot impose orientation, and the thesis'
+  object model ``M_o = diag(m_o, m_o, m_o, I_o)`` has the same four
+  coordinates), velocity ``nu_o`` = their rates;
+- grasp i: the end-effector point of robot i coincides with a point ``r_i``
+  fixed in the object, three holonomic constraints
+  ``phi_i = p_EE_i(q) - (p_o + R_z(psi) r_i) = 0`` (position-only grasp).
+
+With ``nu = [eta_1 .. eta_N, nu_o]`` the equations of motion are the KKT system
+
+    [ M_bar  Jc^T ] [ nu_dot ]   [ tau_bar - h_bar                                   ]
+    [ Jc     0    ] [  -lam  ] = [ -Jc_dot nu - 2 zeta w Jc nu - w^2 phi (Baumgarte) ]
+
+with ``M_bar = H^T M H``, ``h_bar = H^T (C(q, q_dot) q_dot + G + M H_dot nu)``
+(4.26), ``Jc = d phi/dq H`` and ``lam_i`` the force the object exerts on
+end-effector i. Integration is semi-implicit Euler on ``nu`` with the base
+pose advanced along the exact arc for the step's ``(v, omega)``.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+import pinocchio as pin
+
+from ...control.mobile_model import NETA, NQ, MobileManipulatorParams, RobotIndices, add_mobile_manipulator
+from ...drivers.errors import ConfigError, DeviceCommandError
+from .environment import FreeSpace
+
+__all__ = ["RobotSetup", "ObjectSetup", "RobotSensors", "StepOutput", "MobileSim"]
+
+LWA = pin.LOCAL_WORLD_ALIGNED
+_ns = time.perf_counter_ns
+GRASP_TOLERANCE_M = 1e-3
+"""Largest initial grasp mismatch accepted when grasp points are given explicitly."""
+
+
+def _finite_vector(value: object, n: int, key: str) -> np.ndarray:
+    try:
+        a = np.asarray(value, dtype=float).reshape(-1)
+    except (TypeError, ValueError):
+        raise ConfigError(key, value, f"must be {n} numbers") from None
+    if a.shape != (n,) or not np.all(np.isfinite(a)):
+        raise ConfigError(key, value, f"must be {n} finite numbers")
+    return a
+
+
+def _positive(value: object, key: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0:
+        raise ConfigError(key, value, "must be a finite number > 0")
+    return float(value)
+
+
+@dataclass(frozen=True)
+class RobotSetup:
+    """One robot of the team.
+
+    Parameters
+    ----------
+    params : MobileManipulatorParams
+        True (simulated) geometry and inertias.
+    q0 : array_like, shape (5,)
+        Initial ``[x, y, theta_b, theta_1, theta_2]`` (m, rad).
+    eta0 : array_like, shape (4,)
+        Initial ``[v, omega, theta_1_dot, theta_2_dot]``; with an object the
+        team's velocity is projected onto the grasp constraints.
+    """
+
+    params: MobileManipulatorParams
+    q0: Sequence[float]
+    eta0: Sequence[float] = (0.0, 0.0, 0.0, 0.0)
+
+
+@dataclass(frozen=True)
+class ObjectSetup:
+    """The carried object (a body with position and yaw, held level).
+
+    Parameters
+    ----------
+    mass_kg : float
+        ``m_o`` (> 0).
+    inertia_kgm2 : float
+        ``I_o`` about the vertical through its centre (> 0).
+    pose0 : array_like, shape (4,)
+        Initial ``[x, y, z, psi]`` (m, rad).
+    grasp_points_m : array_like, shape (N, 3), optional
+        Grasp points in the object frame; ``None`` takes each end-effector's
+        initial position. Given points must match the initial end-effectors
+        within 1 mm.
+    """
+
+    mass_kg: float
+    inertia_kgm2: float
+    pose0: Sequence[float]
+    grasp_points_m: Sequence[Sequence[float]] | None = None
+
+
+@dataclass(frozen=True)
+class RobotSensors:
+    """What a controller may read from one robot: encoders, odometry-grade base
+    pose and a wrist force sensor.
+
+    Attributes
+    ----------
+    t_s : float
+    base_pose : ndarray (3,)        x, y, theta_b (m, rad)
+    arm_q : ndarray (2,)            theta_1, theta_2 (rad)
+    q : ndarray (5,)
+    eta : ndarray (4,)              v, omega, theta_1_dot, theta_2_dot
+    wheel_rates_rps : ndarray (2,)  theta_R_dot, theta_L_dot (rad/s)
+    ee_force_n : ndarray (3,)       force the object exerts on the end-effector (world frame, N)
+    """
+
+    t_s: float
+    base_pose: np.ndarray
+    arm_q: np.ndarray
+    q: np.ndarray
+    eta: np.ndarray
+    wheel_rates_rps: np.ndarray
+    ee_force_n: np.ndarray
+
+
+@dataclass(frozen=True)
+class StepOutput:
+    """Everything the simulator knows after a step (ground truth, for logs and checks).
+
+    Forces and accelerations are those that acted during the step; positions
+    and velocities are the state at its end. Shapes: N robots.
+    """
+
+    t_s: float
+    q: np.ndarray                       # (N, 5)
+    eta: np.ndarray                     # (N, 4)
+    eta_dot: np.ndarray                 # (N, 4)
+    ee_pos_m: np.ndarray                # (N, 3)
+    ee_vel_mps: np.ndarray              # (N, 3)
+    ee_force_n: np.ndarray              # (N, 3) object -> EE
+    grasp_force_n: np.ndarray           # (N, 3) EE -> object
+    object_pose: np.ndarray             # (4,) x, y, z, psi
+    object_twist: np.ndarray            # (4,)
+    object_accel: np.ndarray            # (4,)
+    object_external_wrench: np.ndarray  # (4,) environment + external
+    grasp_matrix: np.ndarray            # (4, 3N)
+    internal_force_n: np.ndarray        # (3N,)
+    grasp_drift_m: np.ndarray           # (N,)
+    grasp_drift_max_m: float
+    nonholonomic_violation_mps: np.ndarray  # (N,)
+    extra: dict = field(default_factory=dict)
+
+
+def _sinc(x: np.ndarray) -> np.ndarray:
+    """``sin(x) / x`` with the series near 0."""
+    small = np.abs(x) < 1e-4
+    safe = np.where(small, 1.0, x)
+    return np.where(small, 1.0 - x * x / 6.0, np.sin(safe) / safe)
+
+
+class MobileSim:
+    """N mobile manipulators (N >= 1), optionally rigidly grasping one object.
+
+    Parameters
+    ----------
+    robots : sequence of RobotSetup
+    obj : ObjectSetup, optional
+    environment : object with ``wrench(pose, twist) -> (4,)``
+        Acts on the object (default :class:`FreeSpace`).
+    dt_s : float
+        Step (control period), default 1 ms.
+    substeps : int
+        Integration sub-steps per step (inputs held), default 1.
+    baumgarte_omega_rps : float
+        Natural frequency ``w`` of the grasp drift correction (critically
+        damped, ``zeta = 1``); 0 disables it.
+    """
+
+    def __init__(self, robots: Sequence[RobotSetup], obj: ObjectSetup | None = None, environment=None,
+                 dt_s: float = 1e-3, substeps: int = 1, baumgarte_omega_rps: float = 50.0) -> None:
+        robots = list(robots)
+        if not robots:
+            raise ConfigError("robots", robots, "needs at least one robot")
+        self.dt_s = _positive(dt_s, "dt_s")
+        if isinstance(substeps, bool) or not isinstance(substeps, int) or substeps < 1:
+            raise ConfigError("substeps", substeps, "must be an integer >= 1")
+        self.substeps = substeps
+        if isinstance(baumgarte_omega_rps, bool) or not isinstance(baumgarte_omega_rps, (int, float)) \
+                or not math.isfinite(baumgarte_omega_rps) or baumgarte_omega_rps < 0:
+            raise ConfigError("baumgarte_omega_rps", baumgarte_omega_rps, "must be a finite number >= 0")
+        self.environment = FreeSpace() if environment is None else environment
+        if not callable(getattr(self.environment, "wrench", None)):
+            raise ConfigError("environment", environment, "must have a wrench(pose, twist) method")
+        g = robots[0].params.gravity_mps2
+        for i, r in enumerate(robots):
+            if not isinstance(r.params, MobileManipulatorParams):
+                raise ConfigError(f"robots[{i}].params", r.params, "must be a MobileManipulatorParams")
+            if r.params.gravity_mps2 != g:
+                raise ConfigError(f"robots[{i}].params.gravity_mps2", r.params.gravity_mps2,
+                                  f"must equal robots[0]'s {g} (one world)")
+        self.n_robots = n = len(robots)
+        self.params = [r.params for r in robots]
+        self.gravity_mps2 = g
+        self.has_object = obj is not None
+
+        # --- one Pinocchio model for the whole team -------------------------
+        model = pin.Model()
+        model.name = "mobile_team"
+        self._idx: list[RobotIndices] = [add_mobile_manipulator(model, r.params, f"r{i}_") for i, r in enumerate(robots)]
+        q0 = np.concatenate([_finite_vector(r.q0, NQ, f"robots[{i}].q0") for i, r in enumerate(robots)])
+        nu0 = [_finite_vector(r.eta0, NETA, f"robots[{i}].eta0") for i, r in enumerate(robots)]
+        self._iq_obj = model.nq
+        if obj is not None:
+            m_o = _positive(obj.mass_kg, "object.mass_kg")
+            i_o = _positive(obj.inertia_kgm2, "object.inertia_kgm2")
+            pose0 = _finite_vector(obj.pose0, 4, "object.pose0")
+            eye = pin.SE3.Identity()
+            jx = model.addJoint(0, pin.JointModelPX(), eye, "obj_x")
+            jy = model.addJoint(jx, pin.JointModelPY(), eye, "obj_y")
+            jz = model.addJoint(jy, pin.JointModelPZ(), eye, "obj_z")
+            jpsi = model.addJoint(jz, pin.JointModelRZ(), eye, "obj_yaw")
+            model.appendBodyToJoint(jpsi, pin.Inertia(m_o, np.zeros(3), i_o * np.eye(3)), eye)
+            self.object_mass_kg, self.object_inertia_kgm2 = m_o, i_o
+            q0 = np.concatenate([q0, pose0])
+            nu0.append(np.zeros(4))
+        model.gravity = pin.Motion(np.array([0.0, 0.0, -g]), np.zeros(3))
+        self._ee_frames = [ix.ee_frame for ix in self._idx]
+
+        # grasp frames on the object, from the initial end-effector positions
+        self._grasp_frames: list[int] = []
+        if obj is not None:
+            data = model.createData()
+            pin.framesForwardKinematics(model, data, q0)
+            ee0 = np.array([data.oMf[f].translation for f in self._ee_frames])
+            c, s = math.cos(pose0[3]), math.sin(pose0[3])
+            rot = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+            if obj.grasp_points_m is None:
+                grasp = (ee0 - pose0[:3]) @ rot  # rows: R^T (p - p_o)
+            else:
+                try:
+                    grasp = np.asarray(obj.grasp_points_m, dtype=float)
+                except (TypeError, ValueError):
+                    grasp = None
+                if grasp is None or grasp.shape != (n, 3) or not np.all(np.isfinite(grasp)):
+                    raise ConfigError("object.grasp_points_m", obj.grasp_points_m, f"must be {n} finite 3-vectors")
+                mismatch = np.linalg.norm(pose0[:3] + grasp @ rot.T - ee0, axis=1)
+                if np.max(mismatch) > GRASP_TOLERANCE_M:
+                    worst = int(np.argmax(mismatch))
+                    raise ConfigError(f"object.grasp_points_m[{worst}]", grasp[worst].tolist(),
+                                      f"is {mismatch[worst]:.4g} m from robot {worst}'s end-effector at t=0 "
+                                      f"(must be within {GRASP_TOLERANCE_M} m)")
+            self.grasp_points_m = grasp.copy()
+            for i in range(n):
+                self._grasp_frames.append(model.addFrame(pin.Frame(
+                    f"grasp{i}", jpsi, pin.SE3(np.eye(3), grasp[i].copy()), pin.FrameType.OP_FRAME)))
+        else:
+            self.grasp_points_m = np.zeros((0, 3))
+        self.model = model
+        self.data = model.createData()
+
+        # --- preallocated work arrays --------------------------------------
+        self.nq = model.nq
+        self.nnu = NETA * n + (4 if obj is not None else 0)
+        self.nc = 3 * n if obj is not None else 0
+        self._H = np.zeros((self.nq, self.nnu))
+        for i in range(n):
+            self._H[NQ * i + 2, NETA * i + 1] = 1.0
+            self._H[NQ * i + 3, NETA * i + 2] = 1.0
+            self._H[NQ * i + 4, NETA * i + 3] = 1.0
+        if obj is not None:
+            self._H[self._iq_obj:, NETA * n:] = np.eye(4)
+        self._ix = np.arange(n) * NQ          # x of each robot in q
+        self._iv = np.arange(n) * NETA        # v of each robot in nu
+        self._E = np.zeros((n, NETA, NETA))
+        self._R = np.array([p.wheel_radius_m for p in self.params])
+        self._D = np.array([p.half_track_m for p in self.params])
+        for i, p in enumerate(self.params):
+            r, d = p.wheel_radius_m, p.half_track_m
+            self._E[i] = [[1 / r, 1 / r, 0, 0], [d / r, -d / r, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]]
+        self._kkt = np.zeros((self.nnu + self.nc, self.nnu + self.nc))
+        self._rhs = np.zeros(self.nnu + self.nc)
+        self._jc_q = np.zeros((self.nc, self.nq))
+        self._kkt_reg = 1e-10  # compliance of the grasps (m/N), keeps the KKT regular at arm singularities
+        w = float(baumgarte_omega_rps)
+        self._kp, self._kd = w * w, 2.0 * w
+
+        self.q = q0.copy()
+        self.nu = np.concatenate(nu0)
+        self.t_s = 0.0
+        if obj is not None:
+            self._project_velocity()
+        self._last_lam = np.zeros(self.nc)
+        self._last_nu_dot = np.zeros(self.nnu)
+        self._last_ext = np.zeros(4)
+        self._last_nh = np.zeros(n)
+        self.timing_ns = {"model": 0, "solve": 0, "integrate": 0, "outputs": 0}
+        self._output = self._make_output()
+
+    # --- helpers -------------------------------------------------------------
+
+    def _update_H(self, q: np.ndarray) -> np.ndarray:
+        th = q[self._ix + 2]
+        h = self._H
+        h[self._ix, self._iv] = np.cos(th)
+        h[self._ix + 1, self._iv] = np.sin(th)
+        return h
+
+    def _hdot_nu(self, q: np.ndarray, nu: np.ndarray) -> np.ndarray:
+        """``H_dot nu`` (nq,): only the base x, y rows are non-zero."""
+        th = q[self._ix + 2]
+        vw = nu[self._iv] * nu[self._iv + 1]
+        out = np.zeros(self.nq)
+        out[self._ix] = -np.sin(th) * vw
+        out[self._ix + 1] = np.cos(th) * vw
+        return out
+
+    def _constraint_terms(self, q: np.ndarray, qd: np.ndarray, a0: np.ndarray):
+        """Grasp residual ``phi`` (3N,), ``d phi/dq`` (3N, nq) and ``d/dt(dphi/dq) qd + dphi/dq a0`` (3N,).
+
+        Requires ``computeJointJacobians(q)`` to have been called on ``self.data``.
+        """
+        model, data = self.model, self.data
+        pin.updateFramePlacements(model, data)
+        phi = np.empty(self.nc)
+        jc = self._jc_q
+        for i, (fe, fg) in enumerate(zip(self._ee_frames, self._grasp_frames)):
+            k = 3 * i
+            phi[k:k + 3] = data.oMf[fe].translation - data.oMf[fg].translation
+            jc[k:k + 3] = pin.getFrameJacobian(model, data, fe, LWA)[:3] - pin.getFrameJacobian(model, data, fg, LWA)[:3]
+        pin.forwardKinematics(model, data, q, qd, a0)
+        gamma = np.empty(self.nc)
+        for i, (fe, fg) in enumerate(zip(self._ee_frames, self._grasp_frames)):
+            k = 3 * i
+            gamma[k:k + 3] = (pin.getFrameClassicalAcceleration(model, data, fe, LWA).linear
+                              - pin.getFrameClassicalAcceleration(model, data, fg, LWA).linear)
+        return phi, jc, gamma
+
+    def _project_velocity(self) -> None:
+        """Remove the part of ``nu`` that violates the grasps (M_bar-orthogonal projection)."""
+        h = self._update_H(self.q)
+        pin.computeJointJacobians(self.model, self.data, self.q)
+        _, jc_q, _ = self._constraint_terms(self.q, h @ self.nu, np.zeros(self.nq))
+        jc = jc_q @ h
+        m = pin.crba(self.model, self.data, self.q)
+        m = np.triu(m) + np.triu(m, 1).T
+        mb = h.T @ m @ h
+        minv_jt = np.linalg.solve(mb, jc.T)
+        self.nu = self.nu - minv_jt @ np.linalg.solve(jc @ minv_jt, jc @ self.nu)
+
+    # --- the step ------------------------------------------------------------
+
+    def _check_tau(self, tau: object) -> np.ndarray:
+        try:
+            t = np.asarray(tau, dtype=float)
+        except (TypeError, ValueError):
+            raise DeviceCommandError(f"tau must be numbers of shape ({self.n_robots}, 4), got {tau!r}") from None
+        if t.shape == (NETA,) and self.n_robots == 1:
+            t = t.reshape(1, NETA)
+        if t.shape != (self.n_robots, NETA):
+            raise DeviceCommandError(f"tau must have shape ({self.n_robots}, 4), got {t.shape}")
+        if not np.all(np.isfinite(t)):
+            raise DeviceCommandError("tau must be finite (got NaN or inf); state unchanged")
+        return t
+
+    def step(self, tau: object, external_wrench: object = None) -> StepOutput:
+        """Advance by ``dt_s`` with torques held.
+
+        Parameters
+        ----------
+        tau : array_like, shape (N, 4)
+            ``[tau_R, tau_L, tau_1, tau_2]`` per robot (N m).
+        external_wrench : array_like, shape (4,), optional
+            Extra ``[f_x, f_y, f_z, m_z]`` on the object (N, N m), added to
+            the environment's.
+
+        Returns
+        -------
+        StepOutput
+
+        Raises
+        ------
+        DeviceCommandError
+            Wrong shape or non-finite input (nothing is changed).
+        """
+        t = self._check_tau(tau)
+        ext = np.zeros(4)
+        if external_wrench is not None:
+            try:
+                ext = np.asarray(external_wrench, dtype=float).reshape(-1)
+            except (TypeError, ValueError):
+                raise DeviceCommandError(f"external_wrench must be 4 numbers, got {external_wrench!r}") from None
+            if ext.shape != (4,) or not np.all(np.isfinite(ext)):
+                raise DeviceCommandError(f"external_wrench must be 4 finite numbers, got {external_wrench!r}")
+        tau_bar_robots = np.einsum("nij,nj->ni", self._E, t).reshape(-1)
+        q0 = self.q.copy()
+        h_sub = self.dt_s / self.substeps
+        for _ in range(self.substeps):
+            self._substep(tau_bar_robots, ext, h_sub)
+        self.t_s += self.dt_s
+        # lateral base velocity over the step, from the integrated poses
+        tic = _ns()
+        dx = self.q[self._ix] - q0[self._ix]
+        dy = self.q[self._ix + 1] - q0[self._ix + 1]
+        thm = 0.5 * (self.q[self._ix + 2] + q0[self._ix + 2])
+        self._last_nh = (dx * np.sin(thm) - dy * np.cos(thm)) / self.dt_s
+        self._output = self._make_output()
+        self.timing_ns["outputs"] += _ns() - tic
+        return self._output
+
+    def _substep(self, tau_bar_robots: np.ndarray, ext: np.ndarray, dt: float) -> None:
+        model, data = self.model, self.data
+        q, nu = self.q, self.nu
+        nr, nc, nnu = NETA * self.n_robots, self.nc, self.nnu
+        tic = _ns()
+        h = self._update_H(q)
+        qd = h @ nu
+        a0 = self._hdot_nu(q, nu)
+        m = pin.crba(model, data, q)
+        m = np.triu(m) + np.triu(m, 1).T
+        nle = pin.nonLinearEffects(model, data, q, qd)
+        rhs = self._rhs
+        rhs[:nnu] = -(h.T @ (nle + m @ a0))
+        rhs[:nr] += tau_bar_robots
+        if self.has_object:
+            pin.computeJointJacobians(model, data, q)
+            phi, jc_q, gamma = self._constraint_terms(q, qd, a0)
+            jc = jc_q @ h
+        tic2 = _ns()
+        self.timing_ns["model"] += tic2 - tic
+        mb = h.T @ m @ h
+        if self.has_object:
+            iobj = self._iq_obj
+            wrench = np.asarray(self.environment.wrench(q[iobj:iobj + 4], nu[nr:nr + 4]), dtype=float) + ext
+            self._last_ext = wrench
+            rhs[nr:nnu] += wrench
+            rhs[nnu:] = -gamma - self._kd * (jc @ nu) - self._kp * phi
+            k = self._kkt
+            k[:nnu, :nnu] = mb
+            k[:nnu, nnu:] = jc.T
+            k[nnu:, :nnu] = jc
+            k[nnu:, nnu:] = -self._kkt_reg * np.eye(nc)
+            sol = np.linalg.solve(k, rhs)
+            nu_dot = sol[:nnu]
+            self._last_lam = -sol[nnu:]
+        else:
+            nu_dot = np.linalg.solve(mb, rhs[:nnu])
+        tic3 = _ns()
+        self.timing_ns["solve"] += tic3 - tic2
+        # semi-implicit Euler: velocities first, then positions with the new velocities
+        nu += dt * nu_dot
+        self._last_nu_dot = nu_dot
+        v, w = nu[self._iv], nu[self._iv + 1]
+        th = q[self._ix + 2]
+        half = 0.5 * w * dt
+        chord = v * dt * _sinc(half)          # exact arc for constant (v, omega)
+        q[self._ix] += chord * np.cos(th + half)
+        q[self._ix + 1] += chord * np.sin(th + half)
+        q[self._ix + 2] += w * dt
+        q[self._ix + 3] += dt * nu[self._iv + 2]
+        q[self._ix + 4] += dt * nu[self._iv + 3]
+        if self.has_object:
+            q[self._iq_obj:] += dt * nu[nr:]
+        self.timing_ns["integrate"] += _ns() - tic3
+
+    # --- views ---------------------------------------------------------------
+
+    def _make_output(self) -> StepOutput:
+        model, data = self.model, self.data
+        n = self.n_robots
+        nr = NETA * n
+        q, nu = self.q, self.nu
+        h = self._update_H(q)
+        pin.forwardKinematics(model, data, q, h @ nu)
+        pin.updateFramePlacements(model, data)
+        ee_pos = np.array([data.oMf[f].translation for f in self._ee_frames])
+        ee_vel = np.array([pin.getFrameVelocity(model, data, f, LWA).linear for f in self._ee_frames])
+        if self.has_object:
+            grasp_pos = np.array([data.oMf[f].translation for f in self._grasp_frames])
+            drift = np.linalg.norm(ee_pos - grasp_pos, axis=1)
+            lam = self._last_lam.reshape(n, 3).copy()
+            pose = q[self._iq_obj:].copy()
+            twist = nu[nr:].copy()
+            accel = self._last_nu_dot[nr:].copy()
+            r = grasp_pos - pose[:3]
+            g = np.zeros((4, 3 * n))
+            for i in range(n):
+                g[:3, 3 * i:3 * i + 3] = np.eye(3)
+                g[3, 3 * i] = -r[i, 1]
+                g[3, 3 * i + 1] = r[i, 0]
+            hvec = -lam.reshape(-1)
+            internal = hvec - np.linalg.pinv(g) @ (g @ hvec)
+        else:
+            drift = np.zeros(n)
+            lam = np.zeros((n, 3))
+            pose = twist = accel = np.zeros(4)
+            g = np.zeros((4, 0))
+            internal = np.zeros(0)
+        return StepOutput(
+            t_s=self.t_s, q=q.reshape(-1)[:NQ * n].reshape(n, NQ).copy(), eta=nu[:nr].reshape(n, NETA).copy(),
+            eta_dot=self._last_nu_dot[:nr].reshape(n, NETA).copy(), ee_pos_m=ee_pos, ee_vel_mps=ee_vel,
+            ee_force_n=lam, grasp_force_n=-lam, object_pose=pose, object_twist=twist, object_accel=accel,
+            object_external_wrench=self._last_ext.copy(), grasp_matrix=g, internal_force_n=internal,
+            grasp_drift_m=drift, grasp_drift_max_m=float(np.max(drift)) if n else 0.0,
+            nonholonomic_violation_mps=self._last_nh.copy())
+
+    def output(self) -> StepOutput:
+        """The latest :class:`StepOutput` (the initial state before any step)."""
+        return self._output
+
+    def sensors(self) -> list[RobotSensors]:
+        """What each robot's controller may see (see :class:`RobotSensors`)."""
+        out = self._output
+        res = []
+        for i in range(self.n_robots):
+            eta = out.eta[i].copy()
+            r, d = self._R[i], self._D[i]
+            res.append(RobotSensors(
+                t_s=out.t_s, base_pose=out.q[i, :3].copy(), arm_q=out.q[i, 3:].copy(), q=out.q[i].copy(), eta=eta,
+                wheel_rates_rps=np.array([(eta[0] + d * eta[1]) / r, (eta[0] - d * eta[1]) / r]),
+                ee_force_n=out.ee_force_n[i].copy()))
+        return res
+
+    def energy(self) -> tuple[float, float]:
+        """Kinetic and potential energy of the team + object (J); the potential
+        includes the environment's spring when it has ``potential_energy_j``."""
+        h = self._update_H(self.q)
+        m = pin.crba(self.model, self.data, self.q)
+        m = np.triu(m) + np.triu(m, 1).T
+        qd = h @ self.nu
+        kin = 0.5 * float(qd @ m @ qd)
+        pot = float(pin.computePotentialEnergy(self.model, self.data, self.q))
+        if self.has_object and hasattr(self.environment, "potential_energy_j"):
+            pot += float(self.environment.potential_energy_j(self.q[self._iq_obj:]))
+        return kin, pot
+
