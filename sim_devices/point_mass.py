@@ -192,3 +192,168 @@ class PointMassDevice(HapticDevice):
         else:
             self._u = np.zeros_like(self._x0)
             raise DeviceDisconnectedError("point-mass double disconnected")
+
+
+class PointMassPlant:
+    """A batch of independent 1-DOF point masses with the physics of
+    :class:`PointMassDevice` (axis 0), for fast all-in-one simulation.
+
+    Each mass obeys ``m a = u + f_ext(t, x, v) - c v`` with ``u`` held over the
+    control period ``dt_s`` and ``substeps`` semi-implicit Euler sub-steps of
+    ``h = dt_s / substeps`` -- the same discrete map as the device. Where the
+    map is linear it is applied in composed form (``A^n`` and the summed input
+    terms, computed once); it is exact up to floating-point rounding:
+
+    - an operator (:class:`~hapbridge.sim_devices.models.SpringDamperOperator`)
+      is linear; its reference is sampled at every sub-step time once, up
+      front, for ``horizon_steps`` control steps (later steps sample it live);
+    - free space is linear;
+    - a :class:`~hapbridge.sim_devices.models.Wall` is linear on each side;
+      the composed free map is used only when the whole step provably stays
+      clear of the wall (both ends clear and no forward turn-around inside,
+      the sub-step positions being monotone otherwise); any step that starts,
+      ends or may peak in contact runs the sub-steps one by one.
+
+    Parameters
+    ----------
+    mass_kg : sequence of float, shape (n,)
+    externals : sequence of ForceModel or None, shape (n,)
+    dt_s : float
+        Control period (s).
+    substeps : int
+    friction_ns_per_m : float or sequence, shape (n,)
+    x0_m : float or sequence, shape (n,)
+    horizon_steps : int
+        Control steps for which operator references are precomputed.
+
+    Attributes
+    ----------
+    x, v : list of float, shape (n,)
+        Positions (m) and velocities (m/s) now.
+    k : int
+        Control steps taken; time is ``k * dt_s``.
+    substep_loops : int
+        Steps that ran sub-step by sub-step (contact), for profiling.
+    """
+
+    def __init__(self, mass_kg, externals, dt_s: float, substeps: int = 10, *, friction_ns_per_m=0.0,
+                 x0_m=0.0, horizon_steps: int = 0) -> None:
+        from .models import FreeSpace, SpringDamperOperator, Wall
+
+        n = len(mass_kg)
+        if len(externals) != n:
+            raise ConfigError("plant.externals", len(externals), f"must give one model per mass ({n})")
+        if not (isinstance(substeps, int) and substeps >= 1):
+            raise ConfigError("plant.substeps", substeps, "must be an integer >= 1")
+        if not (dt_s > 0 and math.isfinite(dt_s)):
+            raise ConfigError("plant.dt_s", dt_s, "must be finite and > 0")
+        c_all = np.broadcast_to(np.asarray(friction_ns_per_m, dtype=float), (n,))
+        self.n, self.dt_s, self.substeps = n, float(dt_s), substeps
+        self.h_s = h = dt_s / substeps
+        self.x = [float(v) for v in np.broadcast_to(np.asarray(x0_m, dtype=float), (n,))]
+        self.v = [0.0] * n
+        self.k = 0
+        self.substep_loops = 0
+        self._kind: list[str] = []
+        self._params: list[tuple] = []
+        self._maps: list[tuple] = []
+        self._ref: list[np.ndarray | None] = []
+        self.externals = list(externals)
+        for i, (m, ext) in enumerate(zip(mass_kg, externals)):
+            if not (m > 0 and math.isfinite(m)):
+                raise ConfigError("plant.mass_kg", m, "must be finite and > 0")
+            c = float(c_all[i])
+            if ext is None or isinstance(ext, FreeSpace):
+                kind, k_lin, b_lin = "free", 0.0, 0.0
+            elif isinstance(ext, SpringDamperOperator):
+                if ext.axis != 0:
+                    raise ConfigError("plant.operator.axis", ext.axis, "the 1-DOF plant moves along axis 0")
+                kind, k_lin, b_lin = "operator", ext.k, ext.b
+            elif isinstance(ext, Wall):
+                if ext.axis != 0:
+                    raise ConfigError("plant.environment.axis", ext.axis, "the 1-DOF plant moves along axis 0")
+                kind, k_lin, b_lin = "wall", 0.0, 0.0
+            else:
+                raise ConfigError("plant.externals", type(ext).__name__, "must be FreeSpace, SpringDamperOperator or Wall")
+            self._kind.append(kind)
+            self._params.append((float(m), c, ext))
+            # one sub-step: [x', v'] = A [x, v] + g (u + k_lin * x_h)
+            a11 = 1.0 - h * (b_lin + c) / m
+            A = np.array([[1.0 - h * h * k_lin / m, h * a11], [-h * k_lin / m, a11]])
+            g = np.array([h * h / m, h / m])
+            M = np.eye(2)
+            G = np.zeros((substeps, 2))     # row s: A^(n-1-s) g
+            for s in range(substeps - 1, -1, -1):
+                G[s] = M @ g
+                M = A @ M
+            Nu = G.sum(axis=0)
+            self._maps.append((M[0, 0], M[0, 1], M[1, 0], M[1, 1], Nu[0], Nu[1], G * k_lin))
+            ref = None
+            if kind == "operator" and horizon_steps > 0:
+                ts = (np.arange(horizon_steps)[:, None] * substeps + np.arange(substeps)[None, :]) * h
+                xh = np.array([ext.reference(float(t)) for t in ts.ravel()]).reshape(ts.shape)
+                ref = xh @ (G * k_lin)        # (steps, 2)
+            self._ref.append(ref)
+
+    def _ref_term(self, i: int, k: int) -> tuple[float, float]:
+        ref = self._ref[i]
+        if ref is not None and k < ref.shape[0]:
+            r = ref[k]
+            return float(r[0]), float(r[1])
+        ext = self._params[i][2]
+        gk = self._maps[i][6]
+        t0 = k * self.dt_s
+        r0 = r1 = 0.0
+        for s in range(self.substeps):
+            xh = ext.reference(t0 + s * self.h_s)
+            r0 += gk[s, 0] * xh
+            r1 += gk[s, 1] * xh
+        return r0, r1
+
+    def step(self, u) -> None:
+        """Advance every mass by one control period with forces ``u`` (N), shape (n,)."""
+        k = self.k
+        xs, vs = self.x, self.v
+        for i in range(self.n):
+            x, v, ui = xs[i], vs[i], u[i]
+            m00, m01, m10, m11, n0, n1, _ = self._maps[i]
+            kind = self._kind[i]
+            if kind == "operator":
+                r0, r1 = self._ref_term(i, k)
+                xs[i] = m00 * x + m01 * v + n0 * ui + r0
+                vs[i] = m10 * x + m11 * v + n1 * ui + r1
+                continue
+            xn = m00 * x + m01 * v + n0 * ui
+            vn = m10 * x + m11 * v + n1 * ui
+            if kind == "wall":
+                xw = self._params[i][2].x_w
+                if x > xw or xn > xw or (v > 0.0 and vn < 0.0):
+                    self._loop(i, ui, k)
+                    continue
+            xs[i], vs[i] = xn, vn
+        self.k = k + 1
+
+    def _loop(self, i: int, u: float, k: int) -> None:
+        """Sub-step by sub-step, exactly as :meth:`PointMassDevice._advance`."""
+        self.substep_loops += 1
+        m, c, wall = self._params[i]
+        xw, kw, bw = wall.x_w, wall.k, wall.b
+        h = self.h_s
+        x, v = self.x[i], self.v[i]
+        for _ in range(self.substeps):
+            pen = x - xw
+            f = 0.0
+            if pen > 0.0:
+                f = kw * pen + bw * v
+                if f < 0.0:
+                    f = 0.0
+            a = (u - f - c * v) / m
+            v = v + h * a
+            x = x + h * v
+        self.x[i], self.v[i] = x, v
+
+    def contact_force(self, i: int) -> float:
+        """Contact force ``f_e`` of mass ``i`` now (N, >= 0 pressing; 0 unless a wall)."""
+        if self._kind[i] != "wall":
+            return 0.0
+        return self._params[i][2].normal_force(self.x[i], self.v[i])
