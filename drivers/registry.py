@@ -26,6 +26,7 @@ BUILTIN_DEVICES: dict[str, str] = {
     "phantom-omni": "hapbridge.drivers.omni.device:OmniDevice",
     "force-sensor-serial": "hapbridge.drivers.force_sensor.serial_daq:SerialForceSensor",
     "force-sensor-can": "hapbridge.drivers.force_sensor.can_daq:CanForceSensor",
+    "sensorized": "hapbridge.drivers.force_sensor.attach:SensorizedDevice",
 }
 
 
