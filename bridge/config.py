@@ -1,0 +1,499 @@
+"""Site configuration: one versioned TOML file per site, loaded into frozen,
+validated dataclasses.
+
+A site is one lab PC: the *master* site drives the masters (Phantom Omni, or
+point-mass doubles with operator models), the *slave* site the slaves (Novint
+Falcon with load cells, or doubles against a wall). Both sites run the same
+switching TDPC of ``/work/shared/spec/tdpc.md`` split across the network: the
+master site holds the master ports (3.39), (3.42), the slave site the slave
+ports (3.40), (3.43).
+
+Example (master site)::
+
+    version = 1
+    role = "master"
+    session = 7
+
+    [loop]
+    rate_hz = 1000.0
+
+    [controller]
+    mode = "switching"            # none | switching | conventional
+    b_ns_per_m = 2.5
+    eps = 1.0
+    alpha_v = [[0.5, 0.5], [0.5, 0.5]]   # n_s rows (slaves) x n_m columns (masters)
+    alpha_f = [[0.5, 0.5], [0.5, 0.5]]   # n_m rows (masters) x n_s columns (slaves)
+
+    [[devices]]
+    name = "omni-left"
+    type = "point-mass"
+    port = 0
+    axis = 0
+    [devices.options]
+    mass_kg = 0.1
+
+    [link]
+    kind = "tcp"
+    # ... passed to hapbridge.bridge.links.make_link
+
+    [delay.backward]              # emulated on top of the network's, at this receiver
+    kind = "constant"
+    delay_s = 0.05
+
+Every key is checked; a wrong one is a :class:`ConfigError` naming the key,
+the value and the rule (the CLI turns it into exit status 2).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..drivers.errors import ConfigError
+from .scenario import Table, load_toml
+
+CONFIG_VERSION = 1
+ROLES = ("master", "slave")
+MODES = ("none", "switching", "conventional")
+RERUN_SINKS = ("off", "save", "spawn", "connect", "serve")
+DELAY_RATE_ACTIONS = ("warn", "refuse", "safe")
+
+
+@dataclass(frozen=True)
+class LoopConfig:
+    """Real-time loop settings.
+
+    Attributes
+    ----------
+    rate_hz : float
+        Loop rate (default 1 kHz, as the thesis' sampling).
+    spin_us : float
+        The hybrid wait sleeps until this long before each deadline, then spins.
+    priority : int
+        SCHED_FIFO priority (1..99); 0 keeps the normal scheduler.
+    cpu : int
+        CPU to pin the loop thread to; -1 leaves affinity alone.
+    duration_s : float
+        Stop after this long; 0 runs until stopped.
+    """
+
+    rate_hz: float = 1000.0
+    spin_us: float = 200.0
+    priority: int = 0
+    cpu: int = -1
+    duration_s: float = 0.0
+
+    @property
+    def period_ns(self) -> int:
+        return int(round(1e9 / self.rate_hz))
+
+    @property
+    def dt_s(self) -> float:
+        return self.period_ns * 1e-9
+
+
+@dataclass(frozen=True)
+class ControllerConfig:
+    """The TDPC controller of this site's ports (spec tdpc.md).
+
+    Attributes
+    ----------
+    mode : str
+        ``none`` (Case 0), ``switching`` (3.42, 3.43) or ``conventional`` (3.24, 3.25).
+    b_ns_per_m : tuple of float
+        Damping parameter ``b`` of each local port (Ns/m).
+    b_remote_ns_per_m : tuple of float
+        ``b`` of each remote port (used by the weight check only).
+    eps : float
+        Delay-rate bound ``eps >= |dT/dt|`` of the observers (3.39), (3.40).
+    alpha_v : ndarray, shape (n_s, n_m)
+        Velocity weights (3.30).
+    alpha_f : ndarray, shape (n_m, n_s)
+        Force weights (3.31).
+    p_n_per_m, d_ns_per_m : float
+        Slave controller gains (slave site only; table 3.1: 370 N/m, 2.5 Ns/m).
+    accept_aggregate : bool
+        Accept weights meeting only the thesis' aggregate condition (3.36).
+    """
+
+    mode: str
+    b_ns_per_m: tuple[float, ...]
+    b_remote_ns_per_m: tuple[float, ...]
+    eps: float
+    alpha_v: np.ndarray
+    alpha_f: np.ndarray
+    p_n_per_m: float = 370.0
+    d_ns_per_m: float = 2.5
+    accept_aggregate: bool = False
+
+    @property
+    def n_masters(self) -> int:
+        return int(self.alpha_f.shape[0])
+
+    @property
+    def n_slaves(self) -> int:
+        return int(self.alpha_v.shape[0])
+
+
+@dataclass(frozen=True)
+class DeviceConfig:
+    """One device and the channel port it is.
+
+    Attributes
+    ----------
+    name : str
+    type : str
+        Registry type name (``point-mass``, ``phantom-omni``, ``novint-falcon``...).
+    port : int
+        Channel port index (0-based master index on the master site, slave
+        index on the slave site).
+    axis : int
+        Device axis carrying the 1-DOF channel.
+    sign : float
+        +1 or -1: flips the axis so both sites agree on "forward".
+    max_force_n : float
+        Force limit of this device; the applied limit is
+        ``min(max_force_n, device spec max_force_n)``.
+    hold_stiffness_n_per_m, hold_damping_ns_per_m : float
+        Local spring-damper holding the other axes at their start position.
+    options : mapping
+        Passed to the device's ``from_config``.
+    """
+
+    name: str
+    type: str
+    port: int
+    axis: int = 0
+    sign: float = 1.0
+    max_force_n: float = 10.0
+    hold_stiffness_n_per_m: float = 200.0
+    hold_damping_ns_per_m: float = 2.0
+    options: Mapping[str, Any] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class SafetyConfig:
+    """Safety limits (each one named, unit-suffixed).
+
+    Attributes
+    ----------
+    watchdog_ms : float
+        No fresh valid remote sample for this long -> safe state.
+    ramp_ms : float
+        Time over which remote signals are ramped out (safe state) and back in
+        (recovery); never a step.
+    max_velocity_m_s, max_position_m : float
+        Device readings beyond these are out of range -> safe state.
+    max_remote_abs : float
+        Remote channel values beyond this magnitude are rejected.
+    recover_samples : int
+        Consecutive valid device readings needed to leave a device fault.
+    on_delay_rate : str
+        What to do when the measured delay rate exceeds ``eps``:
+        ``warn`` (event only), ``refuse`` (stop the run) or ``safe`` (safe state).
+    """
+
+    watchdog_ms: float = 100.0
+    ramp_ms: float = 20.0
+    max_velocity_m_s: float = 5.0
+    max_position_m: float = 1.0
+    max_remote_abs: float = 1000.0
+    recover_samples: int = 50
+    on_delay_rate: str = "warn"
+
+
+@dataclass(frozen=True)
+class MonitorConfig:
+    """Live monitoring and records.
+
+    Attributes
+    ----------
+    rerun : str
+        ``off``, ``save`` (write run.rrd), ``spawn`` (a viewer), ``connect``
+        (to ``url``) or ``serve`` (a gRPC server bound to ``bind``).
+    url : str
+        Viewer URL for ``connect``.
+    bind : str
+        Address ``serve`` binds (127.0.0.1 unless configured).
+    port : int
+        Port ``serve`` listens on.
+    batch_ms : float
+        The monitor thread sends a batch this often.
+    record : bool
+        Write the per-step port records (records.npz) used by the audit.
+    ping_hz : float
+        Clock-offset pings per second.
+    """
+
+    rerun: str = "save"
+    url: str = "rerun+http://127.0.0.1:9876/proxy"
+    bind: str = "127.0.0.1"
+    port: int = 9876
+    batch_ms: float = 200.0
+    record: bool = True
+    ping_hz: float = 5.0
+
+
+@dataclass(frozen=True)
+class SiteConfig:
+    """One site's whole configuration (see the module docstring).
+
+    Attributes
+    ----------
+    role : str
+        ``master`` or ``slave``.
+    session : int
+        Session id carried in every frame; both sites must agree.
+    loop, controller, safety, monitor : the sections above
+    devices : tuple of DeviceConfig
+        One per local port, ordered by port index.
+    link : mapping
+        The ``[link]`` table, handed to ``links.make_link``.
+    delay : mapping or None
+        The emulated delay profile applied to received samples (``[delay.forward]``
+        on the slave site, ``[delay.backward]`` on the master site); None for none.
+    out_dir : Path
+        Where stats.json, records.npz and run.rrd go.
+    control_socket : Path
+        The unix socket ``hapbridge stop`` talks to.
+    source : Path or None
+        The file it was read from.
+    """
+
+    role: str
+    session: int
+    loop: LoopConfig
+    controller: ControllerConfig
+    safety: SafetyConfig
+    monitor: MonitorConfig
+    devices: tuple[DeviceConfig, ...]
+    link: Mapping[str, Any]
+    delay: Mapping[str, Any] | None
+    out_dir: Path
+    control_socket: Path
+    source: Path | None = None
+
+    @property
+    def n_local(self) -> int:
+        return len(self.devices)
+
+    @property
+    def n_remote(self) -> int:
+        return self.controller.n_slaves if self.role == "master" else self.controller.n_masters
+
+
+def load_site_config(path: str | Path, *, overrides: Mapping[str, Any] | None = None) -> SiteConfig:
+    """Read and validate a site config file.
+
+    Parameters
+    ----------
+    path : str or Path
+    overrides : mapping, optional
+        ``out_dir`` and ``duration_s`` from the command line (flags only override).
+
+    Raises
+    ------
+    ConfigError
+        Naming the key, the value and the rule.
+    """
+    p = Path(path)
+    return parse_site_config(load_toml(p), source=p, overrides=overrides)
+
+
+def parse_site_config(data: Mapping[str, Any], *, source: Path | None = None,
+                      overrides: Mapping[str, Any] | None = None) -> SiteConfig:
+    """Validate a parsed TOML document into a :class:`SiteConfig` (see :func:`load_site_config`)."""
+    overrides = dict(overrides or {})
+    root = Table(data)
+    version = root.integer("version")
+    if version != CONFIG_VERSION:
+        raise ConfigError("version", version, f"must be {CONFIG_VERSION} (this build reads site config version {CONFIG_VERSION})")
+    role = root.string("role", choices=ROLES)
+    session = root.integer("session", minimum=0, maximum=2**32 - 1)
+    base_dir = source.parent if source is not None else Path.cwd()
+
+    loop = _parse_loop(root.table("loop", required=False))
+    if overrides.get("duration_s") is not None:
+        d = overrides["duration_s"]
+        if not (isinstance(d, (int, float)) and math.isfinite(d) and d >= 0):
+            raise ConfigError("--duration", d, "must be a finite number >= 0")
+        loop = LoopConfig(loop.rate_hz, loop.spin_us, loop.priority, loop.cpu, float(d))
+
+    dev_list = root.raw("devices", required=True)
+    if not isinstance(dev_list, list) or not dev_list:
+        raise ConfigError("devices", dev_list, "must be a non-empty array of tables ([[devices]])")
+    devices = [_parse_device(d, i, base_dir) for i, d in enumerate(dev_list)]
+    ports = sorted(d.port for d in devices)
+    if ports != list(range(len(devices))):
+        raise ConfigError("devices.port", [d.port for d in devices], f"ports must be exactly 0..{len(devices) - 1}, each once")
+    names = [d.name for d in devices]
+    if len(set(names)) != len(names):
+        raise ConfigError("devices.name", names, "device names must be unique")
+    devices.sort(key=lambda d: d.port)
+
+    controller = _parse_controller(root.table("controller"), role, len(devices))
+
+    link = root.raw("link", required=True)
+    if not isinstance(link, Mapping) or "kind" not in link:
+        raise ConfigError("link", link, "must be a table with a kind (see hapbridge.bridge.links)")
+
+    delay_t = root.table("delay", required=False)
+    wanted = "backward" if role == "master" else "forward"
+    other = "forward" if role == "master" else "backward"
+    delay = delay_t.raw(wanted, None)
+    if delay_t.has(other):
+        delay_t.raw(other)
+        raise ConfigError(f"delay.{other}", delay_t.data[other],
+                          f"a {role} site receives only the {wanted} direction; emulated delay is applied at the receiver, "
+                          f"so put [delay.{other}] in the other site's config")
+    delay_t.reject_unknown()
+    if delay is not None:
+        if not isinstance(delay, Mapping) or "kind" not in delay:
+            raise ConfigError(f"delay.{wanted}", delay, "must be a table with kind (none, constant, sines, trace)")
+        delay = dict(delay)
+        if delay.get("kind") == "none":
+            delay = None
+        elif delay.get("kind") == "trace" and "file" in delay and not Path(delay["file"]).is_absolute():
+            delay["file"] = str((base_dir / delay["file"]).resolve())
+    safety = _parse_safety(root.table("safety", required=False))
+    monitor = _parse_monitor(root.table("monitor", required=False))
+
+    out_raw = overrides.get("out_dir") or root.string("out_dir", f"out/{role}")
+    root.used.add("out_dir")
+    out_dir = Path(out_raw)
+    if not out_dir.is_absolute() and overrides.get("out_dir") is None:
+        out_dir = (Path.cwd() / out_dir)
+    sock_raw = overrides.get("control_socket") or root.string("control_socket", "")
+    root.used.add("control_socket")
+    control_socket = Path(sock_raw) if sock_raw else out_dir / "control.sock"
+    if len(str(control_socket)) > 100:
+        raise ConfigError("control_socket", str(control_socket), "unix socket paths must be shorter than 100 characters")
+    root.reject_unknown()
+
+    if delay is not None:
+        # Build it once here so a bad profile is refused before any device opens.
+        make_delay_profile(delay, key=f"delay.{wanted}")
+
+    return SiteConfig(
+        role=role, session=session, loop=loop, controller=controller, safety=safety, monitor=monitor,
+        devices=tuple(devices), link=dict(link), delay=delay, out_dir=out_dir,
+        control_socket=control_socket, source=source,
+    )
+
+
+def make_delay_profile(table: Mapping[str, Any], *, key: str):
+    """Build an emulated delay profile (a callable ``profile(t_s) -> delay_s`` with
+    ``max_rate()``) from its table, with :mod:`hapbridge.bridge.delay`."""
+    from . import delay as delay_mod
+
+    return delay_mod.make_profile(dict(table), key=key)
+
+
+def _parse_loop(t: Table) -> LoopConfig:
+    rate = t.number("rate_hz", 1000.0, positive=True, le=20000.0)
+    spin = t.number("spin_us", 200.0, nonneg=True)
+    if spin * 1e-6 >= 1.0 / rate:
+        raise ConfigError(t.key("spin_us"), spin, f"must be shorter than one period ({1e6 / rate:.0f} us)")
+    prio = t.integer("priority", 0, minimum=0, maximum=99)
+    cpu = t.integer("cpu", -1, minimum=-1)
+    dur = t.number("duration_s", 0.0, nonneg=True)
+    t.reject_unknown()
+    return LoopConfig(rate, spin, prio, cpu, dur)
+
+
+def _parse_controller(t: Table, role: str, n_local: int) -> ControllerConfig:
+    mode = t.string("mode", "switching", choices=MODES)
+    eps = t.number("eps", 1.0, nonneg=True)
+    if eps >= 2.0:
+        raise ConfigError(t.key("eps"), eps, "must be < 2: with eps >= 2 both observers are negative for any signal and the PCs never switch off (tdpc.md)")
+    av = t.raw("alpha_v", required=True)
+    af = t.raw("alpha_f", required=True)
+    if not (isinstance(av, list) and av and isinstance(av[0], list) and av[0]):
+        raise ConfigError(t.key("alpha_v"), av, "must be a non-empty matrix: n_s rows (slaves) x n_m columns (masters)")
+    n_s, n_m = len(av), len(av[0])
+    alpha_v = t.matrix("alpha_v", n_s, n_m, what="n_s rows (slaves) x n_m columns (masters)")
+    alpha_f = t.matrix("alpha_f", n_m, n_s, what="n_m rows (masters) x n_s columns (slaves), the transpose shape of alpha_v")
+    n_expected = n_m if role == "master" else n_s
+    if n_local != n_expected:
+        raise ConfigError("devices", n_local, f"a {role} site with alpha_v of shape {n_s}x{n_m} needs {n_expected} devices (one per {role} port)")
+    n_remote = n_s if role == "master" else n_m
+    b = tuple(t.per_item("b_ns_per_m", n_local, 2.5, positive=True))
+    b_remote = tuple(t.per_item("b_remote_ns_per_m", n_remote, list(b)[0] if len(set(b)) == 1 else 2.5, positive=True))
+    p = t.number("p_n_per_m", 370.0, nonneg=True)
+    d = t.number("d_ns_per_m", 2.5, nonneg=True)
+    accept_aggregate = t.boolean("accept_aggregate", False)
+    t.reject_unknown()
+    cfg = ControllerConfig(mode, b, b_remote, eps, alpha_v, alpha_f, p, d, accept_aggregate)
+    check_controller_weights(cfg, role, key=t.path)
+    return cfg
+
+
+def check_controller_weights(cfg: ControllerConfig, role: str, *, key: str = "controller") -> list[str]:
+    """Check the weights per port (tdpc.md); refuse failures unless ``accept_aggregate``.
+
+    Returns the warnings (empty when the per-port test passes).
+    """
+    from ..control import tdpc
+
+    b_m = cfg.b_ns_per_m if role == "master" else cfg.b_remote_ns_per_m
+    b_s = cfg.b_remote_ns_per_m if role == "master" else cfg.b_ns_per_m
+    res = tdpc.check_weights(cfg.alpha_v, cfg.alpha_f, list(b_m), list(b_s))
+    if res.per_port_ok:
+        return []
+    if cfg.accept_aggregate and res.aggregate_ok:
+        return [f"weights meet only the aggregate condition (3.36), not the per-port one: {res.message}"]
+    raise ConfigError(f"{key}.alpha_f/alpha_v", {"alpha_v": cfg.alpha_v.tolist(), "alpha_f": cfg.alpha_f.tolist()},
+                      f"weights fail the per-port passivity condition: {res.message}"
+                      + ("" if cfg.accept_aggregate else " (accept_aggregate = true accepts the thesis' weaker condition)"))
+
+
+def _parse_device(d: Any, i: int, base_dir: Path) -> DeviceConfig:
+    t = Table(d, f"devices[{i}]")
+    name = t.string("name", f"device{i}")
+    type_name = t.string("type")
+    port = t.integer("port", minimum=0)
+    axis = t.integer("axis", 0, minimum=0, maximum=2)
+    sign = t.number("sign", 1.0)
+    if sign not in (1.0, -1.0):
+        raise ConfigError(t.key("sign"), sign, "must be 1 or -1")
+    max_force = t.number("max_force_n", 10.0, positive=True)
+    k_hold = t.number("hold_stiffness_n_per_m", 200.0, nonneg=True)
+    b_hold = t.number("hold_damping_ns_per_m", 2.0, nonneg=True)
+    options = t.raw("options", {})
+    if not isinstance(options, Mapping):
+        raise ConfigError(t.key("options"), options, "must be a table")
+    t.reject_unknown()
+    return DeviceConfig(name, type_name, port, axis, sign, max_force, k_hold, b_hold, dict(options))
+
+
+def _parse_safety(t: Table) -> SafetyConfig:
+    s = SafetyConfig(
+        watchdog_ms=t.number("watchdog_ms", 100.0, positive=True),
+        ramp_ms=t.number("ramp_ms", 20.0, positive=True),
+        max_velocity_m_s=t.number("max_velocity_m_s", 5.0, positive=True),
+        max_position_m=t.number("max_position_m", 1.0, positive=True),
+        max_remote_abs=t.number("max_remote_abs", 1000.0, positive=True),
+        recover_samples=t.integer("recover_samples", 50, minimum=1),
+        on_delay_rate=t.string("on_delay_rate", "warn", choices=DELAY_RATE_ACTIONS),
+    )
+    t.reject_unknown()
+    return s
+
+
+def _parse_monitor(t: Table) -> MonitorConfig:
+    m = MonitorConfig(
+        rerun=t.string("rerun", "save", choices=RERUN_SINKS),
+        url=t.string("url", MonitorConfig.url),
+        bind=t.string("bind", "127.0.0.1"),
+        port=t.integer("port", 9876, minimum=1, maximum=65535),
+        batch_ms=t.number("batch_ms", 200.0, positive=True),
+        record=t.boolean("record", True),
+        ping_hz=t.number("ping_hz", 5.0, positive=True, le=100.0),
+    )
+    t.reject_unknown()
+    return m
