@@ -291,73 +291,101 @@ class MobileSim:
             self._E[i] = [[1 / r, 1 / r, 0, 0], [d / r, -d / r, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]]
         self._kkt = np.zeros((self.nnu + self.nc, self.nnu + self.nc))
         self._rhs = np.zeros(self.nnu + self.nc)
-        self._jc_q = np.zeros((self.nc, self.nq))
-        self._kkt_reg = 1e-10  # compliance of the grasps (m/N), keeps the KKT regular at arm singularities
+        self._jc_q = np.zeros((3 * n, self.nq))
+        # a tiny grasp compliance (m/N per (m/s^2)) keeps the KKT regular at arm singularities
+        self._kkt[self.nnu:, self.nnu:] = -1e-10 * np.eye(self.nc)
         w = float(baumgarte_omega_rps)
         self._kp, self._kd = w * w, 2.0 * w
 
         self.q = q0.copy()
         self.nu = np.concatenate(nu0)
         self.t_s = 0.0
-        if obj is not None:
-            self._project_velocity()
         self._last_lam = np.zeros(self.nc)
         self._last_nu_dot = np.zeros(self.nnu)
         self._last_ext = np.zeros(4)
         self._last_nh = np.zeros(n)
         self.timing_ns = {"model": 0, "solve": 0, "integrate": 0, "outputs": 0}
+        if self.has_object:
+            self._project_velocity()
+        else:
+            self._evaluate()
         self._output = self._make_output()
 
-    # --- helpers -------------------------------------------------------------
+    # --- model evaluation ----------------------------------------------------
 
     def _update_H(self, q: np.ndarray) -> np.ndarray:
-        th = q[self._ix + 2]
         h = self._H
-        h[self._ix, self._iv] = np.cos(th)
-        h[self._ix + 1, self._iv] = np.sin(th)
+        for i in range(self.n_robots):
+            th = q[NQ * i + 2]
+            h[NQ * i, NETA * i] = math.cos(th)
+            h[NQ * i + 1, NETA * i] = math.sin(th)
         return h
 
     def _hdot_nu(self, q: np.ndarray, nu: np.ndarray) -> np.ndarray:
         """``H_dot nu`` (nq,): only the base x, y rows are non-zero."""
-        th = q[self._ix + 2]
-        vw = nu[self._iv] * nu[self._iv + 1]
         out = np.zeros(self.nq)
-        out[self._ix] = -np.sin(th) * vw
-        out[self._ix + 1] = np.cos(th) * vw
+        for i in range(self.n_robots):
+            th = q[NQ * i + 2]
+            vw = nu[NETA * i] * nu[NETA * i + 1]
+            out[NQ * i] = -math.sin(th) * vw
+            out[NQ * i + 1] = math.cos(th) * vw
         return out
 
-    def _constraint_terms(self, q: np.ndarray, qd: np.ndarray, a0: np.ndarray):
-        """Grasp residual ``phi`` (3N,), ``d phi/dq`` (3N, nq) and ``d/dt(dphi/dq) qd + dphi/dq a0`` (3N,).
-
-        Requires ``computeJointJacobians(q)`` to have been called on ``self.data``.
-        """
+    def _evaluate(self) -> None:
+        """Model terms at the current ``(q, nu)``, cached in ``self._ev`` for the
+        next integration step and for the outputs."""
         model, data = self.model, self.data
-        pin.updateFramePlacements(model, data)
-        phi = np.empty(self.nc)
-        jc = self._jc_q
-        for i, (fe, fg) in enumerate(zip(self._ee_frames, self._grasp_frames)):
-            k = 3 * i
-            phi[k:k + 3] = data.oMf[fe].translation - data.oMf[fg].translation
-            jc[k:k + 3] = pin.getFrameJacobian(model, data, fe, LWA)[:3] - pin.getFrameJacobian(model, data, fg, LWA)[:3]
+        q, nu = self.q, self.nu
+        n, nr = self.n_robots, NETA * self.n_robots
+        h = self._update_H(q)
+        qd = h @ nu
+        a0 = self._hdot_nu(q, nu)
+        m = pin.crba(model, data, q)
+        m = 0.5 * (m + m.T)
+        nle = pin.nonLinearEffects(model, data, q, qd)
+        pin.computeJointJacobians(model, data, q)
         pin.forwardKinematics(model, data, q, qd, a0)
-        gamma = np.empty(self.nc)
-        for i, (fe, fg) in enumerate(zip(self._ee_frames, self._grasp_frames)):
-            k = 3 * i
-            gamma[k:k + 3] = (pin.getFrameClassicalAcceleration(model, data, fe, LWA).linear
-                              - pin.getFrameClassicalAcceleration(model, data, fg, LWA).linear)
-        return phi, jc, gamma
+        pin.updateFramePlacements(model, data)
+        jq = self._jc_q
+        ee_pos = np.empty((n, 3))
+        gamma = np.empty(3 * n)
+        for i, fe in enumerate(self._ee_frames):
+            jq[3 * i:3 * i + 3] = pin.getFrameJacobian(model, data, fe, LWA)[:3]
+            ee_pos[i] = data.oMf[fe].translation
+            gamma[3 * i:3 * i + 3] = pin.getFrameClassicalAcceleration(model, data, fe, LWA).linear
+        jee = jq @ h                                   # (3N, nnu): EE velocities = jee @ nu
+        ev = {"h": h, "qd": qd, "a0": a0, "m": m, "nle": nle, "ee_pos": ee_pos, "ee_vel": (jee @ nu).reshape(n, 3)}
+        if self.has_object:
+            # grasp points: p_g = p_o + R_z(psi) r_i, analytic (a level body with yaw)
+            pose = q[self._iq_obj:]
+            c, s_ = math.cos(pose[3]), math.sin(pose[3])
+            gp = self.grasp_points_m
+            rw = np.empty((n, 3))
+            rw[:, 0] = c * gp[:, 0] - s_ * gp[:, 1]
+            rw[:, 1] = s_ * gp[:, 0] + c * gp[:, 1]
+            rw[:, 2] = gp[:, 2]
+            grasp_pos = pose[:3] + rw
+            psid = nu[nr + 3]
+            jc = jee                                   # d phi / d nu, robot columns = EE Jacobians
+            for i in range(n):
+                k = 3 * i
+                jc[k:k + 3, nr:nr + 3] = -np.eye(3)
+                jc[k, nr + 3] = rw[i, 1]
+                jc[k + 1, nr + 3] = -rw[i, 0]
+                gamma[k] += psid * psid * rw[i, 0]     # minus the grasp point's centripetal acceleration
+                gamma[k + 1] += psid * psid * rw[i, 1]
+            ev.update(jc=jc, gamma=gamma, phi=(ee_pos - grasp_pos).reshape(-1), rw=rw, grasp_pos=grasp_pos)
+        self._ev = ev
 
     def _project_velocity(self) -> None:
         """Remove the part of ``nu`` that violates the grasps (M_bar-orthogonal projection)."""
-        h = self._update_H(self.q)
-        pin.computeJointJacobians(self.model, self.data, self.q)
-        _, jc_q, _ = self._constraint_terms(self.q, h @ self.nu, np.zeros(self.nq))
-        jc = jc_q @ h
-        m = pin.crba(self.model, self.data, self.q)
-        m = np.triu(m) + np.triu(m, 1).T
-        mb = h.T @ m @ h
+        self._evaluate()
+        ev = self._ev
+        h, jc = ev["h"], ev["jc"]
+        mb = h.T @ ev["m"] @ h
         minv_jt = np.linalg.solve(mb, jc.T)
         self.nu = self.nu - minv_jt @ np.linalg.solve(jc @ minv_jt, jc @ self.nu)
+        self._evaluate()
 
     # --- the step ------------------------------------------------------------
 
@@ -408,111 +436,107 @@ class MobileSim:
         h_sub = self.dt_s / self.substeps
         for _ in range(self.substeps):
             self._substep(tau_bar_robots, ext, h_sub)
+            tic = _ns()
+            self._evaluate()
+            self.timing_ns["model"] += _ns() - tic
         self.t_s += self.dt_s
-        # lateral base velocity over the step, from the integrated poses
         tic = _ns()
-        dx = self.q[self._ix] - q0[self._ix]
-        dy = self.q[self._ix + 1] - q0[self._ix + 1]
-        thm = 0.5 * (self.q[self._ix + 2] + q0[self._ix + 2])
+        # lateral base velocity over the step, from the integrated poses
+        ix = self._ix
+        dx = self.q[ix] - q0[ix]
+        dy = self.q[ix + 1] - q0[ix + 1]
+        thm = 0.5 * (self.q[ix + 2] + q0[ix + 2])
         self._last_nh = (dx * np.sin(thm) - dy * np.cos(thm)) / self.dt_s
         self._output = self._make_output()
         self.timing_ns["outputs"] += _ns() - tic
         return self._output
 
     def _substep(self, tau_bar_robots: np.ndarray, ext: np.ndarray, dt: float) -> None:
-        model, data = self.model, self.data
-        q, nu = self.q, self.nu
+        """One semi-implicit Euler step from the cached evaluation ``self._ev``."""
+        q, nu, ev = self.q, self.nu, self._ev
         nr, nc, nnu = NETA * self.n_robots, self.nc, self.nnu
         tic = _ns()
-        h = self._update_H(q)
-        qd = h @ nu
-        a0 = self._hdot_nu(q, nu)
-        m = pin.crba(model, data, q)
-        m = np.triu(m) + np.triu(m, 1).T
-        nle = pin.nonLinearEffects(model, data, q, qd)
+        h = ev["h"]
         rhs = self._rhs
-        rhs[:nnu] = -(h.T @ (nle + m @ a0))
+        rhs[:nnu] = -(h.T @ (ev["nle"] + ev["m"] @ ev["a0"]))
         rhs[:nr] += tau_bar_robots
-        if self.has_object:
-            pin.computeJointJacobians(model, data, q)
-            phi, jc_q, gamma = self._constraint_terms(q, qd, a0)
-            jc = jc_q @ h
-        tic2 = _ns()
-        self.timing_ns["model"] += tic2 - tic
-        mb = h.T @ m @ h
+        mb = h.T @ ev["m"] @ h
         if self.has_object:
             iobj = self._iq_obj
             wrench = np.asarray(self.environment.wrench(q[iobj:iobj + 4], nu[nr:nr + 4]), dtype=float) + ext
             self._last_ext = wrench
             rhs[nr:nnu] += wrench
-            rhs[nnu:] = -gamma - self._kd * (jc @ nu) - self._kp * phi
+            jc = ev["jc"]
+            rhs[nnu:] = -ev["gamma"] - self._kd * (jc @ nu) - self._kp * ev["phi"]
             k = self._kkt
             k[:nnu, :nnu] = mb
             k[:nnu, nnu:] = jc.T
             k[nnu:, :nnu] = jc
-            k[nnu:, nnu:] = -self._kkt_reg * np.eye(nc)
             sol = np.linalg.solve(k, rhs)
             nu_dot = sol[:nnu]
             self._last_lam = -sol[nnu:]
         else:
             nu_dot = np.linalg.solve(mb, rhs[:nnu])
-        tic3 = _ns()
-        self.timing_ns["solve"] += tic3 - tic2
+        tic2 = _ns()
+        self.timing_ns["solve"] += tic2 - tic
         # semi-implicit Euler: velocities first, then positions with the new velocities
         nu += dt * nu_dot
         self._last_nu_dot = nu_dot
-        v, w = nu[self._iv], nu[self._iv + 1]
-        th = q[self._ix + 2]
-        half = 0.5 * w * dt
-        chord = v * dt * _sinc(half)          # exact arc for constant (v, omega)
-        q[self._ix] += chord * np.cos(th + half)
-        q[self._ix + 1] += chord * np.sin(th + half)
-        q[self._ix + 2] += w * dt
-        q[self._ix + 3] += dt * nu[self._iv + 2]
-        q[self._ix + 4] += dt * nu[self._iv + 3]
+        for i in range(self.n_robots):
+            iq, iv = NQ * i, NETA * i
+            v, w = nu[iv], nu[iv + 1]
+            th = q[iq + 2]
+            half = 0.5 * w * dt
+            sinc = 1.0 - half * half / 6.0 if abs(half) < 1e-4 else math.sin(half) / half
+            chord = v * dt * sinc                  # exact arc for constant (v, omega)
+            q[iq] += chord * math.cos(th + half)
+            q[iq + 1] += chord * math.sin(th + half)
+            q[iq + 2] += w * dt
+            q[iq + 3] += dt * nu[iv + 2]
+            q[iq + 4] += dt * nu[iv + 3]
         if self.has_object:
             q[self._iq_obj:] += dt * nu[nr:]
-        self.timing_ns["integrate"] += _ns() - tic3
+        self.timing_ns["integrate"] += _ns() - tic2
 
     # --- views ---------------------------------------------------------------
 
     def _make_output(self) -> StepOutput:
-        model, data = self.model, self.data
         n = self.n_robots
         nr = NETA * n
-        q, nu = self.q, self.nu
-        h = self._update_H(q)
-        pin.forwardKinematics(model, data, q, h @ nu)
-        pin.updateFramePlacements(model, data)
-        ee_pos = np.array([data.oMf[f].translation for f in self._ee_frames])
-        ee_vel = np.array([pin.getFrameVelocity(model, data, f, LWA).linear for f in self._ee_frames])
+        q, nu, ev = self.q, self.nu, self._ev
         if self.has_object:
-            grasp_pos = np.array([data.oMf[f].translation for f in self._grasp_frames])
-            drift = np.linalg.norm(ee_pos - grasp_pos, axis=1)
+            drift = np.linalg.norm(ev["phi"].reshape(n, 3), axis=1)
             lam = self._last_lam.reshape(n, 3).copy()
             pose = q[self._iq_obj:].copy()
             twist = nu[nr:].copy()
             accel = self._last_nu_dot[nr:].copy()
-            r = grasp_pos - pose[:3]
+            rw = ev["rw"]
             g = np.zeros((4, 3 * n))
             for i in range(n):
-                g[:3, 3 * i:3 * i + 3] = np.eye(3)
-                g[3, 3 * i] = -r[i, 1]
-                g[3, 3 * i + 1] = r[i, 0]
+                g[0, 3 * i] = g[1, 3 * i + 1] = g[2, 3 * i + 2] = 1.0
+                g[3, 3 * i] = -rw[i, 1]
+                g[3, 3 * i + 1] = rw[i, 0]
             hvec = -lam.reshape(-1)
-            internal = hvec - np.linalg.pinv(g) @ (g @ hvec)
+            if n >= 2:
+                ggt = g @ g.T
+                try:
+                    internal = hvec - g.T @ np.linalg.solve(ggt, g @ hvec)
+                except np.linalg.LinAlgError:
+                    internal = hvec - np.linalg.pinv(g) @ (g @ hvec)
+            else:
+                internal = np.zeros(3)      # G (4x3) has full column rank: no internal force with one robot
         else:
             drift = np.zeros(n)
             lam = np.zeros((n, 3))
-            pose = twist = accel = np.zeros(4)
+            pose, twist, accel = np.zeros(4), np.zeros(4), np.zeros(4)
             g = np.zeros((4, 0))
             internal = np.zeros(0)
         return StepOutput(
-            t_s=self.t_s, q=q.reshape(-1)[:NQ * n].reshape(n, NQ).copy(), eta=nu[:nr].reshape(n, NETA).copy(),
-            eta_dot=self._last_nu_dot[:nr].reshape(n, NETA).copy(), ee_pos_m=ee_pos, ee_vel_mps=ee_vel,
-            ee_force_n=lam, grasp_force_n=-lam, object_pose=pose, object_twist=twist, object_accel=accel,
-            object_external_wrench=self._last_ext.copy(), grasp_matrix=g, internal_force_n=internal,
-            grasp_drift_m=drift, grasp_drift_max_m=float(np.max(drift)) if n else 0.0,
+            t_s=self.t_s, q=q[:NQ * n].reshape(n, NQ).copy(), eta=nu[:nr].reshape(n, NETA).copy(),
+            eta_dot=self._last_nu_dot[:nr].reshape(n, NETA).copy(), ee_pos_m=ev["ee_pos"].copy(),
+            ee_vel_mps=ev["ee_vel"].copy(), ee_force_n=lam, grasp_force_n=-lam, object_pose=pose, object_twist=twist,
+            object_accel=accel, object_external_wrench=self._last_ext.copy(), grasp_matrix=g,
+            internal_force_n=internal, grasp_drift_m=drift, grasp_drift_max_m=float(np.max(drift)),
             nonholonomic_violation_mps=self._last_nh.copy())
 
     def output(self) -> StepOutput:
