@@ -103,7 +103,12 @@ class FalconPlant:
         return np.linalg.solve(K.jacobian(p).T, tau)
 
     def advance(self, dt_s: float) -> None:
-        """Integrate ``dt_s`` of time with the current motor commands held."""
+        """Integrate ``dt_s`` of time with the current motor commands held.
+
+        The motor force is evaluated once at the start of the interval (the
+        motor currents are held between packets, and J changes little in a
+        period); the hand, limit and friction forces every sub-step.
+        """
         if dt_s <= 0.0:
             return
         if dt_s > self.MAX_STEP_S:
@@ -112,14 +117,19 @@ class FalconPlant:
         n = max(1, int(math.ceil(dt_s / self.h)))
         h = dt_s / n
         p, v = self.p, self.v
+        try:
+            f_motor = self.motor_force_n(p) + self.external_force_n
+        except (K.KinematicsError, np.linalg.LinAlgError):
+            f_motor = self.external_force_n.copy()
+        c = self.friction + self.b_hand
+        k, k_lim, r, rest, inv_m = self.k_hand, self.k_limit, self.radius, self.rest_k, 1.0 / self.mass_kg
         for _ in range(n):
-            f = self.motor_force_n(p) + self.external_force_n - self.friction * v
-            d = p - self.rest_k
-            f += -self.k_hand * d - self.b_hand * v
-            dist = float(np.sqrt(d @ d))
-            if dist > self.radius:
-                f -= self.k_limit * (dist - self.radius) * d / dist
-            v = v + h * f / self.mass_kg
+            d = p - rest
+            f = f_motor - k * d - c * v
+            dist = math.sqrt(float(d @ d))
+            if dist > r:
+                f = f - (k_lim * (dist - r) / dist) * d
+            v = v + (h * inv_m) * f
             p = p + h * v
         self.p, self.v = p, v
 

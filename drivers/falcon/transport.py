@@ -18,6 +18,7 @@ Both implement :class:`~hapbridge.drivers.falcon.protocol.Transport`.
 from __future__ import annotations
 
 import errno
+import math
 import os
 import select
 import time
@@ -131,20 +132,20 @@ class UsbTransport:
         if self._dev is None:
             raise DeviceDisconnectedError("USB transport is closed")
         deadline = time.monotonic() + timeout_s
-        while len(self._rx) < size:
-            left_ms = int((deadline - time.monotonic()) * 1000)
-            if left_ms <= 0 and self._rx:
+        # return as soon as any payload is there (the FTDI sends status-only
+        # transfers every latency period while it has nothing)
+        while not self._rx:
+            left_s = deadline - time.monotonic()
+            if left_s <= 0:
                 break
             try:
-                chunk = self._dev.read(P.EP_IN, 64, max(1, left_ms))
+                chunk = self._dev.read(P.EP_IN, 64, max(1, math.ceil(left_s * 1000)))
             except self._usb.core.USBTimeoutError:
                 break
             except self._usb.core.USBError as exc:
                 raise self._translate(exc, "reading") from None
             # every FTDI IN transfer starts with 2 modem-status bytes
             self._rx += bytes(chunk[P.FTDI_STATUS_BYTES:])
-            if time.monotonic() >= deadline:
-                break
         out = bytes(self._rx[:size])
         del self._rx[:size]
         return out
