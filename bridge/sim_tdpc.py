@@ -1,0 +1,632 @@
+"""Chapter-3 scenario runner: n masters x m slaves under switching TDPC.
+
+``hapbridge sim SCENARIO.toml --out DIR`` dispatches here for ``kind = "tdpc"``
+(the default). Every port runs in one process on virtual time:
+
+- plants: :class:`~hapbridge.sim_devices.point_mass.PointMassPlant`, the
+  point-mass double's semi-implicit Euler map with ``plant_substeps`` sub-steps
+  per control period (a 30 kN/m wall on 0.1-0.5 kg needs them: omega*dt ~ 0.25-0.55
+  at 1 kHz); masters are driven by the spring-damper operator, slaves touch
+  the environment;
+- channel: :class:`~hapbridge.control.tdpc.Channel` (weights (3.30), (3.31),
+  observers, PCs, slave PD, energy);
+- delays: sample-accurate delay lines indexed by the receiver,
+  ``x(t - T(t))`` linearly interpolated between the 1 kHz samples
+  (:func:`~hapbridge.bridge.delay.delay_lookup_indices`, the vectorised form
+  of :class:`~hapbridge.bridge.delay.DelayLine`). At step k the receiver sees
+  the senders' samples up to k-1, so the effective delay is at least one
+  control period (a zero delay in a file means one sample); before the history
+  starts the first sample is held.
+
+Order within control step k (time ``t_k = k dt``): read every plant state;
+look up the delayed master velocities and slave forces; step the channel;
+store the new samples; apply ``-f_m`` to the masters and ``+f_s`` to the slaves
+for the next period (zero-order hold). A non-finite command is refused the
+way the device interface refuses it: that device gets zero force for the
+period and the event is counted (``nonfinite_values``) and reported on stderr.
+
+Outputs in ``--out DIR``: ``summary.json``, PNG figures like the thesis'
+(positions, forces, each port's PO and dissipation, contact forces, channel
+energy, delays) and ``run.rrd`` (the same signals, batched ``send_columns``).
+
+Example::
+
+    hapbridge sim scenarios/table3_4_case2.toml --out out/case2 --duration 5
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Mapping
+
+import numpy as np
+
+from ..control import tdpc
+from ..drivers.errors import ConfigError
+from ..sim_devices.models import make_environment, make_operator
+from ..sim_devices.point_mass import PointMassPlant
+from .delay import DelayProfile, delay_lookup_indices, profile_from_table
+from .scenario import Progress, Table, check_number, save_rrd_series, write_json
+
+CONTROLLERS: dict[str, str] = {
+    "none": "none",                          # thesis case 0: no PCs
+    "tdpc-switching": "switching",           # the division-free switching PCs
+    "tdpc-conventional": "conventional",     # division-based baseline (3.24), (3.25)
+}
+WEIGHT_CONDITIONS = ("per-port", "aggregate")
+MAX_PORTS = 64
+
+
+@dataclass(frozen=True)
+class TdpcScenario:
+    """A validated chapter-3 scenario (all quantities SI).
+
+    Attributes
+    ----------
+    n_m, n_s : int
+    duration_s, dt_s : float
+    substeps : int
+    controller : str
+        One of :data:`CONTROLLERS`.
+    b_m, b_s : tuple of float, shapes (n_m,), (n_s,)
+    eps : float
+    weights_condition : str
+    alpha_v : ndarray, shape (n_s, n_m)
+    alpha_f : ndarray, shape (n_m, n_s)
+    delay_fwd, delay_bwd : DelayProfile
+        Master->slave and slave->master delays (same for every pair).
+    mass_m, mass_s, friction_m, friction_s, x0_m, x0_s : tuple of float
+    operators : tuple
+        One external force model per master.
+    environment_cfg : dict
+        Environment table (one wall model is built per slave).
+    kp, kd : tuple of float, shape (n_s,)
+    weights : WeightCheck
+    warnings : tuple of str
+    """
+
+    n_m: int
+    n_s: int
+    duration_s: float
+    dt_s: float
+    substeps: int
+    controller: str
+    b_m: tuple
+    b_s: tuple
+    eps: float
+    weights_condition: str
+    alpha_v: np.ndarray
+    alpha_f: np.ndarray
+    delay_fwd: DelayProfile
+    delay_bwd: DelayProfile
+    mass_m: tuple
+    mass_s: tuple
+    friction_m: tuple
+    friction_s: tuple
+    x0_m: tuple
+    x0_s: tuple
+    operators: tuple
+    environment_cfg: dict
+    kp: tuple
+    kd: tuple
+    weights: tdpc.WeightCheck
+    title: str = ""
+    warnings: tuple = field(default=())
+
+    @property
+    def steps(self) -> int:
+        return int(round(self.duration_s / self.dt_s))
+
+    def wall_position_m(self) -> float | None:
+        env = make_environment(self.environment_cfg)
+        return getattr(env, "x_w", None)
+
+
+def load_scenario(data: Mapping[str, Any], *, source: str | Path | None = None,
+                  overrides: Mapping[str, Any] | None = None) -> TdpcScenario:
+    """Validate a scenario mapping (from TOML) into a :class:`TdpcScenario`.
+
+    Raises
+    ------
+    ConfigError
+        Naming the key, the value and the rule, for anything malformed or
+        inconsistent, and for weights failing the per-port test when
+        ``weights_condition = "per-port"``.
+    """
+    overrides = dict(overrides or {})
+    base_dir = Path(source).resolve().parent if source is not None else None
+    root = Table(data, "")
+    fmt = root.integer("format")
+    if fmt != 1:
+        raise ConfigError("format", fmt, "must be 1")
+    root.string("kind", "tdpc", choices=["tdpc"])
+    title = root.string("title", "")
+
+    run = root.table("run")
+    duration = run.number("duration_s", positive=True)
+    if overrides.get("duration_s") is not None:
+        duration = check_number("--duration", overrides["duration_s"], positive=True)
+    dt = run.number("control_dt_s", 0.001, positive=True, le=0.1)
+    substeps = run.integer("plant_substeps", 10, minimum=1, maximum=1000)
+    if duration / dt > 5e7:
+        raise ConfigError("run.duration_s", duration, f"gives {duration / dt:.3g} steps; the limit is 5e7")
+    run.reject_unknown()
+
+    masters = root.table("masters")
+    n_m = masters.integer("count", minimum=1, maximum=MAX_PORTS)
+    slaves = root.table("slaves")
+    n_s = slaves.integer("count", minimum=1, maximum=MAX_PORTS)
+
+    ch = root.table("channel")
+    controller = ch.string("controller", "tdpc-switching", choices=list(CONTROLLERS))
+    if overrides.get("controller") is not None:
+        controller = overrides["controller"]
+        if controller not in CONTROLLERS:
+            raise ConfigError("--controller", controller, f"must be one of {list(CONTROLLERS)}")
+    b_raw = ch.raw("b_ns_per_m", 2.5)
+    if isinstance(b_raw, (list, tuple)):
+        if len(b_raw) != n_m + n_s:
+            raise ConfigError("channel.b_ns_per_m", b_raw,
+                              f"must be a number or a list of {n_m + n_s} numbers (masters first, then slaves)")
+        b_all = [check_number("channel.b_ns_per_m", b, positive=True) for b in b_raw]
+    else:
+        b_all = [check_number("channel.b_ns_per_m", b_raw, positive=True)] * (n_m + n_s)
+    b_m, b_s = tuple(b_all[:n_m]), tuple(b_all[n_m:])
+    eps = ch.number("delay_rate_bound", 0.0, nonneg=True)
+    if eps >= 2.0:
+        raise ConfigError("channel.delay_rate_bound", eps,
+                          "must be < 2: with eps >= 2 both observers are negative for any nonzero signal "
+                          "and the passivity controllers never switch off")
+    condition = ch.string("weights_condition", "per-port", choices=WEIGHT_CONDITIONS)
+    alpha_v = ch.matrix("alpha_v", n_s, n_m, what="n_slaves rows x n_masters columns")
+    alpha_f = ch.matrix("alpha_f", n_m, n_s, what="n_masters rows x n_slaves columns")
+    for name, a in (("alpha_v", alpha_v), ("alpha_f", alpha_f)):
+        if (a < 0).any():
+            raise ConfigError(f"channel.{name}", a.tolist(), "weights must be >= 0")
+    delay_t = ch.table("delay")
+    fwd = profile_from_table(delay_t.table("forward"), base_dir=base_dir)
+    bwd = profile_from_table(delay_t.table("backward"), base_dir=base_dir)
+    delay_t.reject_unknown()
+    ch.reject_unknown()
+
+    warnings: list[str] = []
+    if CONTROLLERS[controller] != "none":
+        for name, prof in (("forward", fwd), ("backward", bwd)):
+            if prof.max_rate() > eps + 1e-12:
+                raise ConfigError("channel.delay_rate_bound", eps,
+                                  f"must be >= the {name} delay's rate bound {prof.max_rate():.4g} "
+                                  "(observers (3.39)/(3.40) need eps >= |dT/dt|)")
+    check = tdpc.check_weights(alpha_v, alpha_f, b_m, b_s)
+    if not check.per_port_ok:
+        port, value = check.violations[0]
+        key = "channel.alpha_f" if port.startswith("slave") else "channel.alpha_v"
+        if condition == "per-port":
+            raise ConfigError(key, (alpha_f if key.endswith("f") else alpha_v).tolist(),
+                              check.message + ' (set channel.weights_condition = "aggregate" to accept the thesis '
+                              "condition (3.36) with a warning)")
+        if not check.aggregate_ok:
+            raise ConfigError(key, (alpha_f if key.endswith("f") else alpha_v).tolist(), check.message)
+        warnings.append("warning: " + check.message + "; running anyway (weights_condition = 'aggregate')")
+
+    mass_m = tuple(masters.per_item("mass_kg", n_m, 0.1, positive=True))
+    fric_m = tuple(masters.per_item("friction_ns_per_m", n_m, 0.0, nonneg=True))
+    x0_m = tuple(masters.per_item("initial_position_m", n_m, 0.0))
+    op_raw = masters.raw("operator", required=True)
+    op_cfgs = op_raw if isinstance(op_raw, list) else [op_raw] * n_m
+    if len(op_cfgs) != n_m:
+        raise ConfigError("masters.operator", op_raw, f"must be one table or a list of {n_m} tables")
+    operators = tuple(make_operator(c, base_dir=base_dir, key="masters.operator") for c in op_cfgs)
+    masters.reject_unknown()
+
+    mass_s = tuple(slaves.per_item("mass_kg", n_s, 0.1, positive=True))
+    fric_s = tuple(slaves.per_item("friction_ns_per_m", n_s, 0.0, nonneg=True))
+    x0_s = tuple(slaves.per_item("initial_position_m", n_s, 0.0))
+    sc = slaves.table("controller", required=False)
+    kp = tuple(sc.per_item("p_n_per_m", n_s, 370.0, nonneg=True))
+    kd = tuple(sc.per_item("d_ns_per_m", n_s, 2.5, nonneg=True))
+    sc.reject_unknown()
+    slaves.reject_unknown()
+
+    env_cfg = dict(root.raw("environment", {"kind": "free"}))
+    env_t = Table(env_cfg, "environment")
+    if env_t.has("kind") and env_cfg["kind"] not in ("free", "wall"):
+        raise ConfigError("environment.kind", env_cfg["kind"], "must be 'free' or 'wall'")
+    make_environment(env_cfg)          # validates (names the key)
+    root.reject_unknown()
+
+    return TdpcScenario(
+        n_m=n_m, n_s=n_s, duration_s=duration, dt_s=dt, substeps=substeps, controller=controller,
+        b_m=b_m, b_s=b_s, eps=eps, weights_condition=condition, alpha_v=alpha_v, alpha_f=alpha_f,
+        delay_fwd=fwd, delay_bwd=bwd, mass_m=mass_m, mass_s=mass_s, friction_m=fric_m, friction_s=fric_s,
+        x0_m=x0_m, x0_s=x0_s, operators=operators, environment_cfg=env_cfg, kp=kp, kd=kd, weights=check,
+        title=title, warnings=tuple(warnings),
+    )
+
+
+@dataclass
+class SimResult:
+    """Recorded signals of one run, one row per control step (arrays of shape (steps,)
+    or (n_ports, steps))."""
+
+    t_s: np.ndarray
+    signals: dict[str, np.ndarray]
+    steps: int
+    wall_time_s: float
+    nonfinite_commands: int
+    substep_loops: int
+    first_nonfinite_s: float | None
+
+
+MASTER_SIGNALS = ("x_m", "v_m", "f_m", "f_mc", "f_pc", "p_obs_m", "active_m", "diss_m")
+SLAVE_SIGNALS = ("x_s", "v_s", "f_s", "v_sc", "v_pc", "x_cmd", "p_obs_s", "active_s", "diss_s", "f_e")
+
+
+def simulate(sc: TdpcScenario, *, progress: Progress | None = None) -> SimResult:
+    """Run the scenario on virtual time and record every signal.
+
+    Parameters
+    ----------
+    sc : TdpcScenario
+    progress : Progress, optional
+
+    Returns
+    -------
+    SimResult
+    """
+    n_m, n_s, dt = sc.n_m, sc.n_s, sc.dt_s
+    steps = sc.steps
+    t = np.arange(steps) * dt
+    walls = [make_environment(sc.environment_cfg) for _ in range(n_s)]
+    plant = PointMassPlant(list(sc.mass_m) + list(sc.mass_s), list(sc.operators) + walls, dt, sc.substeps,
+                           friction_ns_per_m=list(sc.friction_m) + list(sc.friction_s),
+                           x0_m=list(sc.x0_m) + list(sc.x0_s), horizon_steps=steps)
+    ch = tdpc.Channel(sc.alpha_v, sc.alpha_f, sc.b_m, sc.b_s, eps=sc.eps, mode=CONTROLLERS[sc.controller],
+                      p_n_per_m=sc.kp, d_ns_per_m=sc.kd, vectorised=False)
+    ch.reset(sc.x0_s)
+    fi0, fw = delay_lookup_indices(t, sc.delay_fwd.values(t), dt)
+    bi0, bw = delay_lookup_indices(t, sc.delay_bwd.values(t), dt)
+    fi0, fw, bi0, bw = fi0.tolist(), fw.tolist(), bi0.tolist(), bw.tolist()
+    # histories of what was sent (plain lists: fast scalar indexing); one extra slot
+    h_vm = [[0.0] * (steps + 1) for _ in range(n_m)]
+    h_fs = [[0.0] * (steps + 1) for _ in range(n_s)]
+    rec_m = {k: [[0.0] * steps for _ in range(n_m)] for k in MASTER_SIGNALS}
+    rec_s = {k: [[0.0] * steps for _ in range(n_s)] for k in SLAVE_SIGNALS}
+    energy = [0.0] * steps
+    power = [0.0] * steps
+    xs_all, vs_all = plant.x, plant.v
+    rm = [rec_m[k] for k in MASTER_SIGNALS]
+    rs = [rec_s[k] for k in SLAVE_SIGNALS]
+    range_m, range_s = range(n_m), range(n_s)
+    wall_objs = walls
+    nonfinite = 0
+    first_bad = None
+    u = [0.0] * (n_m + n_s)
+    isfinite = math.isfinite
+    t0 = time.perf_counter()
+    for k in range(steps):
+        x_m = xs_all[:n_m]
+        v_m = vs_all[:n_m]
+        x_s = xs_all[n_m:]
+        v_s = vs_all[n_m:]
+        i0, w = fi0[k], fw[k]
+        if w == 0.0:
+            vd = [h[i0] for h in h_vm]
+        else:
+            vd = [h[i0] + w * (h[i0 + 1] - h[i0]) for h in h_vm]
+        i0, w = bi0[k], bw[k]
+        if w == 0.0:
+            fd = [h[i0] for h in h_fs]
+        else:
+            fd = [h[i0] + w * (h[i0 + 1] - h[i0]) for h in h_fs]
+        f_m, f_s = ch.step(v_m, fd, x_s, v_s, vd, dt)
+        for i in range_m:
+            h_vm[i][k] = v_m[i]
+            fm = f_m[i]
+            if isfinite(fm):
+                u[i] = -fm
+            else:
+                u[i] = 0.0
+                nonfinite += 1
+                if first_bad is None:
+                    first_bad = k * dt
+            rm[0][i][k] = x_m[i]
+            rm[1][i][k] = v_m[i]
+            rm[2][i][k] = fm
+            rm[3][i][k] = ch.f_mc[i]
+            rm[4][i][k] = ch.f_pc[i]
+            rm[5][i][k] = ch.p_obs_m[i]
+            rm[6][i][k] = ch.active_m[i]
+            rm[7][i][k] = ch.dissipated_m_j[i]
+        for j in range_s:
+            fs = f_s[j]
+            h_fs[j][k] = fs
+            if isfinite(fs):
+                u[n_m + j] = fs
+            else:
+                u[n_m + j] = 0.0
+                nonfinite += 1
+                if first_bad is None:
+                    first_bad = k * dt
+            rs[0][j][k] = x_s[j]
+            rs[1][j][k] = v_s[j]
+            rs[2][j][k] = fs
+            rs[3][j][k] = ch.v_sc[j]
+            rs[4][j][k] = ch.v_pc[j]
+            rs[5][j][k] = ch.x_cmd[j]
+            rs[6][j][k] = ch.p_obs_s[j]
+            rs[7][j][k] = ch.active_s[j]
+            rs[8][j][k] = ch.dissipated_s_j[j]
+            rs[9][j][k] = wall_objs[j].normal_force(x_s[j], v_s[j]) if hasattr(wall_objs[j], "normal_force") else 0.0
+        energy[k] = ch.energy_j
+        power[k] = ch.power_w
+        plant.step(u)
+        if progress is not None and not k % 1000:
+            progress.update(k)
+    wall_time = time.perf_counter() - t0
+    if progress is not None:
+        progress.update(steps)
+        progress.close()
+    signals: dict[str, np.ndarray] = {}
+    for key in MASTER_SIGNALS:
+        signals[key] = np.array(rec_m[key], dtype=float).reshape(n_m, steps)
+    for key in SLAVE_SIGNALS:
+        signals[key] = np.array(rec_s[key], dtype=float).reshape(n_s, steps)
+    signals["energy_j"] = np.array(energy)
+    signals["power_w"] = np.array(power)
+    signals["delay_fwd_s"] = sc.delay_fwd.values(t)
+    signals["delay_bwd_s"] = sc.delay_bwd.values(t)
+    # the master position as seen by slave j through the forward delay (for tracking)
+    fi0a, fwa = delay_lookup_indices(t, signals["delay_fwd_s"], dt)
+    xm = signals["x_m"]
+    i1 = np.minimum(fi0a + 1, steps - 1)
+    xm_del = xm[:, fi0a] * (1 - fwa) + xm[:, i1] * fwa
+    signals["x_ref_s"] = sc.alpha_v @ xm_del
+    return SimResult(t_s=t, signals=signals, steps=steps, wall_time_s=wall_time, nonfinite_commands=nonfinite,
+                     substep_loops=plant.substep_loops, first_nonfinite_s=first_bad)
+
+
+def _active_fraction(a: np.ndarray) -> list[float]:
+    return [float(np.mean(row)) for row in a]
+
+
+def summarize(sc: TdpcScenario, res: SimResult) -> dict[str, Any]:
+    """The summary.json contents (SI units; lists one entry per device)."""
+    s = res.signals
+    nonfinite = int(sum(int((~np.isfinite(v)).sum()) for v in s.values()))
+    e = s["energy_j"]
+    ef = e[np.isfinite(e)]
+    track = s["x_s"] - s["x_ref_s"]
+    masters = []
+    for i in range(sc.n_m):
+        masters.append({
+            "position_final_m": float(s["x_m"][i, -1]),
+            "pc_active_fraction": float(np.mean(s["active_m"][i])),
+            "dissipated_energy_j": float(s["diss_m"][i, -1]),
+            "pc_force_peak_n": float(np.nanmax(np.abs(s["f_pc"][i]))) if np.isfinite(s["f_pc"][i]).any() else None,
+            "displayed_force_peak_n": float(np.nanmax(np.abs(s["f_m"][i]))) if np.isfinite(s["f_m"][i]).any() else None,
+        })
+    slaves = []
+    settle = res.t_s >= 0.75 * sc.duration_s
+    for j in range(sc.n_s):
+        fe = s["f_e"][j]
+        slaves.append({
+            "position_max_m": float(np.nanmax(s["x_s"][j])),
+            "position_final_m": float(s["x_s"][j, -1]),
+            "contact_force_peak_n": float(np.nanmax(fe)),
+            "contact_force_final_n": float(fe[-1]),
+            "contact_force_last_quarter_std_n": float(np.nanstd(fe[settle])),
+            "pc_active_fraction": float(np.mean(s["active_s"][j])),
+            "dissipated_energy_j": float(s["diss_s"][j, -1]),
+            "tracking_rms_m": float(np.sqrt(np.nanmean(track[j] ** 2))),
+            "pc_velocity_peak_m_per_s": float(np.nanmax(np.abs(s["v_pc"][j]))) if np.isfinite(s["v_pc"][j]).any() else None,
+        })
+    w = sc.weights
+    return {
+        "controller": sc.controller,
+        "title": sc.title,
+        "n_masters": sc.n_m,
+        "n_slaves": sc.n_s,
+        "duration_s": sc.duration_s,
+        "control_dt_s": sc.dt_s,
+        "plant_substeps": sc.substeps,
+        "steps": res.steps,
+        "wall_time_s": res.wall_time_s,
+        "realtime_factor": sc.duration_s / res.wall_time_s if res.wall_time_s > 0 else None,
+        "channel_energy_min_j": float(ef.min()) if ef.size else None,
+        "channel_energy_final_j": float(e[-1]),
+        "nonfinite_values": nonfinite,
+        "nonfinite_commands_refused": res.nonfinite_commands,
+        "first_nonfinite_s": res.first_nonfinite_s,
+        "masters": masters,
+        "slaves": slaves,
+        "weights": {
+            "condition": sc.weights_condition,
+            "per_port_ok": w.per_port_ok,
+            "aggregate_ok": w.aggregate_ok,
+            "per_port_values": w.per_port_values,
+            "message": w.message,
+        },
+        "delay": {"forward": sc.delay_fwd.describe(), "backward": sc.delay_bwd.describe(),
+                  "rate_bound_eps": sc.eps,
+                  "interpolation": "linear between control samples; at least one sample of delay"},
+        "plant_substep_loops": res.substep_loops,
+        "warnings": list(sc.warnings),
+    }
+
+
+# --- outputs -------------------------------------------------------------------
+
+
+def _finite_plot(ax, t, y, label=None, **kw):
+    """Plot only finite samples; return how many were left out."""
+    ok = np.isfinite(y)
+    stride = max(1, len(t) // 6000)
+    ax.plot(t[::stride][ok[::stride]], y[::stride][ok[::stride]], label=label, **kw)
+    return int((~ok).sum())
+
+
+def write_figures(out_dir: Path, sc: TdpcScenario, res: SimResult) -> list[str]:
+    """PNG figures like the thesis' figures 3.5-3.16, 3.30-3.38. Returns the file names."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    s, t = res.signals, res.t_s
+    x_w = sc.wall_position_m()
+    files = []
+
+    def finish(fig, name, dropped):
+        if dropped:
+            fig.text(0.01, 0.01, f"{dropped} non-finite samples not drawn", color="red")
+        fig.tight_layout()
+        fig.savefig(out_dir / name, dpi=90)
+        plt.close(fig)
+        files.append(name)
+
+    title = f"{sc.title or 'TDPC'} [{sc.controller}]"
+    fig, axes = plt.subplots(2, 1, figsize=(9, 6), sharex=True)
+    dropped = 0
+    for i in range(sc.n_m):
+        dropped += _finite_plot(axes[0], t, s["x_m"][i], f"x_m{i + 1}")
+    for j in range(sc.n_s):
+        dropped += _finite_plot(axes[0], t, s["x_s"][j], f"x_s{j + 1}", ls="--")
+    if x_w is not None:
+        axes[0].axhline(x_w, color="k", lw=0.8, ls=":", label="wall")
+    axes[0].set_ylabel("position (m)")
+    axes[0].legend(fontsize=7, ncol=3)
+    axes[0].set_title(title)
+    for i in range(sc.n_m):
+        dropped += _finite_plot(axes[1], t, s["v_m"][i], f"v_m{i + 1}")
+    for j in range(sc.n_s):
+        dropped += _finite_plot(axes[1], t, s["v_s"][j], f"v_s{j + 1}", ls="--")
+    axes[1].set_ylabel("velocity (m/s)")
+    axes[1].set_xlabel("t (s)")
+    axes[1].legend(fontsize=7, ncol=3)
+    finish(fig, "positions.png", dropped)
+
+    fig, axes = plt.subplots(2, 1, figsize=(9, 6), sharex=True)
+    dropped = 0
+    for i in range(sc.n_m):
+        dropped += _finite_plot(axes[0], t, s["f_mc"][i], f"f_mc{i + 1}")
+        dropped += _finite_plot(axes[0], t, s["f_m"][i], f"f_m{i + 1} (displayed)", ls="--")
+    axes[0].set_ylabel("master force (N)")
+    axes[0].legend(fontsize=7, ncol=2)
+    axes[0].set_title(title)
+    for j in range(sc.n_s):
+        dropped += _finite_plot(axes[1], t, s["f_s"][j], f"f_s{j + 1}")
+    axes[1].set_ylabel("slave force (N)")
+    axes[1].set_xlabel("t (s)")
+    axes[1].legend(fontsize=7, ncol=3)
+    finish(fig, "forces.png", dropped)
+
+    n_ports = sc.n_m + sc.n_s
+    fig, axes = plt.subplots(n_ports, 2, figsize=(10, 1.9 * n_ports + 1), sharex=True, squeeze=False)
+    dropped = 0
+    rows = [("master", i, s["p_obs_m"][i], s["diss_m"][i]) for i in range(sc.n_m)]
+    rows += [("slave", j, s["p_obs_s"][j], s["diss_s"][j]) for j in range(sc.n_s)]
+    for r, (kind, idx, po, diss) in enumerate(rows):
+        dropped += _finite_plot(axes[r, 0], t, po)
+        axes[r, 0].axhline(0.0, color="k", lw=0.5)
+        axes[r, 0].set_ylabel(f"{kind} {idx + 1}\nP_obs (W)", fontsize=8)
+        dropped += _finite_plot(axes[r, 1], t, diss, color="C3")
+        axes[r, 1].set_ylabel("dissipated (J)", fontsize=8)
+    axes[0, 0].set_title("passivity observers")
+    axes[0, 1].set_title("PC dissipation (cumulative)")
+    axes[-1, 0].set_xlabel("t (s)")
+    axes[-1, 1].set_xlabel("t (s)")
+    finish(fig, "observers.png", dropped)
+
+    fig, ax = plt.subplots(figsize=(9, 3.5))
+    dropped = 0
+    for j in range(sc.n_s):
+        dropped += _finite_plot(ax, t, s["f_e"][j], f"f_e{j + 1}")
+    ax.set_ylabel("contact force (N)")
+    ax.set_xlabel("t (s)")
+    ax.set_title(title)
+    ax.legend(fontsize=7)
+    finish(fig, "contact.png", dropped)
+
+    fig, axes = plt.subplots(2, 1, figsize=(9, 5), sharex=True)
+    dropped = _finite_plot(axes[0], t, s["energy_j"], "E(t)")
+    axes[0].axhline(0.0, color="k", lw=0.5)
+    axes[0].set_ylabel("channel energy (J)")
+    axes[0].set_title(title)
+    dropped += _finite_plot(axes[1], t, s["delay_fwd_s"], "T_m (forward)")
+    dropped += _finite_plot(axes[1], t, s["delay_bwd_s"], "T_s (backward)")
+    axes[1].set_ylabel("delay (s)")
+    axes[1].set_xlabel("t (s)")
+    axes[1].legend(fontsize=7)
+    finish(fig, "energy.png", dropped)
+    return files
+
+
+def write_rrd(path: Path, sc: TdpcScenario, res: SimResult) -> None:
+    """The same signals as a rerun recording (entities ``masters/i/...``, ``slaves/j/...``, ``channel/...``)."""
+    s = res.signals
+    series: dict[str, np.ndarray] = {}
+    for key in MASTER_SIGNALS:
+        for i in range(sc.n_m):
+            series[f"masters/{i + 1}/{key}"] = s[key][i]
+    for key in SLAVE_SIGNALS:
+        for j in range(sc.n_s):
+            series[f"slaves/{j + 1}/{key}"] = s[key][j]
+    series["channel/energy_j"] = s["energy_j"]
+    series["channel/power_w"] = s["power_w"]
+    series["channel/delay_fwd_s"] = s["delay_fwd_s"]
+    series["channel/delay_bwd_s"] = s["delay_bwd_s"]
+    events = []
+    if res.first_nonfinite_s is not None:
+        events.append((res.first_nonfinite_s, "events", "first non-finite command (refused, zero force applied)"))
+    save_rrd_series(path, "hapbridge-sim-tdpc", res.t_s, series, events=events)
+
+
+def run_scenario(data: Mapping[str, Any], *, source: str | Path | None = None, out_dir: str | Path,
+                 overrides: Mapping[str, Any] | None = None) -> dict[str, Any]:
+    """Validate, simulate, and write ``summary.json``, figures and ``run.rrd`` into ``out_dir``.
+
+    Parameters
+    ----------
+    data : mapping
+        The parsed scenario TOML.
+    source : path, optional
+        The scenario file (relative trace files are resolved next to it).
+    out_dir : path
+    overrides : mapping, optional
+        ``duration_s``, ``controller`` (None = keep the file's), ``figures``,
+        ``rrd`` (bools, default True).
+
+    Returns
+    -------
+    dict
+        The summary.
+    """
+    overrides = dict(overrides or {})
+    sc = load_scenario(data, source=source, overrides=overrides)
+    for msg in sc.warnings:
+        print(msg, file=sys.stderr)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    progress = Progress(f"sim {Path(source).name if source else 'tdpc'}", sc.steps)
+    res = simulate(sc, progress=progress)
+    summary = summarize(sc, res)
+    summary["source"] = str(source) if source is not None else None
+    t_out = time.perf_counter()
+    files = []
+    if overrides.get("figures", True):
+        files += write_figures(out, sc, res)
+    if overrides.get("rrd", True):
+        write_rrd(out / "run.rrd", sc, res)
+        files.append("run.rrd")
+    summary["output_time_s"] = time.perf_counter() - t_out
+    summary["files"] = files
+    if summary["nonfinite_values"]:
+        print(f"{summary['nonfinite_values']} non-finite values in the run (first at t = "
+              f"{res.first_nonfinite_s} s); non-finite commands were refused (zero force); figures omit them",
+              file=sys.stderr)
+    write_json(out / "summary.json", summary)
+    return summary
