@@ -78,10 +78,11 @@ def decoupling_matrix(h: np.ndarray, j_ee_q: np.ndarray) -> np.ndarray:
     return np.vstack((h[0:2], j_ee_q @ h))
 
 
-def kinematic_target(base_vel_d, p_ee_d, p_ee_d_dot, p_ee, gain: float) -> np.ndarray:
+def kinematic_target(base_vel_d, p_ee_d, p_ee_d_dot, p_ee, gain: float,
+                     max_correction_mps: float | None = None) -> np.ndarray:
     """The corrected right-hand side of (5.23), shape (5,).
 
-    ``r = [x_d_dot, y_d_dot, p_d_dot + K (p_d - p)]`` (m/s).
+    ``r = [x_d_dot, y_d_dot, p_d_dot + sat(K (p_d - p))]`` (m/s).
 
     Parameters
     ----------
@@ -92,9 +93,17 @@ def kinematic_target(base_vel_d, p_ee_d, p_ee_d_dot, p_ee, gain: float) -> np.nd
         position (m).
     gain : float
         ``K`` (1/s).
+    max_correction_mps : float, optional
+        Norm bound on the correction ``K (p_d - p)`` (m/s); ``None`` = none
+        (exactly (5.23)). With ``K = 250`` and a metre of initial error the
+        unbounded term asks for hundreds of m/s (see docs/mobile_control.md).
     """
-    return np.concatenate((np.asarray(base_vel_d, float),
-                           np.asarray(p_ee_d_dot, float) + gain * (np.asarray(p_ee_d, float) - np.asarray(p_ee, float))))
+    corr = gain * (np.asarray(p_ee_d, float) - np.asarray(p_ee, float))
+    if max_correction_mps is not None:
+        n = float(np.linalg.norm(corr))
+        if n > max_correction_mps:
+            corr *= max_correction_mps / n
+    return np.concatenate((np.asarray(base_vel_d, float), np.asarray(p_ee_d_dot, float) + corr))
 
 
 def kinematic_control(delta: np.ndarray, target: np.ndarray, damping: float) -> np.ndarray:

@@ -256,40 +256,56 @@ class CooperativeController:
         self.eta_r_prev: np.ndarray | None = None
         self.eta_r_dot: np.ndarray | None = None
         self.e_x = None
+        self.v_r = None
         self.s = None
 
-    def step(self, *, eta, j, jp, m_hat, x_ma, x_ma_d, x_ma_d_dot, h, h_d, vp_ref, tau_sm,
-             regressor, dt_s: float) -> np.ndarray:
-        """One control period: returns ``tau_bar`` (n,) and updates ``Theta_hat``.
+    def sliding(self, *, eta, j, x_ma, x_ma_d, x_ma_d_dot, h, h_d) -> np.ndarray:
+        """First half of a period: reference velocity (6.55) and sliding vector, shape (3,).
+
+        Call this for every agent, share the results (``e_x`` is what the
+        agents exchange over the graph, section 6.2), then call :meth:`torque`.
 
         Parameters
         ----------
         eta : ndarray, shape (n,)
         j : ndarray, shape (3, n)
             End-effector Jacobian in ``eta`` (``X_ma_dot = J eta``).
-        jp : ndarray, shape (2, n)
-            Platform Jacobian (``X_p_dot = J_p eta``).
-        m_hat : ndarray, shape (n, n)
-            The controller's inertia estimate (weights ``J_o``).
         x_ma, x_ma_d, x_ma_d_dot : ndarray, shape (3,)
             End-effector position, desired position and velocity (m, m/s).
         h, h_d : ndarray, shape (3,)
             Measured and desired force of the end-effector on the object (N).
+        """
+        g = self.gains
+        self.v_r = force_feedback_reference(x_ma_d_dot, x_ma, x_ma_d, h, h_d, g.k_a, g.k_b)
+        self.e_x = j @ eta - self.v_r
+        return self.e_x
+
+    def torque(self, *, eta, j, jp, m_hat, h_d, vp_ref, tau_sm, regressor, dt_s: float) -> np.ndarray:
+        """Second half of a period: ``tau_bar`` (n,); updates ``Theta_hat``.
+
+        Parameters
+        ----------
+        eta : ndarray, shape (n,)
+        j : ndarray, shape (3, n)
+        jp : ndarray, shape (2, n)
+            Platform Jacobian (``X_p_dot = J_p eta``).
+        m_hat : ndarray, shape (n, n)
+            The controller's inertia estimate (weights ``J_o``).
+        h_d : ndarray, shape (3,)
+            Desired force on the object (N), fed forward through ``J^T``.
         vp_ref : ndarray, shape (2,)
             Platform reference velocity (tracking or consensus) (m/s).
         tau_sm : ndarray, shape (3,)
-            Synchronisation term (6.23) computed from the delayed neighbours'
-            ``e_x`` (see :func:`hapbridge.control.graph.consensus_term`).
+            Synchronisation term (6.23) from the neighbours' delayed ``e_x``
+            (:func:`hapbridge.control.graph.consensus_term`).
         regressor : callable (xi, xi_dot) -> ndarray, shape (n, p)
             ``Y`` at the current ``q``: ``Y p = M xi_dot + C(q, xi) xi + G``.
         dt_s : float
         """
         g = self.gains
-        v_r = force_feedback_reference(x_ma_d_dot, x_ma, x_ma_d, h, h_d, g.k_a, g.k_b)
-        e_x = j @ eta - v_r
         j_o, _ = dynamically_consistent_inverse(m_hat, j)
         n_proj = null_space_projector(j_o, j)
-        eta_r = j_o @ v_r + n_proj @ (np.linalg.pinv(jp) @ vp_ref)
+        eta_r = j_o @ self.v_r + n_proj @ (np.linalg.pinv(jp) @ vp_ref)
         if self.eta_r_prev is None:
             eta_r_dot = np.zeros_like(eta_r)
         else:
@@ -299,12 +315,11 @@ class CooperativeController:
         self.eta_r_prev = eta_r
         self.eta_r_dot = eta_r_dot
         s = eta - eta_r
-        self.e_x = e_x
         self.s = s
         y = regressor(eta_r, eta_r_dot)
         s_null = n_proj @ s
         tau = (y @ self.theta_hat
-               - j.T @ (g.k * e_x - g.sync_gain * np.asarray(tau_sm) - np.asarray(h_d))
+               - j.T @ (g.k * self.e_x - g.sync_gain * np.asarray(tau_sm) - np.asarray(h_d))
                - n_proj.T @ (g.k_null * (m_hat @ s_null)))
         self.theta_hat = projected_gradient_step(self.theta_hat, y, s, 1.0 / g.gamma, dt_s, self.lower, self.upper)
         return tau
