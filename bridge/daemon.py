@@ -40,6 +40,9 @@ from .site import Outbox, Site
 from .stats import percentiles, site_stats
 
 
+SWITCH_INTERVAL_S = 1e-4
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", type=Path, required=True, help="the site config (TOML)")
     p.add_argument("--out", type=Path, default=None, help="output folder (overrides out_dir)")
@@ -78,7 +81,8 @@ class _Sender(threading.Thread):
             ev.wait(0.1)
             ev.clear()
             while q:
-                self.link.send(q.popleft())
+                item = q.popleft()
+                self.link.send(item() if callable(item) else item)
             if self.stop_event.is_set():
                 break
 
@@ -91,6 +95,10 @@ def main(cfg: SiteConfig, *, stop_event: threading.Event | None = None, quiet: b
     configuration or device that cannot start.
     """
     stop = stop_event if stop_event is not None else threading.Event()
+    # A thread waiting for the GIL gets it after at most this long (default 5 ms,
+    # which would make the loop thread late by up to 5 ms whenever the monitor or
+    # link thread holds it).
+    sys.setswitchinterval(SWITCH_INTERVAL_S)
     reason = {"why": "duration"}
     warnings = check_controller_weights(cfg.controller, cfg.role)
     out = cfg.out_dir

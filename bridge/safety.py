@@ -30,7 +30,7 @@ import numpy as np
 from ..drivers.base import clamp_force
 
 EVENT_KINDS = ("watchdog_trip", "watchdog_recover", "device_fault", "device_recover", "remote_invalid",
-               "nonfinite_input", "delay_rate", "estop", "link_down", "link_up", "start")
+               "nonfinite_input", "delay_rate", "estop", "peer_left", "start")
 
 
 class Ramp:
@@ -104,6 +104,7 @@ class SafetySupervisor:
         self.tripped = False
         self.ever_connected = False
         self.estopped = False
+        self.peer_left = False  # the remote site sent BYE: its silence is not a fault
         self.forced_safe = False  # e.g. delay rate above eps with on_delay_rate = "safe"
         self.watchdog_trips = 0
         self.device_faults = 0
@@ -141,9 +142,12 @@ class SafetySupervisor:
         stale = self.last_fresh_ns is None or now_ns - self.last_fresh_ns > self.watchdog_ns
         if stale and not self.tripped and self.ever_connected:
             self.tripped = True
-            self.watchdog_trips += 1
-            self.event(now_ns, "watchdog_trip",
-                       f"no fresh remote sample for {(now_ns - self.last_fresh_ns) * 1e-6:.1f} ms")
+            if self.peer_left:
+                self.event(now_ns, "peer_left", "the remote site said goodbye; safe state")
+            else:
+                self.watchdog_trips += 1
+                self.event(now_ns, "watchdog_trip",
+                           f"no fresh remote sample for {(now_ns - self.last_fresh_ns) * 1e-6:.1f} ms")
         elif not stale and self.tripped:
             self.tripped = False
             self.event(now_ns, "watchdog_recover", "fresh remote samples again; ramping in")

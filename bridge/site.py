@@ -84,6 +84,8 @@ def record_columns(role: str, n_ports: int) -> list[str]:
 class Outbox:
     """Frames for the sender thread: a bounded deque and a wake-up event.
 
+    An item is the frame's bytes, or a function returning them that the sender
+    calls just before sending (clock pings and pongs stamp their send time so).
     ``put`` never blocks; when full the oldest frame is dropped and counted.
     """
 
@@ -263,8 +265,10 @@ class Site:
                 self.inbox_dropped += 1
             self.inbox.append((frame, recv_ns))
         elif t == protocol.MsgType.PING:
-            q = protocol.pong(frame, self.site_id, 0, recv_ns, self.clock())
-            self.outbox.put(protocol.encode(q))
+            # t3 is taken by the sender thread just before the bytes leave, so
+            # the time spent in the outbox is not mistaken for path asymmetry.
+            clock, site_id = self.clock, self.site_id
+            self.outbox.put(lambda: protocol.encode(protocol.pong(frame, site_id, 0, recv_ns, clock())))
             self.pings_answered += 1
         elif t == protocol.MsgType.PONG:
             t1, t2, t3 = protocol.pong_times(frame)
@@ -281,13 +285,17 @@ class Site:
                     self.offset_valid = True
         elif t == protocol.MsgType.HELLO:
             self.hello_seen = True
+            self.sup.peer_left = False
         elif t == protocol.MsgType.BYE:
             self.bye_seen = True
+            self.sup.peer_left = True
 
     def ping(self, now_ns: int) -> None:
-        """Queue one clock ping (called from the monitor thread)."""
-        self.ping_seq = (self.ping_seq + 1) % protocol.U32
-        self.outbox.put(protocol.encode(protocol.ping(self.cfg.session, self.site_id, 0, self.ping_seq, now_ns)))
+        """Queue one clock ping (called from the monitor thread); its t1 is taken
+        by the sender thread as it sends."""
+        self.ping_seq = seq = (self.ping_seq + 1) % protocol.U32
+        session, site_id, clock = self.cfg.session, self.site_id, self.clock
+        self.outbox.put(lambda: protocol.encode(protocol.ping(session, site_id, 0, seq, clock())))
 
     def hello(self, now_ns: int, bye: bool = False) -> None:
         t = protocol.MsgType.BYE if bye else protocol.MsgType.HELLO
