@@ -83,6 +83,8 @@ WORKSPACE_ORIGIN_M = np.array([0.0, 0.0, 0.150])
 
 FK_START_M = np.array([0.0, 0.0, 0.12])
 """Newton start when no previous solution is known (inside the workspace)."""
+FK_MAX_STEP_M = 0.01
+"""Longest Newton step (trust region) of the forward kinematics."""
 
 # --- encoders and motors ---------------------------------------------------------
 
@@ -248,12 +250,12 @@ class FKResult:
     residual_rad: float
 
 
-def forward_kinematics(theta1_rad, guess_m=None, *, tol_rad: float = 1e-10, max_iter: int = 25) -> FKResult:
+def forward_kinematics(theta1_rad, guess_m=None, *, tol_rad: float = 1e-10, max_iter: int = 40) -> FKResult:
     """Position from motor angles by Newton's method on the inverse kinematics.
 
-    ``p_{k+1} = p_k + J(p_k) (theta_target - theta1(p_k))``, with the step
-    halved (up to 8 times) when it leaves the reachable region or does not
-    reduce the residual. Unlike libnifalcon (which silently keeps its last
+    ``p_{k+1} = p_k + J(p_k) (theta_target - theta1(p_k))``, the step
+    limited to ``FK_MAX_STEP_M`` and halved (up to 8 times) when it leaves the
+    reachable region or does not reduce the residual. Unlike libnifalcon (which silently keeps its last
     value), failure is reported: ``converged`` is False and the caller decides.
 
     Parameters
@@ -288,7 +290,10 @@ def forward_kinematics(theta1_rad, guess_m=None, *, tol_rad: float = 1e-10, max_
             step = np.linalg.solve(jacobian_inverse(angles), err)
         except np.linalg.LinAlgError:
             return FKResult(p, False, it, res)
-        alpha = 1.0
+        # trust region: far from the solution the linearisation is poor, so
+        # no step is longer than MAX_STEP_M
+        norm = float(np.sqrt(step @ step))
+        alpha = min(1.0, FK_MAX_STEP_M / norm) if norm > 0 else 1.0
         for _ in range(9):
             cand = p + alpha * step
             try:
@@ -361,7 +366,7 @@ def force_to_motor_commands(position_m, force_n, *, limit: int = MOTOR_COMMAND_L
     ValueError
         Non-finite force or a bad limit.
     """
-    if not (isinstance(limit, int) and 1 <= limit <= INT16_MAX):
+    if isinstance(limit, bool) or not (isinstance(limit, int) and 1 <= limit <= INT16_MAX):
         raise ValueError(f"limit = {limit!r}: must be an integer in 1..{INT16_MAX}")
     f = np.asarray(force_n, dtype=float).reshape(3)
     if not np.isfinite(f).all():
