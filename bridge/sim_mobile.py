@@ -226,7 +226,8 @@ def parse_scenario(data: dict, overrides: dict | None = None) -> MobileScenario:
             k_bp=ct.number("k_bp", 1.0, nonneg=True),
             k_null=ct.number("k_null", 5.0, positive=True),
             sync_gain=ct.number("sync_gain", 1.0, nonneg=True),
-            ref_filter_s=ct.number("ref_filter_s", 0.01, nonneg=True))
+            ref_filter_s=ct.number("ref_filter_s", 0.01, nonneg=True),
+            force_filter_s=ct.number("force_filter_s", 0.05, nonneg=True))
         ct.reject_unknown()
         gt = root.table("graph")
         delay = gt.number("delay_s", nonneg=True)
@@ -385,80 +386,85 @@ def simulate(sc: MobileScenario, *, progress: bool = True) -> RunResult:
         sensors = sim.sensors()
         slide = np.zeros((n, slide_dim))
         eta_ref = np.zeros((n, 4))
-        if sc.chapter == 5:
-            for i, s in enumerate(sensors):
+        try:
+            if sc.chapter == 5:
+                for i, s in enumerate(sensors):
+                    t0 = perf()
+                    q, eta = s.q, s.eta
+                    delta = model.task_jacobian(q)
+                    p = model.ee_position(q)
+                    t1 = perf()
+                    target = kinematic_target(vel[0:2], pos + sc.ee_offsets_m[i], vel, p,
+                                              sc.backstepping.kinematic_gain, sc.max_correction_mps)
+                    model_time = [0.0]
+
+                    def regressor(xi, xi_dot, q=q, model_time=model_time):
+                        r0 = perf()
+                        y = model.regressor(q, xi, xi_dot)
+                        model_time[0] += perf() - r0
+                        return y
+
+                    tau_bar = ctrls[i].step(delta=delta, target=target, eta=eta, regressor=regressor, dt_s=dt)
+                    taus[i] = e_inv @ tau_bar
+                    t2 = perf()
+                    cost["model_s"] += (t1 - t0) + model_time[0]
+                    cost["controller_s"] += (t2 - t1) - model_time[0]
+                    slide[i] = ctrls[i].eta_e
+                    eta_ref[i] = ctrls[i].eta_c
+            else:
                 t0 = perf()
-                q, eta = s.q, s.eta
-                delta = model.task_jacobian(q)
-                p = model.ee_position(q)
+                geo = []
+                for i, s in enumerate(sensors):
+                    q = s.q
+                    geo.append((model.ee_jacobian_eta(q), model.platform_jacobian_eta(q), model.ee_position(q)))
                 t1 = perf()
-                target = kinematic_target(vel[0:2], pos + sc.ee_offsets_m[i], vel, p,
-                                          sc.backstepping.kinematic_gain, sc.max_correction_mps)
-                model_time = [0.0]
-
-                def regressor(xi, xi_dot, q=q, model_time=model_time):
-                    r0 = perf()
-                    y = model.regressor(q, xi, xi_dot)
-                    model_time[0] += perf() - r0
-                    return y
-
-                tau_bar = ctrls[i].step(delta=delta, target=target, eta=eta, regressor=regressor, dt_s=dt)
-                taus[i] = e_inv @ tau_bar
+                cost["model_s"] += t1 - t0
+                h_o_d = object_desired_wrench(sc.object_mass_kg, sc.object_inertia_kgm2,
+                                              np.array([acc[0], acc[1], acc[2], 0.0]), gravity)
+                h_d_all = (g_pinv @ h_o_d).reshape(n, 3)
+                obj_d = pos + offsets_obj
+                for i, s in enumerate(sensors):
+                    j, jp, x = geo[i]
+                    slide[i] = ctrls[i].sliding(eta=s.eta, j=j, x_ma=x, x_ma_d=obj_d + grasp_pts[i], x_ma_d_dot=vel,
+                                                h=-s.ee_force_n, h_d=h_d_all[i], dt_s=dt)
+                ex_bus.push(slide)
+                vp = np.array([geo[i][1] @ s.eta for i, s in enumerate(sensors)])
+                vp_bus.push(vp)
                 t2 = perf()
-                cost["model_s"] += (t1 - t0) + model_time[0]
-                cost["controller_s"] += (t2 - t1) - model_time[0]
-                slide[i] = ctrls[i].eta_e
-                eta_ref[i] = ctrls[i].eta_c
-        else:
-            t0 = perf()
-            geo = []
-            for i, s in enumerate(sensors):
-                q = s.q
-                geo.append((model.ee_jacobian_eta(q), model.platform_jacobian_eta(q), model.ee_position(q)))
-            t1 = perf()
-            cost["model_s"] += t1 - t0
-            h_o_d = object_desired_wrench(sc.object_mass_kg, sc.object_inertia_kgm2,
-                                          np.array([acc[0], acc[1], acc[2], 0.0]), gravity)
-            h_d_all = (g_pinv @ h_o_d).reshape(n, 3)
-            obj_d = pos + offsets_obj
-            for i, s in enumerate(sensors):
-                j, jp, x = geo[i]
-                slide[i] = ctrls[i].sliding(eta=s.eta, j=j, x_ma=x, x_ma_d=obj_d + grasp_pts[i], x_ma_d_dot=vel,
-                                            h=-s.ee_force_n, h_d=h_d_all[i])
-            ex_bus.push(slide)
-            vp = np.array([geo[i][1] @ s.eta for i, s in enumerate(sensors)])
-            vp_bus.push(vp)
-            t2 = perf()
-            cost["controller_s"] += t2 - t1
-            for i, s in enumerate(sensors):
-                j, jp, x = geo[i]
-                q, eta = s.q, s.eta
-                m0 = perf()
-                hq = model.H(q)
-                m_hat = hq.T @ wrong_models[i].mass_matrix(q) @ hq
-                mt = [perf() - m0]
+                cost["controller_s"] += t2 - t1
+                for i, s in enumerate(sensors):
+                    j, jp, x = geo[i]
+                    q, eta = s.q, s.eta
+                    m0 = perf()
+                    hq = model.H(q)
+                    m_hat = hq.T @ wrong_models[i].mass_matrix(q) @ hq
+                    mt = [perf() - m0]
 
-                def regressor(xi, xi_dot, q=q, mt=mt):
-                    r0 = perf()
-                    y = model.regressor(q, xi, xi_dot)
-                    mt[0] += perf() - r0
-                    return y
+                    def regressor(xi, xi_dot, q=q, mt=mt):
+                        r0 = perf()
+                        y = model.regressor(q, xi, xi_dot)
+                        mt[0] += perf() - r0
+                        return y
 
-                c0 = perf()
-                tau_sm = consensus_term(sc.graph, i, slide[i], ex_bus.neighbours_of(sc.graph, i))
-                if consensus:
-                    vp_ref = consensus_term(sc.graph, i, np.zeros(2), vp_bus.neighbours_of(sc.graph, i))
-                    vp_ref = vp_ref  # sum_j (w_ij/d_i) X_pj_dot(t - T_d) (6.44) with own term dropped
-                else:
-                    vp_ref = platform_tracking_velocity(vel[0:2], pos[0:2] + sc.platform_offsets_m[i],
-                                                        q[0:2], sc.cooperative.k_bp)
-                tau_bar = ctrls[i].torque(eta=eta, j=j, jp=jp, m_hat=m_hat, h_d=h_d_all[i], vp_ref=vp_ref,
-                                          tau_sm=tau_sm, regressor=regressor, dt_s=dt)
-                taus[i] = e_inv @ tau_bar
-                c1 = perf()
-                cost["model_s"] += mt[0]
-                cost["controller_s"] += (c1 - c0) - (mt[0] - (c0 - m0))
-                eta_ref[i] = ctrls[i].eta_r_prev
+                    c0 = perf()
+                    tau_sm = consensus_term(sc.graph, i, slide[i], ex_bus.neighbours_of(sc.graph, i))
+                    if consensus:
+                        vp_ref = consensus_term(sc.graph, i, np.zeros(2), vp_bus.neighbours_of(sc.graph, i))
+                        vp_ref = vp_ref  # sum_j (w_ij/d_i) X_pj_dot(t - T_d) (6.44) with own term dropped
+                    else:
+                        vp_ref = platform_tracking_velocity(vel[0:2], pos[0:2] + sc.platform_offsets_m[i],
+                                                            q[0:2], sc.cooperative.k_bp)
+                    tau_bar = ctrls[i].torque(eta=eta, j=j, jp=jp, m_hat=m_hat, h_d=h_d_all[i], vp_ref=vp_ref,
+                                              tau_sm=tau_sm, regressor=regressor, dt_s=dt)
+                    taus[i] = e_inv @ tau_bar
+                    c1 = perf()
+                    cost["model_s"] += mt[0]
+                    cost["controller_s"] += (c1 - c0) - (mt[0] - (c0 - m0))
+                    eta_ref[i] = ctrls[i].eta_r_prev
+        except np.linalg.LinAlgError as exc:
+            stopped = f"controller failed at t = {t:.3f} s: {exc}"
+            nonfinite += 1
+            break
         if not np.all(np.isfinite(taus)):
             nonfinite += int(np.sum(~np.isfinite(taus)))
             taus = np.where(np.isfinite(taus), taus, 0.0)  # safe state: no torque where the law failed

@@ -210,6 +210,11 @@ class CooperativeGains:
         Scale of ``tau_sm`` (N s/m); the thesis adds (6.23) with unit weight.
     ref_filter_s : float
         Time constant (s) of the filter on the differentiated reference.
+    force_filter_s : float
+        Time constant (s) of the first-order filter on the measured force
+        before it enters (6.55) (0 = raw). With a rigid grasp the force
+        answers the torque within one step; unfiltered, the loop
+        ``torque -> force -> v_r -> torque`` is an algebraic loop.
     """
 
     k: float = 100.0
@@ -220,6 +225,7 @@ class CooperativeGains:
     k_null: float = 5.0
     sync_gain: float = 1.0
     ref_filter_s: float = 0.01
+    force_filter_s: float = 0.05
 
 
 class CooperativeController:
@@ -256,10 +262,11 @@ class CooperativeController:
         self.eta_r_prev: np.ndarray | None = None
         self.eta_r_dot: np.ndarray | None = None
         self.e_x = None
+        self.h_f = None
         self.v_r = None
         self.s = None
 
-    def sliding(self, *, eta, j, x_ma, x_ma_d, x_ma_d_dot, h, h_d) -> np.ndarray:
+    def sliding(self, *, eta, j, x_ma, x_ma_d, x_ma_d_dot, h, h_d, dt_s: float) -> np.ndarray:
         """First half of a period: reference velocity (6.55) and sliding vector, shape (3,).
 
         Call this for every agent, share the results (``e_x`` is what the
@@ -274,9 +281,16 @@ class CooperativeController:
             End-effector position, desired position and velocity (m, m/s).
         h, h_d : ndarray, shape (3,)
             Measured and desired force of the end-effector on the object (N).
+        dt_s : float
+            Control period (s), for the force filter.
         """
         g = self.gains
-        self.v_r = force_feedback_reference(x_ma_d_dot, x_ma, x_ma_d, h, h_d, g.k_a, g.k_b)
+        h = np.asarray(h, dtype=float)
+        if self.h_f is None or g.force_filter_s <= 0:
+            self.h_f = h.copy()
+        else:
+            self.h_f = self.h_f + (dt_s / (g.force_filter_s + dt_s)) * (h - self.h_f)
+        self.v_r = force_feedback_reference(x_ma_d_dot, x_ma, x_ma_d, self.h_f, h_d, g.k_a, g.k_b)
         self.e_x = j @ eta - self.v_r
         return self.e_x
 
