@@ -20,12 +20,22 @@ costs a handful of C++ calls:
 With ``nu = [eta_1 .. eta_N, nu_o]`` the equations of motion are the KKT system
 
     [ M_bar  Jc^T ] [ nu_dot ]   [ tau_bar - h_bar                                   ]
-    [ Jc     0    ] [  -lam  ] = [ -Jc_dot nu - 2 zeta w Jc nu - w^2 phi (Baumgarte) ]
+    [ Jc     0    ] [  -lam  ] = [ b_c                    ]
 
 with ``M_bar = H^T M H``, ``h_bar = H^T (C(q, q_dot) q_dot + G + M H_dot nu)``
 (4.26), ``Jc = d phi/dq H`` and ``lam_i`` the force the object exerts on
 end-effector i. Integration is semi-implicit Euler on ``nu`` with the base
 pose advanced along the exact arc for the step's ``(v, omega)``.
+
+Drift correction. With ``gamma = Jc_dot nu`` (the constraint's curvature
+term) this update gives ``phi_next = phi + dt Jc nu_next + dt^2/2 gamma + O(dt^3)``.
+The constraint row ``b_c = -gamma/2 - Jc nu/dt - beta phi/dt^2`` makes
+``phi_next = (1 - beta) phi + O(dt^3)``: a discrete Baumgarte with gains
+``1/dt``, ``beta/dt^2`` whose curvature term is weighted for the step actually
+taken. Classical Baumgarte (``b_c = -gamma - 2 w Jc nu - w^2 phi``) is kept as
+an option; with it the O(dt^2) curvature error per step leaves a steady drift
+``~ dt gamma / w`` (1.2 mm at w = 50 rad/s in the falling-object test, against
+1.3 um here).
 """
 
 from __future__ import annotations
@@ -183,13 +193,18 @@ class MobileSim:
         Step (control period), default 1 ms.
     substeps : int
         Integration sub-steps per step (inputs held), default 1.
-    baumgarte_omega_rps : float
-        Natural frequency ``w`` of the grasp drift correction (critically
-        damped, ``zeta = 1``); 0 disables it.
+    drift_beta : float
+        Grasp drift correction in [0, 1]: each step aims at
+        ``phi_next = (1 - beta) phi`` (default 0.3; see the module notes).
+    baumgarte_omega_rps : float, optional
+        If given, use classical Baumgarte stabilisation instead
+        (``phi_dd + 2 w phi_d + w^2 phi = 0``, critically damped), which
+        leaves an O(dt/w) steady drift; kept for comparison.
     """
 
     def __init__(self, robots: Sequence[RobotSetup], obj: ObjectSetup | None = None, environment=None,
-                 dt_s: float = 1e-3, substeps: int = 1, baumgarte_omega_rps: float = 50.0) -> None:
+                 dt_s: float = 1e-3, substeps: int = 1, drift_beta: float = 0.3,
+                 baumgarte_omega_rps: float | None = None) -> None:
         robots = list(robots)
         if not robots:
             raise ConfigError("robots", robots, "needs at least one robot")
@@ -197,9 +212,13 @@ class MobileSim:
         if isinstance(substeps, bool) or not isinstance(substeps, int) or substeps < 1:
             raise ConfigError("substeps", substeps, "must be an integer >= 1")
         self.substeps = substeps
-        if isinstance(baumgarte_omega_rps, bool) or not isinstance(baumgarte_omega_rps, (int, float)) \
-                or not math.isfinite(baumgarte_omega_rps) or baumgarte_omega_rps < 0:
-            raise ConfigError("baumgarte_omega_rps", baumgarte_omega_rps, "must be a finite number >= 0")
+        if isinstance(drift_beta, bool) or not isinstance(drift_beta, (int, float)) \
+                or not math.isfinite(drift_beta) or not 0.0 <= drift_beta <= 1.0:
+            raise ConfigError("drift_beta", drift_beta, "must be a number in [0, 1]")
+        if baumgarte_omega_rps is not None and (
+                isinstance(baumgarte_omega_rps, bool) or not isinstance(baumgarte_omega_rps, (int, float))
+                or not math.isfinite(baumgarte_omega_rps) or baumgarte_omega_rps < 0):
+            raise ConfigError("baumgarte_omega_rps", baumgarte_omega_rps, "must be a finite number >= 0 (or None)")
         self.environment = FreeSpace() if environment is None else environment
         if not callable(getattr(self.environment, "wrench", None)):
             raise ConfigError("environment", environment, "must have a wrench(pose, twist) method")
@@ -294,8 +313,9 @@ class MobileSim:
         self._jc_q = np.zeros((3 * n, self.nq))
         # a tiny grasp compliance (m/N per (m/s^2)) keeps the KKT regular at arm singularities
         self._kkt[self.nnu:, self.nnu:] = -1e-10 * np.eye(self.nc)
-        w = float(baumgarte_omega_rps)
+        w = 0.0 if baumgarte_omega_rps is None else float(baumgarte_omega_rps)
         self._kp, self._kd = w * w, 2.0 * w
+        self._beta = None if baumgarte_omega_rps is not None else float(drift_beta)
 
         self.q = q0.copy()
         self.nu = np.concatenate(nu0)
@@ -467,7 +487,11 @@ class MobileSim:
             self._last_ext = wrench
             rhs[nr:nnu] += wrench
             jc = ev["jc"]
-            rhs[nnu:] = -ev["gamma"] - self._kd * (jc @ nu) - self._kp * ev["phi"]
+            if self._beta is not None:
+                # aim the end of the step at phi_next = (1 - beta) phi, curvature included
+                rhs[nnu:] = -0.5 * ev["gamma"] - (jc @ nu) / dt - (self._beta / (dt * dt)) * ev["phi"]
+            else:   # classical Baumgarte on the constraint acceleration
+                rhs[nnu:] = -ev["gamma"] - self._kd * (jc @ nu) - self._kp * ev["phi"]
             k = self._kkt
             k[:nnu, :nnu] = mb
             k[:nnu, nnu:] = jc.T
