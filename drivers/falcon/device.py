@@ -267,6 +267,7 @@ class FalconDevice(HapticDevice):
 
     def _open(self) -> None:
         self._reset_shared()
+        self.firmware_report = None
         self._stop.clear()
         self._transport = t = self._make_transport()
         P.enter_normal_mode(t)
