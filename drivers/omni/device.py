@@ -109,10 +109,19 @@ class _State(Structure):
 
 
 _CLOCK_MONOTONIC = 1  # Linux; time.perf_counter_ns() reads the same clock
-_libc = ctypes.CDLL(None, use_errno=True)
-_clock_gettime = _libc.clock_gettime
+
+# C helpers that keep the GIL while they run (a few hundred ns): releasing it
+# would let another Python thread take it for up to a switch interval.
+_clock_gettime = ctypes.PyDLL(None).clock_gettime
 _clock_gettime.argtypes = [c_int, ctypes.c_void_p]
 _clock_gettime.restype = c_int
+_memmove = ctypes.PYFUNCTYPE(ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_size_t)(ctypes._memmove_addr)
+_gil_ensure = ctypes.pythonapi.PyGILState_Ensure
+_gil_ensure.restype = c_int
+_gil_ensure.argtypes = []
+_gil_release = ctypes.pythonapi.PyGILState_Release
+_gil_release.restype = None
+_gil_release.argtypes = [c_int]
 
 # --- exit paths: close whatever is still open --------------------------------
 
@@ -190,7 +199,7 @@ class OmniDevice(HapticDevice):
         device_name: str | None = None,
         scheduler_rate_hz: int | None = None,
         max_force_n: float | None = None,
-        stall_timeout_s: float = 0.02,
+        stall_timeout_s: float = 0.05,
         start_timeout_s: float = 2.0,
         scheduler_priority: int = hd.HD_DEFAULT_SCHEDULER_PRIORITY,
         calibration_style: str = "inkwell",
@@ -248,6 +257,13 @@ class OmniDevice(HapticDevice):
         self._cmd = (c_double * 3)()
         self._zero = (c_double * 3)()
         self._fault = (c_int * 2)()  # [errorCode, internalErrorCode] latched by the callback
+        self._tstate_pin = [0, 0]  # [0 none / 1 kept / 2 release asked / 3 released, PyGILState_STATE]
+        self._a_local, self._a_pub = ctypes.addressof(self._local), ctypes.addressof(self._pub)
+        self._size_state = ctypes.sizeof(_State)
+        base = {"buffer": self._local, "dtype": np.float64, "shape": (3,)}
+        self._local_pos_mm = np.ndarray(offset=_State.position_mm.offset, **base)
+        self._local_vel_mm_s = np.ndarray(offset=_State.velocity_mm_s.offset, **base)
+        self._local_gimbal = np.ndarray(offset=_State.gimbal_rad.offset, **base)
         self._callback_exc: BaseException | None = None
         self._stalled = False
         self._last_dev_seq = 0
@@ -325,7 +341,7 @@ class OmniDevice(HapticDevice):
     def _activate(self) -> None:
         self._check_faults()
         with self._lock:
-            ctypes.memmove(self._stage, self._zero, ctypes.sizeof(self._stage))
+            _memmove(ctypes.addressof(self._stage), ctypes.addressof(self._zero), ctypes.sizeof(self._stage))
         self._hd.hdEnable(hd.HD_FORCE_OUTPUT)
         self._hd.check("hdEnable(HD_FORCE_OUTPUT)")
 
@@ -340,8 +356,9 @@ class OmniDevice(HapticDevice):
         if lib is None:
             return
         with self._lock:
-            ctypes.memmove(self._stage, self._zero, ctypes.sizeof(self._stage))
+            _memmove(ctypes.addressof(self._stage), ctypes.addressof(self._zero), ctypes.sizeof(self._stage))
         try:
+            self._unpin_thread_state()
             if self._scheduler_started:
                 lib.hdStopScheduler()
                 self._scheduler_started = False
@@ -366,19 +383,30 @@ class OmniDevice(HapticDevice):
     # --- the servo callback (runs on libHD's thread) -------------------------
 
     def _make_servo_callback(self):
-        """Build the per-tick callback from prebound locals (see the module docstring)."""
-        lib = self._hd.lib
+        """Build the per-tick callback from prebound locals (see the module docstring).
+
+        Two costs of a Python callback on a foreign thread are avoided here:
+
+        - every ``CDLL`` call releases and re-takes the GIL; inside the callback
+          we call :attr:`.libhd.LibHD.servo_lib` (and a GIL-holding memmove and
+          clock_gettime) instead, so one tick takes the GIL once;
+        - ctypes creates and destroys a Python thread state for every call from
+          a thread Python does not know; the first tick takes one extra
+          ``PyGILState_Ensure`` to keep its thread state alive (released again
+          by the last tick before the scheduler stops, see :meth:`_close`).
+        """
+        lib = self._hd.servo_lib
         begin, end = lib.hdBeginFrame, lib.hdEndFrame
         get_d, get_i, set_d, get_error = lib.hdGetDoublev, lib.hdGetIntegerv, lib.hdSetDoublev, lib.hdGetError
-        memmove = ctypes.memmove
-        clock_gettime = _clock_gettime
+        memmove, clock_gettime = _memmove, _clock_gettime
+        gil_ensure, gil_release = _gil_ensure, _gil_release
         hhd = self._hhd
-        scratch, pub, lock = self._scratch, self._pub, self._lock
+        scratch, lock = self._scratch, self._lock
         try_lock, unlock = lock.acquire, lock.release
-        stage, cmd, zero, fault = self._stage, self._cmd, self._zero, self._fault
+        cmd, fault, pin = self._cmd, self._fault, self._tstate_pin
         size_state, size_force = ctypes.sizeof(_State), ctypes.sizeof(cmd)
-        a_scratch, a_pub = ctypes.addressof(scratch), ctypes.addressof(pub)
-        a_stage, a_cmd, a_zero = ctypes.addressof(stage), ctypes.addressof(cmd), ctypes.addressof(zero)
+        a_scratch, a_pub = ctypes.addressof(scratch), ctypes.addressof(self._pub)
+        a_stage, a_cmd, a_zero = ctypes.addressof(self._stage), ctypes.addressof(cmd), ctypes.addressof(self._zero)
         stamp_p = ctypes.c_void_p(a_scratch + _State.stamp.offset)
         pos = (c_double * 3).from_buffer(scratch, _State.position_mm.offset)
         vel = (c_double * 3).from_buffer(scratch, _State.velocity_mm_s.offset)
@@ -391,6 +419,13 @@ class OmniDevice(HapticDevice):
 
         def servo_tick(_user_data):
             try:
+                if pin[0] != 1:
+                    if pin[0] == 0:
+                        pin[1] = gil_ensure()
+                        pin[0] = 1
+                    elif pin[0] == 2:
+                        gil_release(pin[1])
+                        pin[0] = 3
                 begin(hhd)
                 clock_gettime(_CLOCK_MONOTONIC, stamp_p)
                 get_d(POS, pos)
@@ -426,6 +461,18 @@ class OmniDevice(HapticDevice):
 
         return servo_tick
 
+    def _unpin_thread_state(self) -> None:
+        """Ask the servo thread to drop the thread state it keeps (before stopping it)."""
+        pin = self._tstate_pin
+        if pin[0] != 1 or not self._scheduler_started:
+            return
+        pin[0] = 2
+        deadline = time.monotonic() + 0.1
+        while pin[0] == 2 and time.monotonic() < deadline:
+            time.sleep(0.001)
+        # A stalled scheduler never answers: its thread state then stays allocated
+        # (a few hundred bytes) until the interpreter exits.
+
     # --- faults ------------------------------------------------------------------
 
     def _fault_error(self):
@@ -455,7 +502,7 @@ class OmniDevice(HapticDevice):
         self._check_faults()
         local = self._local
         with self._lock:
-            ctypes.memmove(ctypes.addressof(local), ctypes.addressof(self._pub), ctypes.sizeof(_State))
+            _memmove(self._a_local, self._a_pub, self._size_state)
         now_ns = monotonic_ns()
         status = Status.OK
         if local.seq != self._last_dev_seq:
@@ -470,11 +517,11 @@ class OmniDevice(HapticDevice):
         return Sample(
             timestamp_ns=local.stamp.tv_sec * 1_000_000_000 + local.stamp.tv_nsec,
             seq=self._next_seq(),
-            position_m=np.array(local.position_mm, dtype=float) * MM_TO_M,
-            velocity_m_s=np.array(local.velocity_mm_s, dtype=float) * MM_TO_M,
+            position_m=self._local_pos_mm * MM_TO_M,
+            velocity_m_s=self._local_vel_mm_s * MM_TO_M,
             buttons=int(local.buttons),
             status=status,
-            gimbal_rad=np.array(local.gimbal_rad, dtype=float),
+            gimbal_rad=self._local_gimbal.copy(),
         )
 
     def _apply_force(self, force_n: np.ndarray) -> None:

@@ -223,6 +223,10 @@ _SIGNATURES: tuple[tuple[str, object, list], ...] = (
 )
 
 
+_SERVO_CALLS = frozenset({"hdBeginFrame", "hdEndFrame", "hdGetDoublev", "hdGetIntegerv", "hdGetBooleanv",
+                          "hdSetDoublev", "hdGetError"})
+
+
 def find_library(library_path: str | os.PathLike | None = None) -> str:
     """Return the path of libHD to load.
 
@@ -266,6 +270,13 @@ class LibHD:
         the GIL around every call, so a call that waits for the servo thread
         (``hdUnschedule``, ``hdStopScheduler``) cannot deadlock with a Python
         callback waiting for the GIL.
+    servo_lib : ctypes.PyDLL
+        The frame calls (``hdBeginFrame``, ``hdGet*v``, ``hdSetDoublev``,
+        ``hdEndFrame``, ``hdGetError``) as functions that keep the GIL, for use
+        inside the servo callback only: they just copy device state, and
+        releasing and re-taking the GIL around each would cost up to one
+        interpreter switch interval (5 ms) each while another thread runs
+        Python. Never call a function that can block from ``servo_lib``.
     """
 
     def __init__(self, library_path: str | os.PathLike | None = None) -> None:
@@ -286,6 +297,14 @@ class LibHD:
             fn.argtypes = argtypes
         if missing:
             raise DeviceNotFoundError(f"{self.path} is not a usable libHD: it lacks {', '.join(missing)}")
+        # The same library again, as functions that keep the GIL (ctypes.PyDLL):
+        # for the servo callback only, see servo_lib.
+        self.servo_lib = ctypes.PyDLL(self.path)
+        for name, restype, argtypes in _SIGNATURES:
+            if name in _SERVO_CALLS:
+                fn = getattr(self.servo_lib, name)
+                fn.restype = restype
+                fn.argtypes = argtypes
 
     def __getattr__(self, name: str):
         # Typed vendor functions: lib.hdInitDevice(...) is also self.hdInitDevice(...).
