@@ -152,6 +152,7 @@ class SafetySupervisor:
             self.tripped = False
             self.event(now_ns, "watchdog_recover", "fresh remote samples again; ramping in")
         safe = stale or self.estopped or self.forced_safe
+        self.remote.update(now_ns)
         self.remote.target = 0.0 if safe else 1.0
         return self.remote.update(now_ns)
 
@@ -171,6 +172,7 @@ class SafetySupervisor:
             self.faulted[port] = True
             self.device_faults += 1
             self.event(now_ns, "nonfinite_input" if nonfinite else "device_fault", f"port {port}: {detail}")
+        self.devices[port].update(now_ns)  # time before the change ramps toward the old target
         self.devices[port].target = 0.0
 
     def device_good(self, port: int, now_ns: int) -> bool:
@@ -181,6 +183,7 @@ class SafetySupervisor:
         self._good[port] += 1
         if self._good[port] >= self.recover_samples:
             self.faulted[port] = False
+            self.devices[port].update(now_ns)
             self.devices[port].target = 1.0
             self.event(now_ns, "device_recover", f"port {port}: {self.recover_samples} good readings; ramping in")
             return True
