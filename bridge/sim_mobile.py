@@ -87,6 +87,7 @@ class MobileScenario:
     transient_s: float = 10.0
     sliding_transient_s: float = 5.0
     snapshot_times_s: tuple = (4.0, 12.0)
+    m_hat_period_s: float = 0.01
 
     @property
     def n_robots(self) -> int:
@@ -126,6 +127,7 @@ def parse_scenario(data: dict, overrides: dict | None = None) -> MobileScenario:
     baumgarte = run.number("baumgarte_omega_rps", 50.0, nonneg=True)
     transient = run.number("transient_s", 10.0, nonneg=True)
     sliding_transient = run.number("sliding_transient_s", 5.0, nonneg=True)
+    m_hat_period = run.number("m_hat_period_s", 0.01, positive=True)
     snaps = run.raw("snapshot_times_s", [4.0, 12.0])
     if not isinstance(snaps, list) or not snaps:
         raise ConfigError(run.key("snapshot_times_s"), snaps, "must be a non-empty list of times (s)")
@@ -200,7 +202,8 @@ def parse_scenario(data: dict, overrides: dict | None = None) -> MobileScenario:
                         ee_offsets_m=ee_off, platform_offsets_m=pf_off if pf_off is not None else np.zeros((n, 2)),
                         substeps=substeps,
                         baumgarte_omega_rps=baumgarte, transient_s=transient,
-                        sliding_transient_s=sliding_transient, snapshot_times_s=snaps)
+                        sliding_transient_s=sliding_transient, snapshot_times_s=snaps,
+                        m_hat_period_s=m_hat_period)
 
     if chapter == 5:
         bt = root.table("backstepping", required=False)
@@ -363,6 +366,9 @@ def simulate(sc: MobileScenario, *, progress: bool = True) -> RunResult:
         ex_bus = DelayedSignals(n, 3, dt, max_delay)
         vp_bus = DelayedSignals(n, 2, dt, max_delay)
         consensus = sc.controller == "cooperative-consensus"
+        m_hat_every = max(1, int(round(sc.m_hat_period_s / dt)))
+        m_hat_cache = [None] * n
+        m_hat_inv_cache = [None] * n
 
     steps = int(round(sc.duration_s / dt))
     rec_every = max(1, int(round(1.0 / (sc.record_hz * dt))))
@@ -436,8 +442,11 @@ def simulate(sc: MobileScenario, *, progress: bool = True) -> RunResult:
                     j, jp, x = geo[i]
                     q, eta = s.q, s.eta
                     m0 = perf()
-                    hq = model.H(q)
-                    m_hat = hq.T @ wrong_models[i].mass_matrix(q) @ hq
+                    if k % m_hat_every == 0:  # the inertia estimate weights J_o; it changes slowly
+                        hq = model.H(q)
+                        m_hat_cache[i] = hq.T @ wrong_models[i].mass_matrix(q) @ hq
+                        m_hat_inv_cache[i] = np.linalg.inv(m_hat_cache[i])
+                    m_hat = m_hat_cache[i]
                     mt = [perf() - m0]
 
                     def regressor(xi, xi_dot, q=q, mt=mt):
@@ -455,7 +464,8 @@ def simulate(sc: MobileScenario, *, progress: bool = True) -> RunResult:
                         vp_ref = platform_tracking_velocity(vel[0:2], pos[0:2] + sc.platform_offsets_m[i],
                                                             q[0:2], sc.cooperative.k_bp)
                     tau_bar = ctrls[i].torque(eta=eta, j=j, jp=jp, m_hat=m_hat, h_d=h_d_all[i], vp_ref=vp_ref,
-                                              tau_sm=tau_sm, regressor=regressor, dt_s=dt)
+                                              tau_sm=tau_sm, regressor=regressor, dt_s=dt,
+                                              m_hat_inv=m_hat_inv_cache[i])
                     taus[i] = e_inv @ tau_bar
                     c1 = perf()
                     cost["model_s"] += mt[0]

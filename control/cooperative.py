@@ -48,7 +48,8 @@ from .adaptive import projected_gradient_step
 # --- decoupling --------------------------------------------------------------
 
 
-def dynamically_consistent_inverse(m: np.ndarray, j: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def dynamically_consistent_inverse(m: np.ndarray, j: np.ndarray, m_inv: np.ndarray | None = None
+                                   ) -> tuple[np.ndarray, np.ndarray]:
     """``J_o = M^{-1} J^T Lambda`` with ``Lambda = (J M^{-1} J^T)^{-1}`` (6.31).
 
     Parameters
@@ -57,6 +58,8 @@ def dynamically_consistent_inverse(m: np.ndarray, j: np.ndarray) -> tuple[np.nda
         Reduced inertia ``M_eta`` (symmetric positive definite).
     j : ndarray, shape (k, n)
         Task Jacobian, full row rank.
+    m_inv : ndarray, shape (n, n), optional
+        ``M^{-1}`` when the caller already has it.
 
     Returns
     -------
@@ -64,9 +67,28 @@ def dynamically_consistent_inverse(m: np.ndarray, j: np.ndarray) -> tuple[np.nda
     lam : ndarray, shape (k, k)
         Operational-space inertia ``M_x^o = J_o^T M J_o = Lambda`` (6.35).
     """
-    minv_jt = np.linalg.solve(m, j.T)
+    minv_jt = np.linalg.solve(m, j.T) if m_inv is None else m_inv @ j.T
     lam = np.linalg.inv(j @ minv_jt)
     return minv_jt @ lam, lam
+
+
+def damped_pinv_apply(a: np.ndarray, v: np.ndarray, damping: float = 1e-3) -> np.ndarray:
+    """``A^T (A A^T + k^2 I)^{-1} v``: the damped least-squares solution of ``A x = v``.
+
+    Used for the platform Jacobian ``J_p`` (2 x n) of a differential-drive base,
+    which has rank 1 (the base cannot move sideways): the damped inverse equals
+    the Moore-Penrose solution up to ``O(k^2)``, without an SVD per step.
+
+    Parameters
+    ----------
+    a : ndarray, shape (k, n)
+    v : ndarray, shape (k,)
+    damping : float
+        ``k`` (same unit as ``A``).
+    """
+    m = a @ a.T
+    m[np.diag_indices_from(m)] += damping * damping
+    return a.T @ np.linalg.solve(m, v)
 
 
 def null_space_projector(j_o: np.ndarray, j: np.ndarray) -> np.ndarray:
@@ -294,7 +316,8 @@ class CooperativeController:
         self.e_x = j @ eta - self.v_r
         return self.e_x
 
-    def torque(self, *, eta, j, jp, m_hat, h_d, vp_ref, tau_sm, regressor, dt_s: float) -> np.ndarray:
+    def torque(self, *, eta, j, jp, m_hat, h_d, vp_ref, tau_sm, regressor, dt_s: float,
+               m_hat_inv: np.ndarray | None = None) -> np.ndarray:
         """Second half of a period: ``tau_bar`` (n,); updates ``Theta_hat``.
 
         Parameters
@@ -315,11 +338,13 @@ class CooperativeController:
         regressor : callable (xi, xi_dot) -> ndarray, shape (n, p)
             ``Y`` at the current ``q``: ``Y p = M xi_dot + C(q, xi) xi + G``.
         dt_s : float
+        m_hat_inv : ndarray, shape (n, n), optional
+            ``M_hat^{-1}`` if the caller caches it.
         """
         g = self.gains
-        j_o, _ = dynamically_consistent_inverse(m_hat, j)
+        j_o, _ = dynamically_consistent_inverse(m_hat, j, m_hat_inv)
         n_proj = null_space_projector(j_o, j)
-        eta_r = j_o @ self.v_r + n_proj @ (np.linalg.pinv(jp) @ vp_ref)
+        eta_r = j_o @ self.v_r + n_proj @ damped_pinv_apply(jp, vp_ref)
         if self.eta_r_prev is None:
             eta_r_dot = np.zeros_like(eta_r)
         else:

@@ -46,6 +46,10 @@ class Graph:
     in_degree: np.ndarray
     delay_s: np.ndarray
 
+    def __post_init__(self) -> None:
+        nb = tuple(tuple(int(j) for j in np.flatnonzero(self.weights[i] > 0)) for i in range(self.weights.shape[0]))
+        object.__setattr__(self, "_neighbours", nb)
+
     @property
     def n_agents(self) -> int:
         return int(self.weights.shape[0])
@@ -54,9 +58,9 @@ class Graph:
         """``L = diag(sum_j w_ij) - W``, shape (N, N)."""
         return np.diag(self.weights.sum(axis=1)) - self.weights
 
-    def neighbours(self, i: int) -> np.ndarray:
+    def neighbours(self, i: int) -> tuple[int, ...]:
         """Indices ``j`` with ``w_ij > 0`` (the agents ``i`` hears)."""
-        return np.flatnonzero(self.weights[i] > 0)
+        return self._neighbours[i]
 
     def max_delay_s(self) -> float:
         mask = self.weights > 0
@@ -178,8 +182,9 @@ def consensus_term(graph: Graph, i: int, own, delayed_neighbours) -> np.ndarray:
     """
     own = np.asarray(own, dtype=float)
     u = np.zeros_like(own)
+    w = graph.weights[i]
     for j in graph.neighbours(i):
-        u += graph.weights[i, j] * (np.asarray(delayed_neighbours[int(j)], dtype=float) - own)
+        u += w[j] * (np.asarray(delayed_neighbours[j], dtype=float) - own)
     return u / graph.in_degree[i]
 
 
@@ -240,4 +245,4 @@ class DelayedSignals:
 
     def neighbours_of(self, graph: Graph, i: int) -> dict[int, np.ndarray]:
         """``{j: s_j(t - T_ij)}`` for the neighbours of agent ``i``."""
-        return {int(j): self.read(int(j), float(graph.delay_s[i, j])) for j in graph.neighbours(i)}
+        return {j: self.read(j, graph.delay_s[i, j]) for j in graph.neighbours(i)}

@@ -1,0 +1,190 @@
+"""The pure control laws of chapters 5 and 6 against closed forms and invariants."""
+
+import numpy as np
+import pytest
+from hypothesis import given, settings, strategies as st
+from hypothesis.extra.numpy import arrays
+
+from hapbridge.control.adaptive import parameter_box, projected_gradient_step
+from hapbridge.control.backstepping import (BacksteppingController, BacksteppingGains, dls_inverse,
+                                            kinematic_control, kinematic_target)
+from hapbridge.control.cooperative import (check_grasp, damped_pinv_apply, decoupled_torque,
+                                           dynamically_consistent_inverse, force_feedback_reference, grasp_matrix,
+                                           load_distribution, null_space_projector, object_desired_wrench)
+from hapbridge.drivers.errors import ConfigError
+
+
+def spd(rng, n):
+    a = rng.normal(size=(n, n))
+    return a @ a.T + n * np.eye(n)
+
+
+# --- chapter 5 -------------------------------------------------------------------
+
+def test_dls_inverse_without_damping_is_the_right_pseudo_inverse():
+    rng = np.random.default_rng(1)
+    d = rng.normal(size=(3, 4))
+    np.testing.assert_allclose(dls_inverse(d, 0.0), np.linalg.pinv(d), atol=1e-10)
+    np.testing.assert_allclose(d @ dls_inverse(d, 0.0), np.eye(3), atol=1e-10)
+
+
+@settings(max_examples=60, deadline=None)
+@given(arrays(float, (5, 4), elements=st.floats(-3, 3)), st.floats(0.1, 2.0))
+def test_dls_solution_is_bounded_by_the_damping(delta, k):
+    # each singular direction gets s / (s^2 + k^2) <= 1 / (2k) (5.25)
+    r = np.ones(5)
+    eta = kinematic_control(delta, r, k)
+    assert np.linalg.norm(eta) <= np.linalg.norm(r) / (2 * k) + 1e-9
+
+
+def test_kinematic_law_gives_exponential_error_decay_when_delta_is_invertible():
+    # (5.24): e_dot = -K e for a square invertible Delta and k = 0
+    rng = np.random.default_rng(2)
+    delta = rng.normal(size=(3, 3)) + 3 * np.eye(3)
+    K, dt = 4.0, 1e-4
+    p_d = np.array([1.0, -2.0, 0.5])
+    p = np.zeros(3)
+    for _ in range(5000):  # 0.5 s
+        target = np.zeros(3) + K * (p_d - p)
+        p = p + dt * (delta @ kinematic_control(delta, target, 0.0))
+    np.testing.assert_allclose(p_d - p, p_d * np.exp(-K * 0.5), rtol=1e-3)
+
+
+def test_kinematic_target_bounds_only_the_correction():
+    r = kinematic_target([0.1, 0.2], [10.0, 0, 0], [0.3, 0, 0], [0, 0, 0], 250.0, max_correction_mps=1.0)
+    np.testing.assert_allclose(r[:2], [0.1, 0.2])
+    np.testing.assert_allclose(r[2:], [1.3, 0, 0])
+    r = kinematic_target([0, 0], [0.001, 0, 0], [0, 0, 0], [0, 0, 0], 250.0, max_correction_mps=1.0)
+    np.testing.assert_allclose(r[2:], [0.25, 0, 0])  # small errors: exactly K e
+
+
+def test_adaptive_backstepping_on_a_known_linear_plant():
+    """A plant M eta_dot + c eta + g = tau with Y = [eta_c_dot, eta_c, 1] per axis:
+    the law (5.38) starting from wrong parameters tracks eta_c and keeps p_hat bounded."""
+    m_true, c_true, g_true = 3.0, 0.5, 9.8
+    p_true = np.array([m_true, c_true, g_true])
+    ctrl = BacksteppingController(np.array([1.0, 0.0, 0.0]), BacksteppingGains(damping=0.0, k1=20.0, gamma=0.02))
+    dt = 1e-3
+    eta = np.zeros(1)
+    x = np.zeros(1)
+    errs = []
+    norms = []
+    for k in range(20000):
+        t = k * dt
+        target = np.array([np.sin(t) + 2.0 * (np.sin(t) * 0 + (1 - np.cos(t)) - x[0])])
+        tau = ctrl.step(delta=np.eye(1), target=target, eta=eta,
+                        regressor=lambda xi, xid: np.array([[xid[0], xi[0], 1.0]]), dt_s=dt)
+        eta_dot = (tau - c_true * eta - g_true) / m_true
+        eta = eta + dt * eta_dot
+        x = x + dt * eta
+        errs.append(abs(ctrl.eta_e[0]))
+        norms.append(np.linalg.norm(ctrl.p_hat - p_true))
+    assert max(errs[-2000:]) < 0.1 * max(errs)
+    assert max(norms) < 3 * norms[0]  # V_3 (5.39) does not grow: the estimate error stays bounded
+
+
+# --- adaptation ------------------------------------------------------------------
+
+@settings(max_examples=100, deadline=None)
+@given(arrays(float, (4, 6), elements=st.floats(-50, 50)), arrays(float, 4, elements=st.floats(-5, 5)),
+       st.floats(1e-4, 1e-1))
+def test_projection_keeps_estimates_in_the_box(y, e, gamma_inv):
+    lower, upper = parameter_box(np.array([1.0, 0.0, -2.0, 5.0, 0.3, 0.0]), rel=1.0, abs_min=0.5)
+    th = (lower + upper) / 2
+    for _ in range(50):
+        th = projected_gradient_step(th, y, e, gamma_inv, 0.01, lower, upper)
+        assert np.all(th >= lower) and np.all(th <= upper)
+
+
+def test_projection_is_the_plain_gradient_law_inside_the_box():
+    rng = np.random.default_rng(3)
+    y = rng.normal(size=(4, 6))
+    e = rng.normal(size=4) * 1e-3
+    th = np.zeros(6)
+    new = projected_gradient_step(th, y, e, 0.1, 0.001, -np.ones(6), np.ones(6))
+    np.testing.assert_allclose(new, th - 0.001 * 0.1 * y.T @ e)
+
+
+# --- chapter 6: decoupling -------------------------------------------------------
+
+@settings(max_examples=50, deadline=None)
+@given(st.integers(0, 10_000))
+def test_dynamically_consistent_inverse_decouples(seed):
+    rng = np.random.default_rng(seed)
+    m = spd(rng, 4)
+    j = rng.normal(size=(3, 4))
+    j_o, lam = dynamically_consistent_inverse(m, j)
+    n = null_space_projector(j_o, j)
+    np.testing.assert_allclose(j @ j_o, np.eye(3), atol=1e-8)
+    np.testing.assert_allclose(n @ n, n, atol=1e-8)
+    # null-space torques make no task acceleration: J M^-1 N^T = 0 (6.34), T_3 = 0
+    np.testing.assert_allclose(j @ np.linalg.solve(m, n.T), 0.0, atol=1e-8)
+    np.testing.assert_allclose(lam, j_o.T @ m @ j_o, atol=1e-8)
+
+
+def test_decoupled_torque_gives_the_commanded_task_acceleration():
+    """(6.36) into M eta_dot + b = tau gives J eta_dot + J_dot eta = u_O (6.37) whatever u_N is."""
+    rng = np.random.default_rng(4)
+    m = spd(rng, 4)
+    j = rng.normal(size=(3, 4))
+    jdot_eta = rng.normal(size=3)
+    bias = rng.normal(size=4)
+    u_o = rng.normal(size=3)
+    x_dot = rng.normal(size=3)
+    accs = []
+    for u_n in (np.zeros(4), rng.normal(size=4) * 10):
+        tau = decoupled_torque(m, j, jdot_eta, bias, u_o, u_n, x_dot)
+        eta_dot = np.linalg.solve(m, tau - bias)
+        np.testing.assert_allclose(j @ eta_dot + jdot_eta, u_o, atol=1e-9)
+        accs.append(eta_dot)
+    assert np.linalg.norm(accs[1] - accs[0]) > 1e-3  # u_N does move the robot, in the null space
+
+
+def test_damped_platform_inverse_of_a_rank_one_jacobian():
+    th = 0.7
+    jp = np.array([[np.cos(th), 0, 0, 0], [np.sin(th), 0, 0, 0]])
+    v = np.array([0.3, -0.1])
+    np.testing.assert_allclose(damped_pinv_apply(jp, v, 1e-4), np.linalg.pinv(jp) @ v, atol=1e-6)
+
+
+# --- chapter 6: load distribution ------------------------------------------------
+
+def triangle():
+    s3 = np.sqrt(3)
+    return np.array([[1 / (2 * s3), 0.5, 0], [-1 / s3, 0, 0], [1 / (2 * s3), -0.5, 0]])
+
+
+def test_load_distribution_has_no_internal_force_and_produces_the_object_wrench():
+    g = grasp_matrix(triangle())
+    h_o_d = object_desired_wrench(20.0, 4.0, [0.05, -0.02, 0.0, 0.1], 9.8)
+    np.testing.assert_allclose(h_o_d, [1.0, -0.4, 196.0, 0.4])
+    h_d = load_distribution(g, h_o_d)
+    np.testing.assert_allclose(g @ h_d, h_o_d, atol=1e-9)                 # (6.54): G G^+ = I
+    internal = h_d - np.linalg.pinv(g) @ (g @ h_d)
+    np.testing.assert_allclose(internal, 0.0, atol=1e-9)
+    np.testing.assert_allclose(h_d.reshape(3, 3)[:, 2], 196.0 / 3, rtol=1e-9)  # equal share of the weight
+
+
+def test_grasp_matrix_moment_row_is_r_cross_f():
+    r = np.array([[0.3, -0.2, 0.0]])
+    f = np.array([1.0, 2.0, 3.0])
+    np.testing.assert_allclose((grasp_matrix(r) @ f)[3], np.cross(r[0], f)[2])
+    g_rot = grasp_matrix(r, yaw=np.pi / 2)  # point rotated to (0.2, 0.3)
+    np.testing.assert_allclose((g_rot @ f)[3], np.cross([0.2, 0.3, 0.0], f)[2])
+
+
+@pytest.mark.parametrize("pts", [
+    [[0.0, 0.0, 0.0]],                         # one point: no yaw moment
+    [[0.0, 0.0, 0.0], [0.0, 0.0, 0.0]],        # two grasps at the centre
+    [[0.0, 0.0, 0.5], [0.0, 0.0, -0.5]],       # on the vertical through the centre
+])
+def test_singular_grasp_is_refused(pts):
+    with pytest.raises(ConfigError, match="singular") as exc:
+        check_grasp(pts, key="formation.ee_offsets_m")
+    assert exc.value.key == "formation.ee_offsets_m"
+    check_grasp(triangle())  # the shipped triangle is fine
+
+
+def test_force_feedback_reference_moves_away_from_excess_force():
+    v = force_feedback_reference([0.1, 0, 0], [1.0, 0, 0], [1.0, 0, 0], [5.0, 0, 0], [2.0, 0, 0], 2.0, 0.01)
+    np.testing.assert_allclose(v, [0.1 - 0.03, 0, 0])
