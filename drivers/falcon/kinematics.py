@@ -146,6 +146,77 @@ class LegAngles:
     theta3: np.ndarray
 
 
+# The arithmetic below runs on Python floats: on 3-vectors numpy's per-call
+# overhead (~1 us) costs more than the maths, and this runs every 1 kHz cycle.
+_CP = [math.cos(v) for v in PHI_RAD]
+_SP = [math.sin(v) for v in PHI_RAD]
+
+
+def _legs(x: float, y: float, z: float):
+    """Per-leg (theta1, theta2, theta3) lists, or raise KinematicsError (eqs. 3.6-3.10)."""
+    t1s, t2s, t3s = [0.0] * 3, [0.0] * 3, [0.0] * 3
+    for i in range(3):
+        cp, sp = _CP[i], _SP[i]
+        u = cp * x + sp * y - R_M
+        v = -sp * x + cp * y - S_M
+        cos3 = (v + F_M) / B_M
+        if not -1.0 <= cos3 <= 1.0:
+            raise KinematicsError(f"position {[x, y, z]} m is out of reach (|cos theta3| > 1 on leg {i})")
+        t3 = math.acos(cos3)
+        q = D_M + E_M + B_M * math.sin(t3)
+        k = u * u + z * z + 2 * C_M * u + A_M * A_M + C_M * C_M - q * q
+        l0 = k - 2 * A_M * (u + C_M)
+        l2 = k + 2 * A_M * (u + C_M)
+        l1 = -4 * A_M * z
+        disc = l1 * l1 - 4 * l0 * l2
+        if not disc >= 0.0 or l2 == 0.0:
+            raise KinematicsError(f"position {[x, y, z]} m is out of reach (no real knee solution on leg {i})")
+        t1 = 2 * math.atan((-l1 - math.sqrt(disc)) / (2 * l2))
+        cos2 = (u + C_M - A_M * math.cos(t1)) / q
+        if not -1.0 <= cos2 <= 1.0:
+            raise KinematicsError(f"position {[x, y, z]} m is out of reach (|cos theta2| > 1 on leg {i})")
+        t1s[i], t2s[i], t3s[i] = t1, math.acos(cos2), t3
+    return t1s, t2s, t3s
+
+
+def _jinv_rows(t1s, t2s, t3s):
+    """Rows of ``d theta1 / d p`` (module docstring) as nested lists."""
+    rows = []
+    for i in range(3):
+        t1, t2, t3 = t1s[i], t2s[i], t3s[i]
+        s3, c3, c2 = math.sin(t3), math.cos(t3), math.cos(t2)
+        den = -A_M * s3 * math.sin(t1 - t2)
+        rows.append([(_CP[i] * c2 * s3 - _SP[i] * c3) / den,
+                     (_SP[i] * c2 * s3 + _CP[i] * c3) / den,
+                     math.sin(t2) * s3 / den])
+    return rows
+
+
+def _det3(m) -> float:
+    return (m[0][0] * (m[1][1] * m[2][2] - m[1][2] * m[2][1])
+            - m[0][1] * (m[1][0] * m[2][2] - m[1][2] * m[2][0])
+            + m[0][2] * (m[1][0] * m[2][1] - m[1][1] * m[2][0]))
+
+
+def _solve3(m, b):
+    """Solve ``m x = b`` (3x3) by Cramer's rule; None when singular."""
+    det = _det3(m)
+    if not (abs(det) > 1e-300 and math.isfinite(det)):
+        return None
+    out = []
+    for col in range(3):
+        mc = [[b[r] if c == col else m[r][c] for c in range(3)] for r in range(3)]
+        out.append(_det3(mc) / det)
+    return out
+
+
+def _xyz(position_m) -> tuple[float, float, float]:
+    if isinstance(position_m, np.ndarray) and position_m.shape == (3,):
+        return float(position_m[0]), float(position_m[1]), float(position_m[2])
+    x, y, z = (float(v) for v in np.asarray(position_m, dtype=float).reshape(3))
+    return x, y, z
+
+
 def leg_angles(position_m) -> LegAngles:
     """Closed-form inverse kinematics of all three legs (Stamper eqs. 3.6-3.10).
 
@@ -163,30 +234,8 @@ def leg_angles(position_m) -> LegAngles:
     KinematicsError
         When the position is out of reach (a square root or arccos undefined).
     """
-    x, y, z = (float(v) for v in np.asarray(position_m, dtype=float).reshape(3))
-    cp, sp = np.cos(PHI_RAD), np.sin(PHI_RAD)
-    u = cp * x + sp * y - R_M
-    v = -sp * x + cp * y - S_M
-    w = z
-    cos3 = (v + F_M) / B_M
-    if not np.all(np.abs(cos3) <= 1.0):
-        raise KinematicsError(f"position {[x, y, z]} m is out of reach (|cos theta3| > 1)")
-    theta3 = np.arccos(cos3)
-    q = D_M + E_M + B_M * np.sin(theta3)
-    k = u * u + w * w + 2 * C_M * u + A_M * A_M + C_M * C_M - q * q
-    l0 = k - 2 * A_M * (u + C_M)
-    l2 = k + 2 * A_M * (u + C_M)
-    l1 = -4 * A_M * w
-    disc = l1 * l1 - 4 * l0 * l2
-    if not np.all(disc >= 0.0) or np.any(l2 == 0.0):
-        raise KinematicsError(f"position {[x, y, z]} m is out of reach (no real knee solution)")
-    t = (-l1 - np.sqrt(disc)) / (2 * l2)
-    theta1 = 2 * np.arctan(t)
-    cos2 = (u + C_M - A_M * np.cos(theta1)) / q
-    if not np.all(np.abs(cos2) <= 1.0):
-        raise KinematicsError(f"position {[x, y, z]} m is out of reach (|cos theta2| > 1)")
-    theta2 = np.arccos(cos2)
-    return LegAngles(theta1, theta2, theta3)
+    t1, t2, t3 = _legs(*_xyz(position_m))
+    return LegAngles(np.array(t1), np.array(t2), np.array(t3))
 
 
 def inverse_kinematics(position_m) -> np.ndarray:
@@ -194,20 +243,21 @@ def inverse_kinematics(position_m) -> np.ndarray:
 
     Raises :class:`KinematicsError` when out of reach.
     """
-    return leg_angles(position_m).theta1
+    return np.array(_legs(*_xyz(position_m))[0])
 
 
 def jacobian_inverse(angles: LegAngles) -> np.ndarray:
     """``J_inv = d theta1 / d p`` (rad/m, shape (3, 3)), one row per leg (module docstring)."""
-    t1, t2, t3 = angles.theta1, angles.theta2, angles.theta3
-    cp, sp = np.cos(PHI_RAD), np.sin(PHI_RAD)
-    den = -A_M * np.sin(t3) * np.sin(t1 - t2)
-    s3, c3, c2 = np.sin(t3), np.cos(t3), np.cos(t2)
-    out = np.empty((3, 3))
-    out[:, 0] = (cp * c2 * s3 - sp * c3) / den
-    out[:, 1] = (sp * c2 * s3 + cp * c3) / den
-    out[:, 2] = np.sin(t2) * s3 / den
-    return out
+    return np.array(_jinv_rows(list(angles.theta1), list(angles.theta2), list(angles.theta3)))
+
+
+def _jacobian_t_force(x: float, y: float, z: float, f) -> list:
+    """``tau = J^T F = J_inv^-T F`` without forming the inverse."""
+    rows = _jinv_rows(*_legs(x, y, z))
+    tau = _solve3([[rows[c][r] for c in range(3)] for r in range(3)], f)
+    if tau is None:
+        raise KinematicsError(f"singular configuration at {[x, y, z]} m")
+    return tau
 
 
 def jacobian(position_m) -> np.ndarray:
@@ -220,7 +270,7 @@ def jacobian(position_m) -> np.ndarray:
     KinematicsError
         Out of reach, or at a singular configuration.
     """
-    jinv = jacobian_inverse(leg_angles(position_m))
+    jinv = np.array(_jinv_rows(*_legs(*_xyz(position_m))))
     try:
         j = np.linalg.inv(jinv)
     except np.linalg.LinAlgError:
@@ -254,9 +304,10 @@ def forward_kinematics(theta1_rad, guess_m=None, *, tol_rad: float = 1e-10, max_
     """Position from motor angles by Newton's method on the inverse kinematics.
 
     ``p_{k+1} = p_k + J(p_k) (theta_target - theta1(p_k))``, the step
-    limited to ``FK_MAX_STEP_M`` and halved (up to 8 times) when it leaves the
-    reachable region or does not reduce the residual. Unlike libnifalcon (which silently keeps its last
-    value), failure is reported: ``converged`` is False and the caller decides.
+    limited to ``FK_MAX_STEP_M`` (trust region) and halved (up to 8 times)
+    when it leaves the reachable region or does not reduce the residual.
+    Unlike libnifalcon (which silently keeps its last value), failure is
+    reported: ``converged`` is False and the caller decides.
 
     Parameters
     ----------
@@ -272,44 +323,42 @@ def forward_kinematics(theta1_rad, guess_m=None, *, tol_rad: float = 1e-10, max_
     -------
     FKResult
     """
-    target = np.asarray(theta1_rad, dtype=float).reshape(3)
-    p = np.array(FK_START_M if guess_m is None else guess_m, dtype=float).reshape(3)
-    if not np.isfinite(target).all():
-        return FKResult(p, False, 0, math.inf)
+    target = [float(v) for v in np.asarray(theta1_rad, dtype=float).reshape(3)]
+    p = list(_xyz(FK_START_M if guess_m is None else guess_m))
+    if not all(math.isfinite(v) for v in target):
+        return FKResult(np.array(p), False, 0, math.inf)
     try:
-        angles = leg_angles(p)
+        angles = _legs(*p)
     except KinematicsError:
-        p = FK_START_M.copy()
-        angles = leg_angles(p)
-    err = target - angles.theta1
-    res = float(np.max(np.abs(err)))
+        p = [float(v) for v in FK_START_M]
+        angles = _legs(*p)
+    err = [target[i] - angles[0][i] for i in range(3)]
+    res = max(abs(e) for e in err)
     for it in range(1, max_iter + 1):
         if res < tol_rad:
-            return FKResult(p, True, it - 1, res)
-        try:
-            step = np.linalg.solve(jacobian_inverse(angles), err)
-        except np.linalg.LinAlgError:
-            return FKResult(p, False, it, res)
-        # trust region: far from the solution the linearisation is poor, so
-        # no step is longer than MAX_STEP_M
-        norm = float(np.sqrt(step @ step))
+            return FKResult(np.array(p), True, it - 1, res)
+        step = _solve3(_jinv_rows(*angles), err)
+        if step is None:
+            return FKResult(np.array(p), False, it, res)
+        # trust region: far from the solution the linearisation is poor
+        norm = math.sqrt(step[0] ** 2 + step[1] ** 2 + step[2] ** 2)
         alpha = min(1.0, FK_MAX_STEP_M / norm) if norm > 0 else 1.0
         for _ in range(9):
-            cand = p + alpha * step
+            cand = [p[i] + alpha * step[i] for i in range(3)]
             try:
-                cand_angles = leg_angles(cand)
+                cand_angles = _legs(*cand)
             except KinematicsError:
                 alpha *= 0.5
                 continue
-            cand_err = target - cand_angles.theta1
-            cand_res = float(np.max(np.abs(cand_err)))
+            cand_err = [target[i] - cand_angles[0][i] for i in range(3)]
+            cand_res = max(abs(e) for e in cand_err)
             if cand_res < res or cand_res < tol_rad:
                 break
             alpha *= 0.5
         else:
-            return FKResult(p, False, it, res)
+            return FKResult(np.array(p), False, it, res)
         p, angles, err, res = cand, cand_angles, cand_err, cand_res
-    return FKResult(p, res < tol_rad, max_iter, res)
+    return FKResult(np.array(p), res < tol_rad, max_iter, res)
 
 
 @dataclass(frozen=True, slots=True)
@@ -368,20 +417,20 @@ def force_to_motor_commands(position_m, force_n, *, limit: int = MOTOR_COMMAND_L
     """
     if isinstance(limit, bool) or not (isinstance(limit, int) and 1 <= limit <= INT16_MAX):
         raise ValueError(f"limit = {limit!r}: must be an integer in 1..{INT16_MAX}")
-    f = np.asarray(force_n, dtype=float).reshape(3)
-    if not np.isfinite(f).all():
-        raise ValueError(f"force must be finite; got {f.tolist()}")
-    tau = jacobian(position_m).T @ f
-    peak = float(np.max(np.abs(tau)))
+    f = [float(v) for v in np.asarray(force_n, dtype=float).reshape(3)]
+    if not all(math.isfinite(v) for v in f):
+        raise ValueError(f"force must be finite; got {f}")
+    tau = _jacobian_t_force(*_xyz(position_m), f)
+    peak = max(abs(t) for t in tau)
     scaled = peak > MAX_TORQUE
-    tau_s = tau * (MAX_TORQUE / peak) if scaled else tau
-    raw = -COMMAND_PER_TORQUE * tau_s
-    peak_cmd = float(np.max(np.abs(raw)))
+    k = (MAX_TORQUE / peak) if scaled else 1.0
+    raw = [-COMMAND_PER_TORQUE * k * t for t in tau]
+    peak_cmd = max(abs(r) for r in raw)
     clamped = peak_cmd > limit
     if clamped:
-        raw = raw * (limit / peak_cmd)
-    cmd = np.clip(np.rint(raw), -limit, limit).astype(np.int64)
-    return MotorCommand(cmd, tau, scaled, clamped)
+        raw = [r * (limit / peak_cmd) for r in raw]
+    cmd = np.array([min(limit, max(-limit, int(round(r)))) for r in raw], dtype=np.int64)
+    return MotorCommand(cmd, np.array(tau), scaled, clamped)
 
 
 def motor_commands_to_torque(commands) -> np.ndarray:

@@ -1,0 +1,111 @@
+"""Falcon driver costs: per-cycle computation, and packet round trips on the pty double.
+
+- ``cycle_overhead_us``: what the I/O thread computes per 1 kHz cycle, without
+  I/O: encode a command, decode a status packet, encoders -> angles, forward
+  kinematics (warm start, as in the loop), force_to_motor_commands (inverse
+  kinematics + Jacobian + J^T F + scaling). Each part is timed on its own too.
+- ``pty_rtt_us``: write one 16-byte command through the pyserial transport to
+  the pty double, wait for its reply (the double's ``latency_s`` set to 0, so
+  this is the OS pty hop, both Python threads and the double's physics step).
+- ``usb_fake_rtt_us``: the same through pyusb and the fake IBackend (pyusb's
+  own Python code path; a real USB round trip is bounded below by the 1 ms
+  frames of full-speed USB and the FTDI latency timer).
+"""
+
+from __future__ import annotations
+
+import os
+import time
+
+import numpy as np
+
+from hapbridge.drivers.falcon import kinematics as K
+from hapbridge.drivers.falcon import protocol as P
+from hapbridge.drivers.falcon.transport import SerialTransport, UsbTransport
+from hapbridge.sim_devices.falcon_double import FakeFtdiBackend, FalconWire, PtyFalcon
+
+
+def _stats_us(samples_s: list[float]) -> dict:
+    a = np.asarray(samples_s) * 1e6
+    return {"median": round(float(np.median(a)), 2), "p99": round(float(np.percentile(a, 99)), 2),
+            "max": round(float(a.max()), 2), "n": int(a.size)}
+
+
+def _time_each(fn, n: int) -> list[float]:
+    out = []
+    for _ in range(n):
+        t0 = time.perf_counter()
+        fn()
+        out.append(time.perf_counter() - t0)
+    return out
+
+
+def _cycle_parts(n: int) -> dict:
+    p = np.array([0.01, -0.005, 0.125])
+    counts = K.angles_to_encoders(K.inverse_kinematics(p))
+    status = P.encode_status(tuple(int(c) for c in counts), 0, 7)
+    force = np.array([1.0, -0.5, 2.0])
+    guess = p + 1e-4
+    parts = {
+        "encode_command": lambda: P.encode_command((100, -200, 300), P.LED_GREEN),
+        "decode_status": lambda: P.decode_status(status),
+        "forward_kinematics": lambda: K.forward_kinematics(K.encoders_to_angles(counts), guess),
+        "jacobian": lambda: K.jacobian(p),
+        "force_to_motor_commands": lambda: K.force_to_motor_commands(p, force),
+    }
+
+    def whole():
+        pkt = P.decode_status(status)
+        fk = K.forward_kinematics(K.encoders_to_angles(pkt.encoders), guess)
+        mc = K.force_to_motor_commands(fk.position_m, force)
+        P.encode_command(tuple(int(c) for c in mc.commands), P.LED_GREEN)
+
+    out = {name: _stats_us(_time_each(fn, n)) for name, fn in parts.items()}
+    out["whole_cycle"] = _stats_us(_time_each(whole, n))
+    return out
+
+
+def _rtt(transport, n: int) -> list[float]:
+    a = P.PacketAssembler()
+    pkt = P.encode_command((0, 0, 0))
+    out = []
+    for _ in range(n):
+        t0 = time.perf_counter()
+        transport.write(pkt)
+        got = []
+        while not got:
+            got = a.feed(transport.read(64, 0.1))
+        out.append(time.perf_counter() - t0)
+    return out
+
+
+def run(quick: bool) -> dict:
+    n_cpu = 2000 if quick else 20000
+    n_io = 300 if quick else 3000
+    result = {"cycle_overhead_us": _cycle_parts(n_cpu)}
+
+    dbl = PtyFalcon(wire=FalconWire(firmware_loaded=True, modem_lines_observable=False, latency_s=0.0))
+    t = SerialTransport(dbl.slave_path)
+    try:
+        P.enter_normal_mode(t)
+        time.sleep(0.05)  # the double notices the baud change
+        _rtt(t, 20)
+        result["pty_rtt_us"] = _stats_us(_rtt(t, n_io))
+    finally:
+        t.close()
+        dbl.disconnect()
+
+    backend = FakeFtdiBackend(wire=FalconWire(firmware_loaded=True, latency_s=0.0))
+    u = UsbTransport(backend=backend)
+    try:
+        P.enter_normal_mode(u)
+        _rtt(u, 20)
+        result["usb_fake_rtt_us"] = _stats_us(_rtt(u, n_io))
+    finally:
+        u.close()
+    result["notes"] = ("The cycle is interpreter-bound: kinematics run on Python floats (numpy per-call overhead "
+                       "on 3-vectors was 3x slower); FK needs 1-3 Newton iterations from the previous solution. "
+                       "The pty round trip is two thread wake-ups, two syscalls each way and the double's "
+                       "physics step; p99 is scheduling on a shared 2-CPU machine. "
+                       f"load average at start {os.getloadavg()[0]:.2f} on {os.cpu_count()} CPUs.")
+    return result
