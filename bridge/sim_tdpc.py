@@ -205,9 +205,9 @@ def load_scenario(data: Mapping[str, Any], *, source: str | Path | None = None,
         port, value = check.violations[0]
         key = "channel.alpha_f" if port.startswith("slave") else "channel.alpha_v"
         if condition == "per-port":
-            raise ConfigError(key, (alpha_f if key.endswith("f") else alpha_v).tolist(),
-                              check.message + ' (set channel.weights_condition = "aggregate" to accept the thesis '
-                              "condition (3.36) with a warning)")
+            hint = (' (set channel.weights_condition = "aggregate" to accept the thesis condition (3.36) '
+                    "with a warning)") if check.aggregate_ok else ""
+            raise ConfigError(key, (alpha_f if key.endswith("f") else alpha_v).tolist(), check.message + hint)
         if not check.aggregate_ok:
             raise ConfigError(key, (alpha_f if key.endswith("f") else alpha_v).tolist(), check.message)
         warnings.append("warning: " + check.message + "; running anyway (weights_condition = 'aggregate')")
@@ -262,7 +262,7 @@ class SimResult:
 
 
 MASTER_SIGNALS = ("x_m", "v_m", "f_m", "f_mc", "f_pc", "p_obs_m", "active_m", "diss_m")
-SLAVE_SIGNALS = ("x_s", "v_s", "f_s", "v_sc", "v_pc", "x_cmd", "p_obs_s", "active_s", "diss_s", "f_e")
+SLAVE_SIGNALS = ("x_s", "v_s", "f_s", "v_sc", "v_pc", "x_cmd", "p_obs_s", "active_s", "diss_s", "f_e", "f_tent")
 
 
 def simulate(sc: TdpcScenario, *, progress: Progress | None = None) -> SimResult:
@@ -301,7 +301,7 @@ def simulate(sc: TdpcScenario, *, progress: Progress | None = None) -> SimResult
     rm = [rec_m[k] for k in MASTER_SIGNALS]
     rs = [rec_s[k] for k in SLAVE_SIGNALS]
     range_m, range_s = range(n_m), range(n_s)
-    wall_objs = walls
+    contact = [getattr(w, "normal_force", None) for w in walls]
     nonfinite = 0
     first_bad = None
     u = [0.0] * (n_m + n_s)
@@ -360,7 +360,8 @@ def simulate(sc: TdpcScenario, *, progress: Progress | None = None) -> SimResult
             rs[6][j][k] = ch.p_obs_s[j]
             rs[7][j][k] = ch.active_s[j]
             rs[8][j][k] = ch.dissipated_s_j[j]
-            rs[9][j][k] = wall_objs[j].normal_force(x_s[j], v_s[j]) if hasattr(wall_objs[j], "normal_force") else 0.0
+            rs[9][j][k] = contact[j](x_s[j], v_s[j]) if contact[j] is not None else 0.0
+            rs[10][j][k] = ch.f_tent[j]
         energy[k] = ch.energy_j
         power[k] = ch.power_w
         plant.step(u)
@@ -389,8 +390,25 @@ def simulate(sc: TdpcScenario, *, progress: Progress | None = None) -> SimResult
                      substep_loops=plant.substep_loops, first_nonfinite_s=first_bad)
 
 
-def _active_fraction(a: np.ndarray) -> list[float]:
-    return [float(np.mean(row)) for row in a]
+def _pc_gain(active: np.ndarray, num: np.ndarray, den: np.ndarray) -> tuple[float | None, float | None]:
+    """Peak ``|num/den|`` and least ``|den|`` over the steps where the PC acted
+    (the equivalent damping or admittance of the PC and its divisor)."""
+    a = active > 0
+    if not a.any():
+        return None, None
+    n, d = np.abs(num[a]), np.abs(den[a])
+    with np.errstate(divide="ignore", invalid="ignore"):
+        g = np.where(d > 0, n / d, np.where(n > 0, np.inf, 0.0))
+    g = g[~np.isnan(g)]
+    return (float(g.max()) if g.size else None), float(np.nanmin(d))
+
+
+def _transitions(x: np.ndarray, x_w: float | None) -> int:
+    """Contact on/off switches of one slave (chatter shows as many)."""
+    if x_w is None:
+        return 0
+    c = x > x_w
+    return int(np.count_nonzero(c[1:] != c[:-1]))
 
 
 def summarize(sc: TdpcScenario, res: SimResult) -> dict[str, Any]:
@@ -408,8 +426,12 @@ def summarize(sc: TdpcScenario, res: SimResult) -> dict[str, Any]:
             "dissipated_energy_j": float(s["diss_m"][i, -1]),
             "pc_force_peak_n": float(np.nanmax(np.abs(s["f_pc"][i]))) if np.isfinite(s["f_pc"][i]).any() else None,
             "displayed_force_peak_n": float(np.nanmax(np.abs(s["f_m"][i]))) if np.isfinite(s["f_m"][i]).any() else None,
+            # equivalent PC damping |f_pc / v_m| (switching: exactly b) and the least |v_m| it acted at
+            "pc_gain_peak_ns_per_m": _pc_gain(s["active_m"][i], s["f_pc"][i], s["v_m"][i])[0],
+            "pc_divisor_min_abs_m_per_s": _pc_gain(s["active_m"][i], s["f_pc"][i], s["v_m"][i])[1],
         })
     slaves = []
+    x_w = sc.wall_position_m()
     settle = res.t_s >= 0.75 * sc.duration_s
     for j in range(sc.n_s):
         fe = s["f_e"][j]
@@ -423,6 +445,10 @@ def summarize(sc: TdpcScenario, res: SimResult) -> dict[str, Any]:
             "dissipated_energy_j": float(s["diss_s"][j, -1]),
             "tracking_rms_m": float(np.sqrt(np.nanmean(track[j] ** 2))),
             "pc_velocity_peak_m_per_s": float(np.nanmax(np.abs(s["v_pc"][j]))) if np.isfinite(s["v_pc"][j]).any() else None,
+            # |v_pc / f_tent| (switching: 1/(b + K_d)) and the least |f_tent| (the conventional divisor)
+            "pc_gain_peak_m_per_ns": _pc_gain(s["active_s"][j], s["v_pc"][j], s["f_tent"][j])[0],
+            "pc_divisor_min_abs_n": _pc_gain(s["active_s"][j], s["v_pc"][j], s["f_tent"][j])[1],
+            "contact_transitions": _transitions(s["x_s"][j], x_w),
         })
     w = sc.weights
     return {
