@@ -40,6 +40,7 @@ an option; with it the O(dt^2) curvature error per step leaves a steady drift
 
 from __future__ import annotations
 
+import functools
 import math
 import time
 from collections.abc import Sequence
@@ -150,27 +151,78 @@ class StepOutput:
     """Everything the simulator knows after a step (ground truth, for logs and checks).
 
     Forces and accelerations are those that acted during the step; positions
-    and velocities are the state at its end. Shapes: N robots.
+    and velocities are the state at its end. N robots. The grasp matrix, the
+    internal force and the drift are computed when first read.
+
+    Attributes
+    ----------
+    t_s : float
+    q : ndarray (N, 5)
+    eta, eta_dot : ndarray (N, 4)
+    ee_pos_m, ee_vel_mps : ndarray (N, 3)
+    ee_force_n : ndarray (N, 3)
+        Force the object exerts on each end-effector (what a wrist sensor reads).
+    grasp_force_n : ndarray (N, 3)
+        Force each end-effector exerts on the object (``-ee_force_n``).
+    object_pose, object_twist, object_accel : ndarray (4,)
+        ``[x, y, z, psi]`` and its first and second derivatives (zeros without object).
+    object_external_wrench : ndarray (4,)
+        Environment + external ``[f_x, f_y, f_z, m_z]`` on the object.
+    grasp_arm_m : ndarray (N, 3)
+        Grasp points relative to the object centre, world frame.
+    grasp_residual_m : ndarray (N, 3)
+        ``p_EE_i - p_grasp_i``.
+    nonholonomic_violation_mps : ndarray (N,)
+        Lateral base velocity over the last step (x_dot sin th - y_dot cos th).
     """
 
     t_s: float
-    q: np.ndarray                       # (N, 5)
-    eta: np.ndarray                     # (N, 4)
-    eta_dot: np.ndarray                 # (N, 4)
-    ee_pos_m: np.ndarray                # (N, 3)
-    ee_vel_mps: np.ndarray              # (N, 3)
-    ee_force_n: np.ndarray              # (N, 3) object -> EE
-    grasp_force_n: np.ndarray           # (N, 3) EE -> object
-    object_pose: np.ndarray             # (4,) x, y, z, psi
-    object_twist: np.ndarray            # (4,)
-    object_accel: np.ndarray            # (4,)
-    object_external_wrench: np.ndarray  # (4,) environment + external
-    grasp_matrix: np.ndarray            # (4, 3N)
-    internal_force_n: np.ndarray        # (3N,)
-    grasp_drift_m: np.ndarray           # (N,)
-    grasp_drift_max_m: float
-    nonholonomic_violation_mps: np.ndarray  # (N,)
-    extra: dict = field(default_factory=dict)
+    q: np.ndarray
+    eta: np.ndarray
+    eta_dot: np.ndarray
+    ee_pos_m: np.ndarray
+    ee_vel_mps: np.ndarray
+    ee_force_n: np.ndarray
+    grasp_force_n: np.ndarray
+    object_pose: np.ndarray
+    object_twist: np.ndarray
+    object_accel: np.ndarray
+    object_external_wrench: np.ndarray
+    grasp_arm_m: np.ndarray
+    grasp_residual_m: np.ndarray
+    nonholonomic_violation_mps: np.ndarray
+
+    @functools.cached_property
+    def grasp_drift_m(self) -> np.ndarray:
+        """``|p_EE_i - p_grasp_i|`` (N,), m."""
+        return np.sqrt(np.sum(self.grasp_residual_m ** 2, axis=1))
+
+    @functools.cached_property
+    def grasp_drift_max_m(self) -> float:
+        """Largest grasp drift (m)."""
+        return float(np.max(self.grasp_drift_m))
+
+    @functools.cached_property
+    def grasp_matrix(self) -> np.ndarray:
+        """``G`` (4, 3N) with ``h_o = G h``, ``h = grasp_force_n.ravel()``:
+        force rows ``I_3``, yaw-moment row ``[-r_y, r_x, 0]`` per grasp."""
+        n = self.grasp_arm_m.shape[0]
+        g = np.zeros((4, 3 * n))
+        for i in range(n):
+            g[0, 3 * i] = g[1, 3 * i + 1] = g[2, 3 * i + 2] = 1.0
+            g[3, 3 * i] = -self.grasp_arm_m[i, 1]
+            g[3, 3 * i + 1] = self.grasp_arm_m[i, 0]
+        return g
+
+    @functools.cached_property
+    def internal_force_n(self) -> np.ndarray:
+        """``(I - G^+ G) h`` (3N,): the part of the grasp forces that does not
+        move the object (``h = G^+ h_o + (I - G^+ G) h_int``)."""
+        hvec = self.grasp_force_n.reshape(-1)
+        g = self.grasp_matrix
+        if g.shape[1] <= 3:         # one grasp: G (4x3) has full column rank, no internal force
+            return np.zeros_like(hvec)
+        return hvec - np.linalg.pinv(g) @ (g @ hvec)
 
 
 def _sinc(x: np.ndarray) -> np.ndarray:
@@ -310,7 +362,11 @@ class MobileSim:
             self._E[i] = [[1 / r, 1 / r, 0, 0], [d / r, -d / r, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]]
         self._kkt = np.zeros((self.nnu + self.nc, self.nnu + self.nc))
         self._rhs = np.zeros(self.nnu + self.nc)
-        self._jc_q = np.zeros((3 * n, self.nq))
+        self._jc_q = np.zeros((3 * n, self.nq))     # d phi / d q (EE rows; grasp columns when an object)
+        if obj is not None:
+            for i in range(n):
+                self._jc_q[3 * i:3 * i + 3, self._iq_obj:self._iq_obj + 3] = -np.eye(3)
+        self._ev: dict[str, np.ndarray] = {}
         # a tiny grasp compliance (m/N per (m/s^2)) keeps the KKT regular at arm singularities
         self._kkt[self.nnu:, self.nnu:] = -1e-10 * np.eye(self.nc)
         w = 0.0 if baumgarte_omega_rps is None else float(baumgarte_omega_rps)
@@ -320,6 +376,10 @@ class MobileSim:
         self.q = q0.copy()
         self.nu = np.concatenate(nu0)
         self.t_s = 0.0
+        self._zeros_n3 = np.zeros((n, 3))
+        self._zeros_n3.flags.writeable = False
+        self._zeros4 = np.zeros(4)
+        self._zeros4.flags.writeable = False
         self._last_lam = np.zeros(self.nc)
         self._last_nu_dot = np.zeros(self.nnu)
         self._last_ext = np.zeros(4)
@@ -362,40 +422,47 @@ class MobileSim:
         a0 = self._hdot_nu(q, nu)
         m = pin.crba(model, data, q)
         m = 0.5 * (m + m.T)
-        nle = pin.nonLinearEffects(model, data, q, qd)
+        bias = pin.rnea(model, data, q, qd, a0)        # C(q, q_dot) q_dot + G + M H_dot nu
         pin.computeJointJacobians(model, data, q)
-        pin.forwardKinematics(model, data, q, qd, a0)
+        pin.forwardKinematics(model, data, q, qd, a0)  # for the classical accelerations
         pin.updateFramePlacements(model, data)
         jq = self._jc_q
         ee_pos = np.empty((n, 3))
         gamma = np.empty(3 * n)
+        oMf = data.oMf
         for i, fe in enumerate(self._ee_frames):
-            jq[3 * i:3 * i + 3] = pin.getFrameJacobian(model, data, fe, LWA)[:3]
-            ee_pos[i] = data.oMf[fe].translation
-            gamma[3 * i:3 * i + 3] = pin.getFrameClassicalAcceleration(model, data, fe, LWA).linear
-        jee = jq @ h                                   # (3N, nnu): EE velocities = jee @ nu
-        ev = {"h": h, "qd": qd, "a0": a0, "m": m, "nle": nle, "ee_pos": ee_pos, "ee_vel": (jee @ nu).reshape(n, 3)}
+            k, iq = 3 * i, NQ * i
+            jq[k:k + 3, iq:iq + NQ] = pin.getFrameJacobian(model, data, fe, LWA)[:3, iq:iq + NQ]
+            ee_pos[i] = oMf[fe].translation
+            gamma[k:k + 3] = pin.getFrameClassicalAcceleration(model, data, fe, LWA).linear
+        ev = self._ev
+        ev["h"], ev["m"], ev["bias"], ev["ee_pos"], ev["gamma"] = h, m, bias, ee_pos, gamma
         if self.has_object:
-            # grasp points: p_g = p_o + R_z(psi) r_i, analytic (a level body with yaw)
-            pose = q[self._iq_obj:]
-            c, s_ = math.cos(pose[3]), math.sin(pose[3])
+            # grasp points p_g = p_o + R_z(psi) r_i (analytic: a level body with yaw); their
+            # columns of d phi/dq are [-I, -(e_z x R r_i)] (the -I block is set once)
+            io = self._iq_obj
+            c, s_ = math.cos(q[io + 3]), math.sin(q[io + 3])
             gp = self.grasp_points_m
             rw = np.empty((n, 3))
             rw[:, 0] = c * gp[:, 0] - s_ * gp[:, 1]
             rw[:, 1] = s_ * gp[:, 0] + c * gp[:, 1]
             rw[:, 2] = gp[:, 2]
-            grasp_pos = pose[:3] + rw
-            psid = nu[nr + 3]
-            jc = jee                                   # d phi / d nu, robot columns = EE Jacobians
-            for i in range(n):
-                k = 3 * i
-                jc[k:k + 3, nr:nr + 3] = -np.eye(3)
-                jc[k, nr + 3] = rw[i, 1]
-                jc[k + 1, nr + 3] = -rw[i, 0]
-                gamma[k] += psid * psid * rw[i, 0]     # minus the grasp point's centripetal acceleration
-                gamma[k + 1] += psid * psid * rw[i, 1]
-            ev.update(jc=jc, gamma=gamma, phi=(ee_pos - grasp_pos).reshape(-1), rw=rw, grasp_pos=grasp_pos)
-        self._ev = ev
+            jq[0::3, io + 3] = rw[:, 1]
+            jq[1::3, io + 3] = -rw[:, 0]
+            psid2 = nu[nr + 3] ** 2
+            gamma[0::3] += psid2 * rw[:, 0]            # minus the grasp point's centripetal acceleration
+            gamma[1::3] += psid2 * rw[:, 1]
+            jc = jq @ h
+            jcnu = jc @ nu
+            vg = np.empty((n, 3))                      # grasp point velocities
+            vg[:] = nu[nr:nr + 3]
+            vg[:, 0] -= nu[nr + 3] * rw[:, 1]
+            vg[:, 1] += nu[nr + 3] * rw[:, 0]
+            ev["ee_vel"] = jcnu.reshape(n, 3) + vg
+            ev["jc"], ev["jcnu"], ev["rw"] = jc, jcnu, rw
+            ev["phi"] = (ee_pos - q[io:io + 3] - rw).reshape(-1)
+        else:
+            ev["ee_vel"] = (jq @ qd).reshape(n, 3)
 
     def _project_velocity(self) -> None:
         """Remove the part of ``nu`` that violates the grasps (M_bar-orthogonal projection)."""
@@ -478,7 +545,7 @@ class MobileSim:
         tic = _ns()
         h = ev["h"]
         rhs = self._rhs
-        rhs[:nnu] = -(h.T @ (ev["nle"] + ev["m"] @ ev["a0"]))
+        rhs[:nnu] = -(h.T @ ev["bias"])
         rhs[:nr] += tau_bar_robots
         mb = h.T @ ev["m"] @ h
         if self.has_object:
@@ -489,9 +556,9 @@ class MobileSim:
             jc = ev["jc"]
             if self._beta is not None:
                 # aim the end of the step at phi_next = (1 - beta) phi, curvature included
-                rhs[nnu:] = -0.5 * ev["gamma"] - (jc @ nu) / dt - (self._beta / (dt * dt)) * ev["phi"]
+                rhs[nnu:] = -0.5 * ev["gamma"] - ev["jcnu"] / dt - (self._beta / (dt * dt)) * ev["phi"]
             else:   # classical Baumgarte on the constraint acceleration
-                rhs[nnu:] = -ev["gamma"] - self._kd * (jc @ nu) - self._kp * ev["phi"]
+                rhs[nnu:] = -ev["gamma"] - self._kd * ev["jcnu"] - self._kp * ev["phi"]
             k = self._kkt
             k[:nnu, :nnu] = mb
             k[:nnu, nnu:] = jc.T
@@ -527,41 +594,21 @@ class MobileSim:
     def _make_output(self) -> StepOutput:
         n = self.n_robots
         nr = NETA * n
-        q, nu, ev = self.q, self.nu, self._ev
+        q, nu, ev = self.q.copy(), self.nu.copy(), self._ev
+        nu_dot = self._last_nu_dot
         if self.has_object:
-            drift = np.linalg.norm(ev["phi"].reshape(n, 3), axis=1)
-            lam = self._last_lam.reshape(n, 3).copy()
-            pose = q[self._iq_obj:].copy()
-            twist = nu[nr:].copy()
-            accel = self._last_nu_dot[nr:].copy()
-            rw = ev["rw"]
-            g = np.zeros((4, 3 * n))
-            for i in range(n):
-                g[0, 3 * i] = g[1, 3 * i + 1] = g[2, 3 * i + 2] = 1.0
-                g[3, 3 * i] = -rw[i, 1]
-                g[3, 3 * i + 1] = rw[i, 0]
-            hvec = -lam.reshape(-1)
-            if n >= 2:
-                ggt = g @ g.T
-                try:
-                    internal = hvec - g.T @ np.linalg.solve(ggt, g @ hvec)
-                except np.linalg.LinAlgError:
-                    internal = hvec - np.linalg.pinv(g) @ (g @ hvec)
-            else:
-                internal = np.zeros(3)      # G (4x3) has full column rank: no internal force with one robot
+            io = self._iq_obj
+            lam = self._last_lam.reshape(n, 3)
+            pose, twist, accel = q[io:], nu[nr:], nu_dot[nr:]
+            arm, residual = ev["rw"], ev["phi"].reshape(n, 3)
         else:
-            drift = np.zeros(n)
-            lam = np.zeros((n, 3))
-            pose, twist, accel = np.zeros(4), np.zeros(4), np.zeros(4)
-            g = np.zeros((4, 0))
-            internal = np.zeros(0)
+            lam = self._zeros_n3
+            pose = twist = accel = self._zeros4
+            arm = residual = self._zeros_n3
         return StepOutput(
-            t_s=self.t_s, q=q[:NQ * n].reshape(n, NQ).copy(), eta=nu[:nr].reshape(n, NETA).copy(),
-            eta_dot=self._last_nu_dot[:nr].reshape(n, NETA).copy(), ee_pos_m=ev["ee_pos"].copy(),
-            ee_vel_mps=ev["ee_vel"].copy(), ee_force_n=lam, grasp_force_n=-lam, object_pose=pose, object_twist=twist,
-            object_accel=accel, object_external_wrench=self._last_ext.copy(), grasp_matrix=g,
-            internal_force_n=internal, grasp_drift_m=drift, grasp_drift_max_m=float(np.max(drift)),
-            nonholonomic_violation_mps=self._last_nh.copy())
+            self.t_s, q[:NQ * n].reshape(n, NQ), nu[:nr].reshape(n, NETA), nu_dot[:nr].reshape(n, NETA),
+            ev["ee_pos"], ev["ee_vel"], lam, -lam, pose, twist, accel, self._last_ext, arm, residual,
+            self._last_nh)
 
     def output(self) -> StepOutput:
         """The latest :class:`StepOutput` (the initial state before any step)."""
