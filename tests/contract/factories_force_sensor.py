@@ -44,12 +44,13 @@ def _can_virtual():
 def _sensorized_point_mass():
     dbl = PtyDaqDouble(n_channels=1, rate_hz=1000.0, force_n=0.0, noise_counts=3.0, seed=6)
     dev = registry.create("sensorized", {
-        "device": {"type": "point-mass", "dof": 1, "mass_kg": 0.1, "max_force_n": 5.0, "friction_ns_per_m": 0.5},
+        "device": {"type": "point-mass", "dof": 1, "mass_kg": 0.1, "max_force_n": 5.0, "friction_ns_per_m": 0.5,
+                   "environment": {"kind": "wall", "position_m": 0.001, "stiffness_n_per_m": 3000.0}},
         "force_sensor": {"type": "force-sensor-serial", "port": dbl.port, "n_channels": 1,
                          "calibration": dbl.calibration.to_table(), "stale_ms": 50.0},
     })
     pm = dev.device
-    dbl.set_force(lambda t: [max(0.0, 3000.0 * (float(pm.x[0]) - 0.001))])  # a wall at 1 mm on the load cell
+    dbl.set_force(lambda t: pm.external.contact_force(t, pm.x, pm.v))  # the load cell reads the wall's push
     return dev, Harness(advance=time.sleep, disconnect=pm.disconnect, cleanup=dbl.close, period_s=_PERIOD_S)
 
 
