@@ -161,7 +161,21 @@ static void set_defaults(void)
     g_fault_once = 0;
 }
 
-__attribute__((constructor)) static void stub_load(void) { set_defaults(); }
+/* A process that cannot call stub_* (a daemon run) sets the simulated hand and
+ * model through the environment: LIBHD_STUB_HAND_FORCE="fx,fy,fz" (N),
+ * LIBHD_STUB_MODEL="Touch". Read once, when the library is loaded. */
+__attribute__((constructor)) static void stub_load(void)
+{
+    set_defaults();
+    const char *hand = getenv("LIBHD_STUB_HAND_FORCE");
+    if (hand) {
+        double f[3] = {0.0, 0.0, 0.0};
+        if (sscanf(hand, "%lf,%lf,%lf", &f[0], &f[1], &f[2]) >= 1)
+            for (int i = 0; i < 3; i++) g_hand_n[i] = isfinite(f[i]) ? f[i] : 0.0;
+    }
+    const char *model = getenv("LIBHD_STUB_MODEL");
+    if (model && *model) snprintf(g_model, sizeof g_model, "%s", model);
+}
 
 /* Returns the fault a device call must report now (0 if none); consumes a
  * one-shot fault. Caller holds g_mu. */
