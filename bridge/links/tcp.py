@@ -250,6 +250,12 @@ class TcpLink(Link):
                 self._drop_connection(sock)
                 return
             recv_ns = time.perf_counter_ns()
+            if not buf and len(chunk) > hdr:
+                # fast path: the chunk is exactly one whole frame (the usual case at 1 kHz)
+                (n,) = unpack(chunk, 0)
+                if n == len(chunk) - hdr and n <= maxlen:
+                    self._deliver(chunk[hdr:], recv_ns)
+                    continue
             buf += chunk
             pos = 0
             size = len(buf)

@@ -141,7 +141,9 @@ def test_bad_length_prefix_resets_and_counts(server, collector, wait_until, pref
     assert wait_until(lambda: srv.stats["bad_length"] == 1)
     assert seqs(c.items) == [1]  # the good frame before it still arrived
     cli = connect_to(srv).open()  # the listener is still serving
-    assert wait_until(lambda: cli.connected() and cli.send(frame(2)) and len(c.items) == 2)
+    assert wait_until(cli.connected)
+    assert cli.send(frame(2))
+    assert wait_until(lambda: len(c.items) == 2) and seqs(c.items) == [1, 2]
     cli.close()
 
 
