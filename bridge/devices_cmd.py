@@ -327,6 +327,9 @@ def _calibrate(args: argparse.Namespace, out: TextIO, prompt: Callable[[str], st
     for name, v in (("--tare-samples", args.tare_samples), ("--samples-per-point", args.samples_per_point)):
         if v < 0 or (name == "--samples-per-point" and v < 1):
             raise errors.ConfigError(name, v, "must be >= 1" if name == "--samples-per-point" else "must be >= 0")
+    if args.two_point is None and args.sheet is None and not has_scale:
+        raise errors.ConfigError("calibrate", None, "no scale: give --two-point F1_N F2_N, --sheet ..., or the "
+                                 "sensor's calibration / calibration_file option")
     if args.tare_samples == 0 and args.two_point is None:
         raise errors.ConfigError("--tare-samples", 0, "nothing to measure: give --tare-samples > 0 or --two-point")
     dev = registry.create(args.type, opts)
