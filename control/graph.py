@@ -113,27 +113,37 @@ def make_graph(weights, *, delay_s=0.0, in_degree=None, key: str = "graph") -> G
         hears nobody, or a graph that is not strongly connected (Theorem 1 of
         chapter 6 needs it).
     """
-    w = np.asarray(weights, dtype=float)
+    shown = np.asarray(weights).tolist() if isinstance(weights, np.ndarray) else weights  # one-line messages
+    try:
+        w = np.asarray(weights, dtype=float)
+    except ValueError:
+        raise ConfigError(f"{key}.weights", shown, "must be a square N x N matrix") from None
     if w.ndim != 2 or w.shape[0] != w.shape[1] or w.shape[0] < 1:
-        raise ConfigError(f"{key}.weights", weights, "must be a square N x N matrix")
+        raise ConfigError(f"{key}.weights", shown, "must be a square N x N matrix")
     n = w.shape[0]
     if not np.all(np.isfinite(w)) or np.any(w < 0):
-        raise ConfigError(f"{key}.weights", weights, "entries must be finite and >= 0")
+        raise ConfigError(f"{key}.weights", shown, "entries must be finite and >= 0")
     if np.any(np.diag(w) != 0):
-        raise ConfigError(f"{key}.weights", weights, "must have a zero diagonal (no self loops)")
-    d = np.broadcast_to(np.asarray(delay_s, dtype=float), (n, n)).copy()
+        raise ConfigError(f"{key}.weights", shown, "must have a zero diagonal (no self loops)")
+    try:
+        d = np.broadcast_to(np.asarray(delay_s, dtype=float), (n, n)).copy()
+    except ValueError:
+        raise ConfigError(f"{key}.delay_s", delay_s, f"must be a number or an {n} x {n} matrix") from None
     if not np.all(np.isfinite(d)) or np.any(d < 0):
         raise ConfigError(f"{key}.delay_s", delay_s, "delays must be finite and >= 0")
     if n > 1:
         silent = [i for i in range(n) if not np.any(w[i] > 0)]
         if silent:
-            raise ConfigError(f"{key}.weights", weights, f"agent {silent[0] + 1} hears nobody (zero row)")
+            raise ConfigError(f"{key}.weights", shown, f"agent {silent[0] + 1} hears nobody (zero row)")
         if not is_strongly_connected(w):
-            raise ConfigError(f"{key}.weights", weights, "graph must be strongly connected (chapter 6, Theorem 1)")
+            raise ConfigError(f"{key}.weights", shown, "graph must be strongly connected (chapter 6, Theorem 1)")
     if in_degree is None:
         deg = w.sum(axis=1) if n > 1 else np.ones(1)
     else:
-        deg = np.asarray(in_degree, dtype=float)
+        try:
+            deg = np.asarray(in_degree, dtype=float)
+        except (TypeError, ValueError):
+            raise ConfigError(f"{key}.in_degree", in_degree, f"must be {n} finite numbers > 0") from None
         if deg.shape != (n,) or not np.all(np.isfinite(deg)) or np.any(deg <= 0):
             raise ConfigError(f"{key}.in_degree", in_degree, f"must be {n} finite numbers > 0")
     return Graph(weights=w, in_degree=deg, delay_s=d)
@@ -148,17 +158,26 @@ def graph_from_laplacian(laplacian, *, delay_s=0.0, in_degree=None, key: str = "
         When ``L`` is not square, has positive off-diagonal entries or rows that
         do not sum to zero, or the graph is not strongly connected.
     """
-    lap = np.asarray(laplacian, dtype=float)
+    shown = np.asarray(laplacian).tolist() if isinstance(laplacian, np.ndarray) else laplacian
+    try:
+        lap = np.asarray(laplacian, dtype=float)
+    except ValueError:
+        raise ConfigError(f"{key}.laplacian", shown, "must be a square N x N matrix") from None
     if lap.ndim != 2 or lap.shape[0] != lap.shape[1]:
-        raise ConfigError(f"{key}.laplacian", laplacian, "must be a square N x N matrix")
+        raise ConfigError(f"{key}.laplacian", shown, "must be a square N x N matrix")
     off = lap - np.diag(np.diag(lap))
     if np.any(off > 0):
-        raise ConfigError(f"{key}.laplacian", laplacian, "off-diagonal entries must be <= 0")
+        raise ConfigError(f"{key}.laplacian", shown, "off-diagonal entries must be <= 0")
     if not np.allclose(lap.sum(axis=1), 0.0, atol=1e-9):
-        raise ConfigError(f"{key}.laplacian", laplacian, "rows must sum to zero (L = D - W)")
-    g = make_graph(-off, delay_s=delay_s, in_degree=in_degree, key=key)
-    # errors about the weights are really about the Laplacian the user wrote
-    return g
+        raise ConfigError(f"{key}.laplacian", shown, "rows must sum to zero (L = D - W)")
+    try:
+        return make_graph(-off, delay_s=delay_s, in_degree=in_degree, key=key)
+    except ConfigError as exc:
+        if exc.key != f"{key}.weights":
+            raise
+        # errors about the weights are really about the Laplacian the user wrote
+        shown = lap.tolist()
+        raise ConfigError(f"{key}.laplacian", shown, exc.rule) from None
 
 
 def consensus_term(graph: Graph, i: int, own, delayed_neighbours) -> np.ndarray:

@@ -38,9 +38,9 @@ def test_not_strongly_connected_is_a_config_error_naming_the_key():
         make_graph(two_islands, key="graph")
     assert exc.value.key == "graph.weights"
     broken = [[1, 0, -1], [-1, 1, 0], [0, 0, 0]]  # agent 3 hears nobody
-    with pytest.raises(ConfigError) as exc:
+    with pytest.raises(ConfigError, match="hears nobody") as exc:
         graph_from_laplacian(broken, key="graph")
-    assert exc.value.key == "graph.weights"
+    assert exc.value.key == "graph.laplacian"
 
 
 @pytest.mark.parametrize("lap, rule", [

@@ -1,0 +1,82 @@
+"""The three shipped scenarios reproduce the thesis' qualitative results (shortened runs).
+
+Chapter 5 (figures 5.2-5.5): end-effectors converge from 1.4 m of initial error,
+the object is carried along its path, base velocities follow after the
+transient. Chapter 6 (figures 6.5-6.14): bounded end-effector and platform
+errors, sliding vectors small after the first seconds, formation kept, object
+delivered -- with T_d = 0.5 s and 1 s.
+"""
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from hapbridge.bridge import sim_mobile
+from hapbridge.bridge.scenario import load_toml
+
+SCENARIOS = Path(__file__).resolve().parents[2] / "scenarios"
+
+
+def run(name, duration_s, tmp_path, **kw):
+    data = load_toml(SCENARIOS / name)
+    overrides = {"duration_s": duration_s, "figures": kw.get("figures", False), "rrd": kw.get("rrd", False)}
+    return sim_mobile.run_scenario(data, source=name, out_dir=tmp_path, overrides=overrides)
+
+
+def common_physics_checks(s):
+    assert s["nonfinite_values"] == 0 and s["stopped_early"] is None
+    assert s["constraint_violation_max"] < 1e-3      # the grasp holds (m)
+    assert s["nonholonomic_violation_max"] < 1e-6    # no sideways slip (m/s)
+
+
+def test_ch5_backstepping_converges_and_carries_the_object(tmp_path):
+    s = run("ch5_two_robots.toml", 11.0, tmp_path, figures=True, rrd=True)
+    common_physics_checks(s)
+    # from 1.41 m of initial error to millimetres (figure 5.2)
+    assert max(s["ee_error_final_m"]) < 0.01
+    assert max(s["ee_error_rms_m"]) < 0.01
+    assert s["object_error_final_m"] < 0.01
+    assert s["object_travel_m"] > 1.5                   # the object was delivered along its path
+    assert s["platform_formation_error_final_m"] < 0.05  # the two bases keep their relative placement
+    # adaptive estimates bounded (they start at x0.5 and x1.6 of the truth)
+    assert all(np.isfinite(s["parameter_norm_max"])) and max(s["parameter_norm_max"]) < 200
+    # the two robots start from different wrong models, so they squeeze the object a bit, boundedly
+    assert 0 < s["internal_force_rms_n"] < 100
+    written = json.loads((tmp_path / "summary.json").read_text())
+    assert written["ee_error_final_m"] == s["ee_error_final_m"]
+    for f in ("fig5_2_ee_positions_errors.png", "fig5_3_base_velocities.png",
+              "fig5_4_joints_object_internal_force.png", "fig5_5_velocities.png", "run.rrd"):
+        assert (tmp_path / f).stat().st_size > 1000, f
+
+
+@pytest.mark.parametrize("name", ["ch6_scenario1.toml", "ch6_scenario2.toml"])
+def test_ch6_cooperative_control_with_delay(name, tmp_path):
+    s = run(name, 7.0, tmp_path, figures=(name == "ch6_scenario1.toml"))
+    common_physics_checks(s)
+    assert s["graph_delay_s"] == (0.5 if "1" in name else 1.0)
+    # initial errors 0.28 m; after the transient the end-effectors are within centimetres
+    assert max(s["ee_error_final_m"]) < 0.03
+    assert max(s["ee_error_max_after_transient_m"]) < 0.05
+    # sliding vectors small after the first 5 s (figure 6.7: below 0.02; we allow 0.05)
+    assert max(s["sliding_vector_max"]) < 0.05
+    # platforms controlled only in the null space: bounded, not zero (figure 6.6)
+    assert max(s["platform_error_max_m"]) < 0.6
+    assert s["object_error_final_m"] < 0.03
+    assert s["object_travel_m"] > 0.8
+    assert s["internal_force_rms_n"] < 60
+    if name == "ch6_scenario1.toml":
+        for f in ("fig6_5_ee_errors_torques.png", "fig6_6_platform_sliding.png", "fig6_7_sliding_object.png",
+                  "fig6_8_formation_4s.png"):
+            assert (tmp_path / f).stat().st_size > 1000, f
+
+
+def test_ch6_without_the_controller_model_terms_does_not_meet_the_bounds(tmp_path):
+    """The scenario checks can fail: with the position gain and the adaptive
+    compensation crippled the end-effectors do not reach the formation."""
+    data = load_toml(SCENARIOS / "ch6_scenario1.toml")
+    data["cooperative"]["k_a"] = 0.05
+    data["cooperative"]["k"] = 2.0
+    s = sim_mobile.run_scenario(data, out_dir=tmp_path, overrides={"duration_s": 4.0, "figures": False, "rrd": False})
+    assert max(s["ee_error_final_m"]) > 0.05
