@@ -333,6 +333,8 @@ class MobileSim:
                                       f"is {mismatch[worst]:.4g} m from robot {worst}'s end-effector at t=0 "
                                       f"(must be within {GRASP_TOLERANCE_M} m)")
             self.grasp_points_m = grasp.copy()
+            self.grasp_points_m.flags.writeable = False
+            self._grasp_list = [tuple(float(v) for v in row) for row in grasp]
             for i in range(n):
                 self._grasp_frames.append(model.addFrame(pin.Frame(
                     f"grasp{i}", jpsi, pin.SE3(np.eye(3), grasp[i].copy()), pin.FrameType.OP_FRAME)))
@@ -360,6 +362,9 @@ class MobileSim:
         for i, p in enumerate(self.params):
             r, d = p.wheel_radius_m, p.half_track_m
             self._E[i] = [[1 / r, 1 / r, 0, 0], [d / r, -d / r, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]]
+        self._E_all = np.zeros((NETA * n, NETA * n))
+        for i in range(n):
+            self._E_all[NETA * i:NETA * i + NETA, NETA * i:NETA * i + NETA] = self._E[i]
         self._kkt = np.zeros((self.nnu + self.nc, self.nnu + self.nc))
         self._rhs = np.zeros(self.nnu + self.nc)
         self._jc_q = np.zeros((3 * n, self.nq))     # d phi / d q (EE rows; grasp columns when an object)
@@ -382,7 +387,7 @@ class MobileSim:
         self._zeros4.flags.writeable = False
         self._last_lam = np.zeros(self.nc)
         self._last_nu_dot = np.zeros(self.nnu)
-        self._last_ext = np.zeros(4)
+        self._last_ext = self._zeros4
         self._last_nh = np.zeros(n)
         self.timing_ns = {"model": 0, "solve": 0, "integrate": 0, "outputs": 0}
         if self.has_object:
@@ -441,26 +446,27 @@ class MobileSim:
             # grasp points p_g = p_o + R_z(psi) r_i (analytic: a level body with yaw); their
             # columns of d phi/dq are [-I, -(e_z x R r_i)] (the -I block is set once)
             io = self._iq_obj
-            c, s_ = math.cos(q[io + 3]), math.sin(q[io + 3])
-            gp = self.grasp_points_m
+            xo, yo, zo, psi = q[io], q[io + 1], q[io + 2], q[io + 3]
+            c, s_ = math.cos(psi), math.sin(psi)
+            vxo, vyo, vzo, psid = nu[nr], nu[nr + 1], nu[nr + 2], nu[nr + 3]
+            psid2 = psid * psid
             rw = np.empty((n, 3))
-            rw[:, 0] = c * gp[:, 0] - s_ * gp[:, 1]
-            rw[:, 1] = s_ * gp[:, 0] + c * gp[:, 1]
-            rw[:, 2] = gp[:, 2]
-            jq[0::3, io + 3] = rw[:, 1]
-            jq[1::3, io + 3] = -rw[:, 0]
-            psid2 = nu[nr + 3] ** 2
-            gamma[0::3] += psid2 * rw[:, 0]            # minus the grasp point's centripetal acceleration
-            gamma[1::3] += psid2 * rw[:, 1]
+            phi = np.empty(3 * n)
+            vg = np.empty((n, 3))                      # grasp point velocities
+            for i, (gx, gy, gz) in enumerate(self._grasp_list):
+                k = 3 * i
+                rx, ry = c * gx - s_ * gy, s_ * gx + c * gy
+                rw[i, 0], rw[i, 1], rw[i, 2] = rx, ry, gz
+                jq[k, io + 3], jq[k + 1, io + 3] = ry, -rx
+                gamma[k] += psid2 * rx                 # minus the grasp point's centripetal acceleration
+                gamma[k + 1] += psid2 * ry
+                e = ee_pos[i]
+                phi[k], phi[k + 1], phi[k + 2] = e[0] - xo - rx, e[1] - yo - ry, e[2] - zo - gz
+                vg[i, 0], vg[i, 1], vg[i, 2] = vxo - psid * ry, vyo + psid * rx, vzo
             jc = jq @ h
             jcnu = jc @ nu
-            vg = np.empty((n, 3))                      # grasp point velocities
-            vg[:] = nu[nr:nr + 3]
-            vg[:, 0] -= nu[nr + 3] * rw[:, 1]
-            vg[:, 1] += nu[nr + 3] * rw[:, 0]
-            ev["ee_vel"] = jcnu.reshape(n, 3) + vg
-            ev["jc"], ev["jcnu"], ev["rw"] = jc, jcnu, rw
-            ev["phi"] = (ee_pos - q[io:io + 3] - rw).reshape(-1)
+            vg += jcnu.reshape(n, 3)
+            ev["ee_vel"], ev["jc"], ev["jcnu"], ev["rw"], ev["phi"] = vg, jc, jcnu, rw, phi
         else:
             ev["ee_vel"] = (jq @ qd).reshape(n, 3)
 
@@ -477,6 +483,10 @@ class MobileSim:
     # --- the step ------------------------------------------------------------
 
     def _check_tau(self, tau: object) -> np.ndarray:
+        if type(tau) is np.ndarray and tau.shape == (self.n_robots, NETA) and tau.dtype == np.float64:
+            if not np.isfinite(tau).all():
+                raise DeviceCommandError("tau must be finite (got NaN or inf); state unchanged")
+            return tau
         try:
             t = np.asarray(tau, dtype=float)
         except (TypeError, ValueError):
@@ -510,7 +520,7 @@ class MobileSim:
             Wrong shape or non-finite input (nothing is changed).
         """
         t = self._check_tau(tau)
-        ext = np.zeros(4)
+        ext = self._zeros4
         if external_wrench is not None:
             try:
                 ext = np.asarray(external_wrench, dtype=float).reshape(-1)
@@ -518,7 +528,7 @@ class MobileSim:
                 raise DeviceCommandError(f"external_wrench must be 4 numbers, got {external_wrench!r}") from None
             if ext.shape != (4,) or not np.all(np.isfinite(ext)):
                 raise DeviceCommandError(f"external_wrench must be 4 finite numbers, got {external_wrench!r}")
-        tau_bar_robots = np.einsum("nij,nj->ni", self._E, t).reshape(-1)
+        tau_bar_robots = self._E_all @ t.reshape(-1)
         q0 = self.q.copy()
         h_sub = self.dt_s / self.substeps
         for _ in range(self.substeps):
@@ -529,11 +539,12 @@ class MobileSim:
         self.t_s += self.dt_s
         tic = _ns()
         # lateral base velocity over the step, from the integrated poses
-        ix = self._ix
-        dx = self.q[ix] - q0[ix]
-        dy = self.q[ix + 1] - q0[ix + 1]
-        thm = 0.5 * (self.q[ix + 2] + q0[ix + 2])
-        self._last_nh = (dx * np.sin(thm) - dy * np.cos(thm)) / self.dt_s
+        q, nh = self.q, np.empty(self.n_robots)
+        for i in range(self.n_robots):
+            iq = NQ * i
+            thm = 0.5 * (q[iq + 2] + q0[iq + 2])
+            nh[i] = ((q[iq] - q0[iq]) * math.sin(thm) - (q[iq + 1] - q0[iq + 1]) * math.cos(thm)) / self.dt_s
+        self._last_nh = nh
         self._output = self._make_output()
         self.timing_ns["outputs"] += _ns() - tic
         return self._output
