@@ -248,6 +248,18 @@ class PtyDaqDouble(_StreamThread):
         self.frames_sent += frame_count
         return True
 
+    def unread_bytes(self) -> int:
+        """Bytes written but not yet read by whoever holds the port (``FIONREAD``)."""
+        import fcntl
+        import struct
+        import termios
+
+        with self._wlock:
+            if not self.plugged:
+                return 0
+            buf = fcntl.ioctl(self.slave_fd, termios.FIONREAD, b"\0\0\0\0")
+        return struct.unpack("i", buf)[0]
+
     # --- faults -------------------------------------------------------------------
 
     def inject_garbage(self, data: bytes) -> None:
