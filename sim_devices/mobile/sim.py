@@ -34,8 +34,8 @@ The constraint row ``b_c = -gamma/2 - Jc nu/dt - beta phi/dt^2`` makes
 ``1/dt``, ``beta/dt^2`` whose curvature term is weighted for the step actually
 taken. Classical Baumgarte (``b_c = -gamma - 2 w Jc nu - w^2 phi``) is kept as
 an option; with it the O(dt^2) curvature error per step leaves a steady drift
-``~ dt gamma / w`` (1.2 mm at w = 50 rad/s in the falling-object test, against
-1.3 um here).
+``~ dt gamma / w`` (2.8 mm at w = 50 rad/s for a passively falling held
+object, against 3.3 um here; docs/mobile_model.md).
 """
 
 from __future__ import annotations
