@@ -290,81 +290,78 @@ def simulate(sc: TdpcScenario, *, progress: Progress | None = None) -> SimResult
     fi0, fw = delay_lookup_indices(t, sc.delay_fwd.values(t), dt)
     bi0, bw = delay_lookup_indices(t, sc.delay_bwd.values(t), dt)
     fi0, fw, bi0, bw = fi0.tolist(), fw.tolist(), bi0.tolist(), bw.tolist()
-    # histories of what was sent (plain lists: fast scalar indexing); one extra slot
-    h_vm = [[0.0] * (steps + 1) for _ in range(n_m)]
-    h_fs = [[0.0] * (steps + 1) for _ in range(n_s)]
-    rec_m = {k: [[0.0] * steps for _ in range(n_m)] for k in MASTER_SIGNALS}
-    rec_s = {k: [[0.0] * steps for _ in range(n_s)] for k in SLAVE_SIGNALS}
-    energy = [0.0] * steps
-    power = [0.0] * steps
+    # What was sent, one list per step (indexed by the receiver's delay lookup),
+    # and what is recorded, one list copy per signal per step (cheap C-level
+    # copies; turned into arrays at the end).
+    h_vm: list[list[float]] = []
+    h_fs: list[list[float]] = []
+    rec: dict[str, list] = {key: [] for key in MASTER_SIGNALS + SLAVE_SIGNALS if key != "f_e"}
+    r_xm, r_vm, r_fm, r_fmc, r_fpc, r_pm, r_am, r_dm = (rec[k] for k in MASTER_SIGNALS)
+    r_xs, r_vs, r_fs, r_vsc, r_vpc, r_xc, r_ps, r_as, r_ds, r_ft = (rec[k] for k in SLAVE_SIGNALS if k != "f_e")
+    energy: list[float] = []
+    power: list[float] = []
     xs_all, vs_all = plant.x, plant.v
-    rm = [rec_m[k] for k in MASTER_SIGNALS]
-    rs = [rec_s[k] for k in SLAVE_SIGNALS]
-    range_m, range_s = range(n_m), range(n_s)
-    contact = [getattr(w, "normal_force", None) for w in walls]
     nonfinite = 0
     first_bad = None
-    u = [0.0] * (n_m + n_s)
     isfinite = math.isfinite
+    zero_m = [0.0] * n_m
+    zero_s = [0.0] * n_s
+    step_channel = ch.step
+    step_plant = plant.step
     t0 = time.perf_counter()
     for k in range(steps):
         x_m = xs_all[:n_m]
         v_m = vs_all[:n_m]
         x_s = xs_all[n_m:]
         v_s = vs_all[n_m:]
-        i0, w = fi0[k], fw[k]
-        if w == 0.0:
-            vd = [h[i0] for h in h_vm]
-        else:
-            vd = [h[i0] + w * (h[i0 + 1] - h[i0]) for h in h_vm]
-        i0, w = bi0[k], bw[k]
-        if w == 0.0:
-            fd = [h[i0] for h in h_fs]
-        else:
-            fd = [h[i0] + w * (h[i0 + 1] - h[i0]) for h in h_fs]
-        f_m, f_s = ch.step(v_m, fd, x_s, v_s, vd, dt)
-        for i in range_m:
-            h_vm[i][k] = v_m[i]
-            fm = f_m[i]
-            if isfinite(fm):
-                u[i] = -fm
+        if k:
+            i0, w = fi0[k], fw[k]
+            if w == 0.0:
+                vd = h_vm[i0]
             else:
-                u[i] = 0.0
-                nonfinite += 1
-                if first_bad is None:
-                    first_bad = k * dt
-            rm[0][i][k] = x_m[i]
-            rm[1][i][k] = v_m[i]
-            rm[2][i][k] = fm
-            rm[3][i][k] = ch.f_mc[i]
-            rm[4][i][k] = ch.f_pc[i]
-            rm[5][i][k] = ch.p_obs_m[i]
-            rm[6][i][k] = ch.active_m[i]
-            rm[7][i][k] = ch.dissipated_m_j[i]
-        for j in range_s:
-            fs = f_s[j]
-            h_fs[j][k] = fs
-            if isfinite(fs):
-                u[n_m + j] = fs
+                vd = [a + w * (b - a) for a, b in zip(h_vm[i0], h_vm[i0 + 1])]
+            i0, w = bi0[k], bw[k]
+            if w == 0.0:
+                fd = h_fs[i0]
             else:
-                u[n_m + j] = 0.0
-                nonfinite += 1
-                if first_bad is None:
-                    first_bad = k * dt
-            rs[0][j][k] = x_s[j]
-            rs[1][j][k] = v_s[j]
-            rs[2][j][k] = fs
-            rs[3][j][k] = ch.v_sc[j]
-            rs[4][j][k] = ch.v_pc[j]
-            rs[5][j][k] = ch.x_cmd[j]
-            rs[6][j][k] = ch.p_obs_s[j]
-            rs[7][j][k] = ch.active_s[j]
-            rs[8][j][k] = ch.dissipated_s_j[j]
-            rs[9][j][k] = contact[j](x_s[j], v_s[j]) if contact[j] is not None else 0.0
-            rs[10][j][k] = ch.f_tent[j]
-        energy[k] = ch.energy_j
-        power[k] = ch.power_w
-        plant.step(u)
+                fd = [a + w * (b - a) for a, b in zip(h_fs[i0], h_fs[i0 + 1])]
+        else:
+            vd, fd = zero_m, zero_s        # nothing has arrived yet
+        f_m, f_s = step_channel(v_m, fd, x_s, v_s, vd, dt)
+        f_m = f_m[:]
+        f_s = f_s[:]
+        h_vm.append(v_m)
+        h_fs.append(f_s)
+        u = [-f for f in f_m] + f_s
+        if not isfinite(sum(u)):
+            # refused like HapticDevice.command_force refuses it: zero force this period
+            for idx, f in enumerate(u):
+                if not isfinite(f):
+                    u[idx] = 0.0
+                    nonfinite += 1
+            if first_bad is None:
+                first_bad = k * dt
+        r_xm.append(x_m)
+        r_vm.append(v_m)
+        r_fm.append(f_m)
+        r_fmc.append(ch.f_mc[:])
+        r_fpc.append(ch.f_pc[:])
+        r_pm.append(ch.p_obs_m[:])
+        r_am.append(ch.active_m[:])
+        r_dm.append(ch.dissipated_m_j[:])
+        r_xs.append(x_s)
+        r_vs.append(v_s)
+        r_fs.append(f_s)
+        r_vsc.append(ch.v_sc[:])
+        r_vpc.append(ch.v_pc[:])
+        r_xc.append(ch.x_cmd[:])
+        r_ps.append(ch.p_obs_s[:])
+        r_as.append(ch.active_s[:])
+        r_ds.append(ch.dissipated_s_j[:])
+        r_ft.append(ch.f_tent[:])
+        energy.append(ch.energy_j)
+        power.append(ch.power_w)
+        step_plant(u)
         if progress is not None and not k % 1000:
             progress.update(k)
     wall_time = time.perf_counter() - t0
@@ -372,10 +369,11 @@ def simulate(sc: TdpcScenario, *, progress: Progress | None = None) -> SimResult
         progress.update(steps)
         progress.close()
     signals: dict[str, np.ndarray] = {}
-    for key in MASTER_SIGNALS:
-        signals[key] = np.array(rec_m[key], dtype=float).reshape(n_m, steps)
-    for key in SLAVE_SIGNALS:
-        signals[key] = np.array(rec_s[key], dtype=float).reshape(n_s, steps)
+    for key, rows in rec.items():
+        n = n_m if key in MASTER_SIGNALS else n_s
+        signals[key] = np.array(rows, dtype=float).reshape(steps, n).T.copy()
+    signals["f_e"] = np.vstack([_contact_force(w, signals["x_s"][j], signals["v_s"][j]) for j, w in enumerate(walls)]) \
+        if n_s else np.zeros((0, steps))
     signals["energy_j"] = np.array(energy)
     signals["power_w"] = np.array(power)
     signals["delay_fwd_s"] = sc.delay_fwd.values(t)
@@ -388,6 +386,15 @@ def simulate(sc: TdpcScenario, *, progress: Progress | None = None) -> SimResult
     signals["x_ref_s"] = sc.alpha_v @ xm_del
     return SimResult(t_s=t, signals=signals, steps=steps, wall_time_s=wall_time, nonfinite_commands=nonfinite,
                      substep_loops=plant.substep_loops, first_nonfinite_s=first_bad)
+
+
+def _contact_force(env, x: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """``f_e`` of a wall (3.29) over recorded samples (vectorised ``Wall.normal_force``)."""
+    if not hasattr(env, "normal_force"):
+        return np.zeros_like(x)
+    pen = x - env.x_w
+    f = env.k * pen + env.b * v
+    return np.where((pen > 0.0) & (f > 0.0), f, 0.0)
 
 
 def _pc_gain(active: np.ndarray, num: np.ndarray, den: np.ndarray) -> tuple[float | None, float | None]:

@@ -541,17 +541,17 @@ class Channel:
         return self._step_py(v_m, f_s_delayed, x_s, v_s, v_m_delayed, dt)
 
     def _step_py(self, v_m, f_s_delayed, x_s, v_s, v_m_delayed, dt):
+        # Scalar path: plain floats and lists, local aliases (CPython per-op costs).
         mode = self.mode
         switching = mode == "switching"
         conventional = mode == "conventional"
         c = 2.0 - self.eps
         power = 0.0
-        # masters
-        f_m_out = self.f_m
-        af = self._af
+        f_mc_l, f_pc_l, f_m_l, p_m_l, act_m_l, dis_m_l = (
+            self.f_mc, self.f_pc, self.f_m, self.p_obs_m, self.active_m, self.dissipated_m_j)
         per_pair_f = isinstance(f_s_delayed[0], (list, tuple, np.ndarray))
-        for i, b in enumerate(self._bm):
-            row = af[i]
+        i = 0
+        for row, b in zip(self._af, self._bm):
             fd = f_s_delayed[i] if per_pair_f else f_s_delayed
             f_mc = 0.0
             for a, x in zip(row, fd):
@@ -569,26 +569,25 @@ class Channel:
                     f_pc = ieee_div(-p, v)
                     act = True
             fm = f_mc + f_pc
-            self.f_mc[i] = f_mc
-            self.f_pc[i] = f_pc
-            f_m_out[i] = fm
-            self.p_obs_m[i] = p
-            self.active_m[i] = act
-            self.dissipated_m_j[i] += v * f_pc * dt
+            f_mc_l[i] = f_mc
+            f_pc_l[i] = f_pc
+            f_m_l[i] = fm
+            p_m_l[i] = p
+            act_m_l[i] = act
+            dis_m_l[i] += v * f_pc * dt
             power += v * fm
-        # slaves
-        av = self._av
+            i += 1
+        v_sc_l, v_pc_l, v_cmd_l, f_t_l, f_s_l, p_s_l, act_s_l, dis_s_l, x_cmd = (
+            self.v_sc, self.v_pc, self.v_cmd, self.f_tent, self.f_s, self.p_obs_s, self.active_s,
+            self.dissipated_s_j, self.x_cmd)
         per_pair_v = isinstance(v_m_delayed[0], (list, tuple, np.ndarray))
-        f_s_out = self.f_s
-        x_cmd = self.x_cmd
-        for j, b in enumerate(self._bs):
-            row = av[j]
+        j = 0
+        for row, b, kd, kp, gain in zip(self._av, self._bs, self._kd, self._kp, self._gain):
             vd = v_m_delayed[j] if per_pair_v else v_m_delayed
             v_sc = 0.0
             for a, x in zip(row, vd):
                 v_sc += a * x
-            kd = self._kd[j]
-            f_tent = kd * (v_sc - v_s[j]) + self._kp[j] * (x_cmd[j] - x_s[j])
+            f_tent = kd * (v_sc - v_s[j]) + kp * (x_cmd[j] - x_s[j])
             s = f_tent + b * v_sc
             k = 0.5 * b * v_sc * v_sc * c
             p = k - s * s / (2.0 * b)
@@ -597,7 +596,7 @@ class Channel:
             act = False
             if p < 0.0:
                 if switching:
-                    fs = f_tent * self._gain[j]
+                    fs = f_tent * gain
                     v_pc = fs / b
                     s = fs + b * v_sc
                     p = k - s * s / (2.0 * b)
@@ -607,19 +606,20 @@ class Channel:
                     fs = f_tent - kd * v_pc
                     act = True
             v_cmd = v_sc - v_pc
-            self.v_sc[j] = v_sc
-            self.v_pc[j] = v_pc
-            self.v_cmd[j] = v_cmd
-            self.f_tent[j] = f_tent
-            f_s_out[j] = fs
-            self.p_obs_s[j] = p
-            self.active_s[j] = act
+            v_sc_l[j] = v_sc
+            v_pc_l[j] = v_pc
+            v_cmd_l[j] = v_cmd
+            f_t_l[j] = f_tent
+            f_s_l[j] = fs
+            p_s_l[j] = p
+            act_s_l[j] = act
             x_cmd[j] += v_cmd * dt
-            self.dissipated_s_j[j] += v_pc * fs * dt
+            dis_s_l[j] += v_pc * fs * dt
             power -= v_cmd * fs
+            j += 1
         self.power_w = power
         self.energy_j += power * dt
-        return f_m_out, f_s_out
+        return f_m_l, f_s_l
 
     def _step_np(self, v_m, f_s_delayed, x_s, v_s, v_m_delayed, dt):
         v_m = np.asarray(v_m, dtype=float)

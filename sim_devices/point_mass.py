@@ -257,8 +257,9 @@ class PointMassPlant:
         self._kind: list[str] = []
         self._params: list[tuple] = []
         self._maps: list[tuple] = []
-        self._ref: list[np.ndarray | None] = []
+        self._ref: list[list | None] = []
         self.externals = list(externals)
+        self._fast: list | None = None
         for i, (m, ext) in enumerate(zip(mass_kg, externals)):
             if not (m > 0 and math.isfinite(m)):
                 raise ConfigError("plant.mass_kg", m, "must be finite and > 0")
@@ -291,15 +292,14 @@ class PointMassPlant:
             ref = None
             if kind == "operator" and horizon_steps > 0:
                 ts = (np.arange(horizon_steps)[:, None] * substeps + np.arange(substeps)[None, :]) * h
-                xh = np.array([ext.reference(float(t)) for t in ts.ravel()]).reshape(ts.shape)
-                ref = xh @ (G * k_lin)        # (steps, 2)
+                xh = _reference_values(ext.reference, ts)
+                ref = [tuple(r) for r in (xh @ (G * k_lin)).tolist()]   # per step (r0, r1)
             self._ref.append(ref)
 
     def _ref_term(self, i: int, k: int) -> tuple[float, float]:
         ref = self._ref[i]
-        if ref is not None and k < ref.shape[0]:
-            r = ref[k]
-            return float(r[0]), float(r[1])
+        if ref is not None and k < len(ref):
+            return ref[k]
         ext = self._params[i][2]
         gk = self._maps[i][6]
         t0 = k * self.dt_s
@@ -314,23 +314,27 @@ class PointMassPlant:
         """Advance every mass by one control period with forces ``u`` (N), shape (n,)."""
         k = self.k
         xs, vs = self.x, self.v
-        for i in range(self.n):
+        fast = self._fast
+        if fast is None:
+            fast = self._fast = [
+                (kind, *self._maps[i][:6], self._ref[i] if self._ref[i] is not None else [],
+                 self._params[i][2].x_w if kind == "wall" else 0.0)
+                for i, kind in enumerate(self._kind)]
+        i = 0
+        for kind, m00, m01, m10, m11, n0, n1, ref, xw in fast:
             x, v, ui = xs[i], vs[i], u[i]
-            m00, m01, m10, m11, n0, n1, _ = self._maps[i]
-            kind = self._kind[i]
             if kind == "operator":
-                r0, r1 = self._ref_term(i, k)
+                r0, r1 = ref[k] if k < len(ref) else self._ref_term(i, k)
                 xs[i] = m00 * x + m01 * v + n0 * ui + r0
                 vs[i] = m10 * x + m11 * v + n1 * ui + r1
-                continue
-            xn = m00 * x + m01 * v + n0 * ui
-            vn = m10 * x + m11 * v + n1 * ui
-            if kind == "wall":
-                xw = self._params[i][2].x_w
-                if x > xw or xn > xw or (v > 0.0 and vn < 0.0):
+            else:
+                xn = m00 * x + m01 * v + n0 * ui
+                vn = m10 * x + m11 * v + n1 * ui
+                if kind == "wall" and (x > xw or xn > xw or (v > 0.0 and vn < 0.0)):
                     self._loop(i, ui, k)
-                    continue
-            xs[i], vs[i] = xn, vn
+                else:
+                    xs[i], vs[i] = xn, vn
+            i += 1
         self.k = k + 1
 
     def _loop(self, i: int, u: float, k: int) -> None:
@@ -357,3 +361,20 @@ class PointMassPlant:
         if self._kind[i] != "wall":
             return 0.0
         return self._params[i][2].normal_force(self.x[i], self.v[i])
+
+
+def _reference_values(reference, t_s: np.ndarray) -> np.ndarray:
+    """``reference(t)`` over an array of times: vectorised for the model's own
+    reference types (same formulas as their ``__call__``), a loop otherwise."""
+    from .models import Ramp, Sine, Step, Trace
+
+    if isinstance(reference, Sine):
+        return reference.amplitude_m * np.sin(reference.omega_rad_per_s * t_s)
+    if isinstance(reference, Ramp):
+        return reference.slope_m_per_s * t_s
+    if isinstance(reference, Step):
+        return np.where(t_s >= reference.at_s, reference.value_m, 0.0)
+    if isinstance(reference, Trace):
+        return np.interp(t_s, reference.t, reference.x)
+    flat = np.array([reference(float(t)) for t in np.asarray(t_s).ravel()], dtype=float)
+    return flat.reshape(np.shape(t_s))
