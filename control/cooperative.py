@@ -87,7 +87,12 @@ def damped_pinv_apply(a: np.ndarray, v: np.ndarray, damping: float = 1e-3) -> np
         ``k`` (same unit as ``A``).
     """
     m = a @ a.T
-    m[np.diag_indices_from(m)] += damping * damping
+    k2 = damping * damping
+    if m.shape == (2, 2):  # the platform case, in closed form (np.linalg.solve costs ~20 us here)
+        p, q, r = m[0, 0] + k2, m[0, 1], m[1, 1] + k2
+        det = p * r - q * q
+        return a.T @ (np.array([r * v[0] - q * v[1], p * v[1] - q * v[0]]) / det)
+    m[np.diag_indices_from(m)] += k2
     return a.T @ np.linalg.solve(m, v)
 
 
