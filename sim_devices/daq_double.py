@@ -220,6 +220,7 @@ class PtyDaqDouble(_StreamThread):
         self._corrupt = 0
         self._status = 0
         self.plugged = True
+        self.write_ns = np.zeros(1 << 16, dtype=np.int64)  # host time each seq was written (latency benchmark)
         if start:
             self.start()
 
@@ -232,6 +233,7 @@ class PtyDaqDouble(_StreamThread):
         if self._corrupt > 0:
             self._corrupt -= 1
             frame = frame[:-1] + bytes([frame[-1] ^ 0x5A])
+        self.write_ns[k & 0xFFFF] = time.perf_counter_ns()  # stamped before the bytes can be read
         return self._write(frame, frame_count=1)
 
     def _write(self, data: bytes, frame_count: int = 0) -> bool:

@@ -143,6 +143,8 @@ class StreamingForceSensor(HapticDevice):
         self._frames_at_read = 0
         self._fault: DeviceError | None = None
         self._first = threading.Event()
+        self.frame_seq: int | None = None
+        """Device sequence number of channel 0's frame in the newest sample."""
         # raw-count collection for tare / calibration runs
         self._collect: np.ndarray | None = None
         self._collect_fill = np.zeros(n, dtype=np.int64)
@@ -365,6 +367,7 @@ class StreamingForceSensor(HapticDevice):
             fresh = self._new_frames != self._frames_at_read
             self._frames_at_read = self._new_frames
             ts = int(self._rx_ns.max())
+            self.frame_seq = self._last_dev_seq[0]
         status = Status.OK if fresh else Status.STALE
         return Sample(timestamp_ns=ts, seq=self._next_seq(), position_m=_EMPTY, velocity_m_s=_EMPTY,
                       force_n=force, status=status)
