@@ -225,13 +225,6 @@ class StepOutput:
         return hvec - np.linalg.pinv(g) @ (g @ hvec)
 
 
-def _sinc(x: np.ndarray) -> np.ndarray:
-    """``sin(x) / x`` with the series near 0."""
-    small = np.abs(x) < 1e-4
-    safe = np.where(small, 1.0, x)
-    return np.where(small, 1.0 - x * x / 6.0, np.sin(safe) / safe)
-
-
 class MobileSim:
     """N mobile manipulators (N >= 1), optionally rigidly grasping one object.
 
@@ -309,8 +302,9 @@ class MobileSim:
         model.gravity = pin.Motion(np.array([0.0, 0.0, -g]), np.zeros(3))
         self._ee_frames = [ix.ee_frame for ix in self._idx]
 
-        # grasp frames on the object, from the initial end-effector positions
-        self._grasp_frames: list[int] = []
+        # grasp points from the initial end-effector positions; the frames on
+        # the object are for cross-checks and viewers (the step uses closed forms)
+        self.grasp_frames: list[int] = []
         if obj is not None:
             data = model.createData()
             pin.framesForwardKinematics(model, data, q0)
@@ -336,7 +330,7 @@ class MobileSim:
             self.grasp_points_m.flags.writeable = False
             self._grasp_list = [tuple(float(v) for v in row) for row in grasp]
             for i in range(n):
-                self._grasp_frames.append(model.addFrame(pin.Frame(
+                self.grasp_frames.append(model.addFrame(pin.Frame(
                     f"grasp{i}", jpsi, pin.SE3(np.eye(3), grasp[i].copy()), pin.FrameType.OP_FRAME)))
         else:
             self.grasp_points_m = np.zeros((0, 3))
@@ -354,8 +348,6 @@ class MobileSim:
             self._H[NQ * i + 4, NETA * i + 3] = 1.0
         if obj is not None:
             self._H[self._iq_obj:, NETA * n:] = np.eye(4)
-        self._ix = np.arange(n) * NQ          # x of each robot in q
-        self._iv = np.arange(n) * NETA        # v of each robot in nu
         self._E = np.zeros((n, NETA, NETA))
         self._R = np.array([p.wheel_radius_m for p in self.params])
         self._D = np.array([p.half_track_m for p in self.params])
@@ -372,7 +364,8 @@ class MobileSim:
             for i in range(n):
                 self._jc_q[3 * i:3 * i + 3, self._iq_obj:self._iq_obj + 3] = -np.eye(3)
         self._ev: dict[str, np.ndarray] = {}
-        # a tiny grasp compliance (m/N per (m/s^2)) keeps the KKT regular at arm singularities
+        # a tiny compliance eps = 1e-10 (m/s^2)/N in the constraint rows keeps the KKT
+        # regular at arm singularities (lam changes by eps * lam, i.e. nothing measurable)
         self._kkt[self.nnu:, self.nnu:] = -1e-10 * np.eye(self.nc)
         w = 0.0 if baumgarte_omega_rps is None else float(baumgarte_omega_rps)
         self._kp, self._kd = w * w, 2.0 * w

@@ -232,3 +232,74 @@ def test_wall_contact_closed_form():
         WallContact([0, 0, 0], 0.0, 1.0)
     with pytest.raises(ConfigError):
         WallContact([1, 0, 0], 0.0, -1.0)
+
+
+def test_grasp_kinematics_match_pinocchio_frames():
+    """The step's closed-form grasp points agree with Pinocchio frames fixed on the object."""
+    import pinocchio as pin
+
+    sim = team(3)
+    for k in range(200):
+        out = sim.step(torques(k * 1e-3, 3))
+    data = sim.model.createData()
+    h = sim._update_H(sim.q)
+    pin.forwardKinematics(sim.model, data, sim.q, h @ sim.nu)
+    pin.updateFramePlacements(sim.model, data)
+    for i in range(3):
+        ee = sim.model.getFrameId(f"r{i}_ee")
+        gf = sim.grasp_frames[i]
+        np.testing.assert_allclose(out.grasp_residual_m[i], data.oMf[ee].translation - data.oMf[gf].translation,
+                                   atol=1e-12)
+        np.testing.assert_allclose(out.grasp_arm_m[i], data.oMf[gf].translation - out.object_pose[:3], atol=1e-12)
+        np.testing.assert_allclose(out.ee_vel_mps[i], pin.getFrameVelocity(sim.model, data, ee, pin.LOCAL_WORLD_ALIGNED).linear,
+                                   atol=1e-12)
+
+
+def test_end_effectors_move_with_their_grasp_points_to_first_order():
+    """The end-of-step velocity mismatch of a grasp is O(dt) (the scheme aims the
+    constraint at mid-step): small, and it shrinks with sub-steps."""
+    mismatch = []
+    for sub in (1, 4):
+        sim = team(3, substeps=sub)
+        worst = 0.0
+        for k in range(300):
+            out = sim.step(torques(k * 1e-3, 3))
+            r = out.grasp_arm_m
+            v_grasp = out.object_twist[:3] + out.object_twist[3] * np.column_stack([-r[:, 1], r[:, 0], 0 * r[:, 0]])
+            worst = max(worst, float(np.max(np.abs(out.ee_vel_mps - v_grasp))))
+        mismatch.append(worst)
+    assert mismatch[0] < 5e-3                    # m/s, against end-effector speeds ~0.5 m/s
+    assert mismatch[1] < 0.4 * mismatch[0]
+
+
+def test_energy_with_an_elastic_floor_is_conserved():
+    """The object falls onto a spring floor (no damping): kinetic + gravity +
+    spring energy stays put while energy moves between them."""
+    z0 = team(3).output().object_pose[2]
+    floor = WallContact([0, 0, -1], -(z0 - 0.3), 20000.0, 0.0)
+    sim = team(3, environment=floor)
+    e0 = sum(sim.energy())
+    worst, spring_max = 0.0, 0.0
+    for _ in range(2000):
+        out = sim.step(np.zeros((3, 4)))
+        spring_max = max(spring_max, floor.potential_energy_j(out.object_pose))
+        worst = max(worst, abs(sum(sim.energy()) - e0))
+    assert spring_max > 10.0                    # the floor really was compressed
+    assert worst < 0.01 * spring_max + 0.005 * e0
+
+
+def test_discrete_drift_correction_beats_classical_baumgarte():
+    drift = {}
+    for name, kw in (("discrete", {}), ("baumgarte", {"baumgarte_omega_rps": 50.0})):
+        sim = team(3, **kw)
+        drift[name] = max(sim.step(np.zeros((3, 4))).grasp_drift_max_m for _ in range(800))
+    assert drift["baumgarte"] > 1e-4           # O(dt gamma / w): a visible drift
+    assert drift["discrete"] < drift["baumgarte"] / 100
+
+
+@pytest.mark.parametrize("kw,key", [({"drift_beta": 1.5}, "drift_beta"), ({"baumgarte_omega_rps": -1.0},
+                                                                          "baumgarte_omega_rps")])
+def test_bad_drift_settings(kw, key):
+    with pytest.raises(ConfigError) as err:
+        team(1, **kw)
+    assert err.value.key == key
