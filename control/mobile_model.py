@@ -35,6 +35,7 @@ __all__ = [
     "MobileManipulatorParams",
     "RobotIndices",
     "ReducedDynamics",
+    "ModelTerms",
     "MobileManipulatorModel",
     "add_mobile_manipulator",
     "build_model",
@@ -153,6 +154,32 @@ class RobotIndices:
     joint_ids: tuple[int, ...]
     ee_frame: int
     platform_frame: int
+
+
+@dataclass(frozen=True)
+class ModelTerms:
+    """Everything a controller step usually needs at one state, from one pass.
+
+    Attributes
+    ----------
+    H : ndarray (5, 4)
+    M_bar : ndarray (4, 4)
+    bias : ndarray (4,)
+        ``C_bar eta + G_bar``.
+    G_bar : ndarray (4,)
+    ee_pos : ndarray (3,)
+    task_jacobian : ndarray (5, 4)
+        (4.7): rows x_dot, y_dot, x_EE_dot, y_EE_dot, z_EE_dot.
+    task_jdot_eta : ndarray (5,)
+    """
+
+    H: np.ndarray
+    M_bar: np.ndarray
+    bias: np.ndarray
+    G_bar: np.ndarray
+    ee_pos: np.ndarray
+    task_jacobian: np.ndarray
+    task_jdot_eta: np.ndarray
 
 
 @dataclass(frozen=True)
@@ -364,6 +391,31 @@ class MobileManipulatorModel:
         h = self.H(q)
         m_bar = h.T @ self.mass_matrix(q) @ h
         return np.linalg.solve(m_bar, self._E_bar @ _vec(tau, NETA, "tau") - self.reduced_bias(q, eta))
+
+    def terms(self, q: np.ndarray, eta: np.ndarray) -> ModelTerms:
+        """:class:`ModelTerms` at ``(q, eta)`` with one pass of Pinocchio calls
+        (cheaper than calling the single-purpose methods one by one)."""
+        model, data = self.pin_model, self.pin_data
+        q = _vec(q, NQ, "q")
+        eta = _vec(eta, NETA, "eta")
+        h = self.H(q)
+        hd_eta = self.H_dot(q, eta) @ eta
+        qd = h @ eta
+        m = pin.crba(model, data, q)
+        m = 0.5 * (m + m.T)
+        bias = h.T @ pin.rnea(model, data, q, qd, hd_eta)
+        g_bar = h.T @ pin.computeGeneralizedGravity(model, data, q)
+        pin.computeJointJacobians(model, data, q)
+        pin.forwardKinematics(model, data, q, qd, hd_eta)
+        pin.updateFramePlacements(model, data)
+        jt = np.empty((5, NETA))
+        jt[:2] = h[:2]
+        jt[2:] = pin.getFrameJacobian(model, data, self._ee, pin.LOCAL_WORLD_ALIGNED)[:3] @ h
+        jd = np.empty(5)
+        jd[:2] = hd_eta[:2]
+        jd[2:] = pin.getFrameClassicalAcceleration(model, data, self._ee, pin.LOCAL_WORLD_ALIGNED).linear
+        return ModelTerms(H=h, M_bar=h.T @ m @ h, bias=bias, G_bar=g_bar,
+                          ee_pos=data.oMf[self._ee].translation.copy(), task_jacobian=jt, task_jdot_eta=jd)
 
     # --- kinematics --------------------------------------------------------
 

@@ -185,3 +185,18 @@ def test_bad_parameters_name_key_and_rule(key, value):
 def test_wrong_shapes_are_refused():
     with pytest.raises(ValueError, match="q must have shape"):
         MODELS["5.1"].mass_matrix([0.0, 0.0, 0.0])
+
+
+def test_terms_agree_with_the_single_purpose_methods(model):
+    rng = np.random.default_rng(6)
+    for _ in range(10):
+        q, eta, _ = _state(rng)
+        t = model.terms(q, eta)
+        red = model.reduced(q, eta)
+        np.testing.assert_allclose(t.M_bar, red.M_bar, atol=1e-12)
+        np.testing.assert_allclose(t.bias, red.C_bar @ eta + red.G_bar, atol=1e-10)
+        np.testing.assert_allclose(t.G_bar, red.G_bar, atol=1e-12)
+        np.testing.assert_allclose(t.ee_pos, model.ee_position(q), atol=1e-12)
+        np.testing.assert_allclose(t.task_jacobian, model.task_jacobian(q), atol=1e-12)
+        np.testing.assert_allclose(t.task_jdot_eta, model.task_jdot_eta(q, eta), atol=1e-12)
+        np.testing.assert_allclose(t.H, model.H(q), atol=0)

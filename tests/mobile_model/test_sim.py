@@ -268,7 +268,7 @@ def test_end_effectors_move_with_their_grasp_points_to_first_order():
             v_grasp = out.object_twist[:3] + out.object_twist[3] * np.column_stack([-r[:, 1], r[:, 0], 0 * r[:, 0]])
             worst = max(worst, float(np.max(np.abs(out.ee_vel_mps - v_grasp))))
         mismatch.append(worst)
-    assert mismatch[0] < 5e-3                    # m/s, against end-effector speeds ~0.5 m/s
+    assert mismatch[0] < 5e-3                    # m/s (measured 1.2e-3), end-effector speeds up to 1.8 m/s
     assert mismatch[1] < 0.4 * mismatch[0]
 
 
