@@ -66,6 +66,7 @@ def test_ch6_cooperative_control_with_delay(name, tmp_path):
     assert s["object_error_final_m"] < 0.03
     assert s["object_travel_m"] > 0.8
     assert s["internal_force_rms_n"] < 60
+    assert all(np.isfinite(s["parameter_norm_max"])) and max(s["parameter_norm_max"]) < 200
     if name == "ch6_scenario1.toml":
         for f in ("fig6_5_ee_errors_torques.png", "fig6_6_platform_sliding.png", "fig6_7_sliding_object.png",
                   "fig6_8_formation_4s.png"):
