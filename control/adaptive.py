@@ -42,9 +42,12 @@ def projected_gradient_step(theta_hat, regressor, error, gamma_inv, dt_s: float,
         The new estimate, inside the box.
     """
     grad = regressor.T @ error
-    g = np.asarray(gamma_inv)
-    step = g @ grad if g.ndim == 2 else g * grad
-    return np.clip(theta_hat - dt_s * step, lower, upper)
+    if isinstance(gamma_inv, np.ndarray) and gamma_inv.ndim == 2:
+        step = gamma_inv @ grad
+    else:
+        step = gamma_inv * grad
+    # np.minimum/np.maximum: same result as np.clip, a third of its call overhead
+    return np.minimum(np.maximum(theta_hat - dt_s * step, lower), upper)
 
 
 def parameter_box(nominal, *, rel: float = 3.0, abs_min: float = 0.5):
