@@ -372,8 +372,9 @@ def simulate(sc: TdpcScenario, *, progress: Progress | None = None) -> SimResult
     for key, rows in rec.items():
         n = n_m if key in MASTER_SIGNALS else n_s
         signals[key] = np.array(rows, dtype=float).reshape(steps, n).T.copy()
-    signals["f_e"] = np.vstack([_contact_force(w, signals["x_s"][j], signals["v_s"][j]) for j, w in enumerate(walls)]) \
-        if n_s else np.zeros((0, steps))
+    with np.errstate(all="ignore"):
+        signals["f_e"] = np.vstack([_contact_force(w, signals["x_s"][j], signals["v_s"][j])
+                                    for j, w in enumerate(walls)])
     signals["energy_j"] = np.array(energy)
     signals["power_w"] = np.array(power)
     signals["delay_fwd_s"] = sc.delay_fwd.values(t)
@@ -382,8 +383,9 @@ def simulate(sc: TdpcScenario, *, progress: Progress | None = None) -> SimResult
     fi0a, fwa = delay_lookup_indices(t, signals["delay_fwd_s"], dt)
     xm = signals["x_m"]
     i1 = np.minimum(fi0a + 1, steps - 1)
-    xm_del = xm[:, fi0a] * (1 - fwa) + xm[:, i1] * fwa
-    signals["x_ref_s"] = sc.alpha_v @ xm_del
+    with np.errstate(all="ignore"):
+        xm_del = xm[:, fi0a] * (1 - fwa) + xm[:, i1] * fwa
+        signals["x_ref_s"] = sc.alpha_v @ xm_del
     return SimResult(t_s=t, signals=signals, steps=steps, wall_time_s=wall_time, nonfinite_commands=nonfinite,
                      substep_loops=plant.substep_loops, first_nonfinite_s=first_bad)
 
@@ -420,8 +422,16 @@ def _transitions(x: np.ndarray, x_w: float | None) -> int:
 
 def summarize(sc: TdpcScenario, res: SimResult) -> dict[str, Any]:
     """The summary.json contents (SI units; lists one entry per device)."""
+    with np.errstate(all="ignore"):       # non-finite values are counted and reported, not warned about
+        return _summarize(sc, res)
+
+
+def _summarize(sc: TdpcScenario, res: SimResult) -> dict[str, Any]:
     s = res.signals
     nonfinite = int(sum(int((~np.isfinite(v)).sum()) for v in s.values()))
+    first_bad = [int(np.argmax(~np.isfinite(v).reshape(-1, res.steps).all(axis=0)))
+                 for v in s.values() if not np.isfinite(v).all()]
+    first_nonfinite_s = min(first_bad) * sc.dt_s if first_bad else None
     e = s["energy_j"]
     ef = e[np.isfinite(e)]
     track = s["x_s"] - s["x_ref_s"]
@@ -473,7 +483,8 @@ def summarize(sc: TdpcScenario, res: SimResult) -> dict[str, Any]:
         "channel_energy_final_j": float(e[-1]),
         "nonfinite_values": nonfinite,
         "nonfinite_commands_refused": res.nonfinite_commands,
-        "first_nonfinite_s": res.first_nonfinite_s,
+        "first_nonfinite_s": first_nonfinite_s,
+        "first_nonfinite_command_s": res.first_nonfinite_s,
         "masters": masters,
         "slaves": slaves,
         "weights": {
@@ -658,8 +669,8 @@ def run_scenario(data: Mapping[str, Any], *, source: str | Path | None = None, o
     summary["output_time_s"] = time.perf_counter() - t_out
     summary["files"] = files
     if summary["nonfinite_values"]:
-        print(f"{summary['nonfinite_values']} non-finite values in the run (first at t = "
-              f"{res.first_nonfinite_s} s); non-finite commands were refused (zero force); figures omit them",
-              file=sys.stderr)
+        print(f"non-finite values: {summary['nonfinite_values']} recorded samples, first at t = "
+              f"{summary['first_nonfinite_s']} s; {res.nonfinite_commands} non-finite commands refused (zero force "
+              "applied); the figures leave them out and say so", file=sys.stderr)
     write_json(out / "summary.json", summary)
     return summary

@@ -288,7 +288,9 @@ class PointMassPlant:
                 G[s] = M @ g
                 M = A @ M
             Nu = G.sum(axis=0)
-            self._maps.append((M[0, 0], M[0, 1], M[1, 0], M[1, 1], Nu[0], Nu[1], G * k_lin))
+            # plain floats: numpy scalars would make every later operation slower
+            self._maps.append((float(M[0, 0]), float(M[0, 1]), float(M[1, 0]), float(M[1, 1]),
+                               float(Nu[0]), float(Nu[1]), G * k_lin))
             ref = None
             if kind == "operator" and horizon_steps > 0:
                 ts = (np.arange(horizon_steps)[:, None] * substeps + np.arange(substeps)[None, :]) * h

@@ -321,3 +321,18 @@ def test_pd_step_response_without_delay():
     assert np.abs(xs - closed).max() < 0.03 * xc
     overshoot = xs.max() / xc - 1
     assert overshoot == pytest.approx(math.exp(-math.pi * z / math.sqrt(1 - z * z)), rel=0.03)
+
+
+def test_nonfinite_run_is_reported_not_hidden(tmp_path, capsys):
+    # A finite but absurd wall (1e300 N/m) overflows the plant's forces and the
+    # observers' products: the run says so (summary, stderr, exit code 1).
+    data = _data("table3_4_case1")
+    data["environment"]["stiffness_n_per_m"] = 1e300
+    p = _write(tmp_path, data)
+    rc = cli.main(["sim", str(p), "--out", str(tmp_path / "o"), "--duration", "1.0", "--no-rrd"])
+    err = capsys.readouterr().err
+    assert rc == 1
+    assert "non-finite values" in err
+    s = json.loads((tmp_path / "o" / "summary.json").read_text())
+    assert s["nonfinite_values"] > 0 and 0 < s["first_nonfinite_s"] < 1.0
+    assert (tmp_path / "o" / "energy.png").exists()
