@@ -19,12 +19,13 @@ costs a handful of C++ calls:
 
 With ``nu = [eta_1 .. eta_N, nu_o]`` the equations of motion are the KKT system
 
-    [ M_bar  Jc^T ] [ nu_dot ]   [ tau_bar - h_bar                                   ]
-    [ Jc     0    ] [  -lam  ] = [ b_c                    ]
+    [ M_bar  Jc^T   ] [ nu_dot ]   [ tau_bar + w_o - h_bar ]
+    [ Jc     -eps I ] [  -lam  ] = [ b_c                   ]
 
 with ``M_bar = H^T M H``, ``h_bar = H^T (C(q, q_dot) q_dot + G + M H_dot nu)``
-(4.26), ``Jc = d phi/dq H`` and ``lam_i`` the force the object exerts on
-end-effector i. Integration is semi-implicit Euler on ``nu`` with the base
+(4.26), ``w_o`` the environment and external wrench on the object's rows,
+``Jc = d phi/dq H``, ``lam_i`` the force the object exerts on end-effector i
+and ``eps = 1e-10`` a regularisation for arm singularities. Integration is semi-implicit Euler on ``nu`` with the base
 pose advanced along the exact arc for the step's ``(v, omega)``.
 
 Drift correction. With ``gamma = Jc_dot nu`` (the constraint's curvature
@@ -44,7 +45,7 @@ import functools
 import math
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 import pinocchio as pin
