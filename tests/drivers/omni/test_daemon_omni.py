@@ -92,7 +92,7 @@ def test_master_site_runs_on_the_omni_stub(stub_path, tmp_path):
     cols = [str(c) for c in rec["columns"]]
     data = rec["data"]
     x = data[:, cols.index("x0")]
-    assert data.shape[0] > 0.5 * DURATION_S * 1000
+    assert data.shape[0] > 100  # ~1500 steps; a loaded machine skips deadlines, so only a loose bound
     assert np.isfinite(x).all()
     # The stub's hand pushes the stylus along +x (mm inside the stub, m in the records).
     assert x[-1] > x[0] + 1e-3

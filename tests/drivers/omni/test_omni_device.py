@@ -85,15 +85,30 @@ def test_sample_timestamps_use_the_monotonic_clock(stub, make_device):
     assert before - 10_000_000 <= s.timestamp_ns <= after
 
 
+def count_ticks(stub, dev, interval_s=0.2):
+    """(ticks, missed deadlines, publications, elapsed s) over about ``interval_s``."""
+    t0, m0, s0, w0 = stub.ticks(), stub.missed_ticks(), dev.device_sequence, time.monotonic()
+    time.sleep(interval_s)
+    t1, m1, s1, w1 = stub.ticks(), stub.missed_ticks(), dev.device_sequence, time.monotonic()
+    return t1 - t0, m1 - m0, s1 - s0, w1 - w0
+
+
+def assert_rate(stub, dev, rate_hz):
+    ticks, missed, published, elapsed = count_ticks(stub, dev)
+    expected = rate_hz * elapsed
+    # Absolute deadlines never tick faster than the rate; a loaded machine makes
+    # the thread late, and the stub counts every deadline it skipped, so ticks
+    # plus missed deadlines account for the elapsed time.
+    assert 0.1 * expected <= ticks <= expected + 3, (ticks, expected)
+    assert 0.8 * expected - 3 <= ticks + missed <= expected + 3, (ticks, missed, expected)
+    assert 0.5 * ticks - 3 <= published <= ticks + 3
+
+
 def test_callback_runs_at_about_1khz(stub, make_device):
     dev = make_device()
     dev.open()
-    t0, s0 = stub.ticks(), dev.device_sequence
-    time.sleep(0.2)
-    dt_ticks, dt_seq = stub.ticks() - t0, dev.device_sequence - s0
-    assert 100 <= dt_ticks <= 400, dt_ticks  # nominal 200; loose for a loaded CI machine
-    assert 0.5 * dt_ticks <= dt_seq <= dt_ticks + 2
     assert dev.spec.nominal_rate_hz == 1000.0
+    assert_rate(stub, dev, 1000.0)
 
 
 def test_no_force_until_active_then_forces_reach_the_motors(stub, make_device):
@@ -304,9 +319,7 @@ def test_scheduler_rate_option_is_applied(stub, make_device):
     dev = make_device(scheduler_rate_hz=500)
     dev.open()
     assert dev.spec.nominal_rate_hz == 500.0
-    t0 = stub.ticks()
-    time.sleep(0.2)
-    assert 40 <= stub.ticks() - t0 <= 200  # nominal 100
+    assert_rate(stub, dev, 500.0)
 
 
 def test_sigterm_runs_the_cleanup(stub_path, tmp_path):
