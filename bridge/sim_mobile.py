@@ -576,6 +576,8 @@ def summarize(sc: MobileScenario, res: RunResult) -> dict:
         "platform_error_final_m": base_err[-1].tolist(),
         "platform_error_max_m": base_err.max(axis=0).tolist(),
         "platform_formation_error_final_m": float(rel_err[-1].max()),
+        "ee_error_at_snapshots_m": {f"{ts:g}": ee_err[int(np.argmin(np.abs(t - ts)))].tolist()
+                                    for ts in sc.snapshot_times_s if ts <= t[-1]},
         "sliding_vector_max": res.sliding_max_after.tolist() if sc.chapter == 6 else None,
         "velocity_error_max_after_5s": res.sliding_max_after.tolist() if sc.chapter == 5 else None,
         "object_error_rms_m": float(_rms(obj_err[after])),

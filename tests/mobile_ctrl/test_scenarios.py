@@ -51,26 +51,30 @@ def test_ch5_backstepping_converges_and_carries_the_object(tmp_path):
         assert (tmp_path / f).stat().st_size > 1000, f
 
 
-@pytest.mark.parametrize("name", ["ch6_scenario1.toml", "ch6_scenario2.toml"])
-def test_ch6_cooperative_control_with_delay(name, tmp_path):
-    s = run(name, 7.0, tmp_path, figures=(name == "ch6_scenario1.toml"))
-    common_physics_checks(s)
-    assert s["graph_delay_s"] == (0.5 if "1" in name else 1.0)
-    # initial errors 0.28 m; after the transient the end-effectors are within centimetres
-    assert max(s["ee_error_final_m"]) < 0.03
-    assert max(s["ee_error_max_after_transient_m"]) < 0.05
-    # sliding vectors small after the first 5 s (figure 6.7: below 0.02; we allow 0.05)
-    assert max(s["sliding_vector_max"]) < 0.05
-    # platforms controlled only in the null space: bounded, not zero (figure 6.6)
-    assert max(s["platform_error_max_m"]) < 0.6
-    assert s["object_error_final_m"] < 0.03
-    assert s["object_travel_m"] > 0.8
-    assert s["internal_force_rms_n"] < 60
-    assert all(np.isfinite(s["parameter_norm_max"])) and max(s["parameter_norm_max"]) < 200
-    if name == "ch6_scenario1.toml":
-        for f in ("fig6_5_ee_errors_torques.png", "fig6_6_platform_sliding.png", "fig6_7_sliding_object.png",
-                  "fig6_8_formation_4s.png"):
-            assert (tmp_path / f).stat().st_size > 1000, f
+def test_ch6_cooperative_control_with_half_and_one_second_delays(tmp_path):
+    results = {}
+    for name, delay in (("ch6_scenario1.toml", 0.5), ("ch6_scenario2.toml", 1.0)):
+        out = tmp_path / name
+        s = run(name, 7.0, out, figures=(delay == 0.5))
+        results[delay] = s
+        common_physics_checks(s)
+        assert s["graph_delay_s"] == delay
+        # initial errors 0.28 m; after the transient the end-effectors are within centimetres
+        assert max(s["ee_error_final_m"]) < 0.03
+        assert max(s["ee_error_max_after_transient_m"]) < 0.05
+        # sliding vectors small after the first 5 s (figure 6.7: below 0.02; we allow 0.05)
+        assert max(s["sliding_vector_max"]) < 0.05
+        # platforms controlled only in the null space: bounded, not zero (figure 6.6)
+        assert max(s["platform_error_max_m"]) < 0.6
+        assert s["object_error_final_m"] < 0.03
+        assert s["object_travel_m"] > 0.8
+        assert s["internal_force_rms_n"] < 60
+        assert all(np.isfinite(s["parameter_norm_max"])) and max(s["parameter_norm_max"]) < 200
+    for f in ("fig6_5_ee_errors_torques.png", "fig6_6_platform_sliding.png", "fig6_7_sliding_object.png",
+              "fig6_8_formation_4s.png"):
+        assert (tmp_path / "ch6_scenario1.toml" / f).stat().st_size > 1000, f
+    # the longer delay slows the synchronised transient (section 6.4.2: errors slightly larger)
+    assert max(results[1.0]["ee_error_at_snapshots_m"]["4"]) > 1.3 * max(results[0.5]["ee_error_at_snapshots_m"]["4"])
 
 
 def test_ch6_without_the_controller_model_terms_does_not_meet_the_bounds(tmp_path):
