@@ -43,12 +43,13 @@ def test_probe_the_serial_sensor_on_the_pty(daq, capsys, tmp_path):
     cal_file = tmp_path / "true.toml"
     save_calibration(daq.calibration, cal_file)
     rc = cli.main(["devices", "probe", "force-sensor-serial", "--option", f"port={daq.port}",
-                   "--option", f"calibration_file={cal_file}"])
+                   "--option", f"calibration_file={cal_file}", "--option", "stale_ms=500.0"])
     out = capsys.readouterr().out
     assert rc == 0
     assert "actuated_dof 0" in out and "force sensor True" in out
     force_line = [x for x in out.splitlines() if x.strip().startswith("force_n")][0]
-    assert "+1.25" in force_line
+    fx = float(force_line.split("[")[1].split(",")[0])
+    assert fx == pytest.approx(1.25, abs=1e-3)  # 5 counts of noise ~ 1e-4 N
     assert "transport {'frames'" in out
 
 

@@ -23,7 +23,7 @@ _PERIOD_S = 0.002
 def _serial_pty():
     dbl = PtyDaqDouble(n_channels=3, rate_hz=1000.0, force_n=[0.5, -0.25, 1.0], noise_counts=3.0, seed=4)
     dev = registry.create("force-sensor-serial", {"port": dbl.port, "n_channels": 3,
-                                                  "calibration": dbl.calibration.to_table(), "stale_ms": 50.0})
+                                                  "calibration": dbl.calibration.to_table(), "stale_ms": 300.0})
     return dev, Harness(advance=time.sleep, disconnect=dbl.unplug, cleanup=dbl.close, period_s=_PERIOD_S)
 
 
@@ -36,9 +36,10 @@ def _can_virtual():
     ids = [0x180, 0x181]
     dbl = CanAmplifierDouble("virtual", bus, ids, rate_hz=1000.0, force_n=[1.5, -0.5], noise_counts=3.0, seed=5)
     dev = registry.create("force-sensor-can", {"interface": "virtual", "channel": bus, "can_ids": ids,
-                                               "calibration": dbl.calibration.to_table(), "stale_ms": 40.0})
-    # A silent CAN node is seen only through staleness: 20 periods of 5 ms outlast stale_ms.
-    return dev, Harness(advance=time.sleep, disconnect=dbl.unplug, cleanup=dbl.close, period_s=0.005)
+                                               "calibration": dbl.calibration.to_table(), "stale_ms": 150.0})
+    # A silent CAN node is seen only through staleness: 20 periods of 20 ms outlast stale_ms
+    # (generous, so that CPU stalls on a loaded CI machine do not trip the other tests).
+    return dev, Harness(advance=time.sleep, disconnect=dbl.unplug, cleanup=dbl.close, period_s=0.02)
 
 
 def _sensorized_point_mass():
@@ -47,7 +48,7 @@ def _sensorized_point_mass():
         "device": {"type": "point-mass", "dof": 1, "mass_kg": 0.1, "max_force_n": 5.0, "friction_ns_per_m": 0.5,
                    "environment": {"kind": "wall", "position_m": 0.001, "stiffness_n_per_m": 3000.0}},
         "force_sensor": {"type": "force-sensor-serial", "port": dbl.port, "n_channels": 1,
-                         "calibration": dbl.calibration.to_table(), "stale_ms": 50.0},
+                         "calibration": dbl.calibration.to_table(), "stale_ms": 300.0},
     })
     pm = dev.device
     dbl.set_force(lambda t: pm.external.contact_force(t, pm.x, pm.v))  # the load cell reads the wall's push

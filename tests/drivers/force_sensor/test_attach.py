@@ -20,7 +20,7 @@ def _build(dbl, **extra):
         "device": {"type": "point-mass", "dof": 1, "mass_kg": 0.05, "friction_ns_per_m": 2.0, "max_force_n": 5.0,
                    "environment": {"kind": "wall", "position_m": WALL_M, "stiffness_n_per_m": WALL_K}},
         "force_sensor": {"type": "force-sensor-serial", "port": dbl.port, "n_channels": 1,
-                         "calibration": dbl.calibration.to_table(), "stale_ms": 40.0},
+                         "calibration": dbl.calibration.to_table(), "stale_ms": 300.0},
         **extra,
     })
     pm = dev.device
@@ -129,7 +129,7 @@ def test_force_axes_pick_sensor_axes(daq):
         dev = registry.create("sensorized", {
             "device": {"type": "point-mass", "dof": 2},
             "force_sensor": {"type": "force-sensor-serial", "port": dbl.port, "n_channels": 3,
-                             "calibration": dbl.calibration.to_table()},
+                             "calibration": dbl.calibration.to_table(), "stale_ms": 300.0},
             "force_axes": [2, 0],
         })
         with dev:

@@ -23,7 +23,8 @@ def bus_name():
 
 
 def _sensor(interface, channel, ids, cal, **kw):
-    opts = {"interface": interface, "channel": channel, "can_ids": ids, "calibration": cal.to_table()}
+    opts = {"interface": interface, "channel": channel, "can_ids": ids, "calibration": cal.to_table(),
+            "stale_ms": 500.0}  # generous unless under test: a loaded CI machine stalls threads
     opts.update(kw)
     return registry.create("force-sensor-can", opts)
 

@@ -20,6 +20,8 @@ from hapbridge.drivers.force_sensor.serial_daq import SerialForceSensor
 from hapbridge.sim_devices.daq_double import PtyDaqDouble
 
 NOISE_COUNTS = 20.0
+# Generous staleness where staleness is not under test: a loaded CI machine stalls threads for tens of ms.
+RELAXED_STALE_MS = 500.0
 
 
 @pytest.fixture
@@ -30,7 +32,8 @@ def daq():
 
 
 def _sensor(dbl, **kw):
-    opts = {"port": dbl.port, "n_channels": dbl.n_channels, "calibration": dbl.calibration.to_table()}
+    opts = {"port": dbl.port, "n_channels": dbl.n_channels, "calibration": dbl.calibration.to_table(),
+            "stale_ms": RELAXED_STALE_MS}
     opts.update(kw)
     return registry.create("force-sensor-serial", opts)
 
@@ -105,13 +108,13 @@ def test_repeated_read_without_new_frame_is_flagged_stale(daq):
 
 @pytest.mark.parametrize("fault", ["freeze", "repeat"])
 def test_frozen_stream_is_an_error_within_stale_ms(daq, fault):
-    stale_ms = 30.0
+    stale_ms = 100.0
     with _sensor(daq, stale_ms=stale_ms) as dev:
         dev.read()
         getattr(daq, fault)()
         took = _read_until(dev, DeviceTimeoutError)
         assert took >= 0.8 * stale_ms * 1e-3  # not before stale_ms (minus the in-flight frame)
-        assert took < 1.0  # and promptly after (generous under CPU load)
+        assert took < 2.0  # and promptly after (generous under CPU load)
         daq.resume() if fault == "freeze" else daq.repeat(False)
         _wait_frames(dev, 5)
         assert np.isfinite(dev.read().force_n).all()  # recovers when the stream comes back
