@@ -10,6 +10,10 @@
   the environment;
 - channel: :class:`~hapbridge.control.tdpc.Channel` (weights (3.30), (3.31),
   observers, PCs, slave PD, energy);
+- velocities: the plant's, or (``velocity_filter_rad_per_s > 0`` in
+  ``[masters]`` / ``[slaves]``) differentiated positions through a first-order
+  low-pass, as in the thesis' experiments; the ports, and so the channel
+  energy, see the filtered velocity;
 - delays: sample-accurate delay lines indexed by the receiver,
   ``x(t - T(t))`` linearly interpolated between the 1 kHz samples
   (:func:`~hapbridge.bridge.delay.delay_lookup_indices`, the vectorised form
@@ -46,6 +50,7 @@ from typing import Any, Mapping
 import numpy as np
 
 from ..control import tdpc
+from ..control.filters import DifferentiatingLowPass
 from ..drivers.errors import ConfigError
 from ..sim_devices.models import make_environment, make_operator
 from ..sim_devices.point_mass import PointMassPlant
@@ -85,6 +90,10 @@ class TdpcScenario:
     environment_cfg : dict
         Environment table (one wall model is built per slave).
     kp, kd : tuple of float, shape (n_s,)
+    filter_m, filter_s : float
+        Velocity-filter cutoff (rad/s) of the masters / slaves; 0 = the plant's
+        velocity, > 0 = differentiated positions through ``w_c/(s + w_c)``
+        (the thesis' experiments, section 3.3.2).
     weights : WeightCheck
     warnings : tuple of str
     """
@@ -114,6 +123,8 @@ class TdpcScenario:
     kp: tuple
     kd: tuple
     weights: tdpc.WeightCheck
+    filter_m: float = 0.0
+    filter_s: float = 0.0
     title: str = ""
     warnings: tuple = field(default=())
 
@@ -220,6 +231,7 @@ def load_scenario(data: Mapping[str, Any], *, source: str | Path | None = None,
     if len(op_cfgs) != n_m:
         raise ConfigError("masters.operator", op_raw, f"must be one table or a list of {n_m} tables")
     operators = tuple(make_operator(c, base_dir=base_dir, key="masters.operator") for c in op_cfgs)
+    filter_m = masters.number("velocity_filter_rad_per_s", 0.0, nonneg=True)
     masters.reject_unknown()
 
     mass_s = tuple(slaves.per_item("mass_kg", n_s, 0.1, positive=True))
@@ -229,6 +241,7 @@ def load_scenario(data: Mapping[str, Any], *, source: str | Path | None = None,
     kp = tuple(sc.per_item("p_n_per_m", n_s, 370.0, nonneg=True))
     kd = tuple(sc.per_item("d_ns_per_m", n_s, 2.5, nonneg=True))
     sc.reject_unknown()
+    filter_s = slaves.number("velocity_filter_rad_per_s", 0.0, nonneg=True)
     slaves.reject_unknown()
 
     env_cfg = dict(root.raw("environment", {"kind": "free"}))
@@ -243,6 +256,7 @@ def load_scenario(data: Mapping[str, Any], *, source: str | Path | None = None,
         b_m=b_m, b_s=b_s, eps=eps, weights_condition=condition, alpha_v=alpha_v, alpha_f=alpha_f,
         delay_fwd=fwd, delay_bwd=bwd, mass_m=mass_m, mass_s=mass_s, friction_m=fric_m, friction_s=fric_s,
         x0_m=x0_m, x0_s=x0_s, operators=operators, environment_cfg=env_cfg, kp=kp, kd=kd, weights=check,
+        filter_m=filter_m, filter_s=filter_s,
         title=title, warnings=tuple(warnings),
     )
 
@@ -308,12 +322,14 @@ def simulate(sc: TdpcScenario, *, progress: Progress | None = None) -> SimResult
     zero_s = [0.0] * n_s
     step_channel = ch.step
     step_plant = plant.step
+    filt_m = [DifferentiatingLowPass(sc.filter_m, dt).step for _ in range(n_m)] if sc.filter_m > 0 else None
+    filt_s = [DifferentiatingLowPass(sc.filter_s, dt).step for _ in range(n_s)] if sc.filter_s > 0 else None
     t0 = time.perf_counter()
     for k in range(steps):
         x_m = xs_all[:n_m]
-        v_m = vs_all[:n_m]
         x_s = xs_all[n_m:]
-        v_s = vs_all[n_m:]
+        v_m = vs_all[:n_m] if filt_m is None else [f(x) for f, x in zip(filt_m, x_m)]
+        v_s = vs_all[n_m:] if filt_s is None else [f(x) for f, x in zip(filt_s, x_s)]
         if k:
             i0, w = fi0[k], fw[k]
             if w == 0.0:

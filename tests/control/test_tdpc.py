@@ -181,3 +181,14 @@ def test_channel_energy_nonnegative_for_arbitrary_port_signals(n_m, n_s):
     assert e.min() >= -1e-12
     e0, _, _, _ = _random_channel_run(np.random.default_rng(n_m * 10 + n_s), n_m, n_s, "none", None, steps=1500)
     assert e0.min() < -1e-3
+
+
+@settings(max_examples=300, deadline=None)
+@given(v_m=small.filter(lambda v: abs(v) > 1e-6), f_mc=finite, b=b_vals)
+def test_master_feels_damping_when_returned_force_is_small(v_m, f_mc, b):
+    # tdpc.md: with eps = 0 the master PO is negative iff |f_mc + b v_m| < sqrt(2) b |v_m|
+    mp = tdpc.MasterPort(b, 0.0, "switching")
+    mp.step(v_m, f_mc, 0.001)
+    lhs, rhs = abs(f_mc + b * v_m), math.sqrt(2) * b * abs(v_m)
+    if abs(lhs - rhs) > 1e-9 * (1 + rhs + abs(f_mc)):
+        assert mp.active == (lhs < rhs)
