@@ -291,7 +291,10 @@ class OmniDevice(HapticDevice):
         lib.hdMakeCurrentDevice(hhd)
         lib.check("hdMakeCurrentDevice")
         self.model = lib.get_string(hd.HD_DEVICE_MODEL_TYPE, "hdGetString(HD_DEVICE_MODEL_TYPE)")
-        self.serial_number = lib.get_string(hd.HD_DEVICE_SERIAL_NUMBER, "hdGetString(HD_DEVICE_SERIAL_NUMBER)")
+        try:  # informative only; not every model or driver version reports it
+            self.serial_number = lib.get_string(hd.HD_DEVICE_SERIAL_NUMBER, "hdGetString(HD_DEVICE_SERIAL_NUMBER)")
+        except DeviceFaultError:
+            self.serial_number = ""
         self.nominal_max_force_n = lib.get_double(hd.HD_NOMINAL_MAX_FORCE, "hdGetDoublev(HD_NOMINAL_MAX_FORCE)")
         if not (math.isfinite(self.nominal_max_force_n) and self.nominal_max_force_n > 0):
             raise DeviceFaultError(f"HD_NOMINAL_MAX_FORCE is {self.nominal_max_force_n!r} N; refusing to command forces")
@@ -418,6 +421,7 @@ class OmniDevice(HapticDevice):
         device = weakref.ref(self)
 
         def servo_tick(_user_data):
+            begun = False
             try:
                 if pin[0] != 1:
                     if pin[0] == 0:
@@ -427,6 +431,7 @@ class OmniDevice(HapticDevice):
                         gil_release(pin[1])
                         pin[0] = 3
                 begin(hhd)
+                begun = True
                 clock_gettime(_CLOCK_MONOTONIC, stamp_p)
                 get_d(POS, pos)
                 get_d(VEL, vel)
@@ -440,6 +445,7 @@ class OmniDevice(HapticDevice):
                     memmove(a_pub, a_scratch, size_state)
                     unlock()
                 set_d(FORCE, cmd)
+                begun = False
                 end(hhd)
                 info = get_error()
                 if info.errorCode:
@@ -453,6 +459,12 @@ class OmniDevice(HapticDevice):
                             break
             except BaseException as exc:  # never let an exception unschedule us silently
                 memmove(a_cmd, a_zero, size_force)
+                if begun:  # close the frame with zero force, or libHD's frame state is left open
+                    try:
+                        set_d(FORCE, cmd)
+                        end(hhd)
+                    except BaseException:
+                        pass
                 dev = device()
                 if dev is not None and dev._callback_exc is None:
                     dev._callback_exc = exc

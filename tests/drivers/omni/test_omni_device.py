@@ -353,3 +353,20 @@ def test_is_a_haptic_device():
     from hapbridge.drivers import registry
 
     assert registry.device_class("phantom-omni") is OmniDevice
+
+
+def test_an_exception_inside_the_servo_callback_is_a_fault_with_zero_force(stub, make_device, monkeypatch):
+    import hapbridge.drivers.omni.device as omni_device
+
+    def broken_clock(*_args):
+        raise ZeroDivisionError("a bug in the callback")
+
+    monkeypatch.setattr(omni_device, "_clock_gettime", broken_clock)  # bound into the callback at open()
+    dev = make_device()
+    with pytest.raises(DeviceFaultError, match="servo callback raised ZeroDivisionError"):
+        dev.open()
+    assert isinstance(dev._callback_exc, ZeroDivisionError)
+    np.testing.assert_array_equal(stub.applied_force_n(), 0.0)
+    # the callback closed its frame: begin and end calls pair up
+    assert stub.calls("hdBeginFrame") == stub.calls("hdEndFrame") >= 1
+    assert_cleaned_up(stub)

@@ -112,3 +112,27 @@ def test_a_library_that_is_not_libhd_is_refused():
         pytest.skip("no libm.so.6 at a known path to stand in for a wrong library")
     with pytest.raises(DeviceNotFoundError, match="not a usable libHD: it lacks hdInitDevice"):
         hd.LibHD(libm)
+
+
+def test_synchronous_callback_runs_on_the_servo_thread_until_done(stub, stub_path):
+    import threading
+
+    lib = hd.LibHD(stub_path)
+    h = lib.hdInitDevice(None)
+    lib.hdStartScheduler()
+    calls = []
+
+    def cb(_data):
+        calls.append(threading.get_ident())
+        return hd.HD_CALLBACK_DONE if len(calls) == 3 else hd.HD_CALLBACK_CONTINUE
+
+    fn = hd.HDSchedulerCallback(cb)
+    try:
+        lib.hdScheduleSynchronous(fn, None, hd.HD_DEFAULT_SCHEDULER_PRIORITY)
+        lib.check("hdScheduleSynchronous")
+    finally:
+        lib.hdStopScheduler()
+        lib.hdDisableDevice(h)
+    assert len(calls) == 3  # returned only once the callback said DONE
+    assert threading.get_ident() not in calls  # it ran on the servo thread
+    assert stub.scheduled_count() == 0
