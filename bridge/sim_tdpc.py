@@ -277,6 +277,12 @@ class SimResult:
 
 MASTER_SIGNALS = ("x_m", "v_m", "f_m", "f_mc", "f_pc", "p_obs_m", "active_m", "diss_m")
 SLAVE_SIGNALS = ("x_s", "v_s", "f_s", "v_sc", "v_pc", "x_cmd", "p_obs_s", "active_s", "diss_s", "f_e", "f_tent")
+# recorded in the loop; the rest are derived afterwards from them:
+#   f_m = f_mc + f_pc, diss = cumulative sum of v_m f_pc dt (resp. v_pc f_s dt),
+#   f_tent = f_s + K_d v_pc (exact in every mode: switching f_s = f_tent/(1 + K_d/b)
+#   with v_pc = f_s/b; conventional f_s = f_tent - K_d v_pc; none v_pc = 0), f_e from x_s, v_s.
+_LOOP_M = ("x_m", "v_m", "f_mc", "f_pc", "p_obs_m", "active_m")
+_LOOP_S = ("x_s", "v_s", "f_s", "v_sc", "v_pc", "x_cmd", "p_obs_s", "active_s")
 
 
 def simulate(sc: TdpcScenario, *, progress: Progress | None = None) -> SimResult:
@@ -309,9 +315,9 @@ def simulate(sc: TdpcScenario, *, progress: Progress | None = None) -> SimResult
     # copies; turned into arrays at the end).
     h_vm: list[list[float]] = []
     h_fs: list[list[float]] = []
-    rec: dict[str, list] = {key: [] for key in MASTER_SIGNALS + SLAVE_SIGNALS if key != "f_e"}
-    r_xm, r_vm, r_fm, r_fmc, r_fpc, r_pm, r_am, r_dm = (rec[k] for k in MASTER_SIGNALS)
-    r_xs, r_vs, r_fs, r_vsc, r_vpc, r_xc, r_ps, r_as, r_ds, r_ft = (rec[k] for k in SLAVE_SIGNALS if k != "f_e")
+    rec: dict[str, list] = {key: [] for key in _LOOP_M + _LOOP_S}
+    r_xm, r_vm, r_fmc, r_fpc, r_pm, r_am = (rec[k] for k in _LOOP_M)
+    r_xs, r_vs, r_fs, r_vsc, r_vpc, r_xc, r_ps, r_as = (rec[k] for k in _LOOP_S)
     energy: list[float] = []
     power: list[float] = []
     xs_all, vs_all = plant.x, plant.v
@@ -344,7 +350,6 @@ def simulate(sc: TdpcScenario, *, progress: Progress | None = None) -> SimResult
         else:
             vd, fd = zero_m, zero_s        # nothing has arrived yet
         f_m, f_s = step_channel(v_m, fd, x_s, v_s, vd, dt)
-        f_m = f_m[:]
         f_s = f_s[:]
         h_vm.append(v_m)
         h_fs.append(f_s)
@@ -359,12 +364,10 @@ def simulate(sc: TdpcScenario, *, progress: Progress | None = None) -> SimResult
                 first_bad = k * dt
         r_xm.append(x_m)
         r_vm.append(v_m)
-        r_fm.append(f_m)
         r_fmc.append(ch.f_mc[:])
         r_fpc.append(ch.f_pc[:])
         r_pm.append(ch.p_obs_m[:])
         r_am.append(ch.active_m[:])
-        r_dm.append(ch.dissipated_m_j[:])
         r_xs.append(x_s)
         r_vs.append(v_s)
         r_fs.append(f_s)
@@ -373,8 +376,6 @@ def simulate(sc: TdpcScenario, *, progress: Progress | None = None) -> SimResult
         r_xc.append(ch.x_cmd[:])
         r_ps.append(ch.p_obs_s[:])
         r_as.append(ch.active_s[:])
-        r_ds.append(ch.dissipated_s_j[:])
-        r_ft.append(ch.f_tent[:])
         energy.append(ch.energy_j)
         power.append(ch.power_w)
         step_plant(u)
@@ -388,6 +389,11 @@ def simulate(sc: TdpcScenario, *, progress: Progress | None = None) -> SimResult
     for key, rows in rec.items():
         n = n_m if key in MASTER_SIGNALS else n_s
         signals[key] = np.array(rows, dtype=float).reshape(steps, n).T.copy()
+    with np.errstate(all="ignore"):
+        signals["f_m"] = signals["f_mc"] + signals["f_pc"]
+        signals["diss_m"] = np.cumsum(signals["v_m"] * signals["f_pc"], axis=1) * dt
+        signals["diss_s"] = np.cumsum(signals["v_pc"] * signals["f_s"], axis=1) * dt
+        signals["f_tent"] = signals["f_s"] + np.asarray(sc.kd)[:, None] * signals["v_pc"]
     with np.errstate(all="ignore"):
         signals["f_e"] = np.vstack([_contact_force(w, signals["x_s"][j], signals["v_s"][j])
                                     for j, w in enumerate(walls)])

@@ -31,6 +31,16 @@ def _run(data, **over):
     return sc, res, sim_tdpc.summarize(sc, res)
 
 
+_CACHE = {}
+
+
+def _run_shipped(name, controller):
+    """A shipped case with a controller, run once per test session (read-only results)."""
+    if (name, controller) not in _CACHE:
+        _CACHE[name, controller] = _run(_data(name), controller=controller)
+    return _CACHE[name, controller]
+
+
 # --- CLI -----------------------------------------------------------------------
 
 
@@ -153,12 +163,12 @@ def test_reproduction(name):
     shipped = data["channel"]["controller"]
     x_w = data["environment"]["position_m"]
     # without PCs: the energy goes negative and the contact oscillates
-    _, _, s0 = _run(data, controller="none")
+    _, _, s0 = _run_shipped(name, "none")
     assert s0["channel_energy_min_j"] < -1e-4
     for sl in s0["slaves"]:
         assert sl["contact_force_last_quarter_std_n"] > 0.1 or sl["contact_transitions"] > 10
     # with the switching PCs: E >= 0 throughout, contact bounded near the wall
-    sc, res, s1 = _run(data, controller="tdpc-switching")
+    sc, res, s1 = _run_shipped(name, "tdpc-switching")
     assert s1["nonfinite_values"] == 0
     assert s1["channel_energy_min_j"] >= -1e-9
     assert np.all(res.signals["energy_j"] >= -1e-9)
@@ -172,7 +182,7 @@ def test_reproduction(name):
 
 
 def test_ramp_case_slaves_settle_at_the_wall():
-    _, res, s = _run(_data("table3_2_case1"))
+    _, res, s = _run_shipped("table3_2_case1", "tdpc-switching")
     for j, sl in enumerate(s["slaves"]):
         assert sl["position_final_m"] == pytest.approx(0.5, abs=1e-3)
         assert sl["contact_force_last_quarter_std_n"] < 1e-3
@@ -182,8 +192,8 @@ def test_ramp_case_slaves_settle_at_the_wall():
 
 @pytest.mark.parametrize("name", ["table3_4_case1", "table3_4_case2"])
 def test_conventional_division_hazard_near_zero_velocity(name):
-    _, res, s = _run(_data(name), controller="tdpc-conventional")
-    _, _, sw = _run(_data(name), controller="tdpc-switching")
+    _, res, s = _run_shipped(name, "tdpc-conventional")
+    _, _, sw = _run_shipped(name, "tdpc-switching")
     for m, msw in zip(s["masters"], sw["masters"]):
         # dividing the observer by a velocity close to zero: an equivalent
         # damping thousands of times b, where the switching PC is exactly b
