@@ -76,7 +76,7 @@ def run(quick: bool) -> dict:
         py = step_cost_us(n_m, n_s, False, steps if n_m * n_s <= 64 else steps // 10)
         np_ = step_cost_us(n_m, n_s, True, steps)
         costs[f"{n_m}x{n_s}"] = {"scalar_us": round(py, 3), "numpy_us": round(np_, 3),
-                                 "default_path": "numpy" if n_m * n_s > 16 else "scalar"}
+                                 "default_path": "numpy" if n_m * n_s >= tdpc.VECTORISE_FROM_PAIRS else "scalar"}
         print(f"   {n_m}x{n_s}: scalar {py:8.2f} us   numpy {np_:8.2f} us", flush=True)
     duration = 4.0 if quick else 20.0
     rt_bare = realtime(duration, outputs=False)

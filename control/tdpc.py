@@ -64,6 +64,9 @@ from ..drivers.errors import ConfigError
 MODES = ("none", "switching", "conventional")
 """Passivity-controller modes of a port."""
 
+VECTORISE_FROM_PAIRS = 256
+"""Channels with at least this many master-slave pairs use the numpy path by default."""
+
 
 # --- formulas ------------------------------------------------------------------
 
@@ -446,7 +449,7 @@ class Channel:
     p_n_per_m, d_ns_per_m : float or array_like, shape (n_s,)
         Slave PD gains.
     vectorised : bool, optional
-        Use the numpy path (default: when ``n_m * n_s > 16``). Both paths
+        Use the numpy path (default: when ``n_m * n_s >= VECTORISE_FROM_PAIRS``). Both paths
         implement the same formulas; the scalar path is faster for small n.
 
     Attributes (after :meth:`step`, lists or arrays)
@@ -478,7 +481,9 @@ class Channel:
         self.b_m, self.b_s, self.kp, self.kd = bm, bs, kp, kd
         self.eps = float(eps)
         self.mode = mode
-        self.vectorised = (n_m * n_s > 16) if vectorised is None else bool(vectorised)
+        # numpy's per-call overhead (~1 us per operation) beats CPython's per-pair
+        # cost (~0.2 us) only for large channels; see bench/bench_tdpc.py.
+        self.vectorised = (n_m * n_s >= VECTORISE_FROM_PAIRS) if vectorised is None else bool(vectorised)
         # scalar-path copies as plain lists
         self._av = av.tolist()
         self._af = af.tolist()

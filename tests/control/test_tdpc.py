@@ -192,3 +192,23 @@ def test_master_feels_damping_when_returned_force_is_small(v_m, f_mc, b):
     lhs, rhs = abs(f_mc + b * v_m), math.sqrt(2) * b * abs(v_m)
     if abs(lhs - rhs) > 1e-9 * (1 + rhs + abs(f_mc)):
         assert mp.active == (lhs < rhs)
+
+
+@pytest.mark.parametrize("vectorised", [False, True])
+def test_per_pair_delayed_inputs_match_shared_delay(vectorised):
+    rng = np.random.default_rng(7)
+    n_m, n_s = 2, 3
+    av = [[0.3, 0.3], [0.4, 0.4], [0.5, 0.5]]
+    af = [[0.3, 0.3, 0.4], [0.4, 0.5, 0.5]]
+    a = tdpc.Channel(av, af, eps=1.0, vectorised=vectorised)
+    b = tdpc.Channel(av, af, eps=1.0, vectorised=vectorised)
+    for _ in range(50):
+        vm, fd, xs, vs, vd = (rng.normal(size=n) for n in (n_m, n_s, n_s, n_s, n_m))
+        fa = a.step(list(vm), list(fd), list(xs), list(vs), list(vd), 0.001)
+        fb = b.step(list(vm), [list(fd)] * n_m, list(xs), list(vs), [list(vd)] * n_s, 0.001)
+        np.testing.assert_allclose(np.concatenate(fa), np.concatenate(fb), rtol=1e-12)
+    assert a.energy_j == pytest.approx(b.energy_j, rel=1e-12)
+    # a per-pair matrix really is per pair: slave 1 sees master 2 zeroed
+    c = tdpc.Channel([[0.5, 0.5]], [[1.0], [1.0]], mode="none", vectorised=vectorised)
+    c.step([0.0, 0.0], [[0.0], [0.0]], [0.0], [0.0], [[1.0, 0.0]], 0.001)
+    assert c.v_sc[0] == pytest.approx(0.5)
