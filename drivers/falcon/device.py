@@ -257,7 +257,7 @@ class FalconDevice(HapticDevice):
         assembler = P.PacketAssembler()
         for _ in range(self.probe_cycles):
             transport.write(P.encode_command((0, 0, 0), P.LED_RED))
-            deadline = time.monotonic() + self.reply_timeout_s
+            deadline = time.monotonic() + 2.0 * self.reply_timeout_s
             while time.monotonic() < deadline:
                 if assembler.feed(transport.read(64, deadline - time.monotonic())):
                     return True

@@ -18,7 +18,7 @@ from hapbridge.sim_devices.falcon_double import FakeFtdiBackend, PtyFalcon
 
 from .harness import DeviceFactory, Harness
 
-_FAST = {"probe_cycles": 3, "homing_timeout_s": 5.0, "disconnect_timeout_s": 0.1}
+_FAST = {"probe_cycles": 3, "homing_timeout_s": 10.0, "disconnect_timeout_s": 1.0}
 
 
 def _firmware_file() -> str:

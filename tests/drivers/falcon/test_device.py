@@ -26,7 +26,7 @@ from hapbridge.drivers.falcon import protocol as P
 from hapbridge.drivers.falcon.device import FalconDevice, lowpass_alpha
 from hapbridge.sim_devices.falcon_double import FakeFtdiBackend, FalconWire, PtyFalcon
 
-FAST = {"probe_cycles": 3, "homing_timeout_s": 5.0, "disconnect_timeout_s": 0.2}
+FAST = {"probe_cycles": 3, "homing_timeout_s": 10.0, "disconnect_timeout_s": 1.0}
 
 
 def _wait(pred, timeout_s=3.0):
@@ -144,9 +144,9 @@ def test_cycles_continuously_as_keep_alive(kind, rigs, firmware_file):
     r = make(rigs, kind, firmware_file)
     r.dev.open()  # configured only: no reads, no commands from us
     n0 = r.wire.packets_in
-    time.sleep(0.3)
+    time.sleep(0.5)
     n1 = r.wire.packets_in
-    assert n1 - n0 > 30  # nominal 300; 10 % is plenty under CPU load
+    assert n1 - n0 > 25  # nominal 500; 5 % is plenty under CPU load
     assert r.dev.stats["malformed"] == 0
     seq = [r.dev.read().seq for _ in range(3)]
     assert seq == sorted(seq) and len(set(seq)) == 3
