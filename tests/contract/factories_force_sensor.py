@@ -36,10 +36,10 @@ def _can_virtual():
     ids = [0x180, 0x181]
     dbl = CanAmplifierDouble("virtual", bus, ids, rate_hz=1000.0, force_n=[1.5, -0.5], noise_counts=3.0, seed=5)
     dev = registry.create("force-sensor-can", {"interface": "virtual", "channel": bus, "can_ids": ids,
-                                               "calibration": dbl.calibration.to_table(), "stale_ms": 150.0})
-    # A silent CAN node is seen only through staleness: 20 periods of 20 ms outlast stale_ms
-    # (generous, so that CPU stalls on a loaded CI machine do not trip the other tests).
-    return dev, Harness(advance=time.sleep, disconnect=dbl.unplug, cleanup=dbl.close, period_s=0.02)
+                                               "calibration": dbl.calibration.to_table(), "stale_ms": 500.0})
+    # A silent CAN node is seen only through staleness: 20 periods of 30 ms outlast stale_ms, which is
+    # generous so that CPU stalls on a loaded CI machine (150 ms seen) do not trip the other tests.
+    return dev, Harness(advance=time.sleep, disconnect=dbl.unplug, cleanup=dbl.close, period_s=0.03)
 
 
 def _sensorized_point_mass():
