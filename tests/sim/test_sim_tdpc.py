@@ -346,3 +346,20 @@ def test_nonfinite_run_is_reported_not_hidden(tmp_path, capsys):
     s = json.loads((tmp_path / "o" / "summary.json").read_text())
     assert s["nonfinite_values"] > 0 and 0 < s["first_nonfinite_s"] < 1.0
     assert (tmp_path / "o" / "energy.png").exists()
+
+
+def test_trace_delay_file_next_to_the_scenario(tmp_path):
+    t = np.arange(0, 3.01, 0.01)
+    (tmp_path / "delay.csv").write_text("t_s,delay_s\n" + "".join(f"{a:.3f},{0.1 + 0.05 * math.sin(3 * a):.6f}\n"
+                                                                  for a in t))
+    data = copy.deepcopy(_data("table3_4_case1"))
+    data["channel"]["delay"]["forward"] = {"kind": "trace", "file": "delay.csv"}
+    p = _write(tmp_path, data)
+    rc = cli.main(["sim", str(p), "--out", str(tmp_path / "o"), "--duration", "2.0", "--no-figures", "--no-rrd"])
+    assert rc == 0
+    s = json.loads((tmp_path / "o" / "summary.json").read_text())
+    assert s["delay"]["forward"]["kind"] == "trace" and s["delay"]["forward"]["rows"] == len(t)
+    assert s["channel_energy_min_j"] >= -1e-9
+    # a trace whose rate exceeds eps is refused for the switching controller
+    (tmp_path / "delay.csv").write_text("0,0.1\n0.1,0.4\n")
+    assert cli.main(["sim", str(p), "--out", str(tmp_path / "o2"), "--duration", "0.5"]) == 2
