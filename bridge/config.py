@@ -80,6 +80,10 @@ class LoopConfig:
         CPU to pin the loop thread to; -1 leaves affinity alone.
     duration_s : float
         Stop after this long; 0 runs until stopped.
+    wait_peer_s : float
+        Wait up to this long for the link's peer before opening the devices
+        and starting the loop (0: start at once). The loop starts in the safe
+        state either way.
     """
 
     rate_hz: float = 1000.0
@@ -87,6 +91,7 @@ class LoopConfig:
     priority: int = 0
     cpu: int = -1
     duration_s: float = 0.0
+    wait_peer_s: float = 10.0
 
     @property
     def period_ns(self) -> int:
@@ -322,7 +327,7 @@ def parse_site_config(data: Mapping[str, Any], *, source: Path | None = None,
         d = overrides["duration_s"]
         if not (isinstance(d, (int, float)) and math.isfinite(d) and d >= 0):
             raise ConfigError("--duration", d, "must be a finite number >= 0")
-        loop = LoopConfig(loop.rate_hz, loop.spin_us, loop.priority, loop.cpu, float(d))
+        loop = LoopConfig(loop.rate_hz, loop.spin_us, loop.priority, loop.cpu, float(d), loop.wait_peer_s)
 
     dev_list = root.raw("devices", required=True)
     if not isinstance(dev_list, list) or not dev_list:
@@ -402,8 +407,9 @@ def _parse_loop(t: Table) -> LoopConfig:
     prio = t.integer("priority", 0, minimum=0, maximum=99)
     cpu = t.integer("cpu", -1, minimum=-1)
     dur = t.number("duration_s", 0.0, nonneg=True)
+    wait = t.number("wait_peer_s", 10.0, nonneg=True)
     t.reject_unknown()
-    return LoopConfig(rate, spin, prio, cpu, dur)
+    return LoopConfig(rate, spin, prio, cpu, dur, wait)
 
 
 def _parse_controller(t: Table, role: str, n_local: int) -> ControllerConfig:

@@ -114,32 +114,21 @@ def main(cfg: SiteConfig, *, stop_event: threading.Event | None = None, quiet: b
                 raise ConfigError("controller.eps", cfg.controller.eps, msg)
             warnings.append(msg)
 
+    # Build (and so validate) every device now; open them only once the peer is
+    # there, so that both sites' devices -- and the operator models of the
+    # doubles -- start together.
     devices = []
-    try:
-        for i, d in enumerate(cfg.devices):
-            try:
-                dev = registry.create(d.type, d.options)
-            except ConfigError as exc:
-                raise ConfigError(f"devices[{i}].options ({d.name})", exc.value, f"{exc.key}: {exc.rule}") from None
-            dev.open()
-            devices.append(dev)
-        for dev in devices:
-            dev.activate()
-    except BaseException:
-        for dev in devices:
-            dev.close()
-        raise
+    for i, d in enumerate(cfg.devices):
+        try:
+            devices.append(registry.create(d.type, d.options))
+        except ConfigError as exc:
+            raise ConfigError(f"devices[{i}].options ({d.name})", exc.value, f"{exc.key}: {exc.rule}") from None
 
     link_cfg = dict(cfg.link)
     link_cfg.setdefault("session_id", cfg.session)
     from .links import make_link
 
-    try:
-        link = make_link(link_cfg, role=cfg.role)
-    except BaseException:
-        for dev in devices:
-            dev.close()
-        raise
+    link = make_link(link_cfg, role=cfg.role)
     outbox = Outbox()
     site = Site(cfg, devices, outbox, delay_profile=profile, clock_sync=_make_clock_sync())
     link.set_handler(site.on_frame)
@@ -161,7 +150,8 @@ def main(cfg: SiteConfig, *, stop_event: threading.Event | None = None, quiet: b
 
         control = ControlServer(cfg.control_socket, on_stop, lambda: {
             "role": cfg.role, "steps": site.steps, "safe": site.sup.safe,
-            "watchdog_trips": site.sup.watchdog_trips, "connected": link.connected()})
+            "watchdog_trips": site.sup.watchdog_trips, "connected": link.connected(),
+            "remote": list(site.remote), "local_energy_j": site.energy_j})
         control.start()
         if install_signals and threading.current_thread() is threading.main_thread():
             for sig in (signal.SIGINT, signal.SIGTERM):
@@ -169,6 +159,15 @@ def main(cfg: SiteConfig, *, stop_event: threading.Event | None = None, quiet: b
         link.open()
         sender.start()
         monitor.start()
+        t_wait = time.monotonic() + cfg.loop.wait_peer_s
+        while not stop.is_set() and not link.connected() and time.monotonic() < t_wait:
+            time.sleep(0.02)
+        if not link.connected() and cfg.loop.wait_peer_s > 0 and not stop.is_set():
+            warnings.append(f"no peer after {cfg.loop.wait_peer_s:g} s (loop.wait_peer_s); starting in the safe state")
+        for dev in devices:
+            dev.open()
+        for dev in devices:
+            dev.activate()
         for w in warnings:
             print(f"hapbridge run ({cfg.role}): warning: {w}", file=sys.stderr)
         site.sup.event(time.perf_counter_ns(), "start", f"{cfg.role} site, {cfg.n_local} port(s), link {link_cfg['kind']}")
@@ -252,7 +251,8 @@ def main(cfg: SiteConfig, *, stop_event: threading.Event | None = None, quiet: b
         "rejected_reasons": {k: v for k, v in rej.items() if v},
         "lost": site.seq_in.lost, "reordered": site.seq_in.reordered, "duplicates": site.seq_in.duplicates,
         "accepted": site.seq_in.accepted, "inbox_dropped": site.inbox_dropped, "outbox_dropped": outbox.dropped,
-        "pings_answered": site.pings_answered, "pongs": site.pongs, "peer_bye": site.bye_seen,
+        "pings_sent": site.ping_seq, "pings_answered": site.pings_answered, "pongs": site.pongs,
+        "peer_bye": site.bye_seen,
         "link_stats": link_stats,
     }
     clock_d = {"offset_us": site.offset_ns * 1e-3 if site.offset_valid else None,

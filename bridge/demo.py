@@ -185,13 +185,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def main(out: Path, *, duration_s: float = 10.0, link: str = "tcp", delay_ms: float = 0.0,
-         rerun: str = "save", quiet: bool = False) -> dict:
+         rerun: str = "save", quiet: bool = False, watchdog_ms: float = 100.0) -> dict:
     """Run the demo (see the module docstring) and return the audit result plus both stats."""
     if not (duration_s > 0 and duration_s <= 3600):
         raise ConfigError("--duration", duration_s, "must be > 0 and <= 3600 s")
     out = Path(out).resolve()
     sock_dir = out if len(str(out)) < 80 else Path(tempfile.mkdtemp(prefix="hb-"))
-    m_cfg, s_cfg = site_configs(out, link=link, delay_ms=delay_ms, rerun=rerun, socket_dir=sock_dir)
+    m_cfg, s_cfg = site_configs(out, link=link, delay_ms=delay_ms, rerun=rerun, socket_dir=sock_dir,
+                                watchdog_ms=watchdog_ms)
     say = (lambda *a: None) if quiet else (lambda *a: print(*a, flush=True))
     say(f"demo: starting the master and slave sites ({link}, emulated delay {delay_ms:g} ms each way) -> {out}")
     master = SiteProcess(m_cfg, out / "master", sock_dir / "master.sock")

@@ -29,6 +29,15 @@ at this receiver: the sample is released to the controller at
 ``release - (send_ns - offset_ns)``: network + emulated + up to one period of
 loop quantisation.
 
+Playback limit: after a stall, a burst of queued samples is not jumped over
+(a sudden drop of the delay is outside the observers' ``|dT/dt| <= eps``);
+the sender time in use advances by at most ``(1 + min(eps, 1))`` times the
+elapsed time, so the backlog is caught up at ``dT/dt >= -eps``. Holding the last
+value while nothing arrives is ``dT/dt = 1`` (covered by ``eps = 1``).
+
+Time step: the ports and the energy integral use the actual time since the
+previous step (``elapsed_ns``), the time each command was really held.
+
 Local channel power (3.26) recorded per step: master site
 ``sum_i v_m,i f_m,i``, slave site ``-sum_j v_s,j f_s,j`` with
 ``v_s = v_sc - v_pc``; the audit adds both sites' integrals into E(t).
@@ -221,6 +230,11 @@ class Site:
         self.inbox_dropped = 0
         self.pending: deque = deque(maxlen=8192)
         self.pending_dropped = 0
+        self.play_ns: int | None = None  # sender time (local clock) of the sample in use
+        self.catch_up = 1.0 + min(c.eps, 1.0)
+        self.playback_limited = 0
+        self.prev_ns: int | None = None
+        self.elapsed_ns = self.period_ns
         self.seq_in = SeqTracker()
         self.remote = [0.0] * self.n_remote
         self.offset_ns = 0
@@ -344,8 +358,18 @@ class Site:
         fresh = 0
         dn = de = dt = math.nan
         pending = self.pending
-        while pending and pending[0][0] <= now_ns:
+        # Playback limit: the sender time in use may advance by at most
+        # (1 + min(eps, 1)) x the elapsed time, so that a burst after a stall
+        # is caught up with |dT/dt| <= eps instead of a jump of the delay that
+        # the observers (3.39), (3.40) do not cover; holding a value is dT/dt = 1.
+        # Once the remote gain is fully ramped out the jump is harmless (g = 0).
+        limit = None
+        if self.play_ns is not None and self.sup.remote.value > 0.0:
+            limit = self.play_ns + int(self.catch_up * self.elapsed_ns)
+        newest = None
+        while pending and pending[0][0] <= now_ns and (limit is None or pending[0][2] <= limit):
             rel, seq, send_local, net, emul, pl = pending.popleft()
+            newest = send_local
             total = now_ns - send_local
             self.remote[:] = pl
             fresh += 1
@@ -366,6 +390,11 @@ class Site:
                     self.rate_exceeded = False
                     if self.on_delay_rate == "safe":
                         sup.forced_safe = False
+        if newest is not None:
+            self.play_ns = newest
+        elif limit is not None and pending and pending[0][0] <= now_ns:
+            self.play_ns = limit  # a due sample waits beyond the limit: play toward it
+            self.playback_limited += 1
         if fresh:
             sup.remote_fresh(now_ns)
         return fresh, dn, de, dt
@@ -374,10 +403,14 @@ class Site:
         """One control period at ``now_ns`` (see the module docstring)."""
         if self.t0_ns is None:
             self.t0_ns = now_ns
+        # the actual time since the previous step: the ports integrate (x_cmd) and
+        # the channel energy is counted over the time each command was really held
+        self.elapsed_ns = now_ns - self.prev_ns if self.prev_ns is not None else self.period_ns
+        self.prev_ns = now_ns
         fresh, dn, de, dtot = self._receive(now_ns)
         sup = self.sup
         g = sup.update(now_ns)
-        dt = self.dt_s
+        dt = self.elapsed_ns * 1e-9
         remote = self.remote
         power = 0.0
         per_port = []
@@ -492,4 +525,5 @@ class Site:
         emul = percentiles(self.d_emul.values(), qs=(50,))
         total = percentiles(self.d_total.values())
         return {"network": net, "emulated": emul, "total": total, "rate_abs_max": self.rate.abs_max,
+                "playback_limited_steps": self.playback_limited,
                 "samples": self.d_total.n, "eps": self.eps}

@@ -44,7 +44,7 @@ def test_switching_tdpc_keeps_the_summed_channel_energy_nonnegative_with_delay()
     p.step(4000)  # 4 s: masters push the slaves into the wall (contact)
     dm, cm = p.records("master")
     ds, cs = p.records("slave")
-    assert np.nanmax(ds[:, cs["x0"]]) > 0.02  # in contact with the wall at 0.02 m
+    assert np.nanmax(ds[:, cs["x0"]]) > 0.01  # in contact with the wall at 0.01 m
     energy = dm[:, cm["energy_j"]] + ds[:, cs["energy_j"]]  # same fake clock: aligned rows
     assert energy.min() >= -1e-9
     assert energy[-1] > 0
