@@ -34,7 +34,7 @@ import numpy as np
 from ..control.adaptive import parameter_box
 from ..control.backstepping import BacksteppingController, BacksteppingGains, kinematic_target
 from ..control.cooperative import (CooperativeController, CooperativeGains, check_grasp, grasp_matrix,
-                                   load_distribution, object_desired_wrench, platform_tracking_velocity)
+                                   object_desired_wrench, platform_tracking_velocity)
 from ..control.graph import DelayedSignals, Graph, consensus_term, graph_from_laplacian, make_graph
 from ..control.mobile_model import MobileManipulatorModel, MobileManipulatorParams
 from ..drivers.errors import ConfigError, DeviceCommandError
@@ -316,8 +316,8 @@ class RunResult:
     stopped_early: str | None = None
 
 
-def _wrong_estimate(params: MobileManipulatorParams, scale: float) -> np.ndarray:
-    """The controller's initial inertial parameters: every mass and inertia scaled."""
+def _wrong_estimate(params: MobileManipulatorParams, scale: float) -> MobileManipulatorParams:
+    """The robot the controller believes in: the true geometry, every mass and inertia x ``scale``."""
     p = params
     wrong = MobileManipulatorParams(**{**{f: getattr(p, f) for f in MODEL_FIELDS},
                                        "link1_com_m": p.link1_com_m, "link2_com_m": p.link2_com_m,
@@ -355,7 +355,7 @@ def simulate(sc: MobileScenario, *, progress: bool = True) -> RunResult:
     # what matters: estimates start far from the truth and are never told it.
     offsets_obj = sc.ee_offsets_m.mean(axis=0)
     grasp_pts = sc.ee_offsets_m - offsets_obj
-    g_pinv = np.linalg.pinv(grasp_matrix(grasp_pts))
+    g_pinv = np.linalg.pinv(grasp_matrix(grasp_pts))  # G^* of (6.51), constant: the desired yaw is 0
     gravity = sc.params.gravity_mps2
 
     if sc.chapter == 5:
@@ -427,7 +427,7 @@ def simulate(sc: MobileScenario, *, progress: bool = True) -> RunResult:
                 cost["model_s"] += t1 - t0
                 h_o_d = object_desired_wrench(sc.object_mass_kg, sc.object_inertia_kgm2,
                                               np.array([acc[0], acc[1], acc[2], 0.0]), gravity)
-                h_d_all = (g_pinv @ h_o_d).reshape(n, 3)
+                h_d_all = (g_pinv @ h_o_d).reshape(n, 3)  # load distribution h^d = G^+ h_o^d (6.51)
                 obj_d = pos + offsets_obj
                 for i, s in enumerate(sensors):
                     j, jp, x = geo[i]
@@ -458,8 +458,9 @@ def simulate(sc: MobileScenario, *, progress: bool = True) -> RunResult:
                     c0 = perf()
                     tau_sm = consensus_term(sc.graph, i, slide[i], ex_bus.neighbours_of(sc.graph, i))
                     if consensus:
+                        # sum_j (w_ij/d_i) X_pj_dot(t - T_d): (6.44) as a reference velocity, which the
+                        # null-space loop tracks with gain k_null (the "- X_pi_dot" of (6.44))
                         vp_ref = consensus_term(sc.graph, i, np.zeros(2), vp_bus.neighbours_of(sc.graph, i))
-                        vp_ref = vp_ref  # sum_j (w_ij/d_i) X_pj_dot(t - T_d) (6.44) with own term dropped
                     else:
                         vp_ref = platform_tracking_velocity(vel[0:2], pos[0:2] + sc.platform_offsets_m[i],
                                                             q[0:2], sc.cooperative.k_bp)
@@ -784,7 +785,8 @@ def _save_rrd(sc: MobileScenario, res: RunResult, path: Path) -> None:
         q = r["q"][k]
         base = np.column_stack((q[:, 0], q[:, 1], np.full(n, 0.15)))
         rec.log("world/bases", rr.Boxes3D(centers=base, half_sizes=[[0.4, 0.3, 0.15]] * n,
-                                          quaternions=_quat_z(q[:, 2]), colors=colors[:n] * 1 if n <= 5 else None))
+                                          quaternions=_quat_z(q[:, 2]),
+                                          colors=[colors[i % len(colors)] for i in range(n)]))
         strips = []
         for i in range(n):
             j2 = np.array([q[i, 0], q[i, 1], l1])
