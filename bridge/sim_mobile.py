@@ -233,7 +233,12 @@ def parse_scenario(data: dict, overrides: dict | None = None) -> MobileScenario:
             force_filter_s=ct.number("force_filter_s", 0.05, nonneg=True))
         ct.reject_unknown()
         gt = root.table("graph")
-        delay = gt.number("delay_s", nonneg=True)
+        if isinstance(gt.data.get("delay_s"), list):  # per-edge delays T_ij (s), N x N
+            delay = gt.matrix("delay_s", n, n, what="per-edge delays T_ij (s), or one number")
+            if np.any(delay < 0):
+                raise ConfigError("graph.delay_s", delay.tolist(), "delays must be >= 0")
+        else:
+            delay = gt.number("delay_s", nonneg=True)
         if gt.has("laplacian") == gt.has("weights"):
             raise ConfigError("graph", sorted(gt.data), "give exactly one of 'laplacian' or 'weights'")
         if gt.has("laplacian"):

@@ -44,6 +44,7 @@ CASES = [
      "formation.platform_offsets_m", "3 rows x 2 columns"),
     ("ch6_scenario1.toml", set_in(["run", "controller"], "backstepping"), "run.controller", "must be one of"),
     ("ch6_scenario1.toml", set_in(["graph", "delay_s"], -1.0), "graph.delay_s", ">= 0"),
+    ("ch6_scenario1.toml", set_in(["graph", "delay_s"], [[0.0, 0.5], [0.5, 0.0]]), "graph.delay_s", "3 rows x 3"),
     ("ch6_scenario1.toml", set_in(["object", "mass_kg"], 0.0), "object.mass_kg", "> 0"),
     ("ch6_scenario1.toml", set_in(["model", "link2_length_m"], -1.5), "model.link2_length_m", "> 0"),
     ("ch5_two_robots.toml", lambda d: d.__setitem__("graph", {"delay_s": 0.0}), "graph", "chapter-6 table"),

@@ -139,3 +139,13 @@ def test_delayed_sync_converges_for_half_and_one_second_delays():
     delayed, _ = simulate_sliding_sync(0.5, steps=1000)
     undelayed, _ = simulate_sliding_sync(0.0, steps=1000)
     assert np.abs(delayed - undelayed).max() > 1e-3  # the delay is really applied
+
+
+def test_per_edge_delays_are_read_per_edge():
+    g = graph_from_laplacian(G1_LAPLACIAN, delay_s=[[0, 0, 0.003], [0.001, 0, 0], [0, 0.0, 0]])
+    buf = DelayedSignals(3, 1, 0.001, g.max_delay_s())
+    for k in range(10):
+        buf.push(np.array([[k], [10 + k], [20 + k]], float))
+    assert buf.neighbours_of(g, 0)[2][0] == 29 - 3   # 1 hears 3, 3 ms late
+    assert buf.neighbours_of(g, 1)[0][0] == 9 - 1    # 2 hears 1, 1 ms late
+    assert buf.neighbours_of(g, 2)[1][0] == 19       # 3 hears 2, no delay
