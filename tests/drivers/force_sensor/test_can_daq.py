@@ -80,9 +80,11 @@ def test_saturation_on_can(bus_name):
     with CanAmplifierDouble("virtual", bus_name, ids, force_n=0.5) as dbl:
         with _sensor("virtual", bus_name, ids, dbl.calibration) as dev:
             dbl.saturate()
-            time.sleep(0.05)
+            t0 = time.monotonic()
             with pytest.raises(DeviceDataError, match="saturated"):
-                dev.read()
+                while time.monotonic() - t0 < 2.0:
+                    dev.read()
+                    time.sleep(0.005)
 
 
 def test_unknown_interface_is_not_found():

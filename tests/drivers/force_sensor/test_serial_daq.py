@@ -141,23 +141,34 @@ def test_garbage_and_bad_crc_are_skipped_and_counted(daq):
         assert dev.read().force_n[0] == pytest.approx(2.0, abs=0.01)
 
 
+def _read_ok(dev, timeout_s=2.0):
+    """Read until a sample comes back (the double's next frames may take a while under load)."""
+    t0 = time.monotonic()
+    while True:
+        try:
+            return dev.read()
+        except (DeviceDataError, DeviceFaultError):
+            if time.monotonic() - t0 > timeout_s:
+                raise
+            time.sleep(0.005)
+
+
 def test_saturation_is_a_data_error(daq):
     with _sensor(daq) as dev:
         daq.saturate()
-        time.sleep(0.05)
+        _read_until(dev, DeviceDataError)
         with pytest.raises(DeviceDataError, match="saturated"):
             dev.read()
         daq.saturate(False)
-        time.sleep(0.05)
-        assert dev.read().force_n[0] == pytest.approx(2.0, abs=0.01)
+        assert _read_ok(dev).force_n[0] == pytest.approx(2.0, abs=0.01)
 
 
 def test_adc_fault_bit_is_a_fault_error(daq):
     with _sensor(daq) as dev:
         daq.set_status(0x02)
-        time.sleep(0.05)
-        with pytest.raises(DeviceFaultError):
-            dev.read()
+        _read_until(dev, DeviceFaultError)
+        daq.set_status(0)
+        assert _read_ok(dev).force_n[0] == pytest.approx(2.0, abs=0.01)
 
 
 def test_open_times_out_when_nothing_streams():
