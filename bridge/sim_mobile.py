@@ -567,6 +567,12 @@ def summarize(sc: MobileScenario, res: RunResult) -> dict:
             d = (r["q"][:, i, 0:2] - r["q"][:, j, 0:2]) - (sc.platform_offsets_m[i] - sc.platform_offsets_m[j])
             rel_err.append(np.linalg.norm(d, axis=1))
     rel_err = np.array(rel_err).T
+    # platform velocity disagreement (velocity consensus, Theorem 2), mean over the last second
+    th = r["q"][:, :, 2]
+    vp = r["eta"][:, :, 0:1] * np.stack((np.cos(th), np.sin(th)), axis=2)  # (K, N, 2)
+    last = t >= t[-1] - 1.0
+    vp_dis = max(float(np.mean(np.linalg.norm(vp[last, i] - vp[last, j], axis=1)))
+                 for i in range(n) for j in range(i + 1, n))
     sim_time = res.steps * sc.dt_s
     steps = max(res.steps, 1)
     summary = {
@@ -582,6 +588,7 @@ def summarize(sc: MobileScenario, res: RunResult) -> dict:
         "platform_error_final_m": base_err[-1].tolist(),
         "platform_error_max_m": base_err.max(axis=0).tolist(),
         "platform_formation_error_final_m": float(rel_err[-1].max()),
+        "platform_velocity_disagreement_mps": vp_dis,
         "ee_error_at_snapshots_m": {f"{ts:g}": ee_err[int(np.argmin(np.abs(t - ts)))].tolist()
                                     for ts in sc.snapshot_times_s if ts <= t[-1]},
         "sliding_vector_max": res.sliding_max_after.tolist() if sc.chapter == 6 else None,
