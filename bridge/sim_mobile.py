@@ -500,9 +500,9 @@ def simulate(sc: MobileScenario, *, progress: bool = True) -> RunResult:
         nonhol_max = max(nonhol_max, float(np.max(np.abs(out.nonholonomic_violation_mps))))
         if t >= sc.sliding_transient_s:
             slide_max = np.maximum(slide_max, np.linalg.norm(slide, axis=1))
-        th = np.array([c.p_hat if sc.chapter == 5 else c.theta_hat for c in ctrls])
-        theta_norm_max = np.maximum(theta_norm_max, np.linalg.norm(th, axis=1))
-        if k % rec_every == 0:
+        if k % rec_every == 0:  # estimates are checked at the recording rate (they move slowly)
+            th = np.array([c.p_hat if sc.chapter == 5 else c.theta_hat for c in ctrls])
+            theta_norm_max = np.maximum(theta_norm_max, np.linalg.norm(th, axis=1))
             rec.t.append(out.t_s)
             rec.q.append(out.q.copy())
             rec.eta.append(out.eta.copy())
