@@ -71,6 +71,34 @@ TYPE_HINTS: dict[tuple[type[BaseException], str], str] = {
 }
 
 
+def holders(path: str) -> list[str]:
+    """Processes with ``path`` open, as ``"pid 123 (name)"`` (Linux ``/proc``; those we may inspect)."""
+    import os
+
+    try:
+        target = os.path.realpath(path)
+    except (OSError, TypeError):
+        return []
+    found = []
+    for pid in os.listdir("/proc") if os.path.isdir("/proc") else []:
+        if not pid.isdigit():
+            continue
+        fd_dir = f"/proc/{pid}/fd"
+        try:
+            fds = os.listdir(fd_dir)
+        except OSError:
+            continue
+        for fd in fds:
+            try:
+                if os.readlink(f"{fd_dir}/{fd}") == target:
+                    with open(f"/proc/{pid}/comm") as fh:
+                        found.append(f"pid {pid} ({fh.read().strip()})")
+                    break
+            except OSError:
+                continue
+    return found
+
+
 def hint_for(exc: BaseException, type_name: str | None = None) -> str | None:
     """The hint for an error of :mod:`hapbridge.drivers.errors` (and a device type), or None."""
     for cls, text in HINTS:
@@ -292,6 +320,11 @@ def run(args: argparse.Namespace, *, out: TextIO | None = None, err: TextIO | No
         hint = hint_for(exc, _type_of(args))
         if hint:
             print(f"  hint: {hint}", file=err)
+        if isinstance(exc, errors.DeviceBusyError):
+            port = _port_of(args)
+            who = holders(port) if isinstance(port, str) else []
+            if who:
+                print(f"  {port} is open in: {', '.join(who)}", file=err)
         return 2
     except (EOFError, KeyboardInterrupt):
         print(f"hapbridge devices {action}: interrupted", file=err)
@@ -310,6 +343,13 @@ def _type_of(args: argparse.Namespace) -> str | None:
     if action == "calibrate":
         return args.type
     return None
+
+
+def _port_of(args: argparse.Namespace) -> Any:
+    try:
+        return parse_options(getattr(args, "option", None)).get("port")
+    except errors.ConfigError:
+        return None
 
 
 def _input(text: str) -> str:

@@ -74,6 +74,20 @@ def test_failures_are_messages_with_exit_2(argv, words, capsys):
     assert "Traceback" not in err
 
 
+def test_busy_port_names_the_process_that_holds_it(daq, capsys):
+    import os
+
+    from hapbridge.drivers import registry
+
+    holder = registry.create("force-sensor-serial", {"port": daq.port, "stale_ms": 500.0,
+                                                     "calibration": daq.calibration.to_table()})
+    with holder:
+        rc = cli.main(["devices", "probe", "force-sensor-serial", "-o", f"port={daq.port}"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "held by another process" in err
+    assert f"pid {os.getpid()} (" in err  # this test process holds it
+
+
 def test_hints_follow_the_error_class_and_device_type():
     assert "udev" in devices_cmd.hint_for(errors.DevicePermissionError("x"), "novint-falcon")
     busy = devices_cmd.hint_for(errors.DeviceBusyError("x"), "novint-falcon")

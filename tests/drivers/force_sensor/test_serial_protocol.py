@@ -126,3 +126,20 @@ def test_buffer_is_bounded():
     dec.feed(b"\xa5\x5a\x01" + b"\x00" * 5)  # a header start, then silence
     dec.feed(b"\xa5" * 1000)
     assert len(dec._buf) <= 64
+
+
+@settings(max_examples=60, deadline=None)
+@given(data=st.data(), n_frames=st.integers(1, 20))
+def test_every_intact_frame_survives_garbage_between_frames(data, n_frames):
+    frames = [sp.encode_frame(k, 7 * k, [k, -k]) for k in range(n_frames)]
+    junk = [data.draw(st.binary(max_size=40)) for _ in range(n_frames + 1)]
+    stream = junk[0] + b"".join(f + j for f, j in zip(frames, junk[1:]))
+    dec = sp.StreamDecoder(2)
+    out = []
+    step = data.draw(st.integers(1, 64))
+    for i in range(0, len(stream), step):
+        out += dec.feed(stream[i:i + step])
+    # every real frame is recovered in order (garbage could add a frame only by passing the CRC by chance)
+    ours = [f.seq for f in out if f.counts == (f.seq, -f.seq) and f.timestamp_us == 7 * f.seq]
+    assert ours == list(range(n_frames))
+    assert dec.stats.bytes_discarded >= sum(len(j) for j in junk) - 40  # junk is counted (a tail may wait)
