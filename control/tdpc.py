@@ -192,13 +192,13 @@ class MasterPort:
     def __init__(self, b_ns_per_m: float = 2.5, eps: float = 0.0, mode: str = "switching") -> None:
         self.b, self.eps = _check_port_params(b_ns_per_m, eps, mode, "master")
         self.mode = mode
+        self.dissipated_j = 0.0
         self.reset()
 
     def reset(self) -> None:
-        """Forget the PC's state (cumulative dissipation back to 0)."""
+        """Zero the outputs (the cumulative ``dissipated_j`` is kept, as in :meth:`SlavePort.reset`)."""
         self.f_mc = self.f_pc = self.f_m = self.v_m = self.p_obs = 0.0
         self.active = False
-        self.dissipated_j = 0.0
 
     def step(self, v_m: float, f_mc: float, dt: float) -> float:
         """One control step: observe, switch, return the displayed force.
@@ -287,7 +287,8 @@ class SlavePort:
         self.reset(x_cmd_m)
 
     def reset(self, x_s: float = 0.0) -> None:
-        """Re-base the commanded position on ``x_s`` (m) and zero the outputs."""
+        """Re-base the commanded position on ``x_s`` (m) and zero the outputs
+        (the cumulative ``dissipated_j`` is kept)."""
         self.x_cmd = float(x_s)
         self.v_sc = self.v_pc = self.v_cmd = self.f_tent = self.f_s = self.p_obs = 0.0
         self.active = False

@@ -212,3 +212,20 @@ def test_per_pair_delayed_inputs_match_shared_delay(vectorised):
     c = tdpc.Channel([[0.5, 0.5]], [[1.0], [1.0]], mode="none", vectorised=vectorised)
     c.step([0.0, 0.0], [[0.0], [0.0]], [0.0], [0.0], [[1.0, 0.0]], 0.001)
     assert c.v_sc[0] == pytest.approx(0.5)
+
+
+def test_reset_rebases_x_cmd_and_keeps_dissipation():
+    sp = tdpc.SlavePort(2.5, 0.0, "switching")
+    for _ in range(10):
+        sp.step(0.1, 0.0, 0.0, 0.001)
+    assert sp.x_cmd > 0
+    d = sp.dissipated_j
+    sp.reset(0.3)
+    assert sp.x_cmd == 0.3 and sp.v_pc == 0.0 and not sp.active and sp.dissipated_j == d
+    # right after a reset at the slave's position the PD force is only the damping term
+    assert sp.step(0.0, 0.3, 0.2, 0.001) == pytest.approx(-2.5 * 0.2 * (sp.gain if sp.active else 1.0))
+    mp = tdpc.MasterPort(2.5, 0.0, "switching")
+    mp.step(1.0, 0.5, 0.001)
+    d = mp.dissipated_j
+    mp.reset()
+    assert mp.f_pc == 0.0 and not mp.active and mp.dissipated_j == d > 0
