@@ -83,7 +83,8 @@ class MobileScenario:
     cooperative: CooperativeGains | None = None
     graph: Graph | None = None
     substeps: int = 1
-    baumgarte_omega_rps: float = 50.0
+    drift_beta: float = 0.3
+    baumgarte_omega_rps: float | None = None
     transient_s: float = 10.0
     sliding_transient_s: float = 5.0
     snapshot_times_s: tuple = (4.0, 12.0)
@@ -124,7 +125,8 @@ def parse_scenario(data: dict, overrides: dict | None = None) -> MobileScenario:
     record_hz = run.number("record_hz", 100.0, positive=True)
     rrd_hz = run.number("rrd_hz", 30.0, positive=True)
     substeps = run.integer("substeps", 1, minimum=1, maximum=20)
-    baumgarte = run.number("baumgarte_omega_rps", 50.0, nonneg=True)
+    drift_beta = run.number("drift_beta", 0.3, nonneg=True, le=1.0)     # simulator's discrete drift correction
+    baumgarte = run.number("baumgarte_omega_rps", None, nonneg=True) if run.has("baumgarte_omega_rps") else None
     transient = run.number("transient_s", 10.0, nonneg=True)
     sliding_transient = run.number("sliding_transient_s", 5.0, nonneg=True)
     m_hat_period = run.number("m_hat_period_s", 0.01, positive=True)
@@ -201,7 +203,7 @@ def parse_scenario(data: dict, overrides: dict | None = None) -> MobileScenario:
                         object_inertia_kgm2=i_o, object_pose0=pose0, traj_start_m=start, traj_z_m=z,
                         ee_offsets_m=ee_off, platform_offsets_m=pf_off if pf_off is not None else np.zeros((n, 2)),
                         substeps=substeps,
-                        baumgarte_omega_rps=baumgarte, transient_s=transient,
+                        drift_beta=drift_beta, baumgarte_omega_rps=baumgarte, transient_s=transient,
                         sliding_transient_s=sliding_transient, snapshot_times_s=snaps,
                         m_hat_period_s=m_hat_period)
 
@@ -350,7 +352,8 @@ def simulate(sc: MobileScenario, *, progress: bool = True) -> RunResult:
     dt = sc.dt_s
     sim = MobileSim([RobotSetup(sc.params, q) for q in sc.q0],
                     ObjectSetup(sc.object_mass_kg, sc.object_inertia_kgm2, sc.object_pose0),
-                    dt_s=dt, substeps=sc.substeps, baumgarte_omega_rps=sc.baumgarte_omega_rps)
+                    dt_s=dt, substeps=sc.substeps, drift_beta=sc.drift_beta,
+                    baumgarte_omega_rps=sc.baumgarte_omega_rps)
     model = MobileManipulatorModel(sc.params)            # kinematics/regressor (geometry is known)
     theta_true = model.parameters()
     e_inv = np.linalg.inv(model.E_bar())
