@@ -77,6 +77,7 @@ class FalconPlant:
     """
 
     MAX_STEP_S = 0.02
+    MAX_MOTOR_FORCE_N = 30.0
 
     def __init__(self, mass_kg: float = 0.06, friction_ns_per_m: float = 1.0, hand_stiffness_n_per_m: float = 200.0,
                  hand_damping_ns_per_m: float = 2.0, rest_position_m=(0.0, 0.0, -0.025), workspace_radius_m: float = 0.04,
@@ -96,6 +97,7 @@ class FalconPlant:
         self.external_force_n = np.zeros(3)
         self.homed = False
         self.skipped_steps = 0
+        self.end_stops = 0
 
     def motor_force_n(self, p: np.ndarray) -> np.ndarray:
         """Cartesian force of the motors at ``p`` (kinematic frame): ``F = J^-T tau``."""
@@ -118,9 +120,15 @@ class FalconPlant:
         h = dt_s / n
         p, v = self.p, self.v
         try:
-            f_motor = self.motor_force_n(p) + self.external_force_n
+            f_motor = self.motor_force_n(p)
         except (K.KinematicsError, np.linalg.LinAlgError):
-            f_motor = self.external_force_n.copy()
+            f_motor = np.zeros(3)
+        # near a singular pose J^-T amplifies torque without bound; the real
+        # motors saturate, so the Cartesian motor force is capped
+        fm = float(np.sqrt(f_motor @ f_motor))
+        if fm > self.MAX_MOTOR_FORCE_N:
+            f_motor = f_motor * (self.MAX_MOTOR_FORCE_N / fm)
+        f_motor = f_motor + self.external_force_n
         c = self.friction + self.b_hand
         k, k_lim, r, rest, inv_m = self.k_hand, self.k_limit, self.radius, self.rest_k, 1.0 / self.mass_kg
         for _ in range(n):
@@ -131,6 +139,13 @@ class FalconPlant:
                 f = f - (k_lim * (dist - r) / dist) * d
             v = v + (h * inv_m) * f
             p = p + h * v
+        try:
+            K.inverse_kinematics(p)
+        except K.KinematicsError:
+            # the mechanism's end stop: the grip cannot leave the reachable set
+            self.end_stops += 1
+            self.v = np.zeros(3)
+            return
         self.p, self.v = p, v
 
     @property

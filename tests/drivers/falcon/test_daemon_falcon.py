@@ -48,7 +48,7 @@ def _site(role: str, device: str, link: str) -> str:
 
 def test_slave_site_runs_a_falcon_on_the_pty_double(tmp_path, firmware_file, firmware_bytes):
     # a loose grip (soft hand) so the slave's small forces show as motion
-    plant = FalconPlant(hand_stiffness_n_per_m=5.0, hand_damping_ns_per_m=0.2, friction_ns_per_m=0.2)
+    plant = FalconPlant(mass_kg=0.1, hand_stiffness_n_per_m=5.0, hand_damping_ns_per_m=0.5, friction_ns_per_m=1.0)
     double = PtyFalcon(wire=FalconWire(modem_lines_observable=False, fail_handshakes=1, plant=plant))
     port = _free_port()
     master_cfg = tmp_path / "master.toml"
