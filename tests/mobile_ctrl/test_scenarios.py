@@ -27,7 +27,7 @@ def run(name, duration_s, tmp_path, **kw):
 
 def common_physics_checks(s):
     assert s["nonfinite_values"] == 0 and s["stopped_early"] is None
-    assert s["constraint_violation_max"] < 1e-3      # the grasp holds (m)
+    assert s["constraint_violation_max"] < 1e-4      # the grasp holds (m)
     assert s["nonholonomic_violation_max"] < 1e-6    # no sideways slip (m/s)
 
 
