@@ -62,6 +62,10 @@ BAD = [
     ("slave", _set(["delay"], {"forward": {"kind": "constant", "value_s": -0.1}}), "value_s", ">= 0"),
     ("slave", _set(["delay"], {"forward": {"kind": "warp"}}), "kind", "must be one of"),
     ("master", _set(["safety", "watchdog_ms"], 0.0), "safety.watchdog_ms", "must be > 0"),
+    # an emulated profile faster than eps, with on_delay_rate = "refuse"
+    ("slave", lambda d: (d["controller"].update(eps=0.2), d["safety"].update(on_delay_rate="refuse"),
+                         d.update(delay={"forward": {"kind": "sines", "offset_s": 0.1, "terms": [[0.05, 10.0]]}})),
+     "controller.eps", "exceeds controller.eps"),
     ("master", _set(["safety", "on_delay_rate"], "ignore"), "safety.on_delay_rate", "must be one of"),
     ("master", _set(["monitor", "rerun"], "tv"), "monitor.rerun", "must be one of"),
     ("master", _set(["link", "kind"], "pigeon"), "link.kind", "must be one of"),

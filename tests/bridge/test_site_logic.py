@@ -201,3 +201,30 @@ def test_out_of_range_remote_value_is_refused_with_an_event():
     assert p.master.sup.remote_invalid == 1
     assert any(e[1] == "remote_invalid" for e in p.master.sup.events)
     assert max(abs(x) for x in p.master.remote) < 1000.0
+
+
+@pytest.mark.parametrize("action", ["warn", "safe", "refuse"])
+def test_measured_delay_rate_above_eps_is_acted_on(action):
+    m, s = load_template("master"), load_template("slave")
+    for d in (m, s):
+        d["controller"]["eps"] = 0.2
+        d["safety"]["on_delay_rate"] = action
+    # T(t) = 0.1 + 0.05 sin(10 t): |dT/dt| up to 0.5 > eps = 0.2
+    s["delay"] = {"forward": {"kind": "sines", "offset_s": 0.1, "terms": [[0.05, 10.0]]}}
+    m["delay"] = {"backward": {"kind": "constant", "value_s": 0.0}}
+    p = Pair(m, s, net_delay_ns=MS)
+    p.step(1500)
+    sl = p.slave
+    assert 0.3 < sl.rate.abs_max < 0.7  # measured from the samples, block-averaged
+    events = [e for e in sl.sup.events if e[1] == "delay_rate"]
+    assert events and "eps = 0.2" in events[0][2]
+    assert sl.refuse == (action == "refuse")
+    data, c = p.records("slave")
+    after = data[:, c["t_ns"]] > events[0][0]
+    safe_after = (data[after, c["safe"]] == 1.0).sum()
+    if action == "safe":
+        assert safe_after > 50  # forced into the safe state while the rate exceeds eps
+    else:
+        assert safe_after == 0
+    # the master side saw a constant delay: no event there
+    assert not [e for e in p.master.sup.events if e[1] == "delay_rate"]

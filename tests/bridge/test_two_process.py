@@ -40,7 +40,16 @@ def _check_flow_and_delay(result, delay_ms):
         assert abs(st["clock"]["offset_us"]) <= st["clock"]["uncertainty_us"] + 500.0
         assert st["safety"]["watchdog_trips"] == 0
         assert st["safety"]["nonfinite_inputs"] == 0
+    for st in result["stats"].values():  # the documented stats.json keys
+        assert {"role", "duration_s", "loop", "link", "clock", "delay_ms", "safety"} <= set(st)
+        assert {"rate_hz", "steps", "overruns", "period_error_us"} <= set(st["loop"])
+        assert {"p50", "p99", "max"} == set(st["loop"]["period_error_us"])
+        assert {"kind", "sent", "received", "rejected", "rejected_reasons", "lost", "reordered"} <= set(st["link"])
+        assert {"offset_us", "uncertainty_us"} <= set(st["clock"])
+        assert {"network", "emulated", "total", "rate_abs_max"} <= set(st["delay_ms"])
+        assert {"watchdog_trips", "nonfinite_inputs", "force_clamps", "events"} <= set(st["safety"])
     a = result["audit"]
+    assert {"channel_energy_min_j", "channel_energy_final_j", "ports"} <= set(a) and len(a["ports"]) == 4
     assert a["overlap_s"] > 1.5
     assert a["channel_energy_min_j"] >= -1e-9 and a["passive"]
 
