@@ -53,6 +53,20 @@ def test_probe_the_serial_sensor_on_the_pty(daq, capsys, tmp_path):
     assert "transport {'frames'" in out
 
 
+def test_probe_a_sensorized_device_with_dotted_options(daq, capsys, tmp_path):
+    daq.set_force(0.75)
+    cal_file = tmp_path / "true.toml"
+    save_calibration(daq.calibration, cal_file)
+    rc = cli.main(["devices", "probe", "sensorized", "-o", "device.type=point-mass", "-o", "device.dof=1",
+                   "-o", "force_sensor.type=force-sensor-serial", "-o", f"force_sensor.port={daq.port}",
+                   "-o", f"force_sensor.calibration_file={cal_file}", "-o", "force_sensor.stale_ms=500.0"])
+    out = capsys.readouterr().out
+    assert rc == 0
+    assert "type sensorized" in out and "actuated_dof 1" in out and "force sensor True" in out
+    force_line = [x for x in out.splitlines() if x.strip().startswith("force_n")][0]
+    assert float(force_line.split("[")[1].split("]")[0]) == pytest.approx(0.75, abs=1e-3)
+
+
 def test_probe_a_double_with_options(capsys):
     assert cli.main(["devices", "probe", "point-mass", "-o", "dof=2", "-o", "mass_kg=0.2", "--samples", "2"]) == 0
     assert "sensed_dof 2" in capsys.readouterr().out
