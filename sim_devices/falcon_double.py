@@ -395,6 +395,7 @@ class PtyFalcon:
         self._slave = slave  # kept open so the pty stays alive between host opens
         self._stop = threading.Event()
         self._closed = False
+        self.error: Exception | None = None
         self._thread = threading.Thread(target=self._serve, name="falcon-pty-double", daemon=True)
         self._thread.start()
 
@@ -418,7 +419,12 @@ class PtyFalcon:
                 return
             if not data:
                 continue
-            for delay_s, reply in self.wire.on_bytes(data):
+            try:
+                replies = self.wire.on_bytes(data)
+            except Exception as exc:  # a bug in the double: keep it for the test to see
+                self.error = exc
+                return
+            for delay_s, reply in replies:
                 if delay_s > 0:
                     time.sleep(delay_s)
                 try:

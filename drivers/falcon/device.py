@@ -169,6 +169,8 @@ class FalconDevice(HapticDevice):
             raise ConfigError("device.motor_command_limit", motor_command_limit, f"must be an integer in 1..{K.INT16_MAX}")
         if max_force_n > FALCON_SPEC.max_force_n:
             raise ConfigError("device.max_force_n", max_force_n, f"must be <= {FALCON_SPEC.max_force_n} N (CHAI3D's Falcon limit)")
+        if usb_backend is not None and not hasattr(usb_backend, "enumerate_devices"):
+            raise ConfigError("device.usb_backend", usb_backend, "must be a pyusb back end (usb.backend.IBackend) or absent")
         if disconnect_timeout_s < reply_timeout_s:
             raise ConfigError("device.disconnect_timeout_s", disconnect_timeout_s, "must be >= reply_timeout_s")
         self._firmware: bytes | None = None

@@ -59,6 +59,7 @@ class Rig:
     def close(self):
         self.dev.close()
         self.double.disconnect()
+        assert getattr(self.double, "error", None) is None, self.double.error
 
 
 @pytest.fixture(params=["serial", "usb"])
@@ -295,6 +296,7 @@ def test_firmware_needed_but_not_configured(rigs):
     ({"motor_command_limit": 70000}, "device.motor_command_limit"),
     ({"skip_firmware": "yes"}, "device.skip_firmware"),
     ({"colour": "red"}, "device.colour"),
+    ({"usb_backend": "libusb1"}, "device.usb_backend"),
 ])
 def test_config_errors_name_the_key(options, key):
     with pytest.raises(ConfigError) as info:
