@@ -40,6 +40,8 @@ Example::
 
 from __future__ import annotations
 
+import contextlib
+import gc
 import math
 import sys
 import time
@@ -285,6 +287,18 @@ _LOOP_M = ("x_m", "v_m", "f_mc", "f_pc", "p_obs_m", "active_m")
 _LOOP_S = ("x_s", "v_s", "f_s", "v_sc", "v_pc", "x_cmd", "p_obs_s", "active_s")
 
 
+@contextlib.contextmanager
+def _gc_paused():
+    """Pause CPython's cyclic garbage collector; restore its state on exit."""
+    was = gc.isenabled()
+    gc.disable()
+    try:
+        yield
+    finally:
+        if was:
+            gc.enable()
+
+
 def simulate(sc: TdpcScenario, *, progress: Progress | None = None) -> SimResult:
     """Run the scenario on virtual time and record every signal.
 
@@ -330,58 +344,63 @@ def simulate(sc: TdpcScenario, *, progress: Progress | None = None) -> SimResult
     step_plant = plant.step
     filt_m = [DifferentiatingLowPass(sc.filter_m, dt).step for _ in range(n_m)] if sc.filter_m > 0 else None
     filt_s = [DifferentiatingLowPass(sc.filter_s, dt).step for _ in range(n_s)] if sc.filter_s > 0 else None
-    t0 = time.perf_counter()
-    for k in range(steps):
-        x_m = xs_all[:n_m]
-        x_s = xs_all[n_m:]
-        v_m = vs_all[:n_m] if filt_m is None else [f(x) for f, x in zip(filt_m, x_m)]
-        v_s = vs_all[n_m:] if filt_s is None else [f(x) for f, x in zip(filt_s, x_s)]
-        if k:
-            i0, w = fi0[k], fw[k]
-            if w == 0.0:
-                vd = h_vm[i0]
+    # The loop allocates ~20 small lists per step and keeps them (the record),
+    # which makes CPython's cyclic collector rescan a growing heap again and
+    # again (measured: 30-50 % of the loop time). Nothing in the loop forms
+    # reference cycles, so the collector is paused for it.
+    with _gc_paused():
+        t0 = time.perf_counter()
+        for k in range(steps):
+            x_m = xs_all[:n_m]
+            x_s = xs_all[n_m:]
+            v_m = vs_all[:n_m] if filt_m is None else [f(x) for f, x in zip(filt_m, x_m)]
+            v_s = vs_all[n_m:] if filt_s is None else [f(x) for f, x in zip(filt_s, x_s)]
+            if k:
+                i0, w = fi0[k], fw[k]
+                if w == 0.0:
+                    vd = h_vm[i0]
+                else:
+                    vd = [a + w * (b - a) for a, b in zip(h_vm[i0], h_vm[i0 + 1])]
+                i0, w = bi0[k], bw[k]
+                if w == 0.0:
+                    fd = h_fs[i0]
+                else:
+                    fd = [a + w * (b - a) for a, b in zip(h_fs[i0], h_fs[i0 + 1])]
             else:
-                vd = [a + w * (b - a) for a, b in zip(h_vm[i0], h_vm[i0 + 1])]
-            i0, w = bi0[k], bw[k]
-            if w == 0.0:
-                fd = h_fs[i0]
-            else:
-                fd = [a + w * (b - a) for a, b in zip(h_fs[i0], h_fs[i0 + 1])]
-        else:
-            vd, fd = zero_m, zero_s        # nothing has arrived yet
-        f_m, f_s = step_channel(v_m, fd, x_s, v_s, vd, dt)
-        f_s = f_s[:]
-        h_vm.append(v_m)
-        h_fs.append(f_s)
-        u = [-f for f in f_m] + f_s
-        if not isfinite(sum(u)):
-            # refused like HapticDevice.command_force refuses it: zero force this period
-            for idx, f in enumerate(u):
-                if not isfinite(f):
-                    u[idx] = 0.0
-                    nonfinite += 1
-            if first_bad is None:
-                first_bad = k * dt
-        r_xm.append(x_m)
-        r_vm.append(v_m)
-        r_fmc.append(ch.f_mc[:])
-        r_fpc.append(ch.f_pc[:])
-        r_pm.append(ch.p_obs_m[:])
-        r_am.append(ch.active_m[:])
-        r_xs.append(x_s)
-        r_vs.append(v_s)
-        r_fs.append(f_s)
-        r_vsc.append(ch.v_sc[:])
-        r_vpc.append(ch.v_pc[:])
-        r_xc.append(ch.x_cmd[:])
-        r_ps.append(ch.p_obs_s[:])
-        r_as.append(ch.active_s[:])
-        energy.append(ch.energy_j)
-        power.append(ch.power_w)
-        step_plant(u)
-        if progress is not None and not k % 1000:
-            progress.update(k)
-    wall_time = time.perf_counter() - t0
+                vd, fd = zero_m, zero_s        # nothing has arrived yet
+            f_m, f_s = step_channel(v_m, fd, x_s, v_s, vd, dt)
+            f_s = f_s[:]
+            h_vm.append(v_m)
+            h_fs.append(f_s)
+            u = [-f for f in f_m] + f_s
+            if not isfinite(sum(u)):
+                # refused like HapticDevice.command_force refuses it: zero force this period
+                for idx, f in enumerate(u):
+                    if not isfinite(f):
+                        u[idx] = 0.0
+                        nonfinite += 1
+                if first_bad is None:
+                    first_bad = k * dt
+            r_xm.append(x_m)
+            r_vm.append(v_m)
+            r_fmc.append(ch.f_mc[:])
+            r_fpc.append(ch.f_pc[:])
+            r_pm.append(ch.p_obs_m[:])
+            r_am.append(ch.active_m[:])
+            r_xs.append(x_s)
+            r_vs.append(v_s)
+            r_fs.append(f_s)
+            r_vsc.append(ch.v_sc[:])
+            r_vpc.append(ch.v_pc[:])
+            r_xc.append(ch.x_cmd[:])
+            r_ps.append(ch.p_obs_s[:])
+            r_as.append(ch.active_s[:])
+            energy.append(ch.energy_j)
+            power.append(ch.power_w)
+            step_plant(u)
+            if progress is not None and not k % 1000:
+                progress.update(k)
+        wall_time = time.perf_counter() - t0
     if progress is not None:
         progress.update(steps)
         progress.close()
