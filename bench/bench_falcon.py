@@ -10,6 +10,9 @@
 - ``usb_fake_rtt_us``: the same through pyusb and the fake IBackend (pyusb's
   own Python code path; a real USB round trip is bounded below by the 1 ms
   frames of full-speed USB and the FTDI latency timer).
+- ``device_cycle``: the FalconDevice I/O thread on the pty double (double
+  latency 0.5 ms) for a few seconds: achieved cycle rate against the nominal
+  1 kHz, overruns and resends, while the caller reads and commands at ~1 kHz.
 """
 
 from __future__ import annotations
@@ -20,6 +23,7 @@ import time
 import numpy as np
 
 from hapbridge.drivers.falcon import kinematics as K
+from hapbridge.drivers.falcon.device import FalconDevice
 from hapbridge.drivers.falcon import protocol as P
 from hapbridge.drivers.falcon.transport import SerialTransport, UsbTransport
 from hapbridge.sim_devices.falcon_double import FakeFtdiBackend, FalconWire, PtyFalcon
@@ -103,6 +107,30 @@ def run(quick: bool) -> dict:
         result["usb_fake_rtt_us"] = _stats_us(_rtt(u, n_io))
     finally:
         u.close()
+    dbl = PtyFalcon(wire=FalconWire(firmware_loaded=True, modem_lines_observable=False, latency_s=0.0005))
+    dev = FalconDevice(transport="serial", serial_port=dbl.slave_path, skip_firmware=True, probe_cycles=5,
+                       disconnect_timeout_s=1.0)
+    try:
+        dev.open()
+        dev.activate()
+        seconds = 1.0 if quick else 5.0
+        c0 = dict(dev.stats)
+        t0 = time.perf_counter()
+        while time.perf_counter() - t0 < seconds:
+            dev.read()
+            dev.command_force([0.5, 0.0, 0.0])
+            time.sleep(0.001)
+        elapsed = time.perf_counter() - t0
+        c1 = dict(dev.stats)
+        result["device_cycle"] = {
+            "seconds": round(elapsed, 3),
+            "rate_hz": round((c1["cycles"] - c0["cycles"]) / elapsed, 1),
+            "overruns": c1["overruns"] - c0["overruns"],
+            "resends": c1["resends"] - c0["resends"],
+        }
+    finally:
+        dev.close()
+        dbl.disconnect()
     result["notes"] = ("The cycle is interpreter-bound: kinematics run on Python floats (numpy per-call overhead "
                        "on 3-vectors was 3x slower); FK needs 1-3 Newton iterations from the previous solution. "
                        "The pty round trip is two thread wake-ups, two syscalls each way and the double's "
