@@ -13,7 +13,7 @@ run for four variants:
 Latency = receiver's ``perf_counter_ns()`` once it holds the decoded frame
 minus the sender's ``perf_counter_ns()`` just before sending; both processes
 read the same CLOCK_MONOTONIC, so no clock correction enters. During the
-hapbridge runs the sender also pings (every 100 ms) and the receiver answers
+hapbridge runs the sender also pings (every 50 ms) and the receiver answers
 with PONGs: the clock-offset estimate's error is its distance from the true
 offset 0.
 
@@ -43,7 +43,7 @@ from hapbridge.bridge.links import make_link
 SESSION = 0xB0B0
 PERIOD_NS = 1_000_000
 WARMUP = 200
-PING_EVERY = 100
+PING_EVERY = 50
 VARIANTS = ("hapbridge_zenoh", "bare_zenoh", "hapbridge_tcp", "bare_tcp")
 KEY = "bench/link/bare"
 RECORD = struct.Struct("<qI40x")  # bare: send_ns, seq, padding to 52 bytes like a 3-value frame
@@ -148,11 +148,7 @@ def receiver(variant: str, address: str, n: int) -> int:
     print("ready", flush=True)
     threading.Thread(target=lambda: (sys.stdin.read(), done.set()), daemon=True).start()
     done.wait()
-    lat_us = lat[: got[0]] / 1e3 if got[0] < n else lat / 1e3
-    out = {"received": int(got[0]), "expected": n}
-    if got[0]:
-        out.update(median_us=float(np.median(lat_us)), p99_us=float(np.percentile(lat_us, 99)),
-                   max_us=float(lat_us.max()), min_us=float(lat_us.min()))
+    out = {"received": int(got[0]), "expected": n, "lat_ns": lat[lat > 0].tolist()}
     print(json.dumps(out), flush=True)
     for fn in reversed(cleanup):
         fn()
@@ -262,35 +258,65 @@ def _send(variant: str, address: str, n: int) -> dict:
     return extra
 
 
+def _stats(lat_ns: list[int]) -> dict:
+    if not lat_ns:
+        return {"median_us": float("nan"), "p99_us": float("nan"), "max_us": float("nan")}
+    us = np.asarray(lat_ns, dtype=float) / 1e3
+    return {"median_us": float(np.median(us)), "p90_us": float(np.percentile(us, 90)),
+            "p99_us": float(np.percentile(us, 99)), "max_us": float(us.max()), "min_us": float(us.min())}
+
+
 def run(quick: bool) -> dict:
-    n = 500 if quick else 5000
+    """Interleaved rounds (the variant order rotates each round) so that load
+    from other processes hits every variant alike."""
+    rounds, per_round = (2, 250) if quick else (5, 1000)
+    lat: dict[str, list[int]] = {v: [] for v in VARIANTS}
+    received = {v: 0 for v in VARIANTS}
+    dropped = {v: 0 for v in VARIANTS}
+    clocks: dict[str, list[dict]] = {v: [] for v in VARIANTS}
+    for r in range(rounds):
+        order = VARIANTS[r % len(VARIANTS):] + VARIANTS[:r % len(VARIANTS)]
+        for variant in order:
+            res = run_variant(variant, per_round)
+            lat[variant] += res["lat_ns"]
+            received[variant] += res["received"]
+            dropped[variant] += res.get("send_dropped", 0)
+            if "clock" in res:
+                clocks[variant].append(res["clock"])
+        print(f"   round {r + 1}/{rounds}: " + ", ".join(
+            f"{v} {np.median(lat[v]) / 1e3:.0f} us" for v in VARIANTS if lat[v]), flush=True)
     results = {}
-    for variant in VARIANTS:
-        print(f"   {variant}: {n} frames at 1 kHz ...", flush=True)
-        results[variant] = run_variant(variant, n)
-        r = results[variant]
-        print(f"   {variant}: median {r.get('median_us', float('nan')):.1f} us, p99 {r.get('p99_us', float('nan')):.1f} us,"
-              f" received {r['received']}/{r['expected']}", flush=True)
+    for v in VARIANTS:
+        results[v] = {"frames": rounds * per_round, "received": received[v], "send_dropped": dropped[v], **_stats(lat[v])}
+        if clocks[v]:
+            errs = [c["error_us"] for c in clocks[v]]
+            results[v]["clock"] = {"runs": clocks[v], "error_us_max": max(errs),
+                                   "error_us_median": float(np.median(errs))}
+        print(f"   {v:16s} median {results[v]['median_us']:7.1f} us  p99 {results[v]['p99_us']:8.1f} us"
+              f"  max {results[v]['max_us']:8.1f} us  received {received[v]}/{rounds * per_round}", flush=True)
     hz, bz = results["hapbridge_zenoh"], results["bare_zenoh"]
     ht, bt = results["hapbridge_tcp"], results["bare_tcp"]
     zenoh_overhead = hz["median_us"] - bz["median_us"]
     tcp_ratio = ht["median_us"] / bt["median_us"]
-    clock_err = max(r["clock"]["error_us"] for r in (hz, ht) if "clock" in r)
+    clock_err = max(results[v]["clock"]["error_us_max"] for v in ("hapbridge_zenoh", "hapbridge_tcp"))
     summary = {
-        "frames_per_variant": n,
+        "frames_per_variant": rounds * per_round,
+        "rounds": rounds,
         "frame_bytes": 52,
+        "rate_hz": 1e9 / PERIOD_NS,
         "zenoh_overhead_median_us": zenoh_overhead,
+        "zenoh_overhead_p99_us": hz["p99_us"] - bz["p99_us"],
         "zenoh_overhead_target_us": 50.0,
         "zenoh_overhead_ok": zenoh_overhead <= 50.0,
         "tcp_median_ratio": tcp_ratio,
         "tcp_ratio_target": 2.0,
         "tcp_ratio_ok": tcp_ratio <= 2.0,
-        "clock_offset_error_us": clock_err,
+        "clock_offset_error_us_max": clock_err,
         "clock_offset_error_target_us": 100.0,
         "clock_offset_ok": clock_err <= 100.0,
     }
     print(f"   zenoh overhead {zenoh_overhead:+.1f} us (target <= 50), TCP ratio {tcp_ratio:.2f} (target <= 2),"
-          f" clock-offset error {clock_err:.1f} us (target <= 100)", flush=True)
+          f" clock-offset error max {clock_err:.1f} us (target <= 100)", flush=True)
     return {"summary": summary, "variants": results}
 
 
