@@ -489,6 +489,7 @@ class FakeFtdiBackend(usb.backend.IBackend):
         self.ctrl_log: list[tuple[int, int, int]] = []
         self.claimed = False
         self.dev_token = object()
+        self.writes_while_reply_pending = 0
 
     # --- faults ---------------------------------------------------------------------------
 
@@ -607,6 +608,11 @@ class FakeFtdiBackend(usb.backend.IBackend):
         if ep != P.EP_OUT:
             raise self._usb_error(errno.EPIPE, "Pipe error (wrong endpoint)")
         payload = bytes(data)
+        if self.wire.mode == "running":
+            with self._cv:
+                if self._pending or self._rx:
+                    # the host wrote again before collecting the last reply
+                    self.writes_while_reply_pending += 1
         replies = self.wire.on_bytes(payload)
         now = time.monotonic()
         with self._cv:

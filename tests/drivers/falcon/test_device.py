@@ -172,6 +172,31 @@ def test_force_pushes_the_end_effector_the_right_way(kind, rigs, firmware_file, 
     assert _wait(lambda: abs(r.dev.read().position_m[axis] - p0[axis]) < 0.002)
 
 
+def test_one_packet_in_flight(rigs, firmware_file):
+    r = make(rigs, "usb", firmware_file)
+    r.dev.open()
+    r.dev.activate()
+    n0 = r.wire.packets_in
+    for _ in range(100):
+        r.dev.read()
+        r.dev.command_force([0.5, 0.0, 0.0])
+        time.sleep(0.002)
+    assert r.wire.packets_in > n0 + 20
+    # a write before the reply was read happens only after a lost reply (a resend)
+    assert r.double.writes_while_reply_pending <= r.dev.stats["resends"]
+
+
+def test_fk_failure_is_flagged_not_hidden(rigs, firmware_file):
+    """Encoders that no pose explains (an absurd offset before homing) give FAULT samples."""
+    wire = FalconWire(homing_duration_s=None)
+    wire.plant.offset = np.array([20000, -20000, 20000])
+    r = make(rigs, "usb", firmware_file, wire=wire, home_on_open=False)
+    r.dev.open()
+    assert _wait(lambda: r.dev.stats["fk_failures"] > 3)
+    s = r.dev.read()
+    assert s.status & Status.FAULT and s.status & Status.NOT_HOMED
+
+
 def test_velocity_estimate_follows_motion(rigs, firmware_file):
     r = make(rigs, "usb", firmware_file)
     r.dev.open()
