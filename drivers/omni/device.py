@@ -31,9 +31,12 @@ Faults: any error libHD reports in the callback latches a fault: from that
 tick on the callback commands zero force, and every ``read()`` /
 ``command_force()`` raises the mapped error (:func:`.libhd.error_from_code`)
 until the device is closed and reopened. A scheduler whose sequence counter
-stops advancing for ``stall_timeout_s`` raises
-:class:`~hapbridge.drivers.errors.DeviceTimeoutError` and disables force
-output.
+stops advancing for ``stall_timeout_s`` is a stall: the force command is
+zeroed, force output disabled, and ``read()`` / ``command_force()`` raise
+:class:`~hapbridge.drivers.errors.DeviceTimeoutError` until ticks resume; then
+force output comes back on (when active) at zero force, and the caller's next
+command sets it. (A loaded machine can starve the servo thread for tens of ms;
+the daemon's supervisor decides when a device that recovered is trusted again.)
 
 Cleanup: ``hdStopScheduler``, ``hdUnschedule`` and ``hdDisableDevice`` run on
 every exit path: ``close()`` (also after a failed ``open()``), context-manager
@@ -494,13 +497,30 @@ class OmniDevice(HapticDevice):
         code &= 0xFFFFFFFF
         return hd.error_from_code(code, self._hd.error_string(code), "the Omni servo loop (hdEndFrame)", internal)
 
-    def _check_faults(self) -> None:
+    def _check_faults(self, *, stall: bool = True) -> None:
         if self._fault[0]:
             self._disable_force_output()
             raise self._fault_error()
-        if self._stalled:
-            raise DeviceTimeoutError(f"libHD's servo scheduler stalled (no tick for > {self.stall_timeout_s} s); "
-                                     "force output disabled; close and reopen the device")
+        if stall and self._stalled:
+            raise self._stall_error()
+
+    def _stall_error(self) -> DeviceTimeoutError:
+        return DeviceTimeoutError(f"libHD's servo scheduler stalled (no tick for > {self.stall_timeout_s} s); "
+                                  "force output disabled until it ticks again")
+
+    def _enter_stall(self) -> None:
+        self._stalled = True
+        with self._lock:
+            _memmove(ctypes.addressof(self._stage), ctypes.addressof(self._zero), ctypes.sizeof(self._stage))
+        self._disable_force_output()
+
+    def _leave_stall(self) -> None:
+        # Ticks again: forces resume from zero (the stage was zeroed); the
+        # caller's next command_force() sets them.
+        self._stalled = False
+        if self.is_active:
+            self._hd.hdEnable(hd.HD_FORCE_OUTPUT)
+            self._hd.check("hdEnable(HD_FORCE_OUTPUT) after a stall")
 
     def _disable_force_output(self) -> None:
         lib = self._hd
@@ -511,7 +531,7 @@ class OmniDevice(HapticDevice):
     # --- I/O hooks ----------------------------------------------------------------
 
     def _read(self) -> Sample:
-        self._check_faults()
+        self._check_faults(stall=False)
         local = self._local
         with self._lock:
             _memmove(self._a_local, self._a_pub, self._size_state)
@@ -520,11 +540,13 @@ class OmniDevice(HapticDevice):
         if local.seq != self._last_dev_seq:
             self._last_dev_seq = local.seq
             self._last_change_ns = now_ns
+            if self._stalled:
+                self._leave_stall()
         else:
-            if now_ns - self._last_change_ns > self.stall_timeout_s * 1e9:
-                self._stalled = True
-                self._disable_force_output()
-                self._check_faults()
+            if self._stalled or now_ns - self._last_change_ns > self.stall_timeout_s * 1e9:
+                if not self._stalled:
+                    self._enter_stall()
+                raise self._stall_error()
             status |= Status.STALE
         return Sample(
             timestamp_ns=local.stamp.tv_sec * 1_000_000_000 + local.stamp.tv_nsec,

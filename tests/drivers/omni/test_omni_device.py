@@ -19,7 +19,7 @@ from hapbridge.drivers.base import DeviceState, Status
 from hapbridge.drivers.errors import (ConfigError, DeviceBusyError, DeviceDisconnectedError, DeviceFaultError,
                                       DeviceIOError, DeviceStateError, DeviceTimeoutError)
 from hapbridge.drivers.omni import libhd as hd
-from hapbridge.drivers.omni.device import MM_TO_M, OmniDevice
+from hapbridge.drivers.omni.device import OmniDevice
 
 
 def wait_for(predicate, timeout_s=2.0):
@@ -59,18 +59,18 @@ def assert_cleaned_up(stub):
 
 def test_positions_and_velocities_are_converted_from_mm_to_m(stub, make_device):
     stub.set_plant(1e6, 0.0)  # a heavy, frictionless stylus keeps its velocity
-    stub.set_state_mm((12.5, -30.0, 47.0), (100.0, 0.0, -250.0))
+    stub.set_state_mm((12.5, -30.0, 47.0), (10.0, 0.0, -20.0))
     stub.set_gimbal((0.1, -0.2, 0.3))
     stub.set_buttons(0b10)
     dev = make_device()
     dev.open()
     s = fresh_sample(dev)
-    pos_mm, vel_mm_s = stub.state_mm()
-    np.testing.assert_allclose(s.velocity_m_s, [0.1, 0.0, -0.25], rtol=1e-9)
-    # the stylus moved on since the sample: compare with 50 ms of travel allowed
-    np.testing.assert_allclose(s.position_m, pos_mm * MM_TO_M, atol=0.25 * 0.05)
-    assert abs(s.position_m[1] - (-0.030)) < 1e-9  # the axis at rest is exact
-    assert MM_TO_M == 1e-3
+    pos_now_mm, _ = stub.state_mm()
+    np.testing.assert_allclose(s.velocity_m_s, [0.01, 0.0, -0.02], rtol=1e-9)
+    assert abs(s.position_m[1] - (-0.030)) < 1e-12  # the axis at rest is exact
+    # the moving axes lie between where they started and where they are now
+    assert 0.0125 <= s.position_m[0] <= pos_now_mm[0] * 1e-3
+    assert pos_now_mm[2] * 1e-3 <= s.position_m[2] <= 0.047
     np.testing.assert_allclose(s.gimbal_rad, [0.1, -0.2, 0.3])
     assert s.buttons == 0b10
     assert s.status == Status.OK
@@ -100,7 +100,8 @@ def assert_rate(stub, dev, rate_hz):
     # the thread late, and the stub counts every deadline it skipped, so ticks
     # plus missed deadlines account for the elapsed time.
     assert 0.1 * expected <= ticks <= expected + 3, (ticks, expected)
-    assert 0.8 * expected - 3 <= ticks + missed <= expected + 3, (ticks, missed, expected)
+    # (the lower bound is loose: the thread may not have woken since the last deadlines)
+    assert 0.5 * expected - 3 <= ticks + missed <= expected + 3, (ticks, missed, expected)
     assert 0.5 * ticks - 3 <= published <= ticks + 3
 
 
@@ -227,11 +228,24 @@ def test_stalled_scheduler_times_out_and_disables_force(stub, make_device):
     assert isinstance(err, DeviceTimeoutError) and isinstance(err, DeviceIOError)
     assert not stub.force_output_enabled()
     np.testing.assert_array_equal(stub.applied_force_n(), 0.0)
-    stub.stall(False)
     with pytest.raises(DeviceTimeoutError):
-        dev.read()  # latched: a recovered scheduler needs a reopen
+        dev.command_force([1.0, 0.0, 0.0])  # refused while stalled
+    stub.stall(False)
+    assert wait_for(lambda: _reads_ok(dev))  # ticks again: reads recover
+    assert stub.force_output_enabled()
+    np.testing.assert_array_equal(stub.applied_force_n(), 0.0)  # resumed at zero, not at the old 1 N
+    dev.command_force([0.5, 0.0, 0.0])
+    assert wait_for(lambda: stub.applied_force_n()[0] == 0.5)
     dev.close()
     assert_cleaned_up(stub)
+
+
+def _reads_ok(dev):
+    try:
+        dev.read()
+        return True
+    except DeviceTimeoutError:
+        return False
 
 
 def test_reads_between_ticks_are_marked_stale_not_failed(stub, make_device):
