@@ -22,10 +22,13 @@ velocities are converted to metres at this boundary (x 1e-3).
 Allocation in the callback: ctypes itself allocates small Python objects on
 every call from C (the ``void *`` argument, the returned HDErrorInfo, the
 sequence counter as a Python int); we keep it to that. Everything else
-(buffers, pointers, bound functions) is built once in :meth:`_open`. The
-callback takes the GIL each tick, so a caller thread holding the GIL for long
-(a busy Python loop; the switch interval is 5 ms) delays ticks; libHD counts
-them as missed, and the stub's counter shows it (``bench/bench_omni.py``).
+(buffers, pointers, bound functions) is built once in :meth:`_open`, the frame
+calls keep the GIL (``ctypes.PyDLL``) so a tick takes it once, and the servo
+thread's Python thread state is kept between ticks instead of being created and
+destroyed by ctypes on every call. The callback still needs the GIL each tick,
+so a caller thread computing in Python delays ticks by up to the interpreter's
+switch interval (5 ms by default); libHD counts them as missed, and so does the
+stub (``bench/bench_omni.py`` measures both).
 
 Faults: any error libHD reports in the callback latches a fault: from that
 tick on the callback commands zero force, and every ``read()`` /
@@ -241,6 +244,7 @@ class OmniDevice(HapticDevice):
             max_damping_ns_per_m=b, workspace_radius_m=r, nominal_rate_hz=1000.0, sensed_rotation_dof=3,
         )
         self.model = ""
+        self.model_family = ""
         self.serial_number = ""
         self.nominal_max_force_n = math.nan
         self.close_errors: list[str] = []
