@@ -4,7 +4,7 @@ Examples::
 
     hapbridge devices list
     hapbridge devices probe point-mass --option dof=3
-    hapbridge devices probe force-sensor-serial --option port=/dev/ttyACM0 --option n_channels=1
+    hapbridge devices probe force-sensor-serial --option port=/dev/ttyACM0 --option raw_counts=true
     hapbridge devices home falcon --option firmware_file=nvent_firmware.bin
     hapbridge devices calibrate force-sensor --type force-sensor-serial \\
         --option port=/dev/ttyACM0 --out llb130.toml --tare-samples 500 --two-point 0 9.81
@@ -372,6 +372,8 @@ def _calibrate(args: argparse.Namespace, out: TextIO, prompt: Callable[[str], st
                                  "sensor's calibration / calibration_file option")
     if args.tare_samples == 0 and args.two_point is None:
         raise errors.ConfigError("--tare-samples", 0, "nothing to measure: give --tare-samples > 0 or --two-point")
+    if not has_scale:
+        opts.setdefault("raw_counts", True)  # the scale comes from --two-point or --sheet
     dev = registry.create(args.type, opts)
     with dev:
         return calibrate_force_sensor(

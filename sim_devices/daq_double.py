@@ -24,7 +24,7 @@ appear on the wire (integer counts), saturated counts can.
 Run standalone for manual tests of the CLI::
 
     python -m hapbridge.sim_devices.daq_double serial --force-n 2.5
-    hapbridge devices probe force-sensor-serial --option port=/dev/pts/7
+    hapbridge devices probe force-sensor-serial --option port=/dev/pts/7 --option raw_counts=true
 """
 
 from __future__ import annotations

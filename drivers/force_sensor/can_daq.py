@@ -48,7 +48,7 @@ class CanForceSensor(StreamingForceSensor):
         29-bit ids.
     bus_options : table
         Extra keyword arguments for ``can.Bus`` (e.g. ``tty_baudrate``).
-    calibration, rate_hz, stale_ms, open_timeout_s, saturation_counts
+    calibration, rate_hz, stale_ms, open_timeout_s, saturation_counts, raw_counts
         See :class:`~.sensor_base.StreamingForceSensor`.
     """
 
@@ -58,7 +58,8 @@ class CanForceSensor(StreamingForceSensor):
     def __init__(self, interface: str, channel: str, can_ids: list[int], bitrate: int | None = None,
                  extended_id: bool = False, bus_options: Mapping[str, Any] | None = None,
                  calibration: Calibration | None = None, rate_hz: float = 1000.0, stale_ms: float = 20.0,
-                 open_timeout_s: float = 1.0, saturation_counts: int = (1 << 23) - 1) -> None:
+                 open_timeout_s: float = 1.0, saturation_counts: int = (1 << 23) - 1,
+                 raw_counts: bool = False) -> None:
         key = "device(force-sensor-can)"
         if not isinstance(interface, str) or not interface:
             raise ConfigError(f"{key}.interface", interface, "must be a python-can interface name")
@@ -73,6 +74,7 @@ class CanForceSensor(StreamingForceSensor):
         self.ids = CanIdMap(can_ids, extended=bool(extended_id))
         super().__init__(n_channels=self.ids.n_channels, calibration=calibration, rate_hz=rate_hz,
                          stale_ms=stale_ms, open_timeout_s=open_timeout_s, saturation_counts=saturation_counts,
+                         raw_counts=raw_counts,
                          model="FUTEK LLB-130 via CAN amplifier")
         self.interface = interface
         self.channel = channel

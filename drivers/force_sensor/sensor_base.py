@@ -92,6 +92,11 @@ class StreamingForceSensor(HapticDevice):
         ``open()`` waits this long for every channel's first frame.
     saturation_counts : int
         ``|counts| >= saturation_counts`` is saturation (default the 24-bit limit).
+    raw_counts : bool
+        Without a calibration, read raw counts as newtons (scale 1, no offset):
+        only for probing and calibrating. Without a calibration and without
+        this flag the device refuses to be built, so an uncalibrated sensor
+        can never feed counts to a control loop as if they were newtons.
     model : str
     """
 
@@ -101,7 +106,7 @@ class StreamingForceSensor(HapticDevice):
 
     def __init__(self, *, n_channels: int, calibration: Calibration | None = None, rate_hz: float = 1000.0,
                  stale_ms: float = 20.0, open_timeout_s: float = 1.0, saturation_counts: int = (1 << 23) - 1,
-                 model: str = "FUTEK LLB-130 via DAQ") -> None:
+                 raw_counts: bool = False, model: str = "FUTEK LLB-130 via DAQ") -> None:
         super().__init__()
         key = f"device({self.type_name})"
         if isinstance(n_channels, bool) or not isinstance(n_channels, int) or not 1 <= n_channels <= 8:
@@ -111,6 +116,10 @@ class StreamingForceSensor(HapticDevice):
                 raise ConfigError(f"{key}.{name}", v, "must be a finite number > 0")
         if isinstance(saturation_counts, bool) or not isinstance(saturation_counts, int) or saturation_counts <= 0:
             raise ConfigError(f"{key}.saturation_counts", saturation_counts, "must be an integer > 0")
+        if calibration is None and not raw_counts:
+            raise ConfigError(f"{key}.calibration", None,
+                              "is required: give a calibration table or calibration_file "
+                              "(or raw_counts = true to read raw counts as newtons, for probing only)")
         cal = calibration if calibration is not None else default_calibration(n_channels)
         if cal.n_channels != n_channels:
             raise ConfigError(f"{key}.calibration.channels", cal.n_channels,
@@ -375,7 +384,7 @@ class StreamingForceSensor(HapticDevice):
     def _apply_force(self, force_n: np.ndarray) -> None:
         """A sensor has no actuators: the only valid command is the empty one."""
 
-    def raw_counts(self) -> np.ndarray:
+    def latest_counts(self) -> np.ndarray:
         """The newest raw counts, shape (n_channels,)."""
         with self._lock:
             return self._raw.copy()

@@ -61,7 +61,7 @@ class SerialForceSensor(StreamingForceSensor):
         Ignored by USB CDC-ACM, used by a UART bridge.
     exclusive : bool
         Lock the port (``flock``) so a second process gets a busy error.
-    calibration, rate_hz, stale_ms, open_timeout_s, saturation_counts
+    calibration, rate_hz, stale_ms, open_timeout_s, saturation_counts, raw_counts
         See :class:`~.sensor_base.StreamingForceSensor`.
     """
 
@@ -70,13 +70,14 @@ class SerialForceSensor(StreamingForceSensor):
 
     def __init__(self, port: str, n_channels: int = 1, baudrate: int = 115200, exclusive: bool = True,
                  calibration: Calibration | None = None, rate_hz: float = 1000.0, stale_ms: float = 20.0,
-                 open_timeout_s: float = 1.0, saturation_counts: int = (1 << 23) - 1) -> None:
+                 open_timeout_s: float = 1.0, saturation_counts: int = (1 << 23) - 1,
+                 raw_counts: bool = False) -> None:
         if not isinstance(port, str) or not port:
             raise ConfigError("device(force-sensor-serial).port", port, "must be a serial device path")
         if isinstance(baudrate, bool) or not isinstance(baudrate, int) or baudrate <= 0:
             raise ConfigError("device(force-sensor-serial).baudrate", baudrate, "must be an integer > 0")
         super().__init__(n_channels=n_channels, calibration=calibration, rate_hz=rate_hz, stale_ms=stale_ms,
-                         open_timeout_s=open_timeout_s, saturation_counts=saturation_counts,
+                         open_timeout_s=open_timeout_s, saturation_counts=saturation_counts, raw_counts=raw_counts,
                          model="FUTEK LLB-130 via serial DAQ")
         self.port = port
         self.baudrate = baudrate

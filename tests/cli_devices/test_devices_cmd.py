@@ -74,8 +74,10 @@ def test_probe_a_double_with_options(capsys):
 
 @pytest.mark.parametrize("argv, words", [
     (["devices", "probe", "no-such-type"], ["unknown device type", "hint: `hapbridge devices list`"]),
-    (["devices", "probe", "force-sensor-serial", "-o", "port=/dev/hapbridge-none"],
+    (["devices", "probe", "force-sensor-serial", "-o", "port=/dev/hapbridge-none", "-o", "raw_counts=true"],
      ["not found", "ls /dev/ttyACM*"]),
+    (["devices", "probe", "force-sensor-serial", "-o", "port=/dev/hapbridge-none"],
+     ["calibration", "is required", "raw_counts = true"]),
     (["devices", "probe", "point-mass", "-o", "dof=7"], ["device.dof = 7"]),
     (["devices", "probe", "point-mass", "-o", "dof"], ["--option = 'dof': must be key=value"]),
     (["devices", "calibrate", "force-sensor", "-o", "port=/dev/x", "--out", "x.toml"], ["no scale"]),
@@ -96,7 +98,7 @@ def test_busy_port_names_the_process_that_holds_it(daq, capsys):
     holder = registry.create("force-sensor-serial", {"port": daq.port, "stale_ms": 500.0,
                                                      "calibration": daq.calibration.to_table()})
     with holder:
-        rc = cli.main(["devices", "probe", "force-sensor-serial", "-o", f"port={daq.port}"])
+        rc = cli.main(["devices", "probe", "force-sensor-serial", "-o", f"port={daq.port}", "-o", "raw_counts=true"])
     err = capsys.readouterr().err
     assert rc == 2 and "held by another process" in err
     assert f"pid {os.getpid()} (" in err  # this test process holds it
@@ -166,7 +168,8 @@ def test_calibrate_end_of_input_is_not_a_traceback(daq, tmp_path, monkeypatch, c
 
 def test_console_script_exits_2_without_a_traceback():
     p = subprocess.run([sys.executable, "-m", "hapbridge.bridge.cli", "devices", "probe", "force-sensor-serial",
-                        "--option", "port=/dev/hapbridge-none"], capture_output=True, text=True, timeout=60)
+                        "--option", "port=/dev/hapbridge-none", "--option", "raw_counts=true"],
+                       capture_output=True, text=True, timeout=60)
     assert p.returncode == 2
     assert "not found" in p.stderr and "Traceback" not in p.stderr
 

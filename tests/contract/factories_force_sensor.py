@@ -58,7 +58,12 @@ def _sensorized_point_mass():
 def _hardware():
     port = os.environ.get("HAPBRIDGE_DAQ_PORT", "/dev/ttyACM0")
     n = int(os.environ.get("HAPBRIDGE_DAQ_CHANNELS", "1"))
-    dev = registry.create("force-sensor-serial", {"port": port, "n_channels": n})
+    opts = {"port": port, "n_channels": n}
+    if os.environ.get("HAPBRIDGE_DAQ_CALIBRATION"):
+        opts["calibration_file"] = os.environ["HAPBRIDGE_DAQ_CALIBRATION"]
+    else:
+        opts["raw_counts"] = True  # the contract needs no newtons
+    dev = registry.create("force-sensor-serial", opts)
     return dev, Harness(advance=time.sleep, period_s=_PERIOD_S)
 
 

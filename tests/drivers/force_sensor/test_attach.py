@@ -99,7 +99,7 @@ def test_sensor_fault_raises_when_configured(daq):
 def test_sensor_that_cannot_open_leaves_nothing_open(daq, tmp_path):
     dev = registry.create("sensorized", {
         "device": {"type": "point-mass", "dof": 1},
-        "force_sensor": {"type": "force-sensor-serial", "port": str(tmp_path / "nope")},
+        "force_sensor": {"type": "force-sensor-serial", "port": str(tmp_path / "nope"), "raw_counts": True},
     })
     with pytest.raises(Exception):
         dev.open()
@@ -108,13 +108,13 @@ def test_sensor_that_cannot_open_leaves_nothing_open(daq, tmp_path):
 
 @pytest.mark.parametrize("opts, key", [
     ({"device": {"type": "point-mass"}}, "device.force_sensor"),
-    ({"force_sensor": {"type": "force-sensor-serial", "port": "/dev/x"}}, "device.device"),
+    ({"force_sensor": {"type": "force-sensor-serial", "port": "/dev/x", "raw_counts": True}}, "device.device"),
     ({"device": {"type": "point-mass"}, "force_sensor": {"type": "point-mass"}}, "device.force_sensor"),
-    ({"device": {"type": "point-mass"}, "force_sensor": {"type": "force-sensor-serial", "port": "/dev/x"},
+    ({"device": {"type": "point-mass"}, "force_sensor": {"type": "force-sensor-serial", "port": "/dev/x", "raw_counts": True},
       "on_sensor_fault": "ignore"}, "device.on_sensor_fault"),
-    ({"device": {"type": "point-mass", "dof": 2}, "force_sensor": {"type": "force-sensor-serial", "port": "/dev/x"},
+    ({"device": {"type": "point-mass", "dof": 2}, "force_sensor": {"type": "force-sensor-serial", "port": "/dev/x", "raw_counts": True},
       "force_axes": [0]}, "device.force_axes"),
-    ({"device": {"type": "point-mass"}, "force_sensor": {"type": "force-sensor-serial", "port": "/dev/x"},
+    ({"device": {"type": "point-mass"}, "force_sensor": {"type": "force-sensor-serial", "port": "/dev/x", "raw_counts": True},
       "extra": 1}, "device.extra"),
 ])
 def test_config_errors_name_the_key(opts, key):

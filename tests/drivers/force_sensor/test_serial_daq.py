@@ -183,14 +183,15 @@ def test_open_times_out_when_nothing_streams():
 
 
 def test_wrong_channel_count_times_out_with_bad_headers(daq):
-    dev = registry.create("force-sensor-serial", {"port": daq.port, "n_channels": 3, "open_timeout_s": 0.2})
+    dev = registry.create("force-sensor-serial", {"port": daq.port, "n_channels": 3, "open_timeout_s": 0.2,
+                                                  "raw_counts": True})
     with pytest.raises(DeviceTimeoutError, match="bad_header"):
         dev.open()
 
 
 def test_missing_port_and_busy_port(daq, tmp_path):
     with pytest.raises(DeviceNotFoundError):
-        SerialForceSensor(str(tmp_path / "ttyNONE")).open()
+        SerialForceSensor(str(tmp_path / "ttyNONE"), raw_counts=True).open()
     with _sensor(daq):
         with pytest.raises(DeviceBusyError):
             _sensor(daq).open()
@@ -235,6 +236,10 @@ def test_config_errors_name_the_key(tmp_path):
         registry.create("force-sensor-serial", {"port": "/dev/x", "prot": 1})
     with pytest.raises(ConfigError, match="does not exist"):
         registry.create("force-sensor-serial", {"port": "/dev/x", "calibration_file": str(tmp_path / "none.toml")})
+    with pytest.raises(ConfigError, match="raw_counts") as ei:  # never counts as newtons by accident
+        registry.create("force-sensor-serial", {"port": "/dev/x"})
+    assert ei.value.key == "device(force-sensor-serial).calibration"
+    assert registry.create("force-sensor-serial", {"port": "/dev/x", "raw_counts": True}).calibration.n_channels == 1
     cal = {"channels": [{"scale_n_per_count": 1.0}]}
     with pytest.raises(ConfigError, match="calibration has 1 channels"):
         registry.create("force-sensor-serial", {"port": "/dev/x", "n_channels": 2, "calibration": cal})
