@@ -13,6 +13,7 @@ Run: ``.venv/bin/python -m bench.run mobile_sim`` (``--quick`` for a smoke run).
 from __future__ import annotations
 
 import math
+import os
 import time
 
 import numpy as np
@@ -55,6 +56,7 @@ def _time_case(n: int, with_object: bool, steps: int) -> dict:
     lat = np.empty(steps)
     drift = 0.0
     t0 = time.perf_counter_ns()
+    c0 = time.thread_time_ns()
     for k in range(steps):
         a = time.perf_counter_ns()
         out = sim.step(tau[k])
@@ -62,12 +64,14 @@ def _time_case(n: int, with_object: bool, steps: int) -> dict:
         if with_object:
             drift = max(drift, out.grasp_drift_max_m)
     wall_ns = time.perf_counter_ns() - t0
+    cpu_ns = time.thread_time_ns() - c0
     per_step_us = lat.mean() / 1e3
     split = {f"{k}_us": v / steps / 1e3 for k, v in sim.timing_ns.items()}
     split["other_us"] = per_step_us - sum(split.values())
     return {
         "robots": n, "object": with_object, "steps": steps,
         "per_step_us_mean": round(per_step_us, 2),
+        "cpu_per_step_us": round(cpu_ns / steps / 1e3, 2),
         "per_step_us_p50": round(float(np.percentile(lat, 50)) / 1e3, 2),
         "per_step_us_p99": round(float(np.percentile(lat, 99)) / 1e3, 2),
         "split_us": {k: round(v, 2) for k, v in split.items()},
@@ -92,10 +96,13 @@ def _drift_case(steps: int) -> dict:
 
 
 def run(quick: bool) -> dict:
+    load = os.getloadavg()[0]
     steps = 300 if quick else 5000
     cases = [_time_case(n, True, steps) for n in (1, 2, 3)] + [_time_case(3, False, steps)]
     three = cases[2]
     return {
+        "load_average_1min_at_start": load,
+        "note": "2 shared cores: p50 and cpu_per_step are the robust numbers when the load average is above 1",
         "dt_s": 1e-3,
         "cases": cases,
         "three_robots_object_real_time_factor": three["real_time_factor"],
