@@ -2,8 +2,10 @@
 
 The stub's servo pthread times every call of the driver's Python callback
 (from C: the ctypes thunk, GIL acquisition, our frame of libHD calls, and back)
-and counts the deadlines it missed. Two phases:
+and counts the deadlines it missed. Phases:
 
+- ``empty_python_callback``: a Python callback doing nothing, the floor any
+  ctypes callback pays on a foreign thread (thunk, thread state, GIL);
 - ``idle``: the caller runs a 1 kHz read/command loop that sleeps between
   cycles, as a site's loop does;
 - ``gil_busy``: the caller computes in pure Python between cycles, holding the
@@ -13,8 +15,9 @@ and counts the deadlines it missed. Two phases:
 - ``gil_busy_switch_interval_200us``: the same with
   ``sys.setswitchinterval(0.0002)``, the mitigation a site can choose.
 
-Run: ``python -m bench.run omni`` (60 s idle + 10 s busy) or ``--quick``
-(5 s + 2 s).
+Run: ``python -m bench.run omni`` (10 s empty, 60 s idle, 2 x 10 s busy) or
+``--quick`` (2 s, 5 s, 2 x 2 s). The machine's load average is saved with the
+numbers: other work starves the servo thread too and shows up as missed ticks.
 """
 
 from __future__ import annotations
@@ -84,6 +87,31 @@ def _phase(dev, stub: StubControl, duration_s: float, busy: bool) -> dict:
     }
 
 
+def _empty_callback_phase(path: Path, stub: StubControl, duration_s: float) -> dict:
+    """The floor: a Python callback that does nothing, on the same servo thread.
+
+    It pays what every ctypes callback from a foreign thread pays (thunk, thread
+    state created and destroyed, GIL taken and released) and nothing else.
+    """
+    from hapbridge.drivers.omni import libhd as hd
+
+    lib = hd.LibHD(path)
+    h = lib.hdInitDevice(None)
+    fn = hd.HDSchedulerCallback(lambda _data: hd.HD_CALLBACK_CONTINUE)
+    handle = lib.hdScheduleAsynchronous(fn, None, hd.HD_DEFAULT_SCHEDULER_PRIORITY)
+    calls0, missed0 = stub.callback_calls(), stub.missed_ticks()
+    lib.hdStartScheduler()
+    try:
+        time.sleep(duration_s)
+    finally:
+        lib.hdStopScheduler()
+        lib.hdUnschedule(handle)
+        lib.hdDisableDevice(h)
+    calls = stub.callback_calls() - calls0
+    return {"duration_s": duration_s, "missed_ticks": stub.missed_ticks() - missed0,
+            "callback": _stats_us(stub.callback_durations_ns(min(calls, 65536)))}
+
+
 def run(quick: bool) -> dict:
     path = build(OUT)
     stub = StubControl(path)
@@ -93,6 +121,9 @@ def run(quick: bool) -> dict:
     load_before = round(os.getloadavg()[0], 2)  # other work on the machine shows up as missed ticks too
     idle_s, busy_s = (5.0, 2.0) if quick else (60.0, 10.0)
     print(f"   omni: idle phase {idle_s} s, GIL-busy phase {busy_s} s", flush=True)
+    empty = _empty_callback_phase(path, stub, 2.0 if quick else 10.0)
+    stub.reset()
+    stub.set_hand_force((0.3, 0.0, 0.0))
     try:
         dev.open()
         dev.activate()
@@ -111,6 +142,7 @@ def run(quick: bool) -> dict:
     return {
         "load_average_1min_before_after": [load_before, round(os.getloadavg()[0], 2)],
         "switch_interval_s": sys.getswitchinterval(),
+        "empty_python_callback": empty,
         "idle": idle,
         "gil_busy": busy,
         "gil_busy_switch_interval_200us": busy_fast,
