@@ -193,7 +193,8 @@ def probe(type_name: str, options: dict[str, Any], n_samples: int, out: TextIO) 
 
 def home_falcon(options: dict[str, Any], out: TextIO) -> int:
     """Open a Novint Falcon and run its homing procedure (``device.calibrate()``)."""
-    dev = registry.create("novint-falcon", options)
+    # Homing is run here, after the instruction is printed, not inside open().
+    dev = registry.create("novint-falcon", {**options, "home_on_open": False})
     with dev:
         print("homing: pull the grip fully out, then push it in, until the LED turns green ...", file=out, flush=True)
         dev.calibrate()
