@@ -214,7 +214,7 @@ def test_home_falcon_opens_calibrates_and_closes(monkeypatch, capsys):
     made = []
 
     def create(type_name, options=None, *, clock=None):
-        assert type_name == "novint-falcon" and options == {"firmware_file": "fw.bin"}
+        assert type_name == "novint-falcon" and options == {"firmware_file": "fw.bin", "home_on_open": False}
         made.append(_HomingFalcon())
         return made[-1]
 
