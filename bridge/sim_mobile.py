@@ -576,6 +576,7 @@ def summarize(sc: MobileScenario, res: RunResult) -> dict:
     last = t >= t[-1] - 1.0
     vp_dis = max(float(np.mean(np.linalg.norm(vp[last, i] - vp[last, j], axis=1)))
                  for i in range(n) for j in range(i + 1, n))
+    base_vel_err = np.linalg.norm(vp - r["base_vel_d"][:, None, :], axis=2)  # (K, N), vs the common desired velocity
     sim_time = res.steps * sc.dt_s
     steps = max(res.steps, 1)
     summary = {
@@ -592,6 +593,7 @@ def summarize(sc: MobileScenario, res: RunResult) -> dict:
         "platform_error_max_m": base_err.max(axis=0).tolist(),
         "platform_formation_error_final_m": float(rel_err[-1].max()),
         "platform_velocity_disagreement_mps": vp_dis,
+        "base_velocity_error_rms_mps": _rms(base_vel_err[after]).tolist(),
         "ee_error_at_snapshots_m": {f"{ts:g}": ee_err[int(np.argmin(np.abs(t - ts)))].tolist()
                                     for ts in sc.snapshot_times_s if ts <= t[-1]},
         "sliding_vector_max": res.sliding_max_after.tolist() if sc.chapter == 6 else None,
