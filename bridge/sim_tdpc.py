@@ -214,16 +214,9 @@ def load_scenario(data: Mapping[str, Any], *, source: str | Path | None = None,
                                   f"must be >= the {name} delay's rate bound {prof.max_rate():.4g} "
                                   "(observers (3.39)/(3.40) need eps >= |dT/dt|)")
     check = tdpc.check_weights(alpha_v, alpha_f, b_m, b_s)
-    if not check.per_port_ok:
-        port, value = check.violations[0]
-        key = "channel.alpha_f" if port.startswith("slave") else "channel.alpha_v"
-        if condition == "per-port":
-            hint = (' (set channel.weights_condition = "aggregate" to accept the thesis condition (3.36) '
-                    "with a warning)") if check.aggregate_ok else ""
-            raise ConfigError(key, (alpha_f if key.endswith("f") else alpha_v).tolist(), check.message + hint)
-        if not check.aggregate_ok:
-            raise ConfigError(key, (alpha_f if key.endswith("f") else alpha_v).tolist(), check.message)
-        warnings.append("warning: " + check.message + "; running anyway (weights_condition = 'aggregate')")
+    warning = check.enforce(condition)
+    if warning:
+        warnings.append(warning)
 
     mass_m = tuple(masters.per_item("mass_kg", n_m, 0.1, positive=True))
     fric_m = tuple(masters.per_item("friction_ns_per_m", n_m, 0.0, nonneg=True))

@@ -365,6 +365,44 @@ class WeightCheck:
     aggregate_values: dict
     violations: list = field(default_factory=list)
     message: str = ""
+    alpha_v: tuple = ()
+    alpha_f: tuple = ()
+
+    def enforce(self, condition: str = "per-port") -> str | None:
+        """Refuse or accept the weights under a condition.
+
+        Parameters
+        ----------
+        condition : {"per-port", "aggregate"}
+            ``"per-port"`` (default) refuses any per-port violation;
+            ``"aggregate"`` accepts weights meeting the thesis' (3.36) and
+            returns a warning when they fail the per-port test.
+
+        Returns
+        -------
+        str or None
+            A warning to show, or None.
+
+        Raises
+        ------
+        ConfigError
+            Naming ``channel.alpha_f`` (a slave fails) or ``channel.alpha_v``
+            (a master fails), the matrix and the ports with their values.
+        """
+        if condition not in ("per-port", "aggregate"):
+            raise ConfigError("channel.weights_condition", condition, "must be 'per-port' or 'aggregate'")
+        if self.per_port_ok:
+            return None
+        port, _ = self.violations[0]
+        key, value = (("channel.alpha_f", self.alpha_f) if port.startswith("slave")
+                      else ("channel.alpha_v", self.alpha_v))
+        if condition == "per-port":
+            hint = (' (set channel.weights_condition = "aggregate" to accept the thesis condition (3.36) '
+                    "with a warning)") if self.aggregate_ok else ""
+            raise ConfigError(key, [list(r) for r in value], self.message + hint)
+        if not self.aggregate_ok:
+            raise ConfigError(key, [list(r) for r in value], self.message)
+        return "warning: " + self.message + "; running anyway (weights_condition = 'aggregate')"
 
 
 def check_weights(alpha_v, alpha_f, b_masters, b_slaves, *, tol: float = 1e-9) -> WeightCheck:
@@ -425,6 +463,7 @@ def check_weights(alpha_v, alpha_f, b_masters, b_slaves, *, tol: float = 1e-9) -
         per_port_values={"masters": [float(v) for v in val_m], "slaves": [float(v) for v in val_s]},
         aggregate_values={"masters": agg_m, "slaves": agg_s},
         violations=violations, message=msg,
+        alpha_v=tuple(tuple(float(x) for x in r) for r in av), alpha_f=tuple(tuple(float(x) for x in r) for r in af),
     )
 
 

@@ -229,3 +229,18 @@ def test_reset_rebases_x_cmd_and_keeps_dissipation():
     d = mp.dissipated_j
     mp.reset()
     assert mp.f_pc == 0.0 and not mp.active and mp.dissipated_j == d > 0
+
+
+def test_weight_check_enforce():
+    av = [[0.3, 0.3], [0.4, 0.4], [0.5, 0.5]]
+    af = [[0.3, 0.3, 0.4], [0.4, 0.5, 0.5]]
+    c = tdpc.check_weights(av, af, [2.5] * 2, [2.5] * 3)
+    with pytest.raises(ConfigError) as ei:
+        c.enforce()
+    assert ei.value.key == "channel.alpha_f" and "slave 2 gives 1.02" in str(ei.value)
+    assert "1.23" in c.enforce("aggregate") and c.enforce("aggregate").startswith("warning")
+    bad = tdpc.check_weights([[1.0, 1.0], [1.0, 1.0]], [[0.5, 0.5], [0.5, 0.5]], [2.5] * 2, [2.5] * 2)
+    with pytest.raises(ConfigError) as ei:
+        bad.enforce("aggregate")         # fails (3.36) as well: refused under either condition
+    assert ei.value.key == "channel.alpha_v"
+    assert tdpc.check_weights([[0.5, 0.5]] * 2, [[0.5, 0.5]] * 2, [2.5] * 2, [2.5] * 2).enforce() is None
