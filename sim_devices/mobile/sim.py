@@ -392,6 +392,8 @@ class MobileSim:
         self._last_ext = self._zeros4
         self._last_nh = np.zeros(n)
         self.timing_ns = {"model": 0, "solve": 0, "integrate": 0, "outputs": 0}
+        self._sensors_for: StepOutput | None = None
+        self._sensors: list[RobotSensors] = []
         if self.has_object:
             self._project_velocity()
         else:
@@ -615,6 +617,8 @@ class MobileSim:
         nr = NETA * n
         q, nu, ev = self.q.copy(), self.nu.copy(), self._ev
         nu_dot = self._last_nu_dot
+        for a in (q, nu, nu_dot, self._last_lam, ev["ee_pos"], ev["ee_vel"], self._last_nh):
+            a.flags.writeable = False
         if self.has_object:
             io = self._iq_obj
             lam = self._last_lam.reshape(n, 3)
@@ -634,17 +638,24 @@ class MobileSim:
         return self._output
 
     def sensors(self) -> list[RobotSensors]:
-        """What each robot's controller may see (see :class:`RobotSensors`)."""
+        """What each robot's controller may see (see :class:`RobotSensors`).
+
+        Built once per step (later calls in the same step return the same
+        objects); the arrays are read-only views of the step's output.
+        """
         out = self._output
-        res = []
-        for i in range(self.n_robots):
-            eta = out.eta[i].copy()
-            r, d = self._R[i], self._D[i]
-            res.append(RobotSensors(
-                t_s=out.t_s, base_pose=out.q[i, :3].copy(), arm_q=out.q[i, 3:].copy(), q=out.q[i].copy(), eta=eta,
-                wheel_rates_rps=np.array([(eta[0] + d * eta[1]) / r, (eta[0] - d * eta[1]) / r]),
-                ee_force_n=out.ee_force_n[i].copy()))
-        return res
+        if self._sensors_for is out:
+            return list(self._sensors)
+        eta = out.eta
+        wheels = np.empty((self.n_robots, 2))
+        wheels[:, 0] = (eta[:, 0] + self._D * eta[:, 1]) / self._R
+        wheels[:, 1] = (eta[:, 0] - self._D * eta[:, 1]) / self._R
+        wheels.flags.writeable = False
+        q, f = out.q, out.ee_force_n
+        self._sensors = [RobotSensors(out.t_s, q[i, :3], q[i, 3:], q[i], eta[i], wheels[i], f[i])
+                         for i in range(self.n_robots)]
+        self._sensors_for = out
+        return list(self._sensors)
 
     def energy(self) -> tuple[float, float]:
         """Kinetic and potential energy of the team + object (J); the potential

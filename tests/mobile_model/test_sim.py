@@ -175,6 +175,15 @@ def test_sensors_show_encoders_and_wrist_force_only():
         np.testing.assert_array_equal(s.ee_force_n, out.ee_force_n[i])
         assert s.t_s == out.t_s
         assert not hasattr(s, "object_pose")
+        with pytest.raises(ValueError):        # read-only: a controller cannot alter the simulator's record
+            s.q[0] = 1.0
+    with pytest.raises(ValueError):
+        out.eta[0, 0] = 1.0
+    # the next step gives new readings, the old output is untouched
+    q_before = out.q.copy()
+    sim.step(torques(1e-3, 2))
+    np.testing.assert_array_equal(out.q, q_before)
+    assert sim.sensors()[0].t_s == pytest.approx(2e-3)
 
 
 def test_initial_velocity_is_projected_onto_the_grasps():
