@@ -47,8 +47,8 @@ def _loop_timing(out: Path, duration_s: float) -> dict:
 
 def _watchdog(out: Path, cuts: int) -> dict:
     m_cfg, s_cfg = demo.site_configs(out, link="tcp", rerun="off", watchdog_ms=WATCHDOG_MS)
-    master = demo.SiteProcess(m_cfg, out / "master", out / "master.sock")
-    slave = demo.SiteProcess(s_cfg, out / "slave", out / "slave.sock")
+    master = demo.SiteProcess(m_cfg, out / "master", demo.control_socket_of(m_cfg))
+    slave = demo.SiteProcess(s_cfg, out / "slave", demo.control_socket_of(s_cfg))
     try:
         if not demo.wait_connected([master, slave], 30.0):
             raise RuntimeError("sites did not connect:\n" + master.log_text() + slave.log_text())

@@ -29,11 +29,10 @@ at this receiver: the sample is released to the controller at
 ``release - (send_ns - offset_ns)``: network + emulated + up to one period of
 loop quantisation.
 
-Playback limit: after a stall, a burst of queued samples is not jumped over
-(a sudden drop of the delay is outside the observers' ``|dT/dt| <= eps``);
-the sender time in use advances by at most ``(1 + min(eps, 1))`` times the
-elapsed time, so the backlog is caught up at ``dT/dt >= -eps``. Holding the last
-value while nothing arrives is ``dT/dt = 1`` (covered by ``eps = 1``).
+Bursts: when several samples are due in one period (after a stall), only the
+newest is used; skipping samples only lowers what the channel gives out (a
+falling delay, ``dT/dt < 0``), while holding the last value when nothing
+arrives is ``dT/dt = 1``, which the observers cover with ``eps = 1``.
 
 Time step: the ports and the energy integral use the actual time since the
 previous step (``elapsed_ns``), the time each command was really held.
@@ -230,9 +229,6 @@ class Site:
         self.inbox_dropped = 0
         self.pending: deque = deque(maxlen=8192)
         self.pending_dropped = 0
-        self.play_ns: int | None = None  # sender time (local clock) of the sample in use
-        self.catch_up = 1.0 + min(c.eps, 1.0)
-        self.playback_limited = 0
         self.prev_ns: int | None = None
         self.elapsed_ns = self.period_ns
         self.seq_in = SeqTracker()
@@ -358,18 +354,8 @@ class Site:
         fresh = 0
         dn = de = dt = math.nan
         pending = self.pending
-        # Playback limit: the sender time in use may advance by at most
-        # (1 + min(eps, 1)) x the elapsed time, so that a burst after a stall
-        # is caught up with |dT/dt| <= eps instead of a jump of the delay that
-        # the observers (3.39), (3.40) do not cover; holding a value is dT/dt = 1.
-        # Once the remote gain is fully ramped out the jump is harmless (g = 0).
-        limit = None
-        if self.play_ns is not None and self.sup.remote.value > 0.0:
-            limit = self.play_ns + int(self.catch_up * self.elapsed_ns)
-        newest = None
-        while pending and pending[0][0] <= now_ns and (limit is None or pending[0][2] <= limit):
+        while pending and pending[0][0] <= now_ns:
             rel, seq, send_local, net, emul, pl = pending.popleft()
-            newest = send_local
             total = now_ns - send_local
             self.remote[:] = pl
             fresh += 1
@@ -390,11 +376,6 @@ class Site:
                     self.rate_exceeded = False
                     if self.on_delay_rate == "safe":
                         sup.forced_safe = False
-        if newest is not None:
-            self.play_ns = newest
-        elif limit is not None and pending and pending[0][0] <= now_ns:
-            self.play_ns = limit  # a due sample waits beyond the limit: play toward it
-            self.playback_limited += 1
         if fresh:
             sup.remote_fresh(now_ns)
         return fresh, dn, de, dt
@@ -525,5 +506,4 @@ class Site:
         emul = percentiles(self.d_emul.values(), qs=(50,))
         total = percentiles(self.d_total.values())
         return {"network": net, "emulated": emul, "total": total, "rate_abs_max": self.rate.abs_max,
-                "playback_limited_steps": self.playback_limited,
                 "samples": self.d_total.n, "eps": self.eps}

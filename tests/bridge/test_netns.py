@@ -59,8 +59,8 @@ def test_two_sites_in_two_network_namespaces(tmp_path, two_hosts, link):
     out = tmp_path / "run"
     m_cfg, s_cfg = demo.site_configs(out, link=link, delay_ms=20.0, port=7461, master_host=two_hosts["addr_m"],
                                      rerun="off", watchdog_ms=1000.0)
-    master = demo.SiteProcess(m_cfg, out / "master", out / "master.sock", prefix=["ip", "netns", "exec", two_hosts["ns_m"]])
-    slave = demo.SiteProcess(s_cfg, out / "slave", out / "slave.sock", prefix=["ip", "netns", "exec", two_hosts["ns_s"]])
+    master = demo.SiteProcess(m_cfg, out / "master", demo.control_socket_of(m_cfg), prefix=["ip", "netns", "exec", two_hosts["ns_m"]])
+    slave = demo.SiteProcess(s_cfg, out / "slave", demo.control_socket_of(s_cfg), prefix=["ip", "netns", "exec", two_hosts["ns_s"]])
     try:
         assert demo.wait_connected([master, slave], 30.0), master.log_text() + slave.log_text()
         time.sleep(2.0)

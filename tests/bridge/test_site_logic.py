@@ -228,3 +228,27 @@ def test_measured_delay_rate_above_eps_is_acted_on(action):
         assert safe_after == 0
     # the master side saw a constant delay: no event there
     assert not [e for e in p.master.sup.events if e[1] == "delay_rate"]
+
+
+def test_stalls_and_bursts_keep_the_channel_passive():
+    """A loaded machine: the master's loop stalls 40 ms every 300 ms and the wire
+    holds frames back for 60 ms every 250 ms, then delivers them at once."""
+    p = _pair(delay_s=0.03, net_delay_ns=MS)
+    for k in range(5000):
+        if (k % 250) >= 60:
+            p.m2s.deliver()
+            p.s2m.deliver()
+        now = p.clock()
+        if (k % 300) >= 40:
+            p.master.step(now, 0)
+        p.slave.step(now, 0)
+        p.m2s.enqueue()
+        p.s2m.enqueue()
+        p.clock.advance_ns(p.period_ns)
+    dm, cm = p.records("master")
+    ds, cs = p.records("slave")
+    # align the slave's integral to the master's steps (zero-order hold, as the audit does)
+    idx = np.searchsorted(ds[:, cs["t_ns"]], dm[:, cm["t_ns"]], side="right") - 1
+    energy = dm[:, cm["energy_j"]] + ds[idx, cs["energy_j"]]
+    assert dm.shape[0] < 4400 and np.nanmax(ds[:, cs["x0"]]) > 0.01
+    assert energy.min() >= -1e-9, energy.min()

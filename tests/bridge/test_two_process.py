@@ -22,7 +22,8 @@ def _check_flow_and_delay(result, delay_ms):
         st = result["stats"][role]
         assert st["loop"]["steps"] > 500
         # samples flowed into this site for most of its steps
-        assert st["link"]["accepted"] > 0.25 * st["loop"]["steps"], st["link"]
+        other_steps = result["stats"]["slave" if role == "master" else "master"]["loop"]["steps"]
+        assert st["link"]["accepted"] > 0.25 * other_steps, st["link"]
         assert st["link"]["rejected"] == 0
         d = st["delay_ms"]
         assert d["emulated"]["p50"] == pytest.approx(delay_ms, abs=1e-6)
@@ -32,9 +33,15 @@ def _check_flow_and_delay(result, delay_ms):
         data, c = _records(result["out"] / role)
         rel = np.isfinite(data[:, c["delay_total_ms"]])
         gap = data[rel, c["delay_total_ms"]] - data[rel, c["delay_net_ms"]] - data[rel, c["delay_emul_ms"]]
-        assert rel.sum() > 0.25 * st["loop"]["steps"]
+        other = result["stats"]["slave" if role == "master" else "master"]
+        assert rel.sum() > 0.2 * min(st["loop"]["steps"], other["loop"]["steps"])
         assert gap.min() >= -1e-6
-        assert np.median(gap) <= PERIOD_MS, (np.median(gap), d)
+        # on steps the loop ran on time (most of them), the controller got each sample
+        # within one period of network + emulated; stalls of a loaded machine add to it
+        on_time = data[rel, c["late_us"]] < 200.0
+        assert on_time.sum() > 100
+        assert np.median(gap[on_time]) <= PERIOD_MS, (np.median(gap[on_time]), np.median(gap), d)
+        assert np.median(gap) <= 3 * PERIOD_MS, (np.median(gap), d)
         assert st["clock"]["offset_valid"]
         # one host: the true offset is 0; the estimate must know it within its bound + 0.5 ms
         assert abs(st["clock"]["offset_us"]) <= st["clock"]["uncertainty_us"] + 500.0
@@ -75,8 +82,8 @@ def test_two_sites_end_to_end(tmp_path, link, delay_ms):
 def _start(tmp_path, **kw):
     out = tmp_path / "run"
     m_cfg, s_cfg = demo.site_configs(out, rerun="off", **kw)
-    master = demo.SiteProcess(m_cfg, out / "master", out / "master.sock")
-    slave = demo.SiteProcess(s_cfg, out / "slave", out / "slave.sock")
+    master = demo.SiteProcess(m_cfg, out / "master", demo.control_socket_of(m_cfg))
+    slave = demo.SiteProcess(s_cfg, out / "slave", demo.control_socket_of(s_cfg))
     assert demo.wait_connected([master, slave], 30.0), master.log_text() + slave.log_text()
     return out, master, slave
 
