@@ -177,6 +177,9 @@ def main(cfg: SiteConfig, *, stop_event: threading.Event | None = None, quiet: b
 
         def loop_main() -> None:
             rt_messages.extend(setup_realtime(cfg.loop.priority, cfg.loop.cpu))
+            for m in rt_messages:
+                if "not" in m:  # said once, before the loop starts
+                    print(f"hapbridge run ({cfg.role}): {m}", file=sys.stderr)
             loop = RtLoop(cfg.loop.period_ns, lambda now, k: None, spin_ns=int(cfg.loop.spin_us * 1e3), stop=stop)
             t0 = time.perf_counter_ns()
 

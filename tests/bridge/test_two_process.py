@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from hapbridge.bridge import demo
+from hapbridge.bridge import cli, demo
 from hapbridge.bridge.audit import audit
 
 PERIOD_MS = 1.0
@@ -133,11 +133,13 @@ def test_slave_frozen_then_resumed_trips_and_recovers(tmp_path):
         time.sleep(1.2)
     finally:
         os.kill(slave.proc.pid, signal.SIGCONT)
-        master.stop()
+        stop_code = cli.main(["stop", "--config", str(out / "master.toml")])  # e-stop by its config
         slave.stop()
         codes = [master.wait(20), slave.wait(20)]
+    assert stop_code == 0
     assert codes == [0, 0], master.log_text() + slave.log_text()
     st, recover = _trip_checks(out, 100.0)
+    assert st["stop_reason"].startswith("hapbridge stop")
     assert recover, st["safety"]["events"]
     data, c = _records(out / "master")
     t = data[:, c["t_ns"]]
