@@ -312,3 +312,16 @@ def test_bad_drift_settings(kw, key):
     with pytest.raises(ConfigError) as err:
         team(1, **kw)
     assert err.value.key == key
+
+
+def test_substeps_equal_a_finer_step_with_held_inputs():
+    coarse = team(2, substeps=2)                  # 1 ms steps of two 0.5 ms sub-steps
+    fine = team(2, dt_s=0.5e-3)
+    for k in range(100):
+        tau = torques(k * 1e-3, 2)
+        a = coarse.step(tau)
+        fine.step(tau)
+        b = fine.step(tau)
+    np.testing.assert_allclose(a.q, b.q, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(a.object_pose, b.object_pose, rtol=0, atol=1e-12)
+    assert a.t_s == pytest.approx(b.t_s)
