@@ -52,6 +52,7 @@ class Link:
         self._handler: Handler = _no_handler
         self._state = "new"  # new -> open -> closed
         self._state_lock = threading.Lock()
+        self._count_lock = threading.Lock()  # counters are bumped from several threads
         self._counters: dict[str, int] = {
             "sent": 0, "send_dropped": 0, "received": 0, "reconnects": 0, "handler_errors": 0,
         }
@@ -83,13 +84,14 @@ class Link:
     def send(self, data: bytes) -> bool:
         """Send one frame; False (and ``send_dropped`` += 1) if it was dropped."""
         if self._state != "open":
-            self._counters["send_dropped"] += 1
+            self._count("send_dropped")
             return False
         try:
             ok = self._send(data)
         except Exception:  # noqa: BLE001 - a send must never raise into the loop
             ok = False
-        self._counters["sent" if ok else "send_dropped"] += 1
+        with self._count_lock:
+            self._counters["sent" if ok else "send_dropped"] += 1
         return ok
 
     def connected(self) -> bool:
@@ -103,7 +105,8 @@ class Link:
     @property
     def stats(self) -> dict:
         """A snapshot of the counters (a new dict)."""
-        d = dict(self._counters)
+        with self._count_lock:
+            d = dict(self._counters)
         d["connected"] = bool(self._state == "open" and self.connected())
         return d
 
@@ -136,11 +139,17 @@ class Link:
         """Count a received frame and hand it to the handler (never raises)."""
         if recv_ns is None:
             recv_ns = time.perf_counter_ns()
-        self._counters["received"] += 1
+        with self._count_lock:
+            self._counters["received"] += 1
         try:
             self._handler(data, recv_ns)
         except Exception:  # noqa: BLE001 - a bad handler must not kill the link thread
-            self._counters["handler_errors"] += 1
+            self._count("handler_errors")
+
+    def _count(self, name: str, n: int = 1) -> None:
+        """Add ``n`` to counter ``name`` (thread-safe)."""
+        with self._count_lock:
+            self._counters[name] = self._counters.get(name, 0) + n
 
     def _open(self) -> None:
         raise NotImplementedError

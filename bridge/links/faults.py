@@ -63,7 +63,8 @@ class _Injector:
 
     def _out(self, data) -> bool:
         if self.scheduler is not None:
-            self.counts["delayed"] += 1
+            with self.lock:
+                self.counts["delayed"] += 1
             self.scheduler.schedule(self.delay_s, self.emit, data)
             return True
         return bool(self.emit(data))

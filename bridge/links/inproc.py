@@ -73,7 +73,7 @@ class InprocLink(Link):
 
     def _pair_with(self, other: "InprocLink") -> None:
         if self._ever_paired:
-            self._counters["reconnects"] += 1
+            self._count("reconnects")
         self._ever_paired = True
         self.peer = other
 

@@ -157,15 +157,16 @@ class TcpLink(Link):
 
     def _adopt(self, sock: socket.socket) -> None:
         self._tune(sock)
-        old = self._sock
+        # count first: whoever sees connected() also sees the counters
+        if self._counters["connects"] > 0:
+            self._count("reconnects")
+        self._count("connects")
         with self._send_lock:
+            old = self._sock
             self._sock = sock
             self._pending = b""
         if old is not None:
             self._shutdown(old)
-        if self._counters["connects"] > 0:
-            self._counters["reconnects"] += 1
-        self._counters["connects"] += 1
         reader = threading.Thread(target=self._read_loop, args=(sock,), name=f"tcp-read-{self.role}", daemon=True)
         self._readers = [r for r in self._readers if r.is_alive()] + [reader]
         reader.start()
@@ -246,7 +247,7 @@ class TcpLink(Link):
                 chunk = b""
             if not chunk:
                 if buf:
-                    self._counters["partial"] += 1
+                    self._count("partial")
                 self._drop_connection(sock)
                 return
             recv_ns = time.perf_counter_ns()
@@ -262,7 +263,7 @@ class TcpLink(Link):
             while size - pos >= hdr:
                 (n,) = unpack(buf, pos)
                 if n == 0 or n > maxlen:
-                    self._counters["bad_length"] += 1
+                    self._count("bad_length")
                     self._drop_connection(sock)
                     return
                 if size - pos - hdr < n:
@@ -294,7 +295,7 @@ class TcpLink(Link):
             except BlockingIOError:
                 return False
             except OSError:
-                self._counters["send_errors"] += 1
+                self._count("send_errors")
                 broken = sock
             else:
                 if k < len(msg):

@@ -197,14 +197,14 @@ class ZenohLink(Link):
         key = str(sample.key_expr)
         with self._alive_lock:
             if sample.kind == zenoh.SampleKind.PUT:
-                if key not in self._alive:
-                    self._alive.add(key)
+                if key not in self._alive:  # counters first: connected() then sees them
                     if self._counters["peer_appeared"] > 0:
-                        self._counters["reconnects"] += 1
-                    self._counters["peer_appeared"] += 1
+                        self._count("reconnects")
+                    self._count("peer_appeared")
+                    self._alive.add(key)
             elif key in self._alive:
+                self._count("peer_lost")
                 self._alive.discard(key)
-                self._counters["peer_lost"] += 1
 
     def _send(self, data: bytes) -> bool:
         if not self._alive:

@@ -83,3 +83,28 @@ def tls_certs(tmp_path_factory):
     _openssl("req", "-x509", *ec, "-keyout", "rogue.key", "-out", "rogue.pem", "-days", "2",
              "-subj", "/CN=rogue", "-addext", "subjectAltName=IP:127.0.0.1", cwd=d)
     return {p.stem + p.suffix.replace(".", "_"): str(p) for p in d.iterdir()}
+
+
+def _deliver_all(link, frames: dict, received, *, pace_s: float = 0.001, rounds: int = 10,
+                 round_wait_s: float = 3.0) -> list:
+    """Send ``frames`` (key -> bytes) paced like a 1 kHz loop and re-send the ones
+    that did not arrive: zenoh's congestion control DROP may shed frames when a
+    loaded CI machine stalls its I/O thread, which is the behaviour we want in
+    the loop, not a failure. ``received()`` returns the keys seen so far.
+    Returns the keys still missing after ``rounds`` (empty on success)."""
+    missing = list(frames)
+    for _ in range(rounds):
+        for key in missing:
+            link.send(frames[key])
+            time.sleep(pace_s)
+        _wait_until(lambda: set(missing) <= set(received()), round_wait_s)
+        seen = set(received())
+        missing = [k for k in missing if k not in seen]
+        if not missing:
+            break
+    return missing
+
+
+@pytest.fixture
+def deliver_all():
+    return _deliver_all

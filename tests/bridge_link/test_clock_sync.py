@@ -128,10 +128,13 @@ def test_offset_over_a_real_link_to_another_process_is_zero(kind, free_port, wai
     try:
         assert proc.stdout.readline().strip() == "ready"
         assert wait_until(link.connected)
-        for seq in range(40):
+        seq = 0
+        deadline = time.monotonic() + 30
+        while est.count < 30 and time.monotonic() < deadline:  # a loaded host may drop a few
             link.send(p.encode(p.ping(0x5EED, 0, 0, seq, time.perf_counter_ns())))
+            seq += 1
             time.sleep(0.01)
-        assert wait_until(lambda: est.count >= 30)
+        assert est.count >= 30
         e = est.estimate()
         assert abs(e.offset_ns) <= e.uncertainty_ns, e
         assert e.uncertainty_ns < 5_000_000, e  # loopback: far below a haptic period budget

@@ -240,3 +240,32 @@ def test_reconnect_after_peer_process_is_killed(server, collector, wait_until):
     finally:
         proc.kill()
         proc.wait(10)
+
+
+@pytest.mark.parametrize("seed", [1, 2])
+def test_stream_split_at_random_points_reassembles_exactly(server, collector, wait_until, seed):
+    """Frames written in random pieces (with pauses so the reader sees them as
+    separate chunks) arrive whole, in order, each exactly once."""
+    import random
+
+    rng = random.Random(seed)
+    c = collector()
+    srv = server()
+    srv.set_handler(c)
+    srv.open()
+    frames = [p.encode(p.Frame(p.MsgType.SAMPLES, 7, 0, 0, i, i, tuple(rng.uniform(-1, 1) for _ in range(rng.randrange(33)))))
+              for i in range(300)]
+    stream = b"".join(struct.pack("<H", len(f)) + f for f in frames)
+    s = raw_client(srv.address[1])
+    s.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+    pos = 0
+    while pos < len(stream):
+        k = rng.choice([1, 2, 3, rng.randrange(1, 300), rng.randrange(1, 2000)])
+        s.sendall(stream[pos:pos + k])
+        pos += k
+        if rng.random() < 0.2:
+            time.sleep(0.001)
+    assert wait_until(lambda: len(c.items) == 300)
+    assert c.data == frames
+    assert srv.stats["bad_length"] == 0 and srv.stats["partial"] == 0
+    s.close()

@@ -45,7 +45,7 @@ def test_config_is_explicit_and_lease_short():
     assert link.connect == ["tcp/127.0.0.1:7448"] and link.listen == []
 
 
-def test_peer_frames_both_ways_and_presence(free_port, collector, wait_until):
+def test_peer_frames_both_ways_and_presence(free_port, collector, wait_until, deliver_all):
     m, s = peer_pair(free_port())
     cm, cs = collector(), collector()
     m.set_handler(cm)
@@ -56,12 +56,10 @@ def test_peer_frames_both_ways_and_presence(free_port, collector, wait_until):
     m.open()
     try:
         assert wait_until(lambda: m.connected() and s.connected())
-        for i in range(200):
-            assert m.send(frame(i))
-            assert s.send(frame(1000 + i))
-        assert wait_until(lambda: len(cm.items) == 200 and len(cs.items) == 200)
-        assert sorted(seqs(cs.items)) == list(range(200))
-        assert sorted(seqs(cm.items)) == [1000 + i for i in range(200)]
+        assert not deliver_all(m, {i: frame(i) for i in range(200)}, lambda: seqs(cs.items))
+        assert not deliver_all(s, {i: frame(i) for i in range(1000, 1200)}, lambda: seqs(cm.items))
+        assert set(seqs(cs.items)) == set(range(200))
+        assert set(seqs(cm.items)) == set(range(1000, 1200))
         assert all(t > 0 for _, t in cm.items)
         assert m.stats["peer_appeared"] == 1
         s.close()
@@ -73,7 +71,7 @@ def test_peer_frames_both_ways_and_presence(free_port, collector, wait_until):
         m.close()
 
 
-def test_other_session_id_gets_nothing(free_port, collector, wait_until):
+def test_other_session_id_gets_nothing(free_port, collector, wait_until, deliver_all):
     port = free_port()
     ep = f"tcp/127.0.0.1:{port}"
     m = make_link({"kind": "zenoh", "session_id": 3, "listen": [ep]}, role="master")
@@ -86,9 +84,7 @@ def test_other_session_id_gets_nothing(free_port, collector, wait_until):
         assert wait_until(lambda: m.connected() and s_ok.connected())
         assert wait_until(lambda: len(s_other.peers()) > 0)  # it is connected, just another session
         assert not s_other.connected()
-        for i in range(20):
-            m.send(frame(i))
-        assert wait_until(lambda: len(c_ok.items) == 20)
+        assert not deliver_all(m, {i: frame(i) for i in range(20)}, lambda: seqs(c_ok.items))
         assert c_other.items == []
 
 
@@ -115,7 +111,7 @@ def test_killed_peer_process_is_noticed(free_port, collector, wait_until):
         m.close()
 
 
-def test_router_command_with_two_client_sites(free_port, collector, wait_until):
+def test_router_command_with_two_client_sites(free_port, collector, wait_until, deliver_all):
     port = free_port()
     ep = f"tcp/127.0.0.1:{port}"
     router = subprocess.Popen([sys.executable, "-m", "hapbridge.bridge.cli", "router", "--listen", ep],
@@ -130,12 +126,10 @@ def test_router_command_with_two_client_sites(free_port, collector, wait_until):
         s.set_handler(cs)
         with m, s:
             assert wait_until(lambda: m.connected() and s.connected())
-            for i in range(50):
-                assert m.send(frame(i))
-                assert s.send(frame(500 + i))
-            assert wait_until(lambda: len(cm.items) == 50 and len(cs.items) == 50)
-            assert sorted(seqs(cs.items)) == list(range(50))
-            assert sorted(seqs(cm.items)) == [500 + i for i in range(50)]
+            assert not deliver_all(m, {i: frame(i) for i in range(50)}, lambda: seqs(cs.items))
+            assert not deliver_all(s, {i: frame(i) for i in range(500, 550)}, lambda: seqs(cm.items))
+            assert set(seqs(cs.items)) == set(range(50))
+            assert set(seqs(cm.items)) == set(range(500, 550))
         router.send_signal(signal.SIGTERM)
         assert router.wait(15) == 0
     finally:
@@ -164,7 +158,7 @@ def tls_cfg(certs, name: str, ca: str = "ca_pem", **kw) -> dict:
             "tls": {"root_ca": certs[ca], "cert": certs[f"{name}_pem"], "key": certs[f"{name}_key"]}, **kw}
 
 
-def test_mutual_tls_end_to_end_and_rogue_gets_nothing(tls_certs, free_port, collector, wait_until):
+def test_mutual_tls_end_to_end_and_rogue_gets_nothing(tls_certs, free_port, collector, wait_until, deliver_all):
     ep = f"tls/127.0.0.1:{free_port()}"
     m = make_link(tls_cfg(tls_certs, "master", listen=[ep]), role="master")
     s = make_link(tls_cfg(tls_certs, "slave", connect=[ep]), role="slave")
@@ -182,15 +176,12 @@ def test_mutual_tls_end_to_end_and_rogue_gets_nothing(tls_certs, free_port, coll
     m.set_handler(cm)
     with m, s, rogue, nocert, rogue_ca:
         assert wait_until(lambda: m.connected() and s.connected())
-        for i in range(30):
-            assert m.send(frame(i))
-        assert wait_until(lambda: len(cs.items) == 30)
-        assert s.send(frame(99)) and wait_until(lambda: seqs(cm.items) == [99])
+        assert not deliver_all(m, {i: frame(i) for i in range(30)}, lambda: seqs(cs.items))
+        assert not deliver_all(s, {99: frame(99)}, lambda: seqs(cm.items))
         # give the intruders every chance (zenoh retries connecting), then look
         time.sleep(1.0)
-        for i in range(30, 60):
-            m.send(frame(i))
-        assert wait_until(lambda: len(cs.items) == 60)
+        assert not deliver_all(m, {i: frame(i) for i in range(30, 60)}, lambda: seqs(cs.items))
+        assert set(seqs(cs.items)) == set(range(60)) and set(seqs(cm.items)) == {99}
         assert cr.items == [] and cn.items == [] and crc.items == []
         assert rogue.peers() == [] and nocert.peers() == [] and rogue_ca.peers() == []
         assert not rogue.connected() and not nocert.connected() and not rogue_ca.connected()
