@@ -33,7 +33,7 @@ import numpy as np
 
 from ..control.adaptive import parameter_box
 from ..control.backstepping import BacksteppingController, BacksteppingGains, kinematic_target
-from ..control.cooperative import (CooperativeController, CooperativeGains, check_grasp, grasp_matrix,
+from ..control.cooperative import (CooperativeGains, CooperativeTeam, check_grasp, grasp_matrix,
                                    object_desired_wrench, platform_tracking_velocity)
 from ..control.graph import DelayedSignals, Graph, consensus_term, graph_from_laplacian, make_graph
 from ..control.mobile_model import MobileManipulatorModel, MobileManipulatorParams
@@ -369,14 +369,15 @@ def simulate(sc: MobileScenario, *, progress: bool = True) -> RunResult:
     if sc.chapter == 5:
         ctrls = [BacksteppingController(w.parameters(), sc.backstepping, bounds=(lower, upper)) for w in wrong_models]
     else:
-        ctrls = [CooperativeController(w.parameters(), sc.cooperative, bounds=(lower, upper)) for w in wrong_models]
+        team = CooperativeTeam(np.array([w.parameters() for w in wrong_models]), sc.cooperative,
+                               bounds=(lower, upper))
         max_delay = sc.graph.max_delay_s()
         ex_bus = DelayedSignals(n, 3, dt, max_delay)
         vp_bus = DelayedSignals(n, 2, dt, max_delay)
         consensus = sc.controller == "cooperative-consensus"
         m_hat_every = max(1, int(round(sc.m_hat_period_s / dt)))
-        m_hat_cache = [None] * n
-        m_hat_inv_cache = [None] * n
+        m_hat_all = np.zeros((n, 4, 4))
+        m_hat_inv_all = np.zeros((n, 4, 4))
 
     steps = int(round(sc.duration_s / dt))
     rec_every = max(1, int(round(1.0 / (sc.record_hz * dt))))
@@ -387,7 +388,12 @@ def simulate(sc: MobileScenario, *, progress: bool = True) -> RunResult:
     nonfinite = 0
     slide_dim = 4 if sc.chapter == 5 else 3
     slide_max = np.zeros(n)
-    theta_norm_max = np.array([np.linalg.norm(c.p_hat if sc.chapter == 5 else c.theta_hat) for c in ctrls])
+
+    def estimates() -> np.ndarray:
+        """Current parameter estimates, shape (N, p)."""
+        return np.array([c.p_hat for c in ctrls]) if sc.chapter == 5 else team.theta_hat
+
+    theta_norm_max = np.linalg.norm(estimates(), axis=1)
     taus = np.zeros((n, 4))
     bar = Progress(f"mobile ch{sc.chapter} {sc.controller}", steps) if progress else None
     stopped = None
@@ -427,59 +433,52 @@ def simulate(sc: MobileScenario, *, progress: bool = True) -> RunResult:
                     eta_ref[i] = ctrls[i].eta_c
             else:
                 t0 = perf()
-                geo = []
-                for i, s in enumerate(sensors):
-                    q = s.q
-                    geo.append((model.ee_jacobian_eta(q), model.platform_jacobian_eta(q), model.ee_position(q)))
+                q_all = np.array([s_.q for s_ in sensors])
+                eta_all = np.array([s_.eta for s_ in sensors])
+                j_all = np.array([model.ee_jacobian_eta(q) for q in q_all])
+                jp_all = np.array([model.platform_jacobian_eta(q) for q in q_all])
+                x_all = np.array([model.ee_position(q) for q in q_all])
+                if k % m_hat_every == 0:  # the inertia estimate weights J_o; it changes slowly
+                    for i, q in enumerate(q_all):
+                        hq = model.H(q)
+                        m_hat_all[i] = hq.T @ wrong_models[i].mass_matrix(q) @ hq
+                    m_hat_inv_all[:] = np.linalg.inv(m_hat_all)
                 t1 = perf()
                 cost["model_s"] += t1 - t0
                 h_o_d = object_desired_wrench(sc.object_mass_kg, sc.object_inertia_kgm2,
                                               np.array([acc[0], acc[1], acc[2], 0.0]), gravity)
                 h_d_all = (g_pinv @ h_o_d).reshape(n, 3)  # load distribution h^d = G^+ h_o^d (6.51)
-                obj_d = pos + offsets_obj
-                for i, s in enumerate(sensors):
-                    j, jp, x = geo[i]
-                    slide[i] = ctrls[i].sliding(eta=s.eta, j=j, x_ma=x, x_ma_d=obj_d + grasp_pts[i], x_ma_d_dot=vel,
-                                                h=-s.ee_force_n, h_d=h_d_all[i], dt_s=dt)
+                h_all = -np.array([s_.ee_force_n for s_ in sensors])  # force EE -> object
+                slide = team.sliding(eta=eta_all, j=j_all, x_ma=x_all, x_ma_d=pos + offsets_obj + grasp_pts,
+                                     x_ma_d_dot=np.broadcast_to(vel, (n, 3)), h=h_all, h_d=h_d_all, dt_s=dt)
                 ex_bus.push(slide)
-                vp = np.array([geo[i][1] @ s.eta for i, s in enumerate(sensors)])
+                vp = np.matmul(jp_all, eta_all[:, :, None])[:, :, 0]
                 vp_bus.push(vp)
+                tau_sm = np.array([consensus_term(sc.graph, i, slide[i], ex_bus.neighbours_of(sc.graph, i))
+                                   for i in range(n)])
+                if consensus:
+                    # sum_j (w_ij/d_i) X_pj_dot(t - T_d): (6.44) as a reference velocity, which the
+                    # null-space loop tracks with gain k_null (the "- X_pi_dot" of (6.44))
+                    vp_ref = np.array([consensus_term(sc.graph, i, np.zeros(2), vp_bus.neighbours_of(sc.graph, i))
+                                       for i in range(n)])
+                else:
+                    vp_ref = platform_tracking_velocity(vel[0:2], pos[0:2] + sc.platform_offsets_m,
+                                                        q_all[:, 0:2], sc.cooperative.k_bp)
+                mt = [0.0]
+
+                def regressor(xi, xi_dot, mt=mt):
+                    r0 = perf()
+                    y = np.array([model.regressor(q_all[i], xi[i], xi_dot[i]) for i in range(n)])
+                    mt[0] += perf() - r0
+                    return y
+
+                tau_bar = team.torque(eta=eta_all, j=j_all, jp=jp_all, m_hat=m_hat_all, m_hat_inv=m_hat_inv_all,
+                                      h_d=h_d_all, vp_ref=vp_ref, tau_sm=tau_sm, regressor=regressor, dt_s=dt)
+                taus[:] = tau_bar @ e_inv.T
                 t2 = perf()
-                cost["controller_s"] += t2 - t1
-                for i, s in enumerate(sensors):
-                    j, jp, x = geo[i]
-                    q, eta = s.q, s.eta
-                    m0 = perf()
-                    if k % m_hat_every == 0:  # the inertia estimate weights J_o; it changes slowly
-                        hq = model.H(q)
-                        m_hat_cache[i] = hq.T @ wrong_models[i].mass_matrix(q) @ hq
-                        m_hat_inv_cache[i] = np.linalg.inv(m_hat_cache[i])
-                    m_hat = m_hat_cache[i]
-                    mt = [perf() - m0]
-
-                    def regressor(xi, xi_dot, q=q, mt=mt):
-                        r0 = perf()
-                        y = model.regressor(q, xi, xi_dot)
-                        mt[0] += perf() - r0
-                        return y
-
-                    c0 = perf()
-                    tau_sm = consensus_term(sc.graph, i, slide[i], ex_bus.neighbours_of(sc.graph, i))
-                    if consensus:
-                        # sum_j (w_ij/d_i) X_pj_dot(t - T_d): (6.44) as a reference velocity, which the
-                        # null-space loop tracks with gain k_null (the "- X_pi_dot" of (6.44))
-                        vp_ref = consensus_term(sc.graph, i, np.zeros(2), vp_bus.neighbours_of(sc.graph, i))
-                    else:
-                        vp_ref = platform_tracking_velocity(vel[0:2], pos[0:2] + sc.platform_offsets_m[i],
-                                                            q[0:2], sc.cooperative.k_bp)
-                    tau_bar = ctrls[i].torque(eta=eta, j=j, jp=jp, m_hat=m_hat, h_d=h_d_all[i], vp_ref=vp_ref,
-                                              tau_sm=tau_sm, regressor=regressor, dt_s=dt,
-                                              m_hat_inv=m_hat_inv_cache[i])
-                    taus[i] = e_inv @ tau_bar
-                    c1 = perf()
-                    cost["model_s"] += mt[0]
-                    cost["controller_s"] += (c1 - c0) - (mt[0] - (c0 - m0))
-                    eta_ref[i] = ctrls[i].eta_r_prev
+                cost["model_s"] += mt[0]
+                cost["controller_s"] += (t2 - t1) - mt[0]
+                eta_ref[:] = team.eta_r_prev
         except np.linalg.LinAlgError as exc:
             stopped = f"controller failed at t = {t:.3f} s: {exc}"
             nonfinite += 1
@@ -504,7 +503,7 @@ def simulate(sc: MobileScenario, *, progress: bool = True) -> RunResult:
         if t >= sc.sliding_transient_s:
             slide_max = np.maximum(slide_max, np.linalg.norm(slide, axis=1))
         if k % rec_every == 0:  # estimates are checked at the recording rate (they move slowly)
-            th = np.array([c.p_hat if sc.chapter == 5 else c.theta_hat for c in ctrls])
+            th = estimates()
             theta_norm_max = np.maximum(theta_norm_max, np.linalg.norm(th, axis=1))
             rec.t.append(out.t_s)
             rec.q.append(out.q.copy())

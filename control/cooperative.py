@@ -367,3 +367,92 @@ class CooperativeController:
                - n_proj.T @ (g.k_null * (m_hat @ s_null)))
         self.theta_hat = projected_gradient_step(self.theta_hat, y, s, 1.0 / g.gamma, dt_s, self.lower, self.upper)
         return tau
+
+
+class CooperativeTeam:
+    """The :class:`CooperativeController` law for ``N`` agents at once (batched numpy).
+
+    Same equations, same memory, one set of stacked arrays: every per-agent
+    matrix product becomes one batched ``matmul`` (the 3 x 3 inverse of
+    (6.31) one batched ``inv``), which removes most of the per-call overhead
+    that dominates small-matrix numpy. ``tests/mobile_ctrl`` checks that it
+    reproduces ``N`` independent :class:`CooperativeController` step by step.
+    Each agent still uses only its own signals and its neighbours' delayed
+    ``e_x`` (passed in as ``tau_sm``); batching is a computational device.
+
+    Parameters
+    ----------
+    theta_hat0 : ndarray, shape (N, p)
+    gains : CooperativeGains
+        Shared by the agents.
+    bounds : (ndarray, ndarray), shape (p,) each, optional
+        Projection box.
+    """
+
+    def __init__(self, theta_hat0, gains: CooperativeGains, bounds=None) -> None:
+        self.theta_hat = np.array(theta_hat0, dtype=float)
+        self.gains = gains
+        p = self.theta_hat.shape[1]
+        self.lower, self.upper = bounds if bounds is not None else (np.full(p, -np.inf), np.full(p, np.inf))
+        self.h_f = None
+        self.v_r = None
+        self.e_x = None
+        self.s = None
+        self.eta_r_prev = None
+        self.eta_r_dot = None
+
+    def sliding(self, *, eta, j, x_ma, x_ma_d, x_ma_d_dot, h, h_d, dt_s: float) -> np.ndarray:
+        """Batched :meth:`CooperativeController.sliding`; shapes with a leading N. Returns ``e_x`` (N, 3)."""
+        g = self.gains
+        h = np.asarray(h, dtype=float)
+        if self.h_f is None or g.force_filter_s <= 0:
+            self.h_f = h.copy()
+        else:
+            self.h_f = self.h_f + (dt_s / (g.force_filter_s + dt_s)) * (h - self.h_f)
+        self.v_r = x_ma_d_dot - g.k_a * (x_ma - x_ma_d) - g.k_b * (self.h_f - h_d)          # (6.55)
+        self.e_x = np.matmul(j, eta[:, :, None])[:, :, 0] - self.v_r
+        return self.e_x
+
+    def torque(self, *, eta, j, jp, m_hat, m_hat_inv, h_d, vp_ref, tau_sm, regressor, dt_s: float) -> np.ndarray:
+        """Batched :meth:`CooperativeController.torque`; returns ``tau_bar`` (N, n).
+
+        Parameters
+        ----------
+        eta : (N, n); j : (N, 3, n); jp : (N, 2, n); m_hat, m_hat_inv : (N, n, n);
+        h_d : (N, 3); vp_ref : (N, 2); tau_sm : (N, 3)
+        regressor : callable (xi (N, n), xi_dot (N, n)) -> ndarray (N, n, p)
+        dt_s : float
+        """
+        g = self.gains
+        jt = np.swapaxes(j, 1, 2)
+        minv_jt = np.matmul(m_hat_inv, jt)                       # (N, n, 3)
+        lam = np.linalg.inv(np.matmul(j, minv_jt))               # (N, 3, 3)
+        j_o = np.matmul(minv_jt, lam)                            # (6.31)
+        n_proj = np.eye(j.shape[2]) - np.matmul(j_o, j)          # N = I - J_o J
+        # damped platform inverse, closed form for the 2 x 2 Gram matrix
+        gram = np.matmul(jp, np.swapaxes(jp, 1, 2))
+        k2 = 1e-6
+        a, b, c = gram[:, 0, 0] + k2, gram[:, 0, 1], gram[:, 1, 1] + k2
+        det = a * c - b * b
+        w = np.stack((c * vp_ref[:, 0] - b * vp_ref[:, 1], a * vp_ref[:, 1] - b * vp_ref[:, 0]), axis=1) / det[:, None]
+        zeta = np.matmul(np.swapaxes(jp, 1, 2), w[:, :, None])   # (N, n, 1)
+        eta_r = (np.matmul(j_o, self.v_r[:, :, None]) + np.matmul(n_proj, zeta))[:, :, 0]
+        if self.eta_r_prev is None:
+            eta_r_dot = np.zeros_like(eta_r)
+        else:
+            raw = (eta_r - self.eta_r_prev) / dt_s
+            f = dt_s / (g.ref_filter_s + dt_s) if g.ref_filter_s > 0 else 1.0
+            eta_r_dot = self.eta_r_dot + f * (raw - self.eta_r_dot)
+        self.eta_r_prev = eta_r
+        self.eta_r_dot = eta_r_dot
+        s = eta - eta_r
+        self.s = s
+        y = regressor(eta_r, eta_r_dot)                          # (N, n, p)
+        s_null = np.matmul(n_proj, s[:, :, None])
+        force = g.k * self.e_x - g.sync_gain * tau_sm - h_d
+        tau = (np.matmul(y, self.theta_hat[:, :, None])
+               - np.matmul(jt, force[:, :, None])
+               - np.matmul(np.swapaxes(n_proj, 1, 2), g.k_null * np.matmul(m_hat, s_null)))[:, :, 0]
+        grad = np.matmul(np.swapaxes(y, 1, 2), s[:, :, None])[:, :, 0]
+        self.theta_hat = np.minimum(np.maximum(self.theta_hat - (dt_s / g.gamma) * grad, self.lower), self.upper)
+        return tau

@@ -188,3 +188,36 @@ def test_singular_grasp_is_refused(pts):
 def test_force_feedback_reference_moves_away_from_excess_force():
     v = force_feedback_reference([0.1, 0, 0], [1.0, 0, 0], [1.0, 0, 0], [5.0, 0, 0], [2.0, 0, 0], 2.0, 0.01)
     np.testing.assert_allclose(v, [0.1 - 0.03, 0, 0])
+
+
+def test_batched_team_reproduces_independent_agents():
+    from hapbridge.control.cooperative import CooperativeController, CooperativeGains, CooperativeTeam
+
+    rng = np.random.default_rng(11)
+    n_ag, p = 3, 7
+    gains = CooperativeGains(k_b=0.01, force_filter_s=0.02, ref_filter_s=0.005, sync_gain=5.0)
+    th0 = rng.normal(size=(n_ag, p))
+    lower, upper = -2.0 * np.ones(p), 2.0 * np.ones(p)
+    singles = [CooperativeController(th0[i], gains, bounds=(lower, upper)) for i in range(n_ag)]
+    team = CooperativeTeam(th0, gains, bounds=(lower, upper))
+    ys = rng.normal(size=(n_ag, 4, p))
+    for _ in range(40):
+        eta = rng.normal(size=(n_ag, 4))
+        j = rng.normal(size=(n_ag, 3, 4))
+        th = rng.uniform(-3, 3, size=n_ag)
+        jp = np.zeros((n_ag, 2, 4))
+        jp[:, 0, 0], jp[:, 1, 0] = np.cos(th), np.sin(th)
+        m = np.array([spd(rng, 4) for _ in range(n_ag)])
+        x, xd, xdd, h, hd = (rng.normal(size=(n_ag, 3)) for _ in range(5))
+        vp, tsm = rng.normal(size=(n_ag, 2)), rng.normal(size=(n_ag, 3))
+        ex_team = team.sliding(eta=eta, j=j, x_ma=x, x_ma_d=xd, x_ma_d_dot=xdd, h=h, h_d=hd, dt_s=1e-3)
+        tau_team = team.torque(eta=eta, j=j, jp=jp, m_hat=m, m_hat_inv=np.linalg.inv(m), h_d=hd, vp_ref=vp,
+                               tau_sm=tsm, regressor=lambda xi, xid: ys * (1.0 + xi.sum(axis=1))[:, None, None],
+                               dt_s=1e-3)
+        for i, c in enumerate(singles):
+            ex = c.sliding(eta=eta[i], j=j[i], x_ma=x[i], x_ma_d=xd[i], x_ma_d_dot=xdd[i], h=h[i], h_d=hd[i], dt_s=1e-3)
+            tau = c.torque(eta=eta[i], j=j[i], jp=jp[i], m_hat=m[i], h_d=hd[i], vp_ref=vp[i], tau_sm=tsm[i],
+                           regressor=lambda xi, xid, i=i: ys[i] * (1.0 + xi.sum()), dt_s=1e-3)
+            np.testing.assert_allclose(ex_team[i], ex, rtol=1e-9, atol=1e-9)
+            np.testing.assert_allclose(tau_team[i], tau, rtol=1e-7, atol=1e-7)
+            np.testing.assert_allclose(team.theta_hat[i], c.theta_hat, rtol=1e-9, atol=1e-9)
