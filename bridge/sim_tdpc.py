@@ -322,9 +322,13 @@ def simulate(sc: TdpcScenario, *, progress: Progress | None = None) -> SimResult
     # copies; turned into arrays at the end).
     h_vm: list[list[float]] = []
     h_fs: list[list[float]] = []
-    rec: dict[str, list] = {key: [] for key in _LOOP_M + _LOOP_S}
-    r_xm, r_vm, r_fmc, r_fpc, r_pm, r_am = (rec[k] for k in _LOOP_M)
-    r_xs, r_vs, r_fs, r_vsc, r_vpc, r_xc, r_ps, r_as = (rec[k] for k in _LOOP_S)
+    # flat records (one float per port per step, extended in place: no per-step
+    # list objects for the record) reshaped to (steps, n) at the end
+    rec: dict[str, list] = {key: [] for key in _LOOP_M + _LOOP_S if key not in ("x_m", "v_m", "x_s", "v_s")}
+    r_x: list[float] = []          # every plant position, masters then slaves
+    r_v: list[float] = []
+    r_fmc, r_fpc, r_pm, r_am = (rec[k] for k in _LOOP_M[2:])
+    r_fs, r_vsc, r_vpc, r_xc, r_ps, r_as = (rec[k] for k in _LOOP_S[2:])
     energy: list[float] = []
     power: list[float] = []
     xs_all, vs_all = plant.x, plant.v
@@ -337,7 +341,8 @@ def simulate(sc: TdpcScenario, *, progress: Progress | None = None) -> SimResult
     step_plant = plant.step
     filt_m = [DifferentiatingLowPass(sc.filter_m, dt).step for _ in range(n_m)] if sc.filter_m > 0 else None
     filt_s = [DifferentiatingLowPass(sc.filter_s, dt).step for _ in range(n_s)] if sc.filter_s > 0 else None
-    # The loop allocates ~20 small lists per step and keeps them (the record),
+    # The loop allocates a few small lists per step and keeps some (the delay
+    # histories),
     # which makes CPython's cyclic collector rescan a growing heap again and
     # again (measured: 30-50 % of the loop time). Nothing in the loop forms
     # reference cycles, so the collector is paused for it.
@@ -374,20 +379,20 @@ def simulate(sc: TdpcScenario, *, progress: Progress | None = None) -> SimResult
                         nonfinite += 1
                 if first_bad is None:
                     first_bad = k * dt
-            r_xm.append(x_m)
-            r_vm.append(v_m)
-            r_fmc.append(ch.f_mc[:])
-            r_fpc.append(ch.f_pc[:])
-            r_pm.append(ch.p_obs_m[:])
-            r_am.append(ch.active_m[:])
-            r_xs.append(x_s)
-            r_vs.append(v_s)
-            r_fs.append(f_s)
-            r_vsc.append(ch.v_sc[:])
-            r_vpc.append(ch.v_pc[:])
-            r_xc.append(ch.x_cmd[:])
-            r_ps.append(ch.p_obs_s[:])
-            r_as.append(ch.active_s[:])
+            r_x.extend(x_m)
+            r_x.extend(x_s)
+            r_v.extend(v_m)
+            r_v.extend(v_s)
+            r_fmc.extend(ch.f_mc)
+            r_fpc.extend(ch.f_pc)
+            r_pm.extend(ch.p_obs_m)
+            r_am.extend(ch.active_m)
+            r_fs.extend(f_s)
+            r_vsc.extend(ch.v_sc)
+            r_vpc.extend(ch.v_pc)
+            r_xc.extend(ch.x_cmd)
+            r_ps.extend(ch.p_obs_s)
+            r_as.extend(ch.active_s)
             energy.append(ch.energy_j)
             power.append(ch.power_w)
             step_plant(u)
@@ -398,9 +403,13 @@ def simulate(sc: TdpcScenario, *, progress: Progress | None = None) -> SimResult
         progress.update(steps)
         progress.close()
     signals: dict[str, np.ndarray] = {}
-    for key, rows in rec.items():
+    for key, flat in rec.items():
         n = n_m if key in MASTER_SIGNALS else n_s
-        signals[key] = np.array(rows, dtype=float).reshape(steps, n).T.copy()
+        signals[key] = np.array(flat, dtype=float).reshape(steps, n).T.copy()
+    x_all = np.array(r_x, dtype=float).reshape(steps, n_m + n_s).T
+    v_all = np.array(r_v, dtype=float).reshape(steps, n_m + n_s).T
+    signals["x_m"], signals["x_s"] = x_all[:n_m].copy(), x_all[n_m:].copy()
+    signals["v_m"], signals["v_s"] = v_all[:n_m].copy(), v_all[n_m:].copy()
     with np.errstate(all="ignore"):
         signals["f_m"] = signals["f_mc"] + signals["f_pc"]
         signals["diss_m"] = np.cumsum(signals["v_m"] * signals["f_pc"], axis=1) * dt

@@ -257,7 +257,7 @@ class PointMassPlant:
         self._kind: list[str] = []
         self._params: list[tuple] = []
         self._maps: list[tuple] = []
-        self._ref: list[list | None] = []
+        self._ref: list[tuple[list, list] | None] = []
         self.externals = list(externals)
         self._fast: list | None = None
         for i, (m, ext) in enumerate(zip(mass_kg, externals)):
@@ -295,13 +295,14 @@ class PointMassPlant:
             if kind == "operator" and horizon_steps > 0:
                 ts = (np.arange(horizon_steps)[:, None] * substeps + np.arange(substeps)[None, :]) * h
                 xh = _reference_values(ext.reference, ts)
-                ref = [tuple(r) for r in (xh @ (G * k_lin)).tolist()]   # per step (r0, r1)
+                r = xh @ (G * k_lin)                          # (steps, 2)
+                ref = (r[:, 0].tolist(), r[:, 1].tolist())    # per step r0, r1
             self._ref.append(ref)
 
     def _ref_term(self, i: int, k: int) -> tuple[float, float]:
         ref = self._ref[i]
-        if ref is not None and k < len(ref):
-            return ref[k]
+        if ref is not None and k < len(ref[0]):
+            return ref[0][k], ref[1][k]
         ext = self._params[i][2]
         gk = self._maps[i][6]
         t0 = k * self.dt_s
@@ -319,14 +320,18 @@ class PointMassPlant:
         fast = self._fast
         if fast is None:
             fast = self._fast = [
-                (kind, *self._maps[i][:6], self._ref[i] if self._ref[i] is not None else [],
+                (kind, *self._maps[i][:6], *(self._ref[i] if self._ref[i] is not None else ([], [])),
                  self._params[i][2].x_w if kind == "wall" else 0.0)
                 for i, kind in enumerate(self._kind)]
         i = 0
-        for kind, m00, m01, m10, m11, n0, n1, ref, xw in fast:
+        for kind, m00, m01, m10, m11, n0, n1, ref0, ref1, xw in fast:
             x, v, ui = xs[i], vs[i], u[i]
             if kind == "operator":
-                r0, r1 = ref[k] if k < len(ref) else self._ref_term(i, k)
+                if k < len(ref0):
+                    r0 = ref0[k]
+                    r1 = ref1[k]
+                else:
+                    r0, r1 = self._ref_term(i, k)
                 xs[i] = m00 * x + m01 * v + n0 * ui + r0
                 vs[i] = m10 * x + m11 * v + n1 * ui + r1
             else:
