@@ -29,8 +29,9 @@ Null-space platform control (6.40)-(6.44)
     the platform Jacobian and projected with ``N``.
 
 How these are assembled into one torque -- and where that departs from the
-printed equations -- is in :class:`CooperativeController` and
-docs/mobile_control.md.
+printed equations -- is in :class:`CooperativeController` (one agent) and
+docs/mobile_control.md; :class:`CooperativeTeam` is the same law batched
+over agents for speed.
 
 Pure math: numpy arrays in and out; explicit ``dt``; no clocks, no I/O.
 """
