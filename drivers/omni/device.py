@@ -63,7 +63,7 @@ from ctypes import Structure, c_double, c_int, c_long, c_uint64
 import numpy as np
 
 from ..base import DeviceSpec, DeviceState, HapticDevice, Sample, Status, monotonic_ns
-from ..errors import ConfigError, DeviceBusyError, DeviceFaultError, DeviceNotFoundError, DeviceStateError, DeviceTimeoutError
+from ..errors import ConfigError, DeviceBusyError, DeviceError, DeviceFaultError, DeviceNotFoundError, DeviceStateError, DeviceTimeoutError
 from . import libhd as hd
 
 MM_TO_M = 1e-3
@@ -133,6 +133,40 @@ _gil_release.argtypes = [c_int]
 
 _OPEN: "weakref.WeakSet[OmniDevice]" = weakref.WeakSet()
 _exit_hooks = {"atexit": False, "sigterm_previous": None, "sigterm_installed": False}
+
+# libHD has one scheduler per process, shared by every device. Devices are
+# initialised, scheduled, unscheduled and disabled with it stopped (as the
+# vendor's multi-device examples do), then it is started again for the others.
+_SCHED_LOCK = threading.RLock()
+_SCHED = {"running": False}
+
+
+def _pause_scheduler(lib: hd.LibHD) -> None:
+    """Stop the shared scheduler; callbacks first drop their pinned thread states."""
+    if not _SCHED["running"]:
+        return
+    pins = [d._tstate_pin for d in list(_OPEN) if d._tstate_pin[0] == 1]
+    for pin in pins:
+        pin[0] = 2
+    deadline = time.monotonic() + 0.1
+    while any(pin[0] == 2 for pin in pins) and time.monotonic() < deadline:
+        time.sleep(0.001)
+    # A stalled scheduler never answers: that thread state then stays allocated
+    # (a few hundred bytes) until the interpreter exits.
+    lib.hdStopScheduler()
+    _SCHED["running"] = False
+
+
+def _resume_scheduler(lib: hd.LibHD) -> None:
+    """Start the shared scheduler again if any device still has a callback on it."""
+    scheduled = [d for d in list(_OPEN) if d._sched_handle]
+    if not scheduled or _SCHED["running"]:
+        return
+    for d in scheduled:
+        d._tstate_pin[0] = 0  # a new servo thread: pin again on its first tick
+    lib.hdStartScheduler()
+    _SCHED["running"] = True
+    lib.check("hdStartScheduler")
 
 
 def _close_all() -> None:
@@ -254,7 +288,7 @@ class OmniDevice(HapticDevice):
     def _reset_handles(self) -> None:
         self._hhd = hd.HD_INVALID_HANDLE
         self._sched_handle = 0
-        self._scheduler_started = False
+        self._force_output = (c_int * 2)()  # [wanted, applied by the callback] HD_FORCE_OUTPUT
         self._callback = None
         self._lock = threading.Lock()
         self._scratch = _State()
@@ -280,14 +314,24 @@ class OmniDevice(HapticDevice):
     # --- lifecycle hooks -------------------------------------------------------
 
     def _open(self) -> None:
-        if any(d is not self for d in _OPEN):
-            raise DeviceBusyError("an OmniDevice is already open in this process; libHD's scheduler "
-                                  "is per process and two devices are not supported by this driver")
         self._reset_handles()
         self.close_errors = []
-        lib = self._hd = hd.LibHD(self.library_path)
-        _OPEN.add(self)
-        _register_exit_hooks()
+        with _SCHED_LOCK:
+            others = [d for d in _OPEN if d is not self and d._hd is not None]
+            lib = hd.LibHD(self.library_path)
+            if others and os.path.realpath(others[0]._hd.path) != os.path.realpath(lib.path):
+                raise DeviceBusyError(f"another OmniDevice in this process uses {others[0]._hd.path}; "
+                                      f"all devices of one process share one libHD (not {lib.path})")
+            self._hd = lib
+            _OPEN.add(self)
+            _register_exit_hooks()
+            _pause_scheduler(lib)
+            self._open_device(lib)
+            _resume_scheduler(lib)
+        self._wait_first_tick()
+
+    def _open_device(self, lib: hd.LibHD) -> None:
+        """Initialise the device and schedule its callback (scheduler stopped)."""
         name = None if self.device_name is None else self.device_name.encode()
         hhd = lib.hdInitDevice(name)
         if hhd == hd.HD_INVALID_HANDLE:
@@ -329,10 +373,6 @@ class OmniDevice(HapticDevice):
         handle = lib.hdScheduleAsynchronous(self._callback, None, self.scheduler_priority)
         lib.check("hdScheduleAsynchronous")
         self._sched_handle = handle
-        lib.hdStartScheduler()
-        self._scheduler_started = True
-        lib.check("hdStartScheduler")
-        self._wait_first_tick()
 
     def _wait_first_tick(self) -> None:
         deadline = time.monotonic() + self.start_timeout_s
@@ -352,14 +392,39 @@ class OmniDevice(HapticDevice):
         self._check_faults()
         with self._lock:
             _memmove(ctypes.addressof(self._stage), ctypes.addressof(self._zero), ctypes.sizeof(self._stage))
-        self._hd.hdEnable(hd.HD_FORCE_OUTPUT)
-        self._hd.check("hdEnable(HD_FORCE_OUTPUT)")
+        if not self._request_force_output(True):
+            self._check_faults()
+            raise DeviceTimeoutError("the Omni servo callback did not enable force output within 0.5 s")
 
     def _deactivate(self) -> None:
         if self._hd is None or self._hhd == hd.HD_INVALID_HANDLE:
             return
-        self._hd.hdDisable(hd.HD_FORCE_OUTPUT)
-        self._hd.pop_errors()  # a device already gone cannot take forces anyway
+        if not self._request_force_output(False, timeout_s=0.2):
+            self._disable_force_output_now()
+
+    def _request_force_output(self, on: bool, timeout_s: float = 0.5) -> bool:
+        """Ask the servo callback to enable / disable HD_FORCE_OUTPUT for this
+        device (on the servo thread, where this device is current); wait for it."""
+        out = self._force_output
+        out[0] = int(on)
+        deadline = time.monotonic() + timeout_s
+        while out[1] != out[0]:
+            if time.monotonic() > deadline or self._fault[0]:
+                return False
+            time.sleep(0.0005)
+        return True
+
+    def _disable_force_output_now(self) -> None:
+        """Disable force output from this thread (the servo callback is not running)."""
+        lib = self._hd
+        self._force_output[0] = 0
+        if lib is None or self._hhd == hd.HD_INVALID_HANDLE:
+            return
+        with _SCHED_LOCK:
+            lib.hdMakeCurrentDevice(self._hhd)
+            lib.hdDisable(hd.HD_FORCE_OUTPUT)
+            lib.pop_errors()  # a device already gone cannot take forces anyway
+        self._force_output[1] = 0
 
     def _close(self) -> None:
         lib = self._hd
@@ -367,28 +432,30 @@ class OmniDevice(HapticDevice):
             return
         with self._lock:
             _memmove(ctypes.addressof(self._stage), ctypes.addressof(self._zero), ctypes.sizeof(self._stage))
-        try:
-            self._unpin_thread_state()
-            if self._scheduler_started:
-                lib.hdStopScheduler()
-                self._scheduler_started = False
-        finally:
+        with _SCHED_LOCK:
             try:
-                if self._sched_handle:
-                    lib.hdUnschedule(self._sched_handle)
-                    self._sched_handle = 0
+                _pause_scheduler(lib)
             finally:
                 try:
-                    if self._hhd != hd.HD_INVALID_HANDLE:
-                        lib.hdDisableDevice(self._hhd)
-                        self._hhd = hd.HD_INVALID_HANDLE
+                    if self._sched_handle:
+                        lib.hdUnschedule(self._sched_handle)
+                        self._sched_handle = 0
                 finally:
-                    # Errors here cannot be acted on (the device is being let go); keep them for inspection.
-                    self.close_errors = [f"{hd.ERROR_NAMES.get(e.errorCode, hex(e.errorCode))}: {lib.error_string(e.errorCode)}"
-                                         for e in lib.pop_errors()]
-                    self._callback = None  # safe now: the scheduler no longer holds it
-                    _OPEN.discard(self)
-                    _release_exit_hooks()
+                    try:
+                        if self._hhd != hd.HD_INVALID_HANDLE:
+                            lib.hdDisableDevice(self._hhd)
+                            self._hhd = hd.HD_INVALID_HANDLE
+                    finally:
+                        # Errors here cannot be acted on (the device is being let go); keep them.
+                        self.close_errors = [f"{hd.ERROR_NAMES.get(e.errorCode, hex(e.errorCode))}: "
+                                             f"{lib.error_string(e.errorCode)}" for e in lib.pop_errors()]
+                        self._callback = None  # safe now: the scheduler no longer holds it
+                        _OPEN.discard(self)
+                        try:
+                            _resume_scheduler(lib)  # for the other devices
+                        except DeviceError as exc:
+                            self.close_errors.append(f"restarting the scheduler for the other devices: {exc}")
+                        _release_exit_hooks()
 
     # --- the servo callback (runs on libHD's thread) -------------------------
 
@@ -406,6 +473,7 @@ class OmniDevice(HapticDevice):
           by the last tick before the scheduler stops, see :meth:`_close`).
         """
         lib = self._hd.servo_lib
+        make_current, enable, disable = lib.hdMakeCurrentDevice, lib.hdEnable, lib.hdDisable
         begin, end = lib.hdBeginFrame, lib.hdEndFrame
         get_d, get_i, set_d, get_error = lib.hdGetDoublev, lib.hdGetIntegerv, lib.hdSetDoublev, lib.hdGetError
         memmove, clock_gettime = _memmove, _clock_gettime
@@ -413,7 +481,7 @@ class OmniDevice(HapticDevice):
         hhd = self._hhd
         scratch, lock = self._scratch, self._lock
         try_lock, unlock = lock.acquire, lock.release
-        cmd, fault, pin = self._cmd, self._fault, self._tstate_pin
+        cmd, fault, pin, output = self._cmd, self._fault, self._tstate_pin, self._force_output
         size_state, size_force = ctypes.sizeof(_State), ctypes.sizeof(cmd)
         a_scratch, a_pub = ctypes.addressof(scratch), ctypes.addressof(self._pub)
         a_stage, a_cmd, a_zero = ctypes.addressof(self._stage), ctypes.addressof(cmd), ctypes.addressof(self._zero)
@@ -424,7 +492,7 @@ class OmniDevice(HapticDevice):
         btn = (c_int * 1).from_buffer(scratch, _State.buttons.offset)
         POS, VEL, GIM, BTN, FORCE = (hd.HD_CURRENT_POSITION, hd.HD_CURRENT_VELOCITY, hd.HD_CURRENT_GIMBAL_ANGLES,
                                      hd.HD_CURRENT_BUTTONS, hd.HD_CURRENT_FORCE)
-        CONTINUE = hd.HD_CALLBACK_CONTINUE
+        CONTINUE, FORCE_OUTPUT = hd.HD_CALLBACK_CONTINUE, hd.HD_FORCE_OUTPUT
         device = weakref.ref(self)
 
         def servo_tick(_user_data):
@@ -437,6 +505,13 @@ class OmniDevice(HapticDevice):
                     elif pin[0] == 2:
                         gil_release(pin[1])
                         pin[0] = 3
+                make_current(hhd)
+                if output[0] != output[1]:  # enable / disable requested by the caller thread
+                    if output[0]:
+                        enable(FORCE_OUTPUT)
+                    else:
+                        disable(FORCE_OUTPUT)
+                    output[1] = output[0]
                 begin(hhd)
                 begun = True
                 clock_gettime(_CLOCK_MONOTONIC, stamp_p)
@@ -480,18 +555,6 @@ class OmniDevice(HapticDevice):
 
         return servo_tick
 
-    def _unpin_thread_state(self) -> None:
-        """Ask the servo thread to drop the thread state it keeps (before stopping it)."""
-        pin = self._tstate_pin
-        if pin[0] != 1 or not self._scheduler_started:
-            return
-        pin[0] = 2
-        deadline = time.monotonic() + 0.1
-        while pin[0] == 2 and time.monotonic() < deadline:
-            time.sleep(0.001)
-        # A stalled scheduler never answers: its thread state then stays allocated
-        # (a few hundred bytes) until the interpreter exits.
-
     # --- faults ------------------------------------------------------------------
 
     def _fault_error(self):
@@ -503,7 +566,7 @@ class OmniDevice(HapticDevice):
 
     def _check_faults(self, *, stall: bool = True) -> None:
         if self._fault[0]:
-            self._disable_force_output()
+            self._force_output[0] = 0  # the callback (still ticking) turns it off
             raise self._fault_error()
         if stall and self._stalled:
             raise self._stall_error()
@@ -516,21 +579,14 @@ class OmniDevice(HapticDevice):
         self._stalled = True
         with self._lock:
             _memmove(ctypes.addressof(self._stage), ctypes.addressof(self._zero), ctypes.sizeof(self._stage))
-        self._disable_force_output()
+        self._disable_force_output_now()
 
     def _leave_stall(self) -> None:
         # Ticks again: forces resume from zero (the stage was zeroed); the
         # caller's next command_force() sets them.
         self._stalled = False
         if self.is_active:
-            self._hd.hdEnable(hd.HD_FORCE_OUTPUT)
-            self._hd.check("hdEnable(HD_FORCE_OUTPUT) after a stall")
-
-    def _disable_force_output(self) -> None:
-        lib = self._hd
-        if lib is not None and self._hhd != hd.HD_INVALID_HANDLE:
-            lib.hdDisable(hd.HD_FORCE_OUTPUT)
-            lib.pop_errors()
+            self._force_output[0] = 1  # the callback turns it back on next tick
 
     # --- I/O hooks ----------------------------------------------------------------
 
@@ -592,13 +648,16 @@ class OmniDevice(HapticDevice):
         if self.state is DeviceState.CLOSED or self._hd is None:
             raise DeviceStateError("calibrate() needs an open device")
         lib = self._hd
-        status = lib.hdCheckCalibration()
-        lib.check("hdCheckCalibration")
-        if status == hd.HD_CALIBRATION_NEEDS_UPDATE:
-            lib.hdUpdateCalibration(self._CALIBRATION_STYLES[self.calibration_style])
-            lib.check(f"hdUpdateCalibration({self.calibration_style})")
+        with _SCHED_LOCK:
+            lib.hdMakeCurrentDevice(self._hhd)
+            lib.check("hdMakeCurrentDevice")
             status = lib.hdCheckCalibration()
             lib.check("hdCheckCalibration")
+            if status == hd.HD_CALIBRATION_NEEDS_UPDATE:
+                lib.hdUpdateCalibration(self._CALIBRATION_STYLES[self.calibration_style])
+                lib.check(f"hdUpdateCalibration({self.calibration_style})")
+                status = lib.hdCheckCalibration()
+                lib.check("hdCheckCalibration")
         if status == hd.HD_CALIBRATION_NEEDS_MANUAL_INPUT:
             raise DeviceStateError("the Omni needs manual calibration input: put the stylus in its inkwell "
                                    "(Omni) or move it through the workspace (Touch), then call calibrate() again")

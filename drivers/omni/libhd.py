@@ -224,7 +224,7 @@ _SIGNATURES: tuple[tuple[str, object, list], ...] = (
 
 
 _SERVO_CALLS = frozenset({"hdBeginFrame", "hdEndFrame", "hdGetDoublev", "hdGetIntegerv", "hdGetBooleanv",
-                          "hdSetDoublev", "hdGetError"})
+                          "hdSetDoublev", "hdGetError", "hdMakeCurrentDevice", "hdEnable", "hdDisable"})
 
 
 def find_library(library_path: str | os.PathLike | None = None) -> str:
@@ -271,8 +271,9 @@ class LibHD:
         (``hdUnschedule``, ``hdStopScheduler``) cannot deadlock with a Python
         callback waiting for the GIL.
     servo_lib : ctypes.PyDLL
-        The frame calls (``hdBeginFrame``, ``hdGet*v``, ``hdSetDoublev``,
-        ``hdEndFrame``, ``hdGetError``) as functions that keep the GIL, for use
+        The frame calls (``hdMakeCurrentDevice``, ``hdEnable`` / ``hdDisable``,
+        ``hdBeginFrame``, ``hdGet*v``, ``hdSetDoublev``, ``hdEndFrame``,
+        ``hdGetError``) as functions that keep the GIL, for use
         inside the servo callback only: they just copy device state, and
         releasing and re-taking the GIL around each would cost up to one
         interpreter switch interval (5 ms) each while another thread runs

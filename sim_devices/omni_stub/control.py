@@ -1,5 +1,8 @@
 """Typed handle on the stub's ``stub_*`` functions (they do not exist in libHD).
 
+Per-device controls act on the selected device (:meth:`StubControl.select`;
+device 0, configuration ``"Default Device"``, after a reset).
+
 Tests, the contract factory and the benchmark drive the simulated stylus and
 inject faults through this; the driver itself never uses it.
 """
@@ -35,7 +38,9 @@ _SIGNATURES = (
     ("stub_call_count", c_long, [c_char_p]),
     ("stub_callback_durations", c_int, [ctypes.POINTER(c_uint32), c_int]),
     ("stub_callback_calls", c_ulonglong, []),
-    ("hdIsEnabled", ctypes.c_ubyte, [c_uint]),
+    ("stub_add_device", c_int, [c_char_p]),
+    ("stub_select", c_int, [c_int]),
+    ("stub_force_output_enabled", c_int, []),
 )
 
 
@@ -129,7 +134,20 @@ class StubControl:
         return n
 
     def force_output_enabled(self) -> bool:
-        return bool(self.lib.hdIsEnabled(0x4000))
+        """HD_FORCE_OUTPUT of the selected device."""
+        return bool(self.lib.stub_force_output_enabled())
+
+    def add_device(self, name: str) -> int:
+        """Add a device configuration (like PHANToMConfiguration) and select it."""
+        k = int(self.lib.stub_add_device(name.encode()))
+        if k < 0:
+            raise ValueError(f"the stub has no room for device {name!r}")
+        return k
+
+    def select(self, index: int) -> None:
+        """Direct the per-device controls to device ``index`` (0: the default device)."""
+        if self.lib.stub_select(index) < 0:
+            raise ValueError(f"the stub has no device {index}")
 
     def callback_durations_ns(self, n: int = 65536) -> np.ndarray:
         """Durations (ns) of the last ``n`` asynchronous callback calls, oldest first."""

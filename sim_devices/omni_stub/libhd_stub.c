@@ -45,38 +45,41 @@
 #define DURATION_RING 65536
 #define SUBSTEPS 4
 
-/* ---- device configuration and state (guarded by g_mu) ------------------- */
+/* ---- devices (guarded by g_mu) -------------------------------------------- */
+
+#define MAX_DEVICES 4
+
+typedef struct {
+    char name[64];                 /* configuration name ("" = unused slot) */
+    char model[64];
+    char serial[32];
+    double nominal_max_force_n;
+    double nominal_max_stiffness_n_per_mm;
+    double nominal_max_damping_ns_per_mm;
+    double continuous_force_n;
+    double workspace_half_m;
+    int initialized;               /* a handle is open on it */
+    int force_output;              /* HD_FORCE_OUTPUT */
+    int max_force_clamping;        /* HD_MAX_FORCE_CLAMPING */
+    int force_ramping;
+    int software_force_limit;
+    int calibration_needed;
+    double mass_kg;
+    double damping_ns_per_m;
+    double x_m[3], v_m_s[3];
+    double applied_n[3];           /* force the motors exert now */
+    double hand_n[3];              /* force of the simulated hand */
+    double gimbal_rad[3];
+    int buttons;
+    int inkwell;
+    HDerror fault_persistent;      /* HD_COMM_ERROR / HD_DEVICE_FAULT or 0 */
+    HDerror fault_once;            /* fails the next hdEndFrame, then clears */
+    unsigned long long frame_done_tick;
+} device_t;
 
 static pthread_mutex_t g_mu = PTHREAD_MUTEX_INITIALIZER;
-
-static char g_model[64];
-static char g_serial[32];
-static double g_nominal_max_force_n;
-static double g_nominal_max_stiffness_n_per_mm;
-static double g_nominal_max_damping_ns_per_mm;
-static double g_continuous_force_n;
-static double g_workspace_half_m;
-
-static int g_initialized;          /* a device handle is open */
-static HHD g_handle = HD_INVALID_HANDLE;
-static HHD g_current = HD_INVALID_HANDLE;
-static int g_force_output;         /* HD_FORCE_OUTPUT */
-static int g_max_force_clamping;   /* HD_MAX_FORCE_CLAMPING */
-static int g_force_ramping;
-static int g_software_force_limit;
-static int g_calibration_needed;
-
-static double g_mass_kg;
-static double g_damping_ns_per_m;
-static double g_x_m[3], g_v_m_s[3];
-static double g_applied_n[3];      /* force the motors exert now */
-static double g_hand_n[3];         /* force of the simulated hand */
-static double g_gimbal_rad[3];
-static int g_buttons;
-static int g_inkwell;
-
-static HDerror g_fault_persistent; /* HD_COMM_ERROR / HD_DEVICE_FAULT or 0 */
-static HDerror g_fault_once;       /* fails the next device call, then clears */
+static device_t g_dev[MAX_DEVICES];
+static int g_sel;                  /* the device stub_* controls act on */
 
 /* ---- scheduler (guarded by g_sched_mu, recursive) ----------------------- */
 
@@ -104,7 +107,6 @@ static volatile unsigned long g_rate_hz = 1000;
 static volatile double g_instant_rate_hz;
 static volatile unsigned long long g_tick;
 static volatile unsigned long long g_missed;
-static volatile unsigned long long g_frame_done_tick = (unsigned long long)-1;
 
 static uint32_t g_durations_ns[DURATION_RING];
 static volatile unsigned long long g_ncalls;
@@ -117,6 +119,11 @@ static volatile long n_init, n_disable_device, n_start, n_stop, n_schedule_async
 /* ---- per-thread error stack and frame ------------------------------------ */
 
 static __thread HDErrorInfo t_errors[ERROR_STACK];
+/* The current device is per thread in this double (hdInitDevice and
+ * hdMakeCurrentDevice set it for the calling thread; hdBeginFrame makes its
+ * device current). Whether libHD's is per thread is not confirmed; the driver
+ * does not depend on it (see drivers/omni/device.py). */
+static __thread HHD t_current = HD_INVALID_HANDLE;
 static __thread int t_nerrors;
 static __thread int t_is_servo;
 static __thread int t_depth;
@@ -129,41 +136,66 @@ static void push_error(HDerror code, int internal)
     if (t_nerrors < ERROR_STACK) {  /* a full stack drops the newest, like a bounded queue */
         t_errors[t_nerrors].errorCode = code;
         t_errors[t_nerrors].internalErrorCode = internal;
-        t_errors[t_nerrors].hHD = g_current;
+        t_errors[t_nerrors].hHD = t_current;
         t_nerrors++;
     }
 }
 
 static void zero3(double *v) { v[0] = v[1] = v[2] = 0.0; }
 
-static void set_defaults(void)
+static void device_defaults(device_t *d, int index)
 {
-    snprintf(g_model, sizeof g_model, "%s", "PHANTOM Omni");
-    snprintf(g_serial, sizeof g_serial, "%s", "STUB-00001");
-    g_nominal_max_force_n = 3.3;
-    g_nominal_max_stiffness_n_per_mm = 0.7;
-    g_nominal_max_damping_ns_per_mm = 0.005;
-    g_continuous_force_n = 0.88;
-    g_workspace_half_m = 0.10;
-    g_initialized = 0;
-    g_handle = g_current = HD_INVALID_HANDLE;
-    g_force_output = 1;
-    g_max_force_clamping = 0;
-    g_force_ramping = 0;
-    g_software_force_limit = 1;
-    g_calibration_needed = 0;
-    g_mass_kg = 0.045;
-    g_damping_ns_per_m = 0.2;
-    zero3(g_x_m); zero3(g_v_m_s); zero3(g_applied_n); zero3(g_hand_n); zero3(g_gimbal_rad);
-    g_buttons = 0;
-    g_inkwell = 0;
-    g_fault_persistent = 0;
-    g_fault_once = 0;
+    memset(d, 0, sizeof *d);
+    if (index == 0) snprintf(d->name, sizeof d->name, "%s", "Default Device");
+    snprintf(d->model, sizeof d->model, "%s", "PHANTOM Omni");
+    snprintf(d->serial, sizeof d->serial, "STUB-%05d", index + 1);
+    d->nominal_max_force_n = 3.3;
+    d->nominal_max_stiffness_n_per_mm = 0.7;
+    d->nominal_max_damping_ns_per_mm = 0.005;
+    d->continuous_force_n = 0.88;
+    d->workspace_half_m = 0.10;
+    d->force_output = 1;
+    d->software_force_limit = 1;
+    d->mass_kg = 0.045;
+    d->damping_ns_per_m = 0.2;
+    d->frame_done_tick = (unsigned long long)-1;
 }
 
-/* A process that cannot call stub_* (a daemon run) sets the simulated hand and
- * model through the environment: LIBHD_STUB_HAND_FORCE="fx,fy,fz" (N),
- * LIBHD_STUB_MODEL="Touch". Read once, when the library is loaded. */
+static void set_defaults(void)
+{
+    for (int i = 0; i < MAX_DEVICES; i++) device_defaults(&g_dev[i], i);
+    g_sel = 0;
+}
+
+/* Adds a device configuration (as PHANToMConfiguration / Touch_Setup would);
+ * returns its index, the existing index for a known name, or -1 when full. */
+static int add_device_locked(const char *name)
+{
+    for (int i = 0; i < MAX_DEVICES; i++)
+        if (g_dev[i].name[0] && strcmp(g_dev[i].name, name) == 0) return i;
+    for (int i = 1; i < MAX_DEVICES; i++)
+        if (!g_dev[i].name[0]) {
+            snprintf(g_dev[i].name, sizeof g_dev[i].name, "%s", name);
+            return i;
+        }
+    return -1;
+}
+
+static int find_device_locked(const char *name)
+{
+    if (!name || strcmp(name, "Default PHANToM") == 0) return 0;
+    for (int i = 0; i < MAX_DEVICES; i++)
+        if (g_dev[i].name[0] && strcmp(g_dev[i].name, name) == 0) return i;
+    return -1;
+}
+
+static device_t *dev_of(HHD h)
+{
+    if (h == HD_INVALID_HANDLE || h < 1 || h > MAX_DEVICES) return NULL;
+    device_t *d = &g_dev[h - 1];
+    return d->initialized ? d : NULL;
+}
+
 __attribute__((constructor)) static void stub_load(void)
 {
     set_defaults();
@@ -171,49 +203,61 @@ __attribute__((constructor)) static void stub_load(void)
     if (hand) {
         double f[3] = {0.0, 0.0, 0.0};
         if (sscanf(hand, "%lf,%lf,%lf", &f[0], &f[1], &f[2]) >= 1)
-            for (int i = 0; i < 3; i++) g_hand_n[i] = isfinite(f[i]) ? f[i] : 0.0;
+            for (int i = 0; i < 3; i++) g_dev[0].hand_n[i] = isfinite(f[i]) ? f[i] : 0.0;
     }
     const char *model = getenv("LIBHD_STUB_MODEL");
-    if (model && *model) snprintf(g_model, sizeof g_model, "%s", model);
+    if (model && *model) snprintf(g_dev[0].model, sizeof g_dev[0].model, "%s", model);
+    const char *names = getenv("LIBHD_STUB_DEVICES");
+    if (names && *names) {
+        char buf[256];
+        snprintf(buf, sizeof buf, "%s", names);
+        char *save = NULL;
+        for (char *tok = strtok_r(buf, ",", &save); tok; tok = strtok_r(NULL, ",", &save))
+            if (*tok) add_device_locked(tok);
+    }
 }
 
-/* Returns the fault a device call must report now (0 if none); consumes a
- * one-shot fault. Caller holds g_mu. */
-static HDerror take_fault(void)
+/* The fault a frame must report now (0 if none); consumes a one-shot fault.
+ * Caller holds g_mu. */
+static HDerror take_fault(device_t *d)
 {
-    if (g_fault_persistent) return g_fault_persistent;
-    if (g_fault_once) {
-        HDerror e = g_fault_once;
-        g_fault_once = 0;
+    if (d->fault_persistent) return d->fault_persistent;
+    if (d->fault_once) {
+        HDerror e = d->fault_once;
+        d->fault_once = 0;
         return e;
     }
     return 0;
 }
 
-static int device_ok_locked(void)
+/* The calling thread's current device, or NULL after pushing HD_BAD_HANDLE. */
+static device_t *current_locked(void)
 {
-    if (!g_initialized || g_current != g_handle) {
-        push_error(HD_BAD_HANDLE, 0);
-        return 0;
-    }
-    return 1;
+    device_t *d = dev_of(t_current);
+    if (!d) push_error(HD_BAD_HANDLE, 0);
+    return d;
 }
 
 /* ---- physics -------------------------------------------------------------- */
 
 /* m a = f_motor + f_hand + f_stop - c v per axis, semi-implicit Euler in
- * SUBSTEPS sub-steps of one servo period. Caller holds g_mu. */
+ * SUBSTEPS sub-steps of one servo period, for every device (a device not
+ * initialised still moves when pushed). Caller holds g_mu. */
 static void integrate_locked(double dt_s)
 {
     const double k_stop = 2000.0, b_stop = 2.0;  /* mechanical stop, N/m and Ns/m */
     double h = dt_s / SUBSTEPS;
-    for (int s = 0; s < SUBSTEPS; s++) {
-        for (int i = 0; i < 3; i++) {
-            double f = g_applied_n[i] + g_hand_n[i] - g_damping_ns_per_m * g_v_m_s[i];
-            double over = fabs(g_x_m[i]) - g_workspace_half_m;
-            if (over > 0.0) f -= copysign(1.0, g_x_m[i]) * (k_stop * over) + b_stop * g_v_m_s[i];
-            g_v_m_s[i] += h * f / g_mass_kg;
-            g_x_m[i] += h * g_v_m_s[i];
+    for (int k = 0; k < MAX_DEVICES; k++) {
+        device_t *d = &g_dev[k];
+        if (!d->name[0]) continue;
+        for (int s = 0; s < SUBSTEPS; s++) {
+            for (int i = 0; i < 3; i++) {
+                double f = d->applied_n[i] + d->hand_n[i] - d->damping_ns_per_m * d->v_m_s[i];
+                double over = fabs(d->x_m[i]) - d->workspace_half_m;
+                if (over > 0.0) f -= copysign(1.0, d->x_m[i]) * (k_stop * over) + b_stop * d->v_m_s[i];
+                d->v_m_s[i] += h * f / d->mass_kg;
+                d->x_m[i] += h * d->v_m_s[i];
+            }
         }
     }
 }
@@ -304,18 +348,19 @@ EXPORT HHD hdInitDevice(HDstring pConfigName)
     __sync_fetch_and_add(&n_init, 1);
     pthread_mutex_lock(&g_mu);
     HHD out = HD_INVALID_HANDLE;
-    if (g_initialized) {
-        push_error(HD_DEVICE_ALREADY_INITIATED, 0);
-    } else if (pConfigName && strcmp(pConfigName, "Default Device") != 0 && strcmp(pConfigName, "Default PHANToM") != 0) {
+    int k = find_device_locked(pConfigName);
+    if (k < 0) {
         push_error(HD_COMM_CONFIG_ERROR, 0);  /* no such configuration */
-    } else if (g_fault_persistent) {
-        push_error(g_fault_persistent, 0);
+    } else if (g_dev[k].initialized) {
+        push_error(HD_DEVICE_ALREADY_INITIATED, 0);
+    } else if (g_dev[k].fault_persistent) {
+        push_error(g_dev[k].fault_persistent, 0);
     } else {
-        g_initialized = 1;
-        g_handle = g_current = 1;
-        g_force_output = 1;  /* libHD enables force output at initialisation */
-        zero3(g_applied_n);
-        out = g_handle;
+        device_t *d = &g_dev[k];
+        d->initialized = 1;
+        d->force_output = 1;  /* libHD enables force output at initialisation */
+        zero3(d->applied_n);
+        out = t_current = (HHD)(k + 1);
     }
     pthread_mutex_unlock(&g_mu);
     return out;
@@ -325,12 +370,13 @@ EXPORT void hdDisableDevice(HHD hHD)
 {
     __sync_fetch_and_add(&n_disable_device, 1);
     pthread_mutex_lock(&g_mu);
-    if (!g_initialized || hHD != g_handle) {
+    device_t *d = dev_of(hHD);
+    if (!d) {
         push_error(HD_BAD_HANDLE, 0);
     } else {
-        g_initialized = 0;
-        g_handle = g_current = HD_INVALID_HANDLE;
-        zero3(g_applied_n);
+        d->initialized = 0;
+        zero3(d->applied_n);
+        if (t_current == hHD) t_current = HD_INVALID_HANDLE;
     }
     pthread_mutex_unlock(&g_mu);
 }
@@ -338,20 +384,20 @@ EXPORT void hdDisableDevice(HHD hHD)
 EXPORT void hdMakeCurrentDevice(HHD hHD)
 {
     pthread_mutex_lock(&g_mu);
-    if (!g_initialized || hHD != g_handle) push_error(HD_BAD_HANDLE, 0);
-    else g_current = hHD;
+    if (!dev_of(hHD)) push_error(HD_BAD_HANDLE, 0);
+    else t_current = hHD;
     pthread_mutex_unlock(&g_mu);
 }
 
-EXPORT HHD hdGetCurrentDevice(void) { return g_current; }
+EXPORT HHD hdGetCurrentDevice(void) { return t_current; }
 
-static int *cap_flag(HDenum cap)
+static int *cap_flag(device_t *d, HDenum cap)
 {
     switch (cap) {
-    case HD_FORCE_OUTPUT: return &g_force_output;
-    case HD_MAX_FORCE_CLAMPING: return &g_max_force_clamping;
-    case HD_FORCE_RAMPING: return &g_force_ramping;
-    case HD_SOFTWARE_FORCE_LIMIT: return &g_software_force_limit;
+    case HD_FORCE_OUTPUT: return &d->force_output;
+    case HD_MAX_FORCE_CLAMPING: return &d->max_force_clamping;
+    case HD_FORCE_RAMPING: return &d->force_ramping;
+    case HD_SOFTWARE_FORCE_LIMIT: return &d->software_force_limit;
     default: return NULL;
     }
 }
@@ -359,13 +405,14 @@ static int *cap_flag(HDenum cap)
 static void set_cap(HDenum cap, int on)
 {
     pthread_mutex_lock(&g_mu);
-    int *flag = cap_flag(cap);
-    if (!device_ok_locked()) {
+    device_t *d = current_locked();
+    int *flag = d ? cap_flag(d, cap) : NULL;
+    if (!d) {
     } else if (!flag) {
         push_error(HD_INVALID_ENUM, 0);
     } else {
         *flag = on;
-        if (cap == HD_FORCE_OUTPUT && !on) zero3(g_applied_n);  /* motors off at once */
+        if (cap == HD_FORCE_OUTPUT && !on) zero3(d->applied_n);  /* motors off at once */
     }
     pthread_mutex_unlock(&g_mu);
 }
@@ -376,37 +423,45 @@ EXPORT void hdDisable(HDenum cap) { __sync_fetch_and_add(&n_disable, 1); set_cap
 EXPORT HDboolean hdIsEnabled(HDenum cap)
 {
     pthread_mutex_lock(&g_mu);
-    int *flag = cap_flag(cap);
+    device_t *d = current_locked();
+    int *flag = d ? cap_flag(d, cap) : NULL;
     HDboolean out = 0;
-    if (!flag) push_error(HD_INVALID_ENUM, 0);
-    else out = (HDboolean)(*flag != 0);
+    if (d && !flag) push_error(HD_INVALID_ENUM, 0);
+    else if (flag) out = (HDboolean)(*flag != 0);
     pthread_mutex_unlock(&g_mu);
     return out;
 }
 
 /* ---- frames ---------------------------------------------------------------- */
 
+static __thread device_t *t_frame_dev;
+
 EXPORT void hdBeginFrame(HHD hHD)
 {
     __sync_fetch_and_add(&n_begin, 1);
     pthread_mutex_lock(&g_mu);
-    if (!g_initialized || hHD != g_handle) {
+    device_t *d = dev_of(hHD);
+    if (!d) {
         push_error(HD_BAD_HANDLE, 0);
-    } else if (t_depth == 0 && t_is_servo && g_frame_done_tick == g_tick) {
+        pthread_mutex_unlock(&g_mu);
+        return;
+    }
+    if (t_depth == 0 && t_is_servo && d->frame_done_tick == g_tick) {
         push_error(HD_ILLEGAL_BEGIN, 0);  /* one frame per device per tick */
         pthread_mutex_unlock(&g_mu);
         return;
-    } else if (g_fault_persistent) {
-        push_error(g_fault_persistent, 0);  /* one-shot faults are taken at hdEndFrame */
     }
+    if (d->fault_persistent) push_error(d->fault_persistent, 0);  /* one-shot faults are taken at hdEndFrame */
+    t_current = hHD;  /* a frame makes its device current */
     if (t_depth == 0) {
+        t_frame_dev = d;
         for (int i = 0; i < 3; i++) {
-            t_snap_pos_mm[i] = g_x_m[i] * 1000.0;
-            t_snap_vel_mm_s[i] = g_v_m_s[i] * 1000.0;
-            t_snap_gimbal[i] = g_gimbal_rad[i];
+            t_snap_pos_mm[i] = d->x_m[i] * 1000.0;
+            t_snap_vel_mm_s[i] = d->v_m_s[i] * 1000.0;
+            t_snap_gimbal[i] = d->gimbal_rad[i];
         }
-        t_snap_buttons = g_buttons;
-        t_snap_inkwell = g_inkwell;
+        t_snap_buttons = d->buttons;
+        t_snap_inkwell = d->inkwell;
         zero3(t_pending_n);  /* the frame's force starts at zero */
     }
     t_depth++;
@@ -426,39 +481,49 @@ EXPORT void hdEndFrame(HHD hHD)
         pthread_mutex_unlock(&g_mu);
         return;
     }
-    if (t_is_servo) g_frame_done_tick = g_tick;
-    if (!g_initialized || hHD != g_handle) {
+    device_t *d = dev_of(hHD);
+    if (!d || d != t_frame_dev) {
         push_error(HD_BAD_HANDLE, 0);
+        t_frame_dev = NULL;
         pthread_mutex_unlock(&g_mu);
         return;
     }
-    HDerror e = take_fault();
+    t_frame_dev = NULL;
+    if (t_is_servo) d->frame_done_tick = g_tick;
+    HDerror e = take_fault(d);
     double norm = sqrt(t_pending_n[0] * t_pending_n[0] + t_pending_n[1] * t_pending_n[1] + t_pending_n[2] * t_pending_n[2]);
     if (e) {
         push_error(e, 0);
-        zero3(g_applied_n);
+        zero3(d->applied_n);
     } else if (!isfinite(norm)) {
         push_error(HD_FORCE_ERROR, 0);
-        zero3(g_applied_n);
-    } else if (norm > g_nominal_max_force_n && !g_max_force_clamping) {
+        zero3(d->applied_n);
+    } else if (norm > d->nominal_max_force_n && !d->max_force_clamping) {
         push_error(HD_EXCEEDED_MAX_FORCE, (int)(norm * 1000.0));
-        zero3(g_applied_n);
-    } else if (!g_force_output) {
-        zero3(g_applied_n);
+        zero3(d->applied_n);
+    } else if (!d->force_output) {
+        zero3(d->applied_n);
     } else {
-        double scale = (norm > g_nominal_max_force_n) ? g_nominal_max_force_n / norm : 1.0;
-        for (int i = 0; i < 3; i++) g_applied_n[i] = t_pending_n[i] * scale;
+        double scale = (norm > d->nominal_max_force_n) ? d->nominal_max_force_n / norm : 1.0;
+        for (int i = 0; i < 3; i++) d->applied_n[i] = t_pending_n[i] * scale;
     }
     pthread_mutex_unlock(&g_mu);
 }
 
 /* ---- parameters ------------------------------------------------------------ */
 
-/* Copies the value of pname into out (count entries). Returns the number of
- * values, 0 on error (pushed). Caller holds g_mu. */
+/* Copies the value of pname (of the current device) into out. Returns the
+ * number of values, 0 on error (pushed). Caller holds g_mu. */
 static int get_values_locked(HDenum pname, double *out)
 {
     int in_frame = t_depth > 0;
+    switch (pname) {
+    case HD_UPDATE_RATE: out[0] = (double)g_rate_hz; return 1;
+    case HD_INSTANTANEOUS_UPDATE_RATE: out[0] = g_instant_rate_hz; return 1;
+    default: break;
+    }
+    device_t *d = current_locked();
+    if (!d) return 0;
     switch (pname) {
     case HD_CURRENT_POSITION:
     case HD_CURRENT_VELOCITY:
@@ -466,32 +531,27 @@ static int get_values_locked(HDenum pname, double *out)
     case HD_CURRENT_BUTTONS:
     case HD_CURRENT_INKWELL_SWITCH:
     case HD_CURRENT_SAFETY_SWITCH: {
-        if (!device_ok_locked()) return 0;
-        HDerror e = g_fault_persistent;
-        if (e) { push_error(e, 0); return 0; }
+        if (d->fault_persistent) { push_error(d->fault_persistent, 0); return 0; }
         for (int i = 0; i < 3; i++) {
-            double p = in_frame ? t_snap_pos_mm[i] : g_x_m[i] * 1000.0;
-            double v = in_frame ? t_snap_vel_mm_s[i] : g_v_m_s[i] * 1000.0;
-            double g = in_frame ? t_snap_gimbal[i] : g_gimbal_rad[i];
+            double p = in_frame ? t_snap_pos_mm[i] : d->x_m[i] * 1000.0;
+            double v = in_frame ? t_snap_vel_mm_s[i] : d->v_m_s[i] * 1000.0;
+            double g = in_frame ? t_snap_gimbal[i] : d->gimbal_rad[i];
             if (pname == HD_CURRENT_POSITION) out[i] = p;
             if (pname == HD_CURRENT_VELOCITY) out[i] = v;
             if (pname == HD_CURRENT_GIMBAL_ANGLES) out[i] = g;
         }
-        if (pname == HD_CURRENT_BUTTONS) { out[0] = in_frame ? t_snap_buttons : g_buttons; return 1; }
-        if (pname == HD_CURRENT_INKWELL_SWITCH) { out[0] = in_frame ? t_snap_inkwell : g_inkwell; return 1; }
+        if (pname == HD_CURRENT_BUTTONS) { out[0] = in_frame ? t_snap_buttons : d->buttons; return 1; }
+        if (pname == HD_CURRENT_INKWELL_SWITCH) { out[0] = in_frame ? t_snap_inkwell : d->inkwell; return 1; }
         if (pname == HD_CURRENT_SAFETY_SWITCH) { out[0] = 1; return 1; }
         return 3;
     }
     case HD_CURRENT_FORCE:
-        if (!device_ok_locked()) return 0;
-        for (int i = 0; i < 3; i++) out[i] = in_frame ? t_pending_n[i] : g_applied_n[i];
+        for (int i = 0; i < 3; i++) out[i] = in_frame ? t_pending_n[i] : d->applied_n[i];
         return 3;
-    case HD_NOMINAL_MAX_FORCE: out[0] = g_nominal_max_force_n; return 1;
-    case HD_NOMINAL_MAX_CONTINUOUS_FORCE: out[0] = g_continuous_force_n; return 1;
-    case HD_NOMINAL_MAX_STIFFNESS: out[0] = g_nominal_max_stiffness_n_per_mm; return 1;
-    case HD_NOMINAL_MAX_DAMPING: out[0] = g_nominal_max_damping_ns_per_mm; return 1;
-    case HD_UPDATE_RATE: out[0] = (double)g_rate_hz; return 1;
-    case HD_INSTANTANEOUS_UPDATE_RATE: out[0] = g_instant_rate_hz; return 1;
+    case HD_NOMINAL_MAX_FORCE: out[0] = d->nominal_max_force_n; return 1;
+    case HD_NOMINAL_MAX_CONTINUOUS_FORCE: out[0] = d->continuous_force_n; return 1;
+    case HD_NOMINAL_MAX_STIFFNESS: out[0] = d->nominal_max_stiffness_n_per_mm; return 1;
+    case HD_NOMINAL_MAX_DAMPING: out[0] = d->nominal_max_damping_ns_per_mm; return 1;
     case HD_INPUT_DOF: out[0] = 6; return 1;
     case HD_OUTPUT_DOF: out[0] = 3; return 1;
     default:
@@ -531,11 +591,12 @@ EXPORT HDstring hdGetString(HDenum pname)
 {
     HDstring out = NULL;
     pthread_mutex_lock(&g_mu);
-    if (!device_ok_locked()) {
+    device_t *d = current_locked();
+    if (!d) {
     } else if (pname == HD_DEVICE_MODEL_TYPE) {
-        out = g_model;
+        out = d->model;
     } else if (pname == HD_DEVICE_SERIAL_NUMBER) {
-        out = g_serial;
+        out = d->serial;
     } else {
         push_error(HD_INVALID_ENUM, (int)pname);
     }
@@ -548,7 +609,7 @@ EXPORT void hdSetDoublev(HDenum pname, const HDdouble *params)
     pthread_mutex_lock(&g_mu);
     if (pname != HD_CURRENT_FORCE) {
         push_error(HD_INVALID_ENUM, (int)pname);
-    } else if (!device_ok_locked()) {
+    } else if (!current_locked()) {
     } else if (t_depth == 0) {
         push_error(HD_FRAME_ERROR, 0);  /* forces are set inside a frame */
     } else {
@@ -565,7 +626,7 @@ EXPORT HDErrorInfo hdGetError(void)
     if (t_nerrors == 0) {
         e.errorCode = HD_SUCCESS;
         e.internalErrorCode = 0;
-        e.hHD = g_current;
+        e.hHD = t_current;
         return e;
     }
     e = t_errors[0];  /* oldest first */
@@ -713,18 +774,28 @@ EXPORT void hdUnschedule(HDSchedulerHandle hHandle)
 
 EXPORT HDenum hdCheckCalibration(void)
 {
-    return g_calibration_needed ? HD_CALIBRATION_NEEDS_UPDATE : HD_CALIBRATION_OK;
+    pthread_mutex_lock(&g_mu);
+    device_t *d = current_locked();
+    HDenum out = (d && d->calibration_needed) ? HD_CALIBRATION_NEEDS_UPDATE : HD_CALIBRATION_OK;
+    pthread_mutex_unlock(&g_mu);
+    return out;
 }
 
 EXPORT void hdUpdateCalibration(HDenum style)
 {
-    if (style != HD_CALIBRATION_ENCODER_RESET && style != HD_CALIBRATION_AUTO && style != HD_CALIBRATION_INKWELL)
+    pthread_mutex_lock(&g_mu);
+    device_t *d = current_locked();
+    if (!d) {
+    } else if (style != HD_CALIBRATION_ENCODER_RESET && style != HD_CALIBRATION_AUTO && style != HD_CALIBRATION_INKWELL) {
         push_error(HD_INVALID_VALUE, (int)style);
-    else
-        g_calibration_needed = 0;
+    } else {
+        d->calibration_needed = 0;
+    }
+    pthread_mutex_unlock(&g_mu);
 }
 
 /* ---- stub controls (not part of libHD) --------------------------------------- */
+/* They act on the device chosen with stub_select (0, the default device, first). */
 
 EXPORT void stub_reset(void)
 {
@@ -740,88 +811,109 @@ EXPORT void stub_reset(void)
     g_tick = 0;
     g_missed = 0;
     g_ncalls = 0;
-    g_frame_done_tick = (unsigned long long)-1;
     n_init = n_disable_device = n_start = n_stop = n_schedule_async = n_schedule_sync = 0;
     n_unschedule = n_begin = n_end = n_enable = n_disable = 0;
     t_nerrors = 0;
     t_depth = 0;
+    t_current = HD_INVALID_HANDLE;
 }
+
+/* Adds a device configuration named name and selects it; returns its index or -1. */
+EXPORT int stub_add_device(const char *name)
+{
+    pthread_mutex_lock(&g_mu);
+    int k = (name && *name) ? add_device_locked(name) : -1;
+    if (k >= 0) g_sel = k;
+    pthread_mutex_unlock(&g_mu);
+    return k;
+}
+
+EXPORT int stub_select(int index)
+{
+    if (index < 0 || index >= MAX_DEVICES || !g_dev[index].name[0]) return -1;
+    g_sel = index;
+    return index;
+}
+
+#define SEL (&g_dev[g_sel])
 
 EXPORT void stub_set_model(const char *model)
 {
     pthread_mutex_lock(&g_mu);
-    snprintf(g_model, sizeof g_model, "%s", model ? model : "");
+    snprintf(SEL->model, sizeof SEL->model, "%s", model ? model : "");
     pthread_mutex_unlock(&g_mu);
 }
 
 EXPORT void stub_set_nominal_max_force(double force_n)
 {
     pthread_mutex_lock(&g_mu);
-    g_nominal_max_force_n = force_n;
+    SEL->nominal_max_force_n = force_n;
     pthread_mutex_unlock(&g_mu);
 }
 
 EXPORT void stub_set_plant(double mass_kg, double damping_ns_per_m)
 {
     pthread_mutex_lock(&g_mu);
-    if (mass_kg > 0.0) g_mass_kg = mass_kg;
-    if (damping_ns_per_m >= 0.0) g_damping_ns_per_m = damping_ns_per_m;
+    if (mass_kg > 0.0) SEL->mass_kg = mass_kg;
+    if (damping_ns_per_m >= 0.0) SEL->damping_ns_per_m = damping_ns_per_m;
     pthread_mutex_unlock(&g_mu);
 }
 
 EXPORT void stub_set_hand_force(double fx_n, double fy_n, double fz_n)
 {
     pthread_mutex_lock(&g_mu);
-    g_hand_n[0] = fx_n; g_hand_n[1] = fy_n; g_hand_n[2] = fz_n;
+    SEL->hand_n[0] = fx_n; SEL->hand_n[1] = fy_n; SEL->hand_n[2] = fz_n;
     pthread_mutex_unlock(&g_mu);
 }
 
 EXPORT void stub_set_state_mm(double x, double y, double z, double vx, double vy, double vz)
 {
     pthread_mutex_lock(&g_mu);
-    g_x_m[0] = x * 1e-3; g_x_m[1] = y * 1e-3; g_x_m[2] = z * 1e-3;
-    g_v_m_s[0] = vx * 1e-3; g_v_m_s[1] = vy * 1e-3; g_v_m_s[2] = vz * 1e-3;
+    SEL->x_m[0] = x * 1e-3; SEL->x_m[1] = y * 1e-3; SEL->x_m[2] = z * 1e-3;
+    SEL->v_m_s[0] = vx * 1e-3; SEL->v_m_s[1] = vy * 1e-3; SEL->v_m_s[2] = vz * 1e-3;
     pthread_mutex_unlock(&g_mu);
 }
 
 EXPORT void stub_get_state_mm(double *pos_mm, double *vel_mm_s)
 {
     pthread_mutex_lock(&g_mu);
-    for (int i = 0; i < 3; i++) { pos_mm[i] = g_x_m[i] * 1e3; vel_mm_s[i] = g_v_m_s[i] * 1e3; }
+    for (int i = 0; i < 3; i++) { pos_mm[i] = SEL->x_m[i] * 1e3; vel_mm_s[i] = SEL->v_m_s[i] * 1e3; }
     pthread_mutex_unlock(&g_mu);
 }
 
 EXPORT void stub_get_applied_force(double *force_n)
 {
     pthread_mutex_lock(&g_mu);
-    for (int i = 0; i < 3; i++) force_n[i] = g_applied_n[i];
+    for (int i = 0; i < 3; i++) force_n[i] = SEL->applied_n[i];
     pthread_mutex_unlock(&g_mu);
 }
+
+EXPORT int stub_force_output_enabled(void) { return SEL->force_output; }
 
 EXPORT void stub_set_gimbal(double a, double b, double c)
 {
     pthread_mutex_lock(&g_mu);
-    g_gimbal_rad[0] = a; g_gimbal_rad[1] = b; g_gimbal_rad[2] = c;
+    SEL->gimbal_rad[0] = a; SEL->gimbal_rad[1] = b; SEL->gimbal_rad[2] = c;
     pthread_mutex_unlock(&g_mu);
 }
 
 EXPORT void stub_set_buttons(int buttons)
 {
     pthread_mutex_lock(&g_mu);
-    g_buttons = buttons;
+    SEL->buttons = buttons;
     pthread_mutex_unlock(&g_mu);
 }
 
-EXPORT void stub_set_calibration_needed(int needed) { g_calibration_needed = needed; }
+EXPORT void stub_set_calibration_needed(int needed) { SEL->calibration_needed = needed; }
 
 EXPORT void stub_inject_error(HDerror code)
 {
     pthread_mutex_lock(&g_mu);
     if (code == HD_COMM_ERROR || code == HD_DEVICE_FAULT) {
-        g_fault_persistent = code;
-        zero3(g_applied_n);  /* amplifiers off / link down: no force reaches the hand */
+        SEL->fault_persistent = code;
+        zero3(SEL->applied_n);  /* amplifiers off / link down: no force reaches the hand */
     } else {
-        g_fault_once = code;
+        SEL->fault_once = code;
     }
     pthread_mutex_unlock(&g_mu);
 }
@@ -829,8 +921,8 @@ EXPORT void stub_inject_error(HDerror code)
 EXPORT void stub_clear_errors(void)
 {
     pthread_mutex_lock(&g_mu);
-    g_fault_persistent = 0;
-    g_fault_once = 0;
+    SEL->fault_persistent = 0;
+    SEL->fault_once = 0;
     pthread_mutex_unlock(&g_mu);
 }
 
@@ -877,6 +969,13 @@ EXPORT unsigned long long stub_callback_calls(void) { return g_ncalls; }
 /* At process exit, write the cleanup counters to $LIBHD_STUB_REPORT (tests use
  * it to check what a process did before it died). The servo thread is told to
  * stop but not joined: after the interpreter is gone it may never return. */
+static int n_initialized(void)
+{
+    int n = 0;
+    for (int i = 0; i < MAX_DEVICES; i++) n += g_dev[i].initialized;
+    return n;
+}
+
 __attribute__((destructor)) static void stub_unload(void)
 {
     const char *path = getenv("LIBHD_STUB_REPORT");
@@ -885,7 +984,7 @@ __attribute__((destructor)) static void stub_unload(void)
         if (f) {
             fprintf(f, "hdInitDevice=%ld\nhdUnschedule=%ld\nhdStopScheduler=%ld\nhdDisableDevice=%ld\n"
                        "scheduler_running=%d\ninitialized=%d\nscheduled=%d\n",
-                    n_init, n_unschedule, n_stop, n_disable_device, g_running, g_initialized, g_nslots);
+                    n_init, n_unschedule, n_stop, n_disable_device, g_running, n_initialized(), g_nslots);
             fclose(f);
         }
     }

@@ -232,7 +232,7 @@ def test_stalled_scheduler_times_out_and_disables_force(stub, make_device):
         dev.command_force([1.0, 0.0, 0.0])  # refused while stalled
     stub.stall(False)
     assert wait_for(lambda: _reads_ok(dev))  # ticks again: reads recover
-    assert stub.force_output_enabled()
+    assert wait_for(stub.force_output_enabled)  # the callback turns it back on
     np.testing.assert_array_equal(stub.applied_force_n(), 0.0)  # resumed at zero, not at the old 1 N
     dev.command_force([0.5, 0.0, 0.0])
     assert wait_for(lambda: stub.applied_force_n()[0] == 0.5)
@@ -287,16 +287,55 @@ def test_init_failure_leaves_nothing_running(stub, make_device):
     assert stub.calls("hdStartScheduler") == 0 and not stub.scheduler_running()
 
 
-def test_second_device_in_one_process_is_refused(stub, make_device):
+def test_the_same_configuration_twice_is_busy(stub, make_device):
     a = make_device()
     a.open()
     b = make_device()
-    with pytest.raises(DeviceBusyError):
+    with pytest.raises(DeviceBusyError) as info:
         b.open()
-    assert a.read().is_finite()  # the first one is untouched
+    assert info.value.code == hd.HD_DEVICE_ALREADY_INITIATED
+    assert fresh_sample(a).is_finite()  # the first one still runs (scheduler restarted for it)
     a.close()
     b.open()
     assert b.read().is_finite()
+
+
+def test_two_devices_share_one_scheduler(stub, make_device):
+    stub.add_device("Right Omni")  # a second configuration; selected
+    stub.set_plant(1e6, 0.0)
+    stub.set_state_mm((0.0, 20.0, 0.0))
+    stub.select(0)
+    stub.set_plant(1e6, 0.0)
+    stub.set_state_mm((0.0, -20.0, 0.0))
+    left, right = make_device(), make_device(device_name="Right Omni")
+    left.open()
+    right.open()
+    assert fresh_sample(left).position_m[1] == pytest.approx(-0.020)
+    assert fresh_sample(right).position_m[1] == pytest.approx(0.020)
+    left.activate()
+    right.activate()
+    left.command_force([0.5, 0.0, 0.0])
+    right.command_force([0.0, 0.0, -0.7])
+    stub.select(0)
+    assert wait_for(lambda: np.allclose(stub.applied_force_n(), [0.5, 0.0, 0.0]))
+    stub.select(1)
+    assert wait_for(lambda: np.allclose(stub.applied_force_n(), [0.0, 0.0, -0.7]))
+    assert stub.force_output_enabled()
+
+    left.close()  # the other keeps running on the restarted scheduler
+    stub.select(0)
+    np.testing.assert_array_equal(stub.applied_force_n(), 0.0)
+    assert stub.scheduler_running() and stub.scheduled_count() == 1
+    s0 = right.device_sequence
+    assert wait_for(lambda: right.device_sequence > s0 + 5)
+    stub.select(1)
+    assert wait_for(lambda: np.allclose(stub.applied_force_n(), [0.0, 0.0, -0.7]))
+    assert right.read().position_m[1] == pytest.approx(0.020)
+
+    right.close()
+    assert stub.calls("hdUnschedule") == 2 and stub.calls("hdDisableDevice") == 2
+    assert not stub.scheduler_running() and stub.scheduled_count() == 0
+    np.testing.assert_array_equal(stub.applied_force_n(), 0.0)
 
 
 def test_reopen_and_calibrate(stub, make_device):
