@@ -15,6 +15,8 @@ Run: ``python -m bench.run tdpc`` (``--quick`` for a smoke check).
 
 from __future__ import annotations
 
+import contextlib
+import io
 import tempfile
 import time
 from pathlib import Path
@@ -53,20 +55,25 @@ def step_cost_us(n_m: int, n_s: int, vectorised: bool, steps: int, repeats: int 
     return best * 1e6
 
 
-def realtime(duration_s: float, *, outputs: bool) -> dict:
+def realtime(duration_s: float, *, outputs: bool, repeats: int = 3) -> dict:
+    """Best of ``repeats`` whole runs (``run_scenario``: validate, simulate,
+    summarise, write summary.json and, with ``outputs``, figures and run.rrd)."""
     data = load_toml(SCENARIO)
-    with tempfile.TemporaryDirectory() as tmp:
-        t0 = time.perf_counter()
-        import contextlib
-        import io
-
-        with contextlib.redirect_stderr(io.StringIO()):    # the scenario's aggregate-weights warning
-            s = sim_tdpc.run_scenario(data, source=SCENARIO, out_dir=tmp,
-                                      overrides={"duration_s": duration_s, "figures": outputs, "rrd": outputs})
-        total = time.perf_counter() - t0
-    return {"duration_s": duration_s, "loop_wall_time_s": s["wall_time_s"], "loop_realtime_factor": s["realtime_factor"],
-            "total_wall_time_s": total, "total_realtime_factor": duration_s / total,
-            "output_time_s": s["output_time_s"], "plant_substep_loops": s["plant_substep_loops"]}
+    best = None
+    for _ in range(repeats):
+        with tempfile.TemporaryDirectory() as tmp:
+            t0 = time.perf_counter()
+            with contextlib.redirect_stderr(io.StringIO()):    # the scenario's aggregate-weights warning
+                s = sim_tdpc.run_scenario(data, source=SCENARIO, out_dir=tmp,
+                                          overrides={"duration_s": duration_s, "figures": outputs, "rrd": outputs})
+            total = time.perf_counter() - t0
+        if best is None or total < best[0]:
+            best = (total, s)
+    total, s = best
+    return {"duration_s": duration_s, "repeats": repeats, "loop_wall_time_s": s["wall_time_s"],
+            "loop_realtime_factor": s["realtime_factor"], "total_wall_time_s": total,
+            "total_realtime_factor": duration_s / total, "output_time_s": s["output_time_s"],
+            "plant_substep_loops": s["plant_substep_loops"]}
 
 
 def run(quick: bool) -> dict:
@@ -82,7 +89,7 @@ def run(quick: bool) -> dict:
     rt_bare = realtime(duration, outputs=False)
     print(f"   table3_4_case2 {duration:.0f} s, no outputs: loop {rt_bare['loop_realtime_factor']:.1f}x, "
           f"total {rt_bare['total_realtime_factor']:.1f}x real time", flush=True)
-    rt_out = realtime(duration, outputs=True)
+    rt_out = realtime(duration, outputs=True, repeats=1 if quick else 2)
     print(f"   table3_4_case2 {duration:.0f} s, figures + rrd: total {rt_out['total_realtime_factor']:.1f}x real time "
           f"(outputs {rt_out['output_time_s']:.2f} s)", flush=True)
     return {
@@ -93,5 +100,6 @@ def run(quick: bool) -> dict:
         "realtime_no_outputs": rt_bare,
         "realtime_with_outputs": rt_out,
         "target_realtime_factor": 100.0,
-        "meets_realtime_target": rt_bare["loop_realtime_factor"] >= 100.0,
+        "meets_realtime_target": rt_bare["total_realtime_factor"] >= 100.0,
+        "meets_realtime_target_loop_only": rt_bare["loop_realtime_factor"] >= 100.0,
     }
