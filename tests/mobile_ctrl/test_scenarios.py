@@ -77,9 +77,9 @@ def test_ch6_cooperative_control_with_half_and_one_second_delays(tmp_path):
     assert max(results[1.0]["ee_error_at_snapshots_m"]["4"]) > 1.3 * max(results[0.5]["ee_error_at_snapshots_m"]["4"])
 
 
-def test_ch6_without_the_controller_model_terms_does_not_meet_the_bounds(tmp_path):
-    """The scenario checks can fail: with the position gain and the adaptive
-    compensation crippled the end-effectors do not reach the formation."""
+def test_ch6_with_crippled_gains_fails_the_bounds(tmp_path):
+    """The scenario checks can fail: with the position gain k_a and the
+    sliding-vector gain K crippled the end-effectors do not reach the formation."""
     data = load_toml(SCENARIOS / "ch6_scenario1.toml")
     data["cooperative"]["k_a"] = 0.05
     data["cooperative"]["k"] = 2.0
