@@ -41,6 +41,14 @@ force output comes back on (when active) at zero force, and the caller's next
 command sets it. (A loaded machine can starve the servo thread for tens of ms;
 the daemon's supervisor decides when a device that recovered is trusted again.)
 
+Several devices: libHD has one scheduler per process. Each device is
+initialised, scheduled, unscheduled and disabled with it stopped (the vendor's
+multi-device examples set everything up before ``hdStartScheduler``); it is
+started again for the devices still open. Each callback makes its device
+current before its frame, and HD_FORCE_OUTPUT is switched by the callback (on
+the servo thread) at the caller's request, so nothing depends on whether
+libHD's current device is per thread or per process.
+
 Cleanup: ``hdStopScheduler``, ``hdUnschedule`` and ``hdDisableDevice`` run on
 every exit path: ``close()`` (also after a failed ``open()``), context-manager
 exit, the finaliser, interpreter exit (``atexit``) and SIGTERM (turned into

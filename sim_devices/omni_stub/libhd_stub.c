@@ -14,6 +14,9 @@
  *  - a 3-DOF point-mass stylus (mass, viscous damping, mechanical stops at the
  *    workspace box, a hand force), integrated in the servo thread after the
  *    callbacks of each tick; positions in mm and velocities in mm/s at the API;
+ *  - up to 4 device configurations ("Default Device" plus stub_add_device /
+ *    LIBHD_STUB_DEVICES), each its own stylus, limits and faults, on the one
+ *    scheduler; the current device is per thread (our choice, see t_current);
  *  - an error stack per thread read by hdGetError (HDErrorInfo by value);
  *  - HD_EXCEEDED_MAX_FORCE when a frame's force exceeds the nominal maximum
  *    (unless HD_MAX_FORCE_CLAMPING is enabled); the force is then zeroed;
