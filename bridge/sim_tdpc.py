@@ -697,7 +697,10 @@ def run_scenario(data: Mapping[str, Any], *, source: str | Path | None = None, o
     for msg in sc.warnings:
         print(msg, file=sys.stderr)
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise ConfigError("--out", str(out), f"cannot be created ({exc.strerror})") from None
     progress = Progress(f"sim {Path(source).name if source else 'tdpc'}", sc.steps)
     res = simulate(sc, progress=progress)
     summary = summarize(sc, res)

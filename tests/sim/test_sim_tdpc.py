@@ -288,3 +288,10 @@ def test_trace_delay_file_next_to_the_scenario(tmp_path):
     # a trace whose rate exceeds eps is refused for the switching controller
     (tmp_path / "delay.csv").write_text("0,0.1\n0.1,0.4\n")
     assert cli.main(["sim", str(p), "--out", str(tmp_path / "o2"), "--duration", "0.5"]) == 2
+
+
+def test_out_dir_that_cannot_be_created_is_exit_2(tmp_path, capsys):
+    blocker = tmp_path / "file"
+    blocker.write_text("x")
+    rc = cli.main(["sim", str(SCENARIOS / "table3_2_case1.toml"), "--out", str(blocker / "sub"), "--duration", "0.1"])
+    assert rc == 2 and "--out" in capsys.readouterr().err
