@@ -163,7 +163,7 @@ class ZenohLink(Link):
         self._live_sub = None
         self._alive: set[str] = set()
         self._alive_lock = threading.Lock()
-        self._counters.update({"peer_appeared": 0, "peer_lost": 0})
+        self._counters.update({"peer_appeared": 0, "peer_lost": 0, "receive_errors": 0})
 
     def _open(self) -> None:
         import zenoh
@@ -189,7 +189,12 @@ class ZenohLink(Link):
 
     def _on_sample(self, sample) -> None:
         recv_ns = time.perf_counter_ns()
-        self._deliver(sample.payload.to_bytes(), recv_ns)
+        try:
+            data = sample.payload.to_bytes()
+        except Exception:  # noqa: BLE001 - never raise into zenoh's thread
+            self._count("receive_errors")
+            return
+        self._deliver(data, recv_ns)
 
     def _on_liveliness(self, sample) -> None:
         import zenoh

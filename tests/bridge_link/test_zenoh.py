@@ -111,6 +111,29 @@ def test_killed_peer_process_is_noticed(free_port, collector, wait_until):
         m.close()
 
 
+def test_frozen_peer_is_noticed_after_the_short_lease(free_port, wait_until):
+    """SIGSTOP: the peer's socket stays open, only the lease can tell. With
+    lease_ms = 500 it must be noticed long before zenoh's default 10 s lease."""
+    port = free_port()
+    ep = f"tcp/127.0.0.1:{port}"
+    m = make_link({"kind": "zenoh", "session_id": 3, "listen": [ep], "lease_ms": 500}, role="master").open()
+    cfg = json.dumps({"kind": "zenoh", "session_id": 3, "connect": [ep], "lease_ms": 500})
+    proc = subprocess.Popen([sys.executable, str(PEER), cfg], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout.readline().strip() == "ready"
+        assert wait_until(m.connected)
+        proc.send_signal(signal.SIGSTOP)
+        t0 = time.monotonic()
+        assert wait_until(lambda: not m.connected())
+        noticed_s = time.monotonic() - t0
+        assert noticed_s < 5.0, noticed_s  # 10x the lease; the default lease would take ~10 s
+    finally:
+        proc.send_signal(signal.SIGCONT)
+        proc.kill()
+        proc.wait(10)
+        m.close()
+
+
 def test_router_command_with_two_client_sites(free_port, collector, wait_until, deliver_all):
     port = free_port()
     ep = f"tcp/127.0.0.1:{port}"
