@@ -160,6 +160,20 @@ def test_router_command_with_two_client_sites(free_port, collector, wait_until, 
         router.wait(10)
 
 
+def test_router_stops_on_sigint_with_exit_0(free_port):
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    router = subprocess.Popen([sys.executable, "-m", "hapbridge.bridge.cli", "router", "--listen", ep],
+                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        assert ep in router.stdout.readline()
+        router.send_signal(signal.SIGINT)
+        assert router.wait(15) == 0
+        assert "Traceback" not in router.stderr.read()
+    finally:
+        router.kill()
+        router.wait(10)
+
+
 def test_client_without_router_fails_at_once(free_port):
     from hapbridge.drivers.errors import LinkError
 
