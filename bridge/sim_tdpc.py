@@ -317,13 +317,11 @@ def simulate(sc: TdpcScenario, *, progress: Progress | None = None) -> SimResult
     fi0, fw = delay_lookup_indices(t, sc.delay_fwd.values(t), dt)
     bi0, bw = delay_lookup_indices(t, sc.delay_bwd.values(t), dt)
     fi0, fw, bi0, bw = fi0.tolist(), fw.tolist(), bi0.tolist(), bw.tolist()
-    # What was sent, one list per step (indexed by the receiver's delay lookup),
-    # and what is recorded, one list copy per signal per step (cheap C-level
-    # copies; turned into arrays at the end).
+    # What was sent: one list per step, indexed by the receivers' delay lookups.
     h_vm: list[list[float]] = []
     h_fs: list[list[float]] = []
-    # flat records (one float per port per step, extended in place: no per-step
-    # list objects for the record) reshaped to (steps, n) at the end
+    # What is recorded: flat lists (one float per port per step, extended in
+    # place, no per-step objects), reshaped to (steps, n) at the end.
     rec: dict[str, list] = {key: [] for key in _LOOP_M + _LOOP_S if key not in ("x_m", "v_m", "x_s", "v_s")}
     r_x: list[float] = []          # every plant position, masters then slaves
     r_v: list[float] = []
@@ -341,11 +339,11 @@ def simulate(sc: TdpcScenario, *, progress: Progress | None = None) -> SimResult
     step_plant = plant.step
     filt_m = [DifferentiatingLowPass(sc.filter_m, dt).step for _ in range(n_m)] if sc.filter_m > 0 else None
     filt_s = [DifferentiatingLowPass(sc.filter_s, dt).step for _ in range(n_s)] if sc.filter_s > 0 else None
-    # The loop allocates a few small lists per step and keeps some (the delay
-    # histories),
-    # which makes CPython's cyclic collector rescan a growing heap again and
-    # again (measured: 30-50 % of the loop time). Nothing in the loop forms
-    # reference cycles, so the collector is paused for it.
+    # The loop allocates a few small lists per step and keeps two of them (the
+    # delay histories), which makes CPython's cyclic collector rescan a growing
+    # heap again and again (measured: 30-50 % of the loop time before the
+    # records were flattened). Nothing in the loop forms reference cycles, so
+    # the collector is paused for it.
     with _gc_paused():
         t0 = time.perf_counter()
         for k in range(steps):
