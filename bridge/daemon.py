@@ -37,7 +37,7 @@ from .monitor import Monitor, save_records
 from .rt_loop import RtLoop, freeze_gc, setup_realtime
 from .scenario import write_json
 from .site import Outbox, Site
-from .stats import percentiles, site_stats
+from .stats import site_stats
 
 
 SWITCH_INTERVAL_S = 1e-4
@@ -292,4 +292,4 @@ def _fmt(x) -> str:
     return "n/a" if x is None else f"{x:.3g}"
 
 
-__all__ = ["add_arguments", "main", "run", "percentiles"]
+__all__ = ["add_arguments", "main", "run"]

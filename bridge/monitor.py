@@ -115,7 +115,6 @@ class RerunSink:
 
     def log_chunk(self, data: np.ndarray) -> None:
         """Send one chunk of records (rows = steps) with ``send_columns``."""
-        rr = self.rr
         if data.shape[0] == 0:
             return
         t_s = (data[:, self.col["t_ns"]] - self.t0_ns) * 1e-9
@@ -125,7 +124,6 @@ class RerunSink:
             for entity, col in _PORT_SERIES.items():
                 self._send(f"/{self.role}/port{i}/{entity}", t_s, data[:, self.col[col.format(i=i)]])
         self.samples += data.shape[0]
-        del rr
 
     def _send(self, entity: str, t_s: np.ndarray, values: np.ndarray) -> None:
         ok = np.isfinite(values)
@@ -143,6 +141,7 @@ class RerunSink:
         self.rec.log(f"/{self.role}/events", rr.TextLog(f"{kind}: {detail}", level=level))
 
     t0_ns = 0.0
+    """Local clock time (ns) of the site's first step: the origin of the ``t`` timeline."""
 
     def close(self) -> None:
         try:
