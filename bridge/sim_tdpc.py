@@ -33,6 +33,25 @@ Outputs in ``--out DIR``: ``summary.json``, PNG figures like the thesis'
 (positions, forces, each port's PO and dissipation, contact forces, channel
 energy, delays) and ``run.rrd`` (the same signals, batched ``send_columns``).
 
+Scenario keys (``format = 1``; unknown keys are refused, by name)::
+
+    kind = "tdpc"                    # optional (the default runner)
+    title = "..."                    # optional, shown in figures and the summary
+    [run]      duration_s, control_dt_s (0.001), plant_substeps (10)
+    [channel]  controller ("none" | "tdpc-switching" | "tdpc-conventional"),
+               b_ns_per_m (scalar, or n_m + n_s values: masters first),
+               delay_rate_bound (eps, 0 <= eps < 2; must be >= each delay's rate
+               bound when PCs are on), weights_condition ("per-port" | "aggregate"),
+               alpha_v (n_s rows x n_m columns), alpha_f (n_m rows x n_s columns)
+    [channel.delay.forward] / [channel.delay.backward]   see hapbridge.bridge.delay
+    [masters]  count, mass_kg, friction_ns_per_m (0), initial_position_m (0),
+               velocity_filter_rad_per_s (0 = plant velocity),
+               operator (one table for all, or a list of count tables)
+    [slaves]   count, mass_kg, friction_ns_per_m, initial_position_m,
+               velocity_filter_rad_per_s, controller = {p_n_per_m, d_ns_per_m}
+    [environment]  kind = "free" | "wall" (position_m, stiffness_n_per_m,
+               damping_ns_per_m, preset), the same wall for every slave
+
 Example::
 
     hapbridge sim scenarios/table3_4_case2.toml --out out/case2 --duration 5
