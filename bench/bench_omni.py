@@ -30,6 +30,7 @@ from pathlib import Path
 import numpy as np
 
 from hapbridge.drivers import registry
+from hapbridge.drivers.errors import DeviceTimeoutError
 from hapbridge.sim_devices.omni_stub.build import build
 from hapbridge.sim_devices.omni_stub.control import StubControl
 
@@ -50,18 +51,21 @@ def _phase(dev, stub: StubControl, duration_s: float, busy: bool) -> dict:
     t_next = time.perf_counter_ns()
     t_end = t_next + int(duration_s * 1e9)
     read_ns, cmd_ns = [], []
-    k = 0
+    k = stalls = 0
     while True:
         now = time.perf_counter_ns()
         if now >= t_end:
             break
         a = time.perf_counter_ns()
-        s = dev.read()
-        b = time.perf_counter_ns()
-        dev.command_force([-200.0 * s.position_m[0] - 2.0 * s.velocity_m_s[0], 0.0, 0.0])  # a soft spring
-        c = time.perf_counter_ns()
-        read_ns.append(b - a)
-        cmd_ns.append(c - b)
+        try:
+            s = dev.read()
+            b = time.perf_counter_ns()
+            dev.command_force([-200.0 * s.position_m[0] - 2.0 * s.velocity_m_s[0], 0.0, 0.0])  # a soft spring
+            c = time.perf_counter_ns()
+            read_ns.append(b - a)
+            cmd_ns.append(c - b)
+        except DeviceTimeoutError:  # the servo thread starved past stall_timeout_s; it recovers
+            stalls += 1
         k += 1
         t_next += period_ns
         if busy:
@@ -84,6 +88,7 @@ def _phase(dev, stub: StubControl, duration_s: float, busy: bool) -> dict:
         "caller_read": _stats_us(np.asarray(read_ns)),
         "caller_command_force": _stats_us(np.asarray(cmd_ns)),
         "caller_cycles": k,
+        "caller_cycles_refused_as_stalled": stalls,
     }
 
 

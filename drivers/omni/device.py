@@ -478,7 +478,7 @@ class OmniDevice(HapticDevice):
         - ctypes creates and destroys a Python thread state for every call from
           a thread Python does not know; the first tick takes one extra
           ``PyGILState_Ensure`` to keep its thread state alive (released again
-          by the last tick before the scheduler stops, see :meth:`_close`).
+          by the last tick before the scheduler stops, see ``_pause_scheduler``).
         """
         lib = self._hd.servo_lib
         make_current, enable, disable = lib.hdMakeCurrentDevice, lib.hdEnable, lib.hdDisable
