@@ -533,6 +533,10 @@ class Channel:
         self._kd = kd.tolist()
         self._gain = (1.0 / (1.0 + kd / bs)).tolist()
         self._gain_np = 1.0 / (1.0 + kd / bs)
+        # per-port constants for the scalar path: (weights row, b, 1/(2b)[, K_d, K_p, gain])
+        self._mrows = [(row, b, 0.5 / b) for row, b in zip(self._af, self._bm)]
+        self._srows = [(row, b, 0.5 / b, k_d, k_p, g)
+                       for row, b, k_d, k_p, g in zip(self._av, self._bs, self._kd, self._kp, self._gain)]
         self.reset()
 
     def reset(self, x_s=None) -> None:
@@ -594,16 +598,16 @@ class Channel:
         power = 0.0
         f_mc_l, f_pc_l, f_m_l, p_m_l, act_m_l, dis_m_l = (
             self.f_mc, self.f_pc, self.f_m, self.p_obs_m, self.active_m, self.dissipated_m_j)
-        per_pair_f = isinstance(f_s_delayed[0], (list, tuple, np.ndarray))
+        per_pair_f = type(f_s_delayed[0]) is not float and isinstance(f_s_delayed[0], (list, tuple, np.ndarray))
         i = 0
-        for row, b in zip(self._af, self._bm):
+        for row, b, inv2b in self._mrows:
             fd = f_s_delayed[i] if per_pair_f else f_s_delayed
             f_mc = 0.0
             for a, x in zip(row, fd):
                 f_mc += a * x
             v = v_m[i]
             d = f_mc - b * v
-            p = (f_mc * f_mc * c - d * d) / (2.0 * b)
+            p = (f_mc * f_mc * c - d * d) * inv2b
             f_pc = 0.0
             act = False
             if p < 0.0:
@@ -625,9 +629,9 @@ class Channel:
         v_sc_l, v_pc_l, v_cmd_l, f_t_l, f_s_l, p_s_l, act_s_l, dis_s_l, x_cmd = (
             self.v_sc, self.v_pc, self.v_cmd, self.f_tent, self.f_s, self.p_obs_s, self.active_s,
             self.dissipated_s_j, self.x_cmd)
-        per_pair_v = isinstance(v_m_delayed[0], (list, tuple, np.ndarray))
+        per_pair_v = type(v_m_delayed[0]) is not float and isinstance(v_m_delayed[0], (list, tuple, np.ndarray))
         j = 0
-        for row, b, kd, kp, gain in zip(self._av, self._bs, self._kd, self._kp, self._gain):
+        for row, b, inv2b, kd, kp, gain in self._srows:
             vd = v_m_delayed[j] if per_pair_v else v_m_delayed
             v_sc = 0.0
             for a, x in zip(row, vd):
@@ -635,7 +639,7 @@ class Channel:
             f_tent = kd * (v_sc - v_s[j]) + kp * (x_cmd[j] - x_s[j])
             s = f_tent + b * v_sc
             k = 0.5 * b * v_sc * v_sc * c
-            p = k - s * s / (2.0 * b)
+            p = k - s * s * inv2b
             fs = f_tent
             v_pc = 0.0
             act = False
@@ -644,7 +648,7 @@ class Channel:
                     fs = f_tent * gain
                     v_pc = fs / b
                     s = fs + b * v_sc
-                    p = k - s * s / (2.0 * b)
+                    p = k - s * s * inv2b
                     act = True
                 elif conventional:
                     v_pc = ieee_div(-p, f_tent)
