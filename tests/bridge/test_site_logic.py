@@ -252,3 +252,30 @@ def test_stalls_and_bursts_keep_the_channel_passive():
     energy = dm[:, cm["energy_j"]] + ds[idx, cs["energy_j"]]
     assert dm.shape[0] < 4400 and np.nanmax(ds[:, cs["x0"]]) > 0.01
     assert energy.min() >= -1e-9, energy.min()
+
+
+def test_channel_on_a_chosen_axis_of_3dof_devices_and_other_axes_held():
+    """Masters move along their y axis (operator on axis 1), slaves carry the channel
+    on z with the sign flipped; the remaining axes are held by the local spring-damper."""
+    m, s = load_template("master"), load_template("slave")
+    for d in m["devices"]:
+        d["options"]["dof"] = 3
+        d["options"]["operator"]["axis"] = 1  # the hand holds the other axes at 0
+        d["axis"] = 1
+    for d in s["devices"]:
+        d["options"]["dof"] = 3
+        d["options"]["initial_position_m"] = [0.01, -0.02, 0.0]  # held there by the site's spring-damper
+        d["options"]["environment"] = {"kind": "free"}
+        d["axis"] = 2
+        d["sign"] = -1.0  # channel forward = device -z
+    p = Pair(m, s, net_delay_ns=MS)
+    p.step(1500)
+    for site in (p.master, p.slave):
+        for dev, cfg in zip(site.devices, site.cfg.devices):
+            others = [a for a in range(3) if a != cfg.axis]
+            start = site.hold_x[cfg.port]
+            assert np.abs(dev.x[others] - start[others]).max() < 2e-3  # held near where they started
+    ds, cs = p.records("slave")
+    # channel position = sign * z: the slaves moved toward -z while the masters moved +y
+    assert np.nanmax(ds[:, cs["x0"]]) > 0.005
+    assert min(dev.x[2] for dev in p.slave.devices) < -0.004
