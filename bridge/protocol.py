@@ -101,6 +101,8 @@ class MsgType(IntEnum):
 _INT_TYPES = frozenset((MsgType.PING, MsgType.PONG))
 _FIXED_COUNT = {MsgType.PING: 1, MsgType.PONG: 3}
 _TYPE_VALUES = frozenset(int(t) for t in MsgType)
+_BY_VALUE: tuple = tuple(MsgType(i) if i in _TYPE_VALUES else None for i in range(256))
+"""Byte -> MsgType (None if unknown): a tuple index, not an Enum call, on the hot path."""
 
 # Precompiled payload layouts, one per value count and kind.
 _FLOATS = tuple(struct.Struct(f"<{n}d") for n in range(MAX_VALUES + 1))
@@ -150,9 +152,9 @@ def encode(frame: Frame) -> bytes:
         sending side; the same reason keys as :func:`decode`).
     """
     t = frame.type
-    if t not in _TYPE_VALUES:
-        raise FrameError("type", f"unknown message type {t!r}")
-    t = MsgType(t)
+    t = _BY_VALUE[t] if t.__class__ is MsgType or (isinstance(t, int) and 0 <= t < 256) else None
+    if t is None:
+        raise FrameError("type", f"unknown message type {frame.type!r}")
     payload = frame.payload
     n = len(payload)
     if n > MAX_VALUES:
@@ -217,7 +219,8 @@ def decode(data: bytes, session: int | None = None, max_abs: float = 1e6) -> Fra
     (crc,) = CRC.unpack_from(data, end)
     if zlib.crc32(memoryview(data)[:end]) != crc:
         raise FrameError("crc", "checksum mismatch")
-    if mtype not in _TYPE_VALUES:
+    mt = _BY_VALUE[mtype]
+    if mt is None:
         raise FrameError("type", f"unknown message type {mtype}")
     if session is not None and sess != session:
         raise FrameError("session", f"session 0x{sess:08x}, expected 0x{session:08x}")
@@ -225,7 +228,7 @@ def decode(data: bytes, session: int | None = None, max_abs: float = 1e6) -> Fra
         raise FrameError("flags", f"reserved flags 0x{flags:02x}")
     if send_ns < 0:
         raise FrameError("range", f"send_ns {send_ns} < 0")
-    mtype = MsgType(mtype)
+    mtype = mt
     fixed = _FIXED_COUNT.get(mtype)
     if fixed is not None:
         if n != fixed:
