@@ -336,9 +336,10 @@ def simulate(sc: TdpcScenario, *, progress: Progress | None = None) -> SimResult
     fi0, fw = delay_lookup_indices(t, sc.delay_fwd.values(t), dt)
     bi0, bw = delay_lookup_indices(t, sc.delay_bwd.values(t), dt)
     fi0, fw, bi0, bw = fi0.tolist(), fw.tolist(), bi0.tolist(), bw.tolist()
-    # What was sent: one list per step, indexed by the receivers' delay lookups.
-    h_vm: list[list[float]] = []
-    h_fs: list[list[float]] = []
+    # What was sent: flat lists (step k holds entries k*n .. k*n + n - 1),
+    # indexed by the receivers' delay lookups.
+    h_vm: list[float] = []
+    h_fs: list[float] = []
     # What is recorded: flat lists (one float per port per step, extended in
     # place, no per-step objects), reshaped to (steps, n) at the end.
     rec: dict[str, list] = {key: [] for key in _LOOP_M + _LOOP_S if key not in ("x_m", "v_m", "x_s", "v_s")}
@@ -358,11 +359,10 @@ def simulate(sc: TdpcScenario, *, progress: Progress | None = None) -> SimResult
     step_plant = plant.step
     filt_m = [DifferentiatingLowPass(sc.filter_m, dt).step for _ in range(n_m)] if sc.filter_m > 0 else None
     filt_s = [DifferentiatingLowPass(sc.filter_s, dt).step for _ in range(n_s)] if sc.filter_s > 0 else None
-    # The loop allocates a few small lists per step and keeps two of them (the
-    # delay histories), which makes CPython's cyclic collector rescan a growing
-    # heap again and again (measured: 30-50 % of the loop time before the
-    # records were flattened). Nothing in the loop forms reference cycles, so
-    # the collector is paused for it.
+    # Nothing in the loop forms reference cycles; the cyclic collector is paused
+    # for it (when the record was kept as per-step lists it spent 30-50 % of the
+    # loop time rescanning them; with flat records it matters little, but a
+    # collection in the middle of a run is pure jitter).
     with _gc_paused():
         t0 = time.perf_counter()
         for k in range(steps):
@@ -371,22 +371,21 @@ def simulate(sc: TdpcScenario, *, progress: Progress | None = None) -> SimResult
             v_m = vs_all[:n_m] if filt_m is None else [f(x) for f, x in zip(filt_m, x_m)]
             v_s = vs_all[n_m:] if filt_s is None else [f(x) for f, x in zip(filt_s, x_s)]
             if k:
-                i0, w = fi0[k], fw[k]
+                i0, w = fi0[k] * n_m, fw[k]
                 if w == 0.0:
-                    vd = h_vm[i0]
+                    vd = h_vm[i0:i0 + n_m]
                 else:
-                    vd = [a + w * (b - a) for a, b in zip(h_vm[i0], h_vm[i0 + 1])]
-                i0, w = bi0[k], bw[k]
+                    vd = [a + w * (b - a) for a, b in zip(h_vm[i0:i0 + n_m], h_vm[i0 + n_m:i0 + 2 * n_m])]
+                i0, w = bi0[k] * n_s, bw[k]
                 if w == 0.0:
-                    fd = h_fs[i0]
+                    fd = h_fs[i0:i0 + n_s]
                 else:
-                    fd = [a + w * (b - a) for a, b in zip(h_fs[i0], h_fs[i0 + 1])]
+                    fd = [a + w * (b - a) for a, b in zip(h_fs[i0:i0 + n_s], h_fs[i0 + n_s:i0 + 2 * n_s])]
             else:
                 vd, fd = zero_m, zero_s        # nothing has arrived yet
             f_m, f_s = step_channel(v_m, fd, x_s, v_s, vd, dt)
-            f_s = f_s[:]
-            h_vm.append(v_m)
-            h_fs.append(f_s)
+            h_vm.extend(v_m)
+            h_fs.extend(f_s)
             u = [-f for f in f_m] + f_s
             if not isfinite(sum(u)):
                 # refused like HapticDevice.command_force refuses it: zero force this period
