@@ -68,13 +68,16 @@ def _make_clock_sync():
 class _Sender(threading.Thread):
     """Drains the outbox into the link (the loop never waits on the network)."""
 
-    def __init__(self, outbox: Outbox, link) -> None:
+    def __init__(self, outbox: Outbox, link, priority: int = 0) -> None:
         super().__init__(name="hapbridge-sender", daemon=True)
         self.outbox = outbox
         self.link = link
+        self.priority = priority
         self.stop_event = threading.Event()
 
     def run(self) -> None:
+        if self.priority > 0:
+            setup_realtime(self.priority)
         q = self.outbox.q
         ev = self.outbox.event
         while True:
@@ -135,7 +138,13 @@ def main(cfg: SiteConfig, *, stop_event: threading.Event | None = None, quiet: b
     monitor = Monitor(site, cfg.monitor, out)
     for m in monitor.messages:
         warnings.append(m)
-    sender = _Sender(outbox, link)
+    # With SCHED_FIFO for the loop, the threads it shares the GIL with get a lower
+    # FIFO priority too: a normal thread holding the GIL while preempted by other
+    # processes would otherwise make the loop wait (priority inversion).
+    helper_priority = max(1, cfg.loop.priority - 10) if cfg.loop.priority > 0 else 0
+    site.helper_priority = helper_priority
+    monitor.priority = helper_priority
+    sender = _Sender(outbox, link, helper_priority)
     t_start = time.perf_counter_ns()
     control = None
     loop_thread = None

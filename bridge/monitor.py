@@ -183,7 +183,14 @@ class Monitor(threading.Thread):
                 self.messages.append(f"rerun monitoring disabled: {type(exc).__name__}: {exc}")
                 self.sink = None
 
+    priority = 0
+    """SCHED_FIFO priority of this thread (0: normal scheduler)."""
+
     def run(self) -> None:
+        if self.priority > 0:
+            from .rt_loop import setup_realtime
+
+            setup_realtime(self.priority)
         period = self.cfg.batch_ms * 1e-3
         ping_every_ns = int(1e9 / self.cfg.ping_hz)
         next_ping = 0

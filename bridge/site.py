@@ -239,6 +239,8 @@ class Site:
         self.pongs = 0
         self.hello_seen = False
         self.bye_seen = False
+        self.helper_priority = 0  # SCHED_FIFO priority for the link thread (set by the daemon)
+        self._handler_rt = False
 
         # delay measurement (rings: ~10 min at 1 kHz)
         self.d_net = Ring(600_000)
@@ -266,6 +268,11 @@ class Site:
 
     def on_frame(self, data: bytes, recv_ns: int) -> None:
         """Link handler: decode and route one frame (never raises, never blocks)."""
+        if self.helper_priority and not self._handler_rt:
+            from .rt_loop import setup_realtime
+
+            self._handler_rt = True
+            setup_realtime(self.helper_priority)
         frame = self.decoder.feed(data)
         if frame is None:
             return
