@@ -16,7 +16,7 @@ b_vals = st.floats(min_value=0.1, max_value=20.0)
 eps_vals = st.sampled_from([0.0, 0.3, 1.0, 1.5])
 
 
-@settings(max_examples=300, deadline=None)
+@settings(max_examples=300, deadline=None, derandomize=True)
 @given(v_m=small, f_mc=finite, b=b_vals, eps=eps_vals)
 def test_master_identity_after_every_step(v_m, f_mc, b, eps):
     mp = tdpc.MasterPort(b_ns_per_m=b, eps=eps, mode="switching")
@@ -34,7 +34,7 @@ def test_master_identity_after_every_step(v_m, f_mc, b, eps):
         assert mp.p_obs >= 0 and mp.f_pc == 0.0
 
 
-@settings(max_examples=300, deadline=None)
+@settings(max_examples=300, deadline=None, derandomize=True)
 @given(v_sc=small, x_err=st.floats(-0.2, 0.2), v_s=small, b=b_vals, eps=eps_vals,
        kp=st.floats(0.0, 1000.0), kd=st.floats(0.0, 20.0))
 def test_slave_identity_with_applied_force(v_sc, x_err, v_s, b, eps, kp, kd):
@@ -183,7 +183,7 @@ def test_channel_energy_nonnegative_for_arbitrary_port_signals(n_m, n_s):
     assert e0.min() < -1e-3
 
 
-@settings(max_examples=300, deadline=None)
+@settings(max_examples=300, deadline=None, derandomize=True)
 @given(v_m=small.filter(lambda v: abs(v) > 1e-6), f_mc=finite, b=b_vals)
 def test_master_feels_damping_when_returned_force_is_small(v_m, f_mc, b):
     # tdpc.md: with eps = 0 the master PO is negative iff |f_mc + b v_m| < sqrt(2) b |v_m|

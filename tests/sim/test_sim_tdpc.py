@@ -198,7 +198,7 @@ def scenarios(draw):
     }
 
 
-@settings(max_examples=10, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=10, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow])
 @given(data=scenarios())
 def test_random_scenarios_keep_energy_nonnegative_and_identities(data):
     sc = sim_tdpc.load_scenario(data)
