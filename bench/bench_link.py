@@ -27,6 +27,7 @@ Run: ``python -m bench.run link`` (or ``--quick``); the receiver side is
 from __future__ import annotations
 
 import json
+import os
 import socket
 import struct
 import subprocess
@@ -270,6 +271,7 @@ def run(quick: bool) -> dict:
     """Interleaved rounds (the variant order rotates each round) so that load
     from other processes hits every variant alike."""
     rounds, per_round = (2, 250) if quick else (5, 1000)
+    load_before = os.getloadavg()
     lat: dict[str, list[int]] = {v: [] for v in VARIANTS}
     received = {v: 0 for v in VARIANTS}
     dropped = {v: 0 for v in VARIANTS}
@@ -314,9 +316,12 @@ def run(quick: bool) -> dict:
         "clock_offset_error_us_max": clock_err,
         "clock_offset_error_target_us": 100.0,
         "clock_offset_ok": clock_err <= 100.0,
+        "load_average_before": list(load_before),
+        "load_average_after": list(os.getloadavg()),
     }
     print(f"   zenoh overhead {zenoh_overhead:+.1f} us (target <= 50), TCP ratio {tcp_ratio:.2f} (target <= 2),"
-          f" clock-offset error max {clock_err:.1f} us (target <= 100)", flush=True)
+          f" clock-offset error max {clock_err:.1f} us (target <= 100); load average {load_before[0]:.1f} ->"
+          f" {summary['load_average_after'][0]:.1f} on {os.cpu_count()} CPUs", flush=True)
     return {"summary": summary, "variants": results}
 
 
