@@ -496,6 +496,7 @@ def _summarize(sc: TdpcScenario, res: SimResult) -> dict[str, Any]:
     track = s["x_s"] - s["x_ref_s"]
     masters = []
     for i in range(sc.n_m):
+        gain_m, div_m = _pc_gain(s["active_m"][i], s["f_pc"][i], s["v_m"][i])
         masters.append({
             "position_final_m": float(s["x_m"][i, -1]),
             "pc_active_fraction": float(np.mean(s["active_m"][i])),
@@ -503,14 +504,15 @@ def _summarize(sc: TdpcScenario, res: SimResult) -> dict[str, Any]:
             "pc_force_peak_n": float(np.nanmax(np.abs(s["f_pc"][i]))) if np.isfinite(s["f_pc"][i]).any() else None,
             "displayed_force_peak_n": float(np.nanmax(np.abs(s["f_m"][i]))) if np.isfinite(s["f_m"][i]).any() else None,
             # equivalent PC damping |f_pc / v_m| (switching: exactly b) and the least |v_m| it acted at
-            "pc_gain_peak_ns_per_m": _pc_gain(s["active_m"][i], s["f_pc"][i], s["v_m"][i])[0],
-            "pc_divisor_min_abs_m_per_s": _pc_gain(s["active_m"][i], s["f_pc"][i], s["v_m"][i])[1],
+            "pc_gain_peak_ns_per_m": gain_m,
+            "pc_divisor_min_abs_m_per_s": div_m,
         })
     slaves = []
     x_w = sc.wall_position_m()
     settle = res.t_s >= 0.75 * sc.duration_s
     for j in range(sc.n_s):
         fe = s["f_e"][j]
+        gain_s, div_s = _pc_gain(s["active_s"][j], s["v_pc"][j], s["f_tent"][j])
         slaves.append({
             "position_max_m": float(np.nanmax(s["x_s"][j])),
             "position_final_m": float(s["x_s"][j, -1]),
@@ -522,8 +524,8 @@ def _summarize(sc: TdpcScenario, res: SimResult) -> dict[str, Any]:
             "tracking_rms_m": float(np.sqrt(np.nanmean(track[j] ** 2))),
             "pc_velocity_peak_m_per_s": float(np.nanmax(np.abs(s["v_pc"][j]))) if np.isfinite(s["v_pc"][j]).any() else None,
             # |v_pc / f_tent| (switching: 1/(b + K_d)) and the least |f_tent| (the conventional divisor)
-            "pc_gain_peak_m_per_ns": _pc_gain(s["active_s"][j], s["v_pc"][j], s["f_tent"][j])[0],
-            "pc_divisor_min_abs_n": _pc_gain(s["active_s"][j], s["v_pc"][j], s["f_tent"][j])[1],
+            "pc_gain_peak_m_per_ns": gain_s,
+            "pc_divisor_min_abs_n": div_s,
             "contact_transitions": _transitions(s["x_s"][j], x_w),
         })
     w = sc.weights
