@@ -52,8 +52,10 @@ def main() -> int:
                 time.sleep(0.3)
                 if len(echoed) == n:
                     break
-            for i in range(n):
-                link.send(p.encode(p.ping(1, 0, 0, i, time.perf_counter_ns())))
+            seq = 0
+            while est.count < n and seq < 10 * n:  # a loaded host may shed a few
+                link.send(p.encode(p.ping(1, 0, 0, seq, time.perf_counter_ns())))
+                seq += 1
                 time.sleep(0.01)
             time.sleep(0.3)
         e = est.estimate()

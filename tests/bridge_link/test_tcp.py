@@ -164,19 +164,20 @@ def test_send_never_blocks_and_never_tears_the_stream(wait_until):
     """A peer that stops reading: sends are dropped (False) instead of blocking, and
     what did go out is a sequence of whole frames."""
     lsock = socket.socket()
+    lsock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 65536)  # fixed (no autotuning), inherited by accept()
     lsock.bind(("127.0.0.1", 0))
     lsock.listen(1)
     cli = TcpLink("slave", connect=f"127.0.0.1:{lsock.getsockname()[1]}")
     cli.open()
     conn, _ = lsock.accept()
     assert wait_until(cli.connected)
-    frames = [p.encode(p.Frame(p.MsgType.SAMPLES, 7, 0, 0, i, i, (1.0,) * p.MAX_VALUES)) for i in range(20_000)]
+    frames = [p.encode(p.Frame(p.MsgType.SAMPLES, 7, 0, 0, i, i, (1.0,) * p.MAX_VALUES)) for i in range(50_000)]
     t0 = time.perf_counter()
     results = []
     for data in frames:
         results.append(cli.send(data))
     elapsed = time.perf_counter() - t0
-    assert results.count(False) > 0, "the socket buffers cannot hold 5.7 MB"
+    assert results.count(False) > 0, "the socket buffers (<= 4 MB + 64 KB) cannot hold 14 MB"
     assert elapsed < 10.0  # it did not block (a blocking send would hang forever here)
     assert cli.stats["sent"] == results.count(True)
     # now the peer reads again: the next accepted send first finishes any frame
@@ -193,7 +194,7 @@ def test_send_never_blocks_and_never_tears_the_stream(wait_until):
 
     reader = threading.Thread(target=drain)
     reader.start()
-    last = p.encode(p.Frame(p.MsgType.SAMPLES, 7, 0, 0, 20_000, 0, (1.0,) * p.MAX_VALUES))
+    last = p.encode(p.Frame(p.MsgType.SAMPLES, 7, 0, 0, 50_000, 0, (1.0,) * p.MAX_VALUES))
     assert wait_until(lambda: cli.send(last))
     sent = cli.stats["sent"]
     time.sleep(0.2)
@@ -210,7 +211,7 @@ def test_send_never_blocks_and_never_tears_the_stream(wait_until):
         pos += 2 + n
     assert pos == len(buf)
     assert len(got) == sent
-    assert got == sorted(got) and got[-1] == 20_000
+    assert got == sorted(got) and got[-1] == 50_000
 
 
 def test_reconnect_after_peer_process_is_killed(server, collector, wait_until):
