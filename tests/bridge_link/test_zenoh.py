@@ -55,6 +55,10 @@ def test_peer_frames_both_ways_and_presence(free_port, collector, wait_until, de
     assert s.send(frame(0)) is False
     m.open()
     try:
+        import zenoh
+
+        assert m._pub.priority == zenoh.Priority.REAL_TIME
+        assert m._pub.congestion_control == zenoh.CongestionControl.DROP
         assert wait_until(lambda: m.connected() and s.connected())
         assert not deliver_all(m, {i: frame(i) for i in range(200)}, lambda: seqs(cs.items))
         assert not deliver_all(s, {i: frame(i) for i in range(1000, 1200)}, lambda: seqs(cm.items))
