@@ -109,7 +109,8 @@ def test_listener_takes_a_restarted_client(server, collector, wait_until):
     cli.close()
     assert wait_until(lambda: not srv.connected())
     cli2 = connect_to(srv).open()
-    assert wait_until(srv.connected)
+    # both ends see the connection on their own threads: wait for each
+    assert wait_until(srv.connected) and wait_until(cli2.connected)
     assert srv.stats["reconnects"] == 1
     assert cli2.send(frame(9))
     assert wait_until(lambda: seqs(c.items) == [9])
