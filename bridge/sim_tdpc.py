@@ -59,6 +59,7 @@ Example::
 
 from __future__ import annotations
 
+import array
 import contextlib
 import gc
 import math
@@ -333,20 +334,28 @@ def simulate(sc: TdpcScenario, *, progress: Progress | None = None) -> SimResult
     ch = tdpc.Channel(sc.alpha_v, sc.alpha_f, sc.b_m, sc.b_s, eps=sc.eps, mode=CONTROLLERS[sc.controller],
                       p_n_per_m=sc.kp, d_ns_per_m=sc.kd, vectorised=False)
     ch.reset(sc.x0_s)
-    fi0, fw = delay_lookup_indices(t, sc.delay_fwd.values(t), dt)
-    bi0, bw = delay_lookup_indices(t, sc.delay_bwd.values(t), dt)
-    fi0, fw, bi0, bw = fi0.tolist(), fw.tolist(), bi0.tolist(), bw.tolist()
+    delay_fwd = sc.delay_fwd.values(t)
+    delay_bwd = sc.delay_bwd.values(t)
+    fi0_a, fw_a = delay_lookup_indices(t, delay_fwd, dt)
+    bi0, bw = delay_lookup_indices(t, delay_bwd, dt)
+    fi0, fw, bi0, bw = fi0_a.tolist(), fw_a.tolist(), bi0.tolist(), bw.tolist()
     # What was sent: flat lists (step k holds entries k*n .. k*n + n - 1),
     # indexed by the receivers' delay lookups.
     h_vm: list[float] = []
     h_fs: list[float] = []
-    # What is recorded: flat lists (one float per port per step, extended in
-    # place, no per-step objects), reshaped to (steps, n) at the end.
-    rec: dict[str, list] = {key: [] for key in _LOOP_M + _LOOP_S if key not in ("x_m", "v_m", "x_s", "v_s")}
-    r_x: list[float] = []          # every plant position, masters then slaves
-    r_v: list[float] = []
-    r_fmc, r_fpc, r_pm, r_am = (rec[k] for k in _LOOP_M[2:])
-    r_fs, r_vsc, r_vpc, r_xc, r_ps, r_as = (rec[k] for k in _LOOP_S[2:])
+    # What is recorded: flat C arrays of doubles (bytes for the flags), one
+    # entry per port per step, appended in place with ``fromlist`` and viewed
+    # as (steps, n) at the end. Unboxing each float while it is hot costs less
+    # than keeping ~36 float objects per step alive and converting the lists
+    # afterwards (which was most of the post-processing time).
+    rec: dict[str, array.array] = {key: array.array("B" if key.startswith("active") else "d")
+                                   for key in _LOOP_M + _LOOP_S
+                                   if key not in ("x_m", "v_m", "x_s", "v_s", "active_m")}
+    r_x = array.array("d")          # every plant position, masters then slaves
+    r_v = array.array("d")
+    r_fmc, r_fpc, r_pm = (rec[k].fromlist for k in _LOOP_M[2:5])
+    r_fs, r_vsc, r_vpc, r_xc, r_ps, r_as = (rec[k].fromlist for k in _LOOP_S[2:])
+    r_x_add, r_v_add = r_x.fromlist, r_v.fromlist
     energy: list[float] = []
     power: list[float] = []
     xs_all, vs_all = plant.x, plant.v
@@ -359,6 +368,7 @@ def simulate(sc: TdpcScenario, *, progress: Progress | None = None) -> SimResult
     step_plant = plant.step
     filt_m = [DifferentiatingLowPass(sc.filter_m, dt).step for _ in range(n_m)] if sc.filter_m > 0 else None
     filt_s = [DifferentiatingLowPass(sc.filter_s, dt).step for _ in range(n_s)] if sc.filter_s > 0 else None
+    plant_v = filt_m is None and filt_s is None     # the ports see the plant's velocities
     # Nothing in the loop forms reference cycles; the cyclic collector is paused
     # for it (when the record was kept as per-step lists it spent 30-50 % of the
     # loop time rescanning them; with flat records it matters little, but a
@@ -395,20 +405,21 @@ def simulate(sc: TdpcScenario, *, progress: Progress | None = None) -> SimResult
                         nonfinite += 1
                 if first_bad is None:
                     first_bad = k * dt
-            r_x.extend(x_m)
-            r_x.extend(x_s)
-            r_v.extend(v_m)
-            r_v.extend(v_s)
-            r_fmc.extend(ch.f_mc)
-            r_fpc.extend(ch.f_pc)
-            r_pm.extend(ch.p_obs_m)
-            r_am.extend(ch.active_m)
-            r_fs.extend(f_s)
-            r_vsc.extend(ch.v_sc)
-            r_vpc.extend(ch.v_pc)
-            r_xc.extend(ch.x_cmd)
-            r_ps.extend(ch.p_obs_s)
-            r_as.extend(ch.active_s)
+            r_x_add(xs_all)
+            if plant_v:
+                r_v_add(vs_all)
+            else:
+                r_v_add(v_m)
+                r_v_add(v_s)
+            r_fmc(ch.f_mc)
+            r_fpc(ch.f_pc)
+            r_pm(ch.p_obs_m)
+            r_fs(f_s)
+            r_vsc(ch.v_sc)
+            r_vpc(ch.v_pc)
+            r_xc(ch.x_cmd)
+            r_ps(ch.p_obs_s)
+            r_as(ch.active_s)
             energy.append(ch.energy_j)
             power.append(ch.power_w)
             step_plant(u)
@@ -421,9 +432,13 @@ def simulate(sc: TdpcScenario, *, progress: Progress | None = None) -> SimResult
     signals: dict[str, np.ndarray] = {}
     for key, flat in rec.items():
         n = n_m if key in MASTER_SIGNALS else n_s
-        signals[key] = np.array(flat, dtype=float).reshape(steps, n).T.copy()
-    x_all = np.array(r_x, dtype=float).reshape(steps, n_m + n_s).T
-    v_all = np.array(r_v, dtype=float).reshape(steps, n_m + n_s).T
+        raw = np.frombuffer(flat, dtype=np.uint8 if flat.typecode == "B" else float)
+        signals[key] = raw.reshape(steps, n).T.astype(float)      # a new C-ordered float copy
+    # a master PC acts exactly when its observer is negative (and there is a PC)
+    pcs_on = CONTROLLERS[sc.controller] != "none"
+    signals["active_m"] = ((signals["p_obs_m"] < 0.0) & pcs_on).astype(float)
+    x_all = np.frombuffer(r_x, dtype=float).reshape(steps, n_m + n_s).T
+    v_all = np.frombuffer(r_v, dtype=float).reshape(steps, n_m + n_s).T
     signals["x_m"], signals["x_s"] = x_all[:n_m].copy(), x_all[n_m:].copy()
     signals["v_m"], signals["v_s"] = v_all[:n_m].copy(), v_all[n_m:].copy()
     with np.errstate(all="ignore"):
@@ -436,14 +451,13 @@ def simulate(sc: TdpcScenario, *, progress: Progress | None = None) -> SimResult
                                     for j, w in enumerate(walls)])
     signals["energy_j"] = np.array(energy)
     signals["power_w"] = np.array(power)
-    signals["delay_fwd_s"] = sc.delay_fwd.values(t)
-    signals["delay_bwd_s"] = sc.delay_bwd.values(t)
+    signals["delay_fwd_s"] = delay_fwd
+    signals["delay_bwd_s"] = delay_bwd
     # the master position as seen by slave j through the forward delay (for tracking)
-    fi0a, fwa = delay_lookup_indices(t, signals["delay_fwd_s"], dt)
     xm = signals["x_m"]
-    i1 = np.minimum(fi0a + 1, steps - 1)
+    i1 = np.minimum(fi0_a + 1, steps - 1)
     with np.errstate(all="ignore"):
-        xm_del = xm[:, fi0a] * (1 - fwa) + xm[:, i1] * fwa
+        xm_del = xm[:, fi0_a] * (1 - fw_a) + xm[:, i1] * fw_a
         signals["x_ref_s"] = sc.alpha_v @ xm_del
     return SimResult(t_s=t, signals=signals, steps=steps, wall_time_s=wall_time, nonfinite_commands=nonfinite,
                      substep_loops=plant.substep_loops, first_nonfinite_s=first_bad)
