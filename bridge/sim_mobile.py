@@ -34,9 +34,9 @@ import numpy as np
 from ..control.adaptive import parameter_box
 from ..control.backstepping import BacksteppingController, BacksteppingGains, kinematic_target
 from ..control.cooperative import (CooperativeGains, CooperativeTeam, check_grasp, grasp_matrix,
-                                   object_desired_wrench, platform_tracking_velocity)
-from ..control.graph import DelayedSignals, Graph, consensus_term, graph_from_laplacian, make_graph
-from ..control.mobile_model import MobileManipulatorModel, MobileManipulatorParams
+                                   platform_tracking_velocity)
+from ..control.graph import DelayedConsensus, DelayedSignals, Graph, graph_from_laplacian, make_graph
+from ..control.mobile_model import MobileManipulatorModel, MobileManipulatorParams, TeamModel
 from ..drivers.errors import ConfigError, DeviceCommandError
 from .scenario import Progress, Table, check_number, write_json
 
@@ -378,6 +378,13 @@ def simulate(sc: MobileScenario, *, progress: bool = True) -> RunResult:
         m_hat_every = max(1, int(round(sc.m_hat_period_s / dt)))
         m_hat_all = np.zeros((n, 4, 4))
         m_hat_inv_all = np.zeros((n, 4, 4))
+        team_model = TeamModel(sc.params, n)             # the same known geometry, batched
+        sync = DelayedConsensus(sc.graph)
+        zeros_n2 = np.zeros((n, 2))
+        ee_d_offsets = offsets_obj + grasp_pts           # X_ma^d = X_o^d + sigma_i
+        # G^* h_o^d with h_o^d = [m_o a_x, m_o a_y, m_o (a_z + g), I_o * 0] (desired yaw 0)
+        g_pinv_acc = g_pinv[:, 0:3] * sc.object_mass_kg
+        e_inv_t = np.ascontiguousarray(e_inv.T)
 
     steps = int(round(sc.duration_s / dt))
     rec_every = max(1, int(round(1.0 / (sc.record_hz * dt))))
@@ -435,9 +442,7 @@ def simulate(sc: MobileScenario, *, progress: bool = True) -> RunResult:
                 t0 = perf()
                 q_all = np.array([s_.q for s_ in sensors])
                 eta_all = np.array([s_.eta for s_ in sensors])
-                j_all = np.array([model.ee_jacobian_eta(q) for q in q_all])
-                jp_all = np.array([model.platform_jacobian_eta(q) for q in q_all])
-                x_all = np.array([model.ee_position(q) for q in q_all])
+                x_all, j_all, jp_all = team_model.kinematics(q_all)   # closed forms (A.3), all robots
                 if k % m_hat_every == 0:  # the inertia estimate weights J_o; it changes slowly
                     for i, q in enumerate(q_all):
                         hq = model.H(q)
@@ -445,36 +450,32 @@ def simulate(sc: MobileScenario, *, progress: bool = True) -> RunResult:
                     m_hat_inv_all[:] = np.linalg.inv(m_hat_all)
                 t1 = perf()
                 cost["model_s"] += t1 - t0
-                h_o_d = object_desired_wrench(sc.object_mass_kg, sc.object_inertia_kgm2,
-                                              np.array([acc[0], acc[1], acc[2], 0.0]), gravity)
-                h_d_all = (g_pinv @ h_o_d).reshape(n, 3)  # load distribution h^d = G^+ h_o^d (6.51)
+                # load distribution h^d = G^+ h_o^d (6.51), h_o^d = M_o X_o_dd^d + C_o (6.49)
+                h_d_all = (g_pinv_acc @ (acc[0], acc[1], acc[2] + gravity)).reshape(n, 3)
                 h_all = -np.array([s_.ee_force_n for s_ in sensors])  # force EE -> object
-                slide = team.sliding(eta=eta_all, j=j_all, x_ma=x_all, x_ma_d=pos + offsets_obj + grasp_pts,
-                                     x_ma_d_dot=np.broadcast_to(vel, (n, 3)), h=h_all, h_d=h_d_all, dt_s=dt)
+                slide = team.sliding(eta=eta_all, j=j_all, x_ma=x_all, x_ma_d=pos + ee_d_offsets,
+                                     x_ma_d_dot=vel, h=h_all, h_d=h_d_all, dt_s=dt)
                 ex_bus.push(slide)
-                vp = np.matmul(jp_all, eta_all[:, :, None])[:, :, 0]
-                vp_bus.push(vp)
-                tau_sm = np.array([consensus_term(sc.graph, i, slide[i], ex_bus.neighbours_of(sc.graph, i))
-                                   for i in range(n)])
+                tau_sm = sync(slide, ex_bus)                  # (6.23) for every agent
                 if consensus:
                     # sum_j (w_ij/d_i) X_pj_dot(t - T_d): (6.44) as a reference velocity, which the
                     # null-space loop tracks with gain k_null (the "- X_pi_dot" of (6.44))
-                    vp_ref = np.array([consensus_term(sc.graph, i, np.zeros(2), vp_bus.neighbours_of(sc.graph, i))
-                                       for i in range(n)])
+                    vp_bus.push(np.matmul(jp_all, eta_all[:, :, None])[:, :, 0])
+                    vp_ref = sync(zeros_n2, vp_bus)
                 else:
                     vp_ref = platform_tracking_velocity(vel[0:2], pos[0:2] + sc.platform_offsets_m,
                                                         q_all[:, 0:2], sc.cooperative.k_bp)
                 mt = [0.0]
 
-                def regressor(xi, xi_dot, mt=mt):
+                def regressor(xi, xi_dot, mt=mt, q_all=q_all):
                     r0 = perf()
-                    y = np.array([model.regressor(q_all[i], xi[i], xi_dot[i]) for i in range(n)])
+                    y = team_model.regressor(q_all, xi, xi_dot)
                     mt[0] += perf() - r0
                     return y
 
                 tau_bar = team.torque(eta=eta_all, j=j_all, jp=jp_all, m_hat=m_hat_all, m_hat_inv=m_hat_inv_all,
                                       h_d=h_d_all, vp_ref=vp_ref, tau_sm=tau_sm, regressor=regressor, dt_s=dt)
-                taus[:] = tau_bar @ e_inv.T
+                np.matmul(tau_bar, e_inv_t, out=taus)
                 t2 = perf()
                 cost["model_s"] += mt[0]
                 cost["controller_s"] += (t2 - t1) - mt[0]

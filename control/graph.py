@@ -10,7 +10,8 @@ The synchronisation terms of chapter 6 -- (6.23), (6.44), (6.57) -- are all
 
     u_i = sum_j (w_ij / d_i) [s_j(t - T_ij) - s_i(t)]
 
-for some shared signal ``s``; :func:`consensus_term` evaluates it and
+for some shared signal ``s``; :func:`consensus_term` evaluates it (one
+agent), :class:`DelayedConsensus` for all agents at once, and
 :class:`DelayedSignals` keeps the history it needs (a fixed ring buffer per
 agent, explicit ``dt``, no clock).
 
@@ -19,6 +20,7 @@ Pure math: no I/O, no clocks.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -262,6 +264,57 @@ class DelayedSignals:
         b = self.buf[(self.head - k - 1) % self.size, agent]
         return (1.0 - frac) * a + frac * b
 
+    def read_all(self, delay_s: float) -> np.ndarray:
+        """``s_j(t - delay_s)`` of every agent, shape (N, m); same rules as :meth:`read`."""
+        if self.count == 0:
+            raise RuntimeError("no sample pushed yet")
+        lag = delay_s / self.dt_s
+        k = int(math.floor(lag + 1e-9))
+        frac = lag - k
+        if frac < 1e-9:
+            frac = 0.0
+        available = min(self.count, self.size) - 1
+        if k >= available:
+            return self.buf[(self.head - available) % self.size].copy()
+        a = self.buf[(self.head - k) % self.size]
+        if frac == 0.0:
+            return a.copy()
+        b = self.buf[(self.head - k - 1) % self.size]
+        return (1.0 - frac) * a + frac * b
+
     def neighbours_of(self, graph: Graph, i: int) -> dict[int, np.ndarray]:
         """``{j: s_j(t - T_ij)}`` for the neighbours of agent ``i``."""
         return {j: self.read(j, graph.delay_s[i, j]) for j in graph.neighbours(i)}
+
+
+class DelayedConsensus:
+    """:func:`consensus_term` of every agent at once: ``u (N, m)`` with
+
+    ``u_i = sum_j (w_ij / d_i) s_j(t - T_ij) - (sum_j w_ij / d_i) s_i(t)``,
+
+    the same sum as (6.23) / (6.44) / (6.57), regrouped: the edges are grouped
+    by delay once, and each group is one ``(N, N) @ (N, m)`` product of the
+    normalised weights with the bus read at that delay. Each agent still uses
+    only its neighbours' delayed signals (the other weights are zero).
+
+    Parameters
+    ----------
+    graph : Graph
+    """
+
+    def __init__(self, graph: Graph) -> None:
+        mask = graph.weights > 0
+        w = np.where(mask, graph.weights, 0.0) / graph.in_degree[:, None]
+        delays = sorted({float(d) for d in graph.delay_s[mask]})
+        self.groups = [(d, np.where(mask & (graph.delay_s == d), w, 0.0)) for d in delays]
+        self.self_weight = w.sum(axis=1)[:, None]
+
+    def __call__(self, own, bus: DelayedSignals) -> np.ndarray:
+        """``u`` (N, m) from the agents' current signals ``own`` (N, m) and the bus.
+
+        ``own = 0`` gives the pure delayed average (the velocity consensus (6.44)).
+        """
+        u = -self.self_weight * own
+        for d, wd in self.groups:
+            u += wd @ bus.read_all(d)
+        return u

@@ -37,6 +37,7 @@ __all__ = [
     "ReducedDynamics",
     "ModelTerms",
     "MobileManipulatorModel",
+    "TeamModel",
     "add_mobile_manipulator",
     "build_model",
     "nonholonomic_basis",
@@ -479,3 +480,129 @@ class MobileManipulatorModel:
         qdd = h @ _vec(eta_dot, NETA, "eta_dot") + self.H_dot(q, eta) @ eta
         y = pin.computeJointTorqueRegressor(self.pin_model, self.pin_data, q, h @ eta, qdd)
         return h.T @ y[:, self._param_cols]
+
+
+class TeamModel:
+    """Controller-side kinematics and regressors of ``N`` robots of one geometry, batched.
+
+    What a team of controllers computes every period from sensor-level state
+    only (``q``, ``eta``; nothing of the simulator): the end-effector position
+    (A.3), its Jacobian in ``eta`` (``J_q H``, (4.24)), the platform Jacobian
+    and the reduced regressor (4.30) of every robot. The kinematics are the
+    closed forms of (A.3) (tested equal to :class:`MobileManipulatorModel`'s
+    Pinocchio values); the regressors come from ONE Pinocchio call on a model
+    holding the N robots as independent branches (its joint-torque regressor
+    is block diagonal: robot ``i``'s rows depend only on robot ``i``'s bodies).
+    Batching is a computational device: each robot's numbers are exactly its
+    own model's.
+
+    Holds Pinocchio data: not thread-safe.
+
+    Parameters
+    ----------
+    params : MobileManipulatorParams
+        Geometry (link lengths, wheel radius, half track); the inertias only
+        matter for :meth:`parameters`, which the regressor does not use.
+    n_robots : int
+    """
+
+    def __init__(self, params: MobileManipulatorParams, n_robots: int) -> None:
+        if isinstance(n_robots, bool) or not isinstance(n_robots, int) or n_robots < 1:
+            raise ConfigError("n_robots", n_robots, "must be an integer >= 1")
+        self.params = params
+        self.n_robots = n = n_robots
+        model = pin.Model()
+        model.name = "mobile_team_controller"
+        self.indices = [add_mobile_manipulator(model, params, f"r{i}_") for i in range(n)]
+        model.gravity = pin.Motion(np.array([0.0, 0.0, -params.gravity_mps2]), np.zeros(3))
+        self.pin_model = model
+        self.pin_data = model.createData()
+        self._l1 = float(params.link1_length_m)
+        self._l2 = float(params.link2_length_m)
+        # regressor blocks: robot i's 5 joint rows x its 3 massive bodies' 30 columns
+        rows = np.array([[NQ * i + r for r in range(NQ)] for i in range(n)])
+        cols = np.array([[N_BODY_PARAMS * (NQ * i + 2) + c for c in range(3 * N_BODY_PARAMS)] for i in range(n)])
+        self._rows = rows[:, :, None]
+        self._cols = cols[:, None, :]
+        self.n_params = 3 * N_BODY_PARAMS
+        self._qd = np.zeros((n, NQ))
+        self._qdd = np.zeros((n, NQ))
+        self._j = np.zeros((n, 3, NETA))
+        self._jp = np.zeros((n, 2, NETA))
+        self._ybar = np.empty((n, NETA, 3 * N_BODY_PARAMS))
+
+    def kinematics(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """End-effector positions and Jacobians of every robot (closed forms of (A.3)).
+
+        ``p_EE = [x + l2 c2 cos psi, y + l2 c2 sin psi, l1 + l2 s2]`` with
+        ``psi = theta_b + theta_1``; ``J = d p_EE/dq H`` (columns v, omega,
+        theta_1_dot, theta_2_dot); ``J_p = H[:2]``.
+
+        Parameters
+        ----------
+        q : ndarray, shape (N, 5)
+
+        Returns
+        -------
+        ee_pos : ndarray (N, 3), m
+        j : ndarray (N, 3, 4)
+            ``p_EE_dot = J eta``.
+        jp : ndarray (N, 2, 4)
+            ``[x_dot, y_dot] = J_p eta``.
+
+        The returned Jacobians are work arrays overwritten by the next call.
+        """
+        th = q[:, 2]
+        psi = th + q[:, 3]
+        cb, sb = np.cos(th), np.sin(th)
+        cp, sp = np.cos(psi), np.sin(psi)
+        c2, s2 = np.cos(q[:, 4]), np.sin(q[:, 4])
+        l2c2, l2s2 = self._l2 * c2, self._l2 * s2
+        ee = np.empty((self.n_robots, 3))
+        ee[:, 0] = q[:, 0] + l2c2 * cp
+        ee[:, 1] = q[:, 1] + l2c2 * sp
+        ee[:, 2] = self._l1 + l2s2
+        j = self._j
+        j[:, 0, 0], j[:, 1, 0] = cb, sb
+        j[:, 0, 1] = j[:, 0, 2] = -l2c2 * sp
+        j[:, 1, 1] = j[:, 1, 2] = l2c2 * cp
+        j[:, 0, 3] = -l2s2 * cp
+        j[:, 1, 3] = -l2s2 * sp
+        j[:, 2, 3] = l2c2
+        jp = self._jp
+        jp[:, 0, 0], jp[:, 1, 0] = cb, sb
+        return ee, j, jp
+
+    def regressor(self, q: np.ndarray, eta: np.ndarray, eta_dot: np.ndarray) -> np.ndarray:
+        """Reduced regressors ``Y_bar_i`` (N, 4, 30) of (4.30), one Pinocchio call.
+
+        ``Y_bar_i p_i = M_bar_i eta_dot_i + C_bar_i(q_i, eta_i) eta_i + G_bar_i``,
+        equal to :meth:`MobileManipulatorModel.regressor` of each robot.
+
+        Parameters
+        ----------
+        q : ndarray (N, 5)
+        eta, eta_dot : ndarray (N, 4)
+
+        Returns
+        -------
+        ndarray (N, 4, 30)
+            A work array overwritten by the next call.
+        """
+        th = q[:, 2]
+        cb, sb = np.cos(th), np.sin(th)
+        v, w = eta[:, 0], eta[:, 1]
+        qd, qdd = self._qd, self._qdd
+        qd[:, 0], qd[:, 1] = cb * v, sb * v
+        qd[:, 2:] = eta[:, 1:]
+        vw = v * w          # H_dot eta: base rows [-sin th, cos th] v omega
+        qdd[:, 0] = cb * eta_dot[:, 0] - sb * vw
+        qdd[:, 1] = sb * eta_dot[:, 0] + cb * vw
+        qdd[:, 2:] = eta_dot[:, 1:]
+        y = pin.computeJointTorqueRegressor(self.pin_model, self.pin_data, q.reshape(-1), qd.reshape(-1),
+                                            qdd.reshape(-1))
+        yb = y[self._rows, self._cols]              # (N, 5, 30)
+        out = self._ybar
+        out[:, 0] = cb[:, None] * yb[:, 0] + sb[:, None] * yb[:, 1]   # H^T: v row
+        out[:, 1:] = yb[:, 2:]
+        return out

@@ -149,3 +149,25 @@ def test_per_edge_delays_are_read_per_edge():
     assert buf.neighbours_of(g, 0)[2][0] == 29 - 3   # 1 hears 3, 3 ms late
     assert buf.neighbours_of(g, 1)[0][0] == 9 - 1    # 2 hears 1, 1 ms late
     assert buf.neighbours_of(g, 2)[1][0] == 19       # 3 hears 2, no delay
+
+
+@pytest.mark.parametrize("delay", [0.0, 0.0025, 0.5, [[0, 0.3, 0.0015], [0.001, 0, 0.002], [0.004, 0.0007, 0]]])
+def test_batched_consensus_equals_the_per_agent_term(delay):
+    """DelayedConsensus (all agents at once) == consensus_term of each agent, during
+    the start-up hold, on exact and interpolated lags, with per-edge delays and weights."""
+    from hapbridge.control.graph import DelayedConsensus
+
+    weights = [[0, 2.0, 0.5], [1.0, 0, 3.0], [0.7, 0.2, 0]]
+    g = make_graph(weights, delay_s=delay if isinstance(delay, float) else np.array(delay),
+                   in_degree=[2.5, 4.0, 0.9])
+    dt = 0.001
+    buf = DelayedSignals(3, 2, dt, g.max_delay_s())
+    op = DelayedConsensus(g)
+    rng = np.random.default_rng(5)
+    for k in range(700):
+        s = rng.normal(size=(3, 2))
+        buf.push(s)
+        ref = np.array([consensus_term(g, i, s[i], buf.neighbours_of(g, i)) for i in range(3)])
+        np.testing.assert_allclose(op(s, buf), ref, rtol=1e-12, atol=1e-12)
+        ref0 = np.array([consensus_term(g, i, np.zeros(2), buf.neighbours_of(g, i)) for i in range(3)])
+        np.testing.assert_allclose(op(np.zeros((3, 2)), buf), ref0, rtol=1e-12, atol=1e-12)

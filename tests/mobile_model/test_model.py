@@ -200,3 +200,35 @@ def test_terms_agree_with_the_single_purpose_methods(model):
         np.testing.assert_allclose(t.task_jacobian, model.task_jacobian(q), atol=1e-12)
         np.testing.assert_allclose(t.task_jdot_eta, model.task_jdot_eta(q, eta), atol=1e-12)
         np.testing.assert_allclose(t.H, model.H(q), atol=0)
+
+
+@pytest.mark.parametrize("table", sorted(MODELS))
+def test_team_model_equals_each_robots_model(table):
+    """TeamModel (closed-form kinematics, one regressor call for N robots) gives each
+    robot's MobileManipulatorModel values: EE position, J_eta, J_p, Y_bar (4.30)."""
+    from hapbridge.control.mobile_model import TeamModel
+
+    single = MODELS[table]
+    team = TeamModel(single.params, 3)
+    rng = np.random.default_rng(11)
+    for _ in range(20):
+        states = [_state(rng) for _ in range(3)]
+        q = np.array([s[0] for s in states])
+        eta = np.array([s[1] for s in states])
+        eta_dot = np.array([s[2] for s in states])
+        x, j, jp = team.kinematics(q)
+        y = team.regressor(q, eta, eta_dot)
+        assert y.shape == (3, 4, single.n_params)
+        for i in range(3):
+            np.testing.assert_allclose(x[i], single.ee_position(q[i]), atol=1e-12)
+            np.testing.assert_allclose(j[i], single.ee_jacobian_eta(q[i]), atol=1e-12)
+            np.testing.assert_allclose(jp[i], single.platform_jacobian_eta(q[i]), atol=1e-12)
+            np.testing.assert_allclose(y[i], single.regressor(q[i], eta[i], eta_dot[i]), atol=1e-10)
+
+
+def test_team_model_refuses_a_bad_robot_count():
+    from hapbridge.control.mobile_model import TeamModel
+
+    for bad in (0, -1, 2.0, True):
+        with pytest.raises(ConfigError, match="n_robots"):
+            TeamModel(P61, bad)
