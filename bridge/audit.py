@@ -18,6 +18,11 @@ slave time ``t`` to master time ``t - theta``. Each site's integral is piecewise
 constant per step; between steps the other site's integral is linearly
 interpolated, and it is 0 before that site's first step and held after its last.
 
+Per port the audit also reports the measured contact force where a force
+sensor was attached (``measured_force_max_abs_n`` over the valid samples,
+``sensor_valid_steps``, ``sensor_missing_steps``); records written before those
+columns existed (or ports without a sensor) give ``None`` / 0 there.
+
 Writes ``audit.json`` (``channel_energy_min_j``, ``channel_energy_final_j``,
 ``ports``, ...) and ``audit_energy.npz`` (t_s, E_j) next to it.
 
@@ -164,6 +169,17 @@ def _port_stats(site: dict, i: int) -> dict:
     pobs = d[:, c[f"pobs{i}"]]
     cmd = d[:, c[f"cmd{i}"]]
     fin = np.isfinite(pobs)
+    # measured contact force: only in records with the fsens/fmeas columns, only where valid
+    kf, kv = c.get(f"fmeas{i}"), c.get(f"fsens{i}")
+    if kf is not None and kv is not None:
+        valid = d[:, kv] == 1.0
+        n_valid, n_missing = int(valid.sum()), int((d[:, kv] == -1.0).sum())
+        fmax = float(np.abs(d[valid, kf]).max()) if n_valid else None
+        has_cols = True
+    else:
+        n_valid = n_missing = 0
+        fmax = None
+        has_cols = False
     return {
         "site": site["role"], "port": i,
         "pc_active_fraction": float(np.nanmean(active)) if active.size else None,
@@ -171,6 +187,10 @@ def _port_stats(site: dict, i: int) -> dict:
         "po_min_w": float(pobs[fin].min()) if fin.any() else None,
         "po_negative_fraction": float((pobs[fin] < 0).mean()) if fin.any() else None,
         "max_abs_command_n": float(np.nanmax(np.abs(cmd))) if cmd.size else None,
+        "measured_force_recorded": has_cols,
+        "measured_force_max_abs_n": fmax,
+        "sensor_valid_steps": n_valid,
+        "sensor_missing_steps": n_missing,
     }
 
 

@@ -42,6 +42,15 @@ Example (master site)::
 
 Every key is checked; a wrong one is a :class:`ConfigError` naming the key,
 the value and the rule (the CLI turns it into exit status 2).
+
+Paths in device options: any key named ``file`` or ending in ``_file`` or
+``_path``, at any depth of a device's ``options`` table (nested tables and
+arrays of tables included), whose value is a string is a path; a relative one
+(after ``~`` expansion) is taken relative to the folder of the config file, not
+the working directory, so ``calibration_file = "calib/slave1_force.toml"`` next
+to the config works from anywhere. Absolute paths are kept. The same rule
+holds for the ``file`` of a ``[delay.*]`` trace. ``out_dir`` stays relative to
+the working directory (where the run is started).
 """
 
 from __future__ import annotations
@@ -320,7 +329,7 @@ def parse_site_config(data: Mapping[str, Any], *, source: Path | None = None,
         raise ConfigError("version", version, f"must be {CONFIG_VERSION} (this build reads site config version {CONFIG_VERSION})")
     role = root.string("role", choices=ROLES)
     session = root.integer("session", minimum=0, maximum=2**32 - 1)
-    base_dir = source.parent if source is not None else Path.cwd()
+    base_dir = source.parent.resolve() if source is not None else Path.cwd()
 
     loop = _parse_loop(root.table("loop", required=False))
     if overrides.get("duration_s") is not None:
@@ -474,7 +483,40 @@ def _parse_device(d: Any, i: int, base_dir: Path) -> DeviceConfig:
     if not isinstance(options, Mapping):
         raise ConfigError(t.key("options"), options, "must be a table")
     t.reject_unknown()
-    return DeviceConfig(name, type_name, port, axis, sign, max_force, k_hold, b_hold, dict(options))
+    return DeviceConfig(name, type_name, port, axis, sign, max_force, k_hold, b_hold,
+                        resolve_option_paths(options, base_dir))
+
+
+def is_path_key(key: str) -> bool:
+    """True for an option key that holds a path: ``file``, ``*_file`` or ``*_path``."""
+    return key == "file" or key.endswith("_file") or key.endswith("_path")
+
+
+def resolve_option_paths(options: Any, base_dir: Path) -> Any:
+    """A copy of ``options`` with every relative path made relative to ``base_dir``.
+
+    Path keys are those of :func:`is_path_key`, at any depth (tables and arrays
+    of tables); only string values are touched (anything else is left for the
+    device to refuse, naming the key). ``~`` is expanded first.
+
+    Parameters
+    ----------
+    options : mapping, list or scalar
+    base_dir : Path
+        The config file's folder.
+    """
+    if isinstance(options, Mapping):
+        out = {}
+        for k, v in options.items():
+            if isinstance(k, str) and is_path_key(k) and isinstance(v, str) and v:
+                p = Path(v).expanduser()
+                out[k] = str(p if p.is_absolute() else (base_dir / p).resolve())
+            else:
+                out[k] = resolve_option_paths(v, base_dir)
+        return out
+    if isinstance(options, list):
+        return [resolve_option_paths(v, base_dir) for v in options]
+    return options
 
 
 def _parse_safety(t: Table) -> SafetyConfig:

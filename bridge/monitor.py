@@ -10,12 +10,25 @@ rerun sinks (``[monitor] rerun``): ``off``; ``save`` (``run.rrd`` in the output
 folder); ``spawn`` (a local viewer, plus the file); ``connect`` (a viewer at
 ``url``, plus the file); ``serve`` (a gRPC server bound to ``bind`` -- 127.0.0.1
 unless configured, because rerun's own ``serve_grpc`` binds 0.0.0.0 -- plus the
-file). A shipped blueprint lays out per-port positions, forces, PO and
-dissipation, local channel energy, delays, loop timing and safety.
+file). ``spawn`` needs the ``rerun`` viewer binary on PATH and a display: on
+Linux without ``DISPLAY``/``WAYLAND_DISPLAY`` it does not try (the viewer would
+die after a 6 s wait) and falls back to the file with a message saying so.
+
+A shipped blueprint lays out per-port positions, forces (with the measured
+contact force where a sensor is attached), PO and dissipation, local channel
+energy, delays and the measured delay rate ``|dT/dt|`` against ``eps``, loop
+timing and safety.
+
+Measured contact force (``/<role>/port<i>/contact_force_n``) is sent only for
+steps whose sensor flag is valid: a missing sensor value is a gap in the plot,
+never a zero; ``/<role>/port<i>/force_sensor`` shows the flag (1 valid, 0 none,
+-1 missing).
 """
 
 from __future__ import annotations
 
+import os
+import shutil
 import sys
 import threading
 import time
@@ -32,6 +45,7 @@ _SITE_SERIES = {
     "delay/network_ms": "delay_net_ms",
     "delay/emulated_ms": "delay_emul_ms",
     "delay/total_ms": "delay_total_ms",
+    "delay_rate/abs_dT_dt": "delay_rate",
     "loop/late_us": "late_us",
     "safety/remote_gain": "g",
     "safety/safe": "safe",
@@ -46,7 +60,19 @@ _PORT_SERIES = {
     "po_w": "pobs{i}",
     "pc_active": "active{i}",
     "dissipated_j": "diss{i}",
+    "force_sensor": "fsens{i}",
 }
+# sent only where the flag column says the value is valid (value, flag, valid flag value)
+_PORT_MASKED = {
+    "contact_force_n": ("fmeas{i}", "fsens{i}", 1.0),
+}
+
+
+def has_display() -> bool:
+    """True when a GUI viewer could open a window (always outside Linux)."""
+    if not sys.platform.startswith("linux"):
+        return True
+    return any(os.environ.get(k) for k in ("DISPLAY", "WAYLAND_DISPLAY", "WAYLAND_SOCKET"))
 
 
 def blueprint(role: str, n_ports: int):
@@ -58,12 +84,14 @@ def blueprint(role: str, n_ports: int):
         base = f"/{role}/port{i}"
         port_views.append(rrb.Vertical(
             rrb.TimeSeriesView(origin=base, contents=[f"{base}/position_m", f"{base}/velocity_m_s"], name=f"{role} {i}: motion"),
-            rrb.TimeSeriesView(origin=base, contents=[f"{base}/command_n", f"{base}/port_force_n", f"{base}/channel_in"], name=f"{role} {i}: forces"),
+            rrb.TimeSeriesView(origin=base, contents=[f"{base}/command_n", f"{base}/port_force_n", f"{base}/channel_in",
+                                                      f"{base}/contact_force_n"], name=f"{role} {i}: forces"),
             rrb.TimeSeriesView(origin=base, contents=[f"{base}/po_w", f"{base}/dissipated_j", f"{base}/pc_active"], name=f"{role} {i}: PO / PC"),
         ))
     site_views = rrb.Vertical(
         rrb.TimeSeriesView(origin=f"/{role}/channel", name="local channel energy / power"),
         rrb.TimeSeriesView(origin=f"/{role}/delay", name="delays (ms)"),
+        rrb.TimeSeriesView(origin=f"/{role}/delay_rate", name="delay rate |dT/dt| and eps"),
         rrb.TimeSeriesView(origin=f"/{role}/loop", name="loop lateness (us)"),
         rrb.TimeSeriesView(origin=f"/{role}/safety", name="safety"),
         rrb.TextLogView(origin=f"/{role}/events", name="safety events"),
@@ -86,22 +114,31 @@ class RerunSink:
     """
 
     def __init__(self, cfg: MonitorConfig, role: str, n_ports: int, columns: list[str], rrd_path: Path,
-                 *, recording_id: str | None = None) -> None:
+                 *, recording_id: str | None = None, eps: float | None = None) -> None:
         import rerun as rr
 
         self.rr = rr
         self.role = role
         self.col = {c: k for k, c in enumerate(columns)}
         self.n_ports = n_ports
+        self.eps = eps
         self.messages: list[str] = []
         self.rec = rr.RecordingStream(f"hapbridge-{role}", recording_id=recording_id)
         sinks = [rr.FileSink(str(rrd_path))]
         if cfg.rerun == "spawn":
-            try:
-                self.rec.spawn(connect=False, port=cfg.port)
-                sinks.append(rr.GrpcSink(f"rerun+http://127.0.0.1:{cfg.port}/proxy"))
-            except Exception as exc:  # noqa: BLE001 - no viewer binary / no display: keep the file
-                self.messages.append(f"rerun viewer could not be spawned ({exc}); saving {rrd_path} only")
+            if not has_display():
+                self.messages.append(f"rerun = \"spawn\" needs a display (DISPLAY / WAYLAND_DISPLAY unset): no viewer "
+                                     f"spawned; saving {rrd_path} only (rerun = \"serve\" lets a viewer elsewhere connect)")
+            elif shutil.which("rerun") is None:
+                self.messages.append(f"rerun = \"spawn\" needs the rerun viewer binary on PATH (pip's rerun-sdk installs "
+                                     f"it next to python): no viewer spawned; saving {rrd_path} only")
+            else:
+                try:
+                    self.rec.spawn(connect=False, port=cfg.port)
+                    sinks.append(rr.GrpcSink(f"rerun+http://127.0.0.1:{cfg.port}/proxy"))
+                except Exception as exc:  # noqa: BLE001 - the viewer failed to start: keep the file
+                    first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+                    self.messages.append(f"rerun viewer could not be spawned ({first}); saving {rrd_path} only")
         elif cfg.rerun == "connect":
             sinks.append(rr.GrpcSink(cfg.url))
         elif cfg.rerun == "serve":
@@ -118,15 +155,27 @@ class RerunSink:
         if data.shape[0] == 0:
             return
         t_s = (data[:, self.col["t_ns"]] - self.t0_ns) * 1e-9
-        for entity, col in _SITE_SERIES.items():
-            self._send(f"/{self.role}/{entity}", t_s, data[:, self.col[col]])
+        for entity, c in _SITE_SERIES.items():
+            if c in self.col:
+                self._send(f"/{self.role}/{entity}", t_s, data[:, self.col[c]])
+        if self.eps is not None and "delay_rate" in self.col:
+            self._send(f"/{self.role}/delay_rate/eps", t_s[[0, -1]], np.full(2, float(self.eps)))
+        col = self.col
         for i in range(self.n_ports):
-            for entity, col in _PORT_SERIES.items():
-                self._send(f"/{self.role}/port{i}/{entity}", t_s, data[:, self.col[col.format(i=i)]])
+            for entity, c in _PORT_SERIES.items():
+                k = col.get(c.format(i=i))
+                if k is not None:
+                    self._send(f"/{self.role}/port{i}/{entity}", t_s, data[:, k])
+            for entity, (c, flag, valid) in _PORT_MASKED.items():
+                k, kf = col.get(c.format(i=i)), col.get(flag.format(i=i))
+                if k is not None and kf is not None:
+                    self._send(f"/{self.role}/port{i}/{entity}", t_s, data[:, k], data[:, kf] == valid)
         self.samples += data.shape[0]
 
-    def _send(self, entity: str, t_s: np.ndarray, values: np.ndarray) -> None:
+    def _send(self, entity: str, t_s: np.ndarray, values: np.ndarray, mask: np.ndarray | None = None) -> None:
         ok = np.isfinite(values)
+        if mask is not None:
+            ok &= mask
         if not ok.any():
             return
         rr = self.rr
@@ -137,7 +186,7 @@ class RerunSink:
         rr = self.rr
         self.rec.set_time("t", duration=float(t_s))
         level = "WARN" if kind in ("watchdog_trip", "device_fault", "nonfinite_input", "remote_invalid",
-                                   "delay_rate", "estop") else "INFO"
+                                   "delay_rate", "estop", "sensor_missing") else "INFO"
         self.rec.log(f"/{self.role}/events", rr.TextLog(f"{kind}: {detail}", level=level))
 
     t0_ns = 0.0
@@ -177,7 +226,8 @@ class Monitor(threading.Thread):
         self.offset_history: list[tuple[int, int, int]] = []  # (t_ns, offset_ns, uncertainty_ns)
         if cfg.rerun != "off":
             try:
-                self.sink = RerunSink(cfg, site.role, site.n, site.columns, out_dir / "run.rrd")
+                self.sink = RerunSink(cfg, site.role, site.n, site.columns, out_dir / "run.rrd",
+                                      eps=getattr(site, "eps", None))
                 self.messages.extend(self.sink.messages)
             except Exception as exc:  # noqa: BLE001 - monitoring must never stop a run
                 self.messages.append(f"rerun monitoring disabled: {type(exc).__name__}: {exc}")

@@ -111,6 +111,9 @@ class SafetySupervisor:
         self.nonfinite_inputs = 0
         self.remote_invalid = 0
         self.force_clamps = 0
+        self.sensor_missing = 0  # samples whose attached force sensor gave no valid value
+        self.sensor_missing_per_port = [0] * n_ports
+        self._sensor_missing_now = [False] * n_ports
         self.events: list[tuple[int, str, str]] = []
         self.n_events = 0
         self.max_events = max_events
@@ -193,6 +196,24 @@ class SafetySupervisor:
         """The ramp gain of ``port``'s command (1 normal, 0 faulted)."""
         return self.devices[port].update(now_ns)
 
+    # --- force sensors -----------------------------------------------------------------
+
+    def sensor_missing_sample(self, port: int, now_ns: int, detail: str) -> None:
+        """``port``'s attached force sensor gave no valid value in this sample.
+
+        The measured force is monitoring only, so this is counted (and logged as a
+        ``sensor_missing`` event when it starts) but does not change the safe state.
+        """
+        self.sensor_missing += 1
+        self.sensor_missing_per_port[port] += 1
+        if not self._sensor_missing_now[port]:
+            self._sensor_missing_now[port] = True
+            self.event(now_ns, "sensor_missing", f"port {port}: {detail}")
+
+    def sensor_ok(self, port: int) -> None:
+        """``port``'s force sensor gave a valid value (ends a missing stretch)."""
+        self._sensor_missing_now[port] = False
+
     # --- e-stop ---------------------------------------------------------------------
 
     def estop(self, now_ns: int, reason: str) -> None:
@@ -217,6 +238,8 @@ class SafetySupervisor:
             "device_faults": self.device_faults,
             "remote_invalid": self.remote_invalid,
             "force_clamps": self.force_clamps,
+            "sensor_missing": self.sensor_missing,
+            "sensor_missing_per_port": list(self.sensor_missing_per_port),
             "events_total": self.n_events,
             "events": [{"t_s": (t - t0_ns) * 1e-9, "t_ns": t, "kind": k, "detail": d} for t, k, d in self.events],
         }

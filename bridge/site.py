@@ -37,6 +37,16 @@ arrives is ``dT/dt = 1``, which the observers cover with ``eps = 1``.
 Time step: the ports and the energy integral use the actual time since the
 previous step (``elapsed_ns``), the time each command was really held.
 
+Measured contact force: where a device's samples carry ``force_n`` (a
+force sensor attached: type ``sensorized``, or a double with
+``force_sensor = true``), its channel-axis component (sign applied) is
+recorded per port with a validity flag; it is monitoring only, never fed to
+the channel. A sample flagged :attr:`~hapbridge.drivers.base.Status.SENSOR_MISSING`
+(or with no or a non-finite force although the device has a sensor) is
+recorded as *missing* (flag -1, value 0.0 that must not be read as a force),
+counted by the supervisor and logged as an event when it starts, never as a
+zero force.
+
 Local channel power (3.26) recorded per step: master site
 ``sum_i v_m,i f_m,i``, slave site ``-sum_j v_s,j f_s,j`` with
 ``v_s = v_sc - v_pc``; the audit adds both sites' integrals into E(t).
@@ -56,7 +66,7 @@ from collections.abc import Callable, Sequence
 import numpy as np
 
 from ..control import tdpc
-from ..drivers.base import HapticDevice
+from ..drivers.base import HapticDevice, Status
 from ..drivers.errors import DeviceError, HapbridgeError
 from . import protocol
 from .config import SiteConfig
@@ -75,18 +85,33 @@ def record_columns(role: str, n_ports: int) -> list[str]:
     ``g`` (remote gain), ``fresh`` (samples released this step),
     ``delay_net_ms``, ``delay_emul_ms``, ``delay_total_ms`` (of the newest
     released sample; NaN when none), ``safe``, ``power_w`` (local channel power),
-    ``energy_j`` (its integral). Per port ``i``: ``x{i}``, ``v{i}`` (channel
+    ``energy_j`` (its integral), ``delay_rate`` (the latest measured
+    ``|dT/dt|`` of the total delay, block means of :class:`~hapbridge.bridge.stats.DelayRate`;
+    NaN before the first estimate). Per port ``i``: ``x{i}``, ``v{i}`` (channel
     axis, m, m/s), ``cmd{i}`` (actuator command on the channel axis after gains
     and clamp, N), ``in{i}`` (f_mc or v_sc), ``pc{i}`` (f_pc or v_pc), ``out{i}``
     (value sent: v_m or f_s), ``port{i}`` (f_m or f_s), ``pobs{i}`` (W),
-    ``active{i}``, ``diss{i}`` (J), ``dgain{i}``.
+    ``active{i}``, ``diss{i}`` (J), ``dgain{i}``, ``fmeas{i}`` (measured contact
+    force on the channel axis, N, sign applied; 0.0 unless ``fsens{i}`` is 1),
+    ``fsens{i}`` (force sensor: 1 valid reading, 0 no sensor or no reading, -1
+    sensor attached but missing -- :data:`FSENS_MISSING`).
+
+    Records written before ``delay_rate``, ``fmeas{i}`` and ``fsens{i}``
+    existed lack them; readers look columns up by name.
     """
     cols = ["t_ns", "late_us", "g", "fresh", "delay_net_ms", "delay_emul_ms", "delay_total_ms", "safe",
-            "power_w", "energy_j"]
+            "power_w", "energy_j", "delay_rate"]
     for i in range(n_ports):
         cols += [f"x{i}", f"v{i}", f"cmd{i}", f"in{i}", f"pc{i}", f"out{i}", f"port{i}", f"pobs{i}",
-                 f"active{i}", f"diss{i}", f"dgain{i}"]
+                 f"active{i}", f"diss{i}", f"dgain{i}", f"fmeas{i}", f"fsens{i}"]
     return cols
+
+
+_SENSOR_MISSING = int(Status.SENSOR_MISSING)
+FSENS_VALID = 1.0
+FSENS_NONE = 0.0
+FSENS_MISSING = -1.0
+"""Values of the ``fsens{i}`` record column (see :func:`record_columns`)."""
 
 
 class Outbox:
@@ -211,6 +236,7 @@ class Site:
         self.max_x = s.max_position_m
         self.limits = [limit_for(d.max_force_n, dev.spec.max_force_n) for d, dev in zip(cfg.devices, self.devices)]
         self.axes = [d.axis for d in cfg.devices]
+        self.has_sensor = [bool(dev.spec.has_force_sensor) for dev in self.devices]
         self.signs = [d.sign for d in cfg.devices]
         self.k_hold = [d.hold_stiffness_n_per_m for d in cfg.devices]
         self.b_hold = [d.hold_damping_ns_per_m for d in cfg.devices]
@@ -410,12 +436,15 @@ class Site:
             sign = self.signs[i]
             x = v = math.nan
             ok = False
+            fmeas, fsens = 0.0, FSENS_NONE
             try:
                 smp = dev.read()
                 pos = smp.position_m
                 vel = smp.velocity_m_s
                 x = sign * float(pos[axis])
                 v = sign * float(vel[axis])
+                if self.has_sensor[i]:
+                    fmeas, fsens = self._measured_force(i, smp, now_ns)
                 if not (abs(x) <= self.max_x and abs(v) <= self.max_v):
                     sup.device_bad(i, now_ns, f"reading out of range (x = {x:.4g} m, v = {v:.4g} m/s)",
                                    nonfinite=not (math.isfinite(x) and math.isfinite(v)))
@@ -476,17 +505,44 @@ class Site:
                 sup.device_bad(i, now_ns, f"command failed: {type(exc).__name__}: {exc}", nonfinite=False)
                 applied = 0.0
             per_port.append((x, v, applied, s_in, pc, sent, f_port, port.p_obs, float(port.active),
-                             port.dissipated_j, dgain))
+                             port.dissipated_j, dgain, fmeas, fsens))
         self.energy_j += power * dt
         # send this period's values
         self.seq_out = (self.seq_out + 1) % protocol.U32
         self.outbox.put(protocol.encode(protocol.Frame(protocol.MsgType.SAMPLES, self.cfg.session, self.site_id, 0,
                                                        self.seq_out, now_ns, tuple(out))))
-        values = [float(now_ns), late_ns * 1e-3, g, float(fresh), dn, de, dtot, float(sup.safe), power, self.energy_j]
+        rate = abs(self.rate.rate) if self.rate.updates else math.nan
+        values = [float(now_ns), late_ns * 1e-3, g, float(fresh), dn, de, dtot, float(sup.safe), power, self.energy_j,
+                  rate]
         for p in per_port:
             values.extend(p)
         self.recorder.write(values)
         self.steps += 1
+
+    def _measured_force(self, i: int, smp, now_ns: int) -> tuple[float, float]:
+        """The channel-axis measured force of port ``i``'s sample and its flag.
+
+        Returns ``(force_n, FSENS_VALID)``, or ``(0.0, FSENS_MISSING)`` -- counted
+        by the supervisor -- when the sample is flagged SENSOR_MISSING or its
+        force is absent, too short or non-finite.
+        """
+        f = smp.force_n
+        axis = self.axes[i]
+        missing = int(smp.status) & _SENSOR_MISSING
+        if not missing and f is not None and axis < f.shape[0]:
+            fa = float(f[axis])
+            if math.isfinite(fa):
+                self.sup.sensor_ok(i)
+                return self.signs[i] * fa, FSENS_VALID
+            detail = f"non-finite force reading ({fa})"
+        elif missing:
+            detail = "sample flagged SENSOR_MISSING"
+        elif f is None:
+            detail = "no force in the sample"
+        else:
+            detail = f"force has {f.shape[0]} axes, channel axis {axis}"
+        self.sup.sensor_missing_sample(i, now_ns, detail)
+        return 0.0, FSENS_MISSING
 
     def _restart_port(self, i: int, x: float) -> None:
         port = self.ports[i]
