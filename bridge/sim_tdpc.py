@@ -356,6 +356,10 @@ def simulate(sc: TdpcScenario, *, progress: Progress | None = None) -> SimResult
     r_fmc, r_fpc, r_pm = (rec[k].fromlist for k in _LOOP_M[2:5])
     r_fs, r_vsc, r_vpc, r_xc, r_ps, r_as = (rec[k].fromlist for k in _LOOP_S[2:])
     r_x_add, r_v_add = r_x.fromlist, r_v.fromlist
+    # the scalar channel updates these lists in place (reset() made them), so
+    # they are bound once instead of looked up as attributes every step
+    c_fmc, c_fpc, c_pm = ch.f_mc, ch.f_pc, ch.p_obs_m
+    c_vsc, c_vpc, c_xc, c_ps, c_as = ch.v_sc, ch.v_pc, ch.x_cmd, ch.p_obs_s, ch.active_s
     energy: list[float] = []
     power: list[float] = []
     xs_all, vs_all = plant.x, plant.v
@@ -376,9 +380,8 @@ def simulate(sc: TdpcScenario, *, progress: Progress | None = None) -> SimResult
     with _gc_paused():
         t0 = time.perf_counter()
         for k in range(steps):
-            x_m = xs_all[:n_m]
             x_s = xs_all[n_m:]
-            v_m = vs_all[:n_m] if filt_m is None else [f(x) for f, x in zip(filt_m, x_m)]
+            v_m = vs_all[:n_m] if filt_m is None else [f(x) for f, x in zip(filt_m, xs_all[:n_m])]
             v_s = vs_all[n_m:] if filt_s is None else [f(x) for f, x in zip(filt_s, x_s)]
             if k:
                 i0, w = fi0[k] * n_m, fw[k]
@@ -411,15 +414,15 @@ def simulate(sc: TdpcScenario, *, progress: Progress | None = None) -> SimResult
             else:
                 r_v_add(v_m)
                 r_v_add(v_s)
-            r_fmc(ch.f_mc)
-            r_fpc(ch.f_pc)
-            r_pm(ch.p_obs_m)
+            r_fmc(c_fmc)
+            r_fpc(c_fpc)
+            r_pm(c_pm)
             r_fs(f_s)
-            r_vsc(ch.v_sc)
-            r_vpc(ch.v_pc)
-            r_xc(ch.x_cmd)
-            r_ps(ch.p_obs_s)
-            r_as(ch.active_s)
+            r_vsc(c_vsc)
+            r_vpc(c_vpc)
+            r_xc(c_xc)
+            r_ps(c_ps)
+            r_as(c_as)
             energy.append(ch.energy_j)
             power.append(ch.power_w)
             step_plant(u)

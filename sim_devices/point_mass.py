@@ -27,11 +27,15 @@ import numpy as np
 
 from ..drivers.base import Clock, DeviceSpec, HapticDevice, Sample, Status, monotonic_ns
 from ..drivers.errors import ConfigError, DeviceDisconnectedError
-from .models import FreeSpace, ForceModel, make_environment, make_operator
+from .models import FreeSpace, ForceModel, Ramp, Sine, Step, make_environment, make_operator
 
 # Beyond this gap between two calls the plant is not integrated step by step
 # (a stalled process); it jumps, holding its state, and counts the event.
 _MAX_CATCH_UP_S = 0.5
+
+# Reference types whose equal instances give equal samples (frozen dataclasses
+# of numbers): PointMassPlant precomputes one reference term for all equal ones.
+_SHAREABLE_REFERENCES = (Sine, Ramp, Step)
 
 
 class PointMassDevice(HapticDevice):
@@ -259,7 +263,8 @@ class PointMassPlant:
         self._maps: list[tuple] = []
         self._ref: list[tuple[list, list] | None] = []
         self.externals = list(externals)
-        self._fast: list | None = None
+        ts = None                       # sub-step times of the horizon, shared by every operator
+        ref_cache: dict = {}            # identical operators share one precomputed reference term
         for i, (m, ext) in enumerate(zip(mass_kg, externals)):
             if not (m > 0 and math.isfinite(m)):
                 raise ConfigError("plant.mass_kg", m, "must be finite and > 0")
@@ -293,11 +298,27 @@ class PointMassPlant:
                                float(Nu[0]), float(Nu[1]), G * k_lin))
             ref = None
             if kind == "operator" and horizon_steps > 0:
-                ts = (np.arange(horizon_steps)[:, None] * substeps + np.arange(substeps)[None, :]) * h
-                xh = _reference_values(ext.reference, ts)
-                r = xh @ (G * k_lin)                          # (steps, 2)
-                ref = (r[:, 0].tolist(), r[:, 1].tolist())    # per step r0, r1
+                gk = G * k_lin
+                # the model's own references are frozen dataclasses of numbers (equal
+                # ones give equal samples); any other reference is keyed by identity
+                rkey = ext.reference if isinstance(ext.reference, _SHAREABLE_REFERENCES) else id(ext.reference)
+                key = (rkey, gk.tobytes())
+                ref = ref_cache.get(key)
+                if ref is None:
+                    if ts is None:
+                        ts = (np.arange(horizon_steps)[:, None] * substeps + np.arange(substeps)[None, :]) * h
+                    xh = _reference_values(ext.reference, ts)
+                    r = xh @ gk                                   # (steps, 2)
+                    ref = ref_cache[key] = (r[:, 0].tolist(), r[:, 1].tolist())    # per step r0, r1
             self._ref.append(ref)
+        # The per-step form of every mass, split by kind so step() needs no
+        # per-mass dispatch: (index, M00, M01, M10, M11, N0, N1, ...).
+        self._ops = [(i, *self._maps[i][:6], *self._ref[i], len(self._ref[i][0]))
+                     for i, kind in enumerate(self._kind) if kind == "operator" and self._ref[i] is not None]
+        self._ops_live = [i for i, kind in enumerate(self._kind) if kind == "operator" and self._ref[i] is None]
+        self._free = [(i, *self._maps[i][:6]) for i, kind in enumerate(self._kind) if kind == "free"]
+        self._walls = [(i, *self._maps[i][:6], self._params[i][2].x_w)
+                       for i, kind in enumerate(self._kind) if kind == "wall"]
 
     def _ref_term(self, i: int, k: int) -> tuple[float, float]:
         ref = self._ref[i]
@@ -317,31 +338,33 @@ class PointMassPlant:
         """Advance every mass by one control period with forces ``u`` (N), shape (n,)."""
         k = self.k
         xs, vs = self.x, self.v
-        fast = self._fast
-        if fast is None:
-            fast = self._fast = [
-                (kind, *self._maps[i][:6], *(self._ref[i] if self._ref[i] is not None else ([], [])),
-                 self._params[i][2].x_w if kind == "wall" else 0.0)
-                for i, kind in enumerate(self._kind)]
-        i = 0
-        for kind, m00, m01, m10, m11, n0, n1, ref0, ref1, xw in fast:
+        for i, m00, m01, m10, m11, n0, n1, ref0, ref1, n_ref in self._ops:
             x, v, ui = xs[i], vs[i], u[i]
-            if kind == "operator":
-                if k < len(ref0):
-                    r0 = ref0[k]
-                    r1 = ref1[k]
-                else:
-                    r0, r1 = self._ref_term(i, k)
-                xs[i] = m00 * x + m01 * v + n0 * ui + r0
-                vs[i] = m10 * x + m11 * v + n1 * ui + r1
+            if k < n_ref:
+                r0 = ref0[k]
+                r1 = ref1[k]
             else:
-                xn = m00 * x + m01 * v + n0 * ui
-                vn = m10 * x + m11 * v + n1 * ui
-                if kind == "wall" and (x > xw or xn > xw or (v > 0.0 and vn < 0.0)):
-                    self._loop(i, ui, k)
-                else:
-                    xs[i], vs[i] = xn, vn
-            i += 1
+                r0, r1 = self._ref_term(i, k)
+            xs[i] = m00 * x + m01 * v + n0 * ui + r0
+            vs[i] = m10 * x + m11 * v + n1 * ui + r1
+        for i in self._ops_live:
+            m00, m01, m10, m11, n0, n1 = self._maps[i][:6]
+            x, v, ui = xs[i], vs[i], u[i]
+            r0, r1 = self._ref_term(i, k)
+            xs[i] = m00 * x + m01 * v + n0 * ui + r0
+            vs[i] = m10 * x + m11 * v + n1 * ui + r1
+        for i, m00, m01, m10, m11, n0, n1 in self._free:
+            x, v, ui = xs[i], vs[i], u[i]
+            xs[i] = m00 * x + m01 * v + n0 * ui
+            vs[i] = m10 * x + m11 * v + n1 * ui
+        for i, m00, m01, m10, m11, n0, n1, xw in self._walls:
+            x, v, ui = xs[i], vs[i], u[i]
+            xn = m00 * x + m01 * v + n0 * ui
+            vn = m10 * x + m11 * v + n1 * ui
+            if x > xw or xn > xw or (v > 0.0 and vn < 0.0):
+                self._loop(i, ui, k)
+            else:
+                xs[i], vs[i] = xn, vn
         self.k = k + 1
 
     def _loop(self, i: int, u: float, k: int) -> None:
