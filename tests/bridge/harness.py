@@ -94,8 +94,8 @@ class Pair:
     """A master site and a slave site on one fake clock."""
 
     def __init__(self, master_data: dict, slave_data: dict, *, net_delay_ns: int = 200_000, wire_kw=None,
-                 master_devices=None, slave_devices=None) -> None:
-        self.clock = FakeClock(1_000_000_000)
+                 master_devices=None, slave_devices=None, clock: FakeClock | None = None) -> None:
+        self.clock = clock if clock is not None else FakeClock(1_000_000_000)
         self.master = make_site(master_data, self.clock, devices=master_devices)
         self.slave = make_site(slave_data, self.clock, devices=slave_devices)
         kw = wire_kw or {}
