@@ -11,6 +11,7 @@ import tomli_w
 from hapbridge.bridge import cli
 from hapbridge.bridge.config import load_site_config
 from hapbridge.bridge.demo import CONFIG_DIR
+from hapbridge.drivers.errors import ConfigError
 
 from .harness import load_template
 
@@ -103,3 +104,90 @@ def test_audit_of_a_folder_without_records_exits_2(tmp_path, capsys):
     (tmp_path / "s").mkdir()
     assert cli.main(["audit", str(tmp_path / "m"), str(tmp_path / "s")]) == 2
     assert "records.npz" in capsys.readouterr().err
+
+
+def test_relative_device_option_paths_resolve_against_the_config_folder(tmp_path, monkeypatch):
+    d = load_template("master")
+    d["devices"][0]["options"].update(
+        calibration_file="calib/a.toml", library_path="lib/libHD.so", firmware_file="/abs/fw.bin",
+        port_name="not/a/path", count_file=3,
+        nested={"deeper": [{"file": "traces/x.csv"}], "home_path": "~/h"},
+    )
+    d["devices"][0]["options"]["operator"] = {"kind": "spring", "reference": {"kind": "trace", "file": "op.csv"}}
+    cfg_dir = tmp_path / "site"
+    cfg_dir.mkdir()
+    (cfg_dir / "m.toml").write_text(tomli_w.dumps(d))
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    monkeypatch.chdir(elsewhere)  # the working directory must not matter
+    o = load_site_config(Path("../site/m.toml")).devices[0].options
+    base = cfg_dir.resolve()
+    assert o["calibration_file"] == str(base / "calib/a.toml")
+    assert o["library_path"] == str(base / "lib/libHD.so")
+    assert o["firmware_file"] == "/abs/fw.bin"  # absolute: kept
+    assert o["port_name"] == "not/a/path"  # not a path key: untouched
+    assert o["count_file"] == 3  # not a string: left for the device to refuse
+    assert o["nested"]["deeper"][0]["file"] == str(base / "traces/x.csv")
+    assert o["nested"]["home_path"] == str(Path("~/h").expanduser())
+    assert o["operator"]["reference"]["file"] == str(base / "op.csv")
+    assert o["mass_kg"] == d["devices"][0]["options"]["mass_kg"]
+
+
+def test_operator_trace_next_to_the_config_is_found_from_another_directory(tmp_path, monkeypatch, capsys):
+    """End to end through the device: a relative trace file of a point-mass operator."""
+    from hapbridge.drivers import registry
+
+    d = load_template("master")
+    (tmp_path / "traces").mkdir()
+    (tmp_path / "traces" / "hand.csv").write_text("t_s,x_m\n0.0,0.0\n1.0,0.01\n")
+    d["devices"][0]["options"]["operator"] = {"stiffness_n_per_m": 100.0, "damping_ns_per_m": 1.0,
+                                              "reference": {"kind": "trace", "file": "traces/hand.csv"}}
+    (tmp_path / "m.toml").write_text(tomli_w.dumps(d))
+    monkeypatch.chdir(tmp_path / "traces")  # a relative "traces/hand.csv" would not exist from here
+    cfg = load_site_config(tmp_path / "m.toml")
+    dev = cfg.devices[0]
+    registry.create(dev.type, dev.options)  # raises ConfigError if the file is not found
+    # the control: the same options unresolved, from this working directory, do not find it
+    with pytest.raises(ConfigError, match="reference.file.*cannot be read"):
+        registry.create(dev.type, d["devices"][0]["options"])
+
+
+def test_lab_master_loads_and_opening_an_omni_without_openhaptics_names_libhd():
+    """Built from the shipped config; opening (where libHD is needed) fails with a clear error.
+    (Through ``hapbridge run`` the same error comes after loop.wait_peer_s, as devices open then.)"""
+    from hapbridge.drivers import registry
+    from hapbridge.drivers.errors import HapbridgeError
+
+    cfg = load_site_config(CONFIG_DIR / "lab_master.toml")
+    dev = registry.create(cfg.devices[0].type, cfg.devices[0].options)
+    try:
+        with pytest.raises(HapbridgeError, match="libHD.so.*library_path"):
+            dev.open()
+    finally:
+        dev.close()
+
+
+def test_lab_slave_stops_at_the_firmware_file_resolved_next_to_the_config(tmp_path, capsys):
+    code = cli.main(["run", "--config", str(CONFIG_DIR / "lab_slave.toml"), "--out", str(tmp_path / "out"),
+                     "--duration", "0.1"])
+    err = capsys.readouterr().err
+    assert code == 2 and "Traceback" not in err, err
+    # the firmware file, resolved next to the config (not in the working directory)
+    assert str((CONFIG_DIR / "nvent_firmware.bin").resolve()) in err and "firmware_file" in err, err
+
+
+def test_lab_slave_names_the_missing_calibration_file_next_to_the_config(tmp_path, capsys):
+    """With the firmware in place, the next missing file is the first sensor's calibration."""
+    import shutil
+
+    shutil.copy(CONFIG_DIR / "lab_slave.toml", tmp_path / "lab_slave.toml")
+    (tmp_path / "nvent_firmware.bin").write_bytes(bytes(range(256)) * 4)  # a stand-in image: only its presence matters here
+    cfg = load_site_config(tmp_path / "lab_slave.toml")
+    for dev in cfg.devices:
+        assert dev.options["force_sensor"]["calibration_file"].startswith(str(tmp_path.resolve() / "calib"))
+    code = cli.main(["run", "--config", str(tmp_path / "lab_slave.toml"), "--out", str(tmp_path / "out"),
+                     "--duration", "0.1"])
+    err = capsys.readouterr().err
+    assert code == 2 and "Traceback" not in err, err
+    assert "calibration_file" in err and str(tmp_path.resolve() / "calib" / "slave1_force.toml") in err, err
+    assert "does not exist" in err, err
