@@ -4,11 +4,29 @@
   slave PD + energy account) of :class:`hapbridge.control.tdpc.Channel` for
   1x1, 2x2, 2x3, 8x8 and 32x32, scalar-Python and vectorised-numpy paths side
   by side (random but fixed inputs, switching mode, varying-delay observers).
-- Real-time factor of ``scenarios/table3_4_case2.toml`` (2 masters, 3 slaves,
-  20 s at 1 kHz, 10 plant sub-steps): the simulation loop alone, and the whole
-  run with figures and run.rrd.
+- Real-time factor (simulated seconds per wall-clock second) of
+  ``scenarios/table3_4_case2.toml`` (2 masters, 3 slaves, 20 s at 1 kHz,
+  10 plant sub-steps), three figures side by side:
 
-Targets on the 2-core machine: 2x2 step <= 10 µs; that scenario >= 100x real time.
+  ``loop``
+      the simulation loop alone (the summary's ``realtime_factor``);
+  ``whole run, no outputs``
+      one :func:`~hapbridge.bridge.sim_tdpc.run_scenario` call with
+      ``figures = rrd = False``: validation, set-up, loop, post-processing,
+      summary and summary.json (what ``hapbridge sim ... --no-figures
+      --no-rrd`` costs after start-up);
+  ``whole run, figures + rrd``
+      the same with the five PNG figures and run.rrd; the first such call in
+      a process also pays for importing matplotlib and rerun (reported
+      separately as ``first_call``).
+
+  Each is the best of a few repeats in one warm process (the machine is
+  shared; best-of removes other users' load). ``cli_process`` adds one fresh
+  ``hapbridge sim --no-figures --no-rrd`` process (interpreter start-up and
+  imports included) for the user's view.
+
+Targets on the 2-core machine: 2x2 step <= 10 µs; the whole run without
+outputs >= 100x real time (issue 2).
 
 Run: ``python -m bench.run tdpc`` (``--quick`` for a smoke check).
 """
@@ -17,6 +35,8 @@ from __future__ import annotations
 
 import contextlib
 import io
+import subprocess
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -57,9 +77,18 @@ def step_cost_us(n_m: int, n_s: int, vectorised: bool, steps: int, repeats: int 
 
 def realtime(duration_s: float, *, outputs: bool, repeats: int = 3) -> dict:
     """Best of ``repeats`` whole runs (``run_scenario``: validate, simulate,
-    summarise, write summary.json and, with ``outputs``, figures and run.rrd)."""
+    summarise, write summary.json and, with ``outputs``, figures and run.rrd).
+
+    Returns
+    -------
+    dict
+        ``loop_*`` (the simulation loop), ``total_*`` (the whole call, timed
+        here), ``output_time_s`` and the first call's total (which may include
+        importing the plotting and recording libraries).
+    """
     data = load_toml(SCENARIO)
     best = None
+    first_total = None
     for _ in range(repeats):
         with tempfile.TemporaryDirectory() as tmp:
             t0 = time.perf_counter()
@@ -67,13 +96,30 @@ def realtime(duration_s: float, *, outputs: bool, repeats: int = 3) -> dict:
                 s = sim_tdpc.run_scenario(data, source=SCENARIO, out_dir=tmp,
                                           overrides={"duration_s": duration_s, "figures": outputs, "rrd": outputs})
             total = time.perf_counter() - t0
+        if first_total is None:
+            first_total = total
         if best is None or total < best[0]:
             best = (total, s)
     total, s = best
     return {"duration_s": duration_s, "repeats": repeats, "loop_wall_time_s": s["wall_time_s"],
             "loop_realtime_factor": s["realtime_factor"], "total_wall_time_s": total,
-            "total_realtime_factor": duration_s / total, "output_time_s": s["output_time_s"],
+            "total_realtime_factor": duration_s / total, "overhead_outside_loop_s": total - s["wall_time_s"],
+            "output_time_s": s["output_time_s"], "first_call_total_wall_time_s": first_total,
+            "first_call_total_realtime_factor": duration_s / first_total,
             "plant_substep_loops": s["plant_substep_loops"]}
+
+
+def cli_process(duration_s: float) -> dict:
+    """One fresh ``hapbridge sim --no-figures --no-rrd`` process, start-up and imports included."""
+    code = "import sys; from hapbridge.bridge import cli; sys.exit(cli.main(sys.argv[1:]))"
+    with tempfile.TemporaryDirectory() as tmp:
+        t0 = time.perf_counter()
+        proc = subprocess.run([sys.executable, "-c", code, "sim", str(SCENARIO), "--out", tmp, "--duration",
+                               str(duration_s), "--no-figures", "--no-rrd"], capture_output=True, text=True)
+        wall = time.perf_counter() - t0
+    if proc.returncode != 0:
+        raise RuntimeError(f"hapbridge sim exited {proc.returncode}: {proc.stderr.strip()[-300:]}")
+    return {"wall_time_s": wall, "realtime_factor": duration_s / wall}
 
 
 def run(quick: bool) -> dict:
@@ -86,19 +132,36 @@ def run(quick: bool) -> dict:
                                  "default_path": "numpy" if n_m * n_s >= tdpc.VECTORISE_FROM_PAIRS else "scalar"}
         print(f"   {n_m}x{n_s}: scalar {py:8.2f} us   numpy {np_:8.2f} us", flush=True)
     duration = 4.0 if quick else 20.0
-    rt_bare = realtime(duration, outputs=False)
-    print(f"   table3_4_case2 {duration:.0f} s, no outputs: loop {rt_bare['loop_realtime_factor']:.1f}x, "
-          f"total {rt_bare['total_realtime_factor']:.1f}x real time", flush=True)
-    rt_out = realtime(duration, outputs=True, repeats=1 if quick else 2)
-    print(f"   table3_4_case2 {duration:.0f} s, figures + rrd: total {rt_out['total_realtime_factor']:.1f}x real time "
-          f"(outputs {rt_out['output_time_s']:.2f} s)", flush=True)
+    rt_bare = realtime(duration, outputs=False, repeats=3 if quick else 5)
+    rt_out = realtime(duration, outputs=True, repeats=1 if quick else 3)
+    proc = cli_process(duration)
+    print(f"   table3_4_case2, {duration:.0f} s simulated (best of repeats; real-time factor = simulated s / wall s):",
+          flush=True)
+    rows = [("loop only (summary realtime_factor)", rt_bare["loop_wall_time_s"], rt_bare["loop_realtime_factor"]),
+            ("whole run, no outputs", rt_bare["total_wall_time_s"], rt_bare["total_realtime_factor"]),
+            ("whole run, figures + rrd", rt_out["total_wall_time_s"], rt_out["total_realtime_factor"]),
+            ("  same, first call (imports matplotlib, rerun)", rt_out["first_call_total_wall_time_s"],
+             rt_out["first_call_total_realtime_factor"]),
+            ("fresh CLI process, no outputs", proc["wall_time_s"], proc["realtime_factor"])]
+    for label, wall, rtf in rows:
+        print(f"     {label:48s} {wall:7.3f} s  {rtf:7.1f}x", flush=True)
+    print(f"     (outside the loop without outputs: {rt_bare['overhead_outside_loop_s'] * 1e3:.1f} ms; "
+          f"figures + rrd: {rt_out['output_time_s']:.2f} s)", flush=True)
     return {
         "step_cost_us": costs,
         "target_2x2_step_us": 10.0,
         "meets_2x2_target": costs["2x2"]["scalar_us"] <= 10.0,
         "scenario": str(SCENARIO.name),
+        "realtime_factors": {
+            "loop_only": rt_bare["loop_realtime_factor"],
+            "whole_run_no_outputs": rt_bare["total_realtime_factor"],
+            "whole_run_figures_rrd": rt_out["total_realtime_factor"],
+            "whole_run_figures_rrd_first_call": rt_out["first_call_total_realtime_factor"],
+            "fresh_cli_process_no_outputs": proc["realtime_factor"],
+        },
         "realtime_no_outputs": rt_bare,
         "realtime_with_outputs": rt_out,
+        "cli_process_no_outputs": proc,
         "target_realtime_factor": 100.0,
         "meets_realtime_target": rt_bare["total_realtime_factor"] >= 100.0,
         "meets_realtime_target_loop_only": rt_bare["loop_realtime_factor"] >= 100.0,

@@ -33,6 +33,14 @@ Outputs in ``--out DIR``: ``summary.json``, PNG figures like the thesis'
 (positions, forces, each port's PO and dissipation, contact forces, channel
 energy, delays) and ``run.rrd`` (the same signals, batched ``send_columns``).
 
+Timing in ``summary.json`` (wall-clock seconds of this process):
+``wall_time_s`` and ``realtime_factor`` (= ``duration_s / wall_time_s``)
+cover the simulation loop ONLY; ``output_time_s`` is the figures and
+``run.rrd``; ``total_wall_time_s`` and ``realtime_factor_total`` cover the
+whole :func:`run_scenario` call (validation, set-up, loop, post-processing,
+summary, outputs), everything except writing ``summary.json`` itself and the
+interpreter's start-up and imports.
+
 Scenario keys (``format = 1``; unknown keys are refused, by name)::
 
     kind = "tdpc"                    # optional (the default runner)
@@ -557,6 +565,7 @@ def _summarize(sc: TdpcScenario, res: SimResult) -> dict[str, Any]:
         "steps": res.steps,
         "wall_time_s": res.wall_time_s,
         "realtime_factor": sc.duration_s / res.wall_time_s if res.wall_time_s > 0 else None,
+        "realtime_factor_basis": "simulation loop only (wall_time_s); realtime_factor_total covers the whole run",
         "channel_energy_min_j": float(ef.min()) if ef.size else None,
         "channel_energy_final_j": float(e[-1]),
         "nonfinite_values": nonfinite,
@@ -727,6 +736,7 @@ def run_scenario(data: Mapping[str, Any], *, source: str | Path | None = None, o
     dict
         The summary.
     """
+    t_start = time.perf_counter()
     overrides = dict(overrides or {})
     sc = load_scenario(data, source=source, overrides=overrides)
     for msg in sc.warnings:
@@ -747,7 +757,10 @@ def run_scenario(data: Mapping[str, Any], *, source: str | Path | None = None, o
     if overrides.get("rrd", True):
         write_rrd(out / "run.rrd", sc, res)
         files.append("run.rrd")
-    summary["output_time_s"] = time.perf_counter() - t_out
+    t_end = time.perf_counter()
+    summary["output_time_s"] = t_end - t_out
+    summary["total_wall_time_s"] = t_end - t_start
+    summary["realtime_factor_total"] = sc.duration_s / (t_end - t_start)
     summary["files"] = files
     if summary["nonfinite_values"]:
         print(f"non-finite values: {summary['nonfinite_values']} recorded samples, first at t = "
