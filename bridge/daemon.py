@@ -15,6 +15,16 @@ affinity where permitted. Threads:
 SIGINT, SIGTERM and ``hapbridge stop`` stop it cleanly: zero forces, devices
 closed, records (``records.npz``, ``run.rrd``) and ``stats.json`` written, exit 0.
 
+Signal handlers: the daemon installs its SIGINT/SIGTERM handlers first, before
+any device is built or opened, and puts the previous handlers back last, after
+every device is closed (LIFO). A driver that installs its own handler only when
+none is set (the Omni driver's SIGTERM cleanup) so leaves the daemon's alone,
+and one that installs and restores its own around open/close restores the
+daemon's. The daemon's handler chains: after asking for a clean stop it calls
+the previous handler when that was a Python function other than Python's
+default SIGINT handler (which would raise KeyboardInterrupt in the middle of
+the shutdown).
+
 Example::
 
     hapbridge run --config configs/sim_master.toml --out out/master --duration 10
@@ -98,11 +108,55 @@ def main(cfg: SiteConfig, *, stop_event: threading.Event | None = None, quiet: b
     configuration or device that cannot start.
     """
     stop = stop_event if stop_event is not None else threading.Event()
+    reason = {"why": "duration"}
+
+    def on_stop(why: str) -> None:
+        if not stop.is_set():
+            reason["why"] = why
+        stop.set()
+
+    # Before any device is built or opened (see the module docstring).
+    old_handlers = {}
+    if install_signals and threading.current_thread() is threading.main_thread():
+        old_handlers = install_stop_handlers(on_stop)
+    try:
+        return _run_site(cfg, stop, reason, on_stop, quiet)
+    finally:
+        restore_handlers(old_handlers)
+
+
+def install_stop_handlers(on_stop) -> dict:
+    """Install SIGINT/SIGTERM handlers calling ``on_stop(signal name)`` and then
+    chaining to the previous handler where that is a Python function (not
+    ``signal.default_int_handler``). Returns ``{signal: previous handler}`` for
+    :func:`restore_handlers`. Main thread only."""
+    old = {}
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        prev = signal.getsignal(sig)
+
+        def handler(signum, frame, _prev=prev):
+            on_stop(signal.Signals(signum).name)
+            if callable(_prev) and _prev is not signal.default_int_handler:
+                _prev(signum, frame)
+
+        old[sig] = prev
+        signal.signal(sig, handler)
+    return old
+
+
+def restore_handlers(old: dict) -> None:
+    """Put back the handlers :func:`install_stop_handlers` replaced (in reverse order)."""
+    for sig in reversed(list(old)):
+        prev = old[sig]
+        signal.signal(sig, prev if prev is not None else signal.SIG_DFL)
+
+
+def _run_site(cfg: SiteConfig, stop: threading.Event, reason: dict, on_stop, quiet: bool) -> int:
+    """The body of :func:`main`, with the signal handlers already installed."""
     # A thread waiting for the GIL gets it after at most this long (default 5 ms,
     # which would make the loop thread late by up to 5 ms whenever the monitor or
     # link thread holds it).
     sys.setswitchinterval(SWITCH_INTERVAL_S)
-    reason = {"why": "duration"}
     warnings = check_controller_weights(cfg.controller, cfg.role)
     out = cfg.out_dir
     out.mkdir(parents=True, exist_ok=True)
@@ -150,21 +204,12 @@ def main(cfg: SiteConfig, *, stop_event: threading.Event | None = None, quiet: b
     loop_thread = None
     rt_messages: list[str] = []
     loop_box: dict = {}
-    old_handlers = {}
     try:
-        def on_stop(why: str) -> None:
-            if not stop.is_set():
-                reason["why"] = why
-            stop.set()
-
         control = ControlServer(cfg.control_socket, on_stop, lambda: {
             "role": cfg.role, "steps": site.steps, "safe": site.sup.safe,
             "watchdog_trips": site.sup.watchdog_trips, "connected": link.connected(),
             "remote": list(site.remote), "local_energy_j": site.energy_j})
         control.start()
-        if install_signals and threading.current_thread() is threading.main_thread():
-            for sig in (signal.SIGINT, signal.SIGTERM):
-                old_handlers[sig] = signal.signal(sig, lambda s, f: on_stop(signal.Signals(s).name))
         link.open()
         sender.start()
         monitor.start()
@@ -238,8 +283,6 @@ def main(cfg: SiteConfig, *, stop_event: threading.Event | None = None, quiet: b
         link.close()
         if control is not None:
             control.close()
-        for sig, h in old_handlers.items():
-            signal.signal(sig, h)
 
     loop = loop_box.get("loop")
     lstats = loop_box.get("stats") or (loop.stats() if loop is not None else None)
