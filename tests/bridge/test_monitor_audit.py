@@ -122,3 +122,102 @@ def test_serve_binds_loopback_unless_configured(tmp_path):
         assert _listening(port) == {"127.0.0.1"}
     finally:
         sink.close()
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _entities(rrd: Path) -> set[str]:
+    import warnings
+
+    import rerun.chunk
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # a streamed .rrd has no footer ("legacy format")
+        return {str(c.entity_path) for c in rerun.chunk.RrdReader(str(rrd)).stream().to_chunks()}
+
+
+def _step_with_monitor(p, site, mon, steps=1200):
+    for k in range(steps):
+        site.step(p.clock(), 0)
+        p.clock.advance_ns(MS)
+        if k % 400 == 0:
+            mon.drain()
+    site.recorder.flush_partial()
+    return mon.finish()
+
+
+def test_connect_mode_streams_to_a_real_grpc_server(tmp_path):
+    """A real rerun gRPC server (the rerun CLI in a subprocess, bound to 127.0.0.1,
+    saving what it receives): the monitor's data must arrive there."""
+    import signal
+    import subprocess
+    import time
+
+    import rerun_cli
+
+    binary = Path(rerun_cli.__file__).parent / "rerun"
+    assert binary.is_file(), binary  # shipped with rerun-sdk
+    port = _free_port()
+    received = tmp_path / "received.rrd"
+    server = subprocess.Popen([str(binary), "--bind", "127.0.0.1", "--port", str(port), "--save", str(received)],
+                              stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    try:
+        deadline = time.monotonic() + 20.0
+        while "127.0.0.1" not in _listening(port):
+            assert server.poll() is None, server.stderr.read().decode()
+            assert time.monotonic() < deadline, "rerun server did not listen"
+            time.sleep(0.05)
+        p = _run_pair(steps=10)
+        site = p.master
+        (tmp_path / "site").mkdir()
+        mon = Monitor(site, MonitorConfig(rerun="connect", url=f"rerun+http://127.0.0.1:{port}/proxy", batch_ms=50.0),
+                      tmp_path / "site")
+        assert mon.sink is not None, mon.messages
+        rows = _step_with_monitor(p, site, mon)
+        assert rows.shape[0] >= 1200 and mon.errors == 0 and mon.sink is not None
+        want = {"/master/port0/position_m", "/master/port1/po_w", "/master/channel/energy_local_j",
+                "/master/port0/force_sensor"}
+        got: set[str] = set()
+        while time.monotonic() < deadline:
+            try:
+                got = _entities(received)
+            except Exception:  # noqa: BLE001 - the server may be mid-write
+                got = set()
+            if want <= got:
+                break
+            time.sleep(0.2)
+        assert want <= got, sorted(got)
+    finally:
+        server.send_signal(signal.SIGINT)
+        try:
+            server.wait(5.0)
+        except subprocess.TimeoutExpired:
+            server.kill()
+            server.wait(5.0)
+
+
+def test_spawn_without_a_display_says_so_and_keeps_the_file(tmp_path, monkeypatch):
+    for k in ("DISPLAY", "WAYLAND_DISPLAY", "WAYLAND_SOCKET"):
+        monkeypatch.delenv(k, raising=False)
+    p = _run_pair(steps=10)
+    site = p.master
+    mon = Monitor(site, MonitorConfig(rerun="spawn", port=_free_port(), batch_ms=50.0), tmp_path)
+    assert any("needs a display" in m and "run.rrd" in m for m in mon.messages), mon.messages
+    _step_with_monitor(p, site, mon, steps=600)
+    assert "/master/port0/position_m" in _entities(tmp_path / "run.rrd")
+
+
+def test_spawn_without_the_viewer_binary_says_so(tmp_path, monkeypatch):
+    monkeypatch.setenv("DISPLAY", ":99")
+    empty = tmp_path / "empty-bin"
+    empty.mkdir()
+    monkeypatch.setenv("PATH", str(empty))
+    sink = RerunSink(MonitorConfig(rerun="spawn", port=_free_port()), "master", 1, ["t_ns"], tmp_path / "run.rrd")
+    try:
+        assert any("needs the rerun viewer binary" in m for m in sink.messages), sink.messages
+    finally:
+        sink.close()
