@@ -18,6 +18,7 @@
 from __future__ import annotations
 
 import os
+import sys
 import time
 
 import numpy as np
@@ -83,6 +84,58 @@ def _rtt(transport, n: int) -> list[float]:
     return out
 
 
+LATENCY_S = 0.0005
+"""Reply latency of the double in the device-cycle runs (the real Falcon answers well under 1 ms)."""
+DAEMON_SWITCH_INTERVAL_S = 1e-4
+"""What ``hapbridge run`` sets (bridge/daemon.py); the interpreter default is 5 ms."""
+
+
+def device_cycle(seconds: float, *, device_cls=FalconDevice, double_cls=PtyFalcon, wire_cls=FalconWire,
+                 caller_work_s: float = 0.0) -> dict:
+    """The FalconDevice I/O thread on the pty double for ``seconds`` while a caller reads and commands at ~1 kHz.
+
+    ``caller_work_s`` of pure-Python computation per caller period stands for
+    a control step holding the GIL. The classes are parameters so that an
+    older version of the driver or the double can be measured side by side.
+    Returns the achieved cycle rate (the nominal is 1 kHz), overruns (cycles
+    that ended more than one period late), skipped deadlines, resends, the
+    caller's own rate and the load average.
+    """
+    dbl = double_cls(wire=wire_cls(firmware_loaded=True, modem_lines_observable=False, latency_s=LATENCY_S))
+    dev = device_cls(transport="serial", serial_port=dbl.slave_path, skip_firmware=True, probe_cycles=5,
+                     disconnect_timeout_s=1.0)
+    try:
+        dev.open()
+        dev.activate()
+        c0 = dict(dev.stats)
+        n_caller = 0
+        t0 = time.perf_counter()
+        while time.perf_counter() - t0 < seconds:
+            dev.read()
+            dev.command_force([0.5, 0.0, 0.0])
+            if caller_work_s > 0:
+                t_end = time.perf_counter() + caller_work_s
+                while time.perf_counter() < t_end:
+                    pass
+            n_caller += 1
+            time.sleep(0.001)
+        elapsed = time.perf_counter() - t0
+        c1 = dict(dev.stats)
+    finally:
+        dev.close()
+        dbl.disconnect()
+    return {
+        "seconds": round(elapsed, 3),
+        "switch_interval_s": sys.getswitchinterval(),
+        "rate_hz": round((c1["cycles"] - c0["cycles"]) / elapsed, 1),
+        "overruns": c1["overruns"] - c0["overruns"],
+        "skipped_deadlines": c1.get("skipped_deadlines", 0) - c0.get("skipped_deadlines", 0),
+        "resends": c1["resends"] - c0["resends"],
+        "caller_rate_hz": round(n_caller / elapsed, 1),
+        "loadavg_1min": os.getloadavg()[0],
+    }
+
+
 def run(quick: bool) -> dict:
     n_cpu = 2000 if quick else 20000
     n_io = 300 if quick else 3000
@@ -107,30 +160,25 @@ def run(quick: bool) -> dict:
         result["usb_fake_rtt_us"] = _stats_us(_rtt(u, n_io))
     finally:
         u.close()
-    dbl = PtyFalcon(wire=FalconWire(firmware_loaded=True, modem_lines_observable=False, latency_s=0.0005))
-    dev = FalconDevice(transport="serial", serial_port=dbl.slave_path, skip_firmware=True, probe_cycles=5,
-                       disconnect_timeout_s=1.0)
+    dbl = PtyFalcon(wire=FalconWire(firmware_loaded=True, modem_lines_observable=False, latency_s=LATENCY_S))
+    t = SerialTransport(dbl.slave_path)
     try:
-        dev.open()
-        dev.activate()
-        seconds = 1.0 if quick else 5.0
-        c0 = dict(dev.stats)
-        t0 = time.perf_counter()
-        while time.perf_counter() - t0 < seconds:
-            dev.read()
-            dev.command_force([0.5, 0.0, 0.0])
-            time.sleep(0.001)
-        elapsed = time.perf_counter() - t0
-        c1 = dict(dev.stats)
-        result["device_cycle"] = {
-            "seconds": round(elapsed, 3),
-            "rate_hz": round((c1["cycles"] - c0["cycles"]) / elapsed, 1),
-            "overruns": c1["overruns"] - c0["overruns"],
-            "resends": c1["resends"] - c0["resends"],
-        }
+        P.enter_normal_mode(t)
+        time.sleep(0.05)
+        _rtt(t, 20)
+        result["pty_rtt_latency_500us_us"] = _stats_us(_rtt(t, n_io))
     finally:
-        dev.close()
+        t.close()
         dbl.disconnect()
+
+    seconds = 1.0 if quick else 5.0
+    result["device_cycle"] = device_cycle(seconds)
+    previous = sys.getswitchinterval()
+    sys.setswitchinterval(DAEMON_SWITCH_INTERVAL_S)
+    try:
+        result["device_cycle_switch_1e-4"] = device_cycle(seconds)
+    finally:
+        sys.setswitchinterval(previous)
     result["notes"] = ("The cycle is interpreter-bound: kinematics run on Python floats (numpy per-call overhead "
                        "on 3-vectors was 3x slower); FK needs 1-3 Newton iterations from the previous solution. "
                        "The pty round trip is two thread wake-ups, two syscalls each way and the double's "

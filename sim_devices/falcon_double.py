@@ -52,6 +52,12 @@ import usb.core
 
 from ..drivers.falcon import kinematics as K
 from ..drivers.falcon import protocol as P
+from ..drivers.falcon.timing import set_thread_timer_slack, wait_until_ns
+
+REPLY_SPIN_S = 0.0002
+"""The front ends sleep to this long before a reply is due, then poll the clock
+(:func:`~hapbridge.drivers.falcon.timing.wait_until_ns`): ``time.sleep`` alone is ~0.1 ms late at
+the median and ~0.2 ms at p99 on this machine kind, which would add to every emulated latency."""
 
 # --- physics ---------------------------------------------------------------------------
 
@@ -100,16 +106,22 @@ class FalconPlant:
         self.end_stops = 0
 
     def motor_force_n(self, p: np.ndarray) -> np.ndarray:
-        """Cartesian force of the motors at ``p`` (kinematic frame): ``F = J^-T tau``."""
-        tau = K.motor_commands_to_torque(self.commands)
-        return np.linalg.solve(K.jacobian(p).T, tau)
+        """Cartesian force of the motors at ``p`` (kinematic frame): ``F = J^-T tau`` (N, shape (3,)).
+
+        Raises :class:`~hapbridge.drivers.falcon.kinematics.KinematicsError`
+        out of reach or at an exact singularity.
+        """
+        return K.torque_to_force(p, K.motor_commands_to_torque(self.commands))
 
     def advance(self, dt_s: float) -> None:
         """Integrate ``dt_s`` of time with the current motor commands held.
 
         The motor force is evaluated once at the start of the interval (the
         motor currents are held between packets, and J changes little in a
-        period); the hand, limit and friction forces every sub-step.
+        period); the hand, limit and friction forces every sub-step. Plain
+        floats, not numpy: on 3-vectors numpy's per-call overhead made one
+        1 ms step ~3x slower, and the double shares the interpreter (and the
+        GIL) with the driver under test.
         """
         if dt_s <= 0.0:
             return
@@ -118,35 +130,47 @@ class FalconPlant:
             dt_s = self.MAX_STEP_S
         n = max(1, int(math.ceil(dt_s / self.h)))
         h = dt_s / n
-        p, v = self.p, self.v
+        px, py, pz = (float(c) for c in self.p)
+        vx, vy, vz = (float(c) for c in self.v)
         try:
-            f_motor = self.motor_force_n(p)
-        except (K.KinematicsError, np.linalg.LinAlgError):
-            f_motor = np.zeros(3)
+            fmx, fmy, fmz = (float(f) for f in self.motor_force_n(self.p))
+        except K.KinematicsError:
+            fmx = fmy = fmz = 0.0
         # near a singular pose J^-T amplifies torque without bound; the real
         # motors saturate, so the Cartesian motor force is capped
-        fm = float(np.sqrt(f_motor @ f_motor))
-        if fm > self.MAX_MOTOR_FORCE_N:
-            f_motor = f_motor * (self.MAX_MOTOR_FORCE_N / fm)
-        f_motor = f_motor + self.external_force_n
+        fm = math.sqrt(fmx * fmx + fmy * fmy + fmz * fmz)
+        if not math.isfinite(fm):
+            fmx = fmy = fmz = 0.0
+        elif fm > self.MAX_MOTOR_FORCE_N:
+            scale = self.MAX_MOTOR_FORCE_N / fm
+            fmx, fmy, fmz = fmx * scale, fmy * scale, fmz * scale
+        ext = self.external_force_n
+        fmx, fmy, fmz = fmx + float(ext[0]), fmy + float(ext[1]), fmz + float(ext[2])
         c = self.friction + self.b_hand
-        k, k_lim, r, rest, inv_m = self.k_hand, self.k_limit, self.radius, self.rest_k, 1.0 / self.mass_kg
+        k, k_lim, r = self.k_hand, self.k_limit, self.radius
+        rx, ry, rz = (float(v) for v in self.rest_k)
+        hm = h / self.mass_kg
         for _ in range(n):
-            d = p - rest
-            f = f_motor - k * d - c * v
-            dist = math.sqrt(float(d @ d))
+            dx, dy, dz = px - rx, py - ry, pz - rz
+            fx = fmx - k * dx - c * vx
+            fy = fmy - k * dy - c * vy
+            fz = fmz - k * dz - c * vz
+            dist = math.sqrt(dx * dx + dy * dy + dz * dz)
             if dist > r:
-                f = f - (k_lim * (dist - r) / dist) * d
-            v = v + (h * inv_m) * f
-            p = p + h * v
+                s = k_lim * (dist - r) / dist
+                fx, fy, fz = fx - s * dx, fy - s * dy, fz - s * dz
+            vx, vy, vz = vx + hm * fx, vy + hm * fy, vz + hm * fz
+            px, py, pz = px + h * vx, py + h * vy, pz + h * vz
+        p_new = np.array([px, py, pz])
         try:
-            K.inverse_kinematics(p)
+            K.inverse_kinematics(p_new)
         except K.KinematicsError:
             # the mechanism's end stop: the grip cannot leave the reachable set
             self.end_stops += 1
             self.v = np.zeros(3)
             return
-        self.p, self.v = p, v
+        self.p = p_new
+        self.v = np.array([vx, vy, vz])
 
     @property
     def position_m(self) -> np.ndarray:
@@ -185,7 +209,9 @@ class FalconWire:
     modem_lines_observable : bool
         Gate the handshakes on DTR/RTS (USB); a pty cannot carry them.
     latency_s : float
-        Delay from a command packet to its reply.
+        Delay from a command packet to its reply (s). The front ends count it
+        from the moment they notice the packet, so the physics step runs
+        inside it, and wait for it precisely (:data:`REPLY_SPIN_S`).
     fail_handshakes : int
         The first N handshake-1 attempts get no answer (flaky first load).
     echo_mismatches : int
@@ -381,13 +407,23 @@ class PtyFalcon:
 
     ``disconnect()`` closes the master (the host then sees EIO), like pulling
     the cable out of a USB-serial adapter.
+
+    Parameters
+    ----------
+    wire : FalconWire, optional
+        Default: a new one from ``wire_options``, without modem-line gates.
+    spin_s : float
+        Polling window before a reply is due (:data:`REPLY_SPIN_S`). Each reply
+        leaves ``latency_s`` after the serving thread noticed the packet; the
+        physics step runs inside that time.
     """
 
-    def __init__(self, wire: FalconWire | None = None, **wire_options) -> None:
+    def __init__(self, wire: FalconWire | None = None, spin_s: float = REPLY_SPIN_S, **wire_options) -> None:
         if wire is None:
             wire_options.setdefault("modem_lines_observable", False)
             wire = FalconWire(**wire_options)
         self.wire = wire
+        self.spin_ns = int(round(spin_s * 1e9))
         self._master, slave = pty.openpty()
         tty.setraw(self._master)
         tty.setraw(slave)
@@ -400,12 +436,14 @@ class PtyFalcon:
         self._thread.start()
 
     def _serve(self) -> None:
+        set_thread_timer_slack(1)
         last_baud = -1.0
         while not self._stop.is_set():
             try:
                 ready, _, _ = select.select([self._master], [], [], 0.02)
             except (OSError, ValueError):
                 return
+            t_rx_ns = time.perf_counter_ns()  # the latency counts from here, physics included
             baud = _pty_baud(self._master)
             if baud != last_baud:
                 last_baud = baud
@@ -426,7 +464,7 @@ class PtyFalcon:
                 return
             for delay_s, reply in replies:
                 if delay_s > 0:
-                    time.sleep(delay_s)
+                    wait_until_ns(t_rx_ns + int(delay_s * 1e9), self.spin_ns)
                 try:
                     os.write(self._master, reply)
                 except OSError:
@@ -472,18 +510,21 @@ class FakeFtdiBackend(usb.backend.IBackend):
         Pretend ``ftdi_sio`` holds interface 0.
     permission_denied : bool
         ``open_device`` fails with EACCES (no udev rule).
+    spin_s : float
+        Polling window before a reply's release time (:data:`REPLY_SPIN_S`).
     """
 
     STATUS = bytes([0x31, 0x60])
 
     def __init__(self, wire: FalconWire | None = None, kernel_driver_active: bool = False,
-                 permission_denied: bool = False, **wire_options) -> None:
+                 permission_denied: bool = False, spin_s: float = REPLY_SPIN_S, **wire_options) -> None:
         self.wire = wire or FalconWire(**wire_options)
+        self.spin_ns = int(round(spin_s * 1e9))
         self.kernel_driver_active = kernel_driver_active
         self.permission_denied = permission_denied
         self.connected = True
         self._rx = bytearray()  # device -> host, payload only
-        self._pending: list[tuple[float, bytes]] = []  # (release time, bytes)
+        self._pending: list[tuple[int, bytes]] = []  # (release time, perf_counter ns; bytes)
         self._cv = threading.Condition()
         self.latency_ms = 16
         self.ctrl_log: list[tuple[int, int, int]] = []
@@ -613,11 +654,11 @@ class FakeFtdiBackend(usb.backend.IBackend):
                 if self._pending or self._rx:
                     # the host wrote again before collecting the last reply
                     self.writes_while_reply_pending += 1
+        t_rx_ns = time.perf_counter_ns()  # the latency counts from here, physics included
         replies = self.wire.on_bytes(payload)
-        now = time.monotonic()
         with self._cv:
             for delay_s, reply in replies:
-                self._pending.append((now + delay_s, reply))
+                self._pending.append((t_rx_ns + int(delay_s * 1e9), reply))
             self._cv.notify_all()
         return len(payload)
 
@@ -625,22 +666,28 @@ class FakeFtdiBackend(usb.backend.IBackend):
         if ep != P.EP_IN:
             raise self._usb_error(errno.EPIPE, "Pipe error (wrong endpoint)")
         room = len(buff) - len(self.STATUS)
-        start = time.monotonic()
+        clock = time.perf_counter_ns
+        start = clock()
         # the chip answers when it has data, else after its latency timer, with status bytes only
-        wait_s = min(self.latency_ms / 1000.0, timeout / 1000.0)
-        with self._cv:
-            while True:
+        wait_ns = int(min(self.latency_ms, timeout) * 1_000_000)
+        end = start + wait_ns
+        while True:
+            with self._cv:
                 self._check()
-                now = time.monotonic()
+                now = clock()
                 while self._pending and self._pending[0][0] <= now:
                     self._rx += self._pending.pop(0)[1]
-                if self._rx or now - start >= wait_s:
+                if self._rx or now >= end:
+                    payload = bytes(self._rx[:room])
+                    del self._rx[:room]
                     break
-                nxt = self._pending[0][0] - now if self._pending else wait_s
-                self._cv.wait(max(0.0001, min(nxt, wait_s - (now - start))))
-            payload = bytes(self._rx[:room])
-            del self._rx[:room]
-        if not payload and timeout / 1000.0 <= wait_s and time.monotonic() - start >= timeout / 1000.0:
+                target = min(self._pending[0][0], end) if self._pending else end
+                if target - now > self.spin_ns:
+                    # a write or a disconnect wakes this early
+                    self._cv.wait((target - now - self.spin_ns) * 1e-9)
+                    continue
+            wait_until_ns(target, self.spin_ns, clock)  # the last stretch outside the lock, precisely
+        if not payload and timeout <= min(self.latency_ms, timeout) and clock() - start >= timeout * 1_000_000:
             raise usb.core.USBTimeoutError("Operation timed out", error_code=None, errno=errno.ETIMEDOUT)
         frame = self.STATUS + payload
         buff[:len(frame)] = array.array("B", frame)

@@ -59,6 +59,7 @@ from ..errors import (
 )
 from . import kinematics as K
 from . import protocol as P
+from .timing import set_thread_timer_slack, wait_until_ns
 
 FALCON_SPEC = DeviceSpec(
     model="Novint Falcon", manufacturer="Novint Technologies", sensed_dof=3, actuated_dof=3,
@@ -66,6 +67,9 @@ FALCON_SPEC = DeviceSpec(
     nominal_rate_hz=1000.0,
 )
 """CHAI3D's figures for the Falcon (cHapticDeviceInfo)."""
+
+PACING_SPIN_S = 0.0001
+"""Default polling window before each packet deadline (s); see :mod:`.timing`."""
 
 
 def lowpass_alpha(dt_s: float, cutoff_hz: float) -> float:
@@ -112,6 +116,10 @@ class FalconDevice(HapticDevice):
         I/O cycle rate (the Falcon runs at 1 kHz).
     reply_timeout_s : float
         Wait for one reply before resending.
+    pacing_spin_s : float
+        The I/O thread sleeps to this long before each packet's deadline, then
+        polls the clock (releasing the GIL between polls); 0 sleeps the whole
+        way. Must be below one period.
     disconnect_timeout_s : float
         No valid reply for this long -> :class:`DeviceDisconnectedError`.
     velocity_cutoff_hz : float
@@ -143,6 +151,7 @@ class FalconDevice(HapticDevice):
         detach_kernel_driver: bool = False,
         rate_hz: float = 1000.0,
         reply_timeout_s: float = 0.02,
+        pacing_spin_s: float = PACING_SPIN_S,
         disconnect_timeout_s: float = 0.1,
         velocity_cutoff_hz: float = 50.0,
         motor_command_limit: int = K.MOTOR_COMMAND_LIMIT,
@@ -165,6 +174,9 @@ class FalconDevice(HapticDevice):
         for key in ("firmware_attempts", "probe_cycles"):
             _positive(key, locals()[key], integer=True)
         _positive("usb_index", usb_index, integer=True, allow_zero=True)
+        _positive("pacing_spin_s", pacing_spin_s, allow_zero=True)
+        if pacing_spin_s * rate_hz >= 1.0:
+            raise ConfigError("device.pacing_spin_s", pacing_spin_s, f"must be below one period (1/rate_hz = {1.0 / rate_hz} s)")
         if isinstance(motor_command_limit, bool) or not isinstance(motor_command_limit, int) or not 1 <= motor_command_limit <= K.INT16_MAX:
             raise ConfigError("device.motor_command_limit", motor_command_limit, f"must be an integer in 1..{K.INT16_MAX}")
         if max_force_n > FALCON_SPEC.max_force_n:
@@ -194,6 +206,7 @@ class FalconDevice(HapticDevice):
         self.detach_kernel_driver = detach_kernel_driver
         self.period_s = 1.0 / float(rate_hz)
         self.reply_timeout_s = float(reply_timeout_s)
+        self.pacing_spin_s = float(pacing_spin_s)
         self.disconnect_timeout_s = float(disconnect_timeout_s)
         self.velocity_cutoff_hz = float(velocity_cutoff_hz)
         self.motor_command_limit = motor_command_limit
@@ -224,8 +237,8 @@ class FalconDevice(HapticDevice):
         self._fk_failed = False
         self._io_error: DeviceIOError | None = None
         self._commands = np.zeros(3, dtype=np.int64)
-        self.stats = {"cycles": 0, "resends": 0, "overruns": 0, "fk_failures": 0, "force_clamps": 0,
-                      "malformed": 0, "garbage_bytes": 0}
+        self.stats = {"cycles": 0, "resends": 0, "overruns": 0, "skipped_deadlines": 0, "fk_failures": 0,
+                      "force_clamps": 0, "malformed": 0, "garbage_bytes": 0}
 
     @property
     def homed(self) -> bool:
@@ -380,10 +393,26 @@ class FalconDevice(HapticDevice):
     # --- the I/O thread -------------------------------------------------------------------------
 
     def _io_loop(self) -> None:
+        """The keep-alive cycle: one packet per absolute deadline, exactly one in flight.
+
+        Cycle ``k`` writes at ``t0 + k * period`` (never "now + period", so
+        wake-up lateness does not accumulate into a lower rate). A cycle that
+        ends less than one period late starts the next one at once (catch-up);
+        one that ends more than a period late is an overrun and the missed
+        deadlines are skipped, never sent in a burst (the same rule as
+        :mod:`hapbridge.bridge.rt_loop`). The waits release the GIL: the
+        reply wait blocks in ``select``/the USB read, the pacing wait sleeps
+        with 1 ns timer slack and polls the last ``pacing_spin_s`` with
+        ``time.sleep(0)`` (:mod:`.timing`).
+        """
+        set_thread_timer_slack(1)
         t = self._transport
         assembler = P.PacketAssembler()
-        period_ns = int(self.period_s * 1e9)
-        next_ns = time.perf_counter_ns()
+        period_ns = int(round(self.period_s * 1e9))
+        spin_ns = int(round(self.pacing_spin_s * 1e9))
+        reply_timeout_ns = int(round(self.reply_timeout_s * 1e9))
+        clock = time.perf_counter_ns
+        deadline_ns = clock()
         last_good = time.monotonic()
         limit = self.motor_command_limit
         cutoff = self.velocity_cutoff_hz
@@ -408,17 +437,18 @@ class FalconDevice(HapticDevice):
             try:
                 t.write(P.encode_command(commands, leds, homing))
                 reply = None
-                deadline = time.monotonic() + self.reply_timeout_s
+                reply_deadline_ns = clock() + reply_timeout_ns
                 while reply is None:
-                    left = deadline - time.monotonic()
-                    if left <= 0:
+                    left_ns = reply_deadline_ns - clock()
+                    if left_ns <= 0:
                         break
-                    pkts = assembler.feed(t.read(64, left))
+                    pkts = assembler.feed(t.read(64, left_ns * 1e-9))
                     if pkts:
                         reply = pkts[-1]
             except DeviceIOError as exc:
                 self._fail(exc)
                 return
+            t_reply_ns = clock()
             stats["cycles"] += 1
             stats["malformed"] = assembler.malformed
             stats["garbage_bytes"] = assembler.garbage_bytes
@@ -429,17 +459,19 @@ class FalconDevice(HapticDevice):
                     self._fail(DeviceDisconnectedError(
                         f"the Falcon sent no valid packet for {self.disconnect_timeout_s} s (stalled or unplugged)"))
                     return
-                continue
-            last_good = time.monotonic()
-            self._update(reply, time.perf_counter_ns(), np.array(commands, dtype=np.int64), cutoff)
-            next_ns += period_ns
-            now = time.perf_counter_ns()
-            if next_ns > now:
-                time.sleep((next_ns - now) * 1e-9)
             else:
-                if now - next_ns > period_ns:
-                    stats["overruns"] += 1
-                next_ns = now
+                last_good = time.monotonic()
+                self._update(reply, t_reply_ns, np.array(commands, dtype=np.int64), cutoff)
+            deadline_ns += period_ns
+            late_ns = clock() - deadline_ns
+            if late_ns > period_ns:
+                # more than a whole period behind: skip the missed deadlines
+                missed = late_ns // period_ns
+                stats["overruns"] += 1
+                stats["skipped_deadlines"] += int(missed)
+                deadline_ns += missed * period_ns
+            if late_ns < 0:
+                wait_until_ns(deadline_ns, spin_ns, clock)
 
     def _update(self, pkt: P.DevicePacket, t_ns: int, commands: np.ndarray, cutoff_hz: float) -> None:
         theta = K.encoders_to_angles(pkt.encoders)

@@ -280,6 +280,26 @@ def jacobian(position_m) -> np.ndarray:
     return j
 
 
+def torque_to_force(position_m, torque_nm) -> np.ndarray:
+    """Cartesian force (N, shape (3,)) that motor torques ``torque_nm`` (shape (3,)) exert at ``position_m``.
+
+    ``F = J^-T tau``; since ``J = J_inv^-1``, ``J^-T = J_inv^T`` and no solve
+    is needed (the inverse of :func:`force_to_motor_commands`' ``tau = J^T F``).
+
+    Raises
+    ------
+    KinematicsError
+        Out of reach, or exactly singular.
+    """
+    x, y, z = _xyz(position_m)
+    t = [float(v) for v in np.asarray(torque_nm, dtype=float).reshape(3)]
+    try:
+        rows = _jinv_rows(*_legs(x, y, z))
+    except ZeroDivisionError:
+        raise KinematicsError(f"singular configuration at {[x, y, z]} m") from None
+    return np.array([rows[0][j] * t[0] + rows[1][j] * t[1] + rows[2][j] * t[2] for j in range(3)])
+
+
 @dataclass(frozen=True, slots=True)
 class FKResult:
     """Outcome of :func:`forward_kinematics`.
@@ -453,4 +473,5 @@ __all__ = [
     "jacobian_inverse",
     "leg_angles",
     "motor_commands_to_torque",
+    "torque_to_force",
 ]
