@@ -592,35 +592,94 @@ def _summarize(sc: TdpcScenario, res: SimResult) -> dict[str, Any]:
 # --- outputs -------------------------------------------------------------------
 
 
+PLOT_POINTS = 5000     # plotted points per line at most (a 9-inch, 90-dpi axis is ~700 px wide)
+
+
+def decimate_minmax(t: np.ndarray, y: np.ndarray, max_points: int = PLOT_POINTS) -> tuple[np.ndarray, np.ndarray]:
+    """Thin a line for plotting, keeping each bucket's extremes.
+
+    The samples are cut into ``max_points // 2`` consecutive buckets; each
+    keeps its smallest and its largest sample in time order (and the first and
+    last samples are kept), so peaks, spikes and chatter show as in the full
+    series, which a plain stride could skip.
+
+    Parameters
+    ----------
+    t, y : ndarray, shape (n,)
+        Finite samples.
+    max_points : int
+
+    Returns
+    -------
+    t, y : ndarray, shape (<= max_points + 2,)
+    """
+    n = len(y)
+    if n <= max_points:
+        return t, y
+    per = -(-n // (max_points // 2))             # samples per bucket (ceil)
+    full = n // per * per
+    yb = y[:full].reshape(-1, per)
+    base = np.arange(yb.shape[0]) * per
+    parts = [base + yb.argmin(axis=1), base + yb.argmax(axis=1), np.array([0, n - 1])]
+    if full < n:
+        parts.append(np.array([full + int(np.argmin(y[full:])), full + int(np.argmax(y[full:]))]))
+    idx = np.unique(np.concatenate(parts))
+    return t[idx], y[idx]
+
+
 def _finite_plot(ax, t, y, label=None, **kw):
-    """Plot only finite samples; return how many were left out."""
+    """Plot the finite samples (min/max-decimated); return how many were left out."""
     ok = np.isfinite(y)
-    stride = max(1, len(t) // 6000)
-    ax.plot(t[::stride][ok[::stride]], y[::stride][ok[::stride]], label=label, **kw)
-    return int((~ok).sum())
+    n_bad = int(y.size - np.count_nonzero(ok))
+    if n_bad:
+        t, y = t[ok], y[ok]
+    ax.plot(*decimate_minmax(t, y), label=label, **kw)
+    return n_bad
+
+
+class _Figures:
+    """Figures drawn on the Agg canvas directly (no pyplot state, no GUI backend)."""
+
+    def __init__(self, out_dir: Path) -> None:
+        from matplotlib.backends.backend_agg import FigureCanvasAgg
+        from matplotlib.figure import Figure
+
+        self._figure, self._canvas = Figure, FigureCanvasAgg
+        self.out_dir = out_dir
+        self.files: list[str] = []
+
+    def subplots(self, nrows: int = 1, ncols: int = 1, *, figsize, **kw):
+        fig = self._figure(figsize=figsize)
+        self._canvas(fig)
+        return fig, fig.subplots(nrows, ncols, **kw)
+
+    def finish(self, fig, name: str, dropped: int, *, left_in: float = 0.85, wspace: float = 0.3) -> None:
+        """Fixed margins (inches: room for the tick labels, axis labels and the
+        title) instead of ``tight_layout``, which measured every tick label in
+        an extra layout pass (a third of the drawing time)."""
+        if dropped:
+            fig.text(0.01, 0.01, f"{dropped} non-finite samples not drawn", color="red")
+        w_in, h_in = fig.get_size_inches()
+        fig.subplots_adjust(left=left_in / w_in, right=1.0 - 0.15 / w_in, bottom=0.55 / h_in,
+                            top=1.0 - 0.35 / h_in, hspace=0.12,
+                            wspace=wspace)
+        fig.savefig(self.out_dir / name, dpi=90)
+        self.files.append(name)
 
 
 def write_figures(out_dir: Path, sc: TdpcScenario, res: SimResult) -> list[str]:
-    """PNG figures like the thesis' figures 3.5-3.16, 3.30-3.38. Returns the file names."""
-    import matplotlib
+    """PNG figures like the thesis' figures 3.5-3.16, 3.30-3.38. Returns the file names.
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    Every line is drawn from at most :data:`PLOT_POINTS` samples
+    (:func:`decimate_minmax`); matplotlib is imported only here.
+    """
+    figs = _Figures(out_dir)
     s, t = res.signals, res.t_s
     x_w = sc.wall_position_m()
-    files = []
-
-    def finish(fig, name, dropped):
-        if dropped:
-            fig.text(0.01, 0.01, f"{dropped} non-finite samples not drawn", color="red")
-        fig.tight_layout()
-        fig.savefig(out_dir / name, dpi=90)
-        plt.close(fig)
-        files.append(name)
+    finish = figs.finish
 
     title = f"{sc.title or 'TDPC'} [{sc.controller}]"
-    fig, axes = plt.subplots(2, 1, figsize=(9, 6), sharex=True)
+    fig, axes = figs.subplots(2, 1, figsize=(9, 6), sharex=True)
     dropped = 0
     for i in range(sc.n_m):
         dropped += _finite_plot(axes[0], t, s["x_m"][i], f"x_m{i + 1}")
@@ -640,7 +699,7 @@ def write_figures(out_dir: Path, sc: TdpcScenario, res: SimResult) -> list[str]:
     axes[1].legend(fontsize=7, ncol=3)
     finish(fig, "positions.png", dropped)
 
-    fig, axes = plt.subplots(2, 1, figsize=(9, 6), sharex=True)
+    fig, axes = figs.subplots(2, 1, figsize=(9, 6), sharex=True)
     dropped = 0
     for i in range(sc.n_m):
         dropped += _finite_plot(axes[0], t, s["f_mc"][i], f"f_mc{i + 1}")
@@ -656,7 +715,7 @@ def write_figures(out_dir: Path, sc: TdpcScenario, res: SimResult) -> list[str]:
     finish(fig, "forces.png", dropped)
 
     n_ports = sc.n_m + sc.n_s
-    fig, axes = plt.subplots(n_ports, 2, figsize=(10, 1.9 * n_ports + 1), sharex=True, squeeze=False)
+    fig, axes = figs.subplots(n_ports, 2, figsize=(10, 1.9 * n_ports + 1), sharex=True, squeeze=False)
     dropped = 0
     rows = [("master", i, s["p_obs_m"][i], s["diss_m"][i]) for i in range(sc.n_m)]
     rows += [("slave", j, s["p_obs_s"][j], s["diss_s"][j]) for j in range(sc.n_s)]
@@ -670,9 +729,9 @@ def write_figures(out_dir: Path, sc: TdpcScenario, res: SimResult) -> list[str]:
     axes[0, 1].set_title("PC dissipation (cumulative)")
     axes[-1, 0].set_xlabel("t (s)")
     axes[-1, 1].set_xlabel("t (s)")
-    finish(fig, "observers.png", dropped)
+    finish(fig, "observers.png", dropped, left_in=1.0)
 
-    fig, ax = plt.subplots(figsize=(9, 3.5))
+    fig, ax = figs.subplots(figsize=(9, 3.5))
     dropped = 0
     for j in range(sc.n_s):
         dropped += _finite_plot(ax, t, s["f_e"][j], f"f_e{j + 1}")
@@ -682,7 +741,7 @@ def write_figures(out_dir: Path, sc: TdpcScenario, res: SimResult) -> list[str]:
     ax.legend(fontsize=7)
     finish(fig, "contact.png", dropped)
 
-    fig, axes = plt.subplots(2, 1, figsize=(9, 5), sharex=True)
+    fig, axes = figs.subplots(2, 1, figsize=(9, 5), sharex=True)
     dropped = _finite_plot(axes[0], t, s["energy_j"], "E(t)")
     axes[0].axhline(0.0, color="k", lw=0.5)
     axes[0].set_ylabel("channel energy (J)")
@@ -693,7 +752,7 @@ def write_figures(out_dir: Path, sc: TdpcScenario, res: SimResult) -> list[str]:
     axes[1].set_xlabel("t (s)")
     axes[1].legend(fontsize=7)
     finish(fig, "energy.png", dropped)
-    return files
+    return figs.files
 
 
 def write_rrd(path: Path, sc: TdpcScenario, res: SimResult) -> None:

@@ -51,3 +51,26 @@ def test_plant_matches_device(horizon):
     assert x_dev[:, 1].max() > 0.04 + 1e-4          # the wall was touched, so both paths ran
     assert 0 < plant.substep_loops < 2 * steps
     assert plant.contact_force(1) >= 0.0 and plant.contact_force(0) == 0.0
+
+
+def test_equal_operators_share_a_reference_and_step_alone_alike():
+    """Equal operators (one precomputed reference term) and a different one, in
+    one plant, move exactly as each does in a plant of its own."""
+    dt, n_sub, steps = 0.001, 10, 500
+
+    def ops():
+        return [SpringDamperOperator(75.0, 50.0, Sine(1.0, 1.0)), SpringDamperOperator(75.0, 50.0, Sine(1.0, 1.0)),
+                SpringDamperOperator(75.0, 50.0, Sine(0.5, 2.0)), SpringDamperOperator(30.0, 50.0, Sine(1.0, 1.0))]
+
+    masses = [0.1, 0.1, 0.1, 0.1]
+    both = PointMassPlant(masses, ops(), dt, n_sub, horizon_steps=steps)
+    assert both._ref[0] is both._ref[1]                      # shared, not recomputed
+    assert both._ref[2] is not both._ref[0] and both._ref[3] is not both._ref[0]
+    alone = [PointMassPlant([m], [e], dt, n_sub, horizon_steps=steps) for m, e in zip(masses, ops())]
+    for k in range(steps):
+        u = [0.3 * np.sin(0.01 * k + i) for i in range(4)]
+        both.step(u)
+        for i, p in enumerate(alone):
+            p.step([u[i]])
+        assert both.x == [p.x[0] for p in alone] and both.v == [p.v[0] for p in alone]
+    assert both.x[0] != both.x[2] != both.x[3]                # the references really differ

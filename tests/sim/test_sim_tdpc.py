@@ -295,3 +295,95 @@ def test_out_dir_that_cannot_be_created_is_exit_2(tmp_path, capsys):
     blocker.write_text("x")
     rc = cli.main(["sim", str(SCENARIOS / "table3_2_case1.toml"), "--out", str(blocker / "sub"), "--duration", "0.1"])
     assert rc == 2 and "--out" in capsys.readouterr().err
+
+
+# --- recording and outputs --------------------------------------------------------
+
+
+@pytest.mark.parametrize("controller", ["tdpc-switching", "tdpc-conventional", "none"])
+def test_recorded_signals_equal_a_plain_step_by_step_replay(controller):
+    """simulate() records (or derives) exactly what the channel and the plant
+    held at every step: replay the same loop naively and compare bit for bit."""
+    from hapbridge.bridge.delay import delay_lookup_indices
+
+    sc = sim_tdpc.load_scenario(_data("table3_4_case2"), overrides={"duration_s": 1.2, "controller": controller})
+    res = sim_tdpc.simulate(sc)
+    n_m, n_s, dt, steps = sc.n_m, sc.n_s, sc.dt_s, sc.steps
+    t = np.arange(steps) * dt
+    walls = [Wall(0.04, 30000.0, 0.0) for _ in range(n_s)]
+    plant = PointMassPlant(list(sc.mass_m) + list(sc.mass_s), list(sc.operators) + walls, dt, sc.substeps,
+                           friction_ns_per_m=list(sc.friction_m) + list(sc.friction_s),
+                           x0_m=list(sc.x0_m) + list(sc.x0_s), horizon_steps=steps)
+    ch = tdpc.Channel(sc.alpha_v, sc.alpha_f, sc.b_m, sc.b_s, eps=sc.eps, mode=sim_tdpc.CONTROLLERS[controller],
+                      p_n_per_m=sc.kp, d_ns_per_m=sc.kd, vectorised=False)
+    fi, fw = delay_lookup_indices(t, sc.delay_fwd.values(t), dt)
+    bi, bw = delay_lookup_indices(t, sc.delay_bwd.values(t), dt)
+    keys = ("f_mc", "f_pc", "p_obs_m", "active_m", "f_s", "v_sc", "v_pc", "x_cmd", "p_obs_s", "active_s")
+    rec = {k: [] for k in keys + ("x", "v", "energy_j")}
+    h_vm, h_fs = [], []
+    for k in range(steps):
+        x, v = list(plant.x), list(plant.v)
+        if k:
+            # x(t - T) between the samples i0 and i0 + 1 (w > 0 only when i0 + 1 < k)
+            vd = [h_vm[fi[k]][i] + fw[k] * (h_vm[fi[k] + 1][i] - h_vm[fi[k]][i]) if fw[k] else h_vm[fi[k]][i]
+                  for i in range(n_m)]
+            fd = [h_fs[bi[k]][j] + bw[k] * (h_fs[bi[k] + 1][j] - h_fs[bi[k]][j]) if bw[k] else h_fs[bi[k]][j]
+                  for j in range(n_s)]
+        else:
+            vd, fd = [0.0] * n_m, [0.0] * n_s
+        f_m, f_s = ch.step(v[:n_m], fd, x[n_m:], v[n_m:], vd, dt)
+        h_vm.append(v[:n_m])
+        h_fs.append(list(f_s))
+        for key in keys:
+            rec[key].append([float(a) for a in getattr(ch, key)])
+        rec["x"].append(x)
+        rec["v"].append(v)
+        rec["energy_j"].append(ch.energy_j)
+        plant.step([-f for f in f_m] + list(f_s))
+    for key in keys:
+        np.testing.assert_array_equal(res.signals[key], np.array(rec[key]).T, err_msg=key)
+    x, v = np.array(rec["x"]).T, np.array(rec["v"]).T
+    np.testing.assert_array_equal(res.signals["x_m"], x[:n_m])
+    np.testing.assert_array_equal(res.signals["x_s"], x[n_m:])
+    np.testing.assert_array_equal(res.signals["v_m"], v[:n_m])
+    np.testing.assert_array_equal(res.signals["v_s"], v[n_m:])
+    np.testing.assert_array_equal(res.signals["energy_j"], rec["energy_j"])
+    if controller == "none":
+        assert not res.signals["active_m"].any() and not res.signals["active_s"].any()
+    else:
+        assert res.signals["active_m"].any() and res.signals["active_s"].any()
+
+
+def test_decimate_minmax_keeps_extremes_order_and_short_series():
+    rng = np.random.default_rng(3)
+    t = np.arange(20001) * 0.001
+    y = np.sin(t) + 0.01 * rng.normal(size=t.size)
+    y[7777] = 5.0            # a one-sample spike a stride would miss
+    y[12345] = -4.0
+    td, yd = sim_tdpc.decimate_minmax(t, y, 5000)
+    assert len(td) <= 5002 and len(td) == len(yd)
+    assert np.all(np.diff(td) > 0)                          # time order, no duplicates
+    assert yd.max() == 5.0 and yd.min() == -4.0
+    assert td[0] == t[0] and td[-1] == t[-1]
+    idx = np.searchsorted(t, td)
+    np.testing.assert_array_equal(y[idx], yd)              # only real samples, unchanged
+    # every bucket's extremes survive: the decimated envelope bounds the series per window
+    per = -(-len(y) // 2500)
+    for b in range(0, len(y), per * 97):
+        seg = y[b:b + per]
+        inside = yd[(td >= t[b]) & (td <= t[min(b + per, len(t)) - 1])]
+        assert inside.max() == seg.max() and inside.min() == seg.min()
+    ts, ys = sim_tdpc.decimate_minmax(t[:100], y[:100], 5000)
+    assert ts is t[:100].base or np.array_equal(ts, t[:100])
+    np.testing.assert_array_equal(ys, y[:100])
+
+
+def test_summary_says_which_time_each_realtime_factor_counts(tmp_path):
+    s = sim_tdpc.run_scenario(_data("table3_4_case2"), out_dir=tmp_path,
+                              overrides={"duration_s": 0.5, "figures": False, "rrd": False})
+    assert "loop only" in s["realtime_factor_basis"]
+    assert s["realtime_factor"] == pytest.approx(0.5 / s["wall_time_s"])
+    assert s["realtime_factor_total"] == pytest.approx(0.5 / s["total_wall_time_s"])
+    assert s["total_wall_time_s"] > s["wall_time_s"] > 0       # the whole run contains the loop
+    assert s["realtime_factor_total"] < s["realtime_factor"]
+    assert json.loads((tmp_path / "summary.json").read_text())["realtime_factor_total"] == s["realtime_factor_total"]
