@@ -106,6 +106,10 @@ def test_audit_of_a_folder_without_records_exits_2(tmp_path, capsys):
     assert "records.npz" in capsys.readouterr().err
 
 
+# short output/socket paths (pytest's tmp paths under xdist exceed the unix socket limit); nothing is written
+_SHORT = {"out_dir": "/tmp/hb-cfgtest-unused", "control_socket": "/tmp/hb-cfgtest-unused.sock"}
+
+
 def test_relative_device_option_paths_resolve_against_the_config_folder(tmp_path, monkeypatch):
     d = load_template("master")
     d["devices"][0]["options"].update(
@@ -120,7 +124,7 @@ def test_relative_device_option_paths_resolve_against_the_config_folder(tmp_path
     elsewhere = tmp_path / "elsewhere"
     elsewhere.mkdir()
     monkeypatch.chdir(elsewhere)  # the working directory must not matter
-    o = load_site_config(Path("../site/m.toml")).devices[0].options
+    o = load_site_config(Path("../site/m.toml"), overrides=_SHORT).devices[0].options
     base = cfg_dir.resolve()
     assert o["calibration_file"] == str(base / "calib/a.toml")
     assert o["library_path"] == str(base / "lib/libHD.so")
@@ -144,7 +148,7 @@ def test_operator_trace_next_to_the_config_is_found_from_another_directory(tmp_p
                                               "reference": {"kind": "trace", "file": "traces/hand.csv"}}
     (tmp_path / "m.toml").write_text(tomli_w.dumps(d))
     monkeypatch.chdir(tmp_path / "traces")  # a relative "traces/hand.csv" would not exist from here
-    cfg = load_site_config(tmp_path / "m.toml")
+    cfg = load_site_config(tmp_path / "m.toml", overrides=_SHORT)
     dev = cfg.devices[0]
     registry.create(dev.type, dev.options)  # raises ConfigError if the file is not found
     # the control: the same options unresolved, from this working directory, do not find it
