@@ -410,12 +410,11 @@ def simulate(sc: MobileScenario, *, progress: bool = True) -> RunResult:
     for k in range(steps):
         t = k * dt
         pos, vel, acc = thesis_trajectory(t, sc.traj_start_m, sc.traj_z_m)
-        sensors = sim.sensors()
         slide = np.zeros((n, slide_dim))
         eta_ref = np.zeros((n, 4))
         try:
             if sc.chapter == 5:
-                for i, s in enumerate(sensors):
+                for i, s in enumerate(sim.sensors()):
                     t0 = perf()
                     q, eta = s.q, s.eta
                     delta = model.task_jacobian(q)
@@ -440,8 +439,8 @@ def simulate(sc: MobileScenario, *, progress: bool = True) -> RunResult:
                     eta_ref[i] = ctrls[i].eta_c
             else:
                 t0 = perf()
-                q_all = np.array([s_.q for s_ in sensors])
-                eta_all = np.array([s_.eta for s_ in sensors])
+                sensed = sim.team_sensors()                  # every robot's RobotSensors, stacked
+                q_all, eta_all = sensed.q, sensed.eta
                 x_all, j_all, jp_all = team_model.kinematics(q_all)   # closed forms (A.3), all robots
                 if k % m_hat_every == 0:  # the inertia estimate weights J_o; it changes slowly
                     for i, q in enumerate(q_all):
@@ -452,7 +451,7 @@ def simulate(sc: MobileScenario, *, progress: bool = True) -> RunResult:
                 cost["model_s"] += t1 - t0
                 # load distribution h^d = G^+ h_o^d (6.51), h_o^d = M_o X_o_dd^d + C_o (6.49)
                 h_d_all = (g_pinv_acc @ (acc[0], acc[1], acc[2] + gravity)).reshape(n, 3)
-                h_all = -np.array([s_.ee_force_n for s_ in sensors])  # force EE -> object
+                h_all = -sensed.ee_force_n                    # force EE -> object
                 slide = team.sliding(eta=eta_all, j=j_all, x_ma=x_all, x_ma_d=pos + ee_d_offsets,
                                      x_ma_d_dot=vel, h=h_all, h_d=h_d_all, dt_s=dt)
                 ex_bus.push(slide)
@@ -484,7 +483,7 @@ def simulate(sc: MobileScenario, *, progress: bool = True) -> RunResult:
             stopped = f"controller failed at t = {t:.3f} s: {exc}"
             nonfinite += 1
             break
-        if not np.all(np.isfinite(taus)):
+        if not math.isfinite(taus.sum()):             # a sum is finite only if every entry is
             nonfinite += int(np.sum(~np.isfinite(taus)))
             taus = np.where(np.isfinite(taus), taus, 0.0)  # safe state: no torque where the law failed
         s0 = perf()
@@ -495,14 +494,15 @@ def simulate(sc: MobileScenario, *, progress: bool = True) -> RunResult:
             nonfinite += 1
             break
         cost["constraint_solve_s"] += perf() - s0
-        if not (np.all(np.isfinite(out.q)) and np.all(np.isfinite(out.eta))):
+        if not (math.isfinite(out.q.sum()) and math.isfinite(out.eta.sum())) and not (
+                np.all(np.isfinite(out.q)) and np.all(np.isfinite(out.eta))):   # (the sums could overflow)
             nonfinite += int(np.sum(~np.isfinite(out.q)) + np.sum(~np.isfinite(out.eta)))
             stopped = f"state became non-finite at t = {t:.3f} s"
             break
-        viol_max = max(viol_max, float(out.grasp_drift_max_m))
-        nonhol_max = max(nonhol_max, float(np.max(np.abs(out.nonholonomic_violation_mps))))
+        viol_max = max(viol_max, out.grasp_drift_max_m)
+        nonhol_max = max(nonhol_max, max(map(abs, out.nonholonomic_violation_mps.tolist())))
         if t >= sc.sliding_transient_s:
-            slide_max = np.maximum(slide_max, np.linalg.norm(slide, axis=1))
+            slide_max = np.maximum(slide_max, np.sqrt(np.square(slide).sum(axis=1)))
         if k % rec_every == 0:  # estimates are checked at the recording rate (they move slowly)
             th = estimates()
             theta_norm_max = np.maximum(theta_norm_max, np.linalg.norm(th, axis=1))

@@ -425,19 +425,23 @@ class CooperativeTeam:
         dt_s : float
         """
         g = self.gains
-        jt = np.swapaxes(j, 1, 2)
+        jt = j.transpose(0, 2, 1)
         minv_jt = np.matmul(m_hat_inv, jt)                       # (N, n, 3)
         lam = np.linalg.inv(np.matmul(j, minv_jt))               # (N, 3, 3)
         j_o = np.matmul(minv_jt, lam)                            # (6.31)
-        n_proj = np.eye(j.shape[2]) - np.matmul(j_o, j)          # N = I - J_o J
-        # damped platform inverse, closed form for the 2 x 2 Gram matrix
-        gram = np.matmul(jp, np.swapaxes(jp, 1, 2))
+        n_proj = self._eye(j.shape[2]) - np.matmul(j_o, j)       # N = I - J_o J
+        # damped platform inverse J_p^T (J_p J_p^T + k^2 I)^{-1} v_p, closed form for
+        # the 2 x 2 Gram matrix, on Python floats (a handful of agents)
         k2 = 1e-6
-        a, b, c = gram[:, 0, 0] + k2, gram[:, 0, 1], gram[:, 1, 1] + k2
-        det = a * c - b * b
-        w = np.stack((c * vp_ref[:, 0] - b * vp_ref[:, 1], a * vp_ref[:, 1] - b * vp_ref[:, 0]), axis=1) / det[:, None]
-        zeta = np.matmul(np.swapaxes(jp, 1, 2), w[:, :, None])   # (N, n, 1)
-        eta_r = (np.matmul(j_o, self.v_r[:, :, None]) + np.matmul(n_proj, zeta))[:, :, 0]
+        zeta = []
+        for (r0, r1), (v0, v1) in zip(jp.tolist(), vp_ref.tolist()):
+            a = sum(x * x for x in r0) + k2
+            b = sum(x * y for x, y in zip(r0, r1))
+            c = sum(x * x for x in r1) + k2
+            det = a * c - b * b
+            w0, w1 = (c * v0 - b * v1) / det, (a * v1 - b * v0) / det
+            zeta.append([x * w0 + y * w1 for x, y in zip(r0, r1)])
+        eta_r = (np.matmul(j_o, self.v_r[:, :, None]) + np.matmul(n_proj, np.array(zeta)[:, :, None]))[:, :, 0]
         if self.eta_r_prev is None:
             eta_r_dot = np.zeros_like(eta_r)
         else:
@@ -449,11 +453,22 @@ class CooperativeTeam:
         s = eta - eta_r
         self.s = s
         y = regressor(eta_r, eta_r_dot)                          # (N, n, p)
-        s_null = np.matmul(n_proj, s[:, :, None])
+        s_col = s[:, :, None]
         force = g.k * self.e_x - g.sync_gain * tau_sm - h_d
-        tau = (np.matmul(y, self.theta_hat[:, :, None])
-               - np.matmul(jt, force[:, :, None])
-               - np.matmul(np.swapaxes(n_proj, 1, 2), g.k_null * np.matmul(m_hat, s_null)))[:, :, 0]
-        grad = np.matmul(np.swapaxes(y, 1, 2), s[:, :, None])[:, :, 0]
+        null = np.matmul(n_proj.transpose(0, 2, 1), np.matmul(m_hat, np.matmul(n_proj, s_col)))
+        tau = (np.matmul(y, self.theta_hat[:, :, None]) - np.matmul(jt, force[:, :, None])
+               - g.k_null * null)[:, :, 0]
+        grad = np.matmul(s[:, None, :], y)[:, 0, :]              # Y^T s
         self.theta_hat = np.minimum(np.maximum(self.theta_hat - (dt_s / g.gamma) * grad, self.lower), self.upper)
         return tau
+
+    _eyes: dict = {}
+
+    @classmethod
+    def _eye(cls, n: int) -> np.ndarray:
+        """A cached read-only identity (n, n)."""
+        e = cls._eyes.get(n)
+        if e is None:
+            e = cls._eyes[n] = np.eye(n)
+            e.flags.writeable = False
+        return e

@@ -519,24 +519,20 @@ class TeamModel:
         self.pin_data = model.createData()
         self._l1 = float(params.link1_length_m)
         self._l2 = float(params.link2_length_m)
-        # regressor blocks: robot i's 5 joint rows x its 3 massive bodies' 30 columns
-        rows = np.array([[NQ * i + r for r in range(NQ)] for i in range(n)])
-        cols = np.array([[N_BODY_PARAMS * (NQ * i + 2) + c for c in range(3 * N_BODY_PARAMS)] for i in range(n)])
-        self._rows = rows[:, :, None]
-        self._cols = cols[:, None, :]
         self.n_params = 3 * N_BODY_PARAMS
-        self._qd = np.zeros((n, NQ))
-        self._qdd = np.zeros((n, NQ))
-        self._j = np.zeros((n, 3, NETA))
-        self._jp = np.zeros((n, 2, NETA))
-        self._ybar = np.empty((n, NETA, 3 * N_BODY_PARAMS))
+        self._agents = np.arange(n)
+        # H^T of every robot (N, 4, 5); only the cos/sin entries change
+        self._ht = np.zeros((n, NETA, NQ))
+        self._ht[:, 1, 2] = self._ht[:, 2, 3] = self._ht[:, 3, 4] = 1.0
+        self._ht_flat = np.array([[NETA * NQ * i, NETA * NQ * i + 1] for i in range(n)]).reshape(-1)
 
     def kinematics(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """End-effector positions and Jacobians of every robot (closed forms of (A.3)).
 
         ``p_EE = [x + l2 c2 cos psi, y + l2 c2 sin psi, l1 + l2 s2]`` with
         ``psi = theta_b + theta_1``; ``J = d p_EE/dq H`` (columns v, omega,
-        theta_1_dot, theta_2_dot); ``J_p = H[:2]``.
+        theta_1_dot, theta_2_dot); ``J_p = H[:2]``. Evaluated on Python floats
+        (for a few robots this beats dozens of tiny numpy calls).
 
         Parameters
         ----------
@@ -549,35 +545,28 @@ class TeamModel:
             ``p_EE_dot = J eta``.
         jp : ndarray (N, 2, 4)
             ``[x_dot, y_dot] = J_p eta``.
-
-        The returned Jacobians are work arrays overwritten by the next call.
         """
-        th = q[:, 2]
-        psi = th + q[:, 3]
-        cb, sb = np.cos(th), np.sin(th)
-        cp, sp = np.cos(psi), np.sin(psi)
-        c2, s2 = np.cos(q[:, 4]), np.sin(q[:, 4])
-        l2c2, l2s2 = self._l2 * c2, self._l2 * s2
-        ee = np.empty((self.n_robots, 3))
-        ee[:, 0] = q[:, 0] + l2c2 * cp
-        ee[:, 1] = q[:, 1] + l2c2 * sp
-        ee[:, 2] = self._l1 + l2s2
-        j = self._j
-        j[:, 0, 0], j[:, 1, 0] = cb, sb
-        j[:, 0, 1] = j[:, 0, 2] = -l2c2 * sp
-        j[:, 1, 1] = j[:, 1, 2] = l2c2 * cp
-        j[:, 0, 3] = -l2s2 * cp
-        j[:, 1, 3] = -l2s2 * sp
-        j[:, 2, 3] = l2c2
-        jp = self._jp
-        jp[:, 0, 0], jp[:, 1, 0] = cb, sb
-        return ee, j, jp
+        l1, l2 = self._l1, self._l2
+        cos, sin = math.cos, math.sin
+        ee, j, jp = [], [], []
+        for x, y, th, th1, th2 in q.tolist():
+            cb, sb = cos(th), sin(th)
+            cp, sp = cos(th + th1), sin(th + th1)
+            l2c2, l2s2 = l2 * cos(th2), l2 * sin(th2)
+            ee += (x + l2c2 * cp, y + l2c2 * sp, l1 + l2s2)
+            j += (cb, -l2c2 * sp, -l2c2 * sp, -l2s2 * cp,
+                  sb, l2c2 * cp, l2c2 * cp, -l2s2 * sp,
+                  0.0, 0.0, 0.0, l2c2)
+            jp += (cb, 0.0, 0.0, 0.0, sb, 0.0, 0.0, 0.0)
+        n = self.n_robots
+        return np.array(ee).reshape(n, 3), np.array(j).reshape(n, 3, NETA), np.array(jp).reshape(n, 2, NETA)
 
     def regressor(self, q: np.ndarray, eta: np.ndarray, eta_dot: np.ndarray) -> np.ndarray:
         """Reduced regressors ``Y_bar_i`` (N, 4, 30) of (4.30), one Pinocchio call.
 
         ``Y_bar_i p_i = M_bar_i eta_dot_i + C_bar_i(q_i, eta_i) eta_i + G_bar_i``,
-        equal to :meth:`MobileManipulatorModel.regressor` of each robot.
+        equal to :meth:`MobileManipulatorModel.regressor` of each robot:
+        ``H_i^T Y_i(q_i, H_i eta_i, H_i eta_dot_i + H_dot_i eta_i)``.
 
         Parameters
         ----------
@@ -587,22 +576,20 @@ class TeamModel:
         Returns
         -------
         ndarray (N, 4, 30)
-            A work array overwritten by the next call.
         """
-        th = q[:, 2]
-        cb, sb = np.cos(th), np.sin(th)
-        v, w = eta[:, 0], eta[:, 1]
-        qd, qdd = self._qd, self._qdd
-        qd[:, 0], qd[:, 1] = cb * v, sb * v
-        qd[:, 2:] = eta[:, 1:]
-        vw = v * w          # H_dot eta: base rows [-sin th, cos th] v omega
-        qdd[:, 0] = cb * eta_dot[:, 0] - sb * vw
-        qdd[:, 1] = sb * eta_dot[:, 0] + cb * vw
-        qdd[:, 2:] = eta_dot[:, 1:]
-        y = pin.computeJointTorqueRegressor(self.pin_model, self.pin_data, q.reshape(-1), qd.reshape(-1),
-                                            qdd.reshape(-1))
-        yb = y[self._rows, self._cols]              # (N, 5, 30)
-        out = self._ybar
-        out[:, 0] = cb[:, None] * yb[:, 0] + sb[:, None] * yb[:, 1]   # H^T: v row
-        out[:, 1:] = yb[:, 2:]
-        return out
+        cos, sin = math.cos, math.sin
+        qd, qdd, cs = [], [], []
+        for (_, _, th, _, _), (v, w, d1, d2), (vd, wd, dd1, dd2) in zip(q.tolist(), eta.tolist(), eta_dot.tolist()):
+            cb, sb = cos(th), sin(th)
+            vw = v * w          # H_dot eta: base rows [-sin th, cos th] v omega
+            qd += (cb * v, sb * v, w, d1, d2)
+            qdd += (cb * vd - sb * vw, sb * vd + cb * vw, wd, dd1, dd2)
+            cs += (cb, sb)
+        y = pin.computeJointTorqueRegressor(self.pin_model, self.pin_data, q.reshape(-1), np.array(qd),
+                                            np.array(qdd))
+        n, a = self.n_robots, self._agents
+        # robot i's 5 joint rows x its 3 massive bodies' 30 columns (joints 3-5 of its branch)
+        yb = y.reshape(n, NQ, n, NQ * N_BODY_PARAMS)[a, :, a, 2 * N_BODY_PARAMS:]   # (N, 5, 30)
+        ht = self._ht
+        ht.flat[self._ht_flat] = cs
+        return np.matmul(ht, yb)

@@ -41,7 +41,6 @@ object, against 3.3 um here; docs/mobile_model.md).
 
 from __future__ import annotations
 
-import functools
 import math
 import time
 from collections.abc import Sequence
@@ -55,12 +54,29 @@ from ...control.mobile_model import NETA, NQ, MobileManipulatorParams, RobotIndi
 from ...drivers.errors import ConfigError, DeviceCommandError, DeviceFaultError
 from .environment import FreeSpace
 
-__all__ = ["RobotSetup", "ObjectSetup", "RobotSensors", "StepOutput", "MobileSim"]
+__all__ = ["RobotSetup", "ObjectSetup", "RobotSensors", "TeamSensors", "StepOutput", "MobileSim"]
 
 LWA = pin.LOCAL_WORLD_ALIGNED
 _ns = time.perf_counter_ns
 GRASP_TOLERANCE_M = 1e-3
 """Largest initial grasp mismatch accepted when grasp points are given explicitly."""
+
+
+class _cached:
+    """A computed-on-first-read attribute (like ``functools.cached_property``,
+    without its per-read lock, which costs several us on the 1 kHz path)."""
+
+    def __init__(self, func) -> None:
+        self.func = func
+        self.name = func.__name__
+        self.__doc__ = func.__doc__
+
+    def __get__(self, obj, owner=None):
+        if obj is None:
+            return self
+        value = self.func(obj)
+        obj.__dict__[self.name] = value   # later reads find the instance attribute first
+        return value
 
 
 def _finite_vector(value: object, n: int, key: str) -> np.ndarray:
@@ -149,6 +165,37 @@ class RobotSensors:
 
 
 @dataclass(frozen=True)
+class TeamSensors:
+    """The :class:`RobotSensors` of all N robots as stacked arrays (read-only), for
+    batched controllers: the same readings, nothing more.
+
+    Attributes
+    ----------
+    t_s : float
+    q : ndarray (N, 5)
+    eta : ndarray (N, 4)
+    ee_force_n : ndarray (N, 3)   force the object exerts on each end-effector (world frame, N)
+    """
+
+    t_s: float
+    q: np.ndarray
+    eta: np.ndarray
+    ee_force_n: np.ndarray
+    wheel_r: np.ndarray
+    wheel_d: np.ndarray
+
+    @_cached
+    def wheel_rates_rps(self) -> np.ndarray:
+        """``[theta_R_dot, theta_L_dot]`` per robot (N, 2), rad/s (4.23)."""
+        eta = self.eta
+        w = np.empty((eta.shape[0], 2))
+        w[:, 0] = (eta[:, 0] + self.wheel_d * eta[:, 1]) / self.wheel_r
+        w[:, 1] = (eta[:, 0] - self.wheel_d * eta[:, 1]) / self.wheel_r
+        w.flags.writeable = False
+        return w
+
+
+@dataclass(frozen=True)
 class StepOutput:
     """Everything the simulator knows after a step (ground truth, for logs and checks).
 
@@ -194,17 +241,17 @@ class StepOutput:
     grasp_residual_m: np.ndarray
     nonholonomic_violation_mps: np.ndarray
 
-    @functools.cached_property
+    @_cached
     def grasp_drift_m(self) -> np.ndarray:
         """``|p_EE_i - p_grasp_i|`` (N,), m."""
         return np.sqrt(np.sum(self.grasp_residual_m ** 2, axis=1))
 
-    @functools.cached_property
+    @_cached
     def grasp_drift_max_m(self) -> float:
         """Largest grasp drift (m)."""
-        return float(np.max(self.grasp_drift_m))
+        return max(math.sqrt(x * x + y * y + z * z) for x, y, z in self.grasp_residual_m.tolist())
 
-    @functools.cached_property
+    @_cached
     def grasp_matrix(self) -> np.ndarray:
         """``G`` (4, 3N) with ``h_o = G h``, ``h = grasp_force_n.ravel()``:
         force rows ``I_3``, yaw-moment row ``[-r_y, r_x, 0]`` per grasp."""
@@ -216,7 +263,7 @@ class StepOutput:
             g[3, 3 * i + 1] = self.grasp_arm_m[i, 0]
         return g
 
-    @functools.cached_property
+    @_cached
     def internal_force_n(self) -> np.ndarray:
         """``(I - G^+ G) h`` (3N,): the part of the grasp forces that does not
         move the object (``h = G^+ h_o + (I - G^+ G) h_int``)."""
@@ -330,7 +377,6 @@ class MobileSim:
                                       f"(must be within {GRASP_TOLERANCE_M} m)")
             self.grasp_points_m = grasp.copy()
             self.grasp_points_m.flags.writeable = False
-            self._grasp_list = [tuple(float(v) for v in row) for row in grasp]
             for i in range(n):
                 self.grasp_frames.append(model.addFrame(pin.Frame(
                     f"grasp{i}", jpsi, pin.SE3(np.eye(3), grasp[i].copy()), pin.FrameType.OP_FRAME)))
@@ -368,10 +414,29 @@ class MobileSim:
         # object costs ~6 us for the 25 x 25 KKT against ~10 us for np.linalg.solve
         self._lu = eigenpy.PartialPivLU(self.nnu + self.nc)
         self._rhs = np.zeros(self.nnu + self.nc)
-        self._jc_q = np.zeros((3 * n, self.nq))     # d phi / d q (EE rows; grasp columns when an object)
+        # closed-form end-effector kinematics (A.3) of each robot's Pinocchio branch
+        # (same geometry: add_mobile_manipulator), evaluated on Python floats (for a
+        # few robots, scalar math beats dozens of tiny numpy calls) and written into
+        # the work arrays with one fancy-index assignment each
+        nr = NETA * n
+        self._geom = [(float(p.link1_length_m), float(p.link2_length_m)) for p in self.params]
+        self._h_flat = np.array([[(NQ * i) * self.nnu + NETA * i, (NQ * i + 1) * self.nnu + NETA * i]
+                                 for i in range(n)]).reshape(-1)        # H entries cos, sin of each base
+        self._a0_idx = np.array([[NQ * i, NQ * i + 1] for i in range(n)]).reshape(-1)
+        self._a0 = np.zeros(self.nq)                      # H_dot nu (base x, y rows only)
+        jc_idx = []
+        for i in range(n):
+            r0, c0 = 3 * i, NETA * i
+            jc_idx += [(r0, c0), (r0, c0 + 1), (r0, c0 + 2), (r0, c0 + 3),
+                       (r0 + 1, c0), (r0 + 1, c0 + 1), (r0 + 1, c0 + 2), (r0 + 1, c0 + 3), (r0 + 2, c0 + 3)]
+            if obj is not None:
+                jc_idx += [(r0, nr + 3), (r0 + 1, nr + 3)]
+        self._jc_flat = np.array([r * self.nnu + c for r, c in jc_idx], dtype=np.intp)
+        self._jc = np.zeros((max(self.nc, 3 * n), self.nnu))   # Jc = d phi/dq H (robot blocks, object columns)
         if obj is not None:
             for i in range(n):
-                self._jc_q[3 * i:3 * i + 3, self._iq_obj:self._iq_obj + 3] = -np.eye(3)
+                self._jc[3 * i:3 * i + 3, nr:nr + 3] = -np.eye(3)
+            self._grasp_list = [tuple(float(v) for v in row) for row in grasp]
         self._ev: dict[str, np.ndarray] = {}
         # a tiny compliance eps = 1e-10 (m/s^2)/N in the constraint rows keeps the KKT
         # regular at arm singularities (lam changes by eps * lam, i.e. nothing measurable)
@@ -394,6 +459,7 @@ class MobileSim:
         self.timing_ns = {"model": 0, "solve": 0, "integrate": 0, "outputs": 0}
         self._sensors_for: StepOutput | None = None
         self._sensors: list[RobotSensors] = []
+        self._team_sensors: TeamSensors | None = None
         if self.has_object:
             self._project_velocity()
         else:
@@ -410,70 +476,80 @@ class MobileSim:
             h[NQ * i + 1, NETA * i] = math.sin(th)
         return h
 
-    def _hdot_nu(self, q: np.ndarray, nu: np.ndarray) -> np.ndarray:
-        """``H_dot nu`` (nq,): only the base x, y rows are non-zero."""
-        out = np.zeros(self.nq)
-        for i in range(self.n_robots):
-            th = q[NQ * i + 2]
-            vw = nu[NETA * i] * nu[NETA * i + 1]
-            out[NQ * i] = -math.sin(th) * vw
-            out[NQ * i + 1] = math.cos(th) * vw
-        return out
-
     def _evaluate(self) -> None:
         """Model terms at the current ``(q, nu)``, cached in ``self._ev`` for the
-        next integration step and for the outputs."""
+        next integration step and for the outputs.
+
+        Pinocchio gives ``M`` (crba) and ``h = C q_dot + G + M H_dot nu`` (rnea);
+        the end-effector position, ``J_eta = d p_EE/dq H``, the classical
+        acceleration ``gamma = J_eta_dot nu`` and the grasp terms are the closed
+        forms of (A.3) (tested equal to Pinocchio's frame placement, Jacobian
+        and classical acceleration, tests/mobile_model/test_sim.py).
+        """
         model, data = self.model, self.data
         q, nu = self.q, self.nu
         n, nr = self.n_robots, NETA * self.n_robots
-        h = self._update_H(q)
+        ql, nl = q.tolist(), nu.tolist()
+        cos, sin = math.cos, math.sin
+        hv, a0v, jcv = [], [], []
+        ee_pos, ee_vel, gamma = [], [], []
+        for i, (l1, l2) in enumerate(self._geom):
+            iq, iv = NQ * i, NETA * i
+            x, y, th, th1, th2 = ql[iq:iq + NQ]
+            v, w, th1d, th2d = nl[iv:iv + NETA]
+            cb, sb = cos(th), sin(th)
+            psi = th + th1
+            cp, sp = cos(psi), sin(psi)
+            l2c2, l2s2 = l2 * cos(th2), l2 * sin(th2)
+            vw = v * w
+            hv += (cb, sb)
+            a0v += (-sb * vw, cb * vw)
+            j01, j11, j03, j13 = -l2c2 * sp, l2c2 * cp, -l2s2 * cp, -l2s2 * sp
+            jcv += (cb, j01, j01, j03, sb, j11, j11, j13, l2c2)
+            psid = w + th1d
+            ee_pos += (x + l2c2 * cp, y + l2c2 * sp, l1 + l2s2)
+            ee_vel += (cb * v + j01 * psid + j03 * th2d, sb * v + j11 * psid + j13 * th2d, l2c2 * th2d)
+            sq, cross = th2d * th2d + psid * psid, 2.0 * th2d * psid
+            gamma += (-sb * vw - l2c2 * cp * sq + l2s2 * sp * cross,
+                      cb * vw - l2c2 * sp * sq - l2s2 * cp * cross, -l2s2 * th2d * th2d)
+            if self.has_object:
+                jcv += (0.0, 0.0)           # yaw column, filled below
+        h = self._H
+        h.flat[self._h_flat] = hv
+        a0 = self._a0
+        a0[self._a0_idx] = a0v
         qd = h @ nu
-        a0 = self._hdot_nu(q, nu)
         m = pin.crba(model, data, q)
         if self._symmetrise:
             m = np.triu(m) + np.triu(m, 1).T
         bias = pin.rnea(model, data, q, qd, a0)        # C(q, q_dot) q_dot + G + M H_dot nu
-        pin.computeJointJacobians(model, data, q)
-        pin.forwardKinematics(model, data, q, qd, a0)  # for the classical accelerations
-        pin.updateFramePlacements(model, data)
-        jq = self._jc_q
-        ee_pos = np.empty((n, 3))
-        gamma = np.empty(3 * n)
-        oMf = data.oMf
-        for i, fe in enumerate(self._ee_frames):
-            k, iq = 3 * i, NQ * i
-            jq[k:k + 3, iq:iq + NQ] = pin.getFrameJacobian(model, data, fe, LWA)[:3, iq:iq + NQ]
-            ee_pos[i] = oMf[fe].translation
-            gamma[k:k + 3] = pin.getFrameClassicalAcceleration(model, data, fe, LWA).linear
         ev = self._ev
-        ev["h"], ev["m"], ev["bias"], ev["ee_pos"], ev["gamma"] = h, m, bias, ee_pos, gamma
+        ev["h"], ev["m"], ev["bias"] = h, m, bias
+        ev["ee_pos"] = np.array(ee_pos).reshape(n, 3)
+        ev["ee_vel"] = np.array(ee_vel).reshape(n, 3)
         if self.has_object:
-            # grasp points p_g = p_o + R_z(psi) r_i (analytic: a level body with yaw); their
-            # columns of d phi/dq are [-I, -(e_z x R r_i)] (the -I block is set once)
+            # grasp points p_g = p_o + R_z(psi) r_i (a level body with yaw); their columns
+            # of d phi/dq are [-I, -(e_z x R r_i)] (the -I block is set once)
             io = self._iq_obj
-            xo, yo, zo, psi = q[io], q[io + 1], q[io + 2], q[io + 3]
-            c, s_ = math.cos(psi), math.sin(psi)
-            vxo, vyo, vzo, psid = nu[nr], nu[nr + 1], nu[nr + 2], nu[nr + 3]
-            psid2 = psid * psid
-            rw = np.empty((n, 3))
-            phi = np.empty(3 * n)
-            vg = np.empty((n, 3))                      # grasp point velocities
+            xo, yo, zo, pso = ql[io:io + 4]
+            vxo, vyo, vzo, psod = nl[nr:nr + 4]
+            c, s_ = cos(pso), sin(pso)
+            psid2 = psod * psod
+            rw, phi, jcnu = [], [], []
             for i, (gx, gy, gz) in enumerate(self._grasp_list):
                 k = 3 * i
                 rx, ry = c * gx - s_ * gy, s_ * gx + c * gy
-                rw[i, 0], rw[i, 1], rw[i, 2] = rx, ry, gz
-                jq[k, io + 3], jq[k + 1, io + 3] = ry, -rx
+                rw += (rx, ry, gz)
+                jcv[11 * i + 9], jcv[11 * i + 10] = ry, -rx
                 gamma[k] += psid2 * rx                 # minus the grasp point's centripetal acceleration
                 gamma[k + 1] += psid2 * ry
-                e = ee_pos[i]
-                phi[k], phi[k + 1], phi[k + 2] = e[0] - xo - rx, e[1] - yo - ry, e[2] - zo - gz
-                vg[i, 0], vg[i, 1], vg[i, 2] = vxo - psid * ry, vyo + psid * rx, vzo
-            jc = jq @ h
-            jcnu = jc @ nu
-            vg += jcnu.reshape(n, 3)
-            ev["ee_vel"], ev["jc"], ev["jcnu"], ev["rw"], ev["phi"] = vg, jc, jcnu, rw, phi
-        else:
-            ev["ee_vel"] = (jq @ qd).reshape(n, 3)
+                phi += (ee_pos[k] - xo - rx, ee_pos[k + 1] - yo - ry, ee_pos[k + 2] - zo - gz)
+                # Jc nu = EE velocity - grasp point velocity
+                jcnu += (ee_vel[k] - (vxo - psod * ry), ee_vel[k + 1] - (vyo + psod * rx), ee_vel[k + 2] - vzo)
+            self._jc.flat[self._jc_flat] = jcv
+            ev["jc"], ev["rw"] = self._jc, np.array(rw).reshape(n, 3)
+            ev["phi_l"], ev["jcnu_l"], ev["phi"] = phi, jcnu, np.array(phi)
+        ev["gamma_l"] = gamma
 
     def _project_velocity(self) -> None:
         """Remove the part of ``nu`` that violates the grasps (M_bar-orthogonal projection)."""
@@ -534,7 +610,7 @@ class MobileSim:
             if ext.shape != (4,) or not np.all(np.isfinite(ext)):
                 raise DeviceCommandError(f"external_wrench must be 4 finite numbers, got {external_wrench!r}")
         tau_bar_robots = self._E_all @ t.reshape(-1)
-        q0 = self.q.copy()
+        q0 = self.q.tolist()
         h_sub = self.dt_s / self.substeps
         for _ in range(self.substeps):
             self._substep(tau_bar_robots, ext, h_sub)
@@ -544,12 +620,11 @@ class MobileSim:
         self.t_s += self.dt_s
         tic = _ns()
         # lateral base velocity over the step, from the integrated poses
-        q, nh = self.q, np.empty(self.n_robots)
-        for i in range(self.n_robots):
-            iq = NQ * i
+        q, nh = self.q.tolist(), []
+        for iq in range(0, NQ * self.n_robots, NQ):
             thm = 0.5 * (q[iq + 2] + q0[iq + 2])
-            nh[i] = ((q[iq] - q0[iq]) * math.sin(thm) - (q[iq + 1] - q0[iq + 1]) * math.cos(thm)) / self.dt_s
-        self._last_nh = nh
+            nh.append(((q[iq] - q0[iq]) * math.sin(thm) - (q[iq + 1] - q0[iq + 1]) * math.cos(thm)) / self.dt_s)
+        self._last_nh = np.array(nh)
         self._output = self._make_output()
         self.timing_ns["outputs"] += _ns() - tic
         return self._output
@@ -572,9 +647,12 @@ class MobileSim:
             jc = ev["jc"]
             if self._beta is not None:
                 # aim the end of the step at phi_next = (1 - beta) phi, curvature included
-                rhs[nnu:] = -0.5 * ev["gamma"] - ev["jcnu"] / dt - (self._beta / (dt * dt)) * ev["phi"]
+                kb = self._beta / (dt * dt)
+                rhs[nnu:] = [-0.5 * g - jn / dt - kb * ph
+                             for g, jn, ph in zip(ev["gamma_l"], ev["jcnu_l"], ev["phi_l"])]
             else:   # classical Baumgarte on the constraint acceleration
-                rhs[nnu:] = -ev["gamma"] - self._kd * ev["jcnu"] - self._kp * ev["phi"]
+                kd, kp = self._kd, self._kp
+                rhs[nnu:] = [-g - kd * jn - kp * ph for g, jn, ph in zip(ev["gamma_l"], ev["jcnu_l"], ev["phi_l"])]
             k = self._kkt
             k[:nnu, :nnu] = mb
             k[:nnu, nnu:] = jc.T
@@ -594,18 +672,20 @@ class MobileSim:
         # semi-implicit Euler: velocities first, then positions with the new velocities
         nu += dt * nu_dot
         self._last_nu_dot = nu_dot
+        ql, nl = q.tolist(), nu.tolist()               # scalar math on floats: cheaper than numpy items
         for i in range(self.n_robots):
             iq, iv = NQ * i, NETA * i
-            v, w = nu[iv], nu[iv + 1]
-            th = q[iq + 2]
+            v, w = nl[iv], nl[iv + 1]
+            th = ql[iq + 2]
             half = 0.5 * w * dt
             sinc = 1.0 - half * half / 6.0 if abs(half) < 1e-4 else math.sin(half) / half
             chord = v * dt * sinc                  # exact arc for constant (v, omega)
-            q[iq] += chord * math.cos(th + half)
-            q[iq + 1] += chord * math.sin(th + half)
-            q[iq + 2] += w * dt
-            q[iq + 3] += dt * nu[iv + 2]
-            q[iq + 4] += dt * nu[iv + 3]
+            ql[iq] += chord * math.cos(th + half)
+            ql[iq + 1] += chord * math.sin(th + half)
+            ql[iq + 2] += w * dt
+            ql[iq + 3] += dt * nl[iv + 2]
+            ql[iq + 4] += dt * nl[iv + 3]
+        q[:] = ql
         if self.has_object:
             q[self._iq_obj:] += dt * nu[nr:]
         self.timing_ns["integrate"] += _ns() - tic2
@@ -656,6 +736,15 @@ class MobileSim:
                          for i in range(self.n_robots)]
         self._sensors_for = out
         return list(self._sensors)
+
+    def team_sensors(self) -> TeamSensors:
+        """The readings of :meth:`sensors` for all robots at once, as stacked
+        read-only arrays (:class:`TeamSensors`); built once per step."""
+        out = self._output
+        ts = self._team_sensors
+        if ts is None or ts.t_s != out.t_s or ts.q is not out.q:
+            ts = self._team_sensors = TeamSensors(out.t_s, out.q, out.eta, out.ee_force_n, self._R, self._D)
+        return ts
 
     def energy(self) -> tuple[float, float]:
         """Kinetic and potential energy of the team + object (J); the potential

@@ -325,3 +325,59 @@ def test_substeps_equal_a_finer_step_with_held_inputs():
     np.testing.assert_allclose(a.q, b.q, rtol=0, atol=1e-12)
     np.testing.assert_allclose(a.object_pose, b.object_pose, rtol=0, atol=1e-12)
     assert a.t_s == pytest.approx(b.t_s)
+
+
+@pytest.mark.parametrize("with_object", [False, True])
+def test_closed_form_grasp_kinematics_equal_pinocchio_frames(with_object):
+    """The step's closed-form end-effector terms ((A.3): position, J_eta, classical
+    acceleration for eta_dot = 0, and with an object the grasp Jacobian Jc) equal
+    Pinocchio's frame placement / Jacobian / classical acceleration of the same model,
+    on random states, two geometries (different robots in one team)."""
+    import pinocchio as pin
+
+    other = MobileManipulatorParams.table_5_1(link2_length_m=0.8, link1_length_m=1.2)
+    robots = [RobotSetup(P if i != 1 else other, Q0[i]) for i in range(3)]
+    obj = None
+    if with_object:
+        ee = np.array([MobileManipulatorModel(r.params).ee_position(r.q0) for r in robots])
+        c = ee.mean(axis=0)
+        obj = ObjectSetup(20.0, 4.0, [c[0], c[1], c[2], 0.3])
+    sim = MobileSim(robots, obj)
+    rng = np.random.default_rng(3)
+    lwa = pin.LOCAL_WORLD_ALIGNED
+    for _ in range(10):
+        sim.q = sim.q + rng.normal(scale=0.5, size=sim.q.shape)
+        sim.nu = rng.normal(size=sim.nu.shape)
+        sim._evaluate()
+        ev = sim._ev
+        h = sim._update_H(sim.q).copy()
+        qd = h @ sim.nu
+        a0 = np.zeros(sim.nq)
+        for i in range(3):
+            th, v, w = sim.q[5 * i + 2], sim.nu[4 * i], sim.nu[4 * i + 1]
+            a0[5 * i], a0[5 * i + 1] = -math.sin(th) * v * w, math.cos(th) * v * w
+        data = sim.model.createData()
+        pin.computeJointJacobians(sim.model, data, sim.q)
+        pin.forwardKinematics(sim.model, data, sim.q, qd, a0)
+        pin.updateFramePlacements(sim.model, data)
+        jq = np.zeros((9, sim.nq))
+        for i, fe in enumerate(sim._ee_frames):
+            np.testing.assert_allclose(ev["ee_pos"][i], data.oMf[fe].translation, atol=1e-12)
+            jq[3 * i:3 * i + 3] = pin.getFrameJacobian(sim.model, data, fe, lwa)[:3]
+            acc = pin.getFrameClassicalAcceleration(sim.model, data, fe, lwa).linear
+            if not with_object:
+                np.testing.assert_allclose(ev["gamma_l"][3 * i:3 * i + 3], acc, atol=1e-10)
+            np.testing.assert_allclose(ev["ee_vel"][i], jq[3 * i:3 * i + 3] @ qd, atol=1e-12)
+        if with_object:
+            # phi_i = p_EE_i - p_grasp_i, with the object's grasp frames placed by Pinocchio
+            jg = np.zeros((9, sim.nq))
+            gam = np.zeros(9)
+            for i, (fe, fg) in enumerate(zip(sim._ee_frames, sim.grasp_frames)):
+                jg[3 * i:3 * i + 3] = pin.getFrameJacobian(sim.model, data, fg, lwa)[:3]
+                gam[3 * i:3 * i + 3] = (pin.getFrameClassicalAcceleration(sim.model, data, fe, lwa).linear
+                                        - pin.getFrameClassicalAcceleration(sim.model, data, fg, lwa).linear)
+                np.testing.assert_allclose(ev["phi"][3 * i:3 * i + 3],
+                                           data.oMf[fe].translation - data.oMf[fg].translation, atol=1e-12)
+            np.testing.assert_allclose(ev["jc"], (jq - jg) @ h, atol=1e-12)
+            np.testing.assert_allclose(ev["jcnu_l"], (jq - jg) @ qd, atol=1e-12)
+            np.testing.assert_allclose(ev["gamma_l"], gam, atol=1e-10)
