@@ -67,10 +67,10 @@ Example::
 
 from __future__ import annotations
 
-import array
 import contextlib
 import gc
 import math
+import struct
 import sys
 import time
 from dataclasses import dataclass, field
@@ -300,12 +300,23 @@ class SimResult:
 
 MASTER_SIGNALS = ("x_m", "v_m", "f_m", "f_mc", "f_pc", "p_obs_m", "active_m", "diss_m")
 SLAVE_SIGNALS = ("x_s", "v_s", "f_s", "v_sc", "v_pc", "x_cmd", "p_obs_s", "active_s", "diss_s", "f_e", "f_tent")
-# recorded in the loop; the rest are derived afterwards from them:
+# recorded in the loop (see _record_layout); the rest are derived afterwards from them:
 #   f_m = f_mc + f_pc, diss = cumulative sum of v_m f_pc dt (resp. v_pc f_s dt),
 #   f_tent = f_s + K_d v_pc (exact in every mode: switching f_s = f_tent/(1 + K_d/b)
-#   with v_pc = f_s/b; conventional f_s = f_tent - K_d v_pc; none v_pc = 0), f_e from x_s, v_s.
-_LOOP_M = ("x_m", "v_m", "f_mc", "f_pc", "p_obs_m", "active_m")
-_LOOP_S = ("x_s", "v_s", "f_s", "v_sc", "v_pc", "x_cmd", "p_obs_s", "active_s")
+#   with v_pc = f_s/b; conventional f_s = f_tent - K_d v_pc; none v_pc = 0), f_e from x_s, v_s,
+#   active_m = (p_obs_m < 0) when there are PCs (exactly the ports' switching rule).
+
+
+def _record_layout(n_m: int, n_s: int) -> list[tuple[str, int]]:
+    """The per-step record row of :func:`simulate`: (signal, width) in order.
+
+    ``x`` and ``v`` are every plant position / port velocity (masters, then
+    slaves); the flags are stored as 0.0 / 1.0; ``active_m`` is not stored
+    (a master PC acts exactly when its observer is negative).
+    """
+    return ([("x", n_m + n_s), ("v", n_m + n_s), ("f_mc", n_m), ("f_pc", n_m), ("p_obs_m", n_m)]
+            + [(key, n_s) for key in ("f_s", "v_sc", "v_pc", "x_cmd", "p_obs_s", "active_s")]
+            + [("energy_j", 1), ("power_w", 1)])
 
 
 @contextlib.contextmanager
@@ -347,29 +358,23 @@ def simulate(sc: TdpcScenario, *, progress: Progress | None = None) -> SimResult
     fi0_a, fw_a = delay_lookup_indices(t, delay_fwd, dt)
     bi0, bw = delay_lookup_indices(t, delay_bwd, dt)
     fi0, fw, bi0, bw = fi0_a.tolist(), fw_a.tolist(), bi0.tolist(), bw.tolist()
-    # What was sent: flat lists (step k holds entries k*n .. k*n + n - 1),
-    # indexed by the receivers' delay lookups.
-    h_vm: list[float] = []
-    h_fs: list[float] = []
-    # What is recorded: flat C arrays of doubles (bytes for the flags), one
-    # entry per port per step, appended in place with ``fromlist`` and viewed
-    # as (steps, n) at the end. Unboxing each float while it is hot costs less
-    # than keeping ~36 float objects per step alive and converting the lists
-    # afterwards (which was most of the post-processing time).
-    rec: dict[str, array.array] = {key: array.array("B" if key.startswith("active") else "d")
-                                   for key in _LOOP_M + _LOOP_S
-                                   if key not in ("x_m", "v_m", "x_s", "v_s", "active_m")}
-    r_x = array.array("d")          # every plant position, masters then slaves
-    r_v = array.array("d")
-    r_fmc, r_fpc, r_pm = (rec[k].fromlist for k in _LOOP_M[2:5])
-    r_fs, r_vsc, r_vpc, r_xc, r_ps, r_as = (rec[k].fromlist for k in _LOOP_S[2:])
-    r_x_add, r_v_add = r_x.fromlist, r_v.fromlist
+    # What was sent: one list per step (the senders' samples), indexed by the
+    # receivers' delay lookups.
+    h_vm: list[list[float]] = []
+    h_fs: list[list[float]] = []
+    # What is recorded: one row of doubles per step, packed in place into a
+    # preallocated buffer (one C call per step; no float objects kept alive)
+    # and viewed as an array at the end. Row layout: see _record_layout.
+    layout = _record_layout(n_m, n_s)
+    width = sum(n for _, n in layout)
+    buf = bytearray(8 * width * steps)
+    pack = struct.Struct(f"{width}d").pack_into
+    row_bytes = 8 * width
+    off = 0
     # the scalar channel updates these lists in place (reset() made them), so
     # they are bound once instead of looked up as attributes every step
     c_fmc, c_fpc, c_pm = ch.f_mc, ch.f_pc, ch.p_obs_m
     c_vsc, c_vpc, c_xc, c_ps, c_as = ch.v_sc, ch.v_pc, ch.x_cmd, ch.p_obs_s, ch.active_s
-    energy: list[float] = []
-    power: list[float] = []
     xs_all, vs_all = plant.x, plant.v
     nonfinite = 0
     first_bad = None
@@ -392,21 +397,21 @@ def simulate(sc: TdpcScenario, *, progress: Progress | None = None) -> SimResult
             v_m = vs_all[:n_m] if filt_m is None else [f(x) for f, x in zip(filt_m, xs_all[:n_m])]
             v_s = vs_all[n_m:] if filt_s is None else [f(x) for f, x in zip(filt_s, x_s)]
             if k:
-                i0, w = fi0[k] * n_m, fw[k]
+                i0, w = fi0[k], fw[k]
                 if w == 0.0:
-                    vd = h_vm[i0:i0 + n_m]
+                    vd = h_vm[i0]
                 else:
-                    vd = [a + w * (b - a) for a, b in zip(h_vm[i0:i0 + n_m], h_vm[i0 + n_m:i0 + 2 * n_m])]
-                i0, w = bi0[k] * n_s, bw[k]
+                    vd = [a + w * (b - a) for a, b in zip(h_vm[i0], h_vm[i0 + 1])]
+                i0, w = bi0[k], bw[k]
                 if w == 0.0:
-                    fd = h_fs[i0:i0 + n_s]
+                    fd = h_fs[i0]
                 else:
-                    fd = [a + w * (b - a) for a, b in zip(h_fs[i0:i0 + n_s], h_fs[i0 + n_s:i0 + 2 * n_s])]
+                    fd = [a + w * (b - a) for a, b in zip(h_fs[i0], h_fs[i0 + 1])]
             else:
                 vd, fd = zero_m, zero_s        # nothing has arrived yet
             f_m, f_s = step_channel(v_m, fd, x_s, v_s, vd, dt)
-            h_vm.extend(v_m)
-            h_fs.extend(f_s)
+            h_vm.append(v_m)                   # a fresh list every step
+            h_fs.append(f_s[:])                # the channel reuses its list
             u = [-f for f in f_m] + f_s
             if not isfinite(sum(u)):
                 # refused like HapticDevice.command_force refuses it: zero force this period
@@ -416,23 +421,13 @@ def simulate(sc: TdpcScenario, *, progress: Progress | None = None) -> SimResult
                         nonfinite += 1
                 if first_bad is None:
                     first_bad = k * dt
-            r_x_add(xs_all)
             if plant_v:
-                r_v_add(vs_all)
+                pack(buf, off, *xs_all, *vs_all, *c_fmc, *c_fpc, *c_pm, *f_s, *c_vsc, *c_vpc, *c_xc, *c_ps, *c_as,
+                     ch.energy_j, ch.power_w)
             else:
-                r_v_add(v_m)
-                r_v_add(v_s)
-            r_fmc(c_fmc)
-            r_fpc(c_fpc)
-            r_pm(c_pm)
-            r_fs(f_s)
-            r_vsc(c_vsc)
-            r_vpc(c_vpc)
-            r_xc(c_xc)
-            r_ps(c_ps)
-            r_as(c_as)
-            energy.append(ch.energy_j)
-            power.append(ch.power_w)
+                pack(buf, off, *xs_all, *v_m, *v_s, *c_fmc, *c_fpc, *c_pm, *f_s, *c_vsc, *c_vpc, *c_xc, *c_ps,
+                     *c_as, ch.energy_j, ch.power_w)
+            off += row_bytes
             step_plant(u)
             if progress is not None and not k % 1000:
                 progress.update(k)
@@ -440,18 +435,23 @@ def simulate(sc: TdpcScenario, *, progress: Progress | None = None) -> SimResult
     if progress is not None:
         progress.update(steps)
         progress.close()
+    rows = np.frombuffer(buf, dtype=float).reshape(steps, width)
     signals: dict[str, np.ndarray] = {}
-    for key, flat in rec.items():
-        n = n_m if key in MASTER_SIGNALS else n_s
-        raw = np.frombuffer(flat, dtype=np.uint8 if flat.typecode == "B" else float)
-        signals[key] = raw.reshape(steps, n).T.astype(float)      # a new C-ordered float copy
+    col = 0
+    for key, n in layout:
+        block = rows[:, col:col + n].T
+        col += n
+        if key == "x":
+            signals["x_m"], signals["x_s"] = block[:n_m].copy(), block[n_m:].copy()
+        elif key == "v":
+            signals["v_m"], signals["v_s"] = block[:n_m].copy(), block[n_m:].copy()
+        elif n == 1 and key in ("energy_j", "power_w"):
+            signals[key] = block[0].copy()
+        else:
+            signals[key] = block.copy()              # C-ordered (n, steps)
     # a master PC acts exactly when its observer is negative (and there is a PC)
     pcs_on = CONTROLLERS[sc.controller] != "none"
     signals["active_m"] = ((signals["p_obs_m"] < 0.0) & pcs_on).astype(float)
-    x_all = np.frombuffer(r_x, dtype=float).reshape(steps, n_m + n_s).T
-    v_all = np.frombuffer(r_v, dtype=float).reshape(steps, n_m + n_s).T
-    signals["x_m"], signals["x_s"] = x_all[:n_m].copy(), x_all[n_m:].copy()
-    signals["v_m"], signals["v_s"] = v_all[:n_m].copy(), v_all[n_m:].copy()
     with np.errstate(all="ignore"):
         signals["f_m"] = signals["f_mc"] + signals["f_pc"]
         signals["diss_m"] = np.cumsum(signals["v_m"] * signals["f_pc"], axis=1) * dt
@@ -460,8 +460,6 @@ def simulate(sc: TdpcScenario, *, progress: Progress | None = None) -> SimResult
     with np.errstate(all="ignore"):
         signals["f_e"] = np.vstack([_contact_force(w, signals["x_s"][j], signals["v_s"][j])
                                     for j, w in enumerate(walls)])
-    signals["energy_j"] = np.array(energy)
-    signals["power_w"] = np.array(power)
     signals["delay_fwd_s"] = delay_fwd
     signals["delay_bwd_s"] = delay_bwd
     # the master position as seen by slave j through the forward delay (for tracking)
