@@ -242,6 +242,12 @@ def main(out: Path, *, duration_s: float = 10.0, link: str = "tcp", delay_ms: fl
                   f"watchdog trips {st['safety']['watchdog_trips']}")
         print(f"  channel energy E(t): min {result['channel_energy_min_j']:.4g} J, final {result['channel_energy_final_j']:.4g} J "
               f"-> {'passive' if result['passive'] else 'NOT passive'}; clock offset {result['clock_offset_us']:.1f} us")
+        sensed = [q for q in result["ports"] if q.get("measured_force_recorded") and
+                  (q["sensor_valid_steps"] or q["sensor_missing_steps"])]
+        if sensed:
+            print("  measured contact force: " + ", ".join(
+                f"{q['site']} {q['port']} max {_f(q['measured_force_max_abs_n'])} N"
+                f" ({q['sensor_missing_steps']} sensor-missing steps)" for q in sensed))
         print(f"demo: wrote {out / 'master'}, {out / 'slave'}, {out / 'audit.json'}")
     return {"audit": result, "stats": stats}
 
