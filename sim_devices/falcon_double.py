@@ -52,7 +52,7 @@ import usb.core
 
 from ..drivers.falcon import kinematics as K
 from ..drivers.falcon import protocol as P
-from ..drivers.falcon.timing import set_thread_timer_slack, wait_until_ns
+from ..drivers.falcon.timing import set_thread_fifo, set_thread_timer_slack, wait_until_ns
 
 REPLY_SPIN_S = 0.0002
 """The front ends sleep to this long before a reply is due, then poll the clock
@@ -416,14 +416,21 @@ class PtyFalcon:
         Polling window before a reply is due (:data:`REPLY_SPIN_S`). Each reply
         leaves ``latency_s`` after the serving thread noticed the packet; the
         physics step runs inside that time.
+    realtime_priority : int
+        SCHED_FIFO priority for the serving thread (0: normal scheduler), so
+        that host CPU load slows the double less than it would slow nothing
+        on a real Falcon; what was granted is in :attr:`scheduler`.
     """
 
-    def __init__(self, wire: FalconWire | None = None, spin_s: float = REPLY_SPIN_S, **wire_options) -> None:
+    def __init__(self, wire: FalconWire | None = None, spin_s: float = REPLY_SPIN_S, realtime_priority: int = 0,
+                 **wire_options) -> None:
         if wire is None:
             wire_options.setdefault("modem_lines_observable", False)
             wire = FalconWire(**wire_options)
         self.wire = wire
         self.spin_ns = int(round(spin_s * 1e9))
+        self.realtime_priority = int(realtime_priority)
+        self.scheduler = "normal"
         self._master, slave = pty.openpty()
         tty.setraw(self._master)
         tty.setraw(slave)
@@ -437,6 +444,8 @@ class PtyFalcon:
 
     def _serve(self) -> None:
         set_thread_timer_slack(1)
+        if self.realtime_priority > 0:
+            self.scheduler = set_thread_fifo(self.realtime_priority)
         last_baud = -1.0
         while not self._stop.is_set():
             try:

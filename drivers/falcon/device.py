@@ -59,7 +59,7 @@ from ..errors import (
 )
 from . import kinematics as K
 from . import protocol as P
-from .timing import set_thread_timer_slack, wait_until_ns
+from .timing import set_thread_fifo, set_thread_timer_slack, wait_until_ns
 
 FALCON_SPEC = DeviceSpec(
     model="Novint Falcon", manufacturer="Novint Technologies", sensed_dof=3, actuated_dof=3,
@@ -120,6 +120,10 @@ class FalconDevice(HapticDevice):
         The I/O thread sleeps to this long before each packet's deadline, then
         polls the clock (releasing the GIL between polls); 0 sleeps the whole
         way. Must be below one period.
+    realtime_priority : int
+        SCHED_FIFO priority (1..99) for the I/O thread; 0 (default) leaves the
+        scheduler alone. Refusal (no permission) is not an error: the reason
+        is in :attr:`io_thread_scheduler`.
     disconnect_timeout_s : float
         No valid reply for this long -> :class:`DeviceDisconnectedError`.
     velocity_cutoff_hz : float
@@ -152,6 +156,7 @@ class FalconDevice(HapticDevice):
         rate_hz: float = 1000.0,
         reply_timeout_s: float = 0.02,
         pacing_spin_s: float = PACING_SPIN_S,
+        realtime_priority: int = 0,
         disconnect_timeout_s: float = 0.1,
         velocity_cutoff_hz: float = 50.0,
         motor_command_limit: int = K.MOTOR_COMMAND_LIMIT,
@@ -175,6 +180,8 @@ class FalconDevice(HapticDevice):
             _positive(key, locals()[key], integer=True)
         _positive("usb_index", usb_index, integer=True, allow_zero=True)
         _positive("pacing_spin_s", pacing_spin_s, allow_zero=True)
+        if isinstance(realtime_priority, bool) or not isinstance(realtime_priority, int) or not 0 <= realtime_priority <= 99:
+            raise ConfigError("device.realtime_priority", realtime_priority, "must be an integer in 0..99 (0: normal scheduler)")
         if pacing_spin_s * rate_hz >= 1.0:
             raise ConfigError("device.pacing_spin_s", pacing_spin_s, f"must be below one period (1/rate_hz = {1.0 / rate_hz} s)")
         if isinstance(motor_command_limit, bool) or not isinstance(motor_command_limit, int) or not 1 <= motor_command_limit <= K.INT16_MAX:
@@ -207,6 +214,9 @@ class FalconDevice(HapticDevice):
         self.period_s = 1.0 / float(rate_hz)
         self.reply_timeout_s = float(reply_timeout_s)
         self.pacing_spin_s = float(pacing_spin_s)
+        self.realtime_priority = realtime_priority
+        self.io_thread_scheduler = "normal"
+        """What the I/O thread got: ``"normal"``, ``"SCHED_FIFO priority N"`` or why not."""
         self.disconnect_timeout_s = float(disconnect_timeout_s)
         self.velocity_cutoff_hz = float(velocity_cutoff_hz)
         self.motor_command_limit = motor_command_limit
@@ -406,6 +416,8 @@ class FalconDevice(HapticDevice):
         ``time.sleep(0)`` (:mod:`.timing`).
         """
         set_thread_timer_slack(1)
+        if self.realtime_priority > 0:
+            self.io_thread_scheduler = set_thread_fifo(self.realtime_priority)
         t = self._transport
         assembler = P.PacketAssembler()
         period_ns = int(round(self.period_s * 1e9))

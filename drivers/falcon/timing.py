@@ -13,11 +13,14 @@ timer slack plus scheduling. Two remedies, both per thread:
   off for the spin window the way a plain ``while clock() < t: pass`` would
   hold them (a spinning thread keeps the GIL up to ``sys.getswitchinterval()``,
   5 ms by default).
+- :func:`set_thread_fifo` asks for SCHED_FIFO for the calling thread, so that
+  other processes' CPU load does not delay its wake-ups.
 """
 
 from __future__ import annotations
 
 import ctypes
+import os
 import sys
 import time
 
@@ -37,6 +40,28 @@ def set_thread_timer_slack(slack_ns: int = 1) -> bool:
         return libc.prctl(_PR_SET_TIMERSLACK, ctypes.c_ulong(int(slack_ns)), 0, 0, 0) == 0
     except (OSError, AttributeError):
         return False
+
+
+def set_thread_fifo(priority: int) -> str:
+    """Ask for SCHED_FIFO ``priority`` (1..99) for the calling thread; never fail.
+
+    On Linux ``sched_setscheduler(0, ...)`` applies to the calling thread only.
+    A FIFO thread is not preempted by ordinary processes, so CPU load elsewhere
+    no longer delays its wake-ups; it still needs the GIL, which a preempted
+    normal thread of the same process may hold.
+
+    Returns
+    -------
+    str
+        What was done, or why not (no permission: run as root or grant
+        CAP_SYS_NICE / an rtprio limit).
+    """
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(int(priority)))
+        return f"SCHED_FIFO priority {priority}"
+    except (PermissionError, OSError, AttributeError, ValueError) as exc:
+        return (f"SCHED_FIFO priority {priority} not applied ({exc}); normal scheduler "
+                "(run as root or grant CAP_SYS_NICE / an rtprio limit)")
 
 
 def wait_until_ns(deadline_ns: int, spin_ns: int, clock=time.perf_counter_ns) -> int:
@@ -69,4 +94,4 @@ def wait_until_ns(deadline_ns: int, spin_ns: int, clock=time.perf_counter_ns) ->
     return now
 
 
-__all__ = ["set_thread_timer_slack", "wait_until_ns"]
+__all__ = ["set_thread_fifo", "set_thread_timer_slack", "wait_until_ns"]

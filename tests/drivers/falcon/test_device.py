@@ -5,6 +5,7 @@ clock), so the assertions are about order and direction with wide margins,
 never about speed.
 """
 
+import os
 import time
 
 import numpy as np
@@ -186,6 +187,47 @@ def test_one_packet_in_flight(rigs, firmware_file):
     assert r.double.writes_while_reply_pending <= r.dev.stats["resends"]
 
 
+def test_cycle_never_runs_faster_than_the_rate(kind, rigs, firmware_file):
+    """Absolute deadlines: at 250 Hz a 0.6 s window holds at most ~150 cycles (no burst, no free-running)."""
+    r = make(rigs, kind, firmware_file, rate_hz=250.0)
+    r.dev.open()
+    n0, t0 = r.wire.packets_in, time.monotonic()
+    time.sleep(0.6)
+    n1, t1 = r.wire.packets_in, time.monotonic()
+    assert 10 < n1 - n0 <= (t1 - t0) * 250.0 + 3
+
+
+def test_missed_deadlines_are_skipped_not_sent_in_a_burst(rigs, firmware_file):
+    """A stall of ~0.3 s misses ~300 deadlines; afterwards the loop goes back to the
+    nominal rate instead of catching up with a burst of packets."""
+    r = make(rigs, "serial", firmware_file, rate_hz=500.0)
+    r.dev.open()
+    r.wire.stall()
+    time.sleep(0.3)
+    r.wire.stall(False)
+    assert _wait(lambda: r.dev.stats["skipped_deadlines"] > 50)
+    assert r.dev.stats["overruns"] >= 1 and r.dev.stats["resends"] >= 1
+    n0, t0 = r.wire.packets_in, time.monotonic()
+    time.sleep(0.2)
+    n1, t1 = r.wire.packets_in, time.monotonic()
+    assert n1 - n0 <= (t1 - t0) * 500.0 + 3
+    assert r.dev.read().is_finite()
+
+
+def test_realtime_priority_is_applied_to_the_io_thread_or_explained(rigs, firmware_file):
+    main_before = os.sched_getscheduler(0)
+    r = make(rigs, "usb", firmware_file, realtime_priority=5)
+    r.dev.open()
+    got = r.dev.io_thread_scheduler
+    policy = os.sched_getscheduler(r.dev._thread.native_id)
+    if policy == os.SCHED_FIFO:
+        assert got == "SCHED_FIFO priority 5"
+    else:
+        assert "not applied" in got
+    assert os.sched_getscheduler(0) == main_before  # only the I/O thread
+    assert r.dev.read().is_finite()
+
+
 def test_fk_failure_is_flagged_not_hidden(rigs, firmware_file):
     """Encoders that no pose explains (an absurd offset before homing) give FAULT samples."""
     wire = FalconWire(homing_duration_s=None)
@@ -319,6 +361,10 @@ def test_firmware_needed_but_not_configured(rigs):
     ({"max_force_n": 20.0}, "device.max_force_n"),
     ({"reply_timeout_s": -1}, "device.reply_timeout_s"),
     ({"motor_command_limit": 70000}, "device.motor_command_limit"),
+    ({"pacing_spin_s": 0.001}, "device.pacing_spin_s"),
+    ({"pacing_spin_s": -1e-4}, "device.pacing_spin_s"),
+    ({"realtime_priority": 100}, "device.realtime_priority"),
+    ({"realtime_priority": True}, "device.realtime_priority"),
     ({"skip_firmware": "yes"}, "device.skip_firmware"),
     ({"colour": "red"}, "device.colour"),
     ({"usb_backend": "libusb1"}, "device.usb_backend"),

@@ -8,7 +8,7 @@ import pytest
 
 from hapbridge.drivers.falcon import kinematics as K
 from hapbridge.drivers.falcon import protocol as P
-from hapbridge.sim_devices.falcon_double import FakeFtdiBackend, FalconPlant, FalconWire
+from hapbridge.sim_devices.falcon_double import FakeFtdiBackend, FalconPlant, FalconWire, PtyFalcon
 
 
 def _drive(plant, force_n, seconds, dt=0.001):
@@ -92,3 +92,47 @@ def test_fake_backend_rejects_unknown_requests_and_endpoints():
         b.ctrl_transfer(None, 0x40, 0x77, 0, 0, None, 100)
     with pytest.raises(usb.core.USBError):
         b.bulk_write(None, 0x03, 0, b"x", 100)
+
+
+def _first_reply_times(write, read, n):
+    """Seconds from each command written to the first byte of its reply."""
+    out = []
+    for _ in range(n):
+        t0 = time.perf_counter()
+        write(P.encode_command((0, 0, 0)))
+        got = b""
+        while not got:
+            got = read()
+        out.append(time.perf_counter() - t0)
+        time.sleep(0.001)
+    return out
+
+
+def test_pty_double_never_replies_before_its_latency():
+    from hapbridge.drivers.falcon.transport import SerialTransport
+
+    dbl = PtyFalcon(firmware_loaded=True, latency_s=0.004)
+    t = SerialTransport(dbl.slave_path)
+    try:
+        P.enter_normal_mode(t)
+        time.sleep(0.05)  # the double polls the baud every 20 ms at most
+        times = _first_reply_times(t.write, lambda: t.read(64, 0.5), 15)
+    finally:
+        t.close()
+        dbl.disconnect()
+    assert dbl.error is None
+    assert min(times) >= 0.004
+
+
+def test_usb_double_never_releases_a_reply_before_its_latency():
+    b = FakeFtdiBackend(firmware_loaded=True, latency_s=0.004)
+    b.ctrl_transfer(None, P.FTDI_REQTYPE_OUT, P.SIO_SET_BAUD_RATE, P.BAUD_DIVISOR_NORMAL, 0, None, 100)
+    b.latency_ms = 1
+    buf = array.array("B", [0] * 64)
+
+    def read():
+        n = b.bulk_read(None, P.EP_IN, 0, buf, 100)
+        return bytes(buf[2:n])
+
+    times = _first_reply_times(lambda d: b.bulk_write(None, P.EP_OUT, 0, d, 100), read, 15)
+    assert min(times) >= 0.004

@@ -167,3 +167,17 @@ def test_bad_limit_refused(bad):
 def test_nonfinite_force_refused():
     with pytest.raises(ValueError):
         K.force_to_motor_commands([0, 0, 0.12], [0, np.inf, 1])
+
+
+def test_torque_to_force_inverts_j_transpose_over_the_grid():
+    """F = J^-T tau (the double's motor model) against J from the numerical inverse."""
+    rng = np.random.default_rng(3)
+    for p in _grid()[::7]:
+        f = rng.normal(size=3)
+        tau = K.jacobian(p).T @ f
+        np.testing.assert_allclose(K.torque_to_force(p, tau), f, rtol=1e-9, atol=1e-9)
+
+
+def test_torque_to_force_out_of_reach_is_an_error():
+    with pytest.raises(K.KinematicsError):
+        K.torque_to_force([0.0, 0.0, 0.5], [0.1, 0.1, 0.1])
