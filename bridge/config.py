@@ -49,7 +49,8 @@ arrays of tables included), whose value is a string is a path; a relative one
 (after ``~`` expansion) is taken relative to the folder of the config file, not
 the working directory, so ``calibration_file = "calib/slave1_force.toml"`` next
 to the config works from anywhere. Absolute paths are kept. The same rule
-holds for the ``file`` of a ``[delay.*]`` trace. ``out_dir`` stays relative to
+holds for the ``file`` of a ``[delay.*]`` trace and for the zenoh TLS files of
+``[link.tls]`` (``root_ca``, ``cert``, ``key``). ``out_dir`` stays relative to
 the working directory (where the run is started).
 """
 
@@ -71,6 +72,8 @@ ROLES = ("master", "slave")
 MODES = ("none", "switching", "conventional")
 RERUN_SINKS = ("off", "save", "spawn", "connect", "serve")
 DELAY_RATE_ACTIONS = ("warn", "refuse", "safe")
+LINK_TLS_FILES = ("root_ca", "cert", "key")
+"""Keys of ``[link.tls]`` that are paths (relative to the config file's folder)."""
 
 
 @dataclass(frozen=True)
@@ -355,6 +358,15 @@ def parse_site_config(data: Mapping[str, Any], *, source: Path | None = None,
     link = root.raw("link", required=True)
     if not isinstance(link, Mapping) or "kind" not in link:
         raise ConfigError("link", link, "must be a table with a kind (see hapbridge.bridge.links)")
+    link = dict(link)
+    if isinstance(link.get("tls"), Mapping):
+        tls = dict(link["tls"])
+        for k in LINK_TLS_FILES:
+            v = tls.get(k)
+            if isinstance(v, str) and v:
+                q = Path(v).expanduser()
+                tls[k] = str(q if q.is_absolute() else (base_dir / q).resolve())
+        link["tls"] = tls
 
     delay_t = root.table("delay", required=False)
     wanted = "backward" if role == "master" else "forward"

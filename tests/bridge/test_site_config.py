@@ -195,3 +195,13 @@ def test_lab_slave_names_the_missing_calibration_file_next_to_the_config(tmp_pat
     assert code == 2 and "Traceback" not in err, err
     assert "calibration_file" in err and str(tmp_path.resolve() / "calib" / "slave1_force.toml") in err, err
     assert "does not exist" in err, err
+
+
+def test_link_tls_files_resolve_against_the_config_folder(tmp_path, monkeypatch):
+    d = load_template("master")
+    d["link"] = {"kind": "zenoh", "tls": {"root_ca": "pki/ca.pem", "cert": "/etc/abs.pem", "key": "pki/k.pem"}}
+    (tmp_path / "m.toml").write_text(tomli_w.dumps(d))
+    monkeypatch.chdir("/")
+    tls = load_site_config(tmp_path / "m.toml", overrides=_SHORT).link["tls"]
+    assert tls == {"root_ca": str(tmp_path.resolve() / "pki/ca.pem"), "cert": "/etc/abs.pem",
+                   "key": str(tmp_path.resolve() / "pki/k.pem")}
