@@ -10,9 +10,20 @@
 - ``usb_fake_rtt_us``: the same through pyusb and the fake IBackend (pyusb's
   own Python code path; a real USB round trip is bounded below by the 1 ms
   frames of full-speed USB and the FTDI latency timer).
+- ``pty_rtt_latency_500us_us``: the same round trip with the double's
+  ``latency_s = 0.5 ms``: how precisely the double keeps its latency (the
+  reply leaves 0.5 ms after the double's thread noticed the packet; its own
+  wake-up and the host's come on top).
 - ``device_cycle``: the FalconDevice I/O thread on the pty double (double
-  latency 0.5 ms) for a few seconds: achieved cycle rate against the nominal
-  1 kHz, overruns and resends, while the caller reads and commands at ~1 kHz.
+  latency 0.5 ms) for a few seconds: achieved cycle rate (``rate_hz``, nominal
+  1 kHz), ``overruns`` (cycles that ended more than one period after the next
+  deadline), ``skipped_deadlines`` and resends, while the caller reads and
+  commands at ~1 kHz; with the interpreter's default 5 ms switch interval.
+  ``device_cycle_switch_1e-4``: the same with ``sys.setswitchinterval(1e-4)``
+  as ``hapbridge run`` sets it; ``device_cycle_fifo``: that plus SCHED_FIFO
+  for the I/O thread (``realtime_priority = 50``) and the double's thread (60)
+  when permitted. Timing on a shared 2-CPU machine is noisy: compare runs made
+  side by side, and read ``loadavg_1min``.
 """
 
 from __future__ import annotations
@@ -91,7 +102,8 @@ DAEMON_SWITCH_INTERVAL_S = 1e-4
 
 
 def device_cycle(seconds: float, *, device_cls=FalconDevice, double_cls=PtyFalcon, wire_cls=FalconWire,
-                 caller_work_s: float = 0.0) -> dict:
+                 caller_work_s: float = 0.0, device_options: dict | None = None,
+                 double_options: dict | None = None) -> dict:
     """The FalconDevice I/O thread on the pty double for ``seconds`` while a caller reads and commands at ~1 kHz.
 
     ``caller_work_s`` of pure-Python computation per caller period stands for
@@ -101,9 +113,10 @@ def device_cycle(seconds: float, *, device_cls=FalconDevice, double_cls=PtyFalco
     that ended more than one period late), skipped deadlines, resends, the
     caller's own rate and the load average.
     """
-    dbl = double_cls(wire=wire_cls(firmware_loaded=True, modem_lines_observable=False, latency_s=LATENCY_S))
+    dbl = double_cls(wire=wire_cls(firmware_loaded=True, modem_lines_observable=False, latency_s=LATENCY_S),
+                     **(double_options or {}))
     dev = device_cls(transport="serial", serial_port=dbl.slave_path, skip_firmware=True, probe_cycles=5,
-                     disconnect_timeout_s=1.0)
+                     disconnect_timeout_s=1.0, **(device_options or {}))
     try:
         dev.open()
         dev.activate()
@@ -121,6 +134,8 @@ def device_cycle(seconds: float, *, device_cls=FalconDevice, double_cls=PtyFalco
             time.sleep(0.001)
         elapsed = time.perf_counter() - t0
         c1 = dict(dev.stats)
+        schedulers = {"io_thread": getattr(dev, "io_thread_scheduler", "normal"),
+                      "double": getattr(dbl, "scheduler", "normal")}
     finally:
         dev.close()
         dbl.disconnect()
@@ -132,11 +147,13 @@ def device_cycle(seconds: float, *, device_cls=FalconDevice, double_cls=PtyFalco
         "skipped_deadlines": c1.get("skipped_deadlines", 0) - c0.get("skipped_deadlines", 0),
         "resends": c1["resends"] - c0["resends"],
         "caller_rate_hz": round(n_caller / elapsed, 1),
-        "loadavg_1min": os.getloadavg()[0],
+        "loadavg_1min": round(os.getloadavg()[0], 2),
+        "schedulers": schedulers,
     }
 
 
 def run(quick: bool) -> dict:
+    load_start = os.getloadavg()[0]
     n_cpu = 2000 if quick else 20000
     n_io = 300 if quick else 3000
     result = {"cycle_overhead_us": _cycle_parts(n_cpu)}
@@ -177,11 +194,16 @@ def run(quick: bool) -> dict:
     sys.setswitchinterval(DAEMON_SWITCH_INTERVAL_S)
     try:
         result["device_cycle_switch_1e-4"] = device_cycle(seconds)
+        result["device_cycle_fifo"] = device_cycle(seconds, device_options={"realtime_priority": 50},
+                                                   double_options={"realtime_priority": 60})
     finally:
         sys.setswitchinterval(previous)
     result["notes"] = ("The cycle is interpreter-bound: kinematics run on Python floats (numpy per-call overhead "
                        "on 3-vectors was 3x slower); FK needs 1-3 Newton iterations from the previous solution. "
                        "The pty round trip is two thread wake-ups, two syscalls each way and the double's "
-                       "physics step; p99 is scheduling on a shared 2-CPU machine. "
-                       f"load average at start {os.getloadavg()[0]:.2f} on {os.cpu_count()} CPUs.")
+                       "physics step; p99 is scheduling on a shared 2-CPU machine. A device cycle is the wake-up "
+                       "at the deadline, the round trip (latency + both wake-ups) and decode/FK/force; overruns "
+                       "come from wake-ups delayed by other processes or by a thread holding the GIL. "
+                       f"load average at start {load_start:.2f}, at end {os.getloadavg()[0]:.2f}, "
+                       f"on {os.cpu_count()} CPUs.")
     return result
