@@ -195,6 +195,9 @@ def load_scenario(data: Mapping[str, Any], *, source: str | Path | None = None,
     substeps = run.integer("plant_substeps", 10, minimum=1, maximum=1000)
     if duration / dt > 5e7:
         raise ConfigError("run.duration_s", duration, f"gives {duration / dt:.3g} steps; the limit is 5e7")
+    if round(duration / dt) < 1:
+        raise ConfigError("--duration" if overrides.get("duration_s") is not None else "run.duration_s", duration,
+                          f"is shorter than one control step (control_dt_s = {dt} s)")
     run.reject_unknown()
 
     masters = root.table("masters")
@@ -432,23 +435,28 @@ def simulate(sc: TdpcScenario, *, progress: Progress | None = None) -> SimResult
             if progress is not None and not k % 1000:
                 progress.update(k)
         wall_time = time.perf_counter() - t0
+        # freed here, by reference counting: the ~2 lists per step would
+        # otherwise count toward a cyclic collection once the collector is back
+        del h_vm, h_fs
     if progress is not None:
         progress.update(steps)
         progress.close()
-    rows = np.frombuffer(buf, dtype=float).reshape(steps, width)
+    # one transposing copy; every signal is then a C-contiguous view of it
+    cols = np.frombuffer(buf, dtype=float).reshape(steps, width).T.copy()
+    del buf
     signals: dict[str, np.ndarray] = {}
     col = 0
     for key, n in layout:
-        block = rows[:, col:col + n].T
+        block = cols[col:col + n]
         col += n
         if key == "x":
-            signals["x_m"], signals["x_s"] = block[:n_m].copy(), block[n_m:].copy()
+            signals["x_m"], signals["x_s"] = block[:n_m], block[n_m:]
         elif key == "v":
-            signals["v_m"], signals["v_s"] = block[:n_m].copy(), block[n_m:].copy()
-        elif n == 1 and key in ("energy_j", "power_w"):
-            signals[key] = block[0].copy()
+            signals["v_m"], signals["v_s"] = block[:n_m], block[n_m:]
+        elif key in ("energy_j", "power_w"):
+            signals[key] = block[0]
         else:
-            signals[key] = block.copy()              # C-ordered (n, steps)
+            signals[key] = block                     # (n, steps)
     # a master PC acts exactly when its observer is negative (and there is a PC)
     pcs_on = CONTROLLERS[sc.controller] != "none"
     signals["active_m"] = ((signals["p_obs_m"] < 0.0) & pcs_on).astype(float)
@@ -510,9 +518,14 @@ def summarize(sc: TdpcScenario, res: SimResult) -> dict[str, Any]:
 
 def _summarize(sc: TdpcScenario, res: SimResult) -> dict[str, Any]:
     s = res.signals
-    nonfinite = int(sum(int((~np.isfinite(v)).sum()) for v in s.values()))
-    first_bad = [int(np.argmax(~np.isfinite(v).reshape(-1, res.steps).all(axis=0)))
-                 for v in s.values() if not np.isfinite(v).all()]
+    nonfinite = 0
+    first_bad = []
+    for v in s.values():
+        bad = ~np.isfinite(v)
+        n_bad = int(np.count_nonzero(bad))
+        if n_bad:
+            nonfinite += n_bad
+            first_bad.append(int(np.argmax(bad.reshape(-1, res.steps).any(axis=0))))
     first_nonfinite_s = min(first_bad) * sc.dt_s if first_bad else None
     e = s["energy_j"]
     ef = e[np.isfinite(e)]

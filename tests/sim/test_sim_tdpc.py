@@ -64,6 +64,7 @@ BAD = [
     ("masters.count", _mutate(["masters", "count"], 0), ">= 1"),
     ("channel.controller", _mutate(["channel", "controller"], "magic"), "must be one of"),
     ("format", _mutate(["format"], 2), "must be 1"),
+    ("run.duration_s", _mutate(["run", "duration_s"], 1e-5), "shorter than one control step"),
 ]
 
 
@@ -85,6 +86,8 @@ def test_cli_rejects_bad_overrides_and_missing_file(tmp_path, capsys):
     assert "--duration" in capsys.readouterr().err
     assert cli.main(["sim", str(SCENARIOS / "table3_2_case1.toml"), "--out", str(tmp_path), "--controller", "pid"]) == 2
     assert "--controller" in capsys.readouterr().err
+    assert cli.main(["sim", str(SCENARIOS / "table3_2_case1.toml"), "--out", str(tmp_path), "--duration", "1e-4"]) == 2
+    assert "--duration" in capsys.readouterr().err
     assert cli.main(["sim", str(tmp_path / "nope.toml"), "--out", str(tmp_path)]) == 2
     assert "does not exist" in capsys.readouterr().err
 
