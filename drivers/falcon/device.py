@@ -7,8 +7,9 @@ Lifecycle (see :mod:`hapbridge.drivers.base`):
   packets; when none come back, load the firmware file the user points at
   (:func:`~hapbridge.drivers.falcon.protocol.load_firmware`) and probe again;
   start the I/O thread; then, with ``home_on_open``, run the homing procedure.
-- I/O thread (the keep-alive): at ``rate_hz`` it writes one command packet,
-  waits for its reply (exactly one packet in flight; a lost reply is resent),
+- I/O thread (the keep-alive): at absolute deadlines ``t0 + k / rate_hz`` it
+  writes one command packet, waits for its reply (exactly one packet in
+  flight; a lost reply is resent; missed deadlines are skipped, never burst),
   decodes and validates it, runs the kinematics and stores the result in
   locked, preallocated state. It keeps cycling in every open state, because
   the Falcon drops the connection when the host stops. ``read()`` and
