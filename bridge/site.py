@@ -529,18 +529,19 @@ class Site:
         f = smp.force_n
         axis = self.axes[i]
         missing = int(smp.status) & _SENSOR_MISSING
-        if not missing and f is not None and axis < f.shape[0]:
+        # constant reasons: nothing is formatted on the loop thread
+        if missing:
+            detail = "sample flagged SENSOR_MISSING"
+        elif f is None:
+            detail = "no force in the sample"
+        elif axis >= f.shape[0]:
+            detail = "the force has no component on the channel axis"
+        else:
             fa = float(f[axis])
             if math.isfinite(fa):
                 self.sup.sensor_ok(i)
                 return self.signs[i] * fa, FSENS_VALID
-            detail = f"non-finite force reading ({fa})"
-        elif missing:
-            detail = "sample flagged SENSOR_MISSING"
-        elif f is None:
-            detail = "no force in the sample"
-        else:
-            detail = f"force has {f.shape[0]} axes, channel axis {axis}"
+            detail = "non-finite force reading"
         self.sup.sensor_missing_sample(i, now_ns, detail)
         return 0.0, FSENS_MISSING
 
