@@ -431,16 +431,16 @@ class CooperativeTeam:
         j_o = np.matmul(minv_jt, lam)                            # (6.31)
         n_proj = self._eye(j.shape[2]) - np.matmul(j_o, j)       # N = I - J_o J
         # damped platform inverse J_p^T (J_p J_p^T + k^2 I)^{-1} v_p, closed form for
-        # the 2 x 2 Gram matrix, on Python floats (a handful of agents)
+        # the 2 x 2 Gram matrix, on Python floats (a handful of agents; J_p is 2 x 4)
         k2 = 1e-6
         zeta = []
-        for (r0, r1), (v0, v1) in zip(jp.tolist(), vp_ref.tolist()):
-            a = sum(x * x for x in r0) + k2
-            b = sum(x * y for x, y in zip(r0, r1))
-            c = sum(x * x for x in r1) + k2
+        for ((a0, a1, a2, a3), (b0, b1, b2, b3)), (v0, v1) in zip(jp.tolist(), vp_ref.tolist()):
+            a = a0 * a0 + a1 * a1 + a2 * a2 + a3 * a3 + k2
+            b = a0 * b0 + a1 * b1 + a2 * b2 + a3 * b3
+            c = b0 * b0 + b1 * b1 + b2 * b2 + b3 * b3 + k2
             det = a * c - b * b
             w0, w1 = (c * v0 - b * v1) / det, (a * v1 - b * v0) / det
-            zeta.append([x * w0 + y * w1 for x, y in zip(r0, r1)])
+            zeta.append((a0 * w0 + b0 * w1, a1 * w0 + b1 * w1, a2 * w0 + b2 * w1, a3 * w0 + b3 * w1))
         eta_r = (np.matmul(j_o, self.v_r[:, :, None]) + np.matmul(n_proj, np.array(zeta)[:, :, None]))[:, :, 0]
         if self.eta_r_prev is None:
             eta_r_dot = np.zeros_like(eta_r)

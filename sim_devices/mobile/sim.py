@@ -638,7 +638,6 @@ class MobileSim:
         rhs = self._rhs
         rhs[:nnu] = -(h.T @ ev["bias"])
         rhs[:nr] += tau_bar_robots
-        mb = h.T @ ev["m"] @ h
         if self.has_object:
             iobj = self._iq_obj
             wrench = np.asarray(self.environment.wrench(q[iobj:iobj + 4], nu[nr:nr + 4]), dtype=float) + ext
@@ -654,18 +653,18 @@ class MobileSim:
                 kd, kp = self._kd, self._kp
                 rhs[nnu:] = [-g - kd * jn - kp * ph for g, jn, ph in zip(ev["gamma_l"], ev["jcnu_l"], ev["phi_l"])]
             k = self._kkt
-            k[:nnu, :nnu] = mb
+            np.matmul(h.T @ ev["m"], h, out=k[:nnu, :nnu])   # M_bar = H^T M H, in place
             k[:nnu, nnu:] = jc.T
             k[nnu:, :nnu] = jc
             self._lu.compute(k)
             sol = self._lu.solve(rhs)
-            if not np.isfinite(sol).all():
+            if not math.isfinite(sol.sum()) and not np.isfinite(sol).all():   # (a sum could overflow)
                 raise DeviceFaultError("mobile simulator: singular constraint system (grasps incompatible?); "
                                        "state left at t = %.6f s" % self.t_s)
             nu_dot = sol[:nnu]
             self._last_lam = -sol[nnu:]
         else:
-            self._lu.compute(mb)
+            self._lu.compute(h.T @ ev["m"] @ h)
             nu_dot = self._lu.solve(rhs[:nnu])
         tic2 = _ns()
         self.timing_ns["solve"] += tic2 - tic
