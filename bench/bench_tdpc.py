@@ -109,6 +109,24 @@ def realtime(duration_s: float, *, outputs: bool, repeats: int = 3) -> dict:
             "plant_substep_loops": s["plant_substep_loops"]}
 
 
+def outputs_breakdown(duration_s: float, repeats: int = 2) -> dict:
+    """Best-of-``repeats`` time of the figures and of run.rrd alone (warm: the
+    libraries are already imported by the whole runs before)."""
+    with contextlib.redirect_stderr(io.StringIO()):
+        sc = sim_tdpc.load_scenario(load_toml(SCENARIO), source=SCENARIO, overrides={"duration_s": duration_s})
+    res = sim_tdpc.simulate(sc)
+    fig_s = rrd_s = float("inf")
+    for _ in range(repeats):
+        with tempfile.TemporaryDirectory() as tmp:
+            t0 = time.perf_counter()
+            sim_tdpc.write_figures(Path(tmp), sc, res)
+            t1 = time.perf_counter()
+            sim_tdpc.write_rrd(Path(tmp) / "run.rrd", sc, res)
+            t2 = time.perf_counter()
+        fig_s, rrd_s = min(fig_s, t1 - t0), min(rrd_s, t2 - t1)
+    return {"figures_s": fig_s, "rrd_s": rrd_s, "points_per_line_max": sim_tdpc.PLOT_POINTS}
+
+
 def cli_process(duration_s: float) -> dict:
     """One fresh ``hapbridge sim --no-figures --no-rrd`` process, start-up and imports included."""
     code = "import sys; from hapbridge.bridge import cli; sys.exit(cli.main(sys.argv[1:]))"
@@ -134,6 +152,7 @@ def run(quick: bool) -> dict:
     duration = 4.0 if quick else 20.0
     rt_bare = realtime(duration, outputs=False, repeats=3 if quick else 5)
     rt_out = realtime(duration, outputs=True, repeats=1 if quick else 3)
+    parts = outputs_breakdown(duration, repeats=1 if quick else 2)
     proc = cli_process(duration)
     print(f"   table3_4_case2, {duration:.0f} s simulated (best of repeats; real-time factor = simulated s / wall s):",
           flush=True)
@@ -146,7 +165,8 @@ def run(quick: bool) -> dict:
     for label, wall, rtf in rows:
         print(f"     {label:48s} {wall:7.3f} s  {rtf:7.1f}x", flush=True)
     print(f"     (outside the loop without outputs: {rt_bare['overhead_outside_loop_s'] * 1e3:.1f} ms; "
-          f"figures + rrd: {rt_out['output_time_s']:.2f} s)", flush=True)
+          f"figures + rrd: {rt_out['output_time_s']:.2f} s = figures {parts['figures_s']:.2f} s "
+          f"+ rrd {parts['rrd_s']:.2f} s)", flush=True)
     return {
         "step_cost_us": costs,
         "target_2x2_step_us": 10.0,
@@ -161,6 +181,7 @@ def run(quick: bool) -> dict:
         },
         "realtime_no_outputs": rt_bare,
         "realtime_with_outputs": rt_out,
+        "outputs_breakdown": parts,
         "cli_process_no_outputs": proc,
         "target_realtime_factor": 100.0,
         "meets_realtime_target": rt_bare["total_realtime_factor"] >= 100.0,
