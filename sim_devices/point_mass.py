@@ -211,6 +211,8 @@ class PointMassPlant:
     - an operator (:class:`~hapbridge.sim_devices.models.SpringDamperOperator`)
       is linear; its reference is sampled at every sub-step time once, up
       front, for ``horizon_steps`` control steps (later steps sample it live);
+      operators with equal gains and equal references (the models' own
+      ``Sine``/``Ramp``/``Step``) share one precomputed term;
     - free space is linear;
     - a :class:`~hapbridge.sim_devices.models.Wall` is linear on each side;
       the composed free map is used only when the whole step provably stays
