@@ -417,9 +417,9 @@ class PtyFalcon:
         leaves ``latency_s`` after the serving thread noticed the packet; the
         physics step runs inside that time.
     realtime_priority : int
-        SCHED_FIFO priority for the serving thread (0: normal scheduler), so
-        that host CPU load slows the double less than it would slow nothing
-        on a real Falcon; what was granted is in :attr:`scheduler`.
+        SCHED_FIFO priority for the serving thread (0: normal scheduler). A
+        real Falcon is not slowed by the host's CPU load at all; a FIFO thread
+        comes closer to that. What was granted is in :attr:`scheduler`.
     """
 
     def __init__(self, wire: FalconWire | None = None, spin_s: float = REPLY_SPIN_S, realtime_priority: int = 0,
