@@ -1,7 +1,8 @@
 """Cost of one 1 ms step of the mobile-manipulator simulator.
 
 For 1, 2 and 3 robots holding one object (and 3 robots without it) the step
-is split into model evaluation (M, bias, Jacobians, J_dot nu; Pinocchio),
+is split into model evaluation (M and bias from Pinocchio; end-effector
+positions, Jacobians and J_dot nu as closed forms),
 constraint solve (reduced terms + KKT), integration and outputs; the real-time
 factor of the simulator alone is ``dt / (wall time per step)``. Also reports
 the grasp drift of the default drift correction against classical Baumgarte

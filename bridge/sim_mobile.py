@@ -410,10 +410,10 @@ def simulate(sc: MobileScenario, *, progress: bool = True) -> RunResult:
     for k in range(steps):
         t = k * dt
         pos, vel, acc = thesis_trajectory(t, sc.traj_start_m, sc.traj_z_m)
-        slide = np.zeros((n, slide_dim))
-        eta_ref = np.zeros((n, 4))
         try:
             if sc.chapter == 5:
+                slide = np.zeros((n, slide_dim))
+                eta_ref = np.zeros((n, 4))
                 for i, s in enumerate(sim.sensors()):
                     t0 = perf()
                     q, eta = s.q, s.eta
@@ -478,7 +478,7 @@ def simulate(sc: MobileScenario, *, progress: bool = True) -> RunResult:
                 t2 = perf()
                 cost["model_s"] += mt[0]
                 cost["controller_s"] += (t2 - t1) - mt[0]
-                eta_ref[:] = team.eta_r_prev
+                eta_ref = team.eta_r_prev                     # a new array every step (never written again)
         except np.linalg.LinAlgError as exc:
             stopped = f"controller failed at t = {t:.3f} s: {exc}"
             nonfinite += 1
