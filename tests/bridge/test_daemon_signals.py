@@ -9,6 +9,7 @@ import os
 import signal
 import tempfile
 import threading
+import time
 from pathlib import Path
 
 from hapbridge.bridge import daemon
@@ -33,6 +34,8 @@ def test_sigterm_chains_and_every_handler_is_restored_around_a_driver_that_insta
     calls = {"outer": 0, "driver": 0}
     seen_during_build: list = []
     closed = []
+    opened = []
+    all_open = threading.Event()
 
     def outer(signum, frame):  # the embedding application's own handler
         calls["outer"] += 1
@@ -52,7 +55,13 @@ def test_sigterm_chains_and_every_handler_is_restored_around_a_driver_that_insta
                 prev(signum, frame)
 
         signal.signal(signal.SIGTERM, driver_handler)
-        real_close = dev.close
+        real_close, real_open = dev.close, dev.open
+
+        def open_():
+            real_open()
+            opened.append(dev)
+            if len(opened) == 2:
+                all_open.set()
 
         def close():
             real_close()
@@ -60,26 +69,31 @@ def test_sigterm_chains_and_every_handler_is_restored_around_a_driver_that_insta
             if signal.getsignal(signal.SIGTERM) is driver_handler:
                 signal.signal(signal.SIGTERM, prev)
 
-        dev.close = close
+        dev.open, dev.close = open_, close
         return dev
 
     monkeypatch.setattr(registry, "create", create_with_a_signal_installing_driver)
     old_term = signal.signal(signal.SIGTERM, outer)
     old_int = signal.getsignal(signal.SIGINT)
     sock_dir = tempfile.mkdtemp(prefix="hbsig")
-    timer = threading.Timer(0.8, os.kill, (os.getpid(), signal.SIGTERM))
+    def send_sigterm_once_devices_are_open():
+        if all_open.wait(30.0):
+            time.sleep(0.2)
+        os.kill(os.getpid(), signal.SIGTERM)
+
+    timer = threading.Thread(target=send_sigterm_once_devices_are_open, daemon=True)
     try:
         cfg = _cfg(tmp_path / "out", sock_dir)
         timer.start()
         assert daemon.main(cfg, quiet=True) == 0
         after_term, after_int = signal.getsignal(signal.SIGTERM), signal.getsignal(signal.SIGINT)
     finally:
-        timer.cancel()
+        timer.join(35.0)
         signal.signal(signal.SIGTERM, old_term)
         signal.signal(signal.SIGINT, old_int)
     stats = json.loads((tmp_path / "out" / "stats.json").read_text())
     assert stats["stop_reason"] == "SIGTERM"
-    assert stats["loop"]["steps"] > 0
+    assert len(opened) == 2  # the signal came while the devices were open
     # the daemon's handler was in place before the devices were built
     assert len(seen_during_build) == 2 and all(h is not outer for h in seen_during_build)
     # the signal went driver -> daemon (clean stop) -> the application's handler, once each per device layer
