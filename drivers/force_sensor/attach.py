@@ -19,8 +19,12 @@ carry the measured contact force:
 
 Site config::
 
-    [slave.device]
+    [[devices]]
+    name = "falcon-0"
     type = "sensorized"
+    port = 0
+    axis = 0
+    [devices.options]
     on_sensor_fault = "flag"
     device = { type = "novint-falcon", firmware_file = "nvent_firmware.bin" }
     force_sensor = { type = "force-sensor-serial", port = "/dev/ttyACM0", calibration_file = "llb130.toml" }
