@@ -185,7 +185,7 @@ def wait_connected(sites: list[SiteProcess], timeout_s: float) -> bool:
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", type=Path, required=True, help="output folder")
     p.add_argument("--duration", type=float, default=10.0, metavar="S", help="seconds of teleoperation (default 10)")
-    p.add_argument("--link", choices=LINKS, default="tcp", help="link between the sites (default tcp)")
+    p.add_argument("--link", choices=LINKS, default="zenoh", help="link between the sites (default zenoh, as for a lab)")
     p.add_argument("--delay-ms", type=float, default=0.0, metavar="MS", help="emulated delay each way (default 0)")
     p.add_argument("--rerun", default="save", choices=("off", "save", "spawn", "connect", "serve"),
                    help="rerun sink of both sites (default save: run.rrd per site)")
