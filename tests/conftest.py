@@ -1,6 +1,110 @@
-"""Shared test set-up: headless plotting, rerun analytics off, seeded randomness."""
+"""Shared test set-up: headless plotting, rerun analytics off, and the
+``two_sites`` fixture that runs a master and a slave daemon as two processes."""
+
+from __future__ import annotations
 
 import os
+import socket
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import numpy as np
+import pytest
 
 os.environ.setdefault("MPLBACKEND", "Agg")
 os.environ.setdefault("RERUN_ANALYTICS", "0")
+
+
+def free_port(host: str = "127.0.0.1") -> int:
+    with socket.socket() as s:
+        s.bind((host, 0))
+        return s.getsockname()[1]
+
+
+class TwoSites:
+    """A 1x1 TDPC master site and slave site over TCP on loopback, each a
+    ``hapbridge run`` process, with the device tables the test gives.
+
+    ``write(master_devices, slave_devices)`` writes both configs; ``start()``
+    launches both daemons; ``finish()`` waits for them (killing leftovers) and
+    returns their stderr; ``records(site)`` loads a site's per-step records.
+    """
+
+    def __init__(self, tmp_path: Path, session: int = 4343) -> None:
+        self.tmp = tmp_path
+        self.session = session
+        self.port = free_port()
+        self.cfg = {"master": tmp_path / "master.toml", "slave": tmp_path / "slave.toml"}
+        self.out = {"master": tmp_path / "m", "slave": tmp_path / "s"}
+        self.procs: dict[str, subprocess.Popen] = {}
+
+    def site_toml(self, role: str, devices: str) -> str:
+        gains = "p_n_per_m = 370.0\nd_ns_per_m = 2.5\n" if role == "slave" else ""
+        end = "listen" if role == "master" else "connect"
+        return textwrap.dedent(f"""\
+            version = 1
+            role = "{role}"
+            session = {self.session}
+
+            [loop]
+            rate_hz = 1000.0
+
+            [controller]
+            mode = "switching"
+            b_ns_per_m = 2.5
+            eps = 1.0
+            alpha_v = [[1.0]]
+            alpha_f = [[1.0]]
+            """) + gains + textwrap.dedent(devices) + textwrap.dedent(f"""
+            [link]
+            kind = "tcp"
+            {end} = "127.0.0.1:{self.port}"
+
+            [monitor]
+            rerun = "off"
+            """)
+
+    def write(self, master_devices: str, slave_devices: str) -> None:
+        self.cfg["master"].write_text(self.site_toml("master", master_devices))
+        self.cfg["slave"].write_text(self.site_toml("slave", slave_devices))
+
+    def start(self, duration_s: float, env: dict[str, dict[str, str]] | None = None) -> None:
+        cmd = [sys.executable, "-m", "hapbridge.bridge.cli", "run", "--duration", str(duration_s), "--quiet"]
+        for role in ("master", "slave"):
+            self.procs[role] = subprocess.Popen(
+                cmd + ["--config", str(self.cfg[role]), "--out", str(self.out[role])],
+                env=(env or {}).get(role), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+    def running(self, role: str) -> bool:
+        return self.procs[role].poll() is None
+
+    def finish(self, timeout_s: float = 60.0) -> dict[str, str]:
+        """Wait for both daemons; assert each exited 0; return their stderr."""
+        errs = {}
+        try:
+            for role, p in self.procs.items():
+                errs[role] = p.communicate(timeout=timeout_s)[1]
+        finally:
+            self.kill()
+        for role, p in self.procs.items():
+            assert p.returncode == 0, f"{role} exited {p.returncode}: {errs.get(role)}"
+        return errs
+
+    def kill(self) -> None:
+        for p in self.procs.values():
+            if p.poll() is None:
+                p.kill()
+                p.wait()
+
+    def records(self, role: str) -> tuple[list[str], np.ndarray]:
+        rec = np.load(self.out[role] / "records.npz", allow_pickle=False)
+        return [str(c) for c in rec["columns"]], rec["data"]
+
+
+@pytest.fixture
+def two_sites(tmp_path):
+    sites = TwoSites(tmp_path)
+    yield sites
+    sites.kill()
