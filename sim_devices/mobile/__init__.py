@@ -6,6 +6,7 @@ are :mod:`.environment`. API: ``docs/mobile_api.md``.
 """
 
 from .environment import FreeSpace, WallContact
-from .sim import MobileSim, ObjectSetup, RobotSensors, RobotSetup, StepOutput
+from .sim import MobileSim, ObjectSetup, RobotSensors, RobotSetup, StepOutput, TeamSensors
 
-__all__ = ["FreeSpace", "WallContact", "MobileSim", "ObjectSetup", "RobotSensors", "RobotSetup", "StepOutput"]
+__all__ = ["FreeSpace", "WallContact", "MobileSim", "ObjectSetup", "RobotSensors", "RobotSetup", "StepOutput",
+           "TeamSensors"]

@@ -175,6 +175,9 @@ class TeamSensors:
     q : ndarray (N, 5)
     eta : ndarray (N, 4)
     ee_force_n : ndarray (N, 3)   force the object exerts on each end-effector (world frame, N)
+    wheel_r, wheel_d : ndarray (N,)
+        Wheel radius ``R`` and half track ``D`` (m) of each robot, for
+        :attr:`wheel_rates_rps` (4.23).
     """
 
     t_s: float

@@ -381,3 +381,25 @@ def test_closed_form_grasp_kinematics_equal_pinocchio_frames(with_object):
             np.testing.assert_allclose(ev["jc"], (jq - jg) @ h, atol=1e-12)
             np.testing.assert_allclose(ev["jcnu_l"], (jq - jg) @ qd, atol=1e-12)
             np.testing.assert_allclose(ev["gamma_l"], gam, atol=1e-10)
+
+
+def test_team_sensors_are_the_stacked_robot_sensors():
+    """team_sensors() carries exactly the per-robot sensors() readings, read-only."""
+    sim = team()
+    for k in range(30):
+        sim.step(torques(k * 1e-3, 3))
+    ts = sim.team_sensors()
+    assert ts is sim.team_sensors()          # built once per step
+    per_robot = sim.sensors()
+    for i, s in enumerate(per_robot):
+        np.testing.assert_array_equal(ts.q[i], s.q)
+        np.testing.assert_array_equal(ts.eta[i], s.eta)
+        np.testing.assert_array_equal(ts.ee_force_n[i], s.ee_force_n)
+        np.testing.assert_allclose(ts.wheel_rates_rps[i], s.wheel_rates_rps, rtol=1e-15, atol=0)
+        assert ts.t_s == s.t_s
+    assert np.any(ts.ee_force_n != 0.0)      # the object really pushes on the wrists
+    for a in (ts.q, ts.eta, ts.ee_force_n, ts.wheel_rates_rps):
+        with pytest.raises(ValueError):
+            a[0, 0] = 1.0
+    sim.step(torques(0.05, 3))
+    assert sim.team_sensors() is not ts and sim.team_sensors().t_s > ts.t_s
