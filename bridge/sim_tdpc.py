@@ -322,6 +322,18 @@ def _record_layout(n_m: int, n_s: int) -> list[tuple[str, int]]:
             + [("energy_j", 1), ("power_w", 1)])
 
 
+def _available_memory_bytes() -> int | None:
+    """``MemAvailable`` of /proc/meminfo (bytes), or None where there is none."""
+    try:
+        with open("/proc/meminfo", encoding="ascii") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    return None
+
+
 @contextlib.contextmanager
 def _gc_paused():
     """Pause CPython's cyclic garbage collector; restore its state on exit."""
@@ -370,7 +382,20 @@ def simulate(sc: TdpcScenario, *, progress: Progress | None = None) -> SimResult
     # and viewed as an array at the end. Row layout: see _record_layout.
     layout = _record_layout(n_m, n_s)
     width = sum(n for _, n in layout)
-    buf = bytearray(8 * width * steps)
+    # peak memory, measured: the record and its transposed copy (16 B per value)
+    # plus ~300 B per step of delay history and lookups
+    need = steps * (16 * width + 300)
+    avail = _available_memory_bytes()
+    if avail is not None and need > avail:
+        raise ConfigError("run.duration_s", sc.duration_s,
+                          f"needs about {need / 2**30:.1f} GiB for {steps} steps; "
+                          f"{avail / 2**30:.1f} GiB are available")
+    try:
+        buf = bytearray(8 * width * steps)
+    except MemoryError:
+        raise ConfigError("run.duration_s", sc.duration_s,
+                          f"needs a {8 * width * steps / 2**30:.1f} GiB record ({steps} steps x {width} values); "
+                          "more than this machine can allocate") from None
     pack = struct.Struct(f"{width}d").pack_into
     row_bytes = 8 * width
     off = 0

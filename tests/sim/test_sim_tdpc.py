@@ -390,3 +390,15 @@ def test_summary_says_which_time_each_realtime_factor_counts(tmp_path):
     assert s["total_wall_time_s"] > s["wall_time_s"] > 0       # the whole run contains the loop
     assert s["realtime_factor_total"] < s["realtime_factor"]
     assert json.loads((tmp_path / "summary.json").read_text())["realtime_factor_total"] == s["realtime_factor_total"]
+
+
+def test_run_too_long_for_memory_is_refused_by_name(tmp_path, capsys, monkeypatch):
+    monkeypatch.setattr(sim_tdpc, "_available_memory_bytes", lambda: 10_000_000)    # 10 MB "available"
+    rc = cli.main(["sim", str(CASE2), "--out", str(tmp_path / "o"), "--duration", "20", "--no-figures", "--no-rrd"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2
+    assert "run.duration_s" in err[-1] and "GiB" in err[-1] and "Traceback" not in "\n".join(err)
+    assert not (tmp_path / "o" / "summary.json").exists()
+    monkeypatch.setattr(sim_tdpc, "_available_memory_bytes", lambda: 100_000_000)   # enough for 2 s
+    assert cli.main(["sim", str(CASE2), "--out", str(tmp_path / "o"), "--duration", "2", "--no-figures",
+                     "--no-rrd"]) == 0
