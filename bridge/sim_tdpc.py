@@ -290,7 +290,7 @@ def load_scenario(data: Mapping[str, Any], *, source: str | Path | None = None,
 @dataclass
 class SimResult:
     """Recorded signals of one run, one row per control step (arrays of shape (steps,)
-    or (n_ports, steps))."""
+    or (n_ports, steps)). ``wall_time_s`` is the simulation loop alone."""
 
     t_s: np.ndarray
     signals: dict[str, np.ndarray]
@@ -360,6 +360,16 @@ def simulate(sc: TdpcScenario, *, progress: Progress | None = None) -> SimResult
     """
     n_m, n_s, dt = sc.n_m, sc.n_s, sc.dt_s
     steps = sc.steps
+    layout = _record_layout(n_m, n_s)
+    width = sum(n for _, n in layout)
+    # peak memory, measured: the record and its transposed copy (16 B per value)
+    # plus ~300 B per step of delay history, lookups and operator references
+    need = steps * (16 * width + 300)
+    avail = _available_memory_bytes()
+    if avail is not None and need > avail:
+        raise ConfigError("run.duration_s", sc.duration_s,
+                          f"needs about {need / 2**30:.1f} GiB for {steps} steps; "
+                          f"{avail / 2**30:.1f} GiB are available")
     t = np.arange(steps) * dt
     walls = [make_environment(sc.environment_cfg) for _ in range(n_s)]
     plant = PointMassPlant(list(sc.mass_m) + list(sc.mass_s), list(sc.operators) + walls, dt, sc.substeps,
@@ -377,19 +387,9 @@ def simulate(sc: TdpcScenario, *, progress: Progress | None = None) -> SimResult
     # receivers' delay lookups.
     h_vm: list[list[float]] = []
     h_fs: list[list[float]] = []
-    # What is recorded: one row of doubles per step, packed in place into a
-    # preallocated buffer (one C call per step; no float objects kept alive)
-    # and viewed as an array at the end. Row layout: see _record_layout.
-    layout = _record_layout(n_m, n_s)
-    width = sum(n for _, n in layout)
-    # peak memory, measured: the record and its transposed copy (16 B per value)
-    # plus ~300 B per step of delay history and lookups
-    need = steps * (16 * width + 300)
-    avail = _available_memory_bytes()
-    if avail is not None and need > avail:
-        raise ConfigError("run.duration_s", sc.duration_s,
-                          f"needs about {need / 2**30:.1f} GiB for {steps} steps; "
-                          f"{avail / 2**30:.1f} GiB are available")
+    # What is recorded: one row of doubles per step (layout: _record_layout),
+    # packed in place into a preallocated buffer (one C call per step; no
+    # float objects kept alive) and viewed as an array at the end.
     try:
         buf = bytearray(8 * width * steps)
     except MemoryError:
@@ -415,9 +415,8 @@ def simulate(sc: TdpcScenario, *, progress: Progress | None = None) -> SimResult
     filt_s = [DifferentiatingLowPass(sc.filter_s, dt).step for _ in range(n_s)] if sc.filter_s > 0 else None
     plant_v = filt_m is None and filt_s is None     # the ports see the plant's velocities
     # Nothing in the loop forms reference cycles; the cyclic collector is paused
-    # for it (when the record was kept as per-step lists it spent 30-50 % of the
-    # loop time rescanning them; with flat records it matters little, but a
-    # collection in the middle of a run is pure jitter).
+    # for it (the delay history adds two small lists per step, which it would
+    # rescan again and again; a collection in the middle of a run is pure jitter).
     with _gc_paused():
         t0 = time.perf_counter()
         for k in range(steps):
