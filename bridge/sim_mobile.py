@@ -32,7 +32,8 @@ from typing import Any
 import numpy as np
 
 from ..control.adaptive import parameter_box
-from ..control.backstepping import BacksteppingController, BacksteppingGains, kinematic_target
+from ..control.backstepping import (BacksteppingController, BacksteppingGains, heading_rate_target,
+                                    kinematic_target)
 from ..control.cooperative import (CooperativeGains, CooperativeTeam, check_grasp, grasp_matrix,
                                    platform_tracking_velocity)
 from ..control.graph import DelayedConsensus, DelayedSignals, Graph, graph_from_laplacian, make_graph
@@ -214,7 +215,8 @@ def parse_scenario(data: dict, overrides: dict | None = None) -> MobileScenario:
             kinematic_gain=bt.number("kinematic_gain", 250.0, positive=True),
             k1=bt.number("k1", 80.0, positive=True),
             gamma=bt.number("gamma", 10.0, positive=True),
-            eta_c_filter_s=bt.number("eta_c_filter_s", 0.05, nonneg=True))
+            eta_c_filter_s=bt.number("eta_c_filter_s", 0.05, nonneg=True),
+            heading_gain_per_s=bt.number("heading_gain_per_s", 0.0, nonneg=True))   # 0 = printed law
         mc = bt.raw("max_correction_mps", 1.0)
         sc.max_correction_mps = None if mc is False else check_number(bt.key("max_correction_mps"), mc, positive=True)
         bt.reject_unknown()
@@ -367,6 +369,7 @@ def simulate(sc: MobileScenario, *, progress: bool = True) -> RunResult:
     gravity = sc.params.gravity_mps2
 
     if sc.chapter == 5:
+        heading_gain = sc.backstepping.heading_gain_per_s
         ctrls = [BacksteppingController(w.parameters(), sc.backstepping, bounds=(lower, upper)) for w in wrong_models]
     else:
         team = CooperativeTeam(np.array([w.parameters() for w in wrong_models]), sc.cooperative,
@@ -430,7 +433,10 @@ def simulate(sc: MobileScenario, *, progress: bool = True) -> RunResult:
                         model_time[0] += perf() - r0
                         return y
 
-                    tau_bar = ctrls[i].step(delta=delta, target=target, eta=eta, regressor=regressor, dt_s=dt)
+                    omega_c = (heading_rate_target(vel[0:2], acc[0:2], float(q[2]), heading_gain)
+                               if heading_gain > 0 else None)
+                    tau_bar = ctrls[i].step(delta=delta, target=target, eta=eta, regressor=regressor, dt_s=dt,
+                                            omega_target=omega_c)
                     taus[i] = e_inv @ tau_bar
                     t2 = perf()
                     cost["model_s"] += (t1 - t0) + model_time[0]

@@ -16,6 +16,20 @@ of ``Psi`` are already velocities. The target used here is
 i.e. the base rows are velocity targets and the end-effector rows are the
 position-tracking law of (5.23).
 
+Heading task (our addition, off by default; docs/mobile_control.md). In
+``eta = [v, omega, theta_1_dot, theta_2_dot]`` the base rows of ``Delta`` are
+``[cos theta_b, 0, 0, 0]`` and ``[sin theta_b, 0, 0, 0]``, and ``omega`` and
+``theta_1_dot`` enter the end-effector rows only as their sum: ``Delta`` has
+rank 3 and its null space is ``[0, 1, -1, 0]`` (turn the base, counter-turn
+the arm). The minimum-norm DLS solution has no component along it, so
+``omega = theta_1_dot`` at every instant and the heading is never steered
+towards the desired direction of travel. With a gain ``k_theta > 0`` the
+kinematic stage adds the null-space component that sets
+
+    omega_c = theta_d_dot + k_theta wrap(theta_d - theta_b),   theta_d = atan2(y_d_dot, x_d_dot)
+
+which leaves ``Delta eta_c`` (every printed row) unchanged.
+
 Stage 2 (adaptive torque, (5.27)-(5.38)): with ``eta_e = eta - eta_c`` (5.28)
 
     tau_bar   = Y(q, q_dot, eta_c, eta_c_dot) p_hat - K_1 eta_e          (5.35), (5.38)
@@ -32,6 +46,7 @@ Pure math: numpy arrays in, numpy arrays out; no clocks, explicit ``dt``.
 from __future__ import annotations
 
 from dataclasses import dataclass
+import math
 from typing import Callable
 
 import numpy as np
@@ -113,6 +128,75 @@ def kinematic_control(delta: np.ndarray, target: np.ndarray, damping: float) -> 
     return delta.T @ np.linalg.solve(a, target)
 
 
+def wrap_angle(a_rad: float) -> float:
+    """Angle wrapped to ``[-pi, pi)`` (rad)."""
+    return (a_rad + math.pi) % (2.0 * math.pi) - math.pi
+
+
+def heading_rate_target(base_vel_d, base_acc_d, theta_b_rad: float, gain_per_s: float,
+                        min_speed_mps: float = 1e-6) -> float:
+    """Yaw-rate target of the heading task, ``omega_c`` (rad/s).
+
+    ``theta_d = atan2(y_d_dot, x_d_dot)``, ``theta_d_dot = (x_d_dot y_d_ddot -
+    y_d_dot x_d_ddot) / (x_d_dot^2 + y_d_dot^2)`` and
+    ``omega_c = theta_d_dot + k_theta wrap(theta_d - theta_b)``. Not in the thesis
+    (see the module docstring and docs/mobile_control.md).
+
+    Parameters
+    ----------
+    base_vel_d, base_acc_d : array_like, shape (2,)
+        Desired base velocity (m/s) and acceleration (m/s^2).
+    theta_b_rad : float
+        Measured base heading (rad).
+    gain_per_s : float
+        ``k_theta`` (1/s), >= 0.
+    min_speed_mps : float
+        Below this desired speed the direction of travel is undefined: the
+        target is 0 (hold the heading).
+    """
+    xd, yd = float(base_vel_d[0]), float(base_vel_d[1])
+    sq = xd * xd + yd * yd
+    if sq < min_speed_mps * min_speed_mps:
+        return 0.0
+    theta_d_dot = (xd * float(base_acc_d[1]) - yd * float(base_acc_d[0])) / sq
+    return theta_d_dot + gain_per_s * wrap_angle(math.atan2(yd, xd) - theta_b_rad)
+
+
+def set_rate_in_null_space(delta: np.ndarray, eta_c: np.ndarray, rate_target: float, index: int = 1,
+                           rel_tol: float = 1e-9) -> np.ndarray:
+    """Smallest change of ``eta_c`` inside ``null(Delta)`` that makes ``eta_c[index] = rate_target``.
+
+    ``eta_c + N z`` with ``N`` an orthonormal basis of the null space of
+    ``Delta`` (from its SVD, singular values below ``rel_tol * s_max`` count as
+    zero) and ``z`` the minimum-norm solution of ``(N z)[index] = rate_target -
+    eta_c[index]``. ``Delta eta_c`` is unchanged, so every row of (5.23) gets
+    the same velocity as without the heading task. If the null space has no
+    component along ``index`` the rate cannot be set without disturbing the
+    rows, and ``eta_c`` is returned unchanged.
+
+    Parameters
+    ----------
+    delta : ndarray, shape (m, n)
+        ``Delta(q)`` (5.18).
+    eta_c : ndarray, shape (n,)
+        Output of :func:`kinematic_control`.
+    rate_target : float
+        Wanted ``eta_c[index]`` (for ``index = 1``: ``omega``, rad/s).
+
+    Returns
+    -------
+    ndarray, shape (n,)
+    """
+    _, s, vt = np.linalg.svd(delta)
+    rank = int(np.sum(s > rel_tol * s[0])) if s.size and s[0] > 0 else 0
+    null = vt[rank:]                             # (n - rank, n), orthonormal rows
+    c = null[:, index]
+    cc = float(c @ c)
+    if cc < 1e-12:
+        return eta_c
+    return eta_c + null.T @ (c * ((rate_target - float(eta_c[index])) / cc))
+
+
 def adaptive_torque(y: np.ndarray, p_hat: np.ndarray, eta_e: np.ndarray, k1: np.ndarray) -> np.ndarray:
     """``tau_bar = Y p_hat - K_1 eta_e`` (5.35)/(5.38), shape (n_eta,).
 
@@ -145,6 +229,9 @@ class BacksteppingGains:
         ``Gamma = gamma I`` in (5.38) (the law uses ``Gamma^{-1}``).
     eta_c_filter_s : float
         Time constant (s) of the filter on the differentiated ``eta_c``.
+    heading_gain_per_s : float
+        ``k_theta`` (1/s) of the heading task (not in the thesis); 0 = off,
+        i.e. exactly the printed kinematic stage (5.23)/(5.25).
     """
 
     damping: float = 1.01
@@ -152,6 +239,7 @@ class BacksteppingGains:
     k1: float = 80.0
     gamma: float = 10.0
     eta_c_filter_s: float = 0.0
+    heading_gain_per_s: float = 0.0
 
 
 class BacksteppingController:
@@ -178,7 +266,8 @@ class BacksteppingController:
         self.eta_e = None
 
     def step(self, *, delta: np.ndarray, target: np.ndarray, eta: np.ndarray,
-             regressor: Callable[[np.ndarray, np.ndarray], np.ndarray], dt_s: float) -> np.ndarray:
+             regressor: Callable[[np.ndarray, np.ndarray], np.ndarray], dt_s: float,
+             omega_target: float | None = None) -> np.ndarray:
         """One control period: returns ``tau_bar`` (n_eta,) and updates ``p_hat``.
 
         Parameters
@@ -194,9 +283,15 @@ class BacksteppingController:
             + C_bar xi + G_bar``.
         dt_s : float
             Control period (s).
+        omega_target : float, optional
+            Yaw rate (rad/s) set in the null space of ``Delta``
+            (:func:`heading_rate_target`, :func:`set_rate_in_null_space`);
+            ``None`` = the printed kinematic stage.
         """
         g = self.gains
         eta_c = kinematic_control(delta, target, g.damping)
+        if omega_target is not None:
+            eta_c = set_rate_in_null_space(delta, eta_c, omega_target, index=1)
         if self.eta_c_prev is None:
             eta_c_dot = np.zeros_like(eta_c)
         else:

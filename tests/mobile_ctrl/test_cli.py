@@ -50,6 +50,8 @@ CASES = [
     ("ch5_two_robots.toml", lambda d: d.__setitem__("graph", {"delay_s": 0.0}), "graph", "chapter-6 table"),
     ("ch5_two_robots.toml", lambda d: d["robots"].append({"q0": [0.0] * 5}), "robots", "two robots"),
     ("ch5_two_robots.toml", set_in(["backstepping", "k1"], "80"), "backstepping.k1", "finite number"),
+    ("ch5_two_robots.toml", set_in(["backstepping", "heading_gain_per_s"], -1.0),
+     "backstepping.heading_gain_per_s", ">= 0"),
 ]
 
 

@@ -7,7 +7,9 @@ from hypothesis.extra.numpy import arrays
 
 from hapbridge.control.adaptive import parameter_box, projected_gradient_step
 from hapbridge.control.backstepping import (BacksteppingController, BacksteppingGains, dls_inverse,
-                                            kinematic_control, kinematic_target)
+                                            heading_rate_target, kinematic_control, kinematic_target,
+                                            set_rate_in_null_space, wrap_angle)
+from hapbridge.control.mobile_model import MobileManipulatorModel, MobileManipulatorParams
 from hapbridge.control.cooperative import (check_grasp, damped_pinv_apply, decoupled_torque,
                                            dynamically_consistent_inverse, force_feedback_reference, grasp_matrix,
                                            load_distribution, null_space_projector, object_desired_wrench)
@@ -81,6 +83,56 @@ def test_adaptive_backstepping_on_a_known_linear_plant():
         norms.append(np.linalg.norm(ctrl.p_hat - p_true))
     assert max(errs[-2000:]) < 0.1 * max(errs)
     assert max(norms) < 3 * norms[0]  # V_3 (5.39) does not grow: the estimate error stays bounded
+
+
+@settings(max_examples=40, deadline=None)
+@given(arrays(float, 5, elements=st.floats(-3, 3)), arrays(float, 5, elements=st.floats(-1, 1)))
+def test_printed_kinematic_stage_never_turns_the_base_against_the_arm(q, r):
+    # Delta of (5.18): base rows [cos th, 0, 0, 0], [sin th, 0, 0, 0]; omega and theta_1_dot
+    # enter the end-effector rows only as their sum, so Delta has rank 3 with null space
+    # [0, 1, -1, 0]. The minimum-norm DLS solution (5.25) has no component along it:
+    # omega = theta_1_dot, whatever the desired base velocity -- the heading is not steered.
+    model = MobileManipulatorModel(MobileManipulatorParams.table_5_1(half_track_m=0.5))
+    delta = model.task_jacobian(q)
+    np.testing.assert_allclose(delta[0:2, 1:], 0.0, atol=1e-12)
+    np.testing.assert_allclose(delta[:, 1], delta[:, 2], atol=1e-12)
+    assert np.linalg.matrix_rank(delta) <= 3
+    eta_c = kinematic_control(delta, r, 1.01)
+    assert abs(eta_c[1] - eta_c[2]) < 1e-9
+    # the heading task sets omega in that null space and leaves every printed row unchanged
+    fixed = set_rate_in_null_space(delta, eta_c, 0.7, index=1)
+    assert fixed[1] == pytest.approx(0.7, abs=1e-9)
+    np.testing.assert_allclose(delta @ fixed, delta @ eta_c, atol=1e-9)
+    np.testing.assert_allclose(fixed - eta_c, (0.7 - eta_c[1]) * np.array([0, 1, -1, 0]), atol=1e-9)
+
+
+def test_rate_is_not_set_when_the_null_space_has_no_such_component():
+    delta = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])  # null space is e_2 only
+    eta_c = np.array([0.1, 0.2, 0.3])
+    np.testing.assert_array_equal(set_rate_in_null_space(delta, eta_c, 5.0, index=1), eta_c)
+    np.testing.assert_allclose(set_rate_in_null_space(delta, eta_c, 5.0, index=2), [0.1, 0.2, 5.0])
+
+
+def test_heading_rate_target_is_the_derivative_of_the_direction_of_travel_plus_feedback():
+    # thesis trajectory: x_d_dot = 0.1 + 0.05 sin t, y_d_dot = 0.1 + 0.05 cos t
+    def vel(t):
+        return np.array([0.1 + 0.05 * np.sin(t), 0.1 + 0.05 * np.cos(t)])
+
+    def acc(t):
+        return np.array([0.05 * np.cos(t), -0.05 * np.sin(t)])
+
+    for t in (0.0, 0.7, 2.0, 4.5):
+        h = 1e-6
+        th_d = np.arctan2(*vel(t)[::-1])
+        th_d_dot = (np.arctan2(*vel(t + h)[::-1]) - np.arctan2(*vel(t - h)[::-1])) / (2 * h)
+        assert heading_rate_target(vel(t), acc(t), th_d, 2.0) == pytest.approx(th_d_dot, rel=1e-6)
+        assert heading_rate_target(vel(t), acc(t), th_d - 0.1, 2.0) == pytest.approx(th_d_dot + 0.2, rel=1e-6)
+    # the error is wrapped: travel along -x (theta_d = -pi + 1e-9) from a heading of pi - 0.1
+    # is a 0.1 rad turn to the left, not 2 pi - 0.1 to the right
+    assert heading_rate_target([-1.0, -1e-9], [0.0, 0.0], np.pi - 0.1, 1.0) == pytest.approx(0.1, abs=1e-6)
+    assert wrap_angle(3 * np.pi / 2) == pytest.approx(-np.pi / 2)
+    # no desired motion: no direction of travel, hold the heading
+    assert heading_rate_target([0.0, 0.0], [1.0, 1.0], 1.0, 2.0) == 0.0
 
 
 # --- adaptation ------------------------------------------------------------------

@@ -44,11 +44,41 @@ def test_ch5_backstepping_converges_and_carries_the_object(tmp_path):
     assert all(np.isfinite(s["parameter_norm_max"])) and max(s["parameter_norm_max"]) < 200
     # the two robots start from different wrong models, so they squeeze the object a bit, boundedly
     assert 0 < s["internal_force_rms_n"] < 100
+    # figure 5.3: with the heading task (heading_gain_per_s = 2) both base velocity components
+    # follow x_d_dot = 0.1 + 0.05 sin t, y_d_dot = 0.1 + 0.05 cos t after the transient: the norm of
+    # the error is ~0.6 mm/s RMS over 10-11 s (the printed law keeps ~0.04 m/s, next test)
+    assert max(s["base_velocity_error_rms_mps"]) < 0.005
     written = json.loads((tmp_path / "summary.json").read_text())
     assert written["ee_error_final_m"] == s["ee_error_final_m"]
     for f in ("fig5_2_ee_positions_errors.png", "fig5_3_base_velocities.png",
               "fig5_4_joints_object_internal_force.png", "fig5_5_velocities.png", "run.rrd"):
         assert (tmp_path / f).stat().st_size > 1000, f
+
+
+def test_ch5_printed_kinematic_stage_leaves_the_base_x_velocity_error(tmp_path):
+    # heading_gain_per_s = 0 is exactly (5.23)/(5.25). Its minimum-norm solution has omega =
+    # theta_1_dot (test_laws), so the base heading is never turned to the direction of travel:
+    # the end-effectors still converge, but x_dot keeps an error of the size of the 0.05 m/s
+    # wave (measured: 0.039 m/s RMS over 10-11 s, 0.049 over 10-40 s).
+    data = load_toml(SCENARIOS / "ch5_two_robots.toml")
+    data["backstepping"]["heading_gain_per_s"] = 0.0
+    sc = sim_mobile.parse_scenario(data, {"duration_s": 11.0})
+    res = sim_mobile.simulate(sc, progress=False)
+    s = sim_mobile.summarize(sc, res)
+    common_physics_checks(s)
+    assert max(s["ee_error_rms_m"]) < 0.01
+    r = res.rec
+    th = r["q"][:, :, 2]
+    v_base = r["eta"][:, :, 0:1] * np.stack((np.cos(th), np.sin(th)), axis=2)   # (K, N, 2)
+    err = v_base - r["base_vel_d"][:, None, :]
+    after = r["t"] >= sc.transient_s
+    rms = np.sqrt(np.mean(np.square(err[after]), axis=0))                        # (N, 2)
+    assert np.all(rms[:, 0] > 0.02), rms
+    # the heading stays locked to the arm: theta_b - theta_1 keeps its initial value (0)
+    assert np.max(np.abs(th - r["q"][:, :, 3])) < 0.05
+    # ... while the direction of travel swings by ~0.7 rad
+    th_d = np.arctan2(r["base_vel_d"][:, 1], r["base_vel_d"][:, 0])
+    assert np.ptp(th_d) > 0.5
 
 
 def test_ch6_cooperative_control_with_half_and_one_second_delays(tmp_path):
