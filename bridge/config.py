@@ -356,9 +356,9 @@ def parse_site_config(data: Mapping[str, Any], *, source: Path | None = None,
     controller = _parse_controller(root.table("controller"), role, len(devices))
 
     link = root.raw("link", required=True)
-    if not isinstance(link, Mapping) or "kind" not in link:
-        raise ConfigError("link", link, "must be a table with a kind (see hapbridge.bridge.links)")
-    link = dict(link)
+    if not isinstance(link, Mapping):
+        raise ConfigError("link", link, "must be a table (see hapbridge.bridge.links)")
+    link = {"kind": "zenoh", **link}  # the links' default kind
     if isinstance(link.get("tls"), Mapping):
         tls = dict(link["tls"])
         for k in LINK_TLS_FILES:

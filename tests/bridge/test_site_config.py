@@ -205,3 +205,15 @@ def test_link_tls_files_resolve_against_the_config_folder(tmp_path, monkeypatch)
     tls = load_site_config(tmp_path / "m.toml", overrides=_SHORT).link["tls"]
     assert tls == {"root_ca": str(tmp_path.resolve() / "pki/ca.pem"), "cert": "/etc/abs.pem",
                    "key": str(tmp_path.resolve() / "pki/k.pem")}
+
+
+def test_link_kind_defaults_to_zenoh(tmp_path):
+    d = copy.deepcopy(load_template("master"))
+    d["link"] = {"mode": "peer", "listen": ["tcp/127.0.0.1:7999"]}
+    p = tmp_path / "m.toml"
+    p.write_text(tomli_w.dumps(d))
+    assert load_site_config(p).link["kind"] == "zenoh"
+    d["link"] = "zenoh"
+    p.write_text(tomli_w.dumps(d))
+    with pytest.raises(ConfigError, match="link"):
+        load_site_config(p)
