@@ -197,6 +197,46 @@ def set_rate_in_null_space(delta: np.ndarray, eta_c: np.ndarray, rate_target: fl
     return eta_c + null.T @ (c * ((rate_target - float(eta_c[index])) / cc))
 
 
+#: ``[v, omega, theta_1_dot, theta_2_dot]`` direction that turns the base and
+#: counter-turns the first arm joint: in the null space of ``Delta`` (5.18) of
+#: :class:`~hapbridge.control.mobile_model.MobileManipulatorModel` at every ``q``
+#: (tests/mobile_ctrl/test_laws.py checks ``Delta @ TURN_COUNTER_TURN == 0``).
+TURN_COUNTER_TURN = np.array([0.0, 1.0, -1.0, 0.0])
+
+
+def set_rate_along(delta: np.ndarray, eta_c: np.ndarray, rate_target: float, direction: np.ndarray,
+                   index: int = 1, atol: float = 1e-12) -> np.ndarray:
+    """:func:`set_rate_in_null_space` for a null direction known in closed form.
+
+    ``eta_c + d (rate_target - eta_c[index]) / d[index]``: the smallest change
+    along ``d`` that sets ``eta_c[index]``. When ``null(Delta)`` is exactly
+    ``span(d)`` (rank-3 ``Delta`` of (5.18) and ``d = TURN_COUNTER_TURN``) this
+    is the same vector as the SVD route, without the SVD (~17 us). If ``Delta d``
+    is not zero (``max |Delta d| > atol * max |Delta|``, i.e. ``d`` is not a
+    null direction of this ``Delta``) or ``d[index] = 0``, it falls back to
+    :func:`set_rate_in_null_space`.
+
+    Parameters
+    ----------
+    delta : ndarray, shape (m, n)
+        ``Delta(q)`` (5.18).
+    eta_c : ndarray, shape (n,)
+    rate_target : float
+        Wanted ``eta_c[index]`` (rad/s for ``index = 1``).
+    direction : ndarray, shape (n,)
+        Candidate null direction ``d``.
+
+    Returns
+    -------
+    ndarray, shape (n,)
+    """
+    d_index = float(direction[index])
+    scale = float(np.abs(delta).max()) if delta.size else 0.0
+    if d_index == 0.0 or float(np.abs(delta @ direction).max()) > atol * max(scale, 1.0):
+        return set_rate_in_null_space(delta, eta_c, rate_target, index=index)
+    return eta_c + direction * ((rate_target - float(eta_c[index])) / d_index)
+
+
 def adaptive_torque(y: np.ndarray, p_hat: np.ndarray, eta_e: np.ndarray, k1: np.ndarray) -> np.ndarray:
     """``tau_bar = Y p_hat - K_1 eta_e`` (5.35)/(5.38), shape (n_eta,).
 
@@ -285,13 +325,14 @@ class BacksteppingController:
             Control period (s).
         omega_target : float, optional
             Yaw rate (rad/s) set in the null space of ``Delta``
-            (:func:`heading_rate_target`, :func:`set_rate_in_null_space`);
+            (:func:`heading_rate_target`; :func:`set_rate_along` with the
+            closed-form null direction ``TURN_COUNTER_TURN``);
             ``None`` = the printed kinematic stage.
         """
         g = self.gains
         eta_c = kinematic_control(delta, target, g.damping)
         if omega_target is not None:
-            eta_c = set_rate_in_null_space(delta, eta_c, omega_target, index=1)
+            eta_c = set_rate_along(delta, eta_c, omega_target, TURN_COUNTER_TURN, index=1)
         if self.eta_c_prev is None:
             eta_c_dot = np.zeros_like(eta_c)
         else:

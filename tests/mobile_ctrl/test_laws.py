@@ -9,6 +9,7 @@ from hapbridge.control.adaptive import parameter_box, projected_gradient_step
 from hapbridge.control.backstepping import (BacksteppingController, BacksteppingGains, dls_inverse,
                                             heading_rate_target, kinematic_control, kinematic_target,
                                             set_rate_in_null_space, wrap_angle)
+from hapbridge.control.backstepping import TURN_COUNTER_TURN, set_rate_along
 from hapbridge.control.mobile_model import MobileManipulatorModel, MobileManipulatorParams
 from hapbridge.control.cooperative import (check_grasp, damped_pinv_apply, decoupled_torque,
                                            dynamically_consistent_inverse, force_feedback_reference, grasp_matrix,
@@ -104,6 +105,32 @@ def test_printed_kinematic_stage_never_turns_the_base_against_the_arm(q, r):
     assert fixed[1] == pytest.approx(0.7, abs=1e-9)
     np.testing.assert_allclose(delta @ fixed, delta @ eta_c, atol=1e-9)
     np.testing.assert_allclose(fixed - eta_c, (0.7 - eta_c[1]) * np.array([0, 1, -1, 0]), atol=1e-9)
+
+
+@settings(max_examples=40, deadline=None)
+@given(arrays(float, 5, elements=st.floats(-3, 3)), arrays(float, 5, elements=st.floats(-1, 1)),
+       st.floats(-2, 2))
+def test_closed_form_null_direction_is_in_null_of_delta_and_matches_the_svd(q, r, rate):
+    # the closed form used by BacksteppingController is valid only because Delta [0,1,-1,0] = 0
+    # for the model at every q; check that, then that it gives the SVD route's vector
+    model = MobileManipulatorModel(MobileManipulatorParams.table_5_1(half_track_m=0.5))
+    delta = model.task_jacobian(q)
+    np.testing.assert_allclose(delta @ TURN_COUNTER_TURN, 0.0, atol=1e-12)
+    eta_c = kinematic_control(delta, r, 1.01)
+    fast = set_rate_along(delta, eta_c, rate, TURN_COUNTER_TURN, index=1)
+    s = np.linalg.svd(delta, compute_uv=False)
+    if s[2] > 1e-6 * s[0]:  # rank 3: the null space is exactly span([0,1,-1,0])
+        np.testing.assert_allclose(fast, set_rate_in_null_space(delta, eta_c, rate, index=1), rtol=0, atol=1e-12)
+    assert fast[1] == pytest.approx(rate, abs=1e-12)
+    np.testing.assert_allclose(delta @ fast, delta @ eta_c, atol=1e-12)
+
+
+def test_closed_form_falls_back_to_the_svd_when_the_direction_is_not_null():
+    delta = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])  # null space is e_2; [0,1,-1] is not in it
+    eta_c = np.array([0.1, 0.2, 0.3])
+    d = np.array([0.0, 1.0, -1.0])
+    np.testing.assert_array_equal(set_rate_along(delta, eta_c, 5.0, d, index=1), eta_c)
+    np.testing.assert_allclose(set_rate_along(delta, eta_c, 5.0, d, index=2), [0.1, 0.2, 5.0])
 
 
 def test_rate_is_not_set_when_the_null_space_has_no_such_component():
