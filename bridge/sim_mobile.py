@@ -397,7 +397,7 @@ def simulate(sc: MobileScenario, *, progress: bool = True) -> RunResult:
     nonhol_max = 0.0
     nonfinite = 0
     slide_dim = 4 if sc.chapter == 5 else 3
-    slide_max = np.zeros(n)
+    slide_max = [0.0] * n                            # per robot, Python floats (cheaper per step)
 
     def estimates() -> np.ndarray:
         """Current parameter estimates, shape (N, p)."""
@@ -508,7 +508,7 @@ def simulate(sc: MobileScenario, *, progress: bool = True) -> RunResult:
         viol_max = max(viol_max, out.grasp_drift_max_m)
         nonhol_max = max(nonhol_max, max(map(abs, out.nonholonomic_violation_mps.tolist())))
         if t >= sc.sliding_transient_s:
-            slide_max = np.maximum(slide_max, np.sqrt(np.square(slide).sum(axis=1)))
+            slide_max = [max(m, math.hypot(*row)) for m, row in zip(slide_max, slide.tolist())]
         if k % rec_every == 0:  # estimates are checked at the recording rate (they move slowly)
             th = estimates()
             theta_norm_max = np.maximum(theta_norm_max, np.linalg.norm(th, axis=1))
@@ -539,7 +539,7 @@ def simulate(sc: MobileScenario, *, progress: bool = True) -> RunResult:
         bar.close()
     return RunResult(rec=rec.arrays(), steps=(k + 1) if steps else 0, wall_s=wall, cost_s=cost,
                      constraint_violation_max=viol_max, nonholonomic_violation_max=nonhol_max,
-                     nonfinite_values=nonfinite, sliding_max_after=slide_max, theta_norm_max=theta_norm_max,
+                     nonfinite_values=nonfinite, sliding_max_after=np.array(slide_max), theta_norm_max=theta_norm_max,
                      stopped_early=stopped)
 
 

@@ -370,6 +370,31 @@ class CooperativeController:
         return tau
 
 
+def _inv3(a: np.ndarray) -> np.ndarray:
+    """Inverses of a stack of 3 x 3 matrices (N, 3, 3) by the adjugate, on Python floats.
+
+    For a handful of well-conditioned ``J M^-1 J^T`` (6.31) this is several us
+    cheaper than :func:`numpy.linalg.inv` (its wrapper and error-state set-up
+    dominate at this size); results agree to rounding.
+
+    Raises
+    ------
+    numpy.linalg.LinAlgError
+        A matrix is exactly singular (as :func:`numpy.linalg.inv`).
+    """
+    out = []
+    for a0, a1, a2, a3, a4, a5, a6, a7, a8 in a.reshape(-1, 9).tolist():
+        c0, c1, c2 = a4 * a8 - a5 * a7, a5 * a6 - a3 * a8, a3 * a7 - a4 * a6
+        det = a0 * c0 + a1 * c1 + a2 * c2
+        if det == 0.0:
+            raise np.linalg.LinAlgError("Singular matrix")
+        r = 1.0 / det
+        out += (c0 * r, (a2 * a7 - a1 * a8) * r, (a1 * a5 - a2 * a4) * r,
+                c1 * r, (a0 * a8 - a2 * a6) * r, (a2 * a3 - a0 * a5) * r,
+                c2 * r, (a1 * a6 - a0 * a7) * r, (a0 * a4 - a1 * a3) * r)
+    return np.array(out).reshape(a.shape)
+
+
 class CooperativeTeam:
     """The :class:`CooperativeController` law for ``N`` agents at once (batched numpy).
 
@@ -427,7 +452,7 @@ class CooperativeTeam:
         g = self.gains
         jt = j.transpose(0, 2, 1)
         minv_jt = np.matmul(m_hat_inv, jt)                       # (N, n, 3)
-        lam = np.linalg.inv(np.matmul(j, minv_jt))               # (N, 3, 3)
+        lam = _inv3(np.matmul(j, minv_jt))                       # (N, 3, 3)
         j_o = np.matmul(minv_jt, lam)                            # (6.31)
         n_proj = self._eye(j.shape[2]) - np.matmul(j_o, j)       # N = I - J_o J
         # damped platform inverse J_p^T (J_p J_p^T + k^2 I)^{-1} v_p, closed form for
