@@ -290,6 +290,9 @@ def _vec(x: object, n: int, name: str) -> np.ndarray:
     return a
 
 
+_LOWER_5 = np.tril_indices(NQ, -1)
+
+
 class MobileManipulatorModel:
     """Kinematics and dynamics of one mobile manipulator (chapter 4).
 
@@ -354,8 +357,9 @@ class MobileManipulatorModel:
 
     def mass_matrix(self, q: np.ndarray) -> np.ndarray:
         """``M(q)`` (5, 5), symmetric positive definite."""
-        m = pin.crba(self.pin_model, self.pin_data, _vec(q, NQ, "q"))
-        return np.triu(m) + np.triu(m, 1).T
+        m = np.array(pin.crba(self.pin_model, self.pin_data, _vec(q, NQ, "q")))
+        m[_LOWER_5] = m.T[_LOWER_5]      # crba fills the upper triangle; mirror it (exact copy)
+        return m
 
     def coriolis_matrix(self, q: np.ndarray, q_dot: np.ndarray) -> np.ndarray:
         """Pinocchio's Coriolis matrix ``C(q, q_dot)`` (5, 5); ``M_dot - 2C`` is skew."""
@@ -521,6 +525,12 @@ class TeamModel:
         self._l2 = float(params.link2_length_m)
         self.n_params = 3 * N_BODY_PARAMS
         self._agents = np.arange(n)
+        # flat indices into the team regressor (5N, 5N*10) of robot i's block
+        # rows 5i..5i+4 x columns 50i+20..50i+49, shape (N, 5, 30)
+        width = n * NQ * N_BODY_PARAMS
+        rows = np.arange(n * NQ).reshape(n, NQ)[:, :, None]
+        cols = (np.arange(n) * NQ * N_BODY_PARAMS + 2 * N_BODY_PARAMS)[:, None, None] + np.arange(3 * N_BODY_PARAMS)
+        self._yb_idx = rows * width + cols
         # H^T of every robot (N, 4, 5); only the cos/sin entries change
         self._ht = np.zeros((n, NETA, NQ))
         self._ht[:, 1, 2] = self._ht[:, 2, 3] = self._ht[:, 3, 4] = 1.0
@@ -587,9 +597,8 @@ class TeamModel:
             cs += (cb, sb)
         y = pin.computeJointTorqueRegressor(self.pin_model, self.pin_data, q.reshape(-1), np.array(qd),
                                             np.array(qdd))
-        n, a = self.n_robots, self._agents
         # robot i's 5 joint rows x its 3 massive bodies' 30 columns (joints 3-5 of its branch)
-        yb = y.reshape(n, NQ, n, NQ * N_BODY_PARAMS)[a, :, a, 2 * N_BODY_PARAMS:]   # (N, 5, 30)
+        yb = y.take(self._yb_idx)                                                   # (N, 5, 30)
         ht = self._ht
         ht.flat[self._ht_flat] = cs
         return np.matmul(ht, yb)

@@ -252,7 +252,8 @@ class StepOutput:
     @_cached
     def grasp_drift_max_m(self) -> float:
         """Largest grasp drift (m)."""
-        return max(math.sqrt(x * x + y * y + z * z) for x, y, z in self.grasp_residual_m.tolist())
+        # sqrt is monotonic: the sqrt of the largest square norm is the largest norm, exactly
+        return math.sqrt(max([x * x + y * y + z * z for x, y, z in self.grasp_residual_m.tolist()]))
 
     @_cached
     def grasp_matrix(self) -> np.ndarray:
@@ -568,7 +569,9 @@ class MobileSim:
 
     def _check_tau(self, tau: object) -> np.ndarray:
         if type(tau) is np.ndarray and tau.shape == (self.n_robots, NETA) and tau.dtype == np.float64:
-            if not np.isfinite(tau).all():
+            # a finite sum means every entry is finite (inf or NaN anywhere makes it inf/NaN);
+            # only a non-finite sum (possibly an overflow) needs the element-wise check
+            if not math.isfinite(tau.sum()) and not np.isfinite(tau).all():
                 raise DeviceCommandError("tau must be finite (got NaN or inf); state unchanged")
             return tau
         try:
