@@ -275,7 +275,15 @@ class StepOutput:
         g = self.grasp_matrix
         if g.shape[1] <= 3:         # one grasp: G (4x3) has full column rank, no internal force
             return np.zeros_like(hvec)
-        return hvec - np.linalg.pinv(g) @ (g @ hvec)
+        gh = g @ hvec
+        gg = g @ g.T
+        # G G^T = [[N I_3, c], [c^T, S]]: its Schur complement on the moment row,
+        # S - |c|^2 / N = sum_i |r_i - r_mean|^2 (plane), is > 0 unless every grasp arm is
+        # the same; then G^+ = G^T (G G^T)^-1 and a 4 x 4 solve replaces the SVD of pinv
+        n = g.shape[1] // 3
+        if gg[3, 3] - (gg[0, 3] ** 2 + gg[1, 3] ** 2) / n > 1e-9 * gg[3, 3]:
+            return hvec - g.T @ np.linalg.solve(gg, gh)
+        return hvec - np.linalg.pinv(g) @ gh
 
 
 class MobileSim:

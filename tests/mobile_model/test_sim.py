@@ -403,3 +403,20 @@ def test_team_sensors_are_the_stacked_robot_sensors():
             a[0, 0] = 1.0
     sim.step(torques(0.05, 3))
     assert sim.team_sensors() is not ts and sim.team_sensors().t_s > ts.t_s
+
+
+@pytest.mark.parametrize("arms", ["measured", "all_equal"])
+def test_internal_force_is_the_pseudo_inverse_projection(arms):
+    """internal_force_n takes a 4 x 4 solve when G G^T is invertible and pinv when it is
+    not (every grasp arm the same); both must equal (I - G^+ G) h by the SVD."""
+    import dataclasses
+    sim = team(3)
+    out = sim.step(torques(0.0, 3))
+    rng = np.random.default_rng(1)
+    h = rng.normal(size=(3, 3)) * 20.0
+    arm = out.grasp_arm_m if arms == "measured" else np.tile([[0.3, -0.2, 0.1]], (3, 1))
+    o = dataclasses.replace(out, grasp_force_n=h, ee_force_n=-h, grasp_arm_m=arm)
+    g = o.grasp_matrix
+    want = h.reshape(-1) - np.linalg.pinv(g) @ (g @ h.reshape(-1))
+    np.testing.assert_allclose(o.internal_force_n, want, rtol=0, atol=1e-10)
+    assert np.linalg.norm(want) > 1.0   # a non-trivial internal part to compare
