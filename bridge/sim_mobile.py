@@ -408,6 +408,7 @@ def simulate(sc: MobileScenario, *, progress: bool = True) -> RunResult:
     bar = Progress(f"mobile ch{sc.chapter} {sc.controller}", steps) if progress else None
     stopped = None
     perf = time.perf_counter
+    total = np.add.reduce                             # a.sum() without its Python wrapper (axis=None)
     wall0 = perf()
     out = sim.output()
     for k in range(steps):
@@ -489,7 +490,7 @@ def simulate(sc: MobileScenario, *, progress: bool = True) -> RunResult:
             stopped = f"controller failed at t = {t:.3f} s: {exc}"
             nonfinite += 1
             break
-        if not math.isfinite(taus.sum()):             # a sum is finite only if every entry is
+        if not math.isfinite(total(taus, axis=None)):             # a sum is finite only if every entry is
             nonfinite += int(np.sum(~np.isfinite(taus)))
             taus = np.where(np.isfinite(taus), taus, 0.0)  # safe state: no torque where the law failed
         s0 = perf()
@@ -500,7 +501,7 @@ def simulate(sc: MobileScenario, *, progress: bool = True) -> RunResult:
             nonfinite += 1
             break
         cost["constraint_solve_s"] += perf() - s0
-        if not (math.isfinite(out.q.sum()) and math.isfinite(out.eta.sum())) and not (
+        if not (math.isfinite(total(out.q, axis=None)) and math.isfinite(total(out.eta, axis=None))) and not (
                 np.all(np.isfinite(out.q)) and np.all(np.isfinite(out.eta))):   # (the sums could overflow)
             nonfinite += int(np.sum(~np.isfinite(out.q)) + np.sum(~np.isfinite(out.eta)))
             stopped = f"state became non-finite at t = {t:.3f} s"

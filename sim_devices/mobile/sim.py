@@ -58,6 +58,8 @@ __all__ = ["RobotSetup", "ObjectSetup", "RobotSensors", "TeamSensors", "StepOutp
 
 LWA = pin.LOCAL_WORLD_ALIGNED
 _ns = time.perf_counter_ns
+_total = np.add.reduce
+"""Sum of every entry (``_total(a, axis=None)`` = ``a.sum()`` without its Python wrapper)."""
 GRASP_TOLERANCE_M = 1e-3
 """Largest initial grasp mismatch accepted when grasp points are given explicitly."""
 
@@ -579,7 +581,7 @@ class MobileSim:
         if type(tau) is np.ndarray and tau.shape == (self.n_robots, NETA) and tau.dtype == np.float64:
             # a finite sum means every entry is finite (inf or NaN anywhere makes it inf/NaN);
             # only a non-finite sum (possibly an overflow) needs the element-wise check
-            if not math.isfinite(tau.sum()) and not np.isfinite(tau).all():
+            if not math.isfinite(_total(tau, axis=None)) and not np.isfinite(tau).all():
                 raise DeviceCommandError("tau must be finite (got NaN or inf); state unchanged")
             return tau
         try:
@@ -672,7 +674,7 @@ class MobileSim:
             k[nnu:, :nnu] = jc
             self._lu.compute(k)
             sol = self._lu.solve(rhs)
-            if not math.isfinite(sol.sum()) and not np.isfinite(sol).all():   # (a sum could overflow)
+            if not math.isfinite(_total(sol, axis=None)) and not np.isfinite(sol).all():   # (a sum could overflow)
                 raise DeviceFaultError("mobile simulator: singular constraint system (grasps incompatible?); "
                                        "state left at t = %.6f s" % self.t_s)
             nu_dot = sol[:nnu]
@@ -711,7 +713,7 @@ class MobileSim:
         q, nu, ev = self.q.copy(), self.nu.copy(), self._ev
         nu_dot = self._last_nu_dot
         for a in (q, nu, nu_dot, self._last_lam, ev["ee_pos"], ev["ee_vel"], self._last_nh):
-            a.flags.writeable = False
+            a.setflags(write=False)      # (cheaper than a.flags.writeable = False)
         if self.has_object:
             io = self._iq_obj
             lam = self._last_lam.reshape(n, 3)
