@@ -52,6 +52,7 @@ from typing import Callable
 import numpy as np
 
 from .adaptive import projected_gradient_step
+from .filters import filtered_rate
 
 
 def dls_inverse(delta: np.ndarray, damping: float) -> np.ndarray:
@@ -333,15 +334,7 @@ class BacksteppingController:
         eta_c = kinematic_control(delta, target, g.damping)
         if omega_target is not None:
             eta_c = set_rate_along(delta, eta_c, omega_target, TURN_COUNTER_TURN, index=1)
-        if self.eta_c_prev is None:
-            eta_c_dot = np.zeros_like(eta_c)
-        else:
-            raw = (eta_c - self.eta_c_prev) / dt_s
-            if g.eta_c_filter_s > 0 and self.eta_c_dot is not None:
-                a = dt_s / (g.eta_c_filter_s + dt_s)
-                eta_c_dot = self.eta_c_dot + a * (raw - self.eta_c_dot)
-            else:
-                eta_c_dot = raw
+        eta_c_dot = filtered_rate(eta_c, self.eta_c_prev, self.eta_c_dot, dt_s, g.eta_c_filter_s)
         self.eta_c_prev = eta_c
         self.eta_c = eta_c
         self.eta_c_dot = eta_c_dot

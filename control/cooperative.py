@@ -44,6 +44,7 @@ import numpy as np
 
 from ..drivers.errors import ConfigError
 from .adaptive import projected_gradient_step
+from .filters import filtered_rate
 
 
 # --- decoupling --------------------------------------------------------------
@@ -351,12 +352,7 @@ class CooperativeController:
         j_o, _ = dynamically_consistent_inverse(m_hat, j, m_hat_inv)
         n_proj = null_space_projector(j_o, j)
         eta_r = j_o @ self.v_r + n_proj @ damped_pinv_apply(jp, vp_ref)
-        if self.eta_r_prev is None:
-            eta_r_dot = np.zeros_like(eta_r)
-        else:
-            raw = (eta_r - self.eta_r_prev) / dt_s
-            a = dt_s / (g.ref_filter_s + dt_s) if g.ref_filter_s > 0 else 1.0
-            eta_r_dot = self.eta_r_dot + a * (raw - self.eta_r_dot)
+        eta_r_dot = filtered_rate(eta_r, self.eta_r_prev, self.eta_r_dot, dt_s, g.ref_filter_s)
         self.eta_r_prev = eta_r
         self.eta_r_dot = eta_r_dot
         s = eta - eta_r
@@ -467,12 +463,7 @@ class CooperativeTeam:
             w0, w1 = (c * v0 - b * v1) / det, (a * v1 - b * v0) / det
             zeta.append((a0 * w0 + b0 * w1, a1 * w0 + b1 * w1, a2 * w0 + b2 * w1, a3 * w0 + b3 * w1))
         eta_r = (np.matmul(j_o, self.v_r[:, :, None]) + np.matmul(n_proj, np.array(zeta)[:, :, None]))[:, :, 0]
-        if self.eta_r_prev is None:
-            eta_r_dot = np.zeros_like(eta_r)
-        else:
-            raw = (eta_r - self.eta_r_prev) / dt_s
-            f = dt_s / (g.ref_filter_s + dt_s) if g.ref_filter_s > 0 else 1.0
-            eta_r_dot = self.eta_r_dot + f * (raw - self.eta_r_dot)
+        eta_r_dot = filtered_rate(eta_r, self.eta_r_prev, self.eta_r_dot, dt_s, g.ref_filter_s)
         self.eta_r_prev = eta_r
         self.eta_r_dot = eta_r_dot
         s = eta - eta_r

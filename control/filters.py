@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
+
 from ..drivers.errors import ConfigError
 
 
@@ -29,6 +31,31 @@ def low_pass_coefficient(cutoff_rad_per_s: float, dt: float) -> float:
         ``a = 1 - exp(-w_c dt)`` for ``y[k+1] = y[k] + a (u[k] - y[k])``.
     """
     return 1.0 - math.exp(-cutoff_rad_per_s * dt)
+
+
+def filtered_rate(x: np.ndarray, x_prev: np.ndarray | None, rate_prev: np.ndarray | None,
+                  dt_s: float, tau_s: float) -> np.ndarray:
+    """Rate of a reference signal: backward difference through a first-order
+    low-pass of time constant ``tau_s`` (forward-Euler form)::
+
+        r[k] = r[k-1] + a ((x[k] - x[k-1]) / dt - r[k-1]),   a = dt / (tau + dt)
+
+    Parameters
+    ----------
+    x, x_prev : ndarray, same shape
+        This and the previous sample; ``x_prev = None`` on the first call gives zeros.
+    rate_prev : ndarray or None
+        ``r[k-1]``.
+    dt_s, tau_s : float
+        Sample period (s, > 0) and filter time constant (s); ``tau_s <= 0``
+        returns the unfiltered difference.
+    """
+    if x_prev is None:
+        return np.zeros_like(x)
+    raw = (x - x_prev) / dt_s
+    if tau_s <= 0 or rate_prev is None:
+        return raw
+    return rate_prev + (dt_s / (tau_s + dt_s)) * (raw - rate_prev)
 
 
 class DifferentiatingLowPass:

@@ -246,41 +246,35 @@ class DelayedSignals:
         self.buf[self.head] = values
         self.count += 1
 
-    def read(self, agent: int, delay_s: float) -> np.ndarray:
-        """``s_agent(t - delay_s)``, where ``t`` is the time of the newest push."""
-        if self.count == 0:
-            raise RuntimeError("no sample pushed yet")
-        lag = delay_s / self.dt_s
-        k = int(np.floor(lag + 1e-9))
-        frac = lag - k
-        if frac < 1e-9:
-            frac = 0.0
-        available = min(self.count, self.size) - 1
-        if k >= available:
-            return self.buf[(self.head - available) % self.size, agent].copy()
-        a = self.buf[(self.head - k) % self.size, agent]
-        if frac == 0.0:
-            return a.copy()
-        b = self.buf[(self.head - k - 1) % self.size, agent]
-        return (1.0 - frac) * a + frac * b
-
-    def read_all(self, delay_s: float) -> np.ndarray:
-        """``s_j(t - delay_s)`` of every agent, shape (N, m); same rules as :meth:`read`."""
+    def _slots(self, delay_s: float) -> tuple[int, int | None, float]:
+        """Ring slots and weight for ``t - delay_s``: the value is
+        ``(1 - frac) buf[a] + frac buf[b]`` (``b`` is None when no blend is
+        needed); before the history starts the oldest sample is held."""
         if self.count == 0:
             raise RuntimeError("no sample pushed yet")
         lag = delay_s / self.dt_s
         k = int(math.floor(lag + 1e-9))
         frac = lag - k
-        if frac < 1e-9:
-            frac = 0.0
         available = min(self.count, self.size) - 1
         if k >= available:
-            return self.buf[(self.head - available) % self.size].copy()
-        a = self.buf[(self.head - k) % self.size]
-        if frac == 0.0:
-            return a.copy()
-        b = self.buf[(self.head - k - 1) % self.size]
-        return (1.0 - frac) * a + frac * b
+            return (self.head - available) % self.size, None, 0.0
+        if frac < 1e-9:
+            return (self.head - k) % self.size, None, 0.0
+        return (self.head - k) % self.size, (self.head - k - 1) % self.size, frac
+
+    def read(self, agent: int, delay_s: float) -> np.ndarray:
+        """``s_agent(t - delay_s)``, where ``t`` is the time of the newest push."""
+        a, b, frac = self._slots(delay_s)
+        if b is None:
+            return self.buf[a, agent].copy()
+        return (1.0 - frac) * self.buf[a, agent] + frac * self.buf[b, agent]
+
+    def read_all(self, delay_s: float) -> np.ndarray:
+        """``s_j(t - delay_s)`` of every agent, shape (N, m); same rules as :meth:`read`."""
+        a, b, frac = self._slots(delay_s)
+        if b is None:
+            return self.buf[a].copy()
+        return (1.0 - frac) * self.buf[a] + frac * self.buf[b]
 
     def neighbours_of(self, graph: Graph, i: int) -> dict[int, np.ndarray]:
         """``{j: s_j(t - T_ij)}`` for the neighbours of agent ``i``."""
