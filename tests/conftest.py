@@ -66,6 +66,25 @@ class TwoSites:
             rerun = "off"
             """)
 
+    @staticmethod
+    def held_master(reference: str, extra: str = "") -> str:
+        """A point-mass master (0.1 kg) held by the table-3.1 hand (75 N/m,
+        50 Ns/m) following ``reference`` (a TOML inline table)."""
+        return textwrap.dedent("""
+            [[devices]]
+            name = "master"
+            type = "point-mass"
+            port = 0
+            axis = 0
+            """) + textwrap.dedent(extra) + textwrap.dedent(f"""
+            [devices.options]
+            mass_kg = 0.1
+            [devices.options.operator]
+            stiffness_n_per_m = 75.0
+            damping_ns_per_m = 50.0
+            reference = {reference}
+            """)
+
     def write(self, master_devices: str, slave_devices: str) -> None:
         self.cfg["master"].write_text(self.site_toml("master", master_devices))
         self.cfg["slave"].write_text(self.site_toml("slave", slave_devices))

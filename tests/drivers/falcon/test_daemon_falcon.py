@@ -16,20 +16,7 @@ def test_slave_site_runs_a_falcon_on_the_pty_double(two_sites, firmware_file, fi
     # a loose grip (soft hand) so the slave's small forces show as motion
     plant = FalconPlant(mass_kg=0.1, hand_stiffness_n_per_m=5.0, hand_damping_ns_per_m=0.5, friction_ns_per_m=1.0)
     double = PtyFalcon(wire=FalconWire(modem_lines_observable=False, fail_handshakes=1, plant=plant))
-    two_sites.write("""
-        [[devices]]
-        name = "master"
-        type = "point-mass"
-        port = 0
-        axis = 0
-        max_force_n = 10.0
-        [devices.options]
-        mass_kg = 0.1
-        [devices.options.operator]
-        stiffness_n_per_m = 75.0
-        damping_ns_per_m = 50.0
-        reference = { kind = "step", value_m = 0.02, at_s = 0.1 }
-        """, f"""
+    two_sites.write(two_sites.held_master('{ kind = "step", value_m = 0.02, at_s = 0.1 }', "max_force_n = 10.0\n"), f"""
         [[devices]]
         name = "falcon"
         type = "novint-falcon"

@@ -22,19 +22,7 @@ def test_slave_site_with_a_sensorized_point_mass_on_the_pty_daq(tmp_path, two_si
     from hapbridge.drivers.force_sensor.calibration import save_calibration
 
     save_calibration(dbl.calibration, cal_file)
-    two_sites.write("""
-        [[devices]]
-        name = "master"
-        type = "point-mass"
-        port = 0
-        axis = 0
-        [devices.options]
-        mass_kg = 0.1
-        [devices.options.operator]
-        stiffness_n_per_m = 75.0
-        damping_ns_per_m = 50.0
-        reference = { kind = "sine", amplitude_m = 0.02, omega_rad_per_s = 3.0 }
-        """, f"""
+    two_sites.write(two_sites.held_master('{ kind = "sine", amplitude_m = 0.02, omega_rad_per_s = 3.0 }'), f"""
         [[devices]]
         name = "slave"
         type = "sensorized"
