@@ -57,10 +57,10 @@ def _can_decode(n_frames: int) -> dict:
 
 def _pty_latency(duration_s: float, rate_hz: float) -> dict:
     from hapbridge.drivers.force_sensor.serial_daq import SerialForceSensor
-    from hapbridge.sim_devices.daq_double import PtyDaqDouble
+    from hapbridge.sim_devices.daq import PtyDaqDouble
 
     dbl = PtyDaqDouble(n_channels=3, rate_hz=rate_hz, force_n=[1.0, 2.0, 3.0], noise_counts=5.0, seed=1)
-    from hapbridge.drivers.errors import DeviceTimeoutError
+    from hapbridge.errors import DeviceTimeoutError
 
     rx, age, stale, timeouts = [], [], 0, 0
     try:

@@ -38,7 +38,7 @@ from hapbridge.drivers.falcon import kinematics as K
 from hapbridge.drivers.falcon.device import FalconDevice
 from hapbridge.drivers.falcon import protocol as P
 from hapbridge.drivers.falcon.transport import SerialTransport, UsbTransport
-from hapbridge.sim_devices.falcon_double import FakeFtdiBackend, FalconWire, PtyFalcon
+from hapbridge.sim_devices.falcon import FakeFtdiBackend, FalconWire, PtyFalcon
 
 
 def _stats_us(samples_s: list[float]) -> dict:

@@ -37,9 +37,9 @@ import time
 
 import numpy as np
 
-from hapbridge.bridge import protocol as p
-from hapbridge.bridge.clock_sync import ClockOffsetEstimator
-from hapbridge.bridge.links import make_link
+from hapbridge.bridge.net import protocol as p
+from hapbridge.bridge.net.clock_sync import ClockOffsetEstimator
+from hapbridge.bridge.net.links import make_link
 
 SESSION = 0xB0B0
 PERIOD_NS = 1_000_000

@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from hapbridge.bridge import demo
+from hapbridge.bridge import launch as demo
 
 WATCHDOG_MS = 50.0
 

@@ -18,8 +18,8 @@ import os
 import time
 from pathlib import Path
 
-from hapbridge.bridge import sim_mobile
-from hapbridge.bridge.scenario import load_toml
+from hapbridge.offline import mobile as sim_mobile
+from hapbridge.validate import load_toml
 
 SCENARIO = Path(__file__).resolve().parents[1] / "scenarios" / "ch6_scenario1.toml"
 

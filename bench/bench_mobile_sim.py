@@ -19,7 +19,7 @@ import time
 
 import numpy as np
 
-from hapbridge.control.mobile_model import MobileManipulatorModel, MobileManipulatorParams
+from hapbridge.models.mobile import MobileManipulatorModel, MobileManipulatorParams
 from hapbridge.sim_devices.mobile import MobileSim, ObjectSetup, RobotSetup
 
 P = MobileManipulatorParams.table_6_1()

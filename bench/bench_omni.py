@@ -30,7 +30,7 @@ from pathlib import Path
 import numpy as np
 
 from hapbridge.drivers import registry
-from hapbridge.drivers.errors import DeviceTimeoutError
+from hapbridge.errors import DeviceTimeoutError
 from hapbridge.sim_devices.omni_stub.build import build
 from hapbridge.sim_devices.omni_stub.control import StubControl
 

@@ -11,7 +11,7 @@
   ``loop``
       the simulation loop alone (the summary's ``realtime_factor``);
   ``whole run, no outputs``
-      one :func:`~hapbridge.bridge.sim_tdpc.run_scenario` call with
+      one :func:`~hapbridge.offline.tdpc.run_scenario` call with
       ``figures = rrd = False``: validation, set-up, loop, post-processing,
       summary and summary.json (what ``hapbridge sim ... --no-figures
       --no-rrd`` costs after start-up);
@@ -43,8 +43,8 @@ from pathlib import Path
 
 import numpy as np
 
-from hapbridge.bridge import sim_tdpc
-from hapbridge.bridge.scenario import load_toml
+from hapbridge.offline import tdpc as sim_tdpc
+from hapbridge.validate import load_toml
 from hapbridge.control import tdpc
 
 SIZES = [(1, 1), (2, 2), (2, 3), (8, 8), (32, 32)]
@@ -129,7 +129,7 @@ def outputs_breakdown(duration_s: float, repeats: int = 2) -> dict:
 
 def cli_process(duration_s: float) -> dict:
     """One fresh ``hapbridge sim --no-figures --no-rrd`` process, start-up and imports included."""
-    code = "import sys; from hapbridge.bridge import cli; sys.exit(cli.main(sys.argv[1:]))"
+    code = "import sys; from hapbridge import cli; sys.exit(cli.main(sys.argv[1:]))"
     with tempfile.TemporaryDirectory() as tmp:
         t0 = time.perf_counter()
         proc = subprocess.run([sys.executable, "-c", code, "sim", str(SCENARIO), "--out", tmp, "--duration",

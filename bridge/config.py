@@ -34,7 +34,7 @@ Example (master site)::
 
     [link]
     kind = "tcp"
-    # ... passed to hapbridge.bridge.links.make_link
+    # ... passed to hapbridge.bridge.net.links.make_link
 
     [delay.backward]              # emulated on top of the network's, at this receiver
     kind = "constant"
@@ -64,8 +64,8 @@ from typing import Any
 
 import numpy as np
 
-from ..drivers.errors import ConfigError
-from .scenario import Table, load_toml
+from hapbridge.errors import ConfigError
+from hapbridge.validate import Table, load_toml
 
 CONFIG_VERSION = 1
 ROLES = ("master", "slave")
@@ -357,7 +357,7 @@ def parse_site_config(data: Mapping[str, Any], *, source: Path | None = None,
 
     link = root.raw("link", required=True)
     if not isinstance(link, Mapping):
-        raise ConfigError("link", link, "must be a table (see hapbridge.bridge.links)")
+        raise ConfigError("link", link, "must be a table (see hapbridge.bridge.net.links)")
     link = {"kind": "zenoh", **link}  # the links' default kind
     if isinstance(link.get("tls"), Mapping):
         tls = dict(link["tls"])
@@ -415,7 +415,7 @@ def parse_site_config(data: Mapping[str, Any], *, source: Path | None = None,
 def make_delay_profile(table: Mapping[str, Any], *, key: str):
     """Build an emulated delay profile (a callable ``profile(t_s) -> delay_s`` with
     ``max_rate()``) from its table, with :mod:`hapbridge.bridge.delay`."""
-    from . import delay as delay_mod
+    from hapbridge.bridge import delay as delay_mod
 
     return delay_mod.make_profile(dict(table), key=key)
 
@@ -465,7 +465,7 @@ def check_controller_weights(cfg: ControllerConfig, role: str, *, key: str = "co
 
     Returns the warnings (empty when the per-port test passes).
     """
-    from ..control import tdpc
+    from hapbridge.control import tdpc
 
     b_m = cfg.b_ns_per_m if role == "master" else cfg.b_remote_ns_per_m
     b_s = cfg.b_remote_ns_per_m if role == "master" else cfg.b_ns_per_m

@@ -16,7 +16,7 @@ A profile is callable, ``profile(t_s) -> delay_s``, vectorised by
 :meth:`DelayProfile.values`, and knows a bound on its rate
 (:meth:`DelayProfile.max_rate`, the ``eps`` of thesis (3.39)/(3.40) must be
 at least this) and its minimum. A delay below zero anywhere is rejected with a
-:class:`~hapbridge.drivers.errors.ConfigError`.
+:class:`~hapbridge.errors.ConfigError`.
 
 A :class:`DelayLine` is the receiver side of a delayed signal: it stores
 time-stamped samples (uniform or not) in a ring buffer and returns the value
@@ -35,8 +35,8 @@ from typing import Any
 
 import numpy as np
 
-from ..drivers.errors import ConfigError
-from .scenario import Table, check_number
+from hapbridge.errors import ConfigError
+from hapbridge.validate import Table, check_number
 
 KINDS = ("constant", "sines", "trace")
 

@@ -51,8 +51,8 @@ from typing import Callable
 
 import numpy as np
 
-from .adaptive import projected_gradient_step
-from .filters import filtered_rate
+from hapbridge.control.adaptive import projected_gradient_step
+from hapbridge.control.filters import filtered_rate
 
 
 def dls_inverse(delta: np.ndarray, damping: float) -> np.ndarray:
@@ -200,7 +200,7 @@ def set_rate_in_null_space(delta: np.ndarray, eta_c: np.ndarray, rate_target: fl
 
 #: ``[v, omega, theta_1_dot, theta_2_dot]`` direction that turns the base and
 #: counter-turns the first arm joint: in the null space of ``Delta`` (5.18) of
-#: :class:`~hapbridge.control.mobile_model.MobileManipulatorModel` at every ``q``
+#: :class:`~hapbridge.models.mobile.MobileManipulatorModel` at every ``q``
 #: (tests/mobile_ctrl/test_laws.py checks ``Delta @ TURN_COUNTER_TURN == 0``).
 TURN_COUNTER_TURN = np.array([0.0, 1.0, -1.0, 0.0])
 

@@ -42,9 +42,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..drivers.errors import ConfigError
-from .adaptive import projected_gradient_step
-from .filters import filtered_rate
+from hapbridge.errors import ConfigError
+from hapbridge.control.adaptive import projected_gradient_step
+from hapbridge.control.filters import filtered_rate
 
 
 # --- decoupling --------------------------------------------------------------

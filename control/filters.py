@@ -12,7 +12,7 @@ import math
 
 import numpy as np
 
-from ..drivers.errors import ConfigError
+from hapbridge.errors import ConfigError
 
 
 def low_pass_coefficient(cutoff_rad_per_s: float, dt: float) -> float:

@@ -25,7 +25,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..drivers.errors import ConfigError
+from hapbridge.errors import ConfigError
 
 
 @dataclass(frozen=True)

@@ -59,7 +59,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..drivers.errors import ConfigError
+from hapbridge.errors import ConfigError
 
 MODES = ("none", "switching", "conventional")
 """Passivity-controller modes of a port."""

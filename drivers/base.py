@@ -36,7 +36,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from .errors import ConfigError, DeviceCommandError, DeviceDataError, DeviceStateError
+from hapbridge.errors import ConfigError, DeviceCommandError, DeviceDataError, DeviceStateError
 
 Clock = Callable[[], int]
 """A function returning a monotonic time in integer nanoseconds."""

@@ -13,8 +13,8 @@ from collections.abc import Mapping
 from importlib.metadata import entry_points
 from typing import Any
 
-from .base import Clock, HapticDevice
-from .errors import ConfigError, UnknownDeviceTypeError
+from hapbridge.drivers.base import Clock, HapticDevice
+from hapbridge.errors import ConfigError, UnknownDeviceTypeError
 
 ENTRY_POINT_GROUP = "hapbridge.devices"
 

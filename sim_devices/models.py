@@ -21,7 +21,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from ..drivers.errors import ConfigError
+from hapbridge.errors import ConfigError
 
 
 class ForceModel(Protocol):

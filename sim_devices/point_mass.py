@@ -25,9 +25,9 @@ from typing import Any
 
 import numpy as np
 
-from ..drivers.base import Clock, DeviceSpec, HapticDevice, Sample, Status, monotonic_ns
-from ..drivers.errors import ConfigError, DeviceDisconnectedError
-from .models import FreeSpace, ForceModel, Ramp, Sine, Step, make_environment, make_operator
+from hapbridge.drivers.base import Clock, DeviceSpec, HapticDevice, Sample, Status, monotonic_ns
+from hapbridge.errors import ConfigError, DeviceDisconnectedError
+from hapbridge.sim_devices.models import ForceModel, FreeSpace, Ramp, Sine, Step, make_environment, make_operator
 
 # Beyond this gap between two calls the plant is not integrated step by step
 # (a stalled process); it jumps, holding its state, and counts the event.
@@ -244,7 +244,7 @@ class PointMassPlant:
 
     def __init__(self, mass_kg, externals, dt_s: float, substeps: int = 10, *, friction_ns_per_m=0.0,
                  x0_m=0.0, horizon_steps: int = 0) -> None:
-        from .models import FreeSpace, SpringDamperOperator, Wall
+        from hapbridge.sim_devices.models import FreeSpace, SpringDamperOperator, Wall
 
         n = len(mass_kg)
         if len(externals) != n:
@@ -398,7 +398,7 @@ class PointMassPlant:
 def _reference_values(reference, t_s: np.ndarray) -> np.ndarray:
     """``reference(t)`` over an array of times: vectorised for the model's own
     reference types (same formulas as their ``__call__``), a loop otherwise."""
-    from .models import Ramp, Sine, Step, Trace
+    from hapbridge.sim_devices.models import Ramp, Sine, Step, Trace
 
     if isinstance(reference, Sine):
         return reference.amplitude_m * np.sin(reference.omega_rad_per_s * t_s)

@@ -90,7 +90,7 @@ class TwoSites:
         self.cfg["slave"].write_text(self.site_toml("slave", slave_devices))
 
     def start(self, duration_s: float, env: dict[str, dict[str, str]] | None = None) -> None:
-        cmd = [sys.executable, "-m", "hapbridge.bridge.cli", "run", "--duration", str(duration_s), "--quiet"]
+        cmd = [sys.executable, "-m", "hapbridge.cli", "run", "--duration", str(duration_s), "--quiet"]
         for role in ("master", "slave"):
             self.procs[role] = subprocess.Popen(
                 cmd + ["--config", str(self.cfg[role]), "--out", str(self.out[role])],

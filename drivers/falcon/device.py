@@ -47,8 +47,8 @@ from typing import Any
 
 import numpy as np
 
-from ..base import DeviceSpec, HapticDevice, Sample, Status, monotonic_ns
-from ..errors import (
+from hapbridge.drivers.base import DeviceSpec, HapticDevice, Sample, Status, monotonic_ns
+from hapbridge.errors import (
     ConfigError,
     DeviceDisconnectedError,
     DeviceError,
@@ -58,9 +58,9 @@ from ..errors import (
     DeviceTimeoutError,
     ProtocolError,
 )
-from . import kinematics as K
-from . import protocol as P
-from .timing import set_thread_fifo, set_thread_timer_slack, wait_until_ns
+from hapbridge.drivers.falcon import kinematics as K
+from hapbridge.drivers.falcon import protocol as P
+from hapbridge.realtime import set_thread_fifo, set_thread_timer_slack, wait_until_ns
 
 FALCON_SPEC = DeviceSpec(
     model="Novint Falcon", manufacturer="Novint Technologies", sensed_dof=3, actuated_dof=3,
@@ -271,7 +271,7 @@ class FalconDevice(HapticDevice):
     # --- transport ------------------------------------------------------------------------
 
     def _make_transport(self):
-        from . import transport as T
+        from hapbridge.drivers.falcon import transport as T
 
         if self.transport_kind == "usb":
             return T.UsbTransport(index=self.usb_index, backend=self._usb_backend,
@@ -411,7 +411,7 @@ class FalconDevice(HapticDevice):
         ends less than one period late starts the next one at once (catch-up);
         one that ends more than a period late is an overrun and the missed
         deadlines are skipped, never sent in a burst (the same rule as
-        :mod:`hapbridge.bridge.rt_loop`). The waits release the GIL: the
+        :mod:`hapbridge.bridge.runtime.rt_loop`). The waits release the GIL: the
         reply wait blocks in ``select``/the USB read, the pacing wait sleeps
         with 1 ns timer slack and polls the last ``pacing_spin_s`` with
         ``time.sleep(0)`` (:mod:`.timing`).

@@ -29,7 +29,7 @@ import time
 from dataclasses import dataclass, field
 from typing import Protocol
 
-from ..errors import DeviceTimeoutError, ProtocolError
+from hapbridge.errors import DeviceTimeoutError, ProtocolError
 
 PACKET_LEN = 16
 START, END = 0x3C, 0x3E  # '<', '>'
@@ -298,7 +298,7 @@ class Transport(Protocol):
 
     ``read`` returns up to ``size`` payload bytes (FTDI status bytes already
     stripped), fewer or none when ``timeout_s`` passes; it raises
-    :class:`~hapbridge.drivers.errors.DeviceDisconnectedError` when the device
+    :class:`~hapbridge.errors.DeviceDisconnectedError` when the device
     is gone. Every setter raises a ``DeviceIOError`` subclass on failure.
     """
 

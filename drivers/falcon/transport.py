@@ -24,14 +24,14 @@ import select
 import time
 from pathlib import Path
 
-from ..errors import (
+from hapbridge.errors import (
     DeviceBusyError,
     DeviceDisconnectedError,
     DeviceIOError,
     DeviceNotFoundError,
     DevicePermissionError,
 )
-from . import protocol as P
+from hapbridge.drivers.falcon import protocol as P
 
 UDEV_HINT = ("install the udev rule udev/99-novint-falcon.rules (ATTR{idVendor}==\"0403\", "
              "ATTR{idProduct}==\"cb48\", GROUP=\"plugdev\"), add yourself to plugdev, then re-plug the Falcon")

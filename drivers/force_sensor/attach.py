@@ -38,8 +38,8 @@ from typing import Any
 
 import numpy as np
 
-from ..base import Clock, HapticDevice, Sample, Status
-from ..errors import ConfigError, DeviceError
+from hapbridge.drivers.base import Clock, HapticDevice, Sample, Status
+from hapbridge.errors import ConfigError, DeviceError
 
 FAULT_POLICIES = ("flag", "raise")
 
@@ -86,7 +86,7 @@ class SensorizedDevice(HapticDevice):
     def from_config(cls, options: Mapping[str, Any], *, clock: Clock | None = None, **_: Any) -> "SensorizedDevice":
         """Build from ``{device = {type, ...}, force_sensor = {type, ...}, on_sensor_fault, force_axes}``
         through the registry; the clock goes to the device (the sensor streams in real time)."""
-        from .. import registry
+        from hapbridge.drivers import registry
 
         opts = dict(options)
         allowed = {"device", "force_sensor", "on_sensor_fault", "force_axes"}

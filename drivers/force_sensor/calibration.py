@@ -47,7 +47,7 @@ from typing import Any
 
 import numpy as np
 
-from ..errors import ConfigError
+from hapbridge.errors import ConfigError
 
 FORMAT_VERSION = 1
 AXES = ("x", "y", "z")

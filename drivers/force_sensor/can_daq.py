@@ -22,12 +22,12 @@ from __future__ import annotations
 from collections.abc import Mapping
 from typing import Any
 
-from ..base import monotonic_ns
-from ..errors import ConfigError, DeviceDisconnectedError, DeviceNotFoundError
-from .calibration import Calibration
-from .can_protocol import CanIdMap
-from .sensor_base import StreamingForceSensor
-from .serial_daq import open_error
+from hapbridge.drivers.base import monotonic_ns
+from hapbridge.errors import ConfigError, DeviceDisconnectedError, DeviceNotFoundError
+from hapbridge.drivers.force_sensor.calibration import Calibration
+from hapbridge.drivers.force_sensor.can_protocol import CanIdMap
+from hapbridge.drivers.force_sensor.sensor_base import StreamingForceSensor
+from hapbridge.drivers.force_sensor.serial_daq import open_error
 
 
 class CanForceSensor(StreamingForceSensor):

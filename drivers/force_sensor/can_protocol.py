@@ -21,7 +21,7 @@ import struct
 from collections.abc import Sequence
 from dataclasses import dataclass
 
-from ..errors import ConfigError, ProtocolError
+from hapbridge.errors import ConfigError, ProtocolError
 
 PAYLOAD = struct.Struct("<iBBH")
 DLC = PAYLOAD.size  # 8

@@ -36,8 +36,8 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from ..base import Clock, DeviceSpec, DeviceState, HapticDevice, Sample, Status, monotonic_ns
-from ..errors import (
+from hapbridge.drivers.base import Clock, DeviceSpec, DeviceState, HapticDevice, Sample, Status, monotonic_ns
+from hapbridge.errors import (
     ConfigError,
     DeviceDataError,
     DeviceDisconnectedError,
@@ -46,7 +46,7 @@ from ..errors import (
     DeviceStateError,
     DeviceTimeoutError,
 )
-from .calibration import Calibration, ChannelLowPass, default_calibration, load_calibration
+from hapbridge.drivers.force_sensor.calibration import Calibration, ChannelLowPass, default_calibration, load_calibration
 
 STATUS_SATURATED = 0x01
 STATUS_ADC_FAULT = 0x02

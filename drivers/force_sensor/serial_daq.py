@@ -18,8 +18,8 @@ from __future__ import annotations
 
 import errno
 
-from ..base import monotonic_ns
-from ..errors import (
+from hapbridge.drivers.base import monotonic_ns
+from hapbridge.errors import (
     ConfigError,
     DeviceBusyError,
     DeviceDisconnectedError,
@@ -27,9 +27,9 @@ from ..errors import (
     DeviceNotFoundError,
     DevicePermissionError,
 )
-from .calibration import Calibration
-from .sensor_base import StreamingForceSensor
-from .serial_protocol import Frame, StreamDecoder
+from hapbridge.drivers.force_sensor.calibration import Calibration
+from hapbridge.drivers.force_sensor.sensor_base import StreamingForceSensor
+from hapbridge.drivers.force_sensor.serial_protocol import Frame, StreamDecoder
 
 _NOT_FOUND = {errno.ENOENT, errno.ENODEV, errno.ENXIO}
 _PERMISSION = {errno.EACCES, errno.EPERM}

@@ -31,7 +31,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..errors import ProtocolError
+from hapbridge.errors import ProtocolError
 
 SYNC = b"\xa5\x5a"
 HEADER = struct.Struct("<2sBBHI")

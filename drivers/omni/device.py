@@ -36,7 +36,7 @@ tick on the callback commands zero force, and every ``read()`` /
 until the device is closed and reopened. A scheduler whose sequence counter
 stops advancing for ``stall_timeout_s`` is a stall: the force command is
 zeroed, force output disabled, and ``read()`` / ``command_force()`` raise
-:class:`~hapbridge.drivers.errors.DeviceTimeoutError` until ticks resume; then
+:class:`~hapbridge.errors.DeviceTimeoutError` until ticks resume; then
 force output comes back on (when active) at zero force, and the caller's next
 command sets it. (A loaded machine can starve the servo thread for tens of ms;
 the daemon's supervisor decides when a device that recovered is trusted again.)
@@ -70,9 +70,9 @@ from ctypes import Structure, c_double, c_int, c_long, c_uint64
 
 import numpy as np
 
-from ..base import DeviceSpec, DeviceState, HapticDevice, Sample, Status, monotonic_ns
-from ..errors import ConfigError, DeviceBusyError, DeviceError, DeviceFaultError, DeviceNotFoundError, DeviceStateError, DeviceTimeoutError
-from . import libhd as hd
+from hapbridge.drivers.base import DeviceSpec, DeviceState, HapticDevice, Sample, Status, monotonic_ns
+from hapbridge.errors import ConfigError, DeviceBusyError, DeviceError, DeviceFaultError, DeviceNotFoundError, DeviceStateError, DeviceTimeoutError
+from hapbridge.drivers.omni import libhd as hd
 
 MM_TO_M = 1e-3
 """libHD reports millimetres; one metre is 1000 mm (not 100: a known bug elsewhere)."""

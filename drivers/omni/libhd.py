@@ -19,7 +19,7 @@ import os
 from ctypes import (CFUNCTYPE, POINTER, Structure, c_char_p, c_double, c_int, c_uint, c_ubyte, c_ulong,
                     c_ushort, c_void_p)
 
-from ..errors import (DeviceBusyError, DeviceDisconnectedError, DeviceError, DeviceFaultError,
+from hapbridge.errors import (DeviceBusyError, DeviceDisconnectedError, DeviceError, DeviceFaultError,
                       DeviceNotFoundError)
 
 # --- types (hdDefines.h) ------------------------------------------------------
@@ -127,9 +127,9 @@ ERROR_NAMES: dict[int, str] = {
 class HDCommError(DeviceDisconnectedError):
     """libHD lost the device (HD_COMM_ERROR, HD_COMM_CONFIG_ERROR).
 
-    A :class:`~hapbridge.drivers.errors.DeviceDisconnectedError` that also
+    A :class:`~hapbridge.errors.DeviceDisconnectedError` that also
     carries the vendor's ``code`` and ``vendor_message`` like
-    :class:`~hapbridge.drivers.errors.DeviceFaultError` does.
+    :class:`~hapbridge.errors.DeviceFaultError` does.
     """
 
     def __init__(self, message: str, code: int, vendor_message: str | None = None) -> None:
@@ -169,7 +169,7 @@ def error_from_code(code: int, vendor_message: str | None, what: str, internal: 
     DeviceError
         :class:`HDCommError` (a DeviceDisconnectedError) for communication
         errors, :class:`HDBusyError` for a device already in use, otherwise
-        :class:`~hapbridge.drivers.errors.DeviceFaultError`; all carry ``code``
+        :class:`~hapbridge.errors.DeviceFaultError`; all carry ``code``
         and ``vendor_message``.
     """
     name = ERROR_NAMES.get(code, "unknown HD error")

@@ -13,7 +13,7 @@ import math
 
 import numpy as np
 
-from ...drivers.errors import ConfigError
+from hapbridge.errors import ConfigError
 
 __all__ = ["FreeSpace", "WallContact"]
 

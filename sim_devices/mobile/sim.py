@@ -2,7 +2,7 @@
 optionally holding one object rigidly at their end-effectors.
 
 This is the slave-site physics of thesis chapters 5-7, kept separate from the
-controllers' model (:mod:`hapbridge.control.mobile_model` only supplies the
+controllers' model (:mod:`hapbridge.models.mobile` only supplies the
 geometry). All robots and the object live in ONE Pinocchio model so each step
 costs a handful of C++ calls:
 
@@ -50,9 +50,9 @@ import eigenpy
 import numpy as np
 import pinocchio as pin
 
-from ...control.mobile_model import NETA, NQ, MobileManipulatorParams, RobotIndices, add_mobile_manipulator
-from ...drivers.errors import ConfigError, DeviceCommandError, DeviceFaultError
-from .environment import FreeSpace
+from hapbridge.errors import ConfigError, DeviceCommandError, DeviceFaultError
+from hapbridge.models.mobile import NETA, NQ, MobileManipulatorParams, RobotIndices, add_mobile_manipulator
+from hapbridge.sim_devices.mobile.environment import FreeSpace
 
 __all__ = ["RobotSetup", "ObjectSetup", "RobotSensors", "TeamSensors", "StepOutput", "MobileSim"]
 

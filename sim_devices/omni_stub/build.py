@@ -17,7 +17,7 @@ import sys
 import tempfile
 from pathlib import Path
 
-from ...drivers.errors import DeviceNotFoundError
+from hapbridge.errors import DeviceNotFoundError
 
 HERE = Path(__file__).resolve().parent
 SOURCES = (HERE / "libhd_stub.c", HERE / "libhd_stub.h")

@@ -14,7 +14,7 @@ import pytest
 
 from hapbridge.drivers import registry
 from hapbridge.drivers.falcon.device import FalconDevice
-from hapbridge.sim_devices.falcon_double import FakeFtdiBackend, PtyFalcon
+from hapbridge.sim_devices.falcon import FakeFtdiBackend, PtyFalcon
 
 from .harness import DeviceFactory, Harness
 

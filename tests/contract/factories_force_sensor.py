@@ -13,7 +13,7 @@ import time
 import pytest
 
 from hapbridge.drivers import registry
-from hapbridge.sim_devices.daq_double import CanAmplifierDouble, PtyDaqDouble
+from hapbridge.sim_devices.daq import CanAmplifierDouble, PtyDaqDouble
 
 from .harness import DeviceFactory, Harness
 

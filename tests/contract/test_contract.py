@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from hapbridge.drivers.base import DeviceState
-from hapbridge.drivers.errors import DeviceCommandError, DeviceError, DeviceIOError, DeviceStateError
+from hapbridge.errors import DeviceCommandError, DeviceError, DeviceIOError, DeviceStateError
 
 
 def _factories():

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from hapbridge.control.filters import DifferentiatingLowPass, low_pass_coefficient
-from hapbridge.drivers.errors import ConfigError
+from hapbridge.errors import ConfigError
 
 
 def test_ramp_response_is_the_continuous_first_order_response():

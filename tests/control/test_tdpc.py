@@ -8,7 +8,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from hapbridge.control import tdpc
-from hapbridge.drivers.errors import ConfigError
+from hapbridge.errors import ConfigError
 
 finite = st.floats(min_value=-50.0, max_value=50.0, allow_nan=False)
 small = st.floats(min_value=-2.0, max_value=2.0, allow_nan=False)

@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from hapbridge.sim_devices.falcon_double import FalconPlant, FalconWire, PtyFalcon
+from hapbridge.sim_devices.falcon import FalconPlant, FalconWire, PtyFalcon
 
 DURATION_S = 1.5
 

@@ -13,7 +13,7 @@ import pytest
 
 from hapbridge.drivers import registry
 from hapbridge.drivers.base import Status
-from hapbridge.drivers.errors import (
+from hapbridge.errors import (
     ConfigError,
     DeviceBusyError,
     DeviceDisconnectedError,
@@ -25,7 +25,7 @@ from hapbridge.drivers.errors import (
 )
 from hapbridge.drivers.falcon import protocol as P
 from hapbridge.drivers.falcon.device import FalconDevice, lowpass_alpha
-from hapbridge.sim_devices.falcon_double import FakeFtdiBackend, FalconWire, PtyFalcon
+from hapbridge.sim_devices.falcon import FakeFtdiBackend, FalconWire, PtyFalcon
 
 FAST = {"probe_cycles": 3, "homing_timeout_s": 10.0, "disconnect_timeout_s": 1.0}
 

@@ -6,9 +6,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from hapbridge.drivers.errors import DeviceTimeoutError, ProtocolError
+from hapbridge.errors import DeviceTimeoutError, ProtocolError
 from hapbridge.drivers.falcon import protocol as P
-from hapbridge.sim_devices.falcon_double import FalconWire
+from hapbridge.sim_devices.falcon import FalconWire
 
 int16 = st.integers(-32768, 32767)
 

@@ -7,9 +7,9 @@ import pytest
 
 from hapbridge.drivers import registry
 from hapbridge.drivers.base import DeviceState, Status
-from hapbridge.drivers.errors import ConfigError, DeviceDisconnectedError, DeviceTimeoutError
+from hapbridge.errors import ConfigError, DeviceDisconnectedError, DeviceTimeoutError
 from hapbridge.drivers.force_sensor.attach import SensorizedDevice
-from hapbridge.sim_devices.daq_double import PtyDaqDouble
+from hapbridge.sim_devices.daq import PtyDaqDouble
 
 WALL_M = 0.002
 WALL_K = 2000.0

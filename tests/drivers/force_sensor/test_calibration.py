@@ -7,7 +7,7 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from hapbridge.drivers.errors import ConfigError
+from hapbridge.errors import ConfigError
 from hapbridge.drivers.force_sensor import calibration as cm
 from hapbridge.drivers.force_sensor.calibration import Calibration, ChannelCalibration
 

@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 
 from hapbridge.drivers import registry
-from hapbridge.drivers.errors import ConfigError, DeviceDataError, DeviceNotFoundError, DeviceTimeoutError
-from hapbridge.sim_devices.daq_double import CanAmplifierDouble, example_calibration
+from hapbridge.errors import ConfigError, DeviceDataError, DeviceNotFoundError, DeviceTimeoutError
+from hapbridge.sim_devices.daq import CanAmplifierDouble, example_calibration
 
 NOISE_COUNTS = 10.0
 _n = itertools.count()
@@ -121,7 +121,7 @@ def test_across_two_processes_with_udp_multicast():
         pytest.skip(reason)
     group = "239.74.163.7"
     child = subprocess.Popen(
-        [sys.executable, "-m", "hapbridge.sim_devices.daq_double", "can", "--interface", "udp_multicast",
+        [sys.executable, "-m", "hapbridge.sim_devices.daq", "can", "--interface", "udp_multicast",
          "--channel", group, "--can-ids", "0x300", "--force-n", "4.0", "--duration-s", "5"],
         stdout=subprocess.PIPE, text=True)
     try:

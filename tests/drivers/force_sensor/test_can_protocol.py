@@ -4,7 +4,7 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from hapbridge.drivers.errors import ConfigError, ProtocolError
+from hapbridge.errors import ConfigError, ProtocolError
 from hapbridge.drivers.force_sensor import can_protocol as cp
 
 

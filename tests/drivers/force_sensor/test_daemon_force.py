@@ -9,7 +9,7 @@ import time
 
 import numpy as np
 
-from hapbridge.sim_devices.daq_double import PtyDaqDouble
+from hapbridge.sim_devices.daq import PtyDaqDouble
 
 DURATION_S = 2.0
 UNPLUG_AT_S = 1.0

@@ -7,7 +7,7 @@ import pytest
 
 from hapbridge.drivers import registry
 from hapbridge.drivers.base import Status
-from hapbridge.drivers.errors import (
+from hapbridge.errors import (
     ConfigError,
     DeviceBusyError,
     DeviceDataError,
@@ -17,7 +17,7 @@ from hapbridge.drivers.errors import (
     DeviceTimeoutError,
 )
 from hapbridge.drivers.force_sensor.serial_daq import SerialForceSensor
-from hapbridge.sim_devices.daq_double import PtyDaqDouble
+from hapbridge.sim_devices.daq import PtyDaqDouble
 
 NOISE_COUNTS = 20.0
 # Generous staleness where staleness is not under test: a loaded CI machine stalls threads for tens of ms.
@@ -249,7 +249,7 @@ def test_zero_length_command_is_the_only_valid_one(daq):
     with _sensor(daq) as dev:
         dev.activate()
         assert dev.command_force(np.zeros(0)).applied_n.shape == (0,)
-        from hapbridge.drivers.errors import DeviceCommandError
+        from hapbridge.errors import DeviceCommandError
 
         with pytest.raises(DeviceCommandError):
             dev.command_force([0.0])

@@ -7,7 +7,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from hapbridge.drivers.errors import ProtocolError
+from hapbridge.errors import ProtocolError
 from hapbridge.drivers.force_sensor import serial_protocol as sp
 
 counts_st = st.lists(st.integers(-(1 << 31), (1 << 31) - 1), min_size=1, max_size=8)

@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 from hapbridge.drivers.base import DeviceState, Status
-from hapbridge.drivers.errors import (ConfigError, DeviceBusyError, DeviceDisconnectedError, DeviceFaultError,
+from hapbridge.errors import (ConfigError, DeviceBusyError, DeviceDisconnectedError, DeviceFaultError,
                                       DeviceIOError, DeviceStateError, DeviceTimeoutError)
 from hapbridge.drivers.omni import libhd as hd
 from hapbridge.drivers.omni.device import OmniDevice

@@ -7,7 +7,7 @@ import os
 
 import pytest
 
-from hapbridge.drivers.errors import (DeviceBusyError, DeviceDisconnectedError, DeviceFaultError,
+from hapbridge.errors import (DeviceBusyError, DeviceDisconnectedError, DeviceFaultError,
                                       DeviceNotFoundError)
 from hapbridge.drivers.omni import libhd as hd
 

@@ -1,0 +1,345 @@
+"""The hapbridge wire protocol: one versioned, CRC-checked binary frame format.
+
+Every message between two sites is one *frame* (the byte layout is in
+``docs/protocol.md``)::
+
+    offset size  field
+    0      2     magic    b"HB"
+    2      1     version  PROTOCOL_VERSION (1)
+    3      1     type     MsgType
+    4      4     session  u32, experiment/session id (both sites must agree)
+    8      1     site     u8, sender site (0 = master site, 1 = slave site, ...)
+    9      1     port     u8, sender port (which master/slave pair)
+    10     1     count    u8, number of payload values (0..MAX_VALUES)
+    11     1     flags    u8, reserved, must be 0
+    12     4     seq      u32, sender's sequence number (wraps at 2**32)
+    16     8     send_ns  i64, send time on the sender's monotonic clock (ns)
+    24     8*n   payload  n little-endian float64 (SAMPLES, HELLO, BYE)
+                          or int64 (PING, PONG: exact nanosecond timestamps)
+    24+8n  4     crc      u32, zlib.crc32 of bytes [0, 24+8n)
+
+All integers are little-endian.  ``encode`` builds a frame; ``decode`` checks
+length, magic, version, CRC, type, session, per-type value count, finiteness
+and ranges and raises :class:`~hapbridge.errors.FrameError` whose
+``reason`` is one of :data:`REASONS`; :class:`Decoder` wraps ``decode`` for a
+receive loop: it never raises, it counts.
+
+API (stable; the daemon codes against it)::
+
+    from hapbridge.bridge.net import protocol
+    f = protocol.Frame(type=protocol.MsgType.SAMPLES, session=0x1234ABCD, site=0,
+                       port=1, seq=7, send_ns=time.perf_counter_ns(),
+                       payload=(0.1, -2.0, 0.05))
+    data = protocol.encode(f)
+    f2 = protocol.decode(data, session=0x1234ABCD)      # FrameError(reason)
+    dec = protocol.Decoder(session=0x1234ABCD, max_abs=1e6)
+    frame_or_none = dec.feed(data); dec.counts  # {"accepted": n, "rejected": {reason: n}}
+
+    # clock ping/pong (NTP-style, see hapbridge.bridge.net.clock_sync)
+    p = protocol.ping(session, site, port, seq, t1_ns)       # a PING frame
+    q = protocol.pong(p, site, port, t2_ns, t3_ns)           # the answer
+    t1, t2, t3 = protocol.pong_times(q)                      # exact ints
+"""
+
+from __future__ import annotations
+
+import math
+import struct
+import zlib
+from enum import IntEnum
+from typing import NamedTuple
+
+from hapbridge.errors import FrameError
+
+MAGIC = b"HB"
+PROTOCOL_VERSION = 1
+MAX_VALUES = 32
+"""Largest payload value count of one frame."""
+
+HEADER = struct.Struct("<2sBBIBBBBIq")
+"""magic, version, type, session, site, port, count, flags, seq, send_ns."""
+CRC = struct.Struct("<I")
+HEADER_SIZE = HEADER.size  # 24
+CRC_SIZE = CRC.size  # 4
+MIN_FRAME_SIZE = HEADER_SIZE + CRC_SIZE
+MAX_FRAME_SIZE = HEADER_SIZE + 8 * MAX_VALUES + CRC_SIZE
+"""Largest valid frame in bytes (284); links may refuse anything longer."""
+
+U32 = 1 << 32
+I64_MAX = (1 << 63) - 1
+
+REASONS = ("short", "magic", "version", "length", "crc", "type", "session", "count",
+           "nonfinite", "range", "flags", "internal")
+"""Every reason key :func:`decode` may put in a :class:`FrameError`.
+
+``short``  fewer bytes than an empty frame; ``magic`` not a hapbridge frame;
+``version`` another protocol version; ``length`` byte count disagrees with the
+value count (or count > MAX_VALUES); ``crc`` checksum mismatch; ``type`` unknown
+message type; ``session`` another experiment's frame; ``count`` wrong number of
+values for the message type; ``nonfinite`` a NaN/inf value; ``range`` a value
+beyond ``max_abs``, a negative timestamp or an impossible ping/pong; ``flags``
+reserved bits set; ``internal`` a bug (should never be counted).
+"""
+
+
+class MsgType(IntEnum):
+    """Message type byte."""
+
+    HELLO = 1
+    """A site announces itself; payload free-form floats (e.g. config digest)."""
+    BYE = 2
+    """A site leaves on purpose; the peer may stop without a timeout."""
+    SAMPLES = 3
+    """A port's signal values (velocity, force, position, PC state...)."""
+    PING = 4
+    """Clock ping: payload (t1,) int64 ns, the sender's send time."""
+    PONG = 5
+    """Clock pong: payload (t1, t2, t3) int64 ns: ping send time (peer clock),
+    ping receive time and pong send time (responder's clock)."""
+
+
+_INT_TYPES = frozenset((MsgType.PING, MsgType.PONG))
+_FIXED_COUNT = {MsgType.PING: 1, MsgType.PONG: 3}
+_TYPE_VALUES = frozenset(int(t) for t in MsgType)
+_BY_VALUE: tuple = tuple(MsgType(i) if i in _TYPE_VALUES else None for i in range(256))
+"""Byte -> MsgType (None if unknown): a tuple index, not an Enum call, on the hot path."""
+
+# Precompiled payload layouts, one per value count and kind.
+_FLOATS = tuple(struct.Struct(f"<{n}d") for n in range(MAX_VALUES + 1))
+_INTS = tuple(struct.Struct(f"<{n}q") for n in range(MAX_VALUES + 1))
+_FULL_FLOATS = tuple(struct.Struct(f"<2sBBIBBBBIq{n}d") for n in range(MAX_VALUES + 1))
+_FULL_INTS = tuple(struct.Struct(f"<2sBBIBBBBIq{n}q") for n in range(MAX_VALUES + 1))
+
+
+class Frame(NamedTuple):
+    """One decoded or to-be-encoded frame.
+
+    Attributes
+    ----------
+    type : MsgType
+    session : int
+        Experiment/session id, 0 <= session < 2**32.
+    site : int
+        Sender site, 0..255.
+    port : int
+        Sender port, 0..255.
+    seq : int
+        Sequence number, 0 <= seq < 2**32 (the sender wraps it).
+    send_ns : int
+        Send time on the sender's monotonic clock (ns), 0 <= send_ns < 2**63.
+    payload : tuple of float, or tuple of int for PING/PONG
+        At most :data:`MAX_VALUES` values. Floats are SI values in the order
+        the daemon documents for its port (e.g. velocity m/s, force N...).
+    """
+
+    type: MsgType
+    session: int
+    site: int
+    port: int
+    seq: int
+    send_ns: int
+    payload: tuple = ()
+
+
+def encode(frame: Frame) -> bytes:
+    """Encode a frame to bytes.
+
+    Raises
+    ------
+    FrameError
+        If a field is out of its range, a float is non-finite, or the value
+        count does not fit the message type (a programming error on the
+        sending side; the same reason keys as :func:`decode`).
+    """
+    t = frame.type
+    t = _BY_VALUE[t] if t.__class__ is MsgType or (isinstance(t, int) and 0 <= t < 256) else None
+    if t is None:
+        raise FrameError("type", f"unknown message type {frame.type!r}")
+    payload = frame.payload
+    n = len(payload)
+    if n > MAX_VALUES:
+        raise FrameError("length", f"{n} values > MAX_VALUES={MAX_VALUES}")
+    fixed = _FIXED_COUNT.get(t)
+    if fixed is not None and n != fixed:
+        raise FrameError("count", f"{t.name} carries {fixed} values, got {n}")
+    if not (0 <= frame.session < U32 and 0 <= frame.site < 256 and 0 <= frame.port < 256
+            and 0 <= frame.seq < U32 and 0 <= frame.send_ns <= I64_MAX):
+        raise FrameError("range", f"header field out of range in {frame!r}")
+    try:
+        if t in _INT_TYPES:
+            for v in payload:
+                if not 0 <= v <= I64_MAX:
+                    raise FrameError("range", f"timestamp {v!r} outside [0, 2**63)")
+            body = _FULL_INTS[n].pack(MAGIC, PROTOCOL_VERSION, t, frame.session, frame.site,
+                                      frame.port, n, 0, frame.seq, frame.send_ns, *payload)
+        else:
+            for v in payload:
+                if not math.isfinite(v):
+                    raise FrameError("nonfinite", f"payload value {v!r}")
+            body = _FULL_FLOATS[n].pack(MAGIC, PROTOCOL_VERSION, t, frame.session, frame.site,
+                                        frame.port, n, 0, frame.seq, frame.send_ns, *payload)
+    except struct.error as exc:
+        raise FrameError("range", str(exc)) from None
+    return body + CRC.pack(zlib.crc32(body))
+
+
+def decode(data: bytes, session: int | None = None, max_abs: float = 1e6) -> Frame:
+    """Decode and validate one frame.
+
+    Parameters
+    ----------
+    data : bytes-like
+        Exactly one frame.
+    session : int or None
+        Expected session id; ``None`` accepts any (e.g. a listener that learns
+        the session from the first HELLO).
+    max_abs : float
+        Largest accepted magnitude of a float payload value (SI units).
+
+    Returns
+    -------
+    Frame
+
+    Raises
+    ------
+    FrameError
+        With ``reason`` one of :data:`REASONS`.
+    """
+    size = len(data)
+    if size < MIN_FRAME_SIZE:
+        raise FrameError("short", f"{size} bytes < {MIN_FRAME_SIZE}")
+    magic, version, mtype, sess, site, port, n, flags, seq, send_ns = HEADER.unpack_from(data, 0)
+    if magic != MAGIC:
+        raise FrameError("magic", f"{bytes(magic)!r}")
+    if version != PROTOCOL_VERSION:
+        raise FrameError("version", f"version {version}, this build speaks {PROTOCOL_VERSION}")
+    if n > MAX_VALUES or size != HEADER_SIZE + 8 * n + CRC_SIZE:
+        raise FrameError("length", f"{size} bytes for {n} values")
+    end = size - CRC_SIZE
+    (crc,) = CRC.unpack_from(data, end)
+    if zlib.crc32(memoryview(data)[:end]) != crc:
+        raise FrameError("crc", "checksum mismatch")
+    mt = _BY_VALUE[mtype]
+    if mt is None:
+        raise FrameError("type", f"unknown message type {mtype}")
+    if session is not None and sess != session:
+        raise FrameError("session", f"session 0x{sess:08x}, expected 0x{session:08x}")
+    if flags:
+        raise FrameError("flags", f"reserved flags 0x{flags:02x}")
+    if send_ns < 0:
+        raise FrameError("range", f"send_ns {send_ns} < 0")
+    mtype = mt
+    fixed = _FIXED_COUNT.get(mtype)
+    if fixed is not None:
+        if n != fixed:
+            raise FrameError("count", f"{mtype.name} carries {fixed} values, got {n}")
+        payload = _INTS[n].unpack_from(data, HEADER_SIZE)
+        for v in payload:
+            if v < 0:
+                raise FrameError("range", f"timestamp {v} < 0")
+        if mtype is MsgType.PONG and payload[2] < payload[1]:
+            raise FrameError("range", "pong t3 before t2 on the same clock")
+    else:
+        payload = _FLOATS[n].unpack_from(data, HEADER_SIZE)
+        for v in payload:
+            if not -max_abs <= v <= max_abs:
+                if math.isfinite(v):
+                    raise FrameError("range", f"|{v}| > max_abs={max_abs}")
+                raise FrameError("nonfinite", f"value {v}")
+    return Frame(mtype, sess, site, port, seq, send_ns, payload)
+
+
+class Decoder:
+    """A receive-side decoder that never raises and counts every outcome.
+
+    Parameters
+    ----------
+    session : int or None
+        Expected session id (None: any).
+    max_abs : float
+        Largest accepted float magnitude (see :func:`decode`).
+
+    Attributes
+    ----------
+    counts : dict
+        ``{"accepted": n, "rejected": {reason: n}}``; the ``rejected`` dict
+        holds every key of :data:`REASONS` (zeros included), so a monitor can
+        plot them without guessing.
+    last_error : FrameError or None
+        The most recent rejection (for a log line off the loop).
+    """
+
+    def __init__(self, session: int | None = None, max_abs: float = 1e6) -> None:
+        if session is not None and not 0 <= session < U32:
+            raise ValueError(f"session {session!r} must be a u32")
+        if not (max_abs > 0 and math.isfinite(max_abs)):
+            raise ValueError(f"max_abs {max_abs!r} must be finite and > 0")
+        self.session = session
+        self.max_abs = float(max_abs)
+        self.counts: dict = {"accepted": 0, "rejected": {r: 0 for r in REASONS}}
+        self.last_error: FrameError | None = None
+
+    def feed(self, data) -> Frame | None:
+        """Decode ``data``; return the frame, or None if rejected (and counted)."""
+        try:
+            frame = decode(data, self.session, self.max_abs)
+        except FrameError as exc:
+            self.last_error = exc
+            rej = self.counts["rejected"]
+            rej[exc.reason] = rej.get(exc.reason, 0) + 1
+            return None
+        except Exception as exc:  # noqa: BLE001 - the loop must never see a decoder bug
+            self.last_error = FrameError("internal", f"{type(exc).__name__}: {exc}")
+            self.counts["rejected"]["internal"] += 1
+            return None
+        self.counts["accepted"] += 1
+        return frame
+
+    @property
+    def rejected(self) -> int:
+        """Total number of rejected frames."""
+        return sum(self.counts["rejected"].values())
+
+
+# --- clock ping/pong ----------------------------------------------------------
+
+
+def ping(session: int, site: int, port: int, seq: int, t1_ns: int) -> Frame:
+    """A PING frame sent at ``t1_ns`` (sender's monotonic clock, int ns)."""
+    return Frame(MsgType.PING, session, site, port, seq, t1_ns, (int(t1_ns),))
+
+
+def pong(ping_frame: Frame, site: int, port: int, t2_ns: int, t3_ns: int) -> Frame:
+    """The PONG answering ``ping_frame``.
+
+    Parameters
+    ----------
+    ping_frame : Frame
+        The received PING (its ``seq`` is echoed so the pinger can match).
+    site, port : int
+        The responder's site and port.
+    t2_ns : int
+        When the PING was received (responder's clock, ns).
+    t3_ns : int
+        When this PONG is sent (responder's clock, ns), >= t2_ns.
+    """
+    if ping_frame.type != MsgType.PING:
+        raise FrameError("type", f"pong() needs a PING, got {ping_frame.type!r}")
+    return Frame(MsgType.PONG, ping_frame.session, site, port, ping_frame.seq, t3_ns,
+                 (int(ping_frame.payload[0]), int(t2_ns), int(t3_ns)))
+
+
+def ping_time(frame: Frame) -> int:
+    """t1 (ns) of a PING frame."""
+    if frame.type != MsgType.PING:
+        raise FrameError("type", f"not a PING: {frame.type!r}")
+    return frame.payload[0]
+
+
+def pong_times(frame: Frame) -> tuple[int, int, int]:
+    """(t1, t2, t3) in ns of a PONG frame; add the local receive time t4 for
+    :meth:`hapbridge.bridge.net.clock_sync.ClockOffsetEstimator.add`."""
+    if frame.type != MsgType.PONG:
+        raise FrameError("type", f"not a PONG: {frame.type!r}")
+    t1, t2, t3 = frame.payload
+    return t1, t2, t3

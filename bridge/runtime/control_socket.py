@@ -1,0 +1,155 @@
+"""The local control socket of a running daemon, and ``hapbridge stop``.
+
+Each daemon listens on a unix stream socket (``control_socket`` in its config,
+default ``OUT_DIR/control.sock``; permissions 0600). One line per request:
+
+- ``stop`` -> e-stop: zero forces, close devices, flush records and stats, exit 0;
+  answers ``ok``;
+- ``status`` -> one JSON line (role, steps, safe, watchdog trips).
+
+Example::
+
+    hapbridge stop --socket out/demo/master/control.sock
+    hapbridge stop --config configs/lab_master.toml
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import socket
+import threading
+from collections.abc import Callable
+from pathlib import Path
+
+from hapbridge.errors import ConfigError, HapbridgeError
+
+
+class ControlServer(threading.Thread):
+    """Serve the control socket on a thread.
+
+    Parameters
+    ----------
+    path : Path
+    on_stop : callable
+        ``on_stop(reason)``, called on a ``stop`` request.
+    status : callable
+        Returns a JSON-able dict for ``status``.
+    """
+
+    def __init__(self, path: Path, on_stop: Callable[[str], None], status: Callable[[], dict]) -> None:
+        super().__init__(name="hapbridge-control", daemon=True)
+        self.path = Path(path)
+        self.on_stop = on_stop
+        self.status = status
+        self._closing = threading.Event()
+        self.sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+        if self.path.exists() or self.path.is_symlink():
+            if _alive(self.path):
+                self.sock.close()
+                raise HapbridgeError(f"control socket {self.path} is in use by a running daemon; stop it first "
+                                     "or set a different control_socket")
+            self.path.unlink()
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        old = os.umask(0o177)
+        try:
+            self.sock.bind(str(self.path))
+        finally:
+            os.umask(old)
+        self.sock.listen(4)
+        self.sock.settimeout(0.2)
+
+    def run(self) -> None:
+        while not self._closing.is_set():
+            try:
+                conn, _ = self.sock.accept()
+            except (TimeoutError, socket.timeout):
+                continue
+            except OSError:
+                break
+            with conn:
+                conn.settimeout(1.0)
+                try:
+                    line = conn.recv(256).decode("ascii", "replace").strip()
+                except OSError:
+                    continue
+                try:
+                    if line == "stop":
+                        self.on_stop("hapbridge stop (control socket)")
+                        conn.sendall(b"ok\n")
+                    elif line == "status":
+                        conn.sendall((json.dumps(self.status()) + "\n").encode())
+                    else:
+                        conn.sendall(f"error: unknown request {line!r}; known: stop, status\n".encode())
+                except OSError:
+                    pass
+
+    def close(self) -> None:
+        self._closing.set()
+        try:
+            self.sock.close()
+        finally:
+            if self.is_alive():
+                self.join(timeout=1.0)
+            try:
+                self.path.unlink()
+            except FileNotFoundError:
+                pass
+
+
+def _alive(path: Path) -> bool:
+    s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    s.settimeout(0.5)
+    try:
+        s.connect(str(path))
+        return True
+    except OSError:
+        return False
+    finally:
+        s.close()
+
+
+def request(path: Path, line: str, timeout_s: float = 3.0) -> str:
+    """Send one request line to a daemon's control socket and return its answer.
+
+    Raises
+    ------
+    HapbridgeError
+        When no daemon listens there.
+    """
+    s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    s.settimeout(timeout_s)
+    try:
+        s.connect(str(path))
+        s.sendall(line.encode() + b"\n")
+        return s.recv(65536).decode().strip()
+    except FileNotFoundError:
+        raise HapbridgeError(f"no daemon control socket at {path}") from None
+    except OSError as exc:
+        raise HapbridgeError(f"cannot reach the daemon at {path}: {exc}") from None
+    finally:
+        s.close()
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    g = p.add_mutually_exclusive_group(required=True)
+    g.add_argument("--socket", type=Path, help="the daemon's control socket")
+    g.add_argument("--config", type=Path, help="the daemon's site config (its control_socket / out_dir)")
+    p.add_argument("--out", type=Path, default=None, help="the --out the daemon was started with (with --config)")
+    p.add_argument("--status", action="store_true", help="print the daemon's status instead of stopping it")
+
+
+def run(args: argparse.Namespace) -> int:
+    """``hapbridge stop``: e-stop a running daemon (exit 0 when it acknowledged)."""
+    path = args.socket
+    if path is None:
+        from hapbridge.bridge.config import load_site_config
+
+        cfg = load_site_config(args.config, overrides={"out_dir": str(args.out) if args.out else None})
+        path = cfg.control_socket
+    answer = request(path, "status" if args.status else "stop")
+    print(answer)
+    if not args.status and answer != "ok":
+        raise ConfigError("socket", str(path), f"the daemon answered {answer!r} instead of ok")
+    return 0

@@ -1,0 +1,252 @@
+"""The safety supervisor of one site: force clamps, the remote-sample watchdog,
+device-input faults, e-stop, and the ramps between them.
+
+Safe state (issue 3): remote signals are treated as absent. The supervisor does
+not replace the controller; it scales the *remote inputs* of every port by a
+gain ``g`` that ramps linearly between 1 (normal) and 0 (safe) over ``ramp_ns``:
+
+- master port: ``f_mc -> g f_mc``; with ``f_mc = 0`` the master PO is negative
+  for any motion and the switching PC (3.42) becomes a damper ``b v_m``, so the
+  person feels only local damping;
+- slave port: ``v_sc -> g v_sc``; the slave controller then holds its command
+  position (its PD on ``x_cmd``), so the slave holds position.
+
+Because ``g`` ramps, the forces never step when the link goes or comes back.
+A device whose reading is non-finite or out of range is faulted on its own:
+its command ramps from the last good command to zero (``device_gain``), the bad
+reading never reaches a controller or the wire, and it recovers after
+``recover_samples`` consecutive good readings with a ramp-in.
+
+Everything takes the time ``now_ns`` as an argument (no clock inside), so it is
+tested in loop periods on a fake clock. Events are ``(t_ns, kind, detail)``.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from hapbridge.drivers.base import clamp_force
+
+EVENT_KINDS = ("watchdog_trip", "watchdog_recover", "device_fault", "device_recover", "remote_invalid",
+               "nonfinite_input", "delay_rate", "estop", "peer_left", "start")
+
+
+class Ramp:
+    """A value moving linearly toward a target at ``1 / ramp_ns`` per ns, within [0, 1].
+
+    Parameters
+    ----------
+    ramp_ns : int
+        Time for a full 0 -> 1 or 1 -> 0 move.
+    value : float
+        Start value.
+    """
+
+    def __init__(self, ramp_ns: int, value: float = 0.0) -> None:
+        if ramp_ns <= 0:
+            raise ValueError("ramp_ns must be > 0")
+        self.ramp_ns = int(ramp_ns)
+        self.value = float(value)
+        self.target = float(value)
+        self._t_ns: int | None = None
+
+    def update(self, now_ns: int) -> float:
+        """Advance to ``now_ns`` and return the value."""
+        if self._t_ns is None:
+            self._t_ns = now_ns
+        dt = now_ns - self._t_ns
+        self._t_ns = now_ns
+        if dt > 0 and self.value != self.target:
+            step = dt / self.ramp_ns
+            if self.value < self.target:
+                self.value = min(self.target, self.value + step)
+            else:
+                self.value = max(self.target, self.value - step)
+        return self.value
+
+
+class SafetySupervisor:
+    """Watchdog, device faults, e-stop and their ramps for one site.
+
+    Parameters
+    ----------
+    n_ports : int
+        Local ports (devices).
+    watchdog_ns : int
+        No fresh valid remote sample for longer than this -> safe state.
+    ramp_ns : int
+        Ramp time of every transition.
+    recover_samples : int
+        Consecutive good device readings that end a device fault.
+    max_events : int
+        Events kept (the count goes on beyond it).
+
+    Notes
+    -----
+    Call :meth:`update` once per loop period, after :meth:`remote_fresh` for the
+    samples released in that period: the trip then happens in the first period
+    whose time exceeds ``last_fresh + watchdog_ns``, i.e. within one period of
+    the timeout.
+    """
+
+    def __init__(self, n_ports: int, watchdog_ns: int, ramp_ns: int, recover_samples: int = 50,
+                 max_events: int = 10000) -> None:
+        self.watchdog_ns = int(watchdog_ns)
+        self.ramp_ns = int(ramp_ns)
+        self.recover_samples = int(recover_samples)
+        self.remote = Ramp(ramp_ns, 0.0)  # starts safe: nothing received yet
+        self.devices = [Ramp(ramp_ns, 1.0) for _ in range(n_ports)]
+        self.faulted = [False] * n_ports
+        self._good = [0] * n_ports
+        self.last_fresh_ns: int | None = None
+        self.tripped = False
+        self.ever_connected = False
+        self.estopped = False
+        self.peer_left = False  # the remote site sent BYE: its silence is not a fault
+        self.forced_safe = False  # e.g. delay rate above eps with on_delay_rate = "safe"
+        self.watchdog_trips = 0
+        self.device_faults = 0
+        self.nonfinite_inputs = 0
+        self.remote_invalid = 0
+        self.force_clamps = 0
+        self.sensor_missing = 0  # samples whose attached force sensor gave no valid value
+        self.sensor_missing_per_port = [0] * n_ports
+        self._sensor_missing_now = [False] * n_ports
+        self.events: list[tuple[int, str, str]] = []
+        self.n_events = 0
+        self.max_events = max_events
+
+    # --- events -----------------------------------------------------------------
+
+    def event(self, now_ns: int, kind: str, detail: str = "") -> None:
+        """Record a timestamped safety event."""
+        self.n_events += 1
+        if len(self.events) < self.max_events:
+            self.events.append((int(now_ns), kind, detail))
+
+    # --- remote side --------------------------------------------------------------
+
+    def remote_fresh(self, now_ns: int) -> None:
+        """A fresh, valid remote sample was released to the controller at ``now_ns``."""
+        self.last_fresh_ns = now_ns
+        self.ever_connected = True
+
+    def remote_bad(self, now_ns: int, detail: str, *, nonfinite: bool) -> None:
+        """A remote sample was refused (non-finite or out of range); it is treated as absent."""
+        self.remote_invalid += 1
+        if nonfinite:
+            self.nonfinite_inputs += 1
+        self.event(now_ns, "nonfinite_input" if nonfinite else "remote_invalid", detail)
+
+    def update(self, now_ns: int) -> float:
+        """Run the watchdog for this period and return the remote gain ``g`` in [0, 1]."""
+        stale = self.last_fresh_ns is None or now_ns - self.last_fresh_ns > self.watchdog_ns
+        if stale and not self.tripped and self.ever_connected:
+            self.tripped = True
+            if self.peer_left:
+                self.event(now_ns, "peer_left", "the remote site said goodbye; safe state")
+            else:
+                self.watchdog_trips += 1
+                self.event(now_ns, "watchdog_trip",
+                           f"no fresh remote sample for {(now_ns - self.last_fresh_ns) * 1e-6:.1f} ms")
+        elif not stale and self.tripped:
+            self.tripped = False
+            self.event(now_ns, "watchdog_recover", "fresh remote samples again; ramping in")
+        safe = stale or self.estopped or self.forced_safe
+        self.remote.update(now_ns)
+        self.remote.target = 0.0 if safe else 1.0
+        return self.remote.update(now_ns)
+
+    @property
+    def safe(self) -> bool:
+        """True while remote signals are (being) ramped out."""
+        return self.remote.target == 0.0
+
+    # --- devices --------------------------------------------------------------------
+
+    def device_bad(self, port: int, now_ns: int, detail: str, *, nonfinite: bool) -> None:
+        """The reading of ``port`` is unusable (non-finite, out of range, gone)."""
+        self._good[port] = 0
+        if nonfinite:
+            self.nonfinite_inputs += 1
+        if not self.faulted[port]:
+            self.faulted[port] = True
+            self.device_faults += 1
+            self.event(now_ns, "nonfinite_input" if nonfinite else "device_fault", f"port {port}: {detail}")
+        self.devices[port].update(now_ns)  # time before the change ramps toward the old target
+        self.devices[port].target = 0.0
+
+    def device_good(self, port: int, now_ns: int) -> bool:
+        """The reading of ``port`` is valid. Returns True when the port just recovered
+        (the caller resets its controller before using it)."""
+        if not self.faulted[port]:
+            return False
+        self._good[port] += 1
+        if self._good[port] >= self.recover_samples:
+            self.faulted[port] = False
+            self.devices[port].update(now_ns)
+            self.devices[port].target = 1.0
+            self.event(now_ns, "device_recover", f"port {port}: {self.recover_samples} good readings; ramping in")
+            return True
+        return False
+
+    def device_gain(self, port: int, now_ns: int) -> float:
+        """The ramp gain of ``port``'s command (1 normal, 0 faulted)."""
+        return self.devices[port].update(now_ns)
+
+    # --- force sensors -----------------------------------------------------------------
+
+    def sensor_missing_sample(self, port: int, now_ns: int, detail: str) -> None:
+        """``port``'s attached force sensor gave no valid value in this sample.
+
+        The measured force is monitoring only, so this is counted (and logged as a
+        ``sensor_missing`` event when it starts) but does not change the safe state.
+        """
+        self.sensor_missing += 1
+        self.sensor_missing_per_port[port] += 1
+        if not self._sensor_missing_now[port]:
+            self._sensor_missing_now[port] = True
+            self.event(now_ns, "sensor_missing", f"port {port}: {detail}")
+
+    def sensor_ok(self, port: int) -> None:
+        """``port``'s force sensor gave a valid value (ends a missing stretch)."""
+        self._sensor_missing_now[port] = False
+
+    # --- e-stop ---------------------------------------------------------------------
+
+    def estop(self, now_ns: int, reason: str) -> None:
+        if not self.estopped:
+            self.estopped = True
+            self.event(now_ns, "estop", reason)
+
+    # --- clamps -----------------------------------------------------------------------
+
+    def clamp(self, force_n: np.ndarray, limit_n: float) -> np.ndarray:
+        """Clamp a force vector to ``limit_n`` (direction kept), counting clamps."""
+        out, clamped = clamp_force(force_n, limit_n)
+        if clamped:
+            self.force_clamps += 1
+        return out
+
+    def summary(self, t0_ns: int = 0) -> dict:
+        """The ``safety`` block of stats.json (event times in s since ``t0_ns``)."""
+        return {
+            "watchdog_trips": self.watchdog_trips,
+            "nonfinite_inputs": self.nonfinite_inputs,
+            "device_faults": self.device_faults,
+            "remote_invalid": self.remote_invalid,
+            "force_clamps": self.force_clamps,
+            "sensor_missing": self.sensor_missing,
+            "sensor_missing_per_port": list(self.sensor_missing_per_port),
+            "events_total": self.n_events,
+            "events": [{"t_s": (t - t0_ns) * 1e-9, "t_ns": t, "kind": k, "detail": d} for t, k, d in self.events],
+        }
+
+
+def limit_for(config_limit_n: float, spec_limit_n: float) -> float:
+    """The force limit a device gets: ``min(config limit, device spec)``."""
+    if not math.isfinite(spec_limit_n) or spec_limit_n <= 0:
+        return float(config_limit_n)
+    return float(min(config_limit_n, spec_limit_n))

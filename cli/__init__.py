@@ -1,0 +1,66 @@
+"""The ``hapbridge`` command line.
+
+Each sub-command lives in its own module, named in :data:`COMMANDS`, with two
+functions: ``add_arguments(parser)`` and ``run(args) -> int``. Modules are
+imported only when their command runs, so ``hapbridge --help`` stays fast and a
+broken optional piece breaks only its own command.
+
+Example::
+
+    hapbridge sim scenarios/table3_4_case2.toml --out out/case2
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+from hapbridge.errors import HapbridgeError
+
+COMMANDS: dict[str, tuple[str, str]] = {
+    "sim": ("hapbridge.cli.sim", "run a scenario in simulation (all ports in one process)"),
+    "demo": ("hapbridge.bridge.launch", "the two-site demo on simulated devices"),
+    "run": ("hapbridge.bridge.runtime.daemon", "run one site's daemon from its config"),
+    "router": ("hapbridge.bridge.net.router", "open a zenoh router for multi-site labs"),
+    "stop": ("hapbridge.bridge.runtime.control_socket", "e-stop a running daemon"),
+    "audit": ("hapbridge.analysis.audit", "passivity audit of a two-site run's records"),
+    "devices": ("hapbridge.cli.devices", "list, probe, home and calibrate devices"),
+}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="hapbridge", description="Haptic teleoperation bridge.")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name, (module, help_text) in COMMANDS.items():
+        p = sub.add_parser(name, help=help_text, description=help_text)
+        p.set_defaults(_module=module)
+        try:
+            importlib.import_module(module).add_arguments(p)
+        except ImportError:
+            p.set_defaults(_unavailable=True)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of the ``hapbridge`` console script."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not getattr(args, "command", None):
+        parser.print_help()
+        return 2
+    if getattr(args, "_unavailable", False):
+        print(f"hapbridge: error: the {args.command!r} command is not available in this build", file=sys.stderr)
+        return 2
+    try:
+        return int(importlib.import_module(args._module).run(args) or 0)
+    except HapbridgeError as exc:
+        print(f"hapbridge {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"hapbridge {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,231 @@
+"""Wire protocol: round trips, every rejection reason, decoder counters, fuzzing."""
+
+from __future__ import annotations
+
+import math
+import random
+import struct
+import time
+import zlib
+
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from hapbridge.bridge.net import protocol as p
+from hapbridge.errors import FrameError
+
+SESSION = 0x1234ABCD
+
+u8 = st.integers(0, 255)
+u32 = st.integers(0, 2**32 - 1)
+ns = st.integers(0, 2**63 - 1)
+finite = st.floats(min_value=-1e6, max_value=1e6, allow_nan=False, allow_infinity=False)
+
+
+@st.composite
+def frames(draw):
+    mtype = draw(st.sampled_from(list(p.MsgType)))
+    if mtype is p.MsgType.PING:
+        payload = (draw(ns),)
+    elif mtype is p.MsgType.PONG:
+        t2 = draw(ns)
+        payload = (draw(ns), t2, draw(st.integers(t2, 2**63 - 1)))
+    else:
+        payload = tuple(draw(st.lists(finite, max_size=p.MAX_VALUES)))
+    return p.Frame(mtype, draw(u32), draw(u8), draw(u8), draw(u32), draw(ns), payload)
+
+
+def build(**kw) -> bytes:
+    """Encode a SAMPLES frame with header fields overridden, re-computing the CRC."""
+    fields = dict(magic=p.MAGIC, version=p.PROTOCOL_VERSION, type=int(p.MsgType.SAMPLES), session=SESSION,
+                  site=0, port=1, flags=0, seq=7, send_ns=1000, payload=(0.1, -2.0, 0.05), kind="d")
+    fields.update(kw)
+    n = fields.get("count", len(fields["payload"]))
+    body = p.HEADER.pack(fields["magic"], fields["version"], fields["type"], fields["session"], fields["site"],
+                         fields["port"], n, fields["flags"], fields["seq"], fields["send_ns"])
+    body += struct.pack(f"<{len(fields['payload'])}{fields['kind']}", *fields["payload"])
+    return body + p.CRC.pack(zlib.crc32(body))
+
+
+@settings(max_examples=300, deadline=None)
+@given(frames())
+def test_round_trip_is_exact(frame):
+    data = p.encode(frame)
+    assert len(data) == p.HEADER_SIZE + 8 * len(frame.payload) + p.CRC_SIZE
+    back = p.decode(data, session=frame.session)
+    assert back == frame
+    assert back.type is p.MsgType(frame.type)
+    # ints stay ints (exact ns), floats are bit-exact
+    assert all(type(a) is type(b) for a, b in zip(back.payload, frame.payload))
+
+
+def test_documented_example_and_layout():
+    f = p.Frame(type=p.MsgType.SAMPLES, session=SESSION, site=0, port=1, seq=7, send_ns=123456789,
+                payload=(0.1, -2.0, 0.05))
+    data = p.encode(f)
+    assert data[:2] == b"HB" and data[2] == 1 and data[3] == p.MsgType.SAMPLES
+    assert struct.unpack_from("<I", data, 4)[0] == SESSION
+    assert struct.unpack_from("<q", data, 16)[0] == 123456789
+    assert struct.unpack_from("<3d", data, 24) == (0.1, -2.0, 0.05)
+    assert struct.unpack_from("<I", data, len(data) - 4)[0] == zlib.crc32(data[:-4])
+    assert data == build(send_ns=123456789)
+
+
+def test_ping_pong_helpers_exact_ns():
+    t1 = 2**62 + 12345  # beyond float64's exact integer range
+    ping = p.ping(SESSION, site=1, port=0, seq=42, t1_ns=t1)
+    ping_back = p.decode(p.encode(ping), session=SESSION)
+    assert p.ping_time(ping_back) == t1
+    pong = p.pong(ping_back, site=0, port=0, t2_ns=t1 + 7, t3_ns=t1 + 9)
+    pong_back = p.decode(p.encode(pong), session=SESSION)
+    assert p.pong_times(pong_back) == (t1, t1 + 7, t1 + 9)
+    assert pong_back.seq == 42 and pong_back.send_ns == t1 + 9
+    with pytest.raises(FrameError) as e:
+        p.pong_times(ping_back)
+    assert e.value.reason == "type"
+    with pytest.raises(FrameError):
+        p.pong(pong_back, 0, 0, 1, 2)
+
+
+def rejections() -> dict[str, bytes]:
+    good = build()
+    crc_bad = bytearray(good)
+    crc_bad[30] ^= 0x01
+    pong_bad = build(type=int(p.MsgType.PONG), payload=(1, 10, 5), kind="q")
+    return {
+        "short": good[:10],
+        "magic": build(magic=b"XX"),
+        "version": build(version=2),
+        "length": good + b"\0",
+        "crc": bytes(crc_bad),
+        "type": build(type=99),
+        "session": build(session=0xDEADBEEF),
+        "count": build(type=int(p.MsgType.PING), payload=(1, 2), kind="q"),
+        "nonfinite": build(payload=(0.0, math.nan)),
+        "range": build(payload=(2e6,)),
+        "flags": build(flags=4),
+        "range_pong": pong_bad,
+        "range_negative_ts": build(type=int(p.MsgType.PING), payload=(-5,), kind="q"),
+        "nonfinite_inf": build(payload=(math.inf,)),
+        "length_count": build(count=33, payload=()),
+    }
+
+
+@pytest.mark.parametrize("name,data", sorted(rejections().items()))
+def test_every_reason_raises_and_is_counted(name, data):
+    reason = name.split("_")[0]
+    assert reason in p.REASONS
+    with pytest.raises(FrameError) as e:
+        p.decode(data, session=SESSION)
+    assert e.value.reason == reason
+    dec = p.Decoder(session=SESSION, max_abs=1e6)
+    assert dec.feed(data) is None
+    assert dec.counts["accepted"] == 0
+    assert dec.counts["rejected"][reason] == 1
+    assert dec.rejected == 1
+    assert dec.last_error.reason == reason
+
+
+def test_wrong_session_and_version_are_ignored_and_counted_amid_good_frames():
+    dec = p.Decoder(session=SESSION)
+    good = [p.encode(p.Frame(p.MsgType.SAMPLES, SESSION, 1, 0, i, 1000 + i, (float(i),))) for i in range(10)]
+    other = p.encode(p.Frame(p.MsgType.SAMPLES, SESSION + 1, 1, 0, 99, 1, (1.0,)))
+    future = build(version=p.PROTOCOL_VERSION + 1)
+    accepted = []
+    for i, g in enumerate(good):
+        accepted.append(dec.feed(g))
+        if i % 2:
+            assert dec.feed(other) is None
+        if i % 3 == 0:
+            assert dec.feed(future) is None
+    assert [f.seq for f in accepted] == list(range(10))
+    assert dec.counts["accepted"] == 10
+    assert dec.counts["rejected"]["session"] == 5
+    assert dec.counts["rejected"]["version"] == 4
+    assert dec.rejected == 9
+    # session=None accepts any session
+    assert p.Decoder(session=None).feed(other).session == SESSION + 1
+
+
+def test_decoder_max_abs_is_configurable():
+    data = p.encode(p.Frame(p.MsgType.SAMPLES, SESSION, 0, 0, 0, 0, (50.0,)))
+    assert p.Decoder(SESSION, max_abs=10.0).feed(data) is None
+    assert p.Decoder(SESSION, max_abs=100.0).feed(data).payload == (50.0,)
+    with pytest.raises(ValueError):
+        p.Decoder(SESSION, max_abs=math.nan)
+
+
+@pytest.mark.parametrize("bad,reason", [
+    (dict(payload=(math.nan,)), "nonfinite"),
+    (dict(payload=tuple([0.0] * 33)), "length"),
+    (dict(seq=2**32), "range"),
+    (dict(site=256), "range"),
+    (dict(send_ns=-1), "range"),
+    (dict(type=p.MsgType.PING, payload=(1, 2)), "count"),
+    (dict(type=p.MsgType.PING, payload=(-1,)), "range"),
+    (dict(type=77), "type"),
+])
+def test_encode_refuses_bad_frames(bad, reason):
+    fields = dict(type=p.MsgType.SAMPLES, session=SESSION, site=0, port=0, seq=0, send_ns=0, payload=(1.0,))
+    fields.update(bad)
+    with pytest.raises(FrameError) as e:
+        p.encode(p.Frame(**fields))
+    assert e.value.reason == reason
+
+
+def test_fuzz_random_and_mutated_frames_never_crash():
+    """100 000 random and mutated inputs: each is accepted (then it re-encodes to
+    the same bytes) or rejected with a known reason; the counters add up."""
+    rng = random.Random(20261213)
+    dec = p.Decoder(session=SESSION)
+    seeds = []
+    for i in range(64):
+        t = list(p.MsgType)[i % 5]
+        if t is p.MsgType.PING:
+            payload = (rng.randrange(2**62),)
+        elif t is p.MsgType.PONG:
+            a = rng.randrange(2**61)
+            payload = (rng.randrange(2**62), a, a + rng.randrange(10**9))
+        else:
+            payload = tuple(rng.uniform(-100, 100) for _ in range(rng.randrange(p.MAX_VALUES + 1)))
+        seeds.append(p.encode(p.Frame(t, SESSION, rng.randrange(256), rng.randrange(256),
+                                      rng.randrange(2**32), rng.randrange(2**62), payload)))
+    n_total = 100_000
+    accepted_valid = 0
+    t0 = time.perf_counter()
+    for i in range(n_total):
+        mode = i % 4
+        if mode == 0:  # random bytes of random length
+            data = rng.randbytes(rng.randrange(0, 2 * p.MAX_FRAME_SIZE))
+        else:
+            data = bytearray(rng.choice(seeds))
+            if mode == 1:  # flip 1-4 bits
+                for _ in range(rng.randrange(1, 5)):
+                    j = rng.randrange(len(data))
+                    data[j] ^= 1 << rng.randrange(8)
+            elif mode == 2:  # truncate or extend
+                data = data[: rng.randrange(len(data))] if rng.random() < 0.5 else data + rng.randbytes(rng.randrange(1, 16))
+            else:  # mutate a header field and fix the CRC (reaches the semantic checks)
+                j = rng.randrange(min(p.HEADER_SIZE + 8, len(data) - 4))
+                data[j] = rng.randrange(256)
+                if j >= p.HEADER_SIZE and len(data) > p.HEADER_SIZE + 8:
+                    data[j:j + 8] = struct.pack("<d", rng.choice([math.nan, math.inf, -1e9, 1.0]))
+                body = bytes(data[:-4])
+                data[-4:] = p.CRC.pack(zlib.crc32(body))
+            data = bytes(data)
+        frame = dec.feed(data)
+        if frame is not None:
+            assert p.encode(frame) == data
+            accepted_valid += 1
+    elapsed = time.perf_counter() - t0
+    counts = dec.counts
+    assert counts["accepted"] == accepted_valid
+    assert counts["accepted"] + sum(counts["rejected"].values()) == n_total
+    assert counts["rejected"]["internal"] == 0
+    assert set(counts["rejected"]) == set(p.REASONS)
+    # the fuzzer really reaches the checks behind the CRC
+    for reason in ("short", "magic", "version", "length", "crc", "type", "session", "nonfinite", "range"):
+        assert counts["rejected"][reason] > 0, (reason, counts)
+    assert counts["accepted"] > 0
+    print(f"fuzz: {n_total} inputs in {elapsed:.1f} s, {counts}")

@@ -1,0 +1,273 @@
+"""TCP link on real loopback sockets: both directions, loopback default, reconnects,
+bad length prefixes, a peer that stops reading, and a peer in another process."""
+
+from __future__ import annotations
+
+import json
+import socket
+import struct
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+from hapbridge.bridge.net import protocol as p
+from hapbridge.bridge.net.links import make_link
+from hapbridge.bridge.net.links.tcp import TcpLink
+
+PEER = Path(__file__).with_name("pong_peer.py")
+
+
+def frame(seq: int, n: int = 3) -> bytes:
+    return p.encode(p.Frame(p.MsgType.SAMPLES, 7, 0, 0, seq, seq, (float(seq),) * n))
+
+
+def seqs(items) -> list[int]:
+    return [p.decode(d).seq for d, _ in items]
+
+
+@pytest.fixture
+def server():
+    links = []
+
+    def make(**cfg):
+        link = make_link({"kind": "tcp", "listen": ":0", **cfg}, role="master")
+        links.append(link)
+        return link
+
+    yield make
+    for link in links:
+        link.close()
+
+
+def connect_to(srv, **cfg):
+    return make_link({"kind": "tcp", "connect": f"127.0.0.1:{srv.address[1]}", "reconnect_max_s": 0.2, **cfg},
+                     role="slave")
+
+
+def test_listener_binds_loopback_by_default(server):
+    assert make_link({"kind": "tcp"}, role="master").listen_addr == ("127.0.0.1", 7450)
+    assert make_link({"kind": "tcp"}, role="slave").connect_addr == ("127.0.0.1", 7450)
+    srv = server().open()
+    host, port = srv._server.getsockname()[:2]
+    assert host == "127.0.0.1" and port > 0 and srv.address == (host, port)
+
+
+def test_frames_flow_both_ways_with_nodelay(server, collector, wait_until):
+    srv = server()
+    cs, cc = collector(), collector()
+    srv.set_handler(cs)
+    srv.open()
+    cli = connect_to(srv)
+    cli.set_handler(cc)
+    with cli:
+        assert wait_until(lambda: cli.connected() and srv.connected())
+        assert cli._sock.getsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY) == 1
+        assert srv._sock.getsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY) == 1
+        for i in range(500):
+            assert cli.send(frame(i))
+            assert srv.send(frame(10_000 + i))
+        assert wait_until(lambda: len(cs.items) == 500 and len(cc.items) == 500)
+        assert seqs(cs.items) == list(range(500))
+        assert seqs(cc.items) == [10_000 + i for i in range(500)]
+        assert cli.stats["sent"] == 500 and srv.stats["received"] == 500
+        assert srv.send(b"x" * 70_000) is False  # larger than a frame may be
+    assert wait_until(lambda: not srv.connected())
+
+
+def test_client_reconnects_after_listener_restarts(server, collector, wait_until):
+    srv = server()
+    srv.open()
+    port = srv.address[1]
+    cli = connect_to(srv)
+    with cli:
+        assert wait_until(cli.connected)
+        srv.close()
+        assert wait_until(lambda: not cli.connected())
+        assert cli.send(frame(1)) is False  # no peer: dropped, never blocked
+        time.sleep(0.5)  # several failed attempts with back-off
+        c = collector()
+        srv2 = make_link({"kind": "tcp", "listen": f"127.0.0.1:{port}"}, role="master")
+        srv2.set_handler(c)
+        with srv2:
+            assert wait_until(cli.connected)
+            assert cli.stats["reconnects"] == 1
+            assert wait_until(lambda: cli.send(frame(2)) and len(c.items) > 0)
+            assert 2 in seqs(c.items)
+
+
+def test_listener_takes_a_restarted_client(server, collector, wait_until):
+    c = collector()
+    srv = server()
+    srv.set_handler(c)
+    srv.open()
+    cli = connect_to(srv).open()
+    assert wait_until(srv.connected)
+    cli.close()
+    assert wait_until(lambda: not srv.connected())
+    cli2 = connect_to(srv).open()
+    # both ends see the connection on their own threads: wait for each
+    assert wait_until(srv.connected) and wait_until(cli2.connected)
+    assert srv.stats["reconnects"] == 1
+    assert cli2.send(frame(9))
+    assert wait_until(lambda: seqs(c.items) == [9])
+    cli2.close()
+
+
+def raw_client(port: int) -> socket.socket:
+    s = socket.create_connection(("127.0.0.1", port), timeout=5)
+    return s
+
+
+def peer_closed(s: socket.socket) -> bool:
+    try:
+        return s.recv(1) == b""
+    except (ConnectionResetError, TimeoutError):
+        return True
+
+
+@pytest.mark.parametrize("prefix", [struct.pack("<H", 0), struct.pack("<H", 0xFFFF), struct.pack("<H", 285)])
+def test_bad_length_prefix_resets_and_counts(server, collector, wait_until, prefix):
+    c = collector()
+    srv = server()
+    srv.set_handler(c)
+    srv.open()
+    s = raw_client(srv.address[1])
+    s.sendall(struct.pack("<H", 52) + frame(1) + prefix + b"\x01" * 40)
+    assert peer_closed(s)
+    s.close()
+    assert wait_until(lambda: srv.stats["bad_length"] == 1)
+    assert seqs(c.items) == [1]  # the good frame before it still arrived
+    cli = connect_to(srv).open()  # the listener is still serving
+    assert wait_until(cli.connected)
+    assert cli.send(frame(2))
+    assert wait_until(lambda: len(c.items) == 2) and seqs(c.items) == [1, 2]
+    cli.close()
+
+
+def test_partial_frame_at_disconnect_is_counted(server, collector, wait_until):
+    c = collector()
+    srv = server()
+    srv.set_handler(c)
+    srv.open()
+    s = raw_client(srv.address[1])
+    s.sendall(struct.pack("<H", 52) + frame(1)[:20])
+    s.close()
+    assert wait_until(lambda: srv.stats["partial"] == 1)
+    assert c.items == []
+    assert wait_until(lambda: not srv.connected())
+
+
+def test_send_never_blocks_and_never_tears_the_stream(wait_until):
+    """A peer that stops reading: sends are dropped (False) instead of blocking, and
+    what did go out is a sequence of whole frames."""
+    lsock = socket.socket()
+    lsock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 65536)  # fixed (no autotuning), inherited by accept()
+    lsock.bind(("127.0.0.1", 0))
+    lsock.listen(1)
+    cli = TcpLink("slave", connect=f"127.0.0.1:{lsock.getsockname()[1]}")
+    cli.open()
+    conn, _ = lsock.accept()
+    assert wait_until(cli.connected)
+    frames = [p.encode(p.Frame(p.MsgType.SAMPLES, 7, 0, 0, i, i, (1.0,) * p.MAX_VALUES)) for i in range(50_000)]
+    t0 = time.perf_counter()
+    results = []
+    for data in frames:
+        results.append(cli.send(data))
+    elapsed = time.perf_counter() - t0
+    assert results.count(False) > 0, "the socket buffers (<= 4 MB + 64 KB) cannot hold 14 MB"
+    assert elapsed < 10.0  # it did not block (a blocking send would hang forever here)
+    assert cli.stats["sent"] == results.count(True)
+    # now the peer reads again: the next accepted send first finishes any frame
+    # left half-written, so the stream stays whole
+    buf = bytearray()
+    conn.settimeout(5)
+
+    def drain():
+        while True:
+            chunk = conn.recv(1 << 20)
+            if not chunk:
+                return
+            buf.extend(chunk)
+
+    reader = threading.Thread(target=drain)
+    reader.start()
+    last = p.encode(p.Frame(p.MsgType.SAMPLES, 7, 0, 0, 50_000, 0, (1.0,) * p.MAX_VALUES))
+    assert wait_until(lambda: cli.send(last))
+    sent = cli.stats["sent"]
+    time.sleep(0.2)
+    cli.close()
+    reader.join(10)
+    conn.close()
+    lsock.close()
+    # parse: whole frames only, in order, exactly the ones send() accepted
+    pos, got = 0, []
+    while pos < len(buf):
+        (n,) = struct.unpack_from("<H", buf, pos)
+        assert n == p.MAX_FRAME_SIZE
+        got.append(p.decode(bytes(buf[pos + 2:pos + 2 + n])).seq)
+        pos += 2 + n
+    assert pos == len(buf)
+    assert len(got) == sent
+    assert got == sorted(got) and got[-1] == 50_000
+
+
+def test_reconnect_after_peer_process_is_killed(server, collector, wait_until):
+    c = collector()
+    srv = server()
+    srv.set_handler(c)
+    srv.open()
+    cfg = json.dumps({"kind": "tcp", "connect": f"127.0.0.1:{srv.address[1]}", "reconnect_max_s": 0.2})
+
+    def start():
+        proc = subprocess.Popen([sys.executable, str(PEER), cfg], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+        assert proc.stdout.readline().strip() == "ready"
+        return proc
+
+    proc = start()
+    try:
+        assert wait_until(srv.connected)
+        assert srv.send(frame(1))
+        assert wait_until(lambda: 1 in seqs(c.items))  # echoed back by the peer process
+        proc.kill()
+        proc.wait(10)
+        assert wait_until(lambda: not srv.connected())
+        proc = start()
+        assert wait_until(srv.connected)
+        assert srv.stats["reconnects"] == 1
+        assert wait_until(lambda: srv.send(frame(2)) and 2 in seqs(c.items))
+    finally:
+        proc.kill()
+        proc.wait(10)
+
+
+@pytest.mark.parametrize("seed", [1, 2])
+def test_stream_split_at_random_points_reassembles_exactly(server, collector, wait_until, seed):
+    """Frames written in random pieces (with pauses so the reader sees them as
+    separate chunks) arrive whole, in order, each exactly once."""
+    import random
+
+    rng = random.Random(seed)
+    c = collector()
+    srv = server()
+    srv.set_handler(c)
+    srv.open()
+    frames = [p.encode(p.Frame(p.MsgType.SAMPLES, 7, 0, 0, i, i, tuple(rng.uniform(-1, 1) for _ in range(rng.randrange(33)))))
+              for i in range(300)]
+    stream = b"".join(struct.pack("<H", len(f)) + f for f in frames)
+    s = raw_client(srv.address[1])
+    s.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+    pos = 0
+    while pos < len(stream):
+        k = rng.choice([1, 2, 3, rng.randrange(1, 300), rng.randrange(1, 2000)])
+        s.sendall(stream[pos:pos + k])
+        pos += k
+        if rng.random() < 0.2:
+            time.sleep(0.001)
+    assert wait_until(lambda: len(c.items) == 300)
+    assert c.data == frames
+    assert srv.stats["bad_length"] == 0 and srv.stats["partial"] == 0
+    s.close()

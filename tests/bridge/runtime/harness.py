@@ -1,0 +1,130 @@
+"""Two sites stepped in lock-step on one fake clock, joined by a simulated wire.
+
+The wire moves every frame a site puts in its outbox to the other site's
+``on_frame`` after a fixed network delay, optionally dropping, duplicating or
+swapping frames with a seeded generator (so tests can compare counters with
+what was injected). No threads, no sockets: the loop logic is tested exactly.
+"""
+
+from __future__ import annotations
+
+import random
+from collections import deque
+from pathlib import Path
+
+from hapbridge.bridge.config import make_delay_profile, parse_site_config
+from hapbridge.bridge.launch import CONFIG_DIR
+from hapbridge.bridge.runtime.site import Outbox, Site
+from hapbridge.drivers import registry
+from hapbridge.sim_devices.clock import FakeClock
+
+import tomllib
+
+
+def load_template(role: str) -> dict:
+    with (CONFIG_DIR / f"sim_{role}.toml").open("rb") as fh:
+        return tomllib.load(fh)
+
+
+def make_site(data: dict, clock: FakeClock, *, devices=None, clock_sync=None) -> Site:
+    cfg = parse_site_config(data, source=Path("test.toml"), overrides={"out_dir": "/tmp/hb-test-unused"})
+    if devices is None:
+        devices = [registry.create(d.type, d.options, clock=clock) for d in cfg.devices]
+    for dev in devices:
+        dev.open()
+        dev.activate()
+    profile = make_delay_profile(cfg.delay, key="delay") if cfg.delay else None
+    return Site(cfg, devices, Outbox(), delay_profile=profile, clock_sync=clock_sync, clock=clock)
+
+
+class Wire:
+    """One direction: frames from ``src.outbox`` reach ``dst.on_frame`` ``delay_ns`` later."""
+
+    def __init__(self, src: Site, dst: Site, clock: FakeClock, delay_ns: int = 200_000, *, loss=0.0,
+                 duplicate=0.0, reorder=0.0, seed=1) -> None:
+        self.src, self.dst, self.clock, self.delay_ns = src, dst, clock, delay_ns
+        self.rng = random.Random(seed)
+        self.loss, self.duplicate, self.reorder = loss, duplicate, reorder
+        self.in_flight: deque = deque()
+        self.held = None
+        self.cut = False
+        self.injected = {"lost": 0, "duplicated": 0, "reordered": 0, "samples_sent": 0}
+
+    def enqueue(self) -> None:
+        """Take what the source sent this period (scheduled ``delay_ns`` after now)."""
+        now = self.clock()
+        q = self.src.outbox.q
+        while q:
+            item = q.popleft()
+            data = item() if callable(item) else item
+            if self.cut:
+                continue
+            is_sample = data[3] == 3  # MsgType.SAMPLES
+            if not is_sample:  # faults only on samples, so the counters are exact
+                self.in_flight.append((now + self.delay_ns, data))
+                continue
+            self.injected["samples_sent"] += 1
+            if self.rng.random() < self.loss:
+                self.injected["lost"] += 1
+                continue
+            group = [data]
+            if self.rng.random() < self.duplicate:
+                self.injected["duplicated"] += 1
+                group.append(data)
+            if self.held is None and self.rng.random() < self.reorder:
+                self.held = group
+                continue
+            for d in group:
+                self.in_flight.append((now + self.delay_ns, d))
+            if self.held is not None:
+                self.injected["reordered"] += 1
+                for d in self.held:
+                    self.in_flight.append((now + self.delay_ns, d))
+                self.held = None
+
+    def deliver(self) -> None:
+        """Hand over the frames that are due."""
+        now = self.clock()
+        while self.in_flight and self.in_flight[0][0] <= now:
+            t, d = self.in_flight.popleft()
+            self.dst.on_frame(d, t)
+
+
+class Pair:
+    """A master site and a slave site on one fake clock."""
+
+    def __init__(self, master_data: dict, slave_data: dict, *, net_delay_ns: int = 200_000, wire_kw=None,
+                 master_devices=None, slave_devices=None, clock: FakeClock | None = None) -> None:
+        self.clock = clock if clock is not None else FakeClock(1_000_000_000)
+        self.master = make_site(master_data, self.clock, devices=master_devices)
+        self.slave = make_site(slave_data, self.clock, devices=slave_devices)
+        kw = wire_kw or {}
+        self.m2s = Wire(self.master, self.slave, self.clock, net_delay_ns, **kw.get("m2s", {}))
+        self.s2m = Wire(self.slave, self.master, self.clock, net_delay_ns, **kw.get("s2m", {}))
+        self.period_ns = self.master.period_ns
+        self.k = 0
+        self.rows = {"master": [], "slave": []}
+
+    def step(self, n: int = 1) -> None:
+        for _ in range(n):
+            self.m2s.deliver()
+            self.s2m.deliver()
+            now = self.clock()
+            self.master.step(now, 0)
+            self.slave.step(now, 0)
+            self.m2s.enqueue()
+            self.s2m.enqueue()
+            self.k += 1
+            self.clock.advance_ns(self.period_ns)
+            for role, site in (("master", self.master), ("slave", self.slave)):
+                self.rows[role].extend(site.recorder.take())
+
+    def records(self, role: str):
+        import numpy as np
+
+        site = self.master if role == "master" else self.slave
+        site.recorder.flush_partial()
+        chunks = self.rows[role] + site.recorder.take()
+        self.rows[role] = chunks
+        data = np.concatenate(chunks) if chunks else np.zeros((0, len(site.columns)))
+        return data, {c: i for i, c in enumerate(site.columns)}

@@ -1,0 +1,223 @@
+"""Records, rerun output (off the loop) and the two-site audit."""
+
+from __future__ import annotations
+
+import socket
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from hapbridge.analysis.audit import audit
+from hapbridge.bridge.config import MonitorConfig
+from hapbridge.bridge.runtime.monitor import Monitor, RerunSink, save_records
+
+from .harness import Pair, load_template
+
+MS = 1_000_000
+
+
+def _run_pair(steps=1500, shift_slave_clock_ns=0):
+    m, s = load_template("master"), load_template("slave")
+    m["delay"] = {"backward": {"kind": "constant", "value_s": 0.02}}
+    s["delay"] = {"forward": {"kind": "constant", "value_s": 0.02}}
+    p = Pair(m, s, net_delay_ns=MS)
+    p.step(steps)
+    return p
+
+
+def _save(site, rows, folder: Path, offset_ns=None):
+    folder.mkdir(parents=True, exist_ok=True)
+    hist = [] if offset_ns is None else [(int(rows[-1, 0]), offset_ns, 1000)]
+    save_records(folder / "records.npz", site, rows, hist, {"offset_ns": offset_ns or 0, "offset_valid": offset_ns is not None})
+
+
+def test_audit_adds_both_sites_local_energies(tmp_path):
+    p = _run_pair()
+    dm, cm = p.records("master")
+    ds, cs = p.records("slave")
+    _save(p.master, dm, tmp_path / "m")
+    _save(p.slave, ds, tmp_path / "s")
+    res, t_s, e = audit(tmp_path / "m", tmp_path / "s")
+    direct = dm[:, cm["energy_j"]] + ds[:, cs["energy_j"]]  # same fake clock, same steps
+    assert res["channel_energy_final_j"] == pytest.approx(direct[-1], rel=1e-12)
+    assert res["channel_energy_min_j"] == pytest.approx(direct.min(), abs=1e-15)
+    assert res["passive"] and res["clock_offset_source"].startswith("none")
+    assert len(res["ports"]) == 4 and all(0 <= q["pc_active_fraction"] <= 1 for q in res["ports"])
+
+
+def test_audit_uses_the_clock_offset_to_align_the_slave(tmp_path):
+    """Shift the slave's clock by 5 s and tell the audit through the offset estimates."""
+    p = _run_pair()
+    dm, _ = p.records("master")
+    ds, cs = p.records("slave")
+    ds = ds.copy()
+    ds[:, cs["t_ns"]] += 5e9
+    _save(p.master, dm, tmp_path / "m", offset_ns=5_000_000_000)   # slave - master
+    _save(p.slave, ds, tmp_path / "s", offset_ns=-5_000_000_000)   # master - slave
+    res, _, _ = audit(tmp_path / "m", tmp_path / "s")
+    assert res["clock_offset_us"] == pytest.approx(5e6)
+    assert res["overlap_s"] == pytest.approx(1.499, abs=0.002)
+    # without the offset the two records would not overlap at all
+    _save(p.master, dm, tmp_path / "m2")
+    _save(p.slave, ds, tmp_path / "s2")
+    assert audit(tmp_path / "m2", tmp_path / "s2")[0]["overlap_s"] == 0.0
+
+
+def test_audit_refuses_swapped_folders(tmp_path):
+    from hapbridge.errors import ConfigError
+
+    p = _run_pair(steps=200)
+    _save(p.master, p.records("master")[0], tmp_path / "m")
+    _save(p.slave, p.records("slave")[0], tmp_path / "s")
+    with pytest.raises(ConfigError, match="expected the master"):
+        audit(tmp_path / "s", tmp_path / "m")
+
+
+def test_monitor_writes_an_rrd_with_every_series(tmp_path):
+    import rerun.chunk
+
+    p = _run_pair(steps=10)  # a site; the monitor reads its recorder
+    site = p.master
+    mon = Monitor(site, MonitorConfig(rerun="save", batch_ms=50.0), tmp_path)
+    for k in range(1200):
+        site.step(p.clock(), 0)
+        p.clock.advance_ns(MS)
+        if k % 400 == 0:
+            mon.drain()
+    site.recorder.flush_partial()
+    rows = mon.finish()
+    assert rows.shape[0] >= 1200 and site.recorder.dropped_rows == 0
+    chunks = rerun.chunk.RrdReader(str(tmp_path / "run.rrd")).stream().to_chunks()
+    paths = {str(c.entity_path) for c in chunks}
+    for want in ("/master/port0/position_m", "/master/port1/po_w", "/master/channel/energy_local_j",
+                 "/master/delay/total_ms", "/master/loop/late_us", "/master/safety/remote_gain"):
+        assert want in paths, sorted(paths)
+
+
+def _listening(port: int) -> set[str]:
+    addrs = set()
+    for line in Path("/proc/net/tcp").read_text().splitlines()[1:]:
+        local, state = line.split()[1], line.split()[3]
+        ip_hex, port_hex = local.split(":")
+        if int(port_hex, 16) == port and state == "0A":
+            addrs.add(socket.inet_ntoa(bytes.fromhex(ip_hex)[::-1]))
+    return addrs
+
+
+def test_serve_binds_loopback_unless_configured(tmp_path):
+    if not Path("/proc/net/tcp").exists():
+        pytest.skip("no /proc/net/tcp to inspect listening sockets")
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    sink = RerunSink(MonitorConfig(rerun="serve", port=port), "master", 1, ["t_ns"], tmp_path / "run.rrd")
+    try:
+        import time
+
+        for _ in range(50):
+            if _listening(port):
+                break
+            time.sleep(0.05)
+        assert _listening(port) == {"127.0.0.1"}
+    finally:
+        sink.close()
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _entities(rrd: Path) -> set[str]:
+    import warnings
+
+    import rerun.chunk
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # a streamed .rrd has no footer ("legacy format")
+        return {str(c.entity_path) for c in rerun.chunk.RrdReader(str(rrd)).stream().to_chunks()}
+
+
+def _step_with_monitor(p, site, mon, steps=1200):
+    for k in range(steps):
+        site.step(p.clock(), 0)
+        p.clock.advance_ns(MS)
+        if k % 400 == 0:
+            mon.drain()
+    site.recorder.flush_partial()
+    return mon.finish()
+
+
+def test_connect_mode_streams_to_a_real_grpc_server(tmp_path):
+    """A real rerun gRPC server (the rerun CLI in a subprocess, bound to 127.0.0.1,
+    saving what it receives): the monitor's data must arrive there."""
+    import signal
+    import subprocess
+    import time
+
+    import rerun_cli
+
+    binary = Path(rerun_cli.__file__).parent / "rerun"
+    assert binary.is_file(), binary  # shipped with rerun-sdk
+    port = _free_port()
+    received = tmp_path / "received.rrd"
+    server = subprocess.Popen([str(binary), "--bind", "127.0.0.1", "--port", str(port), "--save", str(received)],
+                              stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    try:
+        deadline = time.monotonic() + 20.0
+        while "127.0.0.1" not in _listening(port):
+            assert server.poll() is None, server.stderr.read().decode()
+            assert time.monotonic() < deadline, "rerun server did not listen"
+            time.sleep(0.05)
+        p = _run_pair(steps=10)
+        site = p.master
+        (tmp_path / "site").mkdir()
+        mon = Monitor(site, MonitorConfig(rerun="connect", url=f"rerun+http://127.0.0.1:{port}/proxy", batch_ms=50.0),
+                      tmp_path / "site")
+        assert mon.sink is not None, mon.messages
+        rows = _step_with_monitor(p, site, mon)
+        assert rows.shape[0] >= 1200 and mon.errors == 0 and mon.sink is not None
+        want = {"/master/port0/position_m", "/master/port1/po_w", "/master/channel/energy_local_j",
+                "/master/port0/force_sensor"}
+        got: set[str] = set()
+        while time.monotonic() < deadline:
+            try:
+                got = _entities(received)
+            except Exception:  # noqa: BLE001 - the server may be mid-write
+                got = set()
+            if want <= got:
+                break
+            time.sleep(0.2)
+        assert want <= got, sorted(got)
+    finally:
+        server.send_signal(signal.SIGINT)
+        try:
+            server.wait(5.0)
+        except subprocess.TimeoutExpired:
+            server.kill()
+            server.wait(5.0)
+
+
+def test_spawn_without_a_display_says_so_and_keeps_the_file(tmp_path, monkeypatch):
+    for k in ("DISPLAY", "WAYLAND_DISPLAY", "WAYLAND_SOCKET"):
+        monkeypatch.delenv(k, raising=False)
+    p = _run_pair(steps=10)
+    site = p.master
+    mon = Monitor(site, MonitorConfig(rerun="spawn", port=_free_port(), batch_ms=50.0), tmp_path)
+    assert any("needs a display" in m and "run.rrd" in m for m in mon.messages), mon.messages
+    _step_with_monitor(p, site, mon, steps=600)
+    assert "/master/port0/position_m" in _entities(tmp_path / "run.rrd")
+
+
+def test_spawn_without_the_viewer_binary_says_so(tmp_path, monkeypatch):
+    monkeypatch.setenv("DISPLAY", ":99")
+    empty = tmp_path / "empty-bin"
+    empty.mkdir()
+    monkeypatch.setenv("PATH", str(empty))
+    sink = RerunSink(MonitorConfig(rerun="spawn", port=_free_port()), "master", 1, ["t_ns"], tmp_path / "run.rrd")
+    try:
+        assert any("needs the rerun viewer binary" in m for m in sink.messages), sink.messages
+    finally:
+        sink.close()

@@ -1,0 +1,219 @@
+"""Site configs: the shipped examples load; bad ones exit 2 naming key, value and rule."""
+
+from __future__ import annotations
+
+import copy
+from pathlib import Path
+
+import pytest
+import tomli_w
+
+from hapbridge import cli
+from hapbridge.bridge.config import load_site_config
+from hapbridge.bridge.launch import CONFIG_DIR
+from hapbridge.errors import ConfigError
+
+from .runtime.harness import load_template
+
+
+@pytest.mark.parametrize("name", ["sim_master", "sim_slave", "lab_master", "lab_slave"])
+def test_shipped_configs_load(name):
+    cfg = load_site_config(CONFIG_DIR / f"{name}.toml")
+    assert cfg.role in name
+    assert len(cfg.devices) == 2
+    assert cfg.controller.alpha_v.shape == (2, 2)
+
+
+def _mut(role, fn):
+    d = copy.deepcopy(load_template(role))
+    fn(d)
+    return d
+
+
+def _set(path, value):
+    def f(d):
+        node = d
+        *head, last = path
+        for k in head:
+            node = node[k]
+        node[last] = value
+    return f
+
+
+BAD = [
+    ("master", _set(["version"], 2), "version", "must be 1"),
+    ("master", _set(["role"], "boss"), "role", "must be one of"),
+    ("master", _set(["loop", "rate_hz"], -5.0), "loop.rate_hz", "must be > 0"),
+    ("master", _set(["loop", "spin_us"], 1500.0), "loop.spin_us", "shorter than one period"),
+    ("master", _set(["loop", "bogus"], 1), "loop.bogus", "unknown key"),
+    ("master", _set(["controller", "mode"], "magic"), "controller.mode", "must be one of"),
+    ("master", _set(["controller", "eps"], 2.5), "controller.eps", "must be < 2"),
+    ("master", _set(["controller", "alpha_f"], [[0.5, 0.5, 0.5], [0.5, 0.5, 0.5]]), "controller.alpha_f", "rows x"),
+    # the thesis' 2 masters / 3 slaves example fails the per-port test (slaves 2 and 3: 1.02, 1.23)
+    ("slave", lambda d: (d["controller"].update(alpha_f=[[0.3, 0.3, 0.4], [0.4, 0.5, 0.5]],
+                                                  alpha_v=[[0.5, 0.5], [0.5, 0.5], [0.5, 0.5]]),
+                         d["devices"].append(dict(d["devices"][1], name="slave-2", port=2))),
+     "alpha_f", "per-port passivity condition"),
+    ("master", lambda d: d["devices"].pop(), "devices", "needs 2 devices"),
+    ("master", _set(["devices", 1, "port"], 0), "devices.port", "each once"),
+    ("master", _set(["devices", 0, "axis"], 5), "devices[0].axis", "must be <= 2"),
+    ("master", _set(["devices", 0, "type"], "no-such-device"), "no-such-device", "unknown device type"),
+    ("master", _set(["devices", 0, "options", "mass_kg"], -1.0), "mass_kg", "> 0"),
+    ("master", _set(["delay"], {"forward": {"kind": "constant", "value_s": 0.1}}), "delay.forward", "other site"),
+    ("slave", _set(["delay"], {"forward": {"kind": "constant", "value_s": -0.1}}), "value_s", ">= 0"),
+    ("slave", _set(["delay"], {"forward": {"kind": "warp"}}), "kind", "must be one of"),
+    ("master", _set(["safety", "watchdog_ms"], 0.0), "safety.watchdog_ms", "must be > 0"),
+    # an emulated profile faster than eps, with on_delay_rate = "refuse"
+    ("slave", lambda d: (d["controller"].update(eps=0.2), d["safety"].update(on_delay_rate="refuse"),
+                         d.update(delay={"forward": {"kind": "sines", "offset_s": 0.1, "terms": [[0.05, 10.0]]}})),
+     "controller.eps", "exceeds controller.eps"),
+    ("master", _set(["safety", "on_delay_rate"], "ignore"), "safety.on_delay_rate", "must be one of"),
+    ("master", _set(["monitor", "rerun"], "tv"), "monitor.rerun", "must be one of"),
+    ("master", _set(["link", "kind"], "pigeon"), "link.kind", "must be one of"),
+    ("master", _set(["link"], "tcp"), "link", "must be a table"),
+]
+
+
+@pytest.mark.parametrize("role,mutate,key,rule", BAD, ids=[b[2] + ":" + b[3][:12] for b in BAD])
+def test_bad_site_config_exits_2_naming_key_and_rule(tmp_path, capsys, role, mutate, key, rule):
+    path = tmp_path / "site.toml"
+    path.write_text(tomli_w.dumps(_mut(role, mutate)))
+    code = cli.main(["run", "--config", str(path), "--out", str(tmp_path / "out"), "--duration", "0.2"])
+    err = capsys.readouterr().err
+    assert code == 2, err
+    assert "error:" in err and key in err and rule in err, err
+    assert "Traceback" not in err
+
+
+def test_missing_and_malformed_files_exit_2(tmp_path, capsys):
+    assert cli.main(["run", "--config", str(tmp_path / "nope.toml")]) == 2
+    assert "does not exist" in capsys.readouterr().err
+    p = tmp_path / "broken.toml"
+    p.write_text("version = = 1\n")
+    assert cli.main(["run", "--config", str(p)]) == 2
+    assert "not valid TOML" in capsys.readouterr().err
+
+
+def test_stop_without_a_daemon_exits_2(tmp_path, capsys):
+    assert cli.main(["stop", "--socket", str(tmp_path / "none.sock")]) == 2
+    assert "no daemon control socket" in capsys.readouterr().err
+
+
+def test_audit_of_a_folder_without_records_exits_2(tmp_path, capsys):
+    (tmp_path / "m").mkdir()
+    (tmp_path / "s").mkdir()
+    assert cli.main(["audit", str(tmp_path / "m"), str(tmp_path / "s")]) == 2
+    assert "records.npz" in capsys.readouterr().err
+
+
+# short output/socket paths (pytest's tmp paths under xdist exceed the unix socket limit); nothing is written
+_SHORT = {"out_dir": "/tmp/hb-cfgtest-unused", "control_socket": "/tmp/hb-cfgtest-unused.sock"}
+
+
+def test_relative_device_option_paths_resolve_against_the_config_folder(tmp_path, monkeypatch):
+    d = load_template("master")
+    d["devices"][0]["options"].update(
+        calibration_file="calib/a.toml", library_path="lib/libHD.so", firmware_file="/abs/fw.bin",
+        port_name="not/a/path", count_file=3,
+        nested={"deeper": [{"file": "traces/x.csv"}], "home_path": "~/h"},
+    )
+    d["devices"][0]["options"]["operator"] = {"kind": "spring", "reference": {"kind": "trace", "file": "op.csv"}}
+    cfg_dir = tmp_path / "site"
+    cfg_dir.mkdir()
+    (cfg_dir / "m.toml").write_text(tomli_w.dumps(d))
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    monkeypatch.chdir(elsewhere)  # the working directory must not matter
+    o = load_site_config(Path("../site/m.toml"), overrides=_SHORT).devices[0].options
+    base = cfg_dir.resolve()
+    assert o["calibration_file"] == str(base / "calib/a.toml")
+    assert o["library_path"] == str(base / "lib/libHD.so")
+    assert o["firmware_file"] == "/abs/fw.bin"  # absolute: kept
+    assert o["port_name"] == "not/a/path"  # not a path key: untouched
+    assert o["count_file"] == 3  # not a string: left for the device to refuse
+    assert o["nested"]["deeper"][0]["file"] == str(base / "traces/x.csv")
+    assert o["nested"]["home_path"] == str(Path("~/h").expanduser())
+    assert o["operator"]["reference"]["file"] == str(base / "op.csv")
+    assert o["mass_kg"] == d["devices"][0]["options"]["mass_kg"]
+
+
+def test_operator_trace_next_to_the_config_is_found_from_another_directory(tmp_path, monkeypatch, capsys):
+    """End to end through the device: a relative trace file of a point-mass operator."""
+    from hapbridge.drivers import registry
+
+    d = load_template("master")
+    (tmp_path / "traces").mkdir()
+    (tmp_path / "traces" / "hand.csv").write_text("t_s,x_m\n0.0,0.0\n1.0,0.01\n")
+    d["devices"][0]["options"]["operator"] = {"stiffness_n_per_m": 100.0, "damping_ns_per_m": 1.0,
+                                              "reference": {"kind": "trace", "file": "traces/hand.csv"}}
+    (tmp_path / "m.toml").write_text(tomli_w.dumps(d))
+    monkeypatch.chdir(tmp_path / "traces")  # a relative "traces/hand.csv" would not exist from here
+    cfg = load_site_config(tmp_path / "m.toml", overrides=_SHORT)
+    dev = cfg.devices[0]
+    registry.create(dev.type, dev.options)  # raises ConfigError if the file is not found
+    # the control: the same options unresolved, from this working directory, do not find it
+    with pytest.raises(ConfigError, match="reference.file.*cannot be read"):
+        registry.create(dev.type, d["devices"][0]["options"])
+
+
+def test_lab_master_loads_and_opening_an_omni_without_openhaptics_names_libhd():
+    """Built from the shipped config; opening (where libHD is needed) fails with a clear error.
+    (Through ``hapbridge run`` the same error comes after loop.wait_peer_s, as devices open then.)"""
+    from hapbridge.drivers import registry
+    from hapbridge.errors import HapbridgeError
+
+    cfg = load_site_config(CONFIG_DIR / "lab_master.toml")
+    dev = registry.create(cfg.devices[0].type, cfg.devices[0].options)
+    try:
+        with pytest.raises(HapbridgeError, match="libHD.so.*library_path"):
+            dev.open()
+    finally:
+        dev.close()
+
+
+def test_lab_slave_stops_at_the_firmware_file_resolved_next_to_the_config(tmp_path, capsys):
+    code = cli.main(["run", "--config", str(CONFIG_DIR / "lab_slave.toml"), "--out", str(tmp_path / "out"),
+                     "--duration", "0.1"])
+    err = capsys.readouterr().err
+    assert code == 2 and "Traceback" not in err, err
+    # the firmware file, resolved next to the config (not in the working directory)
+    assert str((CONFIG_DIR / "nvent_firmware.bin").resolve()) in err and "firmware_file" in err, err
+
+
+def test_lab_slave_names_the_missing_calibration_file_next_to_the_config(tmp_path, capsys):
+    """With the firmware in place, the next missing file is the first sensor's calibration."""
+    import shutil
+
+    shutil.copy(CONFIG_DIR / "lab_slave.toml", tmp_path / "lab_slave.toml")
+    (tmp_path / "nvent_firmware.bin").write_bytes(bytes(range(256)) * 4)  # a stand-in image: only its presence matters here
+    cfg = load_site_config(tmp_path / "lab_slave.toml")
+    for dev in cfg.devices:
+        assert dev.options["force_sensor"]["calibration_file"].startswith(str(tmp_path.resolve() / "calib"))
+    code = cli.main(["run", "--config", str(tmp_path / "lab_slave.toml"), "--out", str(tmp_path / "out"),
+                     "--duration", "0.1"])
+    err = capsys.readouterr().err
+    assert code == 2 and "Traceback" not in err, err
+    assert "calibration_file" in err and str(tmp_path.resolve() / "calib" / "slave1_force.toml") in err, err
+    assert "does not exist" in err, err
+
+
+def test_link_tls_files_resolve_against_the_config_folder(tmp_path, monkeypatch):
+    d = load_template("master")
+    d["link"] = {"kind": "zenoh", "tls": {"root_ca": "pki/ca.pem", "cert": "/etc/abs.pem", "key": "pki/k.pem"}}
+    (tmp_path / "m.toml").write_text(tomli_w.dumps(d))
+    monkeypatch.chdir("/")
+    tls = load_site_config(tmp_path / "m.toml", overrides=_SHORT).link["tls"]
+    assert tls == {"root_ca": str(tmp_path.resolve() / "pki/ca.pem"), "cert": "/etc/abs.pem",
+                   "key": str(tmp_path.resolve() / "pki/k.pem")}
+
+
+def test_link_kind_defaults_to_zenoh(tmp_path):
+    d = copy.deepcopy(load_template("master"))
+    d["link"] = {"mode": "peer", "listen": ["tcp/127.0.0.1:7999"]}
+    p = tmp_path / "m.toml"
+    p.write_text(tomli_w.dumps(d))
+    assert load_site_config(p).link["kind"] == "zenoh"
+    d["link"] = "zenoh"
+    p.write_text(tomli_w.dumps(d))
+    with pytest.raises(ConfigError, match="link"):
+        load_site_config(p)
