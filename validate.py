@@ -1,18 +1,14 @@
-"""What every scenario runner shares: strict TOML reading, typed look-ups that
-name the key and the rule, progress on a terminal, summaries, and batched rerun
-recordings.
+"""Strict reading of TOML files and the typed look-ups every config reader uses.
 
-A scenario file's top-level ``kind`` picks its runner (see
-:data:`hapbridge.cli.sim.RUNNERS`); the runner validates every key it
-knows and rejects the rest with :meth:`Table.reject_unknown`.
+One module for every layer (drivers, bridge, offline runners): a :class:`Table`
+remembers its dotted path and which keys were read, so unknown keys are refused
+by name, and every check names the key, the value and the rule
+(:class:`~hapbridge.errors.ConfigError`; the CLI turns it into exit status 2).
 """
 
 from __future__ import annotations
 
-import json
 import math
-import sys
-import time
 import tomllib
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -149,94 +145,3 @@ def check_number(key: str, v: Any, *, positive: bool = False, nonneg: bool = Fal
     if le is not None and not v <= le:
         raise ConfigError(key, v, f"must be <= {le}")
     return float(v)
-
-
-class Progress:
-    """A one-line progress indicator on a terminal; silent when stderr is not a TTY."""
-
-    def __init__(self, label: str, total: int, *, stream=None, every_s: float = 0.25) -> None:
-        self.label = label
-        self.total = max(1, total)
-        self.stream = stream or sys.stderr
-        self.enabled = bool(getattr(self.stream, "isatty", lambda: False)())
-        self.every_s = every_s
-        self._last = 0.0
-        self._t0 = time.perf_counter()
-
-    def update(self, done: int) -> None:
-        if not self.enabled:
-            return
-        now = time.perf_counter()
-        if now - self._last < self.every_s and done < self.total:
-            return
-        self._last = now
-        frac = done / self.total
-        eta = (now - self._t0) * (1 - frac) / frac if frac > 0 else float("nan")
-        self.stream.write(f"\r{self.label}: {100 * frac:5.1f}%  eta {eta:5.1f}s ")
-        self.stream.flush()
-
-    def close(self) -> None:
-        if self.enabled:
-            self.stream.write("\n")
-            self.stream.flush()
-
-
-def write_json(path: Path, data: Mapping[str, Any]) -> None:
-    """Write JSON with non-finite floats as ``null`` (never invalid JSON)."""
-
-    def clean(o):
-        if isinstance(o, float):
-            return o if math.isfinite(o) else None
-        if isinstance(o, np.floating):
-            return clean(float(o))
-        if isinstance(o, np.integer):
-            return int(o)
-        if isinstance(o, np.ndarray):
-            return [clean(x) for x in o.tolist()]
-        if isinstance(o, Mapping):
-            return {str(k): clean(v) for k, v in o.items()}
-        if isinstance(o, (list, tuple)):
-            return [clean(x) for x in o]
-        return o
-
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(clean(data), indent=2) + "\n")
-
-
-def save_rrd_series(path: Path, app_id: str, t_s: np.ndarray, series: Mapping[str, np.ndarray],
-                    *, events: Sequence[tuple[float, str, str]] = ()) -> None:
-    """Write scalar time series to a rerun recording in batches (``send_columns``).
-
-    Parameters
-    ----------
-    path : Path
-        Output ``.rrd`` file.
-    app_id : str
-    t_s : ndarray, shape (n,)
-        Time stamps (s) on the ``t`` timeline.
-    series : mapping entity path -> ndarray, shape (n,)
-        Non-finite samples are dropped from the recording (and should be
-        counted in the summary by the caller).
-    events : sequence of (t_s, entity_path, text)
-        Text log entries (e.g. safety events).
-    """
-    import rerun as rr
-
-    rec = rr.RecordingStream(app_id)
-    rec.save(str(path))
-    t_s = np.asarray(t_s, dtype=float)
-    for entity, values in series.items():
-        values = np.asarray(values, dtype=float)
-        ok = np.isfinite(values)
-        if not ok.any():
-            continue
-        rec.send_columns(
-            entity,
-            indexes=[rr.TimeColumn("t", duration=t_s[ok])],
-            columns=rr.Scalars.columns(scalars=values[ok]),
-        )
-    for t, entity, text in events:
-        rec.set_time("t", duration=float(t))
-        rec.log(entity, rr.TextLog(text))
-    rec.flush()
-    rec.disconnect()

@@ -25,7 +25,8 @@ from pathlib import Path
 
 import numpy as np
 
-from hapbridge.bridge import launch as demo
+from hapbridge.bridge import launch
+from hapbridge.cli import demo
 
 WATCHDOG_MS = 50.0
 
@@ -46,11 +47,11 @@ def _loop_timing(out: Path, duration_s: float) -> dict:
 
 
 def _watchdog(out: Path, cuts: int) -> dict:
-    m_cfg, s_cfg = demo.site_configs(out, link="tcp", rerun="off", watchdog_ms=WATCHDOG_MS)
-    master = demo.SiteProcess(m_cfg, out / "master", demo.control_socket_of(m_cfg))
-    slave = demo.SiteProcess(s_cfg, out / "slave", demo.control_socket_of(s_cfg))
+    m_cfg, s_cfg = launch.site_configs(out, link="tcp", rerun="off", watchdog_ms=WATCHDOG_MS)
+    master = launch.SiteProcess(m_cfg, out / "master", launch.control_socket_of(m_cfg))
+    slave = launch.SiteProcess(s_cfg, out / "slave", launch.control_socket_of(s_cfg))
     try:
-        if not demo.wait_connected([master, slave], 30.0):
+        if not launch.wait_connected([master, slave], 30.0):
             raise RuntimeError("sites did not connect:\n" + master.log_text() + slave.log_text())
         for _ in range(cuts):
             time.sleep(0.7)

@@ -19,13 +19,14 @@ import sys
 from hapbridge.errors import HapbridgeError
 
 COMMANDS: dict[str, tuple[str, str]] = {
-    "sim": ("hapbridge.cli.sim", "run a scenario in simulation (all ports in one process)"),
-    "demo": ("hapbridge.bridge.launch", "the two-site demo on simulated devices"),
-    "run": ("hapbridge.bridge.runtime.daemon", "run one site's daemon from its config"),
-    "router": ("hapbridge.bridge.net.router", "open a zenoh router for multi-site labs"),
-    "stop": ("hapbridge.bridge.runtime.control_socket", "e-stop a running daemon"),
-    "audit": ("hapbridge.analysis.audit", "passivity audit of a two-site run's records"),
+    "run": ("hapbridge.cli.run", "run one site's daemon from its config"),
+    "stop": ("hapbridge.cli.stop", "e-stop a running daemon"),
+    "status": ("hapbridge.cli.status", "show what a running daemon is doing"),
+    "demo": ("hapbridge.cli.demo", "the two-site demo on simulated devices"),
+    "audit": ("hapbridge.cli.audit", "passivity audit of a two-site run's records"),
+    "router": ("hapbridge.cli.router", "open a zenoh router for multi-site labs"),
     "devices": ("hapbridge.cli.devices", "list, probe, home and calibrate devices"),
+    "sim": ("hapbridge.cli.sim", "run a scenario in simulation (all ports in one process)"),
 }
 
 

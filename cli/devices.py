@@ -30,9 +30,8 @@ from typing import Any, TextIO
 
 import numpy as np
 
-from hapbridge.drivers import registry
-
 from hapbridge import errors
+from hapbridge.drivers import registry
 from hapbridge.drivers.base import HapticDevice
 
 HINTS: list[tuple[type[BaseException], str]] = [

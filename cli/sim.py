@@ -1,8 +1,5 @@
-"""``hapbridge sim SCENARIO.toml --out DIR``: run a scenario in one process.
-
-The scenario's top-level ``kind`` (default ``"tdpc"``) chooses the runner in
-:data:`RUNNERS`; each runner module defines
-``run_scenario(data, *, source, out_dir, overrides) -> dict`` (the summary).
+"""``hapbridge sim SCENARIO.toml --out DIR``: run a scenario in one process
+(:mod:`hapbridge.offline`; the scenario's ``kind`` picks the runner).
 
 Example::
 
@@ -12,16 +9,9 @@ Example::
 from __future__ import annotations
 
 import argparse
-import importlib
 from pathlib import Path
 
-from hapbridge.errors import ConfigError
-from hapbridge.validate import load_toml
-
-RUNNERS: dict[str, str] = {
-    "tdpc": "hapbridge.offline.tdpc",       # chapter 3: n masters x m slaves, TDPC
-    "mobile": "hapbridge.offline.mobile",   # chapters 5-6: cooperative mobile manipulators
-}
+from hapbridge.offline import run_file
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -34,14 +24,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    data = load_toml(args.scenario)
-    kind = data.get("kind", "tdpc")
-    if kind not in RUNNERS:
-        raise ConfigError("kind", kind, f"must be one of {sorted(RUNNERS)}")
-    module = importlib.import_module(RUNNERS[kind])
     overrides = {"duration_s": args.duration, "controller": args.controller,
                  "figures": not args.no_figures, "rrd": not args.no_rrd}
-    summary = module.run_scenario(data, source=args.scenario, out_dir=args.out, overrides=overrides)
+    summary = run_file(args.scenario, args.out, overrides)
     print(f"summary: {args.out / 'summary.json'}")
     if summary.get("nonfinite_values"):
         return 1

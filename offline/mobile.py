@@ -32,14 +32,25 @@ from typing import Any
 import numpy as np
 
 from hapbridge.control.adaptive import parameter_box
-from hapbridge.control.backstepping import (BacksteppingController, BacksteppingGains, heading_rate_target,
-                                    kinematic_target)
-from hapbridge.control.cooperative import (CooperativeGains, CooperativeTeam, check_grasp, grasp_matrix,
-                                   platform_tracking_velocity)
+from hapbridge.control.backstepping import (
+    BacksteppingController,
+    BacksteppingGains,
+    heading_rate_target,
+    kinematic_target,
+)
+from hapbridge.control.cooperative import (
+    CooperativeGains,
+    CooperativeTeam,
+    check_grasp,
+    grasp_matrix,
+    platform_tracking_velocity,
+)
 from hapbridge.control.graph import DelayedConsensus, DelayedSignals, Graph, graph_from_laplacian, make_graph
-from hapbridge.models.mobile import MobileManipulatorModel, MobileManipulatorParams, TeamModel
 from hapbridge.errors import ConfigError, DeviceCommandError
-from hapbridge.validate import Progress, Table, check_number, write_json
+from hapbridge.models.mobile import MobileManipulatorModel, MobileManipulatorParams, TeamModel
+from hapbridge.offline.progress import Progress
+from hapbridge.outputs import write_json
+from hapbridge.validate import Table, check_number
 
 CONTROLLERS = {
     5: ("backstepping",),

@@ -16,8 +16,8 @@
   energy, see the filtered velocity;
 - delays: sample-accurate delay lines indexed by the receiver,
   ``x(t - T(t))`` linearly interpolated between the 1 kHz samples
-  (:func:`~hapbridge.bridge.delay.delay_lookup_indices`, the vectorised form
-  of :class:`~hapbridge.bridge.delay.DelayLine`). At step k the receiver sees
+  (:func:`~hapbridge.offline.delay_lines.delay_lookup_indices`, the vectorised form
+  of :class:`~hapbridge.offline.delay_lines.DelayLine`). At step k the receiver sees
   the senders' samples up to k-1, so the effective delay is at least one
   control period (a zero delay in a file means one sample); before the history
   starts the first sample is held.
@@ -79,13 +79,17 @@ from typing import Any, Mapping
 
 import numpy as np
 
+from hapbridge.bridge.delay import DelayProfile, profile_from_table
 from hapbridge.control import tdpc
 from hapbridge.control.filters import DifferentiatingLowPass
 from hapbridge.errors import ConfigError
+from hapbridge.offline.delay_lines import delay_lookup_indices
+from hapbridge.offline.progress import Progress
+from hapbridge.offline.recording import save_rrd_series
+from hapbridge.outputs import write_json
 from hapbridge.sim_devices.models import make_environment, make_operator
 from hapbridge.sim_devices.point_mass import PointMassPlant
-from hapbridge.bridge.delay import DelayProfile, delay_lookup_indices, profile_from_table
-from hapbridge.validate import Progress, Table, check_number, save_rrd_series, write_json
+from hapbridge.validate import Table, check_number
 
 CONTROLLERS: dict[str, str] = {
     "none": "none",                          # thesis case 0: no PCs

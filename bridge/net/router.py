@@ -26,18 +26,6 @@ from hapbridge.errors import ConfigError, LinkError
 DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
 
 
-def add_arguments(parser) -> None:
-    parser.add_argument("--listen", action="append", metavar="ENDPOINT",
-                        help=f"zenoh endpoint to listen on (repeatable; default {DEFAULT_LISTEN})")
-    parser.add_argument("--connect", action="append", metavar="ENDPOINT", default=[],
-                        help="another router to connect to (repeatable; multi-router layouts)")
-    parser.add_argument("--lease-ms", type=int, default=500, help="transport lease in ms (default 500)")
-    parser.add_argument("--tls-root-ca", help="PEM of the CA the sites' certificates are signed by")
-    parser.add_argument("--tls-cert", help="the router's certificate (PEM)")
-    parser.add_argument("--tls-key", help="the router's private key (PEM)")
-    parser.add_argument("--no-mtls", action="store_true", help="do not require client certificates")
-
-
 def open_router(listen: list[str], connect: list[str] = (), *, lease_ms: int = 500, tls: dict | None = None):
     """Open and return a zenoh session in router mode (close it to stop).
 
@@ -87,15 +75,3 @@ def main(listen: list[str], connect: list[str] = (), *, lease_ms: int = 500, tls
     return 0
 
 
-def run(args) -> int:
-    tls = None
-    if args.tls_root_ca or args.tls_cert or args.tls_key:
-        import os
-
-        for flag, path in (("--tls-root-ca", args.tls_root_ca), ("--tls-cert", args.tls_cert),
-                           ("--tls-key", args.tls_key)):
-            if not path or not os.path.isfile(path):
-                raise ConfigError(flag, path, "must be the path of an existing PEM file (all three TLS flags together)")
-        tls = {"root_ca": args.tls_root_ca, "cert": args.tls_cert, "key": args.tls_key,
-               "mutual": not args.no_mtls, "verify_name": True}
-    return main(args.listen or [DEFAULT_LISTEN], args.connect, lease_ms=args.lease_ms, tls=tls)

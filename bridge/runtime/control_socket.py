@@ -15,7 +15,6 @@ Example::
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import socket
@@ -23,7 +22,7 @@ import threading
 from collections.abc import Callable
 from pathlib import Path
 
-from hapbridge.errors import ConfigError, HapbridgeError
+from hapbridge.errors import HapbridgeError
 
 
 class ControlServer(threading.Thread):
@@ -132,24 +131,3 @@ def request(path: Path, line: str, timeout_s: float = 3.0) -> str:
         s.close()
 
 
-def add_arguments(p: argparse.ArgumentParser) -> None:
-    g = p.add_mutually_exclusive_group(required=True)
-    g.add_argument("--socket", type=Path, help="the daemon's control socket")
-    g.add_argument("--config", type=Path, help="the daemon's site config (its control_socket / out_dir)")
-    p.add_argument("--out", type=Path, default=None, help="the --out the daemon was started with (with --config)")
-    p.add_argument("--status", action="store_true", help="print the daemon's status instead of stopping it")
-
-
-def run(args: argparse.Namespace) -> int:
-    """``hapbridge stop``: e-stop a running daemon (exit 0 when it acknowledged)."""
-    path = args.socket
-    if path is None:
-        from hapbridge.bridge.config import load_site_config
-
-        cfg = load_site_config(args.config, overrides={"out_dir": str(args.out) if args.out else None})
-        path = cfg.control_socket
-    answer = request(path, "status" if args.status else "stop")
-    print(answer)
-    if not args.status and answer != "ok":
-        raise ConfigError("socket", str(path), f"the daemon answered {answer!r} instead of ok")
-    return 0

@@ -32,38 +32,22 @@ Example::
 
 from __future__ import annotations
 
-import argparse
 import signal
 import sys
 import threading
 import time
-from pathlib import Path
 
-from hapbridge.drivers import registry
-from hapbridge.errors import ConfigError, DeviceError, HapbridgeError, SafetyError
-from hapbridge.bridge.config import SiteConfig, check_controller_weights, load_site_config, make_delay_profile
+from hapbridge.bridge.config import SiteConfig, check_controller_weights, make_delay_profile
 from hapbridge.bridge.runtime.control_socket import ControlServer
 from hapbridge.bridge.runtime.monitor import Monitor, save_records
 from hapbridge.bridge.runtime.rt_loop import RtLoop, freeze_gc, setup_realtime
-from hapbridge.validate import write_json
 from hapbridge.bridge.runtime.site import Outbox, Site
 from hapbridge.bridge.runtime.stats import site_stats
-
+from hapbridge.drivers import registry
+from hapbridge.errors import ConfigError, DeviceError, HapbridgeError, SafetyError
+from hapbridge.outputs import write_json
 
 SWITCH_INTERVAL_S = 1e-4
-
-
-def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--config", type=Path, required=True, help="the site config (TOML)")
-    p.add_argument("--out", type=Path, default=None, help="output folder (overrides out_dir)")
-    p.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S seconds (overrides loop.duration_s)")
-    p.add_argument("--quiet", action="store_true", help="no summary line at the end")
-
-
-def run(args: argparse.Namespace) -> int:
-    cfg = load_site_config(args.config, overrides={"out_dir": str(args.out) if args.out else None,
-                                                   "duration_s": args.duration})
-    return main(cfg, quiet=args.quiet)
 
 
 def _make_clock_sync():

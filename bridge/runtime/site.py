@@ -65,13 +65,13 @@ from collections.abc import Callable, Sequence
 
 import numpy as np
 
+from hapbridge.bridge.config import SiteConfig
+from hapbridge.bridge.net import protocol
+from hapbridge.bridge.runtime.safety import SafetySupervisor, limit_for
+from hapbridge.bridge.runtime.stats import DelayRate, Ring, SeqTracker
 from hapbridge.control import tdpc
 from hapbridge.drivers.base import HapticDevice, Status
 from hapbridge.errors import DeviceError, HapbridgeError
-from hapbridge.bridge.net import protocol
-from hapbridge.bridge.config import SiteConfig
-from hapbridge.bridge.runtime.safety import SafetySupervisor, limit_for
-from hapbridge.bridge.runtime.stats import DelayRate, Ring, SeqTracker
 
 SITE_IDS = {"master": 0, "slave": 1}
 CHUNK_STEPS = 500

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from hapbridge.bridge import delay
+from hapbridge.offline import delay_lines
 from hapbridge.validate import Table
 from hapbridge.errors import ConfigError
 
@@ -59,7 +60,7 @@ def test_trace_with_negative_delay_is_rejected(tmp_path):
 
 
 def test_delay_line_interpolates_and_holds():
-    dl = delay.DelayLine(8, initial=7.0)
+    dl = delay_lines.DelayLine(8, initial=7.0)
     assert dl.at(1.0) == 7.0
     for k in range(5):
         dl.push(0.1 * k, float(k * k))
@@ -76,7 +77,7 @@ def test_delay_line_interpolates_and_holds():
 
 
 def test_delay_line_nonuniform_vectors():
-    dl = delay.DelayLine(16, width=2)
+    dl = delay_lines.DelayLine(16, width=2)
     ts = [0.0, 0.001, 0.0035, 0.004, 0.009]
     for t in ts:
         dl.push(t, [t, -2 * t])
@@ -90,8 +91,8 @@ def test_vectorised_lookup_matches_delay_line():
     t = np.arange(n) * dt
     prof = delay.make_profile(THESIS_TS)
     x = np.sin(7 * t) + 0.3 * t
-    i0, w = delay.delay_lookup_indices(t, prof.values(t), dt)
-    dl = delay.DelayLine(n)
+    i0, w = delay_lines.delay_lookup_indices(t, prof.values(t), dt)
+    dl = delay_lines.DelayLine(n)
     for k in range(n):
         # at step k the receiver holds samples 0..k-1
         got = dl.delayed(t[k], prof(t[k])) if k else dl.at(0.0)
@@ -100,5 +101,5 @@ def test_vectorised_lookup_matches_delay_line():
             assert got == pytest.approx(want, abs=1e-12)
         dl.push(t[k], x[k])
     # integer-sample constant delays are exact
-    i0, w = delay.delay_lookup_indices(t, np.full(n, 0.5), dt)
+    i0, w = delay_lines.delay_lookup_indices(t, np.full(n, 0.5), dt)
     assert np.all(w == 0) and i0[1000] == 500 and i0[10] == 0

@@ -309,7 +309,7 @@ def test_out_dir_that_cannot_be_created_is_exit_2(tmp_path, capsys):
 def test_recorded_signals_equal_a_plain_step_by_step_replay(controller):
     """simulate() records (or derives) exactly what the channel and the plant
     held at every step: replay the same loop naively and compare bit for bit."""
-    from hapbridge.bridge.delay import delay_lookup_indices
+    from hapbridge.offline.delay_lines import delay_lookup_indices
 
     sc = sim_tdpc.load_scenario(_data("table3_4_case2"), overrides={"duration_s": 1.2, "controller": controller})
     res = sim_tdpc.simulate(sc)

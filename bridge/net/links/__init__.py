@@ -42,9 +42,9 @@ import importlib
 from collections.abc import Mapping
 from typing import Any
 
+from hapbridge.bridge.net.links.base import Handler, Link
 from hapbridge.errors import ConfigError
 from hapbridge.validate import Table
-from hapbridge.bridge.net.links.base import Handler, Link
 
 KINDS: dict[str, str] = {
     "zenoh": "hapbridge.bridge.net.links.zenoh_link",

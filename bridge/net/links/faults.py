@@ -39,8 +39,8 @@ import random
 import threading
 import time
 
-from hapbridge.errors import ConfigError
 from hapbridge.bridge.net.links.base import Link
+from hapbridge.errors import ConfigError
 
 DIRECTIONS = ("send", "receive", "both")
 

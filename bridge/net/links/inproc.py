@@ -24,8 +24,8 @@ import queue
 import threading
 import time
 
-from hapbridge.errors import LinkError
 from hapbridge.bridge.net.links.base import Link
+from hapbridge.errors import LinkError
 
 _QUEUE_FRAMES = 4096
 _STOP = object()

@@ -29,9 +29,9 @@ import struct
 import threading
 import time
 
-from hapbridge.errors import ConfigError, LinkError
 from hapbridge.bridge.net import protocol
 from hapbridge.bridge.net.links.base import Link
+from hapbridge.errors import ConfigError, LinkError
 
 LENGTH = struct.Struct("<H")
 DEFAULT_PORT = 7450

@@ -38,8 +38,8 @@ import re
 import threading
 import time
 
-from hapbridge.errors import ConfigError, LinkError
 from hapbridge.bridge.net.links.base import Link
+from hapbridge.errors import ConfigError, LinkError
 
 DEFAULT_PEER_ENDPOINT = "tcp/127.0.0.1:7448"
 _ENDPOINT_RE = re.compile(r"^(tcp|udp|tls|quic|ws|unixsock-stream)/\S+$")

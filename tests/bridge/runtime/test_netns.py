@@ -17,7 +17,7 @@ import time
 
 import pytest
 
-from hapbridge.bridge import launch as demo
+from hapbridge.bridge import launch
 from hapbridge.analysis.audit import audit
 
 pytestmark = pytest.mark.netns
@@ -57,12 +57,12 @@ def two_hosts():
 @pytest.mark.parametrize("link", ["tcp", "zenoh"])
 def test_two_sites_in_two_network_namespaces(tmp_path, two_hosts, link):
     out = tmp_path / "run"
-    m_cfg, s_cfg = demo.site_configs(out, link=link, delay_ms=20.0, port=7461, master_host=two_hosts["addr_m"],
+    m_cfg, s_cfg = launch.site_configs(out, link=link, delay_ms=20.0, port=7461, master_host=two_hosts["addr_m"],
                                      rerun="off", watchdog_ms=1000.0)
-    master = demo.SiteProcess(m_cfg, out / "master", demo.control_socket_of(m_cfg), prefix=["ip", "netns", "exec", two_hosts["ns_m"]])
-    slave = demo.SiteProcess(s_cfg, out / "slave", demo.control_socket_of(s_cfg), prefix=["ip", "netns", "exec", two_hosts["ns_s"]])
+    master = launch.SiteProcess(m_cfg, out / "master", launch.control_socket_of(m_cfg), prefix=["ip", "netns", "exec", two_hosts["ns_m"]])
+    slave = launch.SiteProcess(s_cfg, out / "slave", launch.control_socket_of(s_cfg), prefix=["ip", "netns", "exec", two_hosts["ns_s"]])
     try:
-        assert demo.wait_connected([master, slave], 30.0), master.log_text() + slave.log_text()
+        assert launch.wait_connected([master, slave], 30.0), master.log_text() + slave.log_text()
         time.sleep(2.0)
     finally:
         master.stop()

@@ -13,7 +13,8 @@ import pytest
 
 from hapbridge import cli
 
-from hapbridge.bridge import launch as demo
+from hapbridge.bridge import launch
+from hapbridge.cli import demo
 from hapbridge.analysis.audit import audit
 
 PERIOD_MS = 1.0
@@ -83,10 +84,10 @@ def test_two_sites_end_to_end(tmp_path, link, delay_ms):
 
 def _start(tmp_path, **kw):
     out = tmp_path / "run"
-    m_cfg, s_cfg = demo.site_configs(out, rerun="off", **kw)
-    master = demo.SiteProcess(m_cfg, out / "master", demo.control_socket_of(m_cfg))
-    slave = demo.SiteProcess(s_cfg, out / "slave", demo.control_socket_of(s_cfg))
-    assert demo.wait_connected([master, slave], 30.0), master.log_text() + slave.log_text()
+    m_cfg, s_cfg = launch.site_configs(out, rerun="off", **kw)
+    master = launch.SiteProcess(m_cfg, out / "master", launch.control_socket_of(m_cfg))
+    slave = launch.SiteProcess(s_cfg, out / "slave", launch.control_socket_of(s_cfg))
+    assert launch.wait_connected([master, slave], 30.0), master.log_text() + slave.log_text()
     return out, master, slave
 
 

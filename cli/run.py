@@ -1,0 +1,28 @@
+"""``hapbridge run --config SITE.toml``: one site's daemon (:mod:`hapbridge.bridge.runtime.daemon`).
+
+Example::
+
+    hapbridge run --config configs/sim_master.toml --out out/master --duration 10
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from hapbridge.bridge.config import load_site_config
+from hapbridge.bridge.runtime.daemon import main
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--config", type=Path, required=True, help="the site config (TOML)")
+    p.add_argument("--out", type=Path, default=None, help="output folder (overrides out_dir)")
+    p.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S seconds (overrides loop.duration_s)")
+    p.add_argument("--quiet", action="store_true", help="no summary line at the end")
+
+
+
+def run(args: argparse.Namespace) -> int:
+    cfg = load_site_config(args.config, overrides={"out_dir": str(args.out) if args.out else None,
+                                                   "duration_s": args.duration})
+    return main(cfg, quiet=args.quiet)
