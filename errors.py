@@ -55,6 +55,14 @@ class DeviceDataError(DeviceError, ValueError):
     """A reading from the device that is non-finite, out of range or stale."""
 
 
+class DeviceNonFiniteError(DeviceDataError):
+    """A reading with NaN or inf in it (never passed on to a controller)."""
+
+
+class DeviceSaturatedError(DeviceDataError):
+    """A sensor reading at the end of its range (overload): the true value is unknown."""
+
+
 class DeviceFaultError(DeviceError, RuntimeError):
     """The device or its vendor library reported a fault.
 

@@ -1,33 +1,64 @@
-"""Precise waits for the Falcon I/O thread and its double, without holding the GIL.
+"""Real-time helpers for every periodic thread of hapbridge: the one deadline
+wait, timer slack, SCHED_FIFO, CPU pinning and the garbage-collector freeze.
 
-``time.sleep`` on this machine kind wakes ~90 us late at the median and ~210 us
-at p99 (/work/shared/spec/platform.md), mostly the kernel's default 50 us
-timer slack plus scheduling. Two remedies, both per thread:
+Used by the site loop (:mod:`hapbridge.bridge.runtime.rt_loop`), the Falcon
+driver's I/O thread and the Falcon double. Measured on this machine kind
+(docs/realtime.md): ``time.sleep`` wakes ~90 us late at the median and up to
+15 ms at the tail; sleeping to ``spin`` before the deadline and polling the
+rest is ~0.1 us / 4-120 us / ~2 ms. A busy-spinning SCHED_FIFO thread is
+frozen ~50 ms each second by the kernel's RT throttling, so the wait always
+sleeps first.
 
-- :func:`set_thread_timer_slack` asks the kernel for 1 ns timer slack for the
-  calling thread (``prctl(PR_SET_TIMERSLACK)``, Linux; best effort).
-- :func:`wait_until_ns` sleeps until ``spin_ns`` before the deadline, then
-  polls the clock. Each poll calls ``time.sleep(0)``, which releases the GIL,
-  so the other Python threads of the process (the caller's servo loop, the
-  driver's I/O thread when the double runs in the same process) are not held
-  off for the spin window the way a plain ``while clock() < t: pass`` would
-  hold them (a spinning thread keeps the GIL up to ``sys.getswitchinterval()``,
-  5 ms by default).
-- :func:`set_thread_fifo` asks for SCHED_FIFO for the calling thread, so that
-  other processes' CPU load does not delay its wake-ups.
+- :func:`wait_until_ns`: sleep until ``spin_ns`` before the deadline, then
+  poll. ``yield_gil=True`` polls with ``time.sleep(0)``, which releases the GIL
+  between polls, so the process' other Python threads are not held off for
+  the spin window (a thread spinning in pure Python keeps the GIL for up to
+  ``sys.getswitchinterval()``); ``yield_gil=False`` polls the clock only,
+  which wakes the most precisely when no other thread needs the GIL.
+- :func:`setup_thread` asks for 1 ns timer slack (``prctl(PR_SET_TIMERSLACK)``
+  halves the sleep error), SCHED_FIFO and CPU affinity for the calling
+  thread; each request gives a :class:`RealtimeResult` saying what was done or
+  why not; nothing raises.
+- :func:`freeze_gc` collects once and moves every object made during set-up
+  out of the collector's sight, so a loop meets only short generation-0 pauses.
 """
 
 from __future__ import annotations
 
 import ctypes
+import gc
 import os
 import sys
 import time
+from collections.abc import Callable
+from dataclasses import dataclass
 
 _PR_SET_TIMERSLACK = 29
 
 
-def set_thread_timer_slack(slack_ns: int = 1) -> bool:
+@dataclass(frozen=True)
+class RealtimeResult:
+    """The outcome of one real-time request.
+
+    Attributes
+    ----------
+    what : str
+        ``"timer_slack"``, ``"fifo"`` or ``"affinity"``.
+    ok : bool
+        The request was granted.
+    detail : str
+        What was done, or why not and how to get it.
+    """
+
+    what: str
+    ok: bool
+    detail: str
+
+    def __str__(self) -> str:
+        return self.detail
+
+
+def set_timer_slack(slack_ns: int = 1) -> bool:
     """Set the calling thread's timer slack (ns); return whether the kernel accepted it.
 
     Linux only (``prctl(PR_SET_TIMERSLACK)``); elsewhere, or when libc cannot
@@ -42,29 +73,58 @@ def set_thread_timer_slack(slack_ns: int = 1) -> bool:
         return False
 
 
-def set_thread_fifo(priority: int) -> str:
+def request_fifo(priority: int) -> RealtimeResult:
     """Ask for SCHED_FIFO ``priority`` (1..99) for the calling thread; never fail.
 
     On Linux ``sched_setscheduler(0, ...)`` applies to the calling thread only.
     A FIFO thread is not preempted by ordinary processes, so CPU load elsewhere
     no longer delays its wake-ups; it still needs the GIL, which a preempted
     normal thread of the same process may hold.
-
-    Returns
-    -------
-    str
-        What was done, or why not (no permission: run as root or grant
-        CAP_SYS_NICE / an rtprio limit).
     """
     try:
         os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(int(priority)))
-        return f"SCHED_FIFO priority {priority}"
+        return RealtimeResult("fifo", True, f"SCHED_FIFO priority {priority}")
     except (PermissionError, OSError, AttributeError, ValueError) as exc:
-        return (f"SCHED_FIFO priority {priority} not applied ({exc}); normal scheduler "
-                "(run as root or grant CAP_SYS_NICE / an rtprio limit)")
+        return RealtimeResult("fifo", False, f"SCHED_FIFO priority {priority} not applied ({exc}); normal scheduler "
+                                             "(run as root or grant CAP_SYS_NICE / an rtprio limit)")
 
 
-def wait_until_ns(deadline_ns: int, spin_ns: int, clock=time.perf_counter_ns) -> int:
+def pin_cpu(cpu: int) -> RealtimeResult:
+    """Pin the calling thread to ``cpu``; never fail."""
+    try:
+        os.sched_setaffinity(0, {int(cpu)})
+        return RealtimeResult("affinity", True, f"pinned to CPU {cpu}")
+    except (OSError, AttributeError, ValueError) as exc:
+        return RealtimeResult("affinity", False, f"CPU affinity {cpu} not applied ({exc})")
+
+
+def setup_thread(priority: int = 0, cpu: int = -1) -> list[RealtimeResult]:
+    """Timer slack, and SCHED_FIFO / CPU pinning where asked, for the calling thread.
+
+    Parameters
+    ----------
+    priority : int
+        SCHED_FIFO priority 1..99; 0 leaves the scheduler alone.
+    cpu : int
+        CPU to pin the thread to; -1 leaves affinity alone.
+
+    Returns
+    -------
+    list of RealtimeResult
+        One per request, granted or not (nothing raises).
+    """
+    out = []
+    if set_timer_slack(1):
+        out.append(RealtimeResult("timer_slack", True, "timer slack set to 1 ns"))
+    if priority > 0:
+        out.append(request_fifo(priority))
+    if cpu >= 0:
+        out.append(pin_cpu(cpu))
+    return out
+
+
+def wait_until_ns(deadline_ns: int, spin_ns: int, clock: Callable[[], int] = time.perf_counter_ns, *,
+                  yield_gil: bool = True) -> int:
     """Wait until ``clock() >= deadline_ns``: sleep to ``spin_ns`` before it, then poll.
 
     Parameters
@@ -76,6 +136,9 @@ def wait_until_ns(deadline_ns: int, spin_ns: int, clock=time.perf_counter_ns) ->
         whole way (cheapest in CPU, least precise).
     clock : callable
         Monotonic clock in ns (``time.perf_counter_ns``).
+    yield_gil : bool
+        Poll with ``time.sleep(0)`` (releases the GIL between polls) or with
+        the clock alone (see the module docstring).
 
     Returns
     -------
@@ -88,10 +151,22 @@ def wait_until_ns(deadline_ns: int, spin_ns: int, clock=time.perf_counter_ns) ->
     if remaining > 0:
         time.sleep(remaining * 1e-9)
         now = clock()
-    while now < deadline_ns:
-        time.sleep(0)  # releases the GIL between polls
-        now = clock()
+    if yield_gil:
+        while now < deadline_ns:
+            time.sleep(0)
+            now = clock()
+    else:
+        while now < deadline_ns:
+            now = clock()
     return now
 
 
-__all__ = ["set_thread_fifo", "set_thread_timer_slack", "wait_until_ns"]
+def freeze_gc() -> None:
+    """Collect once and move every object made so far out of the collector's
+    sight (``gc.freeze``), so the loop meets only short generation-0 pauses."""
+    gc.collect()
+    gc.freeze()
+
+
+__all__ = ["RealtimeResult", "freeze_gc", "pin_cpu", "request_fifo", "set_timer_slack", "setup_thread",
+           "wait_until_ns"]

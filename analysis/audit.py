@@ -1,5 +1,4 @@
-"""``hapbridge audit MASTER_DIR SLAVE_DIR``: the passivity certificate of a
-distributed run.
+"""The passivity certificate of a distributed run (``hapbridge audit MASTER_DIR SLAVE_DIR``).
 
 Each site saved its per-step records (``records.npz``: local clock time, the
 local channel power and its integral, per-port PO/PC state). Neither site alone
@@ -23,6 +22,10 @@ sensor was attached (``measured_force_max_abs_n`` over the valid samples,
 ``sensor_valid_steps``, ``sensor_missing_steps``); records written before those
 columns existed (or ports without a sensor) give ``None`` / 0 there.
 
+Records of the first daemon (``records_format`` 1: unit-less columns ``x0``,
+``in0``, ``pc0``, ``port0``, ``g``, ...) are read too: their columns are renamed
+to today's (:data:`FORMAT1_COLUMNS`) by the role of the site that wrote them.
+
 Writes ``audit.json`` (``channel_energy_min_j``, ``channel_energy_final_j``,
 ``ports``, ...) and ``audit_energy.npz`` (t_s, E_j) next to it.
 
@@ -43,6 +46,24 @@ from hapbridge.errors import ConfigError
 ENERGY_TOL_J = 1e-9
 """Rounding tolerance on ``E(t) >= 0``."""
 
+_FORMAT1_COMMON = {"x": "pos_m", "v": "vel_m_s", "cmd": "cmd_n", "pobs": "pobs_w", "active": "pc_active",
+                   "diss": "diss_j", "dgain": "dev_gain", "fmeas": "fmeas_n", "fsens": "fsens"}
+FORMAT1_COLUMNS = {
+    "site": {"g": "remote_gain", "fresh": "fresh_samples"},
+    "master": {**_FORMAT1_COMMON, "in": "f_mc_n", "pc": "f_pc_n", "out": "v_sent_m_s", "port": "f_m_n"},
+    "slave": {**_FORMAT1_COMMON, "in": "v_sc_m_s", "pc": "v_pc_m_s", "out": "f_sent_n", "port": "f_s_n"},
+}
+"""Records format 1 -> today's names: site columns, and per port ``<old><i>`` -> ``<new>[<i>]`` by role."""
+
+
+def _format1_name(name: str, role: str) -> str:
+    if name in FORMAT1_COLUMNS["site"]:
+        return FORMAT1_COLUMNS["site"][name]
+    stem = name.rstrip("0123456789")
+    index = name[len(stem):]
+    new = FORMAT1_COLUMNS.get(role, {}).get(stem)
+    return f"{new}[{index}]" if new is not None and index else name
+
 
 def load_site_records(folder: Path) -> dict:
     """Read a site's ``records.npz`` and ``stats.json``.
@@ -60,9 +81,15 @@ def load_site_records(folder: Path) -> dict:
         z = np.load(rec, allow_pickle=False)
         data = z["data"]
         cols = [str(c) for c in z["columns"]]
+        role = str(z["role"])
+        fmt = int(z["records_format"]) if "records_format" in z.files else 1
+        if fmt == 1:
+            cols = [_format1_name(c, role) for c in cols]
+        elif fmt > 2:
+            raise ConfigError("records", str(rec), f"has records_format {fmt}; this build reads formats 1 and 2")
         out = {
             "folder": folder, "data": data, "columns": cols, "col": {c: k for k, c in enumerate(cols)},
-            "role": str(z["role"]), "dt_s": float(z["dt_s"]), "n_ports": int(z["n_ports"]),
+            "role": role, "records_format": fmt, "dt_s": float(z["dt_s"]), "n_ports": int(z["n_ports"]),
             "session": int(z["session"]), "offset": z["offset"],
             "final_offset_ns": int(z["final_offset_ns"]), "offset_valid": bool(z["offset_valid"]),
         }
@@ -163,12 +190,12 @@ def _hold(t: np.ndarray, t_site: np.ndarray, e_site: np.ndarray) -> np.ndarray:
 
 def _port_stats(site: dict, i: int) -> dict:
     d, c = site["data"], site["col"]
-    active = d[:, c[f"active{i}"]]
-    pobs = d[:, c[f"pobs{i}"]]
-    cmd = d[:, c[f"cmd{i}"]]
+    active = d[:, c[f"pc_active[{i}]"]]
+    pobs = d[:, c[f"pobs_w[{i}]"]]
+    cmd = d[:, c[f"cmd_n[{i}]"]]
     fin = np.isfinite(pobs)
     # measured contact force: only in records with the fsens/fmeas columns, only where valid
-    kf, kv = c.get(f"fmeas{i}"), c.get(f"fsens{i}")
+    kf, kv = c.get(f"fmeas_n[{i}]"), c.get(f"fsens[{i}]")
     if kf is not None and kv is not None:
         valid = d[:, kv] == 1.0
         n_valid, n_missing = int(valid.sum()), int((d[:, kv] == -1.0).sum())
@@ -181,7 +208,7 @@ def _port_stats(site: dict, i: int) -> dict:
     return {
         "site": site["role"], "port": i,
         "pc_active_fraction": float(np.nanmean(active)) if active.size else None,
-        "dissipated_j": float(d[-1, c[f"diss{i}"]]),
+        "dissipated_j": float(d[-1, c[f"diss_j[{i}]"]]),
         "po_min_w": float(pobs[fin].min()) if fin.any() else None,
         "po_negative_fraction": float((pobs[fin] < 0).mean()) if fin.any() else None,
         "max_abs_command_n": float(np.nanmax(np.abs(cmd))) if cmd.size else None,

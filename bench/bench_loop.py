@@ -70,7 +70,7 @@ def _watchdog(out: Path, cuts: int) -> dict:
     cols = {str(c): i for i, c in enumerate(z["columns"])}
     d = z["data"]
     t = d[:, cols["t_ns"]]
-    fresh = d[:, cols["fresh"]] > 0
+    fresh = d[:, cols["fresh_samples"]] > 0
     ramp_ms = 20.0
     reaction, zero_after = [], []
     for e in st["safety"]["events"]:
@@ -79,7 +79,7 @@ def _watchdog(out: Path, cuts: int) -> dict:
         last = t[fresh & (t < e["t_ns"])].max()
         reaction.append((e["t_ns"] - last) * 1e-6)
         after = t >= e["t_ns"]
-        f = np.abs(d[after, cols["in0"]]) + np.abs(d[after, cols["in1"]])
+        f = np.abs(d[after, cols["f_mc_n[0]"]]) + np.abs(d[after, cols["f_mc_n[1]"]])
         idx = np.nonzero(f == 0.0)[0]
         zero_after.append((t[after][idx[0]] - last) * 1e-6 if idx.size else float("nan"))
     r = np.array(reaction)

@@ -16,7 +16,9 @@ import argparse
 import importlib
 import sys
 
+from hapbridge import logs
 from hapbridge.errors import HapbridgeError
+from hapbridge.logs import LEVELS
 
 COMMANDS: dict[str, tuple[str, str]] = {
     "run": ("hapbridge.cli.run", "run one site's daemon from its config"),
@@ -32,6 +34,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="hapbridge", description="Haptic teleoperation bridge.")
+    parser.add_argument("--log-level", default="INFO", choices=LEVELS, help="log level on standard error (default INFO)")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name, (module, help_text) in COMMANDS.items():
         p = sub.add_parser(name, help=help_text, description=help_text)
@@ -50,6 +53,7 @@ def main(argv: list[str] | None = None) -> int:
     if not getattr(args, "command", None):
         parser.print_help()
         return 2
+    logs.configure(args.log_level)
     if getattr(args, "_unavailable", False):
         print(f"hapbridge: error: the {args.command!r} command is not available in this build", file=sys.stderr)
         return 2

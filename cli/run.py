@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from hapbridge import logs
 from hapbridge.bridge.config import load_site_config
 from hapbridge.bridge.runtime.daemon import main
 
@@ -21,8 +22,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--quiet", action="store_true", help="no summary line at the end")
 
 
-
 def run(args: argparse.Namespace) -> int:
     cfg = load_site_config(args.config, overrides={"out_dir": str(args.out) if args.out else None,
                                                    "duration_s": args.duration})
+    if cfg.link.get("kind", "zenoh") == "zenoh":
+        logs.route_zenoh()
     return main(cfg, quiet=args.quiet)

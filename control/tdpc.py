@@ -1,7 +1,6 @@
 """Switching time-domain passivity control (TDPC) for n masters x m slaves.
 
-Implements ``/work/shared/spec/tdpc.md`` (thesis chapter 3, equations
-3.19-3.44). Pure math: no I/O, no clocks; every stateful step takes ``dt``.
+Implements ``docs/tdpc.md`` (thesis chapter 3, equations 3.19-3.44). Pure math: no I/O, no clocks; every stateful step takes ``dt``.
 
 Conventions (tdpc.md)
 ---------------------
@@ -63,10 +62,6 @@ from hapbridge.errors import ConfigError
 
 MODES = ("none", "switching", "conventional")
 """Passivity-controller modes of a port."""
-
-VECTORISE_FROM_PAIRS = 256
-"""Channels with at least this many master-slave pairs use the numpy path by default."""
-
 
 # --- formulas ------------------------------------------------------------------
 
@@ -187,11 +182,16 @@ class MasterPort:
         Cumulative energy removed by the PC, ``sum v_m f_pc dt`` (J).
     """
 
-    __slots__ = ("b", "eps", "mode", "f_mc", "f_pc", "f_m", "v_m", "p_obs", "active", "dissipated_j")
+    __slots__ = ("b", "eps", "mode", "_c", "_inv2b", "_switching", "_conventional", "f_mc", "f_pc", "f_m", "v_m",
+                 "p_obs", "active", "dissipated_j")
 
     def __init__(self, b_ns_per_m: float = 2.5, eps: float = 0.0, mode: str = "switching") -> None:
         self.b, self.eps = _check_port_params(b_ns_per_m, eps, mode, "master")
         self.mode = mode
+        self._c = 2.0 - self.eps
+        self._inv2b = 0.5 / self.b
+        self._switching = mode == "switching"
+        self._conventional = mode == "conventional"
         self.dissipated_j = 0.0
         self.reset()
 
@@ -220,14 +220,14 @@ class MasterPort:
         """
         b = self.b
         d = f_mc - b * v_m
-        p = (f_mc * f_mc * (2.0 - self.eps) - d * d) / (2.0 * b)
+        p = (f_mc * f_mc * self._c - d * d) * self._inv2b
         f_pc = 0.0
         active = False
         if p < 0.0:
-            if self.mode == "switching":
+            if self._switching:
                 f_pc = b * v_m
                 active = True
-            elif self.mode == "conventional":
+            elif self._conventional:
                 f_pc = ieee_div(-p, v_m)
                 active = True
         f_m = f_mc + f_pc
@@ -270,8 +270,8 @@ class SlavePort:
         Cumulative ``sum v_pc f_s dt`` (J).
     """
 
-    __slots__ = ("b", "eps", "mode", "kp", "kd", "gain", "v_sc", "v_pc", "v_cmd", "x_cmd", "f_tent", "f_s",
-                 "p_obs", "active", "dissipated_j")
+    __slots__ = ("b", "eps", "mode", "kp", "kd", "gain", "_c", "_inv2b", "_switching", "_conventional", "v_sc", "v_pc",
+                 "v_cmd", "x_cmd", "f_tent", "f_s", "p_obs", "active", "dissipated_j")
 
     def __init__(self, b_ns_per_m: float = 2.5, eps: float = 0.0, mode: str = "switching",
                  p_n_per_m: float = 370.0, d_ns_per_m: float = 2.5, x_cmd_m: float = 0.0) -> None:
@@ -283,6 +283,10 @@ class SlavePort:
         self.kp = float(p_n_per_m)
         self.kd = float(d_ns_per_m)
         self.gain = 1.0 / (1.0 + self.kd / self.b)
+        self._c = 2.0 - self.eps
+        self._inv2b = 0.5 / self.b
+        self._switching = mode == "switching"
+        self._conventional = mode == "conventional"
         self.dissipated_j = 0.0
         self.reset(x_cmd_m)
 
@@ -311,21 +315,22 @@ class SlavePort:
             The applied SC force ``f_s`` (N), actuator command ``+f_s``.
         """
         b = self.b
+        inv2b = self._inv2b
         f_tent = self.kd * (v_sc - v_s) + self.kp * (self.x_cmd - x_s)
         s = f_tent + b * v_sc
-        k = 0.5 * b * v_sc * v_sc * (2.0 - self.eps)
-        p = k - s * s / (2.0 * b)
+        k = 0.5 * b * v_sc * v_sc * self._c
+        p = k - s * s * inv2b
         f_s = f_tent
         v_pc = 0.0
         active = False
         if p < 0.0:
-            if self.mode == "switching":
+            if self._switching:
                 f_s = f_tent * self.gain
                 v_pc = f_s / b
                 s = f_s + b * v_sc
-                p = k - s * s / (2.0 * b)
+                p = k - s * s * inv2b
                 active = True
-            elif self.mode == "conventional":
+            elif self._conventional:
                 v_pc = ieee_div(-p, f_tent)
                 f_s = f_tent - self.kd * v_pc
                 active = True
@@ -475,7 +480,10 @@ class Channel:
 
     The caller supplies, each step, the signals the ports see now: the
     master velocities, the slave states, and the delayed values the channel
-    delivered (delay lines live outside, in :mod:`hapbridge.bridge.delay`).
+    delivered (delay lines live outside, in :mod:`hapbridge.offline.delay_lines`).
+    Each port is a :class:`MasterPort` / :class:`SlavePort` -- the one copy of
+    the law, the same objects a site daemon steps -- fed with the weighted sums
+    (3.30), (3.31) of what it received.
 
     Parameters
     ----------
@@ -488,14 +496,15 @@ class Channel:
     mode : {"none", "switching", "conventional"}
     p_n_per_m, d_ns_per_m : float or array_like, shape (n_s,)
         Slave PD gains.
-    vectorised : bool, optional
-        Use the numpy path (default: when ``n_m * n_s >= VECTORISE_FROM_PAIRS``). Both paths
-        implement the same formulas; the scalar path is faster for small n.
 
-    Attributes (after :meth:`step`, lists or arrays)
-    -----------------------------------------------
-    f_mc, f_pc, f_m, p_obs_m, active_m, dissipated_m_j : shape (n_m,)
-    v_sc, v_pc, v_cmd, x_cmd, f_s, p_obs_s, active_s, dissipated_s_j : shape (n_s,)
+    Attributes (after :meth:`step`)
+    -------------------------------
+    f_mc, f_pc, p_obs_m : list, shape (n_m,)
+        Updated in place (a caller may bind them once).
+    v_sc, v_pc, x_cmd, f_s, p_obs_s, active_s : list, shape (n_s,)
+        Updated in place.
+    f_m, active_m, dissipated_m_j, v_cmd, f_tent, dissipated_s_j : list
+        Read from the ports on demand (properties).
     power_w : float
         ``P*`` of this step (3.26).
     energy_j : float
@@ -503,61 +512,41 @@ class Channel:
     """
 
     def __init__(self, alpha_v, alpha_f, b_masters=2.5, b_slaves=2.5, *, eps: float = 0.0, mode: str = "switching",
-                 p_n_per_m=370.0, d_ns_per_m=2.5, vectorised: bool | None = None) -> None:
+                 p_n_per_m=370.0, d_ns_per_m=2.5) -> None:
         av = np.asarray(alpha_v, dtype=float)
         af = np.asarray(alpha_f, dtype=float)
         if av.ndim != 2 or af.ndim != 2 or af.shape != av.shape[::-1]:
             raise ConfigError("channel.alpha_f", af.tolist(), f"must be the shape of alpha_v transposed ({av.shape[::-1]})")
         self.n_s, self.n_m = av.shape
         n_m, n_s = self.n_m, self.n_s
-        bm = np.broadcast_to(np.asarray(b_masters, dtype=float), (n_m,)).copy()
-        bs = np.broadcast_to(np.asarray(b_slaves, dtype=float), (n_s,)).copy()
-        kp = np.broadcast_to(np.asarray(p_n_per_m, dtype=float), (n_s,)).copy()
-        kd = np.broadcast_to(np.asarray(d_ns_per_m, dtype=float), (n_s,)).copy()
-        # Validate through the port constructors (one rule, one message).
+        bm = np.broadcast_to(np.asarray(b_masters, dtype=float), (n_m,))
+        bs = np.broadcast_to(np.asarray(b_slaves, dtype=float), (n_s,))
+        kp = np.broadcast_to(np.asarray(p_n_per_m, dtype=float), (n_s,))
+        kd = np.broadcast_to(np.asarray(d_ns_per_m, dtype=float), (n_s,))
+        # the ports validate their parameters (one rule, one message)
         self.masters = [MasterPort(float(b), eps, mode) for b in bm]
         self.slaves = [SlavePort(float(bs[j]), eps, mode, float(kp[j]), float(kd[j])) for j in range(n_s)]
         self.alpha_v, self.alpha_f = av, af
-        self.b_m, self.b_s, self.kp, self.kd = bm, bs, kp, kd
         self.eps = float(eps)
         self.mode = mode
-        # numpy's per-call overhead (~1 us per operation) beats CPython's per-pair
-        # cost (~0.2 us) only for large channels; see bench/bench_tdpc.py.
-        self.vectorised = (n_m * n_s >= VECTORISE_FROM_PAIRS) if vectorised is None else bool(vectorised)
-        # scalar-path copies as plain lists
-        self._av = av.tolist()
-        self._af = af.tolist()
-        self._bm = bm.tolist()
-        self._bs = bs.tolist()
-        self._kp = kp.tolist()
-        self._kd = kd.tolist()
-        self._gain = (1.0 / (1.0 + kd / bs)).tolist()
-        self._gain_np = 1.0 / (1.0 + kd / bs)
-        # per-port constants for the scalar path: (weights row, b, 1/(2b)[, K_d, K_p, gain])
-        self._mrows = [(row, b, 0.5 / b) for row, b in zip(self._af, self._bm)]
-        self._srows = [(row, b, 0.5 / b, k_d, k_p, g)
-                       for row, b, k_d, k_p, g in zip(self._av, self._bs, self._kd, self._kp, self._gain)]
+        self._mrows = list(zip(af.tolist(), self.masters))
+        self._srows = list(zip(av.tolist(), self.slaves))
         self.reset()
 
     def reset(self, x_s=None) -> None:
         """Zero every port and the energy account; re-base ``x_cmd`` on ``x_s``."""
         n_m, n_s = self.n_m, self.n_s
         x0 = [0.0] * n_s if x_s is None else [float(x) for x in np.broadcast_to(np.asarray(x_s, float), (n_s,))]
-        if self.vectorised:
-            z_m, z_s = np.zeros(n_m), np.zeros(n_s)
-            self.f_mc, self.f_pc, self.f_m, self.p_obs_m, self.dissipated_m_j = (z_m.copy() for _ in range(5))
-            self.active_m = np.zeros(n_m, dtype=bool)
-            self.v_sc, self.v_pc, self.v_cmd, self.f_s, self.f_tent, self.p_obs_s, self.dissipated_s_j = (
-                z_s.copy() for _ in range(7))
-            self.active_s = np.zeros(n_s, dtype=bool)
-            self.x_cmd = np.array(x0)
-        else:
-            self.f_mc, self.f_pc, self.f_m, self.p_obs_m, self.dissipated_m_j = ([0.0] * n_m for _ in range(5))
-            self.active_m = [False] * n_m
-            self.v_sc, self.v_pc, self.v_cmd, self.f_s, self.f_tent, self.p_obs_s, self.dissipated_s_j = (
-                [0.0] * n_s for _ in range(7))
-            self.active_s = [False] * n_s
-            self.x_cmd = x0
+        for port in self.masters:
+            port.reset()
+            port.dissipated_j = 0.0
+        for port, x in zip(self.slaves, x0):
+            port.reset(x)
+            port.dissipated_j = 0.0
+        self.f_mc, self.f_pc, self.p_obs_m = ([0.0] * n_m for _ in range(3))
+        self.v_sc, self.v_pc, self.f_s, self.p_obs_s = ([0.0] * n_s for _ in range(4))
+        self.active_s = [False] * n_s
+        self.x_cmd = x0
         self.power_w = 0.0
         self.energy_j = 0.0
 
@@ -580,147 +569,72 @@ class Channel:
 
         Returns
         -------
-        f_m : list or ndarray, shape (n_m,)
+        f_m : list, shape (n_m,)
             Displayed master forces (actuator command ``-f_m``).
-        f_s : list or ndarray, shape (n_s,)
+        f_s : list, shape (n_s,)
             Applied slave forces (actuator command ``+f_s``).
         """
-        if self.vectorised:
-            return self._step_np(v_m, f_s_delayed, x_s, v_s, v_m_delayed, dt)
-        return self._step_py(v_m, f_s_delayed, x_s, v_s, v_m_delayed, dt)
-
-    def _step_py(self, v_m, f_s_delayed, x_s, v_s, v_m_delayed, dt):
-        # Scalar path: plain floats and lists, local aliases (CPython per-op costs).
-        mode = self.mode
-        switching = mode == "switching"
-        conventional = mode == "conventional"
-        c = 2.0 - self.eps
         power = 0.0
-        f_mc_l, f_pc_l, f_m_l, p_m_l, act_m_l, dis_m_l = (
-            self.f_mc, self.f_pc, self.f_m, self.p_obs_m, self.active_m, self.dissipated_m_j)
+        f_mc_l, f_pc_l, p_m_l = self.f_mc, self.f_pc, self.p_obs_m
+        f_m_l = []
         per_pair_f = type(f_s_delayed[0]) is not float and isinstance(f_s_delayed[0], (list, tuple, np.ndarray))
         i = 0
-        for row, b, inv2b in self._mrows:
+        for row, port in self._mrows:
             fd = f_s_delayed[i] if per_pair_f else f_s_delayed
             f_mc = 0.0
             for a, x in zip(row, fd):
                 f_mc += a * x
             v = v_m[i]
-            d = f_mc - b * v
-            p = (f_mc * f_mc * c - d * d) * inv2b
-            f_pc = 0.0
-            act = False
-            if p < 0.0:
-                if switching:
-                    f_pc = b * v
-                    act = True
-                elif conventional:
-                    f_pc = ieee_div(-p, v)
-                    act = True
-            fm = f_mc + f_pc
+            fm = port.step(v, f_mc, dt)
             f_mc_l[i] = f_mc
-            f_pc_l[i] = f_pc
-            f_m_l[i] = fm
-            p_m_l[i] = p
-            act_m_l[i] = act
-            dis_m_l[i] += v * f_pc * dt
+            f_pc_l[i] = port.f_pc
+            f_m_l.append(fm)
+            p_m_l[i] = port.p_obs
             power += v * fm
             i += 1
-        v_sc_l, v_pc_l, v_cmd_l, f_t_l, f_s_l, p_s_l, act_s_l, dis_s_l, x_cmd = (
-            self.v_sc, self.v_pc, self.v_cmd, self.f_tent, self.f_s, self.p_obs_s, self.active_s,
-            self.dissipated_s_j, self.x_cmd)
+        v_sc_l, v_pc_l, f_s_l, p_s_l, act_s_l, x_cmd = (
+            self.v_sc, self.v_pc, self.f_s, self.p_obs_s, self.active_s, self.x_cmd)
         per_pair_v = type(v_m_delayed[0]) is not float and isinstance(v_m_delayed[0], (list, tuple, np.ndarray))
         j = 0
-        for row, b, inv2b, kd, kp, gain in self._srows:
+        for row, port in self._srows:
             vd = v_m_delayed[j] if per_pair_v else v_m_delayed
             v_sc = 0.0
             for a, x in zip(row, vd):
                 v_sc += a * x
-            f_tent = kd * (v_sc - v_s[j]) + kp * (x_cmd[j] - x_s[j])
-            s = f_tent + b * v_sc
-            k = 0.5 * b * v_sc * v_sc * c
-            p = k - s * s * inv2b
-            fs = f_tent
-            v_pc = 0.0
-            act = False
-            if p < 0.0:
-                if switching:
-                    fs = f_tent * gain
-                    v_pc = fs / b
-                    s = fs + b * v_sc
-                    p = k - s * s * inv2b
-                    act = True
-                elif conventional:
-                    v_pc = ieee_div(-p, f_tent)
-                    fs = f_tent - kd * v_pc
-                    act = True
-            v_cmd = v_sc - v_pc
+            fs = port.step(v_sc, x_s[j], v_s[j], dt)
             v_sc_l[j] = v_sc
-            v_pc_l[j] = v_pc
-            v_cmd_l[j] = v_cmd
-            f_t_l[j] = f_tent
+            v_pc_l[j] = port.v_pc
             f_s_l[j] = fs
-            p_s_l[j] = p
-            act_s_l[j] = act
-            x_cmd[j] += v_cmd * dt
-            dis_s_l[j] += v_pc * fs * dt
-            power -= v_cmd * fs
+            p_s_l[j] = port.p_obs
+            act_s_l[j] = port.active
+            x_cmd[j] = port.x_cmd
+            power -= port.v_cmd * fs
             j += 1
         self.power_w = power
         self.energy_j += power * dt
         return f_m_l, f_s_l
 
-    def _step_np(self, v_m, f_s_delayed, x_s, v_s, v_m_delayed, dt):
-        v_m = np.asarray(v_m, dtype=float)
-        fd = np.asarray(f_s_delayed, dtype=float)
-        vd = np.asarray(v_m_delayed, dtype=float)
-        x_s = np.asarray(x_s, dtype=float)
-        v_s = np.asarray(v_s, dtype=float)
-        c = 2.0 - self.eps
-        # masters (3.31), (3.39), (3.42)
-        f_mc = self.alpha_f @ fd if fd.ndim == 1 else np.einsum("ij,ij->i", self.alpha_f, fd)
-        b = self.b_m
-        d = f_mc - b * v_m
-        p = (f_mc * f_mc * c - d * d) / (2.0 * b)
-        neg = p < 0.0
-        if self.mode == "switching":
-            f_pc = np.where(neg, b * v_m, 0.0)
-        elif self.mode == "conventional":
-            with np.errstate(divide="ignore", invalid="ignore"):
-                f_pc = np.where(neg, -p / v_m, 0.0)
-        else:
-            f_pc = np.zeros_like(p)
-            neg = np.zeros_like(neg)
-        f_m = f_mc + f_pc
-        self.f_mc, self.f_pc, self.f_m, self.p_obs_m, self.active_m = f_mc, f_pc, f_m, p, neg
-        self.dissipated_m_j = self.dissipated_m_j + v_m * f_pc * dt
-        power = float(v_m @ f_m)
-        # slaves (3.30), (3.40), (3.43)
-        v_sc = self.alpha_v @ vd if vd.ndim == 1 else np.einsum("ij,ij->i", self.alpha_v, vd)
-        b = self.b_s
-        f_tent = self.kd * (v_sc - v_s) + self.kp * (self.x_cmd - x_s)
-        k = 0.5 * b * v_sc * v_sc * c
-        s = f_tent + b * v_sc
-        p = k - s * s / (2.0 * b)
-        neg = p < 0.0
-        if self.mode == "switching":
-            f_s = np.where(neg, f_tent * self._gain_np, f_tent)
-            v_pc = np.where(neg, f_s / b, 0.0)
-            s = f_s + b * v_sc
-            p = np.where(neg, k - s * s / (2.0 * b), p)
-        elif self.mode == "conventional":
-            with np.errstate(divide="ignore", invalid="ignore"):
-                v_pc = np.where(neg, -p / f_tent, 0.0)
-            f_s = f_tent - self.kd * v_pc
-        else:
-            f_s, v_pc = f_tent, np.zeros_like(f_tent)
-            neg = np.zeros_like(neg)
-        v_cmd = v_sc - v_pc
-        self.v_sc, self.v_pc, self.v_cmd, self.f_tent, self.f_s, self.p_obs_s, self.active_s = (
-            v_sc, v_pc, v_cmd, f_tent, f_s, p, neg)
-        self.x_cmd = self.x_cmd + v_cmd * dt
-        self.dissipated_s_j = self.dissipated_s_j + v_pc * f_s * dt
-        power -= float(v_cmd @ f_s)
-        self.power_w = power
-        self.energy_j += power * dt
-        return f_m, f_s
+    # read from the ports when asked (the 1 kHz loops above keep only what runners record)
+    @property
+    def f_m(self) -> list:
+        return [p.f_m for p in self.masters]
+
+    @property
+    def active_m(self) -> list:
+        return [p.active for p in self.masters]
+
+    @property
+    def dissipated_m_j(self) -> list:
+        return [p.dissipated_j for p in self.masters]
+
+    @property
+    def v_cmd(self) -> list:
+        return [p.v_cmd for p in self.slaves]
+
+    @property
+    def f_tent(self) -> list:
+        return [p.f_tent for p in self.slaves]
+
+    @property
+    def dissipated_s_j(self) -> list:
+        return [p.dissipated_j for p in self.slaves]

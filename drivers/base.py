@@ -36,7 +36,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from hapbridge.errors import ConfigError, DeviceCommandError, DeviceDataError, DeviceStateError
+from hapbridge.errors import ConfigError, DeviceCommandError, DeviceNonFiniteError, DeviceStateError
 
 Clock = Callable[[], int]
 """A function returning a monotonic time in integer nanoseconds."""
@@ -327,7 +327,7 @@ class HapticDevice:
         ------
         DeviceStateError
             When the device is closed.
-        DeviceDataError
+        DeviceNonFiniteError
             When the device returned non-finite values (never passed on).
         DeviceIOError
             When the device cannot be reached.
@@ -336,7 +336,7 @@ class HapticDevice:
             raise DeviceStateError("read() on a closed device")
         sample = self._read()
         if not sample.is_finite():
-            raise DeviceDataError(f"{self.type_name or type(self).__name__} returned a non-finite sample (seq {sample.seq})")
+            raise DeviceNonFiniteError(f"{self.type_name or type(self).__name__} returned a non-finite sample (seq {sample.seq})")
         self.counters.reads += 1
         return sample
 

@@ -380,7 +380,7 @@ def simulate(sc: TdpcScenario, *, progress: Progress | None = None) -> SimResult
                            friction_ns_per_m=list(sc.friction_m) + list(sc.friction_s),
                            x0_m=list(sc.x0_m) + list(sc.x0_s), horizon_steps=steps)
     ch = tdpc.Channel(sc.alpha_v, sc.alpha_f, sc.b_m, sc.b_s, eps=sc.eps, mode=CONTROLLERS[sc.controller],
-                      p_n_per_m=sc.kp, d_ns_per_m=sc.kd, vectorised=False)
+                      p_n_per_m=sc.kp, d_ns_per_m=sc.kd)
     ch.reset(sc.x0_s)
     delay_fwd = sc.delay_fwd.values(t)
     delay_bwd = sc.delay_bwd.values(t)
@@ -413,7 +413,7 @@ def simulate(sc: TdpcScenario, *, progress: Progress | None = None) -> SimResult
     isfinite = math.isfinite
     zero_m = [0.0] * n_m
     zero_s = [0.0] * n_s
-    step_channel = ch._step_py      # the scalar path, bound once (Channel.step dispatches per call)
+    step_channel = ch.step
     step_plant = plant.step
     filt_m = [DifferentiatingLowPass(sc.filter_m, dt).step for _ in range(n_m)] if sc.filter_m > 0 else None
     filt_s = [DifferentiatingLowPass(sc.filter_s, dt).step for _ in range(n_s)] if sc.filter_s > 0 else None

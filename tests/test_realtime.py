@@ -9,7 +9,7 @@ import time
 
 import pytest
 
-from hapbridge.realtime import set_thread_fifo, set_thread_timer_slack, wait_until_ns
+from hapbridge.realtime import request_fifo, set_timer_slack, setup_thread, wait_until_ns
 
 
 def _in_thread(fn):
@@ -74,7 +74,7 @@ def _get_timer_slack_ns():
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="prctl(PR_SET_TIMERSLACK) is Linux")
 def test_timer_slack_is_set_for_the_calling_thread_only():
     def probe():
-        ok = set_thread_timer_slack(1)
+        ok = set_timer_slack(1)
         return ok, _get_timer_slack_ns()
 
     main_before = _get_timer_slack_ns()
@@ -88,16 +88,31 @@ def test_fifo_request_reports_what_the_thread_got_and_leaves_the_caller_alone():
     main_before = os.sched_getscheduler(0)
 
     def probe():
-        msg = set_thread_fifo(5)
-        return msg, os.sched_getscheduler(0)
+        return request_fifo(5), os.sched_getscheduler(0)
 
-    msg, policy = _in_thread(probe)
+    res, policy = _in_thread(probe)
+    msg = str(res)
     if policy == os.SCHED_FIFO:
-        assert msg == "SCHED_FIFO priority 5"
+        assert res.ok and msg == "SCHED_FIFO priority 5"
     else:
-        assert "not applied" in msg and "CAP_SYS_NICE" in msg
+        assert not res.ok and "not applied" in msg and "CAP_SYS_NICE" in msg
     assert os.sched_getscheduler(0) == main_before
 
 
 def test_fifo_refusal_is_a_message_not_an_exception():
-    assert "not applied" in _in_thread(lambda: set_thread_fifo(1000))
+    res = _in_thread(lambda: request_fifo(1000))
+    assert not res.ok and "not applied" in str(res)
+
+
+def test_setup_thread_reports_each_request():
+    results = _in_thread(lambda: setup_thread(priority=0, cpu=-1))
+    assert {r.what for r in results} <= {"timer_slack"}
+    results = _in_thread(lambda: setup_thread(priority=1000, cpu=10**6))
+    by = {r.what: r for r in results}
+    assert not by["fifo"].ok and not by["affinity"].ok and "not applied" in by["affinity"].detail
+
+
+def test_wait_until_without_yielding_the_gil_is_also_never_early():
+    for _ in range(20):
+        deadline = time.perf_counter_ns() + 300_000
+        assert wait_until_ns(deadline, 100_000, yield_gil=False) >= deadline

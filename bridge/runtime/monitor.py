@@ -19,10 +19,11 @@ contact force where a sensor is attached), PO and dissipation, local channel
 energy, delays and the measured delay rate ``|dT/dt|`` against ``eps``, loop
 timing and safety.
 
-Measured contact force (``/<role>/port<i>/contact_force_n``) is sent only for
-steps whose sensor flag is valid: a missing sensor value is a gap in the plot,
-never a zero; ``/<role>/port<i>/force_sensor`` shows the flag (1 valid, 0 none,
--1 missing).
+Per port every record column ``name[i]`` is the entity ``/<role>/port<i>/<name>``
+(units in the name). The measured contact force (``/<role>/port<i>/fmeas_n``) is
+sent only for steps whose sensor flag is valid: a missing sensor value is a gap
+in the plot, never a zero; ``/<role>/port<i>/fsens`` shows the flag (1 valid,
+0 none, -1 missing).
 """
 
 from __future__ import annotations
@@ -37,8 +38,9 @@ from pathlib import Path
 import numpy as np
 
 from hapbridge.bridge.config import MonitorConfig
+from hapbridge.realtime import setup_thread
 
-# entity path -> record column (per port: "{i}" is the port index)
+# entity path (under /<role>/) -> record column
 _SITE_SERIES = {
     "channel/power_w": "power_w",
     "channel/energy_local_j": "energy_j",
@@ -47,24 +49,18 @@ _SITE_SERIES = {
     "delay/total_ms": "delay_total_ms",
     "delay_rate/abs_dT_dt": "delay_rate",
     "loop/late_us": "late_us",
-    "safety/remote_gain": "g",
+    "safety/remote_gain": "remote_gain",
     "safety/safe": "safe",
 }
-_PORT_SERIES = {
-    "position_m": "x{i}",
-    "velocity_m_s": "v{i}",
-    "command_n": "cmd{i}",
-    "channel_in": "in{i}",
-    "pc": "pc{i}",
-    "port_force_n": "port{i}",
-    "po_w": "pobs{i}",
-    "pc_active": "active{i}",
-    "dissipated_j": "diss{i}",
-    "force_sensor": "fsens{i}",
-}
-# sent only where the flag column says the value is valid (value, flag, valid flag value)
-_PORT_MASKED = {
-    "contact_force_n": ("fmeas{i}", "fsens{i}", 1.0),
+# per port the entity is /<role>/port<i>/<column name>; these are sent only where the
+# flag column says the value is valid (column -> (flag column, valid flag value))
+_PORT_MASKED = {"fmeas_n": ("fsens", 1.0)}
+# what the shipped blueprint shows per port, by role: (view name, columns)
+_PORT_VIEWS = {
+    "master": (("motion", ("pos_m", "vel_m_s")), ("forces", ("cmd_n", "f_m_n", "f_mc_n", "fmeas_n")),
+               ("PO / PC", ("pobs_w", "diss_j", "pc_active"))),
+    "slave": (("motion", ("pos_m", "vel_m_s", "v_sc_m_s", "v_pc_m_s")), ("forces", ("cmd_n", "f_s_n", "fmeas_n")),
+              ("PO / PC", ("pobs_w", "diss_j", "pc_active"))),
 }
 
 
@@ -82,12 +78,9 @@ def blueprint(role: str, n_ports: int):
     port_views = []
     for i in range(n_ports):
         base = f"/{role}/port{i}"
-        port_views.append(rrb.Vertical(
-            rrb.TimeSeriesView(origin=base, contents=[f"{base}/position_m", f"{base}/velocity_m_s"], name=f"{role} {i}: motion"),
-            rrb.TimeSeriesView(origin=base, contents=[f"{base}/command_n", f"{base}/port_force_n", f"{base}/channel_in",
-                                                      f"{base}/contact_force_n"], name=f"{role} {i}: forces"),
-            rrb.TimeSeriesView(origin=base, contents=[f"{base}/po_w", f"{base}/dissipated_j", f"{base}/pc_active"], name=f"{role} {i}: PO / PC"),
-        ))
+        port_views.append(rrb.Vertical(*(
+            rrb.TimeSeriesView(origin=base, contents=[f"{base}/{c}" for c in cols], name=f"{role} {i}: {name}")
+            for name, cols in _PORT_VIEWS[role])))
     site_views = rrb.Vertical(
         rrb.TimeSeriesView(origin=f"/{role}/channel", name="local channel energy / power"),
         rrb.TimeSeriesView(origin=f"/{role}/delay", name="delays (ms)"),
@@ -108,7 +101,7 @@ class RerunSink:
     role : str
     n_ports : int
     columns : list of str
-        Record column names (see :func:`hapbridge.bridge.runtime.site.record_columns`).
+        Record column names (see :func:`hapbridge.bridge.runtime.recorder.record_columns`).
     rrd_path : Path
         The .rrd every mode except ``off`` also writes.
     """
@@ -149,6 +142,18 @@ class RerunSink:
                 self.messages.append(f"rerun server on rerun+http://{cfg.bind}:{cfg.port}/proxy")
         self.rec.set_sinks(*sinks, default_blueprint=blueprint(role, n_ports))
         self.samples = 0
+        # per-port series: every column named "<name>[<i>]" goes to /<role>/port<i>/<name>
+        self._port_series, self._port_masked = [], []
+        for c, k in self.col.items():
+            if "[" not in c:
+                continue
+            name, i = c[:-1].split("[")
+            entity = f"/{role}/port{i}/{name}"
+            if name in _PORT_MASKED:
+                flag, valid = _PORT_MASKED[name]
+                self._port_masked.append((entity, k, self.col[f"{flag}[{i}]"], valid))
+            else:
+                self._port_series.append((entity, k))
 
     def log_chunk(self, data: np.ndarray) -> None:
         """Send one chunk of records (rows = steps) with ``send_columns``."""
@@ -161,15 +166,10 @@ class RerunSink:
         if self.eps is not None and "delay_rate" in self.col:
             self._send(f"/{self.role}/delay_rate/eps", t_s[[0, -1]], np.full(2, float(self.eps)))
         col = self.col
-        for i in range(self.n_ports):
-            for entity, c in _PORT_SERIES.items():
-                k = col.get(c.format(i=i))
-                if k is not None:
-                    self._send(f"/{self.role}/port{i}/{entity}", t_s, data[:, k])
-            for entity, (c, flag, valid) in _PORT_MASKED.items():
-                k, kf = col.get(c.format(i=i)), col.get(flag.format(i=i))
-                if k is not None and kf is not None:
-                    self._send(f"/{self.role}/port{i}/{entity}", t_s, data[:, k], data[:, kf] == valid)
+        for (entity, k) in self._port_series:
+            self._send(entity, t_s, data[:, k])
+        for (entity, k, kf, valid) in self._port_masked:
+            self._send(entity, t_s, data[:, k], data[:, kf] == valid)
         self.samples += data.shape[0]
 
     def _send(self, entity: str, t_s: np.ndarray, values: np.ndarray, mask: np.ndarray | None = None) -> None:
@@ -227,7 +227,7 @@ class Monitor(threading.Thread):
         if cfg.rerun != "off":
             try:
                 self.sink = RerunSink(cfg, site.role, site.n, site.columns, out_dir / "run.rrd",
-                                      eps=getattr(site, "eps", None))
+                                      eps=site.cfg.controller.eps)
                 self.messages.extend(self.sink.messages)
             except Exception as exc:  # noqa: BLE001 - monitoring must never stop a run
                 self.messages.append(f"rerun monitoring disabled: {type(exc).__name__}: {exc}")
@@ -238,9 +238,7 @@ class Monitor(threading.Thread):
 
     def run(self) -> None:
         if self.priority > 0:
-            from hapbridge.bridge.runtime.rt_loop import setup_realtime
-
-            setup_realtime(self.priority)
+            setup_thread(self.priority)
         period = self.cfg.batch_ms * 1e-3
         ping_every_ns = int(1e9 / self.cfg.ping_hz)
         next_ping = 0
@@ -249,9 +247,10 @@ class Monitor(threading.Thread):
             if now >= next_ping:
                 self.site.ping(now)
                 next_ping = now + ping_every_ns
-                cs = self.site.clock_sync
-                if self.site.offset_valid and cs is not None:
-                    self.offset_history.append((now, self.site.offset_ns, int(getattr(cs, "uncertainty_ns", 0) or 0)))
+                rx = self.site.receiver
+                cs = rx.clock_sync
+                if rx.offset_valid and cs is not None:
+                    self.offset_history.append((now, rx.offset_ns, int(cs.uncertainty_ns or 0)))
             self.drain()
 
     def drain(self) -> None:
@@ -295,8 +294,11 @@ def save_records(path: Path, site, records: np.ndarray, offset_history, extra: d
 
     Arrays: ``data`` (steps x columns), ``columns`` (names), ``offset`` (rows of
     t_ns, offset_ns = remote - local, uncertainty_ns), scalars ``role``,
-    ``dt_s``, ``n_ports``, ``session``, ``t0_ns``.
+    ``dt_s``, ``n_ports``, ``session``, ``t0_ns``, ``records_format``
+    (:data:`~hapbridge.bridge.runtime.recorder.RECORDS_FORMAT`).
     """
+    from hapbridge.bridge.runtime.recorder import RECORDS_FORMAT
+
     off = np.array(offset_history, dtype=np.int64).reshape(-1, 3)
     np.savez_compressed(
         path, data=records, columns=np.array(site.columns), offset=off, role=np.array(site.role),
@@ -304,4 +306,5 @@ def save_records(path: Path, site, records: np.ndarray, offset_history, extra: d
         t0_ns=np.array(site.t0_ns or 0, dtype=np.int64),
         final_offset_ns=np.array(extra.get("offset_ns", 0), dtype=np.int64),
         offset_valid=np.array(bool(extra.get("offset_valid", False))),
+        records_format=np.array(RECORDS_FORMAT),
     )

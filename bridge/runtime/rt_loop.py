@@ -1,17 +1,16 @@
-"""The fixed-rate servo loop: absolute deadlines, a hybrid wait, overrun counting.
+"""The fixed-rate servo loop: absolute deadlines, the one deadline wait, overrun counting.
 
-Each period the loop calls ``step(now_ns, k)`` and then waits for the next
+Each period the loop calls ``step(now_ns, late_ns)`` and then waits for the next
 absolute deadline ``t0 + (k + 1) * period`` (never ``now + period``, so errors do
-not accumulate). The wait sleeps until ``spin`` before the deadline and spins the
-rest (platform.md: sleep alone is ~90 us late at the median and up to 15 ms at the
-tail; the hybrid wait is ~0.1 us / 4-120 us / ~2 ms). A step that starts more than
-one period after its deadline is an *overrun*; the missed deadlines are skipped
-(re-anchored), not run in a burst.
+not accumulate) with :func:`hapbridge.realtime.wait_until_ns` (sleep until
+``spin`` before the deadline, then poll the clock). A step that starts more
+than one period after its deadline is an *overrun*; the missed deadlines are
+skipped (re-anchored), not run in a burst.
 
 The loop itself never logs, prints or touches the network; it records each
 step's lateness in a preallocated ring, and everything else is the step
-function's business. :func:`setup_realtime` asks for SCHED_FIFO and CPU
-affinity where permitted and says plainly when not.
+function's business. Real-time scheduling for the loop thread is
+:func:`hapbridge.realtime.setup_thread`.
 
 Time is injectable: with a :class:`~hapbridge.sim_devices.clock.FakeClock` and
 its ``sleep_until`` as the wait, the loop logic is tested without sleeping.
@@ -19,9 +18,6 @@ its ``sleep_until`` as the wait, the loop logic is tested without sleeping.
 
 from __future__ import annotations
 
-import ctypes
-import gc
-import os
 import threading
 import time
 from collections.abc import Callable
@@ -29,19 +25,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from hapbridge.realtime import wait_until_ns
+
 StepFn = Callable[[int, int], None]
-"""``step(now_ns, k)``: one control step at loop time ``now_ns`` (step index ``k``)."""
+"""``step(now_ns, late_ns)``: one control step at loop time ``now_ns``, started
+``late_ns`` after its deadline."""
 
 _RING = 1 << 20  # lateness samples kept for the percentiles (~17 min at 1 kHz)
-
-
-def hybrid_wait(deadline_ns: int, spin_ns: int, clock: Callable[[], int] = time.perf_counter_ns) -> None:
-    """Sleep until ``spin_ns`` before ``deadline_ns``, then busy-wait to it."""
-    remaining = deadline_ns - clock() - spin_ns
-    if remaining > 0:
-        time.sleep(remaining * 1e-9)
-    while clock() < deadline_ns:
-        pass
 
 
 @dataclass
@@ -101,7 +91,8 @@ class RtLoop:
         self.step = step
         self.clock = clock
         self.spin_ns = int(spin_ns)
-        self.wait = wait if wait is not None else (lambda d: hybrid_wait(d, self.spin_ns, self.clock))
+        self.wait = wait if wait is not None else (
+            lambda d: wait_until_ns(d, self.spin_ns, self.clock, yield_gil=False))
         self.max_steps = max_steps
         self.stop_event = stop if stop is not None else threading.Event()
         self.lateness_ns = np.zeros(_RING, dtype=np.int64)
@@ -134,7 +125,7 @@ class RtLoop:
                 self.skipped += int(missed)
                 deadline += missed * period  # re-anchor: skip, never burst
             self.late_ns = late
-            step(now, k)
+            step(now, late)
             k += 1
             self.steps = k
             deadline += period
@@ -149,50 +140,3 @@ class RtLoop:
         else:
             pe = {"p50": None, "p99": None, "max": None}
         return LoopStats(1e9 / self.period_ns, self.steps, self.overruns, self.skipped, pe)
-
-
-def setup_realtime(priority: int = 0, cpu: int = -1) -> list[str]:
-    """Ask for real-time scheduling for the calling thread; never fail.
-
-    Parameters
-    ----------
-    priority : int
-        SCHED_FIFO priority 1..99; 0 leaves the scheduler alone. Under
-        SCHED_FIFO use the hybrid wait (a spinning FIFO thread is throttled for
-        ~50 ms each second, platform.md).
-    cpu : int
-        Pin the thread to this CPU; -1 leaves affinity alone.
-
-    Returns
-    -------
-    list of str
-        One message per request saying what was done or why not.
-    """
-    messages = []
-    try:  # halve the sleep error (platform.md); Linux only
-        libc = ctypes.CDLL(None, use_errno=True)
-        if libc.prctl(29, 1, 0, 0, 0) == 0:  # PR_SET_TIMERSLACK = 29
-            messages.append("timer slack set to 1 ns")
-    except (OSError, AttributeError):
-        pass
-    if priority > 0:
-        try:
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
-            messages.append(f"SCHED_FIFO priority {priority}")
-        except (PermissionError, OSError, AttributeError) as exc:
-            messages.append(f"SCHED_FIFO priority {priority} not permitted ({exc}); running with the normal scheduler "
-                            "(run as root or grant CAP_SYS_NICE / an rtprio limit)")
-    if cpu >= 0:
-        try:
-            os.sched_setaffinity(0, {cpu})
-            messages.append(f"pinned to CPU {cpu}")
-        except (OSError, AttributeError, ValueError) as exc:
-            messages.append(f"CPU affinity {cpu} not applied ({exc})")
-    return messages
-
-
-def freeze_gc() -> None:
-    """Collect once and move every object made during set-up out of the collector's
-    sight (``gc.freeze``), so the loop meets only short generation-0 pauses."""
-    gc.collect()
-    gc.freeze()

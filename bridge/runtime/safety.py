@@ -1,7 +1,7 @@
 """The safety supervisor of one site: force clamps, the remote-sample watchdog,
-device-input faults, e-stop, and the ramps between them.
+device-input faults, the delay-rate policy, e-stop, and the ramps between them.
 
-Safe state (issue 3): remote signals are treated as absent. The supervisor does
+Safe state: remote signals are treated as absent. The supervisor does
 not replace the controller; it scales the *remote inputs* of every port by a
 gain ``g`` that ramps linearly between 1 (normal) and 0 (safe) over ``ramp_ns``:
 
@@ -29,8 +29,9 @@ import numpy as np
 
 from hapbridge.drivers.base import clamp_force
 
-EVENT_KINDS = ("watchdog_trip", "watchdog_recover", "device_fault", "device_recover", "remote_invalid",
-               "nonfinite_input", "delay_rate", "estop", "peer_left", "start")
+DELAY_RATE_ACTIONS = ("warn", "refuse", "safe")
+"""What a site does when the measured delay rate exceeds the observers' bound ``eps``:
+an event only, stop the run, or the safe state while it lasts."""
 
 
 class Ramp:
@@ -80,6 +81,11 @@ class SafetySupervisor:
         Ramp time of every transition.
     recover_samples : int
         Consecutive good device readings that end a device fault.
+    eps : float
+        The observers' delay-rate bound (``eps >= |dT/dt|``, (3.39)/(3.40)).
+    on_delay_rate : {"warn", "refuse", "safe"}
+        The policy when a measured ``|dT/dt|`` exceeds ``eps``
+        (:data:`DELAY_RATE_ACTIONS`); ``refuse`` sets :attr:`stop_reason`.
     max_events : int
         Events kept (the count goes on beyond it).
 
@@ -91,8 +97,10 @@ class SafetySupervisor:
     the timeout.
     """
 
-    def __init__(self, n_ports: int, watchdog_ns: int, ramp_ns: int, recover_samples: int = 50,
-                 max_events: int = 10000) -> None:
+    def __init__(self, n_ports: int, watchdog_ns: int, ramp_ns: int, recover_samples: int = 50, *,
+                 eps: float = 1.0, on_delay_rate: str = "warn", max_events: int = 10000) -> None:
+        if on_delay_rate not in DELAY_RATE_ACTIONS:
+            raise ValueError(f"on_delay_rate {on_delay_rate!r} must be one of {DELAY_RATE_ACTIONS}")
         self.watchdog_ns = int(watchdog_ns)
         self.ramp_ns = int(ramp_ns)
         self.recover_samples = int(recover_samples)
@@ -105,7 +113,11 @@ class SafetySupervisor:
         self.ever_connected = False
         self.estopped = False
         self.peer_left = False  # the remote site sent BYE: its silence is not a fault
-        self.forced_safe = False  # e.g. delay rate above eps with on_delay_rate = "safe"
+        self.eps = float(eps)
+        self.on_delay_rate = on_delay_rate
+        self.rate_exceeded = False
+        self.forced_safe = False  # delay rate above eps with on_delay_rate = "safe"
+        self.stop_reason: str | None = None  # set when a rule refuses to go on (the daemon stops)
         self.watchdog_trips = 0
         self.device_faults = 0
         self.nonfinite_inputs = 0
@@ -139,6 +151,21 @@ class SafetySupervisor:
         if nonfinite:
             self.nonfinite_inputs += 1
         self.event(now_ns, "nonfinite_input" if nonfinite else "remote_invalid", detail)
+
+    def delay_rate(self, now_ns: int, rate: float) -> None:
+        """A new estimate of the delay rate ``dT/dt``: apply the ``on_delay_rate`` policy."""
+        if abs(rate) > self.eps:
+            if not self.rate_exceeded:
+                self.rate_exceeded = True
+                self.event(now_ns, "delay_rate", f"|dT/dt| = {abs(rate):.3g} > eps = {self.eps} ({self.on_delay_rate})")
+                if self.on_delay_rate == "safe":
+                    self.forced_safe = True
+                elif self.on_delay_rate == "refuse":
+                    self.stop_reason = "delay rate above eps (on_delay_rate = refuse)"
+        elif self.rate_exceeded:
+            self.rate_exceeded = False
+            if self.on_delay_rate == "safe":
+                self.forced_safe = False
 
     def update(self, now_ns: int) -> float:
         """Run the watchdog for this period and return the remote gain ``g`` in [0, 1]."""

@@ -47,7 +47,7 @@ from typing import Any
 
 import numpy as np
 
-from hapbridge.drivers.base import DeviceSpec, HapticDevice, Sample, Status, monotonic_ns
+from hapbridge.drivers.base import DeviceSpec, HapticDevice, Sample, Status
 from hapbridge.errors import (
     ConfigError,
     DeviceDisconnectedError,
@@ -60,7 +60,7 @@ from hapbridge.errors import (
 )
 from hapbridge.drivers.falcon import kinematics as K
 from hapbridge.drivers.falcon import protocol as P
-from hapbridge.realtime import set_thread_fifo, set_thread_timer_slack, wait_until_ns
+from hapbridge.realtime import request_fifo, set_timer_slack, wait_until_ns
 
 FALCON_SPEC = DeviceSpec(
     model="Novint Falcon", manufacturer="Novint Technologies", sensed_dof=3, actuated_dof=3,
@@ -416,9 +416,9 @@ class FalconDevice(HapticDevice):
         with 1 ns timer slack and polls the last ``pacing_spin_s`` with
         ``time.sleep(0)`` (:mod:`.timing`).
         """
-        set_thread_timer_slack(1)
+        set_timer_slack(1)
         if self.realtime_priority > 0:
-            self.io_thread_scheduler = set_thread_fifo(self.realtime_priority)
+            self.io_thread_scheduler = str(request_fifo(self.realtime_priority))
         t = self._transport
         assembler = P.PacketAssembler()
         period_ns = int(round(self.period_s * 1e9))

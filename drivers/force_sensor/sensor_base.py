@@ -17,7 +17,7 @@ Rules of :meth:`read` (never a silent zero force):
 - the transport failed (port closed, USB gone, bus error):
   :class:`DeviceDisconnectedError`, on this and every later call;
 - a channel saturated (status bit, or ``|counts| >= saturation_counts``):
-  :class:`DeviceDataError`; the ADC reports a fault: :class:`DeviceFaultError`;
+  :class:`DeviceSaturatedError` (a :class:`DeviceDataError`); the ADC reports a fault: :class:`DeviceFaultError`;
 - no new frame since the previous ``read()`` but within ``stale_ms``: the
   newest value with :attr:`Status.STALE` set.
 
@@ -37,16 +37,21 @@ from typing import Any, ClassVar
 import numpy as np
 
 from hapbridge.drivers.base import Clock, DeviceSpec, DeviceState, HapticDevice, Sample, Status, monotonic_ns
+from hapbridge.drivers.force_sensor.calibration import (
+    Calibration,
+    ChannelLowPass,
+    default_calibration,
+    load_calibration,
+)
 from hapbridge.errors import (
     ConfigError,
-    DeviceDataError,
     DeviceDisconnectedError,
     DeviceError,
     DeviceFaultError,
+    DeviceSaturatedError,
     DeviceStateError,
     DeviceTimeoutError,
 )
-from hapbridge.drivers.force_sensor.calibration import Calibration, ChannelLowPass, default_calibration, load_calibration
 
 STATUS_SATURATED = 0x01
 STATUS_ADC_FAULT = 0x02
@@ -370,7 +375,7 @@ class StreamingForceSensor(HapticDevice):
                                        f"{np.flatnonzero(st & STATUS_ADC_FAULT).tolist()}")
             if (st & STATUS_SATURATED).any():
                 sat = np.flatnonzero(st & STATUS_SATURATED).tolist()
-                raise DeviceDataError(f"{self.type_name}: channel(s) {sat} saturated (counts "
+                raise DeviceSaturatedError(f"{self.type_name}: channel(s) {sat} saturated (counts "
                                       f"{self._raw[sat].tolist()}); the load is beyond the ADC range")
             force = self._cal.force_n(self._chan_f)
             fresh = self._new_frames != self._frames_at_read

@@ -11,7 +11,7 @@ import threading
 import time
 import tty
 
-from hapbridge.realtime import set_thread_fifo, set_thread_timer_slack, wait_until_ns
+from hapbridge.realtime import request_fifo, set_timer_slack, wait_until_ns
 from hapbridge.sim_devices.falcon.wire import REPLY_SPIN_S, FalconWire
 
 # --- pty front end ---------------------------------------------------------------------------
@@ -69,9 +69,9 @@ class PtyFalcon:
         self._thread.start()
 
     def _serve(self) -> None:
-        set_thread_timer_slack(1)
+        set_timer_slack(1)
         if self.realtime_priority > 0:
-            self.scheduler = set_thread_fifo(self.realtime_priority)
+            self.scheduler = str(request_fifo(self.realtime_priority))
         last_baud = -1.0
         while not self._stop.is_set():
             try:

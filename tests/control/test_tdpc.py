@@ -137,12 +137,12 @@ def test_check_weights_unequal_b_and_shapes():
         tdpc.check_weights([[0.5, 0.5]], [[0.5], [0.5]], [2.5, 2.5], [2.5, 2.5])
 
 
-def _random_channel_run(rng, n_m, n_s, mode, vectorised, steps=400, delay_steps=7):
+def _random_channel_run(rng, n_m, n_s, mode, steps=400, delay_steps=7):
     av = rng.uniform(0, 1, (n_s, n_m))
     af = rng.uniform(0, 1, (n_m, n_s))
     av /= np.sqrt(n_m * (av ** 2).sum(axis=0, keepdims=True))  # column sums -> per-port value 1
     af /= np.sqrt(n_s * (af ** 2).sum(axis=0, keepdims=True))
-    ch = tdpc.Channel(av, af, 2.5, 2.5, eps=0.0, mode=mode, vectorised=vectorised)
+    ch = tdpc.Channel(av, af, 2.5, 2.5, eps=0.0, mode=mode)
     vm_hist = rng.normal(0, 0.3, (steps, n_m))
     xs = rng.normal(0, 0.05, (steps, n_s))
     vs = rng.normal(0, 0.3, (steps, n_s))
@@ -161,15 +161,38 @@ def _random_channel_run(rng, n_m, n_s, mode, vectorised, steps=400, delay_steps=
 
 
 @pytest.mark.parametrize("n_m,n_s", [(1, 1), (2, 3), (4, 2)])
-def test_scalar_and_vectorised_paths_agree(n_m, n_s):
+def test_channel_is_its_ports_fed_with_the_weighted_sums(n_m, n_s):
+    """One copy of the law: the channel's outputs are the ports' own, exactly, and
+    the ports' observers are the formulas (3.39), (3.40)."""
     for mode in tdpc.MODES:
-        e1, m1, s1, c1 = _random_channel_run(np.random.default_rng(3), n_m, n_s, mode, False)
-        e2, m2, s2, c2 = _random_channel_run(np.random.default_rng(3), n_m, n_s, mode, True)
-        np.testing.assert_allclose(m1, m2, rtol=1e-10, atol=1e-10)
-        np.testing.assert_allclose(s1, s2, rtol=1e-10, atol=1e-10)
-        np.testing.assert_allclose(e1, e2, rtol=1e-9, atol=1e-12)
-        np.testing.assert_allclose(c1.dissipated_s_j, c2.dissipated_s_j, rtol=1e-9, atol=1e-15)
-        assert list(c1.active_s) == list(c2.active_s)
+        rng = np.random.default_rng(3)
+        e, fm_hist, fs_hist, ch = _random_channel_run(rng, n_m, n_s, mode, steps=300, delay_steps=5)
+        rng = np.random.default_rng(3)
+        av = rng.uniform(0, 1, (n_s, n_m))
+        af = rng.uniform(0, 1, (n_m, n_s))
+        av /= np.sqrt(n_m * (av ** 2).sum(axis=0, keepdims=True))
+        af /= np.sqrt(n_s * (af ** 2).sum(axis=0, keepdims=True))
+        vm_hist = rng.normal(0, 0.3, (300, n_m))
+        xs = rng.normal(0, 0.05, (300, n_s))
+        vs = rng.normal(0, 0.3, (300, n_s))
+        masters = [tdpc.MasterPort(2.5, 0.0, mode) for _ in range(n_m)]
+        slaves = [tdpc.SlavePort(2.5, 0.0, mode) for _ in range(n_s)]
+        fs_own = np.zeros((300, n_s))
+        for k in range(300):
+            fd = fs_own[k - 5] if k >= 5 else np.zeros(n_s)
+            vd = vm_hist[k - 5] if k >= 5 else np.zeros(n_m)
+            for i, port in enumerate(masters):
+                f_mc = tdpc.weighted_sum(list(af[i]), list(fd))
+                assert port.step(vm_hist[k, i], f_mc, 0.001) == fm_hist[k, i]
+                assert port.p_obs == pytest.approx(tdpc.master_observer(vm_hist[k, i], f_mc, 2.5), rel=1e-9, abs=1e-12)
+            for j, port in enumerate(slaves):
+                v_sc = tdpc.weighted_sum(list(av[j]), list(vd))
+                fs_own[k, j] = port.step(v_sc, xs[k, j], vs[k, j], 0.001)
+                # observed with the applied force (switching) or the tentative one (conventional, none)
+                f_obs = port.f_s if mode == "switching" else port.f_tent
+                assert port.p_obs == pytest.approx(tdpc.slave_observer(v_sc, f_obs, 2.5), rel=1e-9, abs=1e-12)
+        np.testing.assert_array_equal(fs_own, fs_hist)
+        assert [p.dissipated_j for p in slaves] == list(ch.dissipated_s_j)
 
 
 @pytest.mark.parametrize("n_m,n_s", [(1, 1), (2, 2), (3, 2), (4, 4)])
@@ -177,9 +200,9 @@ def test_channel_energy_nonnegative_for_arbitrary_port_signals(n_m, n_s):
     # Any master velocities and slave states (not even a physical plant): with
     # an integer-sample constant delay and per-port weights, E >= 0 exactly in
     # discrete time (telescoping stored-energy sum). Without PCs it goes negative.
-    e, _, _, _ = _random_channel_run(np.random.default_rng(n_m * 10 + n_s), n_m, n_s, "switching", None, steps=1500)
+    e, _, _, _ = _random_channel_run(np.random.default_rng(n_m * 10 + n_s), n_m, n_s, "switching", steps=1500)
     assert e.min() >= -1e-12
-    e0, _, _, _ = _random_channel_run(np.random.default_rng(n_m * 10 + n_s), n_m, n_s, "none", None, steps=1500)
+    e0, _, _, _ = _random_channel_run(np.random.default_rng(n_m * 10 + n_s), n_m, n_s, "none", steps=1500)
     assert e0.min() < -1e-3
 
 
@@ -194,14 +217,13 @@ def test_master_feels_damping_when_returned_force_is_small(v_m, f_mc, b):
         assert mp.active == (lhs < rhs)
 
 
-@pytest.mark.parametrize("vectorised", [False, True])
-def test_per_pair_delayed_inputs_match_shared_delay(vectorised):
+def test_per_pair_delayed_inputs_match_shared_delay():
     rng = np.random.default_rng(7)
     n_m, n_s = 2, 3
     av = [[0.3, 0.3], [0.4, 0.4], [0.5, 0.5]]
     af = [[0.3, 0.3, 0.4], [0.4, 0.5, 0.5]]
-    a = tdpc.Channel(av, af, eps=1.0, vectorised=vectorised)
-    b = tdpc.Channel(av, af, eps=1.0, vectorised=vectorised)
+    a = tdpc.Channel(av, af, eps=1.0)
+    b = tdpc.Channel(av, af, eps=1.0)
     for _ in range(50):
         vm, fd, xs, vs, vd = (rng.normal(size=n) for n in (n_m, n_s, n_s, n_s, n_m))
         fa = a.step(list(vm), list(fd), list(xs), list(vs), list(vd), 0.001)
@@ -209,7 +231,7 @@ def test_per_pair_delayed_inputs_match_shared_delay(vectorised):
         np.testing.assert_allclose(np.concatenate(fa), np.concatenate(fb), rtol=1e-12)
     assert a.energy_j == pytest.approx(b.energy_j, rel=1e-12)
     # a per-pair matrix really is per pair: slave 1 sees master 2 zeroed
-    c = tdpc.Channel([[0.5, 0.5]], [[1.0], [1.0]], mode="none", vectorised=vectorised)
+    c = tdpc.Channel([[0.5, 0.5]], [[1.0], [1.0]], mode="none")
     c.step([0.0, 0.0], [[0.0], [0.0]], [0.0], [0.0], [[1.0, 0.0]], 0.001)
     assert c.v_sc[0] == pytest.approx(0.5)
 

@@ -320,7 +320,7 @@ def test_recorded_signals_equal_a_plain_step_by_step_replay(controller):
                            friction_ns_per_m=list(sc.friction_m) + list(sc.friction_s),
                            x0_m=list(sc.x0_m) + list(sc.x0_s), horizon_steps=steps)
     ch = tdpc.Channel(sc.alpha_v, sc.alpha_f, sc.b_m, sc.b_s, eps=sc.eps, mode=sim_tdpc.CONTROLLERS[controller],
-                      p_n_per_m=sc.kp, d_ns_per_m=sc.kd, vectorised=False)
+                      p_n_per_m=sc.kp, d_ns_per_m=sc.kd)
     fi, fw = delay_lookup_indices(t, sc.delay_fwd.values(t), dt)
     bi, bw = delay_lookup_indices(t, sc.delay_bwd.values(t), dt)
     keys = ("f_mc", "f_pc", "p_obs_m", "active_m", "f_s", "v_sc", "v_pc", "x_cmd", "p_obs_s", "active_s")

@@ -14,7 +14,8 @@ from pathlib import Path
 
 from hapbridge.bridge.config import make_delay_profile, parse_site_config
 from hapbridge.bridge.launch import CONFIG_DIR
-from hapbridge.bridge.runtime.site import Outbox, Site
+from hapbridge.bridge.runtime.sender import Outbox
+from hapbridge.bridge.runtime.site import Site
 from hapbridge.drivers import registry
 from hapbridge.sim_devices.clock import FakeClock
 
@@ -38,7 +39,7 @@ def make_site(data: dict, clock: FakeClock, *, devices=None, clock_sync=None) ->
 
 
 class Wire:
-    """One direction: frames from ``src.outbox`` reach ``dst.on_frame`` ``delay_ns`` later."""
+    """One direction: frames from ``src.outbox`` reach ``dst.receiver.on_frame`` ``delay_ns`` later."""
 
     def __init__(self, src: Site, dst: Site, clock: FakeClock, delay_ns: int = 200_000, *, loss=0.0,
                  duplicate=0.0, reorder=0.0, seed=1) -> None:
@@ -87,7 +88,7 @@ class Wire:
         now = self.clock()
         while self.in_flight and self.in_flight[0][0] <= now:
             t, d = self.in_flight.popleft()
-            self.dst.on_frame(d, t)
+            self.dst.receiver.on_frame(d, t)
 
 
 class Pair:

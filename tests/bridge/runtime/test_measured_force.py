@@ -10,7 +10,7 @@ import pytest
 from hapbridge.analysis.audit import audit
 from hapbridge.bridge.config import MonitorConfig
 from hapbridge.bridge.runtime.monitor import Monitor, save_records
-from hapbridge.bridge.runtime.site import FSENS_MISSING, FSENS_NONE, FSENS_VALID
+from hapbridge.bridge.runtime.device_io import FSENS_MISSING, FSENS_NONE, FSENS_VALID
 from hapbridge.drivers.base import DeviceSpec, HapticDevice, Sample
 from hapbridge.errors import DeviceDisconnectedError
 from hapbridge.drivers.force_sensor.attach import SensorizedDevice
@@ -85,11 +85,11 @@ def test_measured_wall_force_is_recorded_per_port_and_masters_have_none():
     ds, cs = p.records("slave")
     dm, cm = p.records("master")
     for i in range(2):
-        assert np.all(ds[:, cs[f"fsens{i}"]] == FSENS_VALID)
-        f = ds[:, cs[f"fmeas{i}"]]
-        np.testing.assert_allclose(f, _wall_force(ds[:, cs[f"x{i}"]], ds[:, cs[f"v{i}"]]), rtol=1e-12, atol=1e-12)
+        assert np.all(ds[:, cs[f"fsens[{i}]"]] == FSENS_VALID)
+        f = ds[:, cs[f"fmeas_n[{i}]"]]
+        np.testing.assert_allclose(f, _wall_force(ds[:, cs[f"pos_m[{i}]"]], ds[:, cs[f"vel_m_s[{i}]"]]), rtol=1e-12, atol=1e-12)
         assert f.max() > 0.5  # real contact, so the comparison above is not 0 == 0
-        assert np.all(dm[:, cm[f"fsens{i}"]] == FSENS_NONE) and np.all(dm[:, cm[f"fmeas{i}"]] == 0.0)
+        assert np.all(dm[:, cm[f"fsens[{i}]"]] == FSENS_NONE) and np.all(dm[:, cm[f"fmeas_n[{i}]"]] == 0.0)
     assert p.slave.sup.sensor_missing == 0 and p.slave.sup.summary()["sensor_missing"] == 0
 
 
@@ -106,17 +106,17 @@ def test_sensor_missing_is_flagged_and_counted_never_a_zero_force():
     cells[0].unplugged = False
     p.step(500)
     ds, cs = p.records("slave")
-    fs0, f0 = ds[:, cs["fsens0"]], ds[:, cs["fmeas0"]]
+    fs0, f0 = ds[:, cs["fsens[0]"]], ds[:, cs["fmeas_n[0]"]]
     missing = fs0 == FSENS_MISSING
     assert missing.sum() == 200 and np.all(missing[2000:2200]) and not missing[:2000].any() and not missing[2200:].any()
     assert np.all(f0[missing] == 0.0)  # the placeholder, flagged invalid
     valid = fs0 == FSENS_VALID
     assert valid.sum() == ds.shape[0] - 200
-    x0, v0 = ds[:, cs["x0"]], ds[:, cs["v0"]]
+    x0, v0 = ds[:, cs["pos_m[0]"]], ds[:, cs["vel_m_s[0]"]]
     np.testing.assert_allclose(f0[valid], _wall_force(x0, v0)[valid], rtol=1e-12, atol=1e-12)
     assert f0[valid].max() > 0.5
-    assert np.all(ds[:, cs["fsens1"]] == FSENS_VALID)
-    assert np.isfinite(ds[:, [cs["fmeas0"], cs["fsens0"], cs["fmeas1"], cs["fsens1"]]]).all()
+    assert np.all(ds[:, cs["fsens[1]"]] == FSENS_VALID)
+    assert np.isfinite(ds[:, [cs["fmeas_n[0]"], cs["fsens[0]"], cs["fmeas_n[1]"], cs["fsens[1]"]]]).all()
     sup = p.slave.sup
     summ = sup.summary()
     assert summ["sensor_missing"] == 200 and summ["sensor_missing_per_port"] == [200, 0]
@@ -124,7 +124,7 @@ def test_sensor_missing_is_flagged_and_counted_never_a_zero_force():
     assert len(ev) == 1 and "port 0" in ev[0]["detail"]
     # monitoring only: the port kept running (no device fault, the channel went on)
     assert sup.device_faults == 0 and not sup.faulted[0]
-    assert np.isfinite(ds[2000:2200, cs["port0"]]).all()
+    assert np.isfinite(ds[2000:2200, cs["f_s_n[0]"]]).all()
 
 
 def test_audit_reports_measured_force_and_reads_old_records_without_the_columns(tmp_path):
@@ -136,7 +136,7 @@ def test_audit_reports_measured_force_and_reads_old_records_without_the_columns(
     res, _, _ = audit(tmp_path / "master", tmp_path / "slave")
     slave_ports = [q for q in res["ports"] if q["site"] == "slave"]
     ds, cs = p.records("slave")
-    assert slave_ports[0]["measured_force_max_abs_n"] == pytest.approx(np.abs(ds[:, cs["fmeas0"]]).max())
+    assert slave_ports[0]["measured_force_max_abs_n"] == pytest.approx(np.abs(ds[:, cs["fmeas_n[0]"]]).max())
     assert slave_ports[0]["sensor_valid_steps"] == ds.shape[0] and slave_ports[0]["sensor_missing_steps"] == 0
     assert all(q["measured_force_max_abs_n"] is None for q in res["ports"] if q["site"] == "master")
 
@@ -188,9 +188,9 @@ def test_monitor_plots_contact_force_only_where_valid_and_the_delay_rate(tmp_pat
             n_rows[str(c.entity_path)] = n_rows.get(str(c.entity_path), 0) + c.num_rows
     col = {c: k for k, c in enumerate(site.columns)}
     # the gap is a gap: 300 fewer contact-force points on port 0 than steps, none missing on port 1
-    assert n_rows["/slave/port0/contact_force_n"] == 1500 - 300
-    assert n_rows["/slave/port1/contact_force_n"] == 1500
-    assert n_rows["/slave/port0/force_sensor"] == 1500
+    assert n_rows["/slave/port0/fmeas_n"] == 1500 - 300
+    assert n_rows["/slave/port1/fmeas_n"] == 1500
+    assert n_rows["/slave/port0/fsens"] == 1500
     rate_rows = int(np.isfinite(rows[:, col["delay_rate"]]).sum())
     assert rate_rows > 1000 and n_rows["/slave/delay_rate/abs_dT_dt"] == rate_rows
     assert "/slave/delay_rate/eps" in n_rows

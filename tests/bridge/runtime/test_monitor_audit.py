@@ -90,7 +90,7 @@ def test_monitor_writes_an_rrd_with_every_series(tmp_path):
     assert rows.shape[0] >= 1200 and site.recorder.dropped_rows == 0
     chunks = rerun.chunk.RrdReader(str(tmp_path / "run.rrd")).stream().to_chunks()
     paths = {str(c.entity_path) for c in chunks}
-    for want in ("/master/port0/position_m", "/master/port1/po_w", "/master/channel/energy_local_j",
+    for want in ("/master/port0/pos_m", "/master/port1/pobs_w", "/master/channel/energy_local_j",
                  "/master/delay/total_ms", "/master/loop/late_us", "/master/safety/remote_gain"):
         assert want in paths, sorted(paths)
 
@@ -179,8 +179,8 @@ def test_connect_mode_streams_to_a_real_grpc_server(tmp_path):
         assert mon.sink is not None, mon.messages
         rows = _step_with_monitor(p, site, mon)
         assert rows.shape[0] >= 1200 and mon.errors == 0 and mon.sink is not None
-        want = {"/master/port0/position_m", "/master/port1/po_w", "/master/channel/energy_local_j",
-                "/master/port0/force_sensor"}
+        want = {"/master/port0/pos_m", "/master/port1/pobs_w", "/master/channel/energy_local_j",
+                "/master/port0/fsens"}
         got: set[str] = set()
         while time.monotonic() < deadline:
             try:
@@ -208,7 +208,7 @@ def test_spawn_without_a_display_says_so_and_keeps_the_file(tmp_path, monkeypatc
     mon = Monitor(site, MonitorConfig(rerun="spawn", port=_free_port(), batch_ms=50.0), tmp_path)
     assert any("needs a display" in m and "run.rrd" in m for m in mon.messages), mon.messages
     _step_with_monitor(p, site, mon, steps=600)
-    assert "/master/port0/position_m" in _entities(tmp_path / "run.rrd")
+    assert "/master/port0/pos_m" in _entities(tmp_path / "run.rrd")
 
 
 def test_spawn_without_the_viewer_binary_says_so(tmp_path, monkeypatch):

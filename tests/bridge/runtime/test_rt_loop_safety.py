@@ -7,7 +7,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from hapbridge.bridge.runtime.rt_loop import RtLoop, setup_realtime
+from hapbridge.bridge.runtime.rt_loop import RtLoop
 from hapbridge.bridge.runtime.safety import Ramp, SafetySupervisor, limit_for
 from hapbridge.sim_devices.clock import FakeClock
 
@@ -17,9 +17,9 @@ P = 1_000_000
 def _loop(clock, work_ns, n):
     starts = []
 
-    def step(now, k):
+    def step(now, late):
+        clock.advance_ns(work_ns(len(starts)))
         starts.append(now)
-        clock.advance_ns(work_ns(k))
 
     loop = RtLoop(P, step, clock=clock, wait=clock.sleep_until, max_steps=n)
     return loop, starts
@@ -59,20 +59,16 @@ def test_a_step_late_by_less_than_a_period_is_not_an_overrun():
 
 def test_stop_event_ends_the_loop():
     clock = FakeClock(0)
-    box = {}
+    box = {"k": 0}
 
-    def step(now, k):
-        if k == 4:
+    def step(now, late):
+        if box["k"] == 4:
             box["loop"].stop()
+        box["k"] += 1
 
     loop = RtLoop(P, step, clock=clock, wait=clock.sleep_until)
     box["loop"] = loop
     assert loop.run().steps == 5
-
-
-def test_setup_realtime_never_raises_and_explains():
-    msgs = setup_realtime(priority=0, cpu=-1)
-    assert isinstance(msgs, list)
 
 
 @settings(max_examples=60, deadline=None)

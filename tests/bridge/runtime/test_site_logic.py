@@ -27,7 +27,7 @@ def test_samples_flow_both_ways_and_total_delay_is_network_plus_emulated():
     p.step(1500)
     for role in ("master", "slave"):
         site = p.master if role == "master" else p.slave
-        assert site.seq_in.accepted > 1400
+        assert site.receiver.seq.accepted > 1400
         d = site.delay_summary()
         # network 2 ms exactly (wire), emulated 30 ms, release quantised to the 1 ms loop
         assert d["network"]["p50"] == pytest.approx(2.0, abs=1e-6)
@@ -36,7 +36,7 @@ def test_samples_flow_both_ways_and_total_delay_is_network_plus_emulated():
         assert d["total"]["max"] <= 33.0 + 1e-6
     # the slaves moved toward the wall following the masters
     data, c = p.records("slave")
-    assert np.nanmax(data[:, c["x0"]]) > 0.005
+    assert np.nanmax(data[:, c["pos_m[0]"]]) > 0.005
 
 
 def test_switching_tdpc_keeps_the_summed_channel_energy_nonnegative_with_delay():
@@ -44,7 +44,7 @@ def test_switching_tdpc_keeps_the_summed_channel_energy_nonnegative_with_delay()
     p.step(4000)  # 4 s: masters push the slaves into the wall (contact)
     dm, cm = p.records("master")
     ds, cs = p.records("slave")
-    assert np.nanmax(ds[:, cs["x0"]]) > 0.01  # in contact with the wall at 0.01 m
+    assert np.nanmax(ds[:, cs["pos_m[0]"]]) > 0.01  # in contact with the wall at 0.01 m
     energy = dm[:, cm["energy_j"]] + ds[:, cs["energy_j"]]  # same fake clock: aligned rows
     assert energy.min() >= -1e-9
     assert energy[-1] > 0
@@ -79,16 +79,16 @@ def test_watchdog_trips_within_one_period_and_ramps_remote_force_to_zero():
     assert last_fresh + wd < trip <= last_fresh + wd + p.period_ns
     dm, c = p.records("master")
     t = dm[:, c["t_ns"]]
-    f_mc = dm[:, c["in0"]]
-    g = dm[:, c["g"]]
+    f_mc = dm[:, c["f_mc_n[0]"]]
+    g = dm[:, c["remote_gain"]]
     # ramped, never stepped: the gain changes by at most period/ramp per step
     assert np.abs(np.diff(g)).max() <= p.period_ns / sup.ramp_ns + 1e-12
     # remote force reaches zero within watchdog + ramp + one period of the last fresh sample
     after = t >= last_fresh + wd + sup.ramp_ns + p.period_ns
     assert after.any() and np.all(f_mc[after] == 0.0)
     # and the master still feels local damping (PC active whenever it moves)
-    moving = after & (np.abs(dm[:, c["v0"]]) > 1e-4)
-    assert np.all(dm[moving, c["active0"]] == 1.0)
+    moving = after & (np.abs(dm[:, c["vel_m_s[0]"]]) > 1e-4)
+    assert np.all(dm[moving, c["pc_active[0]"]] == 1.0)
     # recovery with a ramp-in when samples return
     p.s2m.cut = False
     p.step(300)
@@ -159,9 +159,9 @@ def test_nan_from_a_device_gives_safe_state_and_event_and_never_a_command():
     dm, c = p.records("master")
     t = dm[:, c["t_ns"]]
     bad = (t >= t_bad) & (t < t_bad + 50 * MS)
-    assert np.all(dm[bad, c["out0"]] == 0.0)
+    assert np.all(dm[bad, c["v_sent_m_s[0]"]] == 0.0)
     # the faulted port's command ramps down, never steps
-    cmd = dm[:, c["dgain0"]]
+    cmd = dm[:, c["dev_gain[0]"]]
     assert np.abs(np.diff(cmd)).max() <= p.period_ns / sup.ramp_ns + 1e-12
 
 
@@ -175,7 +175,7 @@ def test_loss_duplication_reordering_counters_and_bounded_forces():
     p.step(100)
     for wire, site in ((p.s2m, p.master), (p.m2s, p.slave)):
         inj = wire.injected
-        seq = site.seq_in
+        seq = site.receiver.seq
         assert inj["lost"] > 50 and inj["duplicated"] > 30 and inj["reordered"] > 30
         assert seq.lost == inj["lost"]
         assert seq.duplicates == inj["duplicated"]
@@ -184,8 +184,8 @@ def test_loss_duplication_reordering_counters_and_bounded_forces():
     ds, cs = p.records("slave")
     for d, c in ((dm, cm), (ds, cs)):
         for i in range(2):
-            assert np.all(np.isfinite(d[:, c[f"cmd{i}"]]))
-            assert np.abs(d[:, c[f"cmd{i}"]]).max() <= 10.0
+            assert np.all(np.isfinite(d[:, c[f"cmd_n[{i}]"]]))
+            assert np.abs(d[:, c[f"cmd_n[{i}]"]]).max() <= 10.0
     energy = dm[:, cm["energy_j"]] + ds[:, cs["energy_j"]]
     assert energy.min() >= -1e-9
 
@@ -196,11 +196,11 @@ def test_out_of_range_remote_value_is_refused_with_an_event():
     from hapbridge.bridge.net import protocol
 
     bad = protocol.encode(protocol.Frame(protocol.MsgType.SAMPLES, p.slave.cfg.session, 1, 0, 10**6, p.clock(), (5000.0, 0.0)))
-    p.master.on_frame(bad, p.clock())
+    p.master.receiver.on_frame(bad, p.clock())
     p.step(5)
     assert p.master.sup.remote_invalid == 1
     assert any(e[1] == "remote_invalid" for e in p.master.sup.events)
-    assert max(abs(x) for x in p.master.remote) < 1000.0
+    assert max(abs(x) for x in p.master.receiver.values) < 1000.0
 
 
 @pytest.mark.parametrize("action", ["warn", "safe", "refuse"])
@@ -215,10 +215,10 @@ def test_measured_delay_rate_above_eps_is_acted_on(action):
     p = Pair(m, s, net_delay_ns=MS)
     p.step(1500)
     sl = p.slave
-    assert 0.3 < sl.rate.abs_max < 0.7  # measured from the samples, block-averaged
+    assert 0.3 < sl.receiver.rate.abs_max < 0.7  # measured from the samples, block-averaged
     events = [e for e in sl.sup.events if e[1] == "delay_rate"]
     assert events and "eps = 0.2" in events[0][2]
-    assert sl.refuse == (action == "refuse")
+    assert (sl.sup.stop_reason is not None) == (action == "refuse")
     data, c = p.records("slave")
     after = data[:, c["t_ns"]] > events[0][0]
     safe_after = (data[after, c["safe"]] == 1.0).sum()
@@ -250,7 +250,7 @@ def test_stalls_and_bursts_keep_the_channel_passive():
     # align the slave's integral to the master's steps (zero-order hold, as the audit does)
     idx = np.searchsorted(ds[:, cs["t_ns"]], dm[:, cm["t_ns"]], side="right") - 1
     energy = dm[:, cm["energy_j"]] + ds[idx, cs["energy_j"]]
-    assert dm.shape[0] < 4400 and np.nanmax(ds[:, cs["x0"]]) > 0.01
+    assert dm.shape[0] < 4400 and np.nanmax(ds[:, cs["pos_m[0]"]]) > 0.01
     assert energy.min() >= -1e-9, energy.min()
 
 
@@ -273,9 +273,9 @@ def test_channel_on_a_chosen_axis_of_3dof_devices_and_other_axes_held():
     for site in (p.master, p.slave):
         for dev, cfg in zip(site.devices, site.cfg.devices):
             others = [a for a in range(3) if a != cfg.axis]
-            start = site.hold_x[cfg.port]
+            start = np.array(site.io[cfg.port].hold_x)
             assert np.abs(dev.x[others] - start[others]).max() < 2e-3  # held near where they started
     ds, cs = p.records("slave")
     # channel position = sign * z: the slaves moved toward -z while the masters moved +y
-    assert np.nanmax(ds[:, cs["x0"]]) > 0.005
+    assert np.nanmax(ds[:, cs["pos_m[0]"]]) > 0.005
     assert min(dev.x[2] for dev in p.slave.devices) < -0.004

@@ -104,7 +104,7 @@ def _trip_checks(out, watchdog_ms, ramp_ms=20.0):
     trip = [e for e in st["safety"]["events"] if e["kind"] == "watchdog_trip"][0]
     data, c = _records(out / "master")
     t = data[:, c["t_ns"]]
-    fresh_t = t[(data[:, c["fresh"]] > 0) & (t < trip["t_ns"])]
+    fresh_t = t[(data[:, c["fresh_samples"]] > 0) & (t < trip["t_ns"])]
     last_fresh = fresh_t.max()
     i_trip = int(np.searchsorted(t, trip["t_ns"]))
     late_ms = data[i_trip, c["late_us"]] * 1e-3
@@ -117,12 +117,12 @@ def _trip_checks(out, watchdog_ms, ramp_ms=20.0):
     window = (t >= trip["t_ns"] + (ramp_ms + PERIOD_MS) * 1e6) & (t < end)
     assert window.sum() > 5  # steps in the safe window (few when the machine is loaded)
     for i in range(2):
-        assert np.all(data[window, c[f"in{i}"]] == 0.0)
+        assert np.all(data[window, c[f"f_mc_n[{i}]"]] == 0.0)
     # ramped, never stepped
-    g = data[:, c["g"]]
+    g = data[:, c["remote_gain"]]
     assert np.all(np.abs(np.diff(g)) <= np.diff(t) * 1e-6 / ramp_ms + 1e-9)
     for i in range(2):
-        assert np.all(np.isfinite(data[:, c[f"cmd{i}"]]))
+        assert np.all(np.isfinite(data[:, c[f"cmd_n[{i}]"]]))
     return st, recover
 
 
@@ -147,7 +147,7 @@ def test_slave_frozen_then_resumed_trips_and_recovers(tmp_path):
     data, c = _records(out / "master")
     t = data[:, c["t_ns"]]
     after = t > recover[0]
-    assert data[after, c["g"]].max() == 1.0  # back to full remote force after the ramp-in
+    assert data[after, c["remote_gain"]].max() == 1.0  # back to full remote force after the ramp-in
 
 
 def test_slave_killed_mid_contact_master_goes_safe_and_stops_cleanly_on_sigterm(tmp_path):
@@ -176,7 +176,7 @@ def test_slave_killed_mid_contact_master_goes_safe_and_stops_cleanly_on_sigterm(
     data, c = _records(out / "master")
     trip = [e for e in st["safety"]["events"] if e["kind"] == "watchdog_trip"][0]["t_ns"]
     before = data[:, c["t_ns"]] < trip - 100e6
-    assert data[before, c["in0"]].max() > 0.1  # N (the wall force weighted 0.5 + 0.5)
+    assert data[before, c["f_mc_n[0]"]].max() > 0.1  # N (the wall force weighted 0.5 + 0.5)
     assert "Traceback" not in master.log_text()
 
 
@@ -203,7 +203,7 @@ def test_loss_duplication_reordering_on_the_link(tmp_path):
     for role in ("master", "slave"):
         data, c = _records(out / role)
         for i in range(2):
-            cmd = data[:, c[f"cmd{i}"]]
+            cmd = data[:, c[f"cmd_n[{i}]"]]
             assert np.all(np.isfinite(cmd)) and np.abs(cmd).max() <= 10.0
     a, _, _ = audit(out / "master", out / "slave")
     assert a["passive"], a["channel_energy_min_j"]

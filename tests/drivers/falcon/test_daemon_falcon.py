@@ -46,7 +46,7 @@ def test_slave_site_runs_a_falcon_on_the_pty_double(two_sites, firmware_file, fi
     assert not np.any(wire.plant.commands) and wire.leds == 0
 
     cols, data = two_sites.records("slave")
-    x = data[:, cols.index("x0")]
+    x = data[:, cols.index("pos_m[0]")]
     assert data.shape[0] > 0.2 * DURATION_S * 1000
     assert np.isfinite(x).all()
     # the master's operator steps +x; the slave Falcon follows it that way

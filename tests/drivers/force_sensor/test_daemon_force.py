@@ -68,8 +68,8 @@ def test_slave_site_with_a_sensorized_point_mass_on_the_pty_daq(tmp_path, two_si
     assert fault_t > 0.15
     before = data[t_s < fault_t - 0.05]
     assert before.shape[0] > 100
-    assert np.isfinite(before[:, cols.index("x0")]).all()
+    assert np.isfinite(before[:, cols.index("pos_m[0]")]).all()
     # ...and the load cell's force (0.5 + 0.2 sin t N, noise 5 counts) reached the records as valid readings
-    assert (before[:, cols.index("fsens0")] == 1).all()
-    f = before[:, cols.index("fmeas0")]
+    assert (before[:, cols.index("fsens[0]")] == 1).all()
+    f = before[:, cols.index("fmeas_n[0]")]
     assert 0.25 < f.min() and f.max() < 0.75, (f.min(), f.max())

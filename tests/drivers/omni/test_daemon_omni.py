@@ -40,7 +40,7 @@ def test_master_site_runs_on_the_omni_stub(stub_path, tmp_path, two_sites):
     two_sites.finish()
 
     cols, data = two_sites.records("master")
-    x_all = data[:, cols.index("x0")]
+    x_all = data[:, cols.index("pos_m[0]")]
     assert data.shape[0] > 100  # ~1500 steps; a loaded machine skips deadlines, so only a loose bound
     # A step whose read raised is recorded as NaN (a servo thread starved on a
     # loaded machine is a stall); most steps must carry readings.

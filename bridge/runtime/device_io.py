@@ -1,0 +1,214 @@
+"""One local device on its channel port: what a site reads from it and writes to it.
+
+A :class:`DeviceIO` reads the device's sample and keeps the channel-axis
+position and velocity (sign applied), the measured contact force where a
+sensor is attached, and whether the reading may be used; it writes the
+channel-axis command, holding the device's other axes with a local
+spring-damper at their first reading, scaled by the port's fault ramp and
+clamped to ``min(config limit, device spec)``. No device is special-cased by
+name: everything comes from its spec and its config entry.
+
+Faults are classified by exception type (:mod:`hapbridge.errors`):
+:class:`~hapbridge.errors.DeviceNonFiniteError` counts as a non-finite input,
+every other :class:`~hapbridge.errors.DeviceError` as a device fault; a
+reading beyond ``max_position_m`` / ``max_velocity_m_s`` is out of range. A
+faulted port's command ramps from its last good command to zero and the bad
+reading is never used.
+
+Measured contact force: where a device's samples carry ``force_n`` (a force
+sensor attached: type ``sensorized``, or a double with ``force_sensor =
+true``), its channel-axis component (sign applied) is kept with a validity
+flag (:data:`FSENS_VALID`); it is monitoring only, never fed to the channel. A
+sample flagged :attr:`~hapbridge.drivers.base.Status.SENSOR_MISSING` (or with
+no or a non-finite force although the device has a sensor) is *missing*
+(:data:`FSENS_MISSING`, value 0.0 that must not be read as a force), counted
+by the supervisor and logged as an event when it starts, never a zero force.
+"""
+
+from __future__ import annotations
+
+import math
+
+from hapbridge.bridge.config import DeviceConfig
+from hapbridge.bridge.runtime.safety import SafetySupervisor, limit_for
+from hapbridge.drivers.base import HapticDevice, Status
+from hapbridge.errors import DeviceError, DeviceNonFiniteError, HapbridgeError
+
+FSENS_VALID = 1.0
+FSENS_NONE = 0.0
+FSENS_MISSING = -1.0
+"""Values of the ``fsens`` record column: a valid reading, no sensor, sensor attached but missing."""
+
+_SENSOR_MISSING = int(Status.SENSOR_MISSING)
+NAN = math.nan
+
+
+class DeviceIO:
+    """Read and write one device on channel port ``index`` (see the module docstring).
+
+    Parameters
+    ----------
+    index : int
+        The port.
+    cfg : DeviceConfig
+    dev : HapticDevice
+        Built (opened and activated by the daemon before the loop starts).
+    sup : SafetySupervisor
+    max_position_m, max_velocity_m_s : float
+        Readings beyond these are out of range.
+
+    Attributes (after :meth:`read`)
+    -------------------------------
+    ok : bool
+        The reading may be used this period.
+    x_m, v_m_s : float
+        Channel-axis position and velocity (sign applied; NaN when unread).
+    fmeas_n, fsens : float
+        Measured contact force on the channel axis and its flag.
+    applied_n : float
+        After :meth:`write`: the channel-axis force actually applied (sign applied).
+    """
+
+    def __init__(self, index: int, cfg: DeviceConfig, dev: HapticDevice, sup: SafetySupervisor, *,
+                 max_position_m: float, max_velocity_m_s: float) -> None:
+        spec = dev.spec
+        if spec.actuated_dof <= cfg.axis or spec.sensed_dof <= cfg.axis:
+            raise HapbridgeError(f"devices[{index}] ({cfg.name}, type {cfg.type}): axis {cfg.axis} is not both sensed "
+                                 f"and actuated (sensed_dof {spec.sensed_dof}, actuated_dof {spec.actuated_dof})")
+        self.index = index
+        self.dev = dev
+        self.sup = sup
+        self.axis = cfg.axis
+        self.sign = cfg.sign
+        self.limit_n = limit_for(cfg.max_force_n, spec.max_force_n)
+        self.k_hold = cfg.hold_stiffness_n_per_m
+        self.b_hold = cfg.hold_damping_ns_per_m
+        self.max_x = max_position_m
+        self.max_v = max_velocity_m_s
+        self.has_sensor = bool(spec.has_force_sensor)
+        self.dof = spec.actuated_dof
+        self.hold_x: list[float] | None = None
+        self.started = False
+        self.ok = False
+        self.x_m = self.v_m_s = NAN
+        self.fmeas_n, self.fsens = 0.0, FSENS_NONE
+        self.pos: list[float] = []
+        self.vel: list[float] = []
+        self.last_cmd = [0.0] * self.dof
+        self.u = [0.0] * self.dof
+        self.cmd: list[float] = self.last_cmd
+        self.dev_gain = 1.0
+        self.applied_n = 0.0
+
+    # --- phase 1: read --------------------------------------------------------------
+
+    def read(self, now_ns: int) -> bool:
+        """Read the device; returns True when the port (re)starts this period and its
+        controller must be re-based on the reading (first reading, end of a fault)."""
+        sup, i = self.sup, self.index
+        self.x_m = self.v_m_s = NAN
+        self.ok = False
+        self.fmeas_n, self.fsens = 0.0, FSENS_NONE
+        try:
+            smp = self.dev.read()
+            pos = smp.position_m.tolist()
+            vel = smp.velocity_m_s.tolist()
+            x = self.sign * pos[self.axis]
+            v = self.sign * vel[self.axis]
+            self.x_m, self.v_m_s = x, v
+            self.pos, self.vel = pos, vel
+            if self.has_sensor:
+                self._measured_force(smp, now_ns)
+            if abs(x) <= self.max_x and abs(v) <= self.max_v:
+                self.ok = True
+            else:
+                sup.device_bad(i, now_ns, f"reading out of range (x = {x:.4g} m, v = {v:.4g} m/s)",
+                               nonfinite=not (math.isfinite(x) and math.isfinite(v)))
+        except DeviceError as exc:
+            sup.device_bad(i, now_ns, f"{type(exc).__name__}: {exc}", nonfinite=isinstance(exc, DeviceNonFiniteError))
+        restart = False
+        if self.ok:
+            restart = sup.device_good(i, now_ns)
+            if not self.started:
+                self.started = True
+                self.hold_x = list(self.pos)
+                restart = True
+        self.dev_gain = sup.device_gain(i, now_ns)
+        return restart
+
+    @property
+    def usable(self) -> bool:
+        """The reading is good and the port is not faulted: its law may run."""
+        return self.ok and not self.sup.faulted[self.index]
+
+    def _measured_force(self, smp, now_ns: int) -> None:
+        f = smp.force_n
+        axis = self.axis
+        # constant reasons: nothing is formatted on the loop thread
+        if int(smp.status) & _SENSOR_MISSING:
+            detail = "sample flagged SENSOR_MISSING"
+        elif f is None:
+            detail = "no force in the sample"
+        elif axis >= f.shape[0]:
+            detail = "the force has no component on the channel axis"
+        else:
+            fa = float(f[axis])
+            if math.isfinite(fa):
+                self.sup.sensor_ok(self.index)
+                self.fmeas_n, self.fsens = self.sign * fa, FSENS_VALID
+                return
+            detail = "non-finite force reading"
+        self.sup.sensor_missing_sample(self.index, now_ns, detail)
+        self.fmeas_n, self.fsens = 0.0, FSENS_MISSING
+
+    # --- phase 2 (the command of this period) --------------------------------------------
+
+    def set_command(self, u_axis_n: float) -> None:
+        """The channel-axis command of a usable port; the other axes are held."""
+        u = self.u
+        axis, hx, pos, vel = self.axis, self.hold_x, self.pos, self.vel
+        kh, bh = self.k_hold, self.b_hold
+        for a in range(self.dof):
+            u[a] = self.sign * u_axis_n if a == axis else kh * (hx[a] - pos[a]) - bh * vel[a]
+        g = self.dev_gain
+        if g < 1.0:
+            for a in range(self.dof):
+                u[a] *= g
+        norm = math.sqrt(sum(x * x for x in u)) if self.dof > 1 else abs(u[0])
+        lim = self.limit_n
+        if norm > lim:
+            self.sup.force_clamps += 1
+            s = lim / norm if lim > 0.0 else 0.0
+            for a in range(self.dof):
+                u[a] *= s
+        self.cmd = u
+
+    def set_faulted(self) -> None:
+        """A faulted port: ramp the last good command toward zero."""
+        g = self.dev_gain
+        self.cmd = [c * g for c in self.last_cmd]
+
+    # --- phase 3: write ---------------------------------------------------------------
+
+    def write(self, now_ns: int) -> None:
+        """Command this period's force (when the device is active)."""
+        self.applied_n = 0.0
+        dev = self.dev
+        try:
+            if dev.is_active:
+                res = dev.command_force(self.cmd)
+                if res.clamped:
+                    self.sup.force_clamps += 1
+                applied = res.applied_n.tolist()
+                self.last_cmd = applied
+                self.applied_n = applied[self.axis] * self.sign
+        except DeviceError as exc:
+            self.sup.device_bad(self.index, now_ns, f"command failed: {type(exc).__name__}: {exc}", nonfinite=False)
+
+    def zero(self) -> None:
+        """Command zero force if active (e-stop, shutdown); never raises."""
+        try:
+            if self.dev.is_active:
+                self.dev.command_force([0.0] * self.dof)
+        except DeviceError:
+            pass

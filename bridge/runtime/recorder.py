@@ -1,0 +1,110 @@
+"""Per-step records of a site: the column names, and preallocated chunks moved
+from the loop thread to the monitor thread.
+
+The loop fills one reused row (a Python list) and copies it into the current
+chunk; a full chunk is queued for the monitor, which returns it to the free
+pool once consumed. With no free chunk the loop drops rows (counted in
+``dropped_rows``) instead of allocating.
+
+Column names carry their unit and never change unit with the site's role:
+site columns (:data:`SITE_COLUMNS`) first, then per port ``name[i]`` with the
+device columns (:data:`DEVICE_COLUMNS`) and the channel half's own columns
+(e.g. ``f_mc_n[0]`` on a master site, ``v_sc_m_s[0]`` on a slave site). Ports
+are numbered from 0 everywhere.
+"""
+
+from __future__ import annotations
+
+import threading
+from collections import deque
+from collections.abc import Sequence
+
+import numpy as np
+
+RECORDS_FORMAT = 2
+"""Version of the record layout (1: the unit-less ``in{i}``/``out{i}`` columns of the first daemon)."""
+
+CHUNK_STEPS = 500
+"""Steps per record chunk (0.5 s at 1 kHz)."""
+
+SITE_COLUMNS = ("t_ns", "late_us", "remote_gain", "fresh_samples", "delay_net_ms", "delay_emul_ms",
+                "delay_total_ms", "safe", "power_w", "energy_j", "delay_rate")
+"""Per step: local monotonic clock (ns), loop lateness (us), the supervisor's remote
+gain ``g`` (0..1), samples released this step, delays of the newest released sample
+(ms; NaN when none), safe state (0/1), local channel power (W) and its integral (J),
+the latest measured ``|dT/dt|`` of the total delay (dimensionless; NaN before the first
+estimate)."""
+
+DEVICE_COLUMNS = ("pos_m", "vel_m_s", "cmd_n", "dev_gain", "fmeas_n", "fsens")
+"""Per port: channel-axis position (m) and velocity (m/s), actuator command on the channel
+axis after gains and clamp (N), the port's fault-ramp gain (0..1), measured contact force
+(N, 0.0 unless ``fsens`` is 1) and the force-sensor flag (1 valid, 0 none, -1 missing)."""
+
+
+def port_column(name: str, i: int) -> str:
+    """``name[i]``: the column of port ``i``."""
+    return f"{name}[{i}]"
+
+
+def record_columns(n_ports: int, channel_columns: Sequence[str]) -> list[str]:
+    """All columns of a site with ``n_ports`` ports and its channel half's per-port columns."""
+    cols = list(SITE_COLUMNS)
+    for i in range(n_ports):
+        cols += [port_column(c, i) for c in DEVICE_COLUMNS]
+        cols += [port_column(c, i) for c in channel_columns]
+    return cols
+
+
+class Recorder:
+    """Preallocated record chunks moved between the loop and the monitor thread.
+
+    Parameters
+    ----------
+    columns : sequence of str
+    pool : int
+        Chunks in the pool (the monitor may fall this far behind).
+    chunk_steps : int
+    """
+
+    def __init__(self, columns: Sequence[str], pool: int = 16, chunk_steps: int = CHUNK_STEPS) -> None:
+        self.columns = list(columns)
+        self.chunk_steps = chunk_steps
+        self.free: deque = deque(np.zeros((chunk_steps, len(columns))) for _ in range(pool))
+        self.full: deque = deque()
+        self.current: np.ndarray | None = self.free.popleft()
+        self.row = 0
+        self.dropped_rows = 0
+        self.lock = threading.Lock()
+
+    def write(self, values) -> None:
+        """Append one row (a sequence of ``len(columns)`` floats)."""
+        cur = self.current
+        if cur is None:
+            if self.free:
+                cur = self.current = self.free.popleft()
+                self.row = 0
+            else:
+                self.dropped_rows += 1
+                return
+        cur[self.row] = values
+        self.row += 1
+        if self.row == self.chunk_steps:
+            self.full.append((cur, self.row))
+            self.current = None
+            self.row = 0
+
+    def flush_partial(self) -> None:
+        """Queue the partly filled chunk (after the loop has stopped)."""
+        if self.current is not None and self.row:
+            self.full.append((self.current, self.row))
+            self.current = None
+            self.row = 0
+
+    def take(self) -> list[np.ndarray]:
+        """Monitor side: copies of the filled chunks; the chunks go back to the pool."""
+        out = []
+        while self.full:
+            chunk, n = self.full.popleft()
+            out.append(chunk[:n].copy())
+            self.free.append(chunk)
+        return out
