@@ -124,6 +124,12 @@ class Table:
                 check_number(self.key(name), x)
         return np.array(v, dtype=float)
 
+    def refuse_old(self, name: str, use: str) -> None:
+        """Refuse an old spelling of a key (or table) by name, saying what replaced it."""
+        if name in self.data:
+            self.used.add(name)
+            raise ConfigError(self.key(name), self.data[name], f"is no longer read; use {use}")
+
     def reject_unknown(self) -> None:
         unknown = sorted(set(self.data) - self.used)
         if unknown:

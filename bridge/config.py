@@ -4,9 +4,9 @@ validated dataclasses.
 A site is one lab PC: the *master* site drives the masters (Phantom Omni, or
 point-mass doubles with operator models), the *slave* site the slaves (Novint
 Falcon with load cells, or doubles against a wall). Both sites run the same
-switching TDPC of ``/work/shared/spec/tdpc.md`` split across the network: the
-master site holds the master ports (3.39), (3.42), the slave site the slave
-ports (3.40), (3.43).
+switching TDPC of ``docs/tdpc.md`` split across the network: the master site
+holds the master ports (3.39), (3.42), the slave site the slave ports (3.40),
+(3.43).
 
 Example (master site)::
 
@@ -21,8 +21,9 @@ Example (master site)::
     mode = "switching"            # none | switching | conventional
     b_ns_per_m = 2.5
     eps = 1.0
-    alpha_v = [[0.5, 0.5], [0.5, 0.5]]   # n_s rows (slaves) x n_m columns (masters)
-    alpha_f = [[0.5, 0.5], [0.5, 0.5]]   # n_m rows (masters) x n_s columns (slaves)
+    alpha_v = [[1.0]]             # n_s rows (slaves) x n_m columns (masters)
+    alpha_f = [[1.0]]             # n_m rows (masters) x n_s columns (slaves)
+    weights_condition = "per-port"
 
     [[devices]]
     name = "omni-left"
@@ -38,10 +39,14 @@ Example (master site)::
 
     [delay.backward]              # emulated on top of the network's, at this receiver
     kind = "constant"
-    delay_s = 0.05
+    value_s = 0.05
 
 Every key is checked; a wrong one is a :class:`ConfigError` naming the key,
-the value and the rule (the CLI turns it into exit status 2).
+the value and the rule (the CLI turns it into exit status 2). Each default is
+stated once, in the dataclass field; the parsers read it from there. The
+``[controller]`` and ``[delay.*]`` tables use the same names as the scenario
+files of ``hapbridge sim``; old spellings are refused with a message naming
+the new key.
 
 Paths in device options: any key named ``file`` or ending in ``_file`` or
 ``_path``, at any depth of a device's ``options`` table (nested tables and
@@ -58,20 +63,22 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping
+import dataclasses
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from hapbridge.bridge.net.links import DEFAULT_LINK
+from hapbridge.bridge.runtime.safety import DELAY_RATE_ACTIONS
+from hapbridge.control.tdpc import MODES, WEIGHT_CONDITIONS, check_weights
 from hapbridge.errors import ConfigError
 from hapbridge.validate import Table, load_toml
 
 CONFIG_VERSION = 1
 ROLES = ("master", "slave")
-MODES = ("none", "switching", "conventional")
 RERUN_SINKS = ("off", "save", "spawn", "connect", "serve")
-DELAY_RATE_ACTIONS = ("warn", "refuse", "safe")
 LINK_TLS_FILES = ("root_ca", "cert", "key")
 """Keys of ``[link.tls]`` that are paths (relative to the config file's folder)."""
 
@@ -134,8 +141,9 @@ class ControllerConfig:
         Force weights (3.31).
     p_n_per_m, d_ns_per_m : float
         Slave controller gains (slave site only; table 3.1: 370 N/m, 2.5 Ns/m).
-    accept_aggregate : bool
-        Accept weights meeting only the thesis' aggregate condition (3.36).
+    weights_condition : {"per-port", "aggregate"}
+        The weighting condition the weights must meet: each port's own (default)
+        or the thesis' aggregate (3.36), accepted with a warning.
     """
 
     mode: str
@@ -146,7 +154,7 @@ class ControllerConfig:
     alpha_f: np.ndarray
     p_n_per_m: float = 370.0
     d_ns_per_m: float = 2.5
-    accept_aggregate: bool = False
+    weights_condition: str = "per-port"
 
     @property
     def n_masters(self) -> int:
@@ -339,7 +347,7 @@ def parse_site_config(data: Mapping[str, Any], *, source: Path | None = None,
         d = overrides["duration_s"]
         if not (isinstance(d, (int, float)) and math.isfinite(d) and d >= 0):
             raise ConfigError("--duration", d, "must be a finite number >= 0")
-        loop = LoopConfig(loop.rate_hz, loop.spin_us, loop.priority, loop.cpu, float(d), loop.wait_peer_s)
+        loop = dataclasses.replace(loop, duration_s=float(d))
 
     dev_list = root.raw("devices", required=True)
     if not isinstance(dev_list, list) or not dev_list:
@@ -358,7 +366,7 @@ def parse_site_config(data: Mapping[str, Any], *, source: Path | None = None,
     link = root.raw("link", required=True)
     if not isinstance(link, Mapping):
         raise ConfigError("link", link, "must be a table (see hapbridge.bridge.net.links)")
-    link = {"kind": "zenoh", **link}  # the links' default kind
+    link = {"kind": DEFAULT_LINK, **link}
     if isinstance(link.get("tls"), Mapping):
         tls = dict(link["tls"])
         for k in LINK_TLS_FILES:
@@ -421,23 +429,28 @@ def make_delay_profile(table: Mapping[str, Any], *, key: str):
 
 
 def _parse_loop(t: Table) -> LoopConfig:
-    rate = t.number("rate_hz", 1000.0, positive=True, le=20000.0)
-    spin = t.number("spin_us", 200.0, nonneg=True)
+    d = LoopConfig
+    rate = t.number("rate_hz", d.rate_hz, positive=True, le=20000.0)
+    spin = t.number("spin_us", d.spin_us, nonneg=True)
     if spin * 1e-6 >= 1.0 / rate:
         raise ConfigError(t.key("spin_us"), spin, f"must be shorter than one period ({1e6 / rate:.0f} us)")
-    prio = t.integer("priority", 0, minimum=0, maximum=99)
-    cpu = t.integer("cpu", -1, minimum=-1)
-    dur = t.number("duration_s", 0.0, nonneg=True)
-    wait = t.number("wait_peer_s", 10.0, nonneg=True)
+    prio = t.integer("priority", d.priority, minimum=0, maximum=99)
+    cpu = t.integer("cpu", d.cpu, minimum=-1)
+    dur = t.number("duration_s", d.duration_s, nonneg=True)
+    wait = t.number("wait_peer_s", d.wait_peer_s, nonneg=True)
     t.reject_unknown()
     return LoopConfig(rate, spin, prio, cpu, dur, wait)
 
 
 def _parse_controller(t: Table, role: str, n_local: int) -> ControllerConfig:
+    d = ControllerConfig
     mode = t.string("mode", "switching", choices=MODES)
+    t.refuse_old("accept_aggregate", f'{t.path}.weights_condition = "aggregate"')
+    t.refuse_old("delay_rate_bound", f"{t.path}.eps")
     eps = t.number("eps", 1.0, nonneg=True)
     if eps >= 2.0:
-        raise ConfigError(t.key("eps"), eps, "must be < 2: with eps >= 2 both observers are negative for any signal and the PCs never switch off (tdpc.md)")
+        raise ConfigError(t.key("eps"), eps, "must be < 2: with eps >= 2 both observers are negative for any signal "
+                          "and the PCs never switch off (docs/tdpc.md)")
     av = t.raw("alpha_v", required=True)
     af = t.raw("alpha_f", required=True)
     if not (isinstance(av, list) and av and isinstance(av[0], list) and av[0]):
@@ -445,52 +458,50 @@ def _parse_controller(t: Table, role: str, n_local: int) -> ControllerConfig:
     n_s, n_m = len(av), len(av[0])
     alpha_v = t.matrix("alpha_v", n_s, n_m, what="n_s rows (slaves) x n_m columns (masters)")
     alpha_f = t.matrix("alpha_f", n_m, n_s, what="n_m rows (masters) x n_s columns (slaves), the transpose shape of alpha_v")
+    for name, a in (("alpha_v", alpha_v), ("alpha_f", alpha_f)):
+        if (a < 0).any():
+            raise ConfigError(t.key(name), a.tolist(), "weights must be >= 0")
     n_expected = n_m if role == "master" else n_s
     if n_local != n_expected:
-        raise ConfigError("devices", n_local, f"a {role} site with alpha_v of shape {n_s}x{n_m} needs {n_expected} devices (one per {role} port)")
+        raise ConfigError("devices", n_local, f"a {role} site with alpha_v of shape {n_s}x{n_m} needs {n_expected} "
+                                              f"devices (one per {role} port)")
     n_remote = n_s if role == "master" else n_m
     b = tuple(t.per_item("b_ns_per_m", n_local, 2.5, positive=True))
     b_remote = tuple(t.per_item("b_remote_ns_per_m", n_remote, list(b)[0] if len(set(b)) == 1 else 2.5, positive=True))
-    p = t.number("p_n_per_m", 370.0, nonneg=True)
-    d = t.number("d_ns_per_m", 2.5, nonneg=True)
-    accept_aggregate = t.boolean("accept_aggregate", False)
+    p = t.number("p_n_per_m", d.p_n_per_m, nonneg=True)
+    dd = t.number("d_ns_per_m", d.d_ns_per_m, nonneg=True)
+    condition = t.string("weights_condition", d.weights_condition, choices=WEIGHT_CONDITIONS)
     t.reject_unknown()
-    cfg = ControllerConfig(mode, b, b_remote, eps, alpha_v, alpha_f, p, d, accept_aggregate)
+    cfg = ControllerConfig(mode, b, b_remote, eps, alpha_v, alpha_f, p, dd, condition)
     check_controller_weights(cfg, role, key=t.path)
     return cfg
 
 
 def check_controller_weights(cfg: ControllerConfig, role: str, *, key: str = "controller") -> list[str]:
-    """Check the weights per port (tdpc.md); refuse failures unless ``accept_aggregate``.
+    """Check the weights per port (docs/tdpc.md) under ``cfg.weights_condition``.
 
-    Returns the warnings (empty when the per-port test passes).
+    Returns the warnings (empty when the per-port test passes); raises
+    :class:`ConfigError` naming ``<key>.alpha_f`` or ``<key>.alpha_v`` when refused.
     """
-    from hapbridge.control import tdpc
-
     b_m = cfg.b_ns_per_m if role == "master" else cfg.b_remote_ns_per_m
     b_s = cfg.b_remote_ns_per_m if role == "master" else cfg.b_ns_per_m
-    res = tdpc.check_weights(cfg.alpha_v, cfg.alpha_f, list(b_m), list(b_s))
-    if res.per_port_ok:
-        return []
-    if cfg.accept_aggregate and res.aggregate_ok:
-        return [f"weights meet only the aggregate condition (3.36), not the per-port one: {res.message}"]
-    raise ConfigError(f"{key}.alpha_f/alpha_v", {"alpha_v": cfg.alpha_v.tolist(), "alpha_f": cfg.alpha_f.tolist()},
-                      f"weights fail the per-port passivity condition: {res.message}"
-                      + ("" if cfg.accept_aggregate else " (accept_aggregate = true accepts the thesis' weaker condition)"))
+    warning = check_weights(cfg.alpha_v, cfg.alpha_f, list(b_m), list(b_s)).enforce(cfg.weights_condition, key=key)
+    return [warning] if warning else []
 
 
 def _parse_device(d: Any, i: int, base_dir: Path) -> DeviceConfig:
     t = Table(d, f"devices[{i}]")
+    d = DeviceConfig
     name = t.string("name", f"device{i}")
     type_name = t.string("type")
     port = t.integer("port", minimum=0)
-    axis = t.integer("axis", 0, minimum=0, maximum=2)
-    sign = t.number("sign", 1.0)
+    axis = t.integer("axis", d.axis, minimum=0, maximum=2)
+    sign = t.number("sign", d.sign)
     if sign not in (1.0, -1.0):
         raise ConfigError(t.key("sign"), sign, "must be 1 or -1")
-    max_force = t.number("max_force_n", 10.0, positive=True)
-    k_hold = t.number("hold_stiffness_n_per_m", 200.0, nonneg=True)
-    b_hold = t.number("hold_damping_ns_per_m", 2.0, nonneg=True)
+    max_force = t.number("max_force_n", d.max_force_n, positive=True)
+    k_hold = t.number("hold_stiffness_n_per_m", d.hold_stiffness_n_per_m, nonneg=True)
+    b_hold = t.number("hold_damping_ns_per_m", d.hold_damping_ns_per_m, nonneg=True)
     options = t.raw("options", {})
     if not isinstance(options, Mapping):
         raise ConfigError(t.key("options"), options, "must be a table")
@@ -532,28 +543,30 @@ def resolve_option_paths(options: Any, base_dir: Path) -> Any:
 
 
 def _parse_safety(t: Table) -> SafetyConfig:
+    d = SafetyConfig
     s = SafetyConfig(
-        watchdog_ms=t.number("watchdog_ms", 100.0, positive=True),
-        ramp_ms=t.number("ramp_ms", 20.0, positive=True),
-        max_velocity_m_s=t.number("max_velocity_m_s", 5.0, positive=True),
-        max_position_m=t.number("max_position_m", 1.0, positive=True),
-        max_remote_abs=t.number("max_remote_abs", 1000.0, positive=True),
-        recover_samples=t.integer("recover_samples", 50, minimum=1),
-        on_delay_rate=t.string("on_delay_rate", "warn", choices=DELAY_RATE_ACTIONS),
+        watchdog_ms=t.number("watchdog_ms", d.watchdog_ms, positive=True),
+        ramp_ms=t.number("ramp_ms", d.ramp_ms, positive=True),
+        max_velocity_m_s=t.number("max_velocity_m_s", d.max_velocity_m_s, positive=True),
+        max_position_m=t.number("max_position_m", d.max_position_m, positive=True),
+        max_remote_abs=t.number("max_remote_abs", d.max_remote_abs, positive=True),
+        recover_samples=t.integer("recover_samples", d.recover_samples, minimum=1),
+        on_delay_rate=t.string("on_delay_rate", d.on_delay_rate, choices=DELAY_RATE_ACTIONS),
     )
     t.reject_unknown()
     return s
 
 
 def _parse_monitor(t: Table) -> MonitorConfig:
+    d = MonitorConfig
     m = MonitorConfig(
-        rerun=t.string("rerun", "save", choices=RERUN_SINKS),
-        url=t.string("url", MonitorConfig.url),
-        bind=t.string("bind", "127.0.0.1"),
-        port=t.integer("port", 9876, minimum=1, maximum=65535),
-        batch_ms=t.number("batch_ms", 200.0, positive=True),
-        record=t.boolean("record", True),
-        ping_hz=t.number("ping_hz", 5.0, positive=True, le=100.0),
+        rerun=t.string("rerun", d.rerun, choices=RERUN_SINKS),
+        url=t.string("url", d.url),
+        bind=t.string("bind", d.bind),
+        port=t.integer("port", d.port, minimum=1, maximum=65535),
+        batch_ms=t.number("batch_ms", d.batch_ms, positive=True),
+        record=t.boolean("record", d.record),
+        ping_hz=t.number("ping_hz", d.ping_hz, positive=True, le=100.0),
     )
     t.reject_unknown()
     return m

@@ -28,10 +28,12 @@ from typing import Any
 import tomli_w
 
 from hapbridge.bridge.runtime.control_socket import request
+from hapbridge.bridge.net.links import DEFAULT_LINK
 from hapbridge.errors import ConfigError, HapbridgeError
 
 CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs"
-LINKS = ("tcp", "zenoh")
+LINKS = ("zenoh", "tcp")
+"""The links the demo can use; the first is :data:`~hapbridge.bridge.net.links.DEFAULT_LINK`."""
 
 
 def free_port(host: str = "127.0.0.1") -> int:
@@ -41,7 +43,7 @@ def free_port(host: str = "127.0.0.1") -> int:
         return s.getsockname()[1]
 
 
-def site_configs(out: Path, *, link: str = "tcp", delay_ms: float = 0.0, port: int | None = None,
+def site_configs(out: Path, *, link: str = DEFAULT_LINK, delay_ms: float = 0.0, port: int | None = None,
                  session: int | None = None, master_host: str = "127.0.0.1", rerun: str = "save",
                  watchdog_ms: float = 100.0, faults: dict | None = None, socket_dir: Path | None = None,
                  overrides: dict | None = None) -> tuple[Path, Path]:
@@ -50,7 +52,7 @@ def site_configs(out: Path, *, link: str = "tcp", delay_ms: float = 0.0, port: i
     Parameters
     ----------
     out : Path
-    link : {"tcp", "zenoh"}
+    link : {"zenoh", "tcp"}
     delay_ms : float
         Constant emulated delay added in each direction (ms).
     port : int, optional

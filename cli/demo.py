@@ -3,7 +3,7 @@
 Starts the master site and the slave site as two OS processes
 (:mod:`hapbridge.bridge.launch`) on loopback: two masters held by operator
 models (spring-damper hands following sines), two slaves against a wall,
-switching TDPC with all weights 0.5, over zenoh (default) or TCP, with an
+switching TDPC with all weights 0.5, over zenoh (the default link) or TCP, with an
 optional emulated delay in both directions. After the duration it stops both
 with ``hapbridge stop`` (their control sockets), runs the audit, and prints a
 short summary. Writes ``DIR/master/``, ``DIR/slave/`` (each ``stats.json``,
@@ -21,6 +21,7 @@ import json
 import time
 from pathlib import Path
 
+from hapbridge.bridge.net.links import DEFAULT_LINK
 from hapbridge.bridge.launch import LINKS, SiteProcess, control_socket_of, site_configs, wait_connected
 from hapbridge.errors import ConfigError, HapbridgeError
 
@@ -28,14 +29,14 @@ from hapbridge.errors import ConfigError, HapbridgeError
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", type=Path, required=True, help="output folder")
     p.add_argument("--duration", type=float, default=10.0, metavar="S", help="seconds of teleoperation (default 10)")
-    p.add_argument("--link", choices=LINKS, default="zenoh", help="link between the sites (default zenoh, as for a lab)")
+    p.add_argument("--link", choices=LINKS, default=DEFAULT_LINK, help=f"link between the sites (default {DEFAULT_LINK})")
     p.add_argument("--delay-ms", type=float, default=0.0, metavar="MS", help="emulated delay each way (default 0)")
     p.add_argument("--rerun", default="save", choices=("off", "save", "spawn", "connect", "serve"),
                    help="rerun sink of both sites (default save: run.rrd per site)")
 
 
 
-def main(out: Path, *, duration_s: float = 10.0, link: str = "tcp", delay_ms: float = 0.0,
+def main(out: Path, *, duration_s: float = 10.0, link: str = DEFAULT_LINK, delay_ms: float = 0.0,
          rerun: str = "save", quiet: bool = False, watchdog_ms: float = 100.0) -> dict:
     """Run the demo (see the module docstring) and return the audit result plus both stats."""
     if not (duration_s > 0 and duration_s <= 3600):

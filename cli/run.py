@@ -25,6 +25,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     cfg = load_site_config(args.config, overrides={"out_dir": str(args.out) if args.out else None,
                                                    "duration_s": args.duration})
-    if cfg.link.get("kind", "zenoh") == "zenoh":
+    if cfg.link["kind"] == "zenoh":
         logs.route_zenoh()
     return main(cfg, quiet=args.quiet)

@@ -63,6 +63,11 @@ from hapbridge.errors import ConfigError
 MODES = ("none", "switching", "conventional")
 """Passivity-controller modes of a port."""
 
+WEIGHT_CONDITIONS = ("per-port", "aggregate")
+"""Which weighting condition a channel's weights must meet: each port's own (the
+sufficient one, the default) or the thesis' sum over the ports (3.36), accepted only
+with a warning."""
+
 # --- formulas ------------------------------------------------------------------
 
 
@@ -360,7 +365,7 @@ class WeightCheck:
     aggregate_values : dict
         ``{"masters": (lhs, rhs), "slaves": (lhs, rhs)}`` of (3.36), lhs <= rhs.
     violations : list of (str, float)
-        Ports failing the per-port test, e.g. ``("slave 2", 1.02)``.
+        Ports failing the per-port test, numbered from 0, e.g. ``("slave 1", 1.02)``.
     message : str
     """
 
@@ -373,7 +378,7 @@ class WeightCheck:
     alpha_v: tuple = ()
     alpha_f: tuple = ()
 
-    def enforce(self, condition: str = "per-port") -> str | None:
+    def enforce(self, condition: str = "per-port", *, key: str = "controller") -> str | None:
         """Refuse or accept the weights under a condition.
 
         Parameters
@@ -382,6 +387,8 @@ class WeightCheck:
             ``"per-port"`` (default) refuses any per-port violation;
             ``"aggregate"`` accepts weights meeting the thesis' (3.36) and
             returns a warning when they fail the per-port test.
+        key : str
+            The table holding the weights, named in errors (``controller``).
 
         Returns
         -------
@@ -391,23 +398,22 @@ class WeightCheck:
         Raises
         ------
         ConfigError
-            Naming ``channel.alpha_f`` (a slave fails) or ``channel.alpha_v``
+            Naming ``<key>.alpha_f`` (a slave fails) or ``<key>.alpha_v``
             (a master fails), the matrix and the ports with their values.
         """
-        if condition not in ("per-port", "aggregate"):
-            raise ConfigError("channel.weights_condition", condition, "must be 'per-port' or 'aggregate'")
+        if condition not in WEIGHT_CONDITIONS:
+            raise ConfigError(f"{key}.weights_condition", condition, f"must be one of {list(WEIGHT_CONDITIONS)}")
         if self.per_port_ok:
             return None
         port, _ = self.violations[0]
-        key, value = (("channel.alpha_f", self.alpha_f) if port.startswith("slave")
-                      else ("channel.alpha_v", self.alpha_v))
+        name, value = (("alpha_f", self.alpha_f) if port.startswith("slave") else ("alpha_v", self.alpha_v))
         if condition == "per-port":
-            hint = (' (set channel.weights_condition = "aggregate" to accept the thesis condition (3.36) '
+            hint = (f' (set {key}.weights_condition = "aggregate" to accept the thesis condition (3.36) '
                     "with a warning)") if self.aggregate_ok else ""
-            raise ConfigError(key, [list(r) for r in value], self.message + hint)
+            raise ConfigError(f"{key}.{name}", [list(r) for r in value], self.message + hint)
         if not self.aggregate_ok:
-            raise ConfigError(key, [list(r) for r in value], self.message)
-        return "warning: " + self.message + "; running anyway (weights_condition = 'aggregate')"
+            raise ConfigError(f"{key}.{name}", [list(r) for r in value], self.message)
+        return self.message + "; running anyway (weights_condition = \"aggregate\")"
 
 
 def check_weights(alpha_v, alpha_f, b_masters, b_slaves, *, tol: float = 1e-9) -> WeightCheck:
@@ -450,8 +456,8 @@ def check_weights(alpha_v, alpha_f, b_masters, b_slaves, *, tol: float = 1e-9) -
     val_s = n_s * ((af ** 2) / bm[:, None]).sum(axis=0) * bs
     # master i: n_m * sum_j av[j, i]^2 * bm[i] / bs[j]
     val_m = n_m * ((av ** 2) / bs[:, None]).sum(axis=0) * bm
-    violations = [(f"master {i + 1}", float(v)) for i, v in enumerate(val_m) if v > 1.0 + tol]
-    violations += [(f"slave {j + 1}", float(v)) for j, v in enumerate(val_s) if v > 1.0 + tol]
+    violations = [(f"master {i}", float(v)) for i, v in enumerate(val_m) if v > 1.0 + tol]
+    violations += [(f"slave {j}", float(v)) for j, v in enumerate(val_s) if v > 1.0 + tol]
     agg_s = (float((val_s / bs).sum()), float((1.0 / bs).sum()))
     agg_m = (float((val_m * bm).sum()), float(bm.sum()))
     aggregate_ok = agg_s[0] <= agg_s[1] * (1.0 + tol) and agg_m[0] <= agg_m[1] * (1.0 + tol)

@@ -146,13 +146,17 @@ def parse_scenario(data: dict, overrides: dict | None = None) -> MobileScenario:
     if not isinstance(snaps, list) or not snaps:
         raise ConfigError(run.key("snapshot_times_s"), snaps, "must be a non-empty list of times (s)")
     snaps = tuple(check_number(run.key("snapshot_times_s"), s, nonneg=True) for s in snaps)
-    controller = run.string("controller", CONTROLLERS[chapter][0])
+    run.refuse_old("controller", "controller.mode")
+    run.reject_unknown()
+    root.refuse_old("backstepping", "the gains in the [controller] table (with mode = \"backstepping\")")
+    root.refuse_old("cooperative", "the gains in the [controller] table (with mode = \"cooperative\")")
+    ctrl = root.table("controller", required=False)
+    controller = ctrl.string("mode", CONTROLLERS[chapter][0])
     if overrides.get("controller") is not None:
         controller = overrides["controller"]
     if controller not in CONTROLLERS[chapter]:
-        raise ConfigError("run.controller" if overrides.get("controller") is None else "--controller",
+        raise ConfigError("controller.mode" if overrides.get("controller") is None else "--controller",
                           controller, f"must be one of {list(CONTROLLERS[chapter])} for chapter {chapter}")
-    run.reject_unknown()
 
     mt = root.table("model")
     table = mt.string("table", "5.1" if chapter == 5 else "6.1", choices=["5.1", "6.1"])
@@ -220,7 +224,7 @@ def parse_scenario(data: dict, overrides: dict | None = None) -> MobileScenario:
                         m_hat_period_s=m_hat_period)
 
     if chapter == 5:
-        bt = root.table("backstepping", required=False)
+        bt = ctrl
         sc.backstepping = BacksteppingGains(
             damping=bt.number("damping", 1.01, nonneg=True),
             kinematic_gain=bt.number("kinematic_gain", 250.0, positive=True),
@@ -231,11 +235,10 @@ def parse_scenario(data: dict, overrides: dict | None = None) -> MobileScenario:
         mc = bt.raw("max_correction_mps", 1.0)
         sc.max_correction_mps = None if mc is False else check_number(bt.key("max_correction_mps"), mc, positive=True)
         bt.reject_unknown()
-        for name in ("cooperative", "graph"):
-            if name in data:
-                raise ConfigError(name, data[name], "is a chapter-6 table; not allowed with chapter = 5")
+        if "graph" in data:
+            raise ConfigError("graph", data["graph"], "is a chapter-6 table; not allowed with chapter = 5")
     else:
-        ct = root.table("cooperative", required=False)
+        ct = ctrl
         sc.cooperative = CooperativeGains(
             k=ct.number("k", 100.0, positive=True),
             gamma=ct.number("gamma", 20.0, positive=True),
@@ -664,8 +667,8 @@ def _figures(sc: MobileScenario, res: RunResult, out_dir: Path) -> list[str]:
                 ax[0, i].plot(t, r["ee"][:, i, c], label=f"{axes_lbl[c]}_EE")
                 ax[0, i].plot(t, r["ee_d"][:, i, c], "--", label=f"{axes_lbl[c]}_EE,d")
                 ax[1, i].plot(t, r["ee_d"][:, i, c] - r["ee"][:, i, c], label=f"e_{axes_lbl[c]}")
-            ax[0, i].set_title(f"robot {i + 1}: end-effector (m)")
-            ax[1, i].set_title(f"robot {i + 1}: end-effector error (m)")
+            ax[0, i].set_title(f"robot {i}: end-effector (m)")
+            ax[1, i].set_title(f"robot {i}: end-effector error (m)")
             ax[0, i].legend(fontsize=7)
             ax[1, i].legend(fontsize=7)
             ax[1, i].set_xlabel("t (s)")
@@ -677,7 +680,7 @@ def _figures(sc: MobileScenario, res: RunResult, out_dir: Path) -> list[str]:
             for c, (lbl, f) in enumerate((("x_dot", np.cos), ("y_dot", np.sin))):
                 ax[c, i].plot(t, v * f(th), label=lbl)
                 ax[c, i].plot(t, r["base_vel_d"][:, c], "--", label=lbl + ",d")
-                ax[c, i].set_title(f"robot {i + 1}: base {lbl} (m/s)")
+                ax[c, i].set_title(f"robot {i}: base {lbl} (m/s)")
                 ax[c, i].legend(fontsize=7)
             ax[1, i].set_xlabel("t (s)")
         save(fig, "fig5_3_base_velocities.png")
@@ -685,7 +688,7 @@ def _figures(sc: MobileScenario, res: RunResult, out_dir: Path) -> list[str]:
         for i in range(n):
             ax[0, i].plot(t, r["q"][:, i, 3], label="theta_1")
             ax[0, i].plot(t, r["q"][:, i, 4], label="theta_2")
-            ax[0, i].set_title(f"robot {i + 1}: joint angles (rad)")
+            ax[0, i].set_title(f"robot {i}: joint angles (rad)")
             ax[0, i].legend(fontsize=7)
         ax[1, 0].plot(r["obj"][:, 0], r["obj"][:, 1], label="object")
         ax[1, 0].plot(r["obj_d"][:, 0], r["obj_d"][:, 1], "--", label="desired")
@@ -703,9 +706,9 @@ def _figures(sc: MobileScenario, res: RunResult, out_dir: Path) -> list[str]:
                 ax[0, i].plot(t, r["eta"][:, i, c], label=lbl[c])
                 ax[1, i].plot(t, r["eta_ref"][:, i, c], label=lbl[c] + ",c")
                 ax[2, i].plot(t, r["sliding"][:, i, c], label="e_" + lbl[c])
-            ax[0, i].set_title(f"robot {i + 1}: eta")
-            ax[1, i].set_title(f"robot {i + 1}: eta_c")
-            ax[2, i].set_title(f"robot {i + 1}: eta - eta_c")
+            ax[0, i].set_title(f"robot {i}: eta")
+            ax[1, i].set_title(f"robot {i}: eta_c")
+            ax[2, i].set_title(f"robot {i}: eta - eta_c")
             for a in ax[:, i]:
                 a.legend(fontsize=6)
             ax[2, i].set_xlabel("t (s)")
@@ -718,8 +721,8 @@ def _figures(sc: MobileScenario, res: RunResult, out_dir: Path) -> list[str]:
                 ax[i, 0].plot(t, r["ee"][:, i, c] - r["ee_d"][:, i, c], label=f"e_{axes_lbl[c]}")
             for c, l in enumerate(("tau_R", "tau_L", "tau_1", "tau_2")):
                 ax[i, 1].plot(t, r["tau"][:, i, c], label=l)
-            ax[i, 0].set_title(f"agent {i + 1}: end-effector error (m)")
-            ax[i, 1].set_title(f"agent {i + 1}: actuator torques (N m)")
+            ax[i, 0].set_title(f"agent {i}: end-effector error (m)")
+            ax[i, 1].set_title(f"agent {i}: actuator torques (N m)")
             ax[i, 0].legend(fontsize=7)
             ax[i, 1].legend(fontsize=7)
         save(fig, f"fig{tag}_ee_errors_torques.png")
@@ -730,8 +733,8 @@ def _figures(sc: MobileScenario, res: RunResult, out_dir: Path) -> list[str]:
                 ax[i, 0].plot(t, r["q"][:, i, c] - r["base_d"][:, i, c], label=f"e_p{axes_lbl[c]}")
             for c in range(3):
                 ax[i, 1].plot(t, r["sliding"][:, i, c], label=f"e_x,{axes_lbl[c]}")
-            ax[i, 0].set_title(f"agent {i + 1}: platform position error (m)")
-            ax[i, 1].set_title(f"agent {i + 1}: sliding vector e_x (m/s)")
+            ax[i, 0].set_title(f"agent {i}: platform position error (m)")
+            ax[i, 1].set_title(f"agent {i}: sliding vector e_x (m/s)")
             ax[i, 0].legend(fontsize=7)
             ax[i, 1].legend(fontsize=7)
         save(fig, f"fig{tag2}_platform_sliding.png")
@@ -742,7 +745,7 @@ def _figures(sc: MobileScenario, res: RunResult, out_dir: Path) -> list[str]:
             a = ax.flat[i]
             for c in range(3):
                 a.plot(t[first], r["sliding"][first, i, c], label=f"e_x,{axes_lbl[c]}")
-            a.set_title(f"agent {i + 1}: sliding vector, first 5 s (m/s)")
+            a.set_title(f"agent {i}: sliding vector, first 5 s (m/s)")
             a.legend(fontsize=7)
         a = ax.flat[3]
         for c in range(3):
@@ -763,14 +766,14 @@ def _figures(sc: MobileScenario, res: RunResult, out_dir: Path) -> list[str]:
             a.plot(r["q"][kk, :, 0], r["q"][kk, :, 1], "s", label="platforms")
             for i in range(n):
                 a.plot([r["q"][kk, i, 0], ee[i, 0]], [r["q"][kk, i, 1], ee[i, 1]], "k-", lw=0.8)
-                a.annotate(str(i + 1), ee[i, 0:2])
+                a.annotate(str(i), ee[i, 0:2])
             a.set_aspect("equal", adjustable="datalim")
             a.set_title(f"end-effector positions (m) at {t[kk]:.1f} s")
             a.legend(fontsize=7)
             save(fig, f"fig{tg}_formation_{ts:g}s.png")
     fig, ax = plt.subplots(figsize=(6, 3.5))
     for i in range(n):
-        ax.plot(t, r["theta_err"][:, i], label=f"robot {i + 1}")
+        ax.plot(t, r["theta_err"][:, i], label=f"robot {i}")
     ax.set_title("parameter estimate |theta_hat - theta| / |theta|")
     ax.set_xlabel("t (s)")
     ax.legend(fontsize=7)
@@ -796,12 +799,12 @@ def _save_rrd(sc: MobileScenario, res: RunResult, path: Path) -> None:
     series = {}
     ee_err = np.linalg.norm(r["ee"] - r["ee_d"], axis=2)
     for i in range(n):
-        series[f"errors/ee/robot{i + 1}"] = ee_err[:, i]
-        series[f"errors/platform/robot{i + 1}"] = np.linalg.norm(r["q"][:, i, 0:2] - r["base_d"][:, i], axis=1)
-        series[f"sliding/robot{i + 1}"] = np.linalg.norm(r["sliding"][:, i], axis=1)
-        series[f"parameters/rel_error/robot{i + 1}"] = r["theta_err"][:, i]
+        series[f"errors/ee/robot{i}"] = ee_err[:, i]
+        series[f"errors/platform/robot{i}"] = np.linalg.norm(r["q"][:, i, 0:2] - r["base_d"][:, i], axis=1)
+        series[f"sliding/robot{i}"] = np.linalg.norm(r["sliding"][:, i], axis=1)
+        series[f"parameters/rel_error/robot{i}"] = r["theta_err"][:, i]
         for c in range(4):
-            series[f"torque/robot{i + 1}/{c}"] = r["tau"][:, i, c]
+            series[f"torque/robot{i}/{c}"] = r["tau"][:, i, c]
     series["errors/object"] = np.linalg.norm(r["obj"][:, 0:3] - r["obj_d"], axis=1)
     series["force/internal"] = np.linalg.norm(r["internal"], axis=1)
     for entity, values in series.items():

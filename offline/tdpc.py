@@ -41,24 +41,29 @@ whole :func:`run_scenario` call (validation, set-up, loop, post-processing,
 summary, outputs), everything except writing ``summary.json`` itself and the
 interpreter's start-up and imports.
 
-Scenario keys (``format = 1``; unknown keys are refused, by name)::
+Scenario keys (``version = 1``; unknown keys are refused, by name; the
+``[controller]`` and ``[delay.*]`` tables use the names of a site config)::
 
     kind = "tdpc"                    # optional (the default runner)
     title = "..."                    # optional, shown in figures and the summary
-    [run]      duration_s, control_dt_s (0.001), plant_substeps (10)
-    [channel]  controller ("none" | "tdpc-switching" | "tdpc-conventional"),
+    [run]      duration_s, dt_s (0.001), plant_substeps (10)
+    [controller]  mode ("none" | "switching" | "conventional"),
                b_ns_per_m (scalar, or n_m + n_s values: masters first),
-               delay_rate_bound (eps, 0 <= eps < 2; must be >= each delay's rate
+               eps (delay-rate bound, 0 <= eps < 2; must be >= each delay's rate
                bound when PCs are on), weights_condition ("per-port" | "aggregate"),
-               alpha_v (n_s rows x n_m columns), alpha_f (n_m rows x n_s columns)
-    [channel.delay.forward] / [channel.delay.backward]   see hapbridge.bridge.delay
+               alpha_v (n_s rows x n_m columns), alpha_f (n_m rows x n_s columns),
+               p_n_per_m, d_ns_per_m (slave PD: a number or n_s numbers)
+    [delay.forward] / [delay.backward]   see hapbridge.bridge.delay
     [masters]  count, mass_kg, friction_ns_per_m (0), initial_position_m (0),
                velocity_filter_rad_per_s (0 = plant velocity),
                operator (one table for all, or a list of count tables)
     [slaves]   count, mass_kg, friction_ns_per_m, initial_position_m,
-               velocity_filter_rad_per_s, controller = {p_n_per_m, d_ns_per_m}
+               velocity_filter_rad_per_s
     [environment]  kind = "free" | "wall" (position_m, stiffness_n_per_m,
                damping_ns_per_m, preset), the same wall for every slave
+
+Ports are numbered from 0 in every output (rerun entities ``masters/0/...``,
+figure labels, the summary's lists).
 
 Example::
 
@@ -69,9 +74,9 @@ from __future__ import annotations
 
 import contextlib
 import gc
+import logging
 import math
 import struct
-import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -91,12 +96,14 @@ from hapbridge.sim_devices.models import make_environment, make_operator
 from hapbridge.sim_devices.point_mass import PointMassPlant
 from hapbridge.validate import Table, check_number
 
-CONTROLLERS: dict[str, str] = {
-    "none": "none",                          # thesis case 0: no PCs
-    "tdpc-switching": "switching",           # the division-free switching PCs
-    "tdpc-conventional": "conventional",     # division-based baseline (3.24), (3.25)
-}
-WEIGHT_CONDITIONS = ("per-port", "aggregate")
+log = logging.getLogger(__name__)
+
+MODES = tdpc.MODES
+"""``none`` (thesis case 0: no PCs), ``switching`` (the division-free switching PCs),
+``conventional`` (the division-based baseline (3.24), (3.25))."""
+OLD_MODE_NAMES = {"tdpc-switching": "switching", "tdpc-conventional": "conventional"}
+"""Spellings of the modes before scenario files and site configs shared one vocabulary."""
+WEIGHT_CONDITIONS = tdpc.WEIGHT_CONDITIONS
 MAX_PORTS = 64
 
 
@@ -110,7 +117,7 @@ class TdpcScenario:
     duration_s, dt_s : float
     substeps : int
     controller : str
-        One of :data:`CONTROLLERS`.
+        The mode, one of :data:`MODES`.
     b_m, b_s : tuple of float, shapes (n_m,), (n_s,)
     eps : float
     weights_condition : str
@@ -185,23 +192,27 @@ def load_scenario(data: Mapping[str, Any], *, source: str | Path | None = None,
     overrides = dict(overrides or {})
     base_dir = Path(source).resolve().parent if source is not None else None
     root = Table(data, "")
-    fmt = root.integer("format")
-    if fmt != 1:
-        raise ConfigError("format", fmt, "must be 1")
+    root.refuse_old("format", "version = 1")
+    version = root.integer("version")
+    if version != 1:
+        raise ConfigError("version", version, "must be 1")
     root.string("kind", "tdpc", choices=["tdpc"])
     title = root.string("title", "")
+    root.refuse_old("channel", "a [controller] table (mode, b_ns_per_m, eps, weights_condition, alpha_v, alpha_f, "
+                               "p_n_per_m, d_ns_per_m) and [delay.forward] / [delay.backward], as in a site config")
 
     run = root.table("run")
     duration = run.number("duration_s", positive=True)
     if overrides.get("duration_s") is not None:
         duration = check_number("--duration", overrides["duration_s"], positive=True)
-    dt = run.number("control_dt_s", 0.001, positive=True, le=0.1)
+    run.refuse_old("control_dt_s", "run.dt_s")
+    dt = run.number("dt_s", 0.001, positive=True, le=0.1)
     substeps = run.integer("plant_substeps", 10, minimum=1, maximum=1000)
     if duration / dt > 5e7:
         raise ConfigError("run.duration_s", duration, f"gives {duration / dt:.3g} steps; the limit is 5e7")
     if round(duration / dt) < 1:
         raise ConfigError("--duration" if overrides.get("duration_s") is not None else "run.duration_s", duration,
-                          f"is shorter than one control step (control_dt_s = {dt} s)")
+                          f"is shorter than one control step (dt_s = {dt} s)")
     run.reject_unknown()
 
     masters = root.table("masters")
@@ -209,24 +220,29 @@ def load_scenario(data: Mapping[str, Any], *, source: str | Path | None = None,
     slaves = root.table("slaves")
     n_s = slaves.integer("count", minimum=1, maximum=MAX_PORTS)
 
-    ch = root.table("channel")
-    controller = ch.string("controller", "tdpc-switching", choices=list(CONTROLLERS))
+    ch = root.table("controller")
+    if ch.data.get("mode") in OLD_MODE_NAMES:
+        raise ConfigError(ch.key("mode"), ch.data["mode"], f"is no longer read; use \"{OLD_MODE_NAMES[ch.data['mode']]}\"")
+    controller = ch.string("mode", "switching", choices=list(MODES))
     if overrides.get("controller") is not None:
         controller = overrides["controller"]
-        if controller not in CONTROLLERS:
-            raise ConfigError("--controller", controller, f"must be one of {list(CONTROLLERS)}")
+        if controller not in MODES:
+            hint = f" (now \"{OLD_MODE_NAMES[controller]}\")" if controller in OLD_MODE_NAMES else ""
+            raise ConfigError("--controller", controller, f"must be one of {list(MODES)}{hint}")
     b_raw = ch.raw("b_ns_per_m", 2.5)
     if isinstance(b_raw, (list, tuple)):
         if len(b_raw) != n_m + n_s:
-            raise ConfigError("channel.b_ns_per_m", b_raw,
+            raise ConfigError("controller.b_ns_per_m", b_raw,
                               f"must be a number or a list of {n_m + n_s} numbers (masters first, then slaves)")
-        b_all = [check_number("channel.b_ns_per_m", b, positive=True) for b in b_raw]
+        b_all = [check_number("controller.b_ns_per_m", b, positive=True) for b in b_raw]
     else:
-        b_all = [check_number("channel.b_ns_per_m", b_raw, positive=True)] * (n_m + n_s)
+        b_all = [check_number("controller.b_ns_per_m", b_raw, positive=True)] * (n_m + n_s)
     b_m, b_s = tuple(b_all[:n_m]), tuple(b_all[n_m:])
-    eps = ch.number("delay_rate_bound", 0.0, nonneg=True)
+    ch.refuse_old("delay_rate_bound", "controller.eps")
+    ch.refuse_old("accept_aggregate", 'controller.weights_condition = "aggregate"')
+    eps = ch.number("eps", 0.0, nonneg=True)
     if eps >= 2.0:
-        raise ConfigError("channel.delay_rate_bound", eps,
+        raise ConfigError("controller.eps", eps,
                           "must be < 2: with eps >= 2 both observers are negative for any nonzero signal "
                           "and the passivity controllers never switch off")
     condition = ch.string("weights_condition", "per-port", choices=WEIGHT_CONDITIONS)
@@ -234,18 +250,20 @@ def load_scenario(data: Mapping[str, Any], *, source: str | Path | None = None,
     alpha_f = ch.matrix("alpha_f", n_m, n_s, what="n_masters rows x n_slaves columns")
     for name, a in (("alpha_v", alpha_v), ("alpha_f", alpha_f)):
         if (a < 0).any():
-            raise ConfigError(f"channel.{name}", a.tolist(), "weights must be >= 0")
-    delay_t = ch.table("delay")
+            raise ConfigError(f"controller.{name}", a.tolist(), "weights must be >= 0")
+    kp = tuple(ch.per_item("p_n_per_m", n_s, 370.0, nonneg=True))
+    kd = tuple(ch.per_item("d_ns_per_m", n_s, 2.5, nonneg=True))
+    ch.reject_unknown()
+    delay_t = root.table("delay")
     fwd = profile_from_table(delay_t.table("forward"), base_dir=base_dir)
     bwd = profile_from_table(delay_t.table("backward"), base_dir=base_dir)
     delay_t.reject_unknown()
-    ch.reject_unknown()
 
     warnings: list[str] = []
-    if CONTROLLERS[controller] != "none":
+    if controller != "none":
         for name, prof in (("forward", fwd), ("backward", bwd)):
             if prof.max_rate() > eps + 1e-12:
-                raise ConfigError("channel.delay_rate_bound", eps,
+                raise ConfigError("controller.eps", eps,
                                   f"must be >= the {name} delay's rate bound {prof.max_rate():.4g} "
                                   "(observers (3.39)/(3.40) need eps >= |dT/dt|)")
     check = tdpc.check_weights(alpha_v, alpha_f, b_m, b_s)
@@ -267,10 +285,7 @@ def load_scenario(data: Mapping[str, Any], *, source: str | Path | None = None,
     mass_s = tuple(slaves.per_item("mass_kg", n_s, 0.1, positive=True))
     fric_s = tuple(slaves.per_item("friction_ns_per_m", n_s, 0.0, nonneg=True))
     x0_s = tuple(slaves.per_item("initial_position_m", n_s, 0.0))
-    sc = slaves.table("controller", required=False)
-    kp = tuple(sc.per_item("p_n_per_m", n_s, 370.0, nonneg=True))
-    kd = tuple(sc.per_item("d_ns_per_m", n_s, 2.5, nonneg=True))
-    sc.reject_unknown()
+    slaves.refuse_old("controller", "controller.p_n_per_m and controller.d_ns_per_m")
     filter_s = slaves.number("velocity_filter_rad_per_s", 0.0, nonneg=True)
     slaves.reject_unknown()
 
@@ -379,7 +394,7 @@ def simulate(sc: TdpcScenario, *, progress: Progress | None = None) -> SimResult
     plant = PointMassPlant(list(sc.mass_m) + list(sc.mass_s), list(sc.operators) + walls, dt, sc.substeps,
                            friction_ns_per_m=list(sc.friction_m) + list(sc.friction_s),
                            x0_m=list(sc.x0_m) + list(sc.x0_s), horizon_steps=steps)
-    ch = tdpc.Channel(sc.alpha_v, sc.alpha_f, sc.b_m, sc.b_s, eps=sc.eps, mode=CONTROLLERS[sc.controller],
+    ch = tdpc.Channel(sc.alpha_v, sc.alpha_f, sc.b_m, sc.b_s, eps=sc.eps, mode=sc.controller,
                       p_n_per_m=sc.kp, d_ns_per_m=sc.kd)
     ch.reset(sc.x0_s)
     delay_fwd = sc.delay_fwd.values(t)
@@ -486,7 +501,7 @@ def simulate(sc: TdpcScenario, *, progress: Progress | None = None) -> SimResult
         else:
             signals[key] = block                     # (n, steps)
     # a master PC acts exactly when its observer is negative (and there is a PC)
-    pcs_on = CONTROLLERS[sc.controller] != "none"
+    pcs_on = sc.controller != "none"
     signals["active_m"] = ((signals["p_obs_m"] < 0.0) & pcs_on).astype(float)
     with np.errstate(all="ignore"):
         signals["f_m"] = signals["f_mc"] + signals["f_pc"]
@@ -721,18 +736,18 @@ def write_figures(out_dir: Path, sc: TdpcScenario, res: SimResult) -> list[str]:
     fig, axes = figs.subplots(2, 1, figsize=(9, 6), sharex=True)
     dropped = 0
     for i in range(sc.n_m):
-        dropped += _finite_plot(axes[0], t, s["x_m"][i], f"x_m{i + 1}")
+        dropped += _finite_plot(axes[0], t, s["x_m"][i], f"x_m{i}")
     for j in range(sc.n_s):
-        dropped += _finite_plot(axes[0], t, s["x_s"][j], f"x_s{j + 1}", ls="--")
+        dropped += _finite_plot(axes[0], t, s["x_s"][j], f"x_s{j}", ls="--")
     if x_w is not None:
         axes[0].axhline(x_w, color="k", lw=0.8, ls=":", label="wall")
     axes[0].set_ylabel("position (m)")
     axes[0].legend(fontsize=7, ncol=3)
     axes[0].set_title(title)
     for i in range(sc.n_m):
-        dropped += _finite_plot(axes[1], t, s["v_m"][i], f"v_m{i + 1}")
+        dropped += _finite_plot(axes[1], t, s["v_m"][i], f"v_m{i}")
     for j in range(sc.n_s):
-        dropped += _finite_plot(axes[1], t, s["v_s"][j], f"v_s{j + 1}", ls="--")
+        dropped += _finite_plot(axes[1], t, s["v_s"][j], f"v_s{j}", ls="--")
     axes[1].set_ylabel("velocity (m/s)")
     axes[1].set_xlabel("t (s)")
     axes[1].legend(fontsize=7, ncol=3)
@@ -741,13 +756,13 @@ def write_figures(out_dir: Path, sc: TdpcScenario, res: SimResult) -> list[str]:
     fig, axes = figs.subplots(2, 1, figsize=(9, 6), sharex=True)
     dropped = 0
     for i in range(sc.n_m):
-        dropped += _finite_plot(axes[0], t, s["f_mc"][i], f"f_mc{i + 1}")
-        dropped += _finite_plot(axes[0], t, s["f_m"][i], f"f_m{i + 1} (displayed)", ls="--")
+        dropped += _finite_plot(axes[0], t, s["f_mc"][i], f"f_mc{i}")
+        dropped += _finite_plot(axes[0], t, s["f_m"][i], f"f_m{i} (displayed)", ls="--")
     axes[0].set_ylabel("master force (N)")
     axes[0].legend(fontsize=7, ncol=2)
     axes[0].set_title(title)
     for j in range(sc.n_s):
-        dropped += _finite_plot(axes[1], t, s["f_s"][j], f"f_s{j + 1}")
+        dropped += _finite_plot(axes[1], t, s["f_s"][j], f"f_s{j}")
     axes[1].set_ylabel("slave force (N)")
     axes[1].set_xlabel("t (s)")
     axes[1].legend(fontsize=7, ncol=3)
@@ -761,7 +776,7 @@ def write_figures(out_dir: Path, sc: TdpcScenario, res: SimResult) -> list[str]:
     for r, (kind, idx, po, diss) in enumerate(rows):
         dropped += _finite_plot(axes[r, 0], t, po)
         axes[r, 0].axhline(0.0, color="k", lw=0.5)
-        axes[r, 0].set_ylabel(f"{kind} {idx + 1}\nP_obs (W)", fontsize=8)
+        axes[r, 0].set_ylabel(f"{kind} {idx}\nP_obs (W)", fontsize=8)
         dropped += _finite_plot(axes[r, 1], t, diss, color="C3")
         axes[r, 1].set_ylabel("dissipated (J)", fontsize=8)
     axes[0, 0].set_title("passivity observers")
@@ -773,7 +788,7 @@ def write_figures(out_dir: Path, sc: TdpcScenario, res: SimResult) -> list[str]:
     fig, ax = figs.subplots(figsize=(9, 3.5))
     dropped = 0
     for j in range(sc.n_s):
-        dropped += _finite_plot(ax, t, s["f_e"][j], f"f_e{j + 1}")
+        dropped += _finite_plot(ax, t, s["f_e"][j], f"f_e{j}")
     ax.set_ylabel("contact force (N)")
     ax.set_xlabel("t (s)")
     ax.set_title(title)
@@ -800,10 +815,10 @@ def write_rrd(path: Path, sc: TdpcScenario, res: SimResult) -> None:
     series: dict[str, np.ndarray] = {}
     for key in MASTER_SIGNALS:
         for i in range(sc.n_m):
-            series[f"masters/{i + 1}/{key}"] = s[key][i]
+            series[f"masters/{i}/{key}"] = s[key][i]
     for key in SLAVE_SIGNALS:
         for j in range(sc.n_s):
-            series[f"slaves/{j + 1}/{key}"] = s[key][j]
+            series[f"slaves/{j}/{key}"] = s[key][j]
     series["channel/energy_j"] = s["energy_j"]
     series["channel/power_w"] = s["power_w"]
     series["channel/delay_fwd_s"] = s["delay_fwd_s"]
@@ -838,7 +853,7 @@ def run_scenario(data: Mapping[str, Any], *, source: str | Path | None = None, o
     overrides = dict(overrides or {})
     sc = load_scenario(data, source=source, overrides=overrides)
     for msg in sc.warnings:
-        print(msg, file=sys.stderr)
+        log.warning("%s", msg)
     out = Path(out_dir)
     try:
         out.mkdir(parents=True, exist_ok=True)
@@ -861,8 +876,8 @@ def run_scenario(data: Mapping[str, Any], *, source: str | Path | None = None, o
     summary["realtime_factor_total"] = sc.duration_s / (t_end - t_start)
     summary["files"] = files
     if summary["nonfinite_values"]:
-        print(f"non-finite values: {summary['nonfinite_values']} recorded samples, first at t = "
+        log.error(f"non-finite values: {summary['nonfinite_values']} recorded samples, first at t = "
               f"{summary['first_nonfinite_s']} s; {res.nonfinite_commands} non-finite commands refused (zero force "
-              "applied); the figures leave them out and say so", file=sys.stderr)
+              "applied); the figures leave them out and say so")
     write_json(out / "summary.json", summary)
     return summary

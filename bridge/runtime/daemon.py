@@ -187,7 +187,7 @@ class Daemon:
         for w in self.warnings:
             log.warning("%s", w)
         site.sup.event(time.perf_counter_ns(), "start",
-                       f"{cfg.role} site, {cfg.n_local} port(s), link {cfg.link.get('kind', 'zenoh')}")
+                       f"{cfg.role} site, {cfg.n_local} port(s), link {cfg.link['kind']}")
         site.hello(time.perf_counter_ns())
         self.loop = RtLoop(cfg.loop.period_ns, self._step, spin_ns=int(cfg.loop.spin_us * 1e3), stop=self.stop_event)
         self.loop_thread = threading.Thread(target=self._loop_main, name=f"hapbridge-rt-{cfg.role}", daemon=True)
@@ -284,7 +284,7 @@ class Daemon:
         link_stats = self.link_stats
         rej = rx.decoder.counts["rejected"]
         link_d = {
-            "kind": cfg.link.get("kind", "zenoh"), "sent": link_stats.get("sent", 0),
+            "kind": cfg.link["kind"], "sent": link_stats.get("sent", 0),
             "send_dropped": link_stats.get("send_dropped", 0), "received": link_stats.get("received", 0),
             "rejected": sum(rej.values()), "rejected_reasons": {k: v for k, v in rej.items() if v},
             "lost": rx.seq.lost, "reordered": rx.seq.reordered, "duplicates": rx.seq.duplicates,

@@ -49,11 +49,15 @@ BAD = [
     ("master", _set(["controller", "mode"], "magic"), "controller.mode", "must be one of"),
     ("master", _set(["controller", "eps"], 2.5), "controller.eps", "must be < 2"),
     ("master", _set(["controller", "alpha_f"], [[0.5, 0.5, 0.5], [0.5, 0.5, 0.5]]), "controller.alpha_f", "rows x"),
-    # the thesis' 2 masters / 3 slaves example fails the per-port test (slaves 2 and 3: 1.02, 1.23)
+    # the thesis' 2 masters / 3 slaves example fails the per-port test (slaves 1 and 2: 1.02, 1.23)
     ("slave", lambda d: (d["controller"].update(alpha_f=[[0.3, 0.3, 0.4], [0.4, 0.5, 0.5]],
-                                                  alpha_v=[[0.5, 0.5], [0.5, 0.5], [0.5, 0.5]]),
+                                                  alpha_v=[[0.3, 0.3], [0.4, 0.4], [0.5, 0.5]]),
                          d["devices"].append(dict(d["devices"][1], name="slave-2", port=2))),
-     "alpha_f", "per-port passivity condition"),
+     "controller.alpha_f", "slave 1 gives 1.02, slave 2 gives 1.23"),
+    # ... and is accepted, with a warning, when the config opts in to the thesis' condition
+    ("slave", _set(["controller", "accept_aggregate"], True), "controller.accept_aggregate",
+     'use controller.weights_condition = "aggregate"'),
+    ("master", _set(["controller", "weights_condition"], "loose"), "controller.weights_condition", "must be one of"),
     ("master", lambda d: d["devices"].pop(), "devices", "needs 2 devices"),
     ("master", _set(["devices", 1, "port"], 0), "devices.port", "each once"),
     ("master", _set(["devices", 0, "axis"], 5), "devices[0].axis", "must be <= 2"),
@@ -217,3 +221,34 @@ def test_link_kind_defaults_to_zenoh(tmp_path):
     p.write_text(tomli_w.dumps(d))
     with pytest.raises(ConfigError, match="link"):
         load_site_config(p)
+
+
+def test_the_example_in_the_config_docstring_loads():
+    """The example a reader copies from hapbridge.bridge.config must be a valid config."""
+    import textwrap
+    import tomllib
+
+    from hapbridge.bridge import config
+
+    doc = config.__doc__
+    start = doc.index("Example (master site)::") + len("Example (master site)::")
+    lines = []
+    for line in doc[start:].splitlines()[1:]:
+        if line and not line.startswith("    "):
+            break
+        lines.append(line)
+    cfg = config.parse_site_config(tomllib.loads(textwrap.dedent("\n".join(lines))), source=Path("example.toml"))
+    assert cfg.role == "master" and cfg.n_local == 1 and cfg.link["kind"] == "tcp"
+    assert cfg.delay == {"kind": "constant", "value_s": 0.05}
+
+
+def test_thesis_weights_are_accepted_with_a_warning_when_the_config_opts_in():
+    from hapbridge.bridge.config import check_controller_weights, parse_site_config
+
+    data = load_template("slave")
+    data["controller"].update(alpha_f=[[0.3, 0.3, 0.4], [0.4, 0.5, 0.5]], alpha_v=[[0.3, 0.3], [0.4, 0.4], [0.5, 0.5]],
+                              weights_condition="aggregate")
+    data["devices"].append(dict(data["devices"][1], name="slave-2", port=2))
+    cfg = parse_site_config(data, source=Path("x.toml"))
+    (warning,) = check_controller_weights(cfg.controller, "slave")
+    assert "slave 1 gives 1.02" in warning and "running anyway" in warning

@@ -117,8 +117,9 @@ def test_check_weights_thesis_2m3s_fails_per_port_passes_aggregate():
     assert not c.per_port_ok and c.aggregate_ok
     assert c.per_port_values["slaves"] == pytest.approx([0.75, 1.02, 1.23])
     assert c.per_port_values["masters"] == pytest.approx([1.0, 1.0])
-    assert [n for n, _ in c.violations] == ["slave 2", "slave 3"]
-    assert "slave 2" in c.message and "1.02" in c.message and "1.23" in c.message
+    # ports are numbered from 0: the thesis' slaves 2 and 3
+    assert [n for n, _ in c.violations] == ["slave 1", "slave 2"]
+    assert "slave 1" in c.message and "1.02" in c.message and "1.23" in c.message
 
 
 @pytest.mark.parametrize("a,o", [(0.5, 0.5), (0.7, 0.1)])
@@ -130,9 +131,9 @@ def test_check_weights_thesis_2x2_examples_pass(a, o):
 
 
 def test_check_weights_unequal_b_and_shapes():
-    # slave 1 with b = 5 against masters with b = 2.5: 2 * 2 * 0.25 * 2 = 2 > 1
+    # slave 0 with b = 5 against masters with b = 2.5: 2 * 2 * 0.25 * 2 = 2 > 1
     c = tdpc.check_weights([[0.5, 0.5], [0.5, 0.5]], [[0.5, 0.5], [0.5, 0.5]], [2.5, 2.5], [5.0, 2.5])
-    assert not c.per_port_ok and ("slave 1", pytest.approx(2.0)) in [(n, v) for n, v in c.violations]
+    assert not c.per_port_ok and ("slave 0", pytest.approx(2.0)) in [(n, v) for n, v in c.violations]
     with pytest.raises(ConfigError, match="alpha_v"):
         tdpc.check_weights([[0.5, 0.5]], [[0.5], [0.5]], [2.5, 2.5], [2.5, 2.5])
 
@@ -259,10 +260,10 @@ def test_weight_check_enforce():
     c = tdpc.check_weights(av, af, [2.5] * 2, [2.5] * 3)
     with pytest.raises(ConfigError) as ei:
         c.enforce()
-    assert ei.value.key == "channel.alpha_f" and "slave 2 gives 1.02" in str(ei.value)
-    assert "1.23" in c.enforce("aggregate") and c.enforce("aggregate").startswith("warning")
+    assert ei.value.key == "controller.alpha_f" and "slave 1 gives 1.02" in str(ei.value)
+    assert "1.23" in c.enforce("aggregate") and "running anyway" in c.enforce("aggregate")
     bad = tdpc.check_weights([[1.0, 1.0], [1.0, 1.0]], [[0.5, 0.5], [0.5, 0.5]], [2.5] * 2, [2.5] * 2)
     with pytest.raises(ConfigError) as ei:
         bad.enforce("aggregate")         # fails (3.36) as well: refused under either condition
-    assert ei.value.key == "channel.alpha_v"
+    assert ei.value.key == "controller.alpha_v"
     assert tdpc.check_weights([[0.5, 0.5]] * 2, [[0.5, 0.5]] * 2, [2.5] * 2, [2.5] * 2).enforce() is None

@@ -31,7 +31,7 @@ def set_in(path, value):
 
 CASES = [
     ("ch6_scenario1.toml", set_in(["run", "duration"], 3.0), "run.duration", "unknown key"),
-    ("ch6_scenario1.toml", set_in(["cooperative", "gain"], 3.0), "cooperative.gain", "unknown key"),
+    ("ch6_scenario1.toml", set_in(["controller", "gain"], 3.0), "controller.gain", "unknown key"),
     ("ch6_scenario1.toml", lambda d: d["robots"][1].__setitem__("q0", [0.0, 0.0, 0.0, 0.0]),
      "robots[1].q0", "list of 5"),
     ("ch6_scenario1.toml", set_in(["graph", "laplacian"], [[1.0, -1.0, 0.0], [-1.0, 1.0, 0.0], [0.0, -1.0, 1.0]]),
@@ -42,16 +42,18 @@ CASES = [
      "formation.ee_offsets_m", "singular"),
     ("ch6_scenario1.toml", set_in(["formation", "platform_offsets_m"], [[0.0, 0.0]] * 2),
      "formation.platform_offsets_m", "3 rows x 2 columns"),
-    ("ch6_scenario1.toml", set_in(["run", "controller"], "backstepping"), "run.controller", "must be one of"),
+    ("ch6_scenario1.toml", set_in(["controller", "mode"], "backstepping"), "controller.mode", "must be one of"),
+    ("ch6_scenario1.toml", set_in(["run", "controller"], "cooperative"), "run.controller", "use controller.mode"),
+    ("ch6_scenario1.toml", lambda d: d.__setitem__("cooperative", {"k": 1.0}), "cooperative", "[controller] table"),
     ("ch6_scenario1.toml", set_in(["graph", "delay_s"], -1.0), "graph.delay_s", ">= 0"),
     ("ch6_scenario1.toml", set_in(["graph", "delay_s"], [[0.0, 0.5], [0.5, 0.0]]), "graph.delay_s", "3 rows x 3"),
     ("ch6_scenario1.toml", set_in(["object", "mass_kg"], 0.0), "object.mass_kg", "> 0"),
     ("ch6_scenario1.toml", set_in(["model", "link2_length_m"], -1.5), "model.link2_length_m", "> 0"),
     ("ch5_two_robots.toml", lambda d: d.__setitem__("graph", {"delay_s": 0.0}), "graph", "chapter-6 table"),
     ("ch5_two_robots.toml", lambda d: d["robots"].append({"q0": [0.0] * 5}), "robots", "two robots"),
-    ("ch5_two_robots.toml", set_in(["backstepping", "k1"], "80"), "backstepping.k1", "finite number"),
-    ("ch5_two_robots.toml", set_in(["backstepping", "heading_gain_per_s"], -1.0),
-     "backstepping.heading_gain_per_s", ">= 0"),
+    ("ch5_two_robots.toml", set_in(["controller", "k1"], "80"), "controller.k1", "finite number"),
+    ("ch5_two_robots.toml", set_in(["controller", "heading_gain_per_s"], -1.0),
+     "controller.heading_gain_per_s", ">= 0"),
 ]
 
 

@@ -61,7 +61,7 @@ def test_ch5_printed_kinematic_stage_leaves_the_base_x_velocity_error(tmp_path):
     # the end-effectors still converge, but x_dot keeps an error of the size of the 0.05 m/s
     # wave (measured: 0.039 m/s RMS over 10-11 s, 0.049 over 10-40 s).
     data = load_toml(SCENARIOS / "ch5_two_robots.toml")
-    data["backstepping"]["heading_gain_per_s"] = 0.0
+    data["controller"]["heading_gain_per_s"] = 0.0
     sc = sim_mobile.parse_scenario(data, {"duration_s": 11.0})
     res = sim_mobile.simulate(sc, progress=False)
     s = sim_mobile.summarize(sc, res)
@@ -111,7 +111,7 @@ def test_ch6_with_crippled_gains_fails_the_bounds(tmp_path):
     """The scenario checks can fail: with the position gain k_a and the
     sliding-vector gain K crippled the end-effectors do not reach the formation."""
     data = load_toml(SCENARIOS / "ch6_scenario1.toml")
-    data["cooperative"]["k_a"] = 0.05
-    data["cooperative"]["k"] = 2.0
+    data["controller"]["k_a"] = 0.05
+    data["controller"]["k"] = 2.0
     s = sim_mobile.run_scenario(data, out_dir=tmp_path, overrides={"duration_s": 4.0, "figures": False, "rrd": False})
     assert max(s["ee_error_final_m"]) > 0.05

@@ -50,7 +50,7 @@ def test_every_case_is_shipped():
 def test_reproduction(name):
     data = _data(name)
     # the file's own controller: case 0 files ship without PCs, the others with switching PCs
-    assert data["channel"]["controller"] == ("none" if name.endswith("case0") else "tdpc-switching")
+    assert data["controller"]["mode"] == ("none" if name.endswith("case0") else "switching")
     x_w = data["environment"]["position_m"]
     # without PCs: the energy goes negative and the contact oscillates
     _, _, s0 = _run_shipped(name, "none")
@@ -58,7 +58,7 @@ def test_reproduction(name):
     for sl in s0["slaves"]:
         assert sl["contact_force_last_quarter_std_n"] > 0.1 or sl["contact_transitions"] > 10
     # with the switching PCs: E >= 0 throughout, contact bounded near the wall
-    sc, res, s1 = _run_shipped(name, "tdpc-switching")
+    sc, res, s1 = _run_shipped(name, "switching")
     assert s1["nonfinite_values"] == 0
     assert s1["channel_energy_min_j"] >= -1e-9
     assert np.all(res.signals["energy_j"] >= -1e-9)
@@ -70,7 +70,7 @@ def test_reproduction(name):
 
 
 def test_ramp_case_slaves_settle_at_the_wall():
-    _, res, s = _run_shipped("table3_2_case1", "tdpc-switching")
+    _, res, s = _run_shipped("table3_2_case1", "switching")
     for j, sl in enumerate(s["slaves"]):
         assert sl["position_final_m"] == pytest.approx(0.5, abs=1e-3)
         assert sl["contact_force_last_quarter_std_n"] < 1e-3
@@ -80,8 +80,8 @@ def test_ramp_case_slaves_settle_at_the_wall():
 
 @pytest.mark.parametrize("name", ["table3_4_case1", "table3_4_case2"])
 def test_conventional_division_hazard_near_zero_velocity(name):
-    _, res, s = _run_shipped(name, "tdpc-conventional")
-    _, _, sw = _run_shipped(name, "tdpc-switching")
+    _, res, s = _run_shipped(name, "conventional")
+    _, _, sw = _run_shipped(name, "switching")
     for m, msw in zip(s["masters"], sw["masters"]):
         # dividing the observer by a velocity close to zero: an equivalent
         # damping thousands of times b, where the switching PC is exactly b
@@ -94,7 +94,7 @@ def test_conventional_division_hazard_near_zero_velocity(name):
 def test_conventional_slave_never_starts_under_constant_delay():
     # With eps = 0 and K_d = b the division-based slave PC cancels a fresh
     # velocity command exactly (v_pc = -P_obs/f = v_sc): the slaves stay put.
-    _, _, s = _run(_data("table3_2_case2"), controller="tdpc-conventional")
+    _, _, s = _run(_data("table3_2_case2"), controller="conventional")
     assert all(abs(sl["position_max_m"]) < 1e-9 for sl in s["slaves"])
 
 

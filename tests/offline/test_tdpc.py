@@ -56,17 +56,24 @@ def _mutate(path_keys, value):
 
 
 BAD = [
-    ("channel.alpha_v", _mutate(["channel", "alpha_v"], [[0.5, 0.5]]), "rows"),
+    ("controller.alpha_v", _mutate(["controller", "alpha_v"], [[0.5, 0.5]]), "rows"),
     ("slaves.mass_kg", _mutate(["slaves", "mass_kg"], -0.5), "> 0"),
-    ("channel.delay_rate_bound", _mutate(["channel", "delay_rate_bound"], 2.0), "< 2"),
-    ("channel.delay.forward.value_s", _mutate(["channel", "delay", "forward", "value_s"], -0.1), ">= 0"),
-    ("channel.alpha_f", _mutate(["channel", "alpha_f"], [[0.9, 0.9], [0.9, 0.9]]), "per-port"),
+    ("controller.eps", _mutate(["controller", "eps"], 2.0), "< 2"),
+    ("delay.forward.value_s", _mutate(["delay", "forward", "value_s"], -0.1), ">= 0"),
+    ("controller.alpha_f", _mutate(["controller", "alpha_f"], [[0.9, 0.9], [0.9, 0.9]]), "per-port"),
     ("environment.stiffness_n_per_m", _mutate(["environment", "stiffness_n_per_m"], -1.0), ">= 0"),
     ("run.bogus_key", _mutate(["run", "bogus_key"], 1), "unknown key"),
     ("masters.count", _mutate(["masters", "count"], 0), ">= 1"),
-    ("channel.controller", _mutate(["channel", "controller"], "magic"), "must be one of"),
-    ("format", _mutate(["format"], 2), "must be 1"),
+    ("controller.mode", _mutate(["controller", "mode"], "magic"), "must be one of"),
+    ("version", _mutate(["version"], 2), "must be 1"),
     ("run.duration_s", _mutate(["run", "duration_s"], 1e-5), "shorter than one control step"),
+    # the spellings of before one vocabulary are refused, naming what replaced them
+    ("controller.mode", _mutate(["controller", "mode"], "tdpc-switching"), 'use "switching"'),
+    ("format", _mutate(["format"], 1), "use version = 1"),
+    ("run.control_dt_s", _mutate(["run", "control_dt_s"], 0.001), "use run.dt_s"),
+    ("controller.delay_rate_bound", _mutate(["controller", "delay_rate_bound"], 1.0), "use controller.eps"),
+    ("channel", _mutate(["channel"], {"controller": "tdpc-switching"}), "use a [controller] table"),
+    ("slaves.controller", _mutate(["slaves", "controller"], {"p_n_per_m": 370.0}), "controller.p_n_per_m"),
 ]
 
 
@@ -96,16 +103,18 @@ def test_cli_rejects_bad_overrides_and_missing_file(tmp_path, capsys):
 
 def test_thesis_2m3s_weights_refused_per_port_accepted_aggregate(tmp_path, capsys):
     data = _data("table3_4_case2")
-    assert data["channel"]["weights_condition"] == "aggregate"
+    assert data["controller"]["weights_condition"] == "aggregate"
     strict = copy.deepcopy(data)
-    strict["channel"]["weights_condition"] = "per-port"
+    strict["controller"]["weights_condition"] = "per-port"
     p = _write(tmp_path, strict)
     assert cli.main(["sim", str(p), "--out", str(tmp_path / "a"), "--duration", "0.2"]) == 2
     err = capsys.readouterr().err
-    assert "channel.alpha_f" in err and "slave 2 gives 1.02" in err and "slave 3 gives 1.23" in err
+    # slaves are numbered from 0: the thesis' slaves 2 and 3
+    assert "controller.alpha_f" in err and "slave 1 gives 1.02" in err and "slave 2 gives 1.23" in err
+    assert err.count("weights fail the per-port passivity condition") == 1  # said once
     rc = cli.main(["sim", str(CASE2), "--out", str(tmp_path / "b"), "--duration", "0.2", "--no-figures", "--no-rrd"])
     err = capsys.readouterr().err
-    assert rc == 0 and "warning" in err and "aggregate" in err
+    assert rc == 0 and "WARNING" in err and "aggregate" in err
     s = json.loads((tmp_path / "b" / "summary.json").read_text())
     assert s["weights"]["condition"] == "aggregate"
     assert s["weights"]["per_port_ok"] is False and s["weights"]["aggregate_ok"] is True
@@ -114,13 +123,13 @@ def test_thesis_2m3s_weights_refused_per_port_accepted_aggregate(tmp_path, capsy
 
 def test_cli_writes_summary_figures_and_rrd(tmp_path):
     out = tmp_path / "run"
-    rc = cli.main(["sim", str(CASE2), "--out", str(out), "--duration", "1.5", "--controller", "tdpc-switching"])
+    rc = cli.main(["sim", str(CASE2), "--out", str(out), "--duration", "1.5", "--controller", "switching"])
     assert rc == 0
     s = json.loads((out / "summary.json").read_text())
     for key in ("controller", "duration_s", "steps", "wall_time_s", "realtime_factor", "channel_energy_min_j",
                 "channel_energy_final_j", "nonfinite_values", "masters", "slaves", "weights"):
         assert key in s
-    assert s["steps"] == 1500 and s["duration_s"] == 1.5 and s["controller"] == "tdpc-switching"
+    assert s["steps"] == 1500 and s["duration_s"] == 1.5 and s["controller"] == "switching"
     assert len(s["masters"]) == 2 and len(s["slaves"]) == 3
     for m in s["masters"]:
         assert set(m) >= {"position_final_m", "pc_active_fraction", "dissipated_energy_j"}
@@ -134,7 +143,7 @@ def test_cli_writes_summary_figures_and_rrd(tmp_path):
 
     chunks = list(RrdReader(str(out / "run.rrd")).stream().to_chunks())
     entities = {str(c.entity_path) for c in chunks}
-    for e in ("/masters/1/x_m", "/masters/2/p_obs_m", "/slaves/3/f_e", "/slaves/1/diss_s", "/channel/energy_j"):
+    for e in ("/masters/0/x_m", "/masters/1/p_obs_m", "/slaves/2/f_e", "/slaves/0/diss_s", "/channel/energy_j"):
         assert e in entities
     rows = sum(c.num_rows for c in chunks if str(c.entity_path) == "/channel/energy_j")
     assert rows == 1500
@@ -184,20 +193,20 @@ def scenarios(draw):
         bwd = {"kind": "constant", "value_s": draw(st.sampled_from([0.0, 0.02, 0.2]))}
         eps = draw(st.sampled_from([0.0, 0.5]))
     return {
-        "format": 1,
-        "run": {"duration_s": 1.5, "control_dt_s": 0.001, "plant_substeps": 10},
-        "channel": {
-            "controller": "tdpc-switching", "b_ns_per_m": 2.5, "delay_rate_bound": eps,
+        "version": 1,
+        "run": {"duration_s": 1.5, "dt_s": 0.001, "plant_substeps": 10},
+        "controller": {
+            "mode": "switching", "b_ns_per_m": 2.5, "eps": eps,
             "alpha_v": _per_port_weights(draw, n_s, n_m),      # column i: master i
             "alpha_f": _per_port_weights(draw, n_m, n_s),      # column j: slave j
-            "delay": {"forward": fwd, "backward": bwd},
+            "p_n_per_m": 370.0, "d_ns_per_m": 2.5,
         },
+        "delay": {"forward": fwd, "backward": bwd},
         "masters": {"count": n_m, "mass_kg": draw(st.sampled_from([0.1, 0.3])),
                     "operator": {"stiffness_n_per_m": 75.0, "damping_ns_per_m": 50.0,
                                  "reference": {"kind": "sine", "amplitude_m": draw(st.floats(0.05, 1.0)),
                                                "omega_rad_per_s": draw(st.floats(0.5, 4.0))}}},
-        "slaves": {"count": n_s, "mass_kg": draw(st.sampled_from([0.1, 0.5])),
-                   "controller": {"p_n_per_m": 370.0, "d_ns_per_m": 2.5}},
+        "slaves": {"count": n_s, "mass_kg": draw(st.sampled_from([0.1, 0.5]))},
         "environment": {"kind": "wall", "position_m": draw(st.floats(0.0, 0.1)),
                         "stiffness_n_per_m": draw(st.sampled_from([3000.0, 30000.0])), "damping_ns_per_m": 0.0},
     }
@@ -283,7 +292,7 @@ def test_trace_delay_file_next_to_the_scenario(tmp_path):
     (tmp_path / "delay.csv").write_text("t_s,delay_s\n" + "".join(f"{a:.3f},{0.1 + 0.05 * math.sin(3 * a):.6f}\n"
                                                                   for a in t))
     data = copy.deepcopy(_data("table3_4_case1"))
-    data["channel"]["delay"]["forward"] = {"kind": "trace", "file": "delay.csv"}
+    data["delay"]["forward"] = {"kind": "trace", "file": "delay.csv"}
     p = _write(tmp_path, data)
     rc = cli.main(["sim", str(p), "--out", str(tmp_path / "o"), "--duration", "2.0", "--no-figures", "--no-rrd"])
     assert rc == 0
@@ -305,7 +314,7 @@ def test_out_dir_that_cannot_be_created_is_exit_2(tmp_path, capsys):
 # --- recording and outputs --------------------------------------------------------
 
 
-@pytest.mark.parametrize("controller", ["tdpc-switching", "tdpc-conventional", "none"])
+@pytest.mark.parametrize("controller", ["switching", "conventional", "none"])
 def test_recorded_signals_equal_a_plain_step_by_step_replay(controller):
     """simulate() records (or derives) exactly what the channel and the plant
     held at every step: replay the same loop naively and compare bit for bit."""
@@ -319,7 +328,7 @@ def test_recorded_signals_equal_a_plain_step_by_step_replay(controller):
     plant = PointMassPlant(list(sc.mass_m) + list(sc.mass_s), list(sc.operators) + walls, dt, sc.substeps,
                            friction_ns_per_m=list(sc.friction_m) + list(sc.friction_s),
                            x0_m=list(sc.x0_m) + list(sc.x0_s), horizon_steps=steps)
-    ch = tdpc.Channel(sc.alpha_v, sc.alpha_f, sc.b_m, sc.b_s, eps=sc.eps, mode=sim_tdpc.CONTROLLERS[controller],
+    ch = tdpc.Channel(sc.alpha_v, sc.alpha_f, sc.b_m, sc.b_s, eps=sc.eps, mode=controller,
                       p_n_per_m=sc.kp, d_ns_per_m=sc.kd)
     fi, fw = delay_lookup_indices(t, sc.delay_fwd.values(t), dt)
     bi, bw = delay_lookup_indices(t, sc.delay_bwd.values(t), dt)

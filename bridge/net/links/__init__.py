@@ -12,7 +12,7 @@ Example::
 
 ``[link]`` keys (all validated; unknown keys are refused by name)::
 
-    kind = "zenoh"          # "zenoh" (default) | "tcp" | "inproc"
+    kind = "zenoh"          # "zenoh" (DEFAULT_LINK) | "tcp" | "inproc"
     namespace = "lab"       # zenoh key expressions: hapbridge/<namespace>/<session>/m2s|s2m
     session_id = 0          # u32; part of the key expressions (and of the frames)
     # zenoh
@@ -55,7 +55,9 @@ KINDS: dict[str, str] = {
 
 ROLES = ("master", "slave")
 
-COMMON_KEYS = ("kind", "namespace", "session_id", "faults")
+DEFAULT_LINK = "zenoh"
+"""The link a site uses when its config names none (and the demo's default): the
+product's default, as a lab would run it."""
 
 
 def make_link(cfg: Mapping[str, Any], role: str = "master", *, path: str = "link") -> Link:
@@ -77,7 +79,7 @@ def make_link(cfg: Mapping[str, Any], role: str = "master", *, path: str = "link
     if role not in ROLES:
         raise ConfigError("role", role, f"must be one of {list(ROLES)}")
     t = Table(cfg, path)
-    kind = t.string("kind", "zenoh", choices=sorted(KINDS))
+    kind = t.string("kind", DEFAULT_LINK, choices=sorted(KINDS))
     namespace_of(t)
     t.integer("session_id", 0, minimum=0, maximum=(1 << 32) - 1)
     faults_cfg = t.table("faults", required=False) if t.has("faults") else None
@@ -99,4 +101,4 @@ def namespace_of(t: Table) -> str:
     return ns
 
 
-__all__ = ["Handler", "KINDS", "Link", "ROLES", "make_link"]
+__all__ = ["DEFAULT_LINK", "Handler", "KINDS", "Link", "ROLES", "make_link"]
