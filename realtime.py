@@ -168,5 +168,57 @@ def freeze_gc() -> None:
     gc.freeze()
 
 
-__all__ = ["RealtimeResult", "freeze_gc", "pin_cpu", "request_fifo", "set_timer_slack", "setup_thread",
+
+
+class GcWatch:
+    """Record when the cyclic garbage collector runs (``gc.callbacks``), so a
+    late loop step can be checked against the collections around it.
+
+    Parameters
+    ----------
+    clock : callable
+        Monotonic ns clock.
+    maxlen : int
+        Collections kept (the counts go on beyond it).
+
+    Attributes
+    ----------
+    windows : deque of (start_ns, end_ns, generation)
+    counts : list of int
+        Collections per generation.
+    """
+
+    def __init__(self, clock: Callable[[], int] = time.perf_counter_ns, maxlen: int = 100_000) -> None:
+        from collections import deque
+
+        self.clock = clock
+        self.windows: deque = deque(maxlen=maxlen)
+        self.counts = [0, 0, 0]
+        self._start = 0
+
+    def _callback(self, phase: str, info: dict) -> None:
+        if phase == "start":
+            self._start = self.clock()
+        else:
+            gen = int(info.get("generation", 0))
+            self.counts[min(gen, 2)] += 1
+            self.windows.append((self._start, self.clock(), gen))
+
+    def __enter__(self) -> "GcWatch":
+        gc.callbacks.append(self._callback)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        try:
+            gc.callbacks.remove(self._callback)
+        except ValueError:
+            pass
+
+    def summary(self) -> dict:
+        """Collections per generation and the longest pause (ms)."""
+        pauses = [(e - s) * 1e-6 for s, e, _ in self.windows]
+        return {"collections": list(self.counts), "pause_ms_max": max(pauses) if pauses else None}
+
+
+__all__ = ["GcWatch", "RealtimeResult", "freeze_gc", "pin_cpu", "request_fifo", "set_timer_slack", "setup_thread",
            "wait_until_ns"]

@@ -26,7 +26,7 @@
   imports included) for the user's view.
 
 Targets on the 2-core machine: 2x2 step <= 10 µs; the whole run without
-outputs >= 100x real time (issue 2).
+outputs >= 100x real time.
 
 Run: ``python -m bench.run tdpc`` (``--quick`` for a smoke check).
 """

@@ -452,7 +452,7 @@ def _parse_controller(t: Table, role: str, n_local: int) -> ControllerConfig:
         raise ConfigError(t.key("eps"), eps, "must be < 2: with eps >= 2 both observers are negative for any signal "
                           "and the PCs never switch off (docs/tdpc.md)")
     av = t.raw("alpha_v", required=True)
-    af = t.raw("alpha_f", required=True)
+    t.raw("alpha_f", required=True)  # required; its shape is checked against alpha_v below
     if not (isinstance(av, list) and av and isinstance(av[0], list) and av[0]):
         raise ConfigError(t.key("alpha_v"), av, "must be a non-empty matrix: n_s rows (slaves) x n_m columns (masters)")
     n_s, n_m = len(av), len(av[0])

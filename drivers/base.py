@@ -32,7 +32,7 @@ import math
 import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
-from typing import Any, ClassVar
+from typing import Any, ClassVar, NamedTuple
 
 import numpy as np
 
@@ -143,16 +143,22 @@ class Sample:
 
     def is_finite(self) -> bool:
         """True when every numeric field is finite."""
-        arrays = [self.position_m, self.velocity_m_s]
-        if self.force_n is not None:
-            arrays.append(self.force_n)
-        if self.gimbal_rad is not None:
-            arrays.append(self.gimbal_rad)
-        return all(bool(np.isfinite(a).all()) for a in arrays)
+        if not (all_finite(self.position_m) and all_finite(self.velocity_m_s)):
+            return False
+        if self.force_n is not None and not all_finite(self.force_n):
+            return False
+        return self.gimbal_rad is None or all_finite(self.gimbal_rad)
 
 
-@dataclass(frozen=True, slots=True)
-class ForceResult:
+def all_finite(a: np.ndarray) -> bool:
+    """True when every entry of ``a`` is finite (small arrays checked as Python floats:
+    ~0.1 us instead of ~1.5 us for ``np.isfinite(a).all()`` on the 1 kHz path)."""
+    if a.size <= 16:
+        return all(map(math.isfinite, a.ravel().tolist()))
+    return bool(np.isfinite(a).all())
+
+
+class ForceResult(NamedTuple):
     """What ``command_force`` actually applied.
 
     Attributes
@@ -181,7 +187,7 @@ def clamp_force(force_n: np.ndarray, max_force_n: float) -> tuple[np.ndarray, bo
     applied : ndarray, shape (k,)
     clamped : bool
     """
-    norm = float(np.sqrt(np.dot(force_n, force_n)))
+    norm = math.sqrt(sum(x * x for x in force_n.tolist()))
     if norm <= max_force_n:
         return force_n, False
     if max_force_n <= 0.0:
@@ -359,14 +365,18 @@ class HapticDevice:
         DeviceCommandError
             When the force has the wrong shape or a non-finite entry.
         """
-        f = np.asarray(force_n, dtype=float).reshape(-1)
         if self._state is not DeviceState.ACTIVE:
             self.counters.refused += 1
             raise DeviceStateError(f"command_force() needs an active device; it is {self._state.value}")
+        try:
+            f = np.asarray(force_n, dtype=float).reshape(-1)
+        except (TypeError, ValueError):
+            self.counters.refused += 1
+            raise DeviceCommandError(f"force must be {self.spec.actuated_dof} numbers; got {force_n!r:.200}") from None
         if f.shape != (self.spec.actuated_dof,):
             self.counters.refused += 1
             raise DeviceCommandError(f"force must have shape ({self.spec.actuated_dof},); got {f.shape}")
-        if not np.isfinite(f).all():
+        if not all_finite(f):
             self.counters.refused += 1
             raise DeviceCommandError(f"force must be finite; got {f.tolist()}")
         applied, clamped = clamp_force(f, self.spec.max_force_n)
@@ -418,6 +428,7 @@ __all__ = [
     "DeviceState",
     "ForceResult",
     "HapticDevice",
+    "all_finite",
     "Sample",
     "Status",
     "clamp_force",

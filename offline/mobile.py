@@ -566,7 +566,7 @@ def _rms(x: np.ndarray, axis=0) -> np.ndarray:
 
 
 def summarize(sc: MobileScenario, res: RunResult) -> dict:
-    """The summary keys of issue 5 (per robot where it says so).
+    """The summary document (its keys are a contract: tools read them; per robot where it says so).
 
     RMS values are taken after ``run.transient_s`` (10 s by default), the
     sliding-vector maximum after ``run.sliding_transient_s`` (5 s); if the run

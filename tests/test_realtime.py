@@ -116,3 +116,20 @@ def test_wait_until_without_yielding_the_gil_is_also_never_early():
     for _ in range(20):
         deadline = time.perf_counter_ns() + 300_000
         assert wait_until_ns(deadline, 100_000, yield_gil=False) >= deadline
+
+
+def test_gc_watch_records_each_collection_with_its_generation():
+    import gc
+
+    from hapbridge.realtime import GcWatch
+
+    with GcWatch() as w:
+        gc.collect()
+        gc.collect(0)
+    gens = [g for _, _, g in w.windows]
+    assert gens[-2:] == [2, 0] and w.counts[2] >= 1 and w.counts[0] >= 1
+    assert all(end >= start for start, end, _ in w.windows)
+    assert w.summary()["pause_ms_max"] >= 0
+    n = len(w.windows)
+    gc.collect()  # after the context: not recorded
+    assert len(w.windows) == n

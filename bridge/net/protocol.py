@@ -183,6 +183,41 @@ def encode(frame: Frame) -> bytes:
     return body + CRC.pack(zlib.crc32(body))
 
 
+class SampleEncoder:
+    """Encodes one site's SAMPLES frames without building a :class:`Frame` each period.
+
+    The same bytes as ``encode(Frame(SAMPLES, session, site, port, seq, send_ns,
+    values))``, with the layout precompiled for the value count, for the 1 kHz
+    send path.
+
+    Parameters
+    ----------
+    session, site, port : int
+    n_values : int
+        Values per frame, 0..MAX_VALUES.
+    """
+
+    __slots__ = ("session", "site", "port", "n_values", "_pack")
+
+    def __init__(self, session: int, site: int, port: int, n_values: int) -> None:
+        if not (0 <= session < U32 and 0 <= site < 256 and 0 <= port < 256 and 0 <= n_values <= MAX_VALUES):
+            raise FrameError("range", f"session {session}, site {site}, port {port}, {n_values} values")
+        self.session, self.site, self.port, self.n_values = session, site, port, n_values
+        self._pack = _FULL_FLOATS[n_values].pack
+
+    def encode(self, seq: int, send_ns: int, values) -> bytes:
+        """One SAMPLES frame; raises :class:`FrameError` like :func:`encode`."""
+        if len(values) != self.n_values:
+            raise FrameError("count", f"{len(values)} values, this encoder sends {self.n_values}")
+        if not all(map(math.isfinite, values)):
+            raise FrameError("nonfinite", f"payload {list(values)!r}")
+        if not (0 <= seq < U32 and 0 <= send_ns <= I64_MAX):
+            raise FrameError("range", f"seq {seq}, send_ns {send_ns}")
+        body = self._pack(MAGIC, PROTOCOL_VERSION, MsgType.SAMPLES, self.session, self.site, self.port,
+                          self.n_values, 0, seq, send_ns, *values)
+        return body + CRC.pack(zlib.crc32(body))
+
+
 def decode(data: bytes, session: int | None = None, max_abs: float = 1e6) -> Frame:
     """Decode and validate one frame.
 

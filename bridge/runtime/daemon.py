@@ -58,7 +58,7 @@ from hapbridge.bridge.runtime.stats import site_stats
 from hapbridge.drivers import registry
 from hapbridge.errors import ConfigError, DeviceError, HapbridgeError, SafetyError
 from hapbridge.outputs import write_json
-from hapbridge.realtime import freeze_gc, setup_thread
+from hapbridge.realtime import GcWatch, freeze_gc, setup_thread
 
 log = logging.getLogger(__name__)
 
@@ -97,6 +97,7 @@ class Daemon:
         self.records = None
         self.link_stats: dict = {}
         self.stats: dict | None = None
+        self.gc_watch = GcWatch()
         self.t_start_ns = time.perf_counter_ns()
         self._deadline_ns = 0
         self._t_loop0_ns = 0
@@ -189,6 +190,7 @@ class Daemon:
         site.sup.event(time.perf_counter_ns(), "start",
                        f"{cfg.role} site, {cfg.n_local} port(s), link {cfg.link['kind']}")
         site.hello(time.perf_counter_ns())
+        self.gc_watch.__enter__()
         self.loop = RtLoop(cfg.loop.period_ns, self._step, spin_ns=int(cfg.loop.spin_us * 1e3), stop=self.stop_event)
         self.loop_thread = threading.Thread(target=self._loop_main, name=f"hapbridge-rt-{cfg.role}", daemon=True)
         self.loop_thread.start()
@@ -226,6 +228,7 @@ class Daemon:
         self.stop_event.set()
         if self.loop_thread is not None and self.loop_thread.is_alive():
             self.loop_thread.join(2.0)
+        self.gc_watch.__exit__()
         site = self.site
         if site is None:
             return
@@ -261,6 +264,10 @@ class Daemon:
             rx = site.receiver
             save_records(cfg.out_dir / "records.npz", site, records, self.monitor.offset_history,
                          {"offset_ns": rx.offset_ns, "offset_valid": rx.offset_valid})
+            # when the loop's neighbours held the GIL: for finding where late steps come from
+            np.savez_compressed(cfg.out_dir / "timing.npz",
+                                monitor_drains_ns=np.array(self.monitor.drain_windows, dtype=np.int64).reshape(-1, 2),
+                                gc_ns=np.array(self.gc_watch.windows, dtype=np.int64).reshape(-1, 3))
 
     def _stats(self, records: np.ndarray) -> dict:
         cfg, site = self.cfg, self.site
@@ -281,6 +288,10 @@ class Daemon:
         loop_d["missed_remote_samples"] = missed
         loop_d["realtime"] = [r.detail for r in self.realtime]
         loop_d["records_dropped"] = site.recorder.dropped_rows
+        loop_d["gc"] = self.gc_watch.summary()
+        drains = [(e - s) * 1e-6 for s, e in self.monitor.drain_windows] if self.monitor is not None else []
+        loop_d["monitor_drain_ms"] = {"count": len(drains), "p50": float(np.median(drains)) if drains else None,
+                                      "max": max(drains) if drains else None}
         link_stats = self.link_stats
         rej = rx.decoder.counts["rejected"]
         link_d = {

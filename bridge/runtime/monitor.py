@@ -4,7 +4,7 @@ The monitor thread wakes every ``batch_ms``: it takes the filled record chunks
 from the site's :class:`~hapbridge.bridge.runtime.site.Recorder` (returning them to the
 pool), keeps them for ``records.npz``, sends them to rerun in batches
 (``send_columns``, ~0.1-1.4 us per sample instead of ~42 us per ``rr.log``,
-platform.md), logs new safety events as text, and sends the clock-offset pings.
+docs/realtime.md), logs new safety events as text, and sends the clock-offset pings.
 
 rerun sinks (``[monitor] rerun``): ``off``; ``save`` (``run.rrd`` in the output
 folder); ``spawn`` (a local viewer, plus the file); ``connect`` (a viewer at
@@ -31,14 +31,18 @@ from __future__ import annotations
 import os
 import shutil
 import sys
+import logging
 import threading
 import time
+from collections import deque
 from pathlib import Path
 
 import numpy as np
 
 from hapbridge.bridge.config import MonitorConfig
 from hapbridge.realtime import setup_thread
+
+log = logging.getLogger(__name__)
 
 # entity path (under /<role>/) -> record column
 _SITE_SERIES = {
@@ -165,7 +169,6 @@ class RerunSink:
                 self._send(f"/{self.role}/{entity}", t_s, data[:, self.col[c]])
         if self.eps is not None and "delay_rate" in self.col:
             self._send(f"/{self.role}/delay_rate/eps", t_s[[0, -1]], np.full(2, float(self.eps)))
-        col = self.col
         for (entity, k) in self._port_series:
             self._send(entity, t_s, data[:, k])
         for (entity, k, kf, valid) in self._port_masked:
@@ -224,6 +227,8 @@ class Monitor(threading.Thread):
         self.errors = 0
         self._events_sent = 0
         self.offset_history: list[tuple[int, int, int]] = []  # (t_ns, offset_ns, uncertainty_ns)
+        self.drain_windows: deque = deque(maxlen=200_000)
+        """(start_ns, end_ns) of every drain: when this thread held the GIL for batch work."""
         if cfg.rerun != "off":
             try:
                 self.sink = RerunSink(cfg, site.role, site.n, site.columns, out_dir / "run.rrd",
@@ -255,6 +260,7 @@ class Monitor(threading.Thread):
 
     def drain(self) -> None:
         """Take the filled chunks and the new events (also called once after the loop)."""
+        t_start = self.clock()
         try:
             chunks = self.site.recorder.take()
             self.chunks.extend(chunks)
@@ -271,7 +277,8 @@ class Monitor(threading.Thread):
         except Exception as exc:  # noqa: BLE001 - monitoring must never stop a run
             self.errors += 1
             if self.errors == 1:
-                print(f"hapbridge monitor: {type(exc).__name__}: {exc}", file=sys.stderr)
+                log.error("monitoring failed (the run goes on): %s: %s", type(exc).__name__, exc)
+        self.drain_windows.append((t_start, self.clock()))
 
     def finish(self) -> np.ndarray:
         """Stop the thread, drain what is left, close rerun; return all records (rows x columns)."""

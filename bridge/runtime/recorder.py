@@ -1,10 +1,11 @@
 """Per-step records of a site: the column names, and preallocated chunks moved
 from the loop thread to the monitor thread.
 
-The loop fills one reused row (a Python list) and copies it into the current
-chunk; a full chunk is queued for the monitor, which returns it to the free
-pool once consumed. With no free chunk the loop drops rows (counted in
-``dropped_rows``) instead of allocating.
+The loop fills one reused row (a Python list) and packs it into the current
+chunk (a preallocated byte buffer: one C call per row, no float objects kept);
+a full chunk is queued for the monitor, which views it as an array, copies it
+and returns it to the free pool. With no free chunk the loop drops rows
+(counted in ``dropped_rows``) instead of allocating.
 
 Column names carry their unit and never change unit with the site's role:
 site columns (:data:`SITE_COLUMNS`) first, then per port ``name[i]`` with the
@@ -15,6 +16,7 @@ are numbered from 0 everywhere.
 
 from __future__ import annotations
 
+import struct
 import threading
 from collections import deque
 from collections.abc import Sequence
@@ -69,9 +71,12 @@ class Recorder:
     def __init__(self, columns: Sequence[str], pool: int = 16, chunk_steps: int = CHUNK_STEPS) -> None:
         self.columns = list(columns)
         self.chunk_steps = chunk_steps
-        self.free: deque = deque(np.zeros((chunk_steps, len(columns))) for _ in range(pool))
+        n = len(self.columns)
+        self._row_bytes = 8 * n
+        self._pack = struct.Struct(f"{n}d").pack_into
+        self.free: deque = deque(bytearray(self._row_bytes * chunk_steps) for _ in range(pool))
         self.full: deque = deque()
-        self.current: np.ndarray | None = self.free.popleft()
+        self.current: bytearray | None = self.free.popleft()
         self.row = 0
         self.dropped_rows = 0
         self.lock = threading.Lock()
@@ -86,7 +91,7 @@ class Recorder:
             else:
                 self.dropped_rows += 1
                 return
-        cur[self.row] = values
+        self._pack(cur, self.row * self._row_bytes, *values)
         self.row += 1
         if self.row == self.chunk_steps:
             self.full.append((cur, self.row))
@@ -101,10 +106,11 @@ class Recorder:
             self.row = 0
 
     def take(self) -> list[np.ndarray]:
-        """Monitor side: copies of the filled chunks; the chunks go back to the pool."""
+        """Monitor side: copies of the filled chunks (rows x columns); the chunks go back to the pool."""
         out = []
+        n = len(self.columns)
         while self.full:
-            chunk, n = self.full.popleft()
-            out.append(chunk[:n].copy())
+            chunk, rows = self.full.popleft()
+            out.append(np.frombuffer(chunk, dtype=np.float64, count=rows * n).reshape(rows, n).copy())
             self.free.append(chunk)
         return out

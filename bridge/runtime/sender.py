@@ -26,7 +26,8 @@ class Outbox:
         if len(self.q) == self.q.maxlen:
             self.dropped += 1
         self.q.append(data)
-        self.event.set()
+        if not self.event.is_set():  # set() takes a lock; the sender clears before it drains
+            self.event.set()
 
 
 class Sender(threading.Thread):

@@ -80,6 +80,7 @@ class Site:
         self.columns = record_columns(n, self.half.columns)
         self.recorder = Recorder(self.columns)
         self._row = [0.0] * len(self.columns)
+        self._samples = protocol.SampleEncoder(cfg.session, self.site_id, 0, n)
         self.prev_ns: int | None = None
         self.elapsed_ns = self.period_ns
         self.energy_j = 0.0
@@ -119,8 +120,7 @@ class Site:
         power = half.power_w
         self.energy_j += power * dt
         self.seq_out = seq = (self.seq_out + 1) % protocol.U32
-        self.outbox.put(protocol.encode(protocol.Frame(protocol.MsgType.SAMPLES, self.session, self.site_id, 0,
-                                                       seq, now_ns, tuple(half.sent))))
+        self.outbox.put(self._samples.encode(seq, now_ns, half.sent))
         row = self._row
         row[0:11] = (float(now_ns), late_ns * 1e-3, g, float(fresh), dn, de, dtot, float(sup.safe), power,
                      self.energy_j, self.receiver.rate_abs)

@@ -163,7 +163,7 @@ class DelayRate:
 
 def site_stats(*, role: str, duration_s: float, loop: dict, link: dict, clock: dict, delay: dict,
                safety: dict, extra: dict | None = None) -> dict:
-    """Assemble the stats.json document (keys fixed by issue 3)."""
+    """Assemble the stats.json document (its top-level keys are a contract: tools read them)."""
     out = {"role": role, "duration_s": duration_s, "loop": loop, "link": link, "clock": clock,
            "delay_ms": delay, "safety": safety}
     if extra:

@@ -16,6 +16,8 @@ import pytest
 from hapbridge.offline import mobile as sim_mobile
 from hapbridge.validate import load_toml
 
+pytestmark = pytest.mark.slow  # end-to-end runs of several seconds each
+
 SCENARIOS = Path(__file__).resolve().parents[2] / "scenarios"
 
 

@@ -121,6 +121,7 @@ def test_thesis_2m3s_weights_refused_per_port_accepted_aggregate(tmp_path, capsy
     assert s["weights"]["per_port_values"]["slaves"] == pytest.approx([0.75, 1.02, 1.23])
 
 
+@pytest.mark.slow
 def test_cli_writes_summary_figures_and_rrd(tmp_path):
     out = tmp_path / "run"
     rc = cli.main(["sim", str(CASE2), "--out", str(out), "--duration", "1.5", "--controller", "switching"])

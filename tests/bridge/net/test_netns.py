@@ -18,7 +18,7 @@ HERE = Path(__file__).parent
 PEER = HERE / "pong_peer.py"
 PROBE = HERE / "netns_probe.py"
 
-pytestmark = pytest.mark.netns
+pytestmark = [pytest.mark.slow, pytest.mark.netns]
 
 
 def _ip(*args: str) -> subprocess.CompletedProcess:

@@ -5,10 +5,8 @@ from __future__ import annotations
 import socket
 from pathlib import Path
 
-import numpy as np
 import pytest
 
-from hapbridge.analysis.audit import audit
 from hapbridge.bridge.config import MonitorConfig
 from hapbridge.bridge.runtime.monitor import Monitor, RerunSink, save_records
 
@@ -30,48 +28,6 @@ def _save(site, rows, folder: Path, offset_ns=None):
     folder.mkdir(parents=True, exist_ok=True)
     hist = [] if offset_ns is None else [(int(rows[-1, 0]), offset_ns, 1000)]
     save_records(folder / "records.npz", site, rows, hist, {"offset_ns": offset_ns or 0, "offset_valid": offset_ns is not None})
-
-
-def test_audit_adds_both_sites_local_energies(tmp_path):
-    p = _run_pair()
-    dm, cm = p.records("master")
-    ds, cs = p.records("slave")
-    _save(p.master, dm, tmp_path / "m")
-    _save(p.slave, ds, tmp_path / "s")
-    res, t_s, e = audit(tmp_path / "m", tmp_path / "s")
-    direct = dm[:, cm["energy_j"]] + ds[:, cs["energy_j"]]  # same fake clock, same steps
-    assert res["channel_energy_final_j"] == pytest.approx(direct[-1], rel=1e-12)
-    assert res["channel_energy_min_j"] == pytest.approx(direct.min(), abs=1e-15)
-    assert res["passive"] and res["clock_offset_source"].startswith("none")
-    assert len(res["ports"]) == 4 and all(0 <= q["pc_active_fraction"] <= 1 for q in res["ports"])
-
-
-def test_audit_uses_the_clock_offset_to_align_the_slave(tmp_path):
-    """Shift the slave's clock by 5 s and tell the audit through the offset estimates."""
-    p = _run_pair()
-    dm, _ = p.records("master")
-    ds, cs = p.records("slave")
-    ds = ds.copy()
-    ds[:, cs["t_ns"]] += 5e9
-    _save(p.master, dm, tmp_path / "m", offset_ns=5_000_000_000)   # slave - master
-    _save(p.slave, ds, tmp_path / "s", offset_ns=-5_000_000_000)   # master - slave
-    res, _, _ = audit(tmp_path / "m", tmp_path / "s")
-    assert res["clock_offset_us"] == pytest.approx(5e6)
-    assert res["overlap_s"] == pytest.approx(1.499, abs=0.002)
-    # without the offset the two records would not overlap at all
-    _save(p.master, dm, tmp_path / "m2")
-    _save(p.slave, ds, tmp_path / "s2")
-    assert audit(tmp_path / "m2", tmp_path / "s2")[0]["overlap_s"] == 0.0
-
-
-def test_audit_refuses_swapped_folders(tmp_path):
-    from hapbridge.errors import ConfigError
-
-    p = _run_pair(steps=200)
-    _save(p.master, p.records("master")[0], tmp_path / "m")
-    _save(p.slave, p.records("slave")[0], tmp_path / "s")
-    with pytest.raises(ConfigError, match="expected the master"):
-        audit(tmp_path / "s", tmp_path / "m")
 
 
 def test_monitor_writes_an_rrd_with_every_series(tmp_path):

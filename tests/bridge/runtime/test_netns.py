@@ -20,7 +20,7 @@ import pytest
 from hapbridge.bridge import launch
 from hapbridge.analysis.audit import audit
 
-pytestmark = pytest.mark.netns
+pytestmark = [pytest.mark.slow, pytest.mark.netns]
 
 
 def _ip(*args, check=True):

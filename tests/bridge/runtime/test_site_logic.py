@@ -230,6 +230,7 @@ def test_measured_delay_rate_above_eps_is_acted_on(action):
     assert not [e for e in p.master.sup.events if e[1] == "delay_rate"]
 
 
+@pytest.mark.slow
 def test_stalls_and_bursts_keep_the_channel_passive():
     """A loaded machine: the master's loop stalls 40 ms every 300 ms and the wire
     holds frames back for 60 ms every 250 ms, then delivers them at once."""

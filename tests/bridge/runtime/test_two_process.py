@@ -17,6 +17,8 @@ from hapbridge.bridge import launch
 from hapbridge.cli import demo
 from hapbridge.analysis.audit import audit
 
+pytestmark = pytest.mark.slow  # end-to-end runs of several seconds each
+
 PERIOD_MS = 1.0
 
 
