@@ -9,7 +9,15 @@ from __future__ import annotations
 
 
 class HapbridgeError(Exception):
-    """Root of every error raised on purpose by hapbridge."""
+    """Root of every error raised on purpose by hapbridge.
+
+    ``exit_code`` is the command line's exit status for it (the table is in
+    ``docs/lab.md``): 2 usage or configuration, 3 device, 4 link, 5 runtime
+    (a safety rule or the loop stopped the run), 6 the run's outputs could not
+    be written.
+    """
+
+    exit_code = 2
 
 
 class ConfigError(HapbridgeError, ValueError):
@@ -29,7 +37,15 @@ class ConfigError(HapbridgeError, ValueError):
         self.key = key
         self.value = value
         self.rule = rule
-        super().__init__(f"{key} = {value!r}: {rule}")
+        super().__init__(f"{shorten(str(key), 120)} = {shorten(repr(value), 300)}: {rule}")
+
+
+def shorten(text: str, limit: int) -> str:
+    """``text`` cut to ``limit`` characters (saying how long it was), so a huge value in a
+    file never becomes a huge error line."""
+    if len(text) <= limit:
+        return text
+    return f"{text[:limit]}... ({len(text)} characters)"
 
 
 # --- devices -----------------------------------------------------------------
@@ -38,9 +54,13 @@ class ConfigError(HapbridgeError, ValueError):
 class DeviceError(HapbridgeError):
     """Anything that goes wrong with a device."""
 
+    exit_code = 3
+
 
 class UnknownDeviceTypeError(DeviceError, LookupError):
-    """The registry has no device type by that name."""
+    """The registry has no device type by that name (a configuration mistake: exit 2)."""
+
+    exit_code = 2
 
 
 class DeviceStateError(DeviceError, RuntimeError):
@@ -120,6 +140,8 @@ class ProtocolError(DeviceError, ValueError):
 class LinkError(HapbridgeError, ConnectionError):
     """The network link between sites failed."""
 
+    exit_code = 4
+
 
 class FrameError(HapbridgeError, ValueError):
     """A wire frame was rejected by the decoder.
@@ -138,4 +160,13 @@ class FrameError(HapbridgeError, ValueError):
 
 
 class SafetyError(HapbridgeError, RuntimeError):
-    """A safety rule refused to go on (e.g. delay rate above the configured bound)."""
+    """A safety rule refused to go on (e.g. delay rate above the configured bound), or
+    the control loop stopped on an error (forces zeroed, records saved)."""
+
+    exit_code = 5
+
+
+class OutputError(HapbridgeError, OSError):
+    """A run's outputs (records, stats) could not be written (disk full, folder gone)."""
+
+    exit_code = 6

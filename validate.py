@@ -31,6 +31,9 @@ def load_toml(path: str | Path) -> dict[str, Any]:
         raise ConfigError("file", str(p), f"cannot be read ({exc.strerror})") from None
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError("file", str(p), f"is not valid TOML ({exc})") from None
+    except UnicodeDecodeError as exc:
+        raise ConfigError("file", str(p), f"is not UTF-8 text (byte {exc.start}: {exc.reason}); TOML files are "
+                                          "UTF-8") from None
 
 
 class Table:
@@ -134,7 +137,7 @@ class Table:
         unknown = sorted(set(self.data) - self.used)
         if unknown:
             k = unknown[0]
-            raise ConfigError(self.key(k), self.data[k], f"unknown key; known keys here: {sorted(self.used)}")
+            raise ConfigError(self.key(str(k)), self.data[k], f"unknown key; known keys here: {sorted(self.used)}")
 
 
 def check_number(key: str, v: Any, *, positive: bool = False, nonneg: bool = False,

@@ -1,6 +1,6 @@
 """The passivity certificate of a distributed run (``hapbridge audit MASTER_DIR SLAVE_DIR``).
 
-Each site saved its per-step records (``records.npz``: local clock time, the
+Each site saved its per-step records (``records.arrow``: local clock time, the
 local channel power and its integral, per-port PO/PC state). Neither site alone
 knows the channel energy; the audit aligns the two records on one clock with the
 estimated clock offset and adds them (3.8), (3.26)::
@@ -22,9 +22,9 @@ sensor was attached (``measured_force_max_abs_n`` over the valid samples,
 ``sensor_valid_steps``, ``sensor_missing_steps``); records written before those
 columns existed (or ports without a sensor) give ``None`` / 0 there.
 
-Records of the first daemon (``records_format`` 1: unit-less columns ``x0``,
-``in0``, ``pc0``, ``port0``, ``g``, ...) are read too: their columns are renamed
-to today's (:data:`FORMAT1_COLUMNS`) by the role of the site that wrote them.
+Records are read with :func:`hapbridge.analysis.records.load_records`: the
+streamed ``records.arrow`` of today's daemon (readable after a crash), and the
+``records.npz`` of earlier ones, including the first daemon's unit-less columns.
 
 Writes ``audit.json`` (``channel_energy_min_j``, ``channel_energy_final_j``,
 ``ports``, ...) and ``audit_energy.npz`` (t_s, E_j) next to it.
@@ -41,32 +41,14 @@ from pathlib import Path
 
 import numpy as np
 
+from hapbridge.analysis.records import load_records
 from hapbridge.errors import ConfigError
 
 ENERGY_TOL_J = 1e-9
 """Rounding tolerance on ``E(t) >= 0``."""
 
-_FORMAT1_COMMON = {"x": "pos_m", "v": "vel_m_s", "cmd": "cmd_n", "pobs": "pobs_w", "active": "pc_active",
-                   "diss": "diss_j", "dgain": "dev_gain", "fmeas": "fmeas_n", "fsens": "fsens"}
-FORMAT1_COLUMNS = {
-    "site": {"g": "remote_gain", "fresh": "fresh_samples"},
-    "master": {**_FORMAT1_COMMON, "in": "f_mc_n", "pc": "f_pc_n", "out": "v_sent_m_s", "port": "f_m_n"},
-    "slave": {**_FORMAT1_COMMON, "in": "v_sc_m_s", "pc": "v_pc_m_s", "out": "f_sent_n", "port": "f_s_n"},
-}
-"""Records format 1 -> today's names: site columns, and per port ``<old><i>`` -> ``<new>[<i>]`` by role."""
-
-
-def _format1_name(name: str, role: str) -> str:
-    if name in FORMAT1_COLUMNS["site"]:
-        return FORMAT1_COLUMNS["site"][name]
-    stem = name.rstrip("0123456789")
-    index = name[len(stem):]
-    new = FORMAT1_COLUMNS.get(role, {}).get(stem)
-    return f"{new}[{index}]" if new is not None and index else name
-
-
 def load_site_records(folder: Path) -> dict:
-    """Read a site's ``records.npz`` and ``stats.json``.
+    """A site's records (:func:`hapbridge.analysis.records.load_records`) and its ``stats.json``.
 
     Raises
     ------
@@ -74,29 +56,13 @@ def load_site_records(folder: Path) -> dict:
         When the folder does not hold a site run.
     """
     folder = Path(folder)
-    rec = folder / "records.npz"
-    if not rec.is_file():
-        raise ConfigError("site folder", str(folder), "must contain records.npz from `hapbridge run` (monitor.record = true)")
-    try:
-        z = np.load(rec, allow_pickle=False)
-        data = z["data"]
-        cols = [str(c) for c in z["columns"]]
-        role = str(z["role"])
-        fmt = int(z["records_format"]) if "records_format" in z.files else 1
-        if fmt == 1:
-            cols = [_format1_name(c, role) for c in cols]
-        elif fmt > 2:
-            raise ConfigError("records", str(rec), f"has records_format {fmt}; this build reads formats 1 and 2")
-        out = {
-            "folder": folder, "data": data, "columns": cols, "col": {c: k for k, c in enumerate(cols)},
-            "role": role, "records_format": fmt, "dt_s": float(z["dt_s"]), "n_ports": int(z["n_ports"]),
-            "session": int(z["session"]), "offset": z["offset"],
-            "final_offset_ns": int(z["final_offset_ns"]), "offset_valid": bool(z["offset_valid"]),
-        }
-    except (KeyError, ValueError, OSError) as exc:
-        raise ConfigError("records", str(rec), f"is not a hapbridge site record ({exc})") from None
+    data, col, meta = load_records(folder)
+    out = {"folder": folder, "data": data, "col": col, "columns": sorted(col, key=col.get), **meta}
     stats_path = folder / "stats.json"
-    out["stats"] = json.loads(stats_path.read_text()) if stats_path.is_file() else {}
+    try:
+        out["stats"] = json.loads(stats_path.read_text()) if stats_path.is_file() else {}
+    except ValueError:
+        out["stats"] = {}  # a stats.json cut short (an old daemon killed while writing it)
     return out
 
 

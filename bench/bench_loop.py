@@ -38,6 +38,7 @@ from pathlib import Path
 
 import numpy as np
 
+from hapbridge.analysis.records import load_records
 from hapbridge.bridge import launch
 from hapbridge.cli import demo
 
@@ -97,9 +98,7 @@ def _overlaps(t: np.ndarray, windows: np.ndarray, margin_ns: int = 1_000_000) ->
 
 
 def _attribute(folder: Path, bare_late_ns: np.ndarray) -> dict:
-    z = np.load(folder / "records.npz")
-    cols = {str(c): i for i, c in enumerate(z["columns"])}
-    d = z["data"]
+    d, cols, _ = load_records(folder)
     late = d[:, cols["late_us"]] >= LATE_US
     t_late = d[late, cols["t_ns"]].astype(np.int64)
     tm = np.load(folder / "timing.npz")
@@ -164,9 +163,7 @@ def _watchdog(out: Path, cuts: int) -> dict:
         master.wait(20)
         slave.wait(20)
     st = json.loads((out / "master" / "stats.json").read_text())
-    z = np.load(out / "master" / "records.npz")
-    cols = {str(c): i for i, c in enumerate(z["columns"])}
-    d = z["data"]
+    d, cols, _ = load_records(out / "master")
     t = d[:, cols["t_ns"]]
     fresh = d[:, cols["fresh_samples"]] > 0
     ramp_ms = 20.0

@@ -54,8 +54,8 @@ arrays of tables included), whose value is a string is a path; a relative one
 (after ``~`` expansion) is taken relative to the folder of the config file, not
 the working directory, so ``calibration_file = "calib/slave1_force.toml"`` next
 to the config works from anywhere. Absolute paths are kept. The same rule
-holds for the ``file`` of a ``[delay.*]`` trace and for the zenoh TLS files of
-``[link.tls]`` (``root_ca``, ``cert``, ``key``). ``out_dir`` stays relative to
+holds for the ``file`` of a ``[delay.*]`` trace, for the zenoh TLS files of
+``[link.tls]`` (``root_ca``, ``cert``, ``key``) and for ``[link] psk_file``. ``out_dir`` stays relative to
 the working directory (where the run is started).
 """
 
@@ -79,6 +79,8 @@ from hapbridge.validate import Table, load_toml
 CONFIG_VERSION = 1
 ROLES = ("master", "slave")
 RERUN_SINKS = ("off", "save", "spawn", "connect", "serve")
+DEFAULT_FORCE_STEP_FRACTION = 0.1
+"""The default slew limit per period, as a fraction of a device's applied force limit."""
 LINK_TLS_FILES = ("root_ca", "cert", "key")
 """Keys of ``[link.tls]`` that are paths (relative to the config file's folder)."""
 
@@ -100,9 +102,15 @@ class LoopConfig:
     duration_s : float
         Stop after this long; 0 runs until stopped.
     wait_peer_s : float
-        Wait up to this long for the link's peer before opening the devices
-        and starting the loop (0: start at once). The loop starts in the safe
-        state either way.
+        Wait up to this long for the link's peer before starting the loop
+        (0: start at once). The loop starts in the safe state either way.
+    stall_periods : int
+        A gap between two steps longer than this many periods is a stall of the
+        site's own loop (the process was stopped or starved): a fault, handled
+        like a watchdog trip (safe state, ramps, then recovery).
+    max_step_periods : int
+        No control law integrates over more than this many periods in one step,
+        however long the real gap was (the steps where it applies are counted).
     """
 
     rate_hz: float = 1000.0
@@ -111,6 +119,8 @@ class LoopConfig:
     cpu: int = -1
     duration_s: float = 0.0
     wait_peer_s: float = 10.0
+    stall_periods: int = 5
+    max_step_periods: int = 2
 
     @property
     def period_ns(self) -> int:
@@ -184,6 +194,11 @@ class DeviceConfig:
     max_force_n : float
         Force limit of this device; the applied limit is
         ``min(max_force_n, device spec max_force_n)``.
+    max_force_step_n : float or None
+        Slew limit: the commanded force vector never changes by more than this
+        in one period, whatever computed it (the last line of defence against a
+        step in a person's hand). None: :data:`DEFAULT_FORCE_STEP_FRACTION` of
+        the applied force limit (full force in 10 periods).
     hold_stiffness_n_per_m, hold_damping_ns_per_m : float
         Local spring-damper holding the other axes at their start position.
     options : mapping
@@ -196,6 +211,7 @@ class DeviceConfig:
     axis: int = 0
     sign: float = 1.0
     max_force_n: float = 10.0
+    max_force_step_n: float | None = None
     hold_stiffness_n_per_m: float = 200.0
     hold_damping_ns_per_m: float = 2.0
     options: Mapping[str, Any] = field(default_factory=dict)
@@ -250,7 +266,7 @@ class MonitorConfig:
     batch_ms : float
         The monitor thread sends a batch this often.
     record : bool
-        Write the per-step port records (records.npz) used by the audit.
+        Write the per-step records (records.arrow, streamed during the run) the audit reads.
     ping_hz : float
         Clock-offset pings per second.
     """
@@ -283,11 +299,13 @@ class SiteConfig:
         The emulated delay profile applied to received samples (``[delay.forward]``
         on the slave site, ``[delay.backward]`` on the master site); None for none.
     out_dir : Path
-        Where stats.json, records.npz and run.rrd go.
+        Where stats.json, records.arrow and run.rrd go.
     control_socket : Path
         The unix socket ``hapbridge stop`` talks to.
     source : Path or None
         The file it was read from.
+    out_dir_key : str
+        Where ``out_dir`` came from, for messages: ``out_dir`` or ``--out``.
     """
 
     role: str
@@ -302,6 +320,7 @@ class SiteConfig:
     out_dir: Path
     control_socket: Path
     source: Path | None = None
+    out_dir_key: str = "out_dir"
 
     @property
     def n_local(self) -> int:
@@ -344,10 +363,7 @@ def parse_site_config(data: Mapping[str, Any], *, source: Path | None = None,
 
     loop = _parse_loop(root.table("loop", required=False))
     if overrides.get("duration_s") is not None:
-        d = overrides["duration_s"]
-        if not (isinstance(d, (int, float)) and math.isfinite(d) and d >= 0):
-            raise ConfigError("--duration", d, "must be a finite number >= 0")
-        loop = dataclasses.replace(loop, duration_s=float(d))
+        loop = dataclasses.replace(loop, duration_s=check_duration("--duration", overrides["duration_s"]))
 
     dev_list = root.raw("devices", required=True)
     if not isinstance(dev_list, list) or not dev_list:
@@ -375,6 +391,9 @@ def parse_site_config(data: Mapping[str, Any], *, source: Path | None = None,
                 q = Path(v).expanduser()
                 tls[k] = str(q if q.is_absolute() else (base_dir / q).resolve())
         link["tls"] = tls
+    if isinstance(link.get("psk_file"), str) and link["psk_file"]:
+        q = Path(link["psk_file"]).expanduser()
+        link["psk_file"] = str(q if q.is_absolute() else (base_dir / q).resolve())
 
     delay_t = root.table("delay", required=False)
     wanted = "backward" if role == "master" else "forward"
@@ -397,13 +416,12 @@ def parse_site_config(data: Mapping[str, Any], *, source: Path | None = None,
     safety = _parse_safety(root.table("safety", required=False))
     monitor = _parse_monitor(root.table("monitor", required=False))
 
-    out_raw = overrides.get("out_dir") or root.string("out_dir", f"out/{role}")
-    root.used.add("out_dir")
+    out_file = root.string("out_dir", f"out/{role}")
+    out_raw = overrides.get("out_dir") or out_file
     out_dir = Path(out_raw)
     if not out_dir.is_absolute() and overrides.get("out_dir") is None:
         out_dir = (Path.cwd() / out_dir)
     sock_raw = overrides.get("control_socket") or root.string("control_socket", "")
-    root.used.add("control_socket")
     control_socket = Path(sock_raw) if sock_raw else out_dir / "control.sock"
     if len(str(control_socket)) > 100:
         raise ConfigError("control_socket", str(control_socket), "unix socket paths must be shorter than 100 characters")
@@ -417,6 +435,7 @@ def parse_site_config(data: Mapping[str, Any], *, source: Path | None = None,
         role=role, session=session, loop=loop, controller=controller, safety=safety, monitor=monitor,
         devices=tuple(devices), link=dict(link), delay=delay, out_dir=out_dir,
         control_socket=control_socket, source=source,
+        out_dir_key="--out" if overrides.get("out_dir") else "out_dir",
     )
 
 
@@ -430,16 +449,36 @@ def make_delay_profile(table: Mapping[str, Any], *, key: str):
 
 def _parse_loop(t: Table) -> LoopConfig:
     d = LoopConfig
-    rate = t.number("rate_hz", d.rate_hz, positive=True, le=20000.0)
+    rate = t.number("rate_hz", d.rate_hz, positive=True)
+    if not MIN_RATE_HZ <= rate <= MAX_RATE_HZ:
+        raise ConfigError(t.key("rate_hz"), rate, f"must be {MIN_RATE_HZ:g} .. {MAX_RATE_HZ:g} Hz (a haptic loop; "
+                                                  "below 100 Hz a period is longer than the watchdog and the ramps)")
     spin = t.number("spin_us", d.spin_us, nonneg=True)
     if spin * 1e-6 >= 1.0 / rate:
         raise ConfigError(t.key("spin_us"), spin, f"must be shorter than one period ({1e6 / rate:.0f} us)")
     prio = t.integer("priority", d.priority, minimum=0, maximum=99)
-    cpu = t.integer("cpu", d.cpu, minimum=-1)
-    dur = t.number("duration_s", d.duration_s, nonneg=True)
-    wait = t.number("wait_peer_s", d.wait_peer_s, nonneg=True)
+    cpu = t.integer("cpu", d.cpu, minimum=-1, maximum=4095)
+    dur = check_duration(t.key("duration_s"), t.raw("duration_s", d.duration_s))
+    wait = t.number("wait_peer_s", d.wait_peer_s, nonneg=True, le=3600.0)
+    stall = t.integer("stall_periods", d.stall_periods, minimum=2, maximum=1000)
+    max_step = t.integer("max_step_periods", d.max_step_periods, minimum=1, maximum=stall)
     t.reject_unknown()
-    return LoopConfig(rate, spin, prio, cpu, dur, wait)
+    return LoopConfig(rate, spin, prio, cpu, dur, wait, stall, max_step)
+
+
+MIN_RATE_HZ, MAX_RATE_HZ = 100.0, 20000.0
+"""The loop rates a site accepts."""
+MAX_DURATION_S = 30 * 86400.0
+"""The longest run a site accepts (0 = until stopped)."""
+
+
+def check_duration(key: str, value: Any) -> float:
+    """A run duration in seconds: a finite number, 0 (until stopped) .. 30 days."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+        raise ConfigError(key, value, "must be a finite number of seconds")
+    if not 0 <= value <= MAX_DURATION_S:
+        raise ConfigError(key, value, f"must be 0 (until stopped) .. {MAX_DURATION_S:g} s (30 days)")
+    return float(value)
 
 
 def _parse_controller(t: Table, role: str, n_local: int) -> ControllerConfig:
@@ -500,13 +539,14 @@ def _parse_device(d: Any, i: int, base_dir: Path) -> DeviceConfig:
     if sign not in (1.0, -1.0):
         raise ConfigError(t.key("sign"), sign, "must be 1 or -1")
     max_force = t.number("max_force_n", d.max_force_n, positive=True)
+    step = t.number("max_force_step_n", positive=True) if t.has("max_force_step_n") else None
     k_hold = t.number("hold_stiffness_n_per_m", d.hold_stiffness_n_per_m, nonneg=True)
     b_hold = t.number("hold_damping_ns_per_m", d.hold_damping_ns_per_m, nonneg=True)
     options = t.raw("options", {})
     if not isinstance(options, Mapping):
         raise ConfigError(t.key("options"), options, "must be a table")
     t.reject_unknown()
-    return DeviceConfig(name, type_name, port, axis, sign, max_force, k_hold, b_hold,
+    return DeviceConfig(name, type_name, port, axis, sign, max_force, step, k_hold, b_hold,
                         resolve_option_paths(options, base_dir))
 
 

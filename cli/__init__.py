@@ -61,7 +61,7 @@ def main(argv: list[str] | None = None) -> int:
         return int(importlib.import_module(args._module).run(args) or 0)
     except HapbridgeError as exc:
         print(f"hapbridge {args.command}: error: {exc}", file=sys.stderr)
-        return 2
+        return exc.exit_code
     except KeyboardInterrupt:
         print(f"hapbridge {args.command}: interrupted", file=sys.stderr)
         return 130

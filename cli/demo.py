@@ -7,7 +7,7 @@ switching TDPC with all weights 0.5, over zenoh (the default link) or TCP, with 
 optional emulated delay in both directions. After the duration it stops both
 with ``hapbridge stop`` (their control sockets), runs the audit, and prints a
 short summary. Writes ``DIR/master/``, ``DIR/slave/`` (each ``stats.json``,
-``records.npz``, ``run.rrd``, the site config used) and ``DIR/audit.json``.
+``records.arrow``, ``run.rrd``, the site config used) and ``DIR/audit.json``.
 
 Example::
 

@@ -118,8 +118,10 @@ class TwoSites:
                 p.wait()
 
     def records(self, role: str) -> tuple[list[str], np.ndarray]:
-        rec = np.load(self.out[role] / "records.npz", allow_pickle=False)
-        return [str(c) for c in rec["columns"]], rec["data"]
+        from hapbridge.analysis.records import load_records
+
+        data, col, _ = load_records(self.out[role])
+        return sorted(col, key=col.get), data
 
 
 @pytest.fixture

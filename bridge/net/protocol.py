@@ -5,44 +5,57 @@ Every message between two sites is one *frame* (the byte layout is in
 
     offset size  field
     0      2     magic    b"HB"
-    2      1     version  PROTOCOL_VERSION (1)
+    2      1     version  PROTOCOL_VERSION (2)
     3      1     type     MsgType
     4      4     session  u32, experiment/session id (both sites must agree)
     8      1     site     u8, sender site (0 = master site, 1 = slave site, ...)
-    9      1     port     u8, sender port (which master/slave pair)
+    9      1     port     u8, sender port
     10     1     count    u8, number of payload values (0..MAX_VALUES)
-    11     1     flags    u8, reserved, must be 0
-    12     4     seq      u32, sender's sequence number (wraps at 2**32)
-    16     8     send_ns  i64, send time on the sender's monotonic clock (ns)
-    24     8*n   payload  n little-endian float64 (SAMPLES, HELLO, BYE)
+    11     1     flags    u8, bit 0: an authentication tag follows the payload; others 0
+    12     1     channel  u8, the channel kind of the payload (CHANNELS: 0 tdpc, 1 arc)
+    13     3     reserved must be 0
+    16     4     seq      u32, sender's sequence number (wraps at 2**32)
+    20     4     boot     u32, the sender's incarnation: random at each daemon start, never 0
+    24     8     send_ns  i64, send time on the sender's monotonic clock (ns)
+    32     8*n   payload  n little-endian float64 (SAMPLES, HELLO, BYE)
                           or int64 (PING, PONG: exact nanosecond timestamps)
-    24+8n  4     crc      u32, zlib.crc32 of bytes [0, 24+8n)
+    32+8n  16    tag      (flags bit 0 only) HMAC-SHA256(key, bytes [0, 32+8n)), first 16 bytes
+    ...    4     crc      u32, zlib.crc32 of every byte before it
 
-All integers are little-endian.  ``encode`` builds a frame; ``decode`` checks
-length, magic, version, CRC, type, session, per-type value count, finiteness
-and ranges and raises :class:`~hapbridge.errors.FrameError` whose
-``reason`` is one of :data:`REASONS`; :class:`Decoder` wraps ``decode`` for a
-receive loop: it never raises, it counts.
+All integers are little-endian. Version 1 (24-byte header, no boot, no
+channel, no tag) is refused with the reason ``version``.
 
-API (stable; the daemon codes against it)::
+``encode`` builds a frame; ``decode`` checks length, magic, version, CRC,
+authentication, type, session, channel, per-type value count, finiteness and
+ranges and raises :class:`~hapbridge.errors.FrameError` whose ``reason`` is one
+of :data:`REASONS`; :class:`Decoder` wraps ``decode`` for a receive loop: it
+never raises, it counts.
+
+Authentication (optional, a pre-shared key of at least 32 bytes): every frame
+carries a truncated HMAC-SHA256 of its bytes, so only a holder of the key
+makes frames a site accepts; the sequence window and the freshness of
+``send_ns`` (the receiver's age rule) turn replayed frames away.
+
+API (the daemon codes against it)::
 
     from hapbridge.bridge.net import protocol
     f = protocol.Frame(type=protocol.MsgType.SAMPLES, session=0x1234ABCD, site=0,
                        port=1, seq=7, send_ns=time.perf_counter_ns(),
-                       payload=(0.1, -2.0, 0.05))
-    data = protocol.encode(f)
+                       payload=(0.1, -2.0, 0.05), boot=0x5EED, channel=0)
+    data = protocol.encode(f, key=None)
     f2 = protocol.decode(data, session=0x1234ABCD)      # FrameError(reason)
-    dec = protocol.Decoder(session=0x1234ABCD, max_abs=1e6)
+    dec = protocol.Decoder(session=0x1234ABCD, channel=0, key=None, max_abs=1e6)
     frame_or_none = dec.feed(data); dec.counts  # {"accepted": n, "rejected": {reason: n}}
 
     # clock ping/pong (NTP-style, see hapbridge.bridge.net.clock_sync)
-    p = protocol.ping(session, site, port, seq, t1_ns)       # a PING frame
-    q = protocol.pong(p, site, port, t2_ns, t3_ns)           # the answer
-    t1, t2, t3 = protocol.pong_times(q)                      # exact ints
+    p = protocol.ping(session, site, port, seq, t1_ns, boot=b)   # a PING frame
+    q = protocol.pong(p, site, port, t2_ns, t3_ns, boot=b)       # the answer
+    t1, t2, t3 = protocol.pong_times(q)                          # exact ints
 """
 
 from __future__ import annotations
 
+import hmac
 import math
 import struct
 import zlib
@@ -52,33 +65,44 @@ from typing import NamedTuple
 from hapbridge.errors import FrameError
 
 MAGIC = b"HB"
-PROTOCOL_VERSION = 1
+PROTOCOL_VERSION = 2
 MAX_VALUES = 32
 """Largest payload value count of one frame."""
 
-HEADER = struct.Struct("<2sBBIBBBBIq")
-"""magic, version, type, session, site, port, count, flags, seq, send_ns."""
+CHANNELS = {"tdpc": 0, "arc": 1}
+"""Channel kind byte: which control scheme's values a frame carries."""
+
+FLAG_TAG = 0x01
+TAG_SIZE = 16
+KEY_MIN_BYTES = 32
+
+HEADER = struct.Struct("<2sBBIBBBBB3sIIq")
+"""magic, version, type, session, site, port, count, flags, channel, reserved, seq, boot, send_ns."""
 CRC = struct.Struct("<I")
-HEADER_SIZE = HEADER.size  # 24
+HEADER_SIZE = HEADER.size  # 32
 CRC_SIZE = CRC.size  # 4
 MIN_FRAME_SIZE = HEADER_SIZE + CRC_SIZE
-MAX_FRAME_SIZE = HEADER_SIZE + 8 * MAX_VALUES + CRC_SIZE
-"""Largest valid frame in bytes (284); links may refuse anything longer."""
+MAX_FRAME_SIZE = HEADER_SIZE + 8 * MAX_VALUES + TAG_SIZE + CRC_SIZE
+"""Largest valid frame in bytes (308); links may refuse anything longer."""
+_RESERVED = b"\x00\x00\x00"
 
 U32 = 1 << 32
 I64_MAX = (1 << 63) - 1
 
-REASONS = ("short", "magic", "version", "length", "crc", "type", "session", "count",
+REASONS = ("short", "magic", "version", "length", "crc", "auth", "type", "session", "channel", "count",
            "nonfinite", "range", "flags", "internal")
 """Every reason key :func:`decode` may put in a :class:`FrameError`.
 
 ``short``  fewer bytes than an empty frame; ``magic`` not a hapbridge frame;
 ``version`` another protocol version; ``length`` byte count disagrees with the
-value count (or count > MAX_VALUES); ``crc`` checksum mismatch; ``type`` unknown
-message type; ``session`` another experiment's frame; ``count`` wrong number of
-values for the message type; ``nonfinite`` a NaN/inf value; ``range`` a value
-beyond ``max_abs``, a negative timestamp or an impossible ping/pong; ``flags``
-reserved bits set; ``internal`` a bug (should never be counted).
+value count (or count > MAX_VALUES); ``crc`` checksum mismatch; ``auth`` a
+missing, unexpected or wrong authentication tag; ``type`` unknown message
+type; ``session`` another experiment's frame; ``channel`` another channel
+kind (a TDPC site hearing an ARC site); ``count`` wrong number of values for
+the message type; ``nonfinite`` a NaN/inf value; ``range`` a value beyond
+``max_abs``, a negative timestamp, boot 0 or an impossible ping/pong;
+``flags`` reserved bits or bytes set; ``internal`` a bug (should never be
+counted).
 """
 
 
@@ -86,11 +110,12 @@ class MsgType(IntEnum):
     """Message type byte."""
 
     HELLO = 1
-    """A site announces itself; payload free-form floats (e.g. config digest)."""
+    """A site announces itself (at start, then every second, and in answer to a new
+    peer); payload ``(n_ports,)``. The header's boot identifies the incarnation."""
     BYE = 2
     """A site leaves on purpose; the peer may stop without a timeout."""
     SAMPLES = 3
-    """A port's signal values (velocity, force, position, PC state...)."""
+    """A site's channel values for one period (the layout is the channel kind's)."""
     PING = 4
     """Clock ping: payload (t1,) int64 ns, the sender's send time."""
     PONG = 5
@@ -107,8 +132,8 @@ _BY_VALUE: tuple = tuple(MsgType(i) if i in _TYPE_VALUES else None for i in rang
 # Precompiled payload layouts, one per value count and kind.
 _FLOATS = tuple(struct.Struct(f"<{n}d") for n in range(MAX_VALUES + 1))
 _INTS = tuple(struct.Struct(f"<{n}q") for n in range(MAX_VALUES + 1))
-_FULL_FLOATS = tuple(struct.Struct(f"<2sBBIBBBBIq{n}d") for n in range(MAX_VALUES + 1))
-_FULL_INTS = tuple(struct.Struct(f"<2sBBIBBBBIq{n}q") for n in range(MAX_VALUES + 1))
+_FULL_FLOATS = tuple(struct.Struct(f"<2sBBIBBBBB3sIIq{n}d") for n in range(MAX_VALUES + 1))
+_FULL_INTS = tuple(struct.Struct(f"<2sBBIBBBBB3sIIq{n}q") for n in range(MAX_VALUES + 1))
 
 
 class Frame(NamedTuple):
@@ -128,8 +153,11 @@ class Frame(NamedTuple):
     send_ns : int
         Send time on the sender's monotonic clock (ns), 0 <= send_ns < 2**63.
     payload : tuple of float, or tuple of int for PING/PONG
-        At most :data:`MAX_VALUES` values. Floats are SI values in the order
-        the daemon documents for its port (e.g. velocity m/s, force N...).
+        At most :data:`MAX_VALUES` values, SI units in the channel kind's order.
+    boot : int
+        The sender's incarnation, 1 <= boot < 2**32.
+    channel : int
+        Channel kind (:data:`CHANNELS`).
     """
 
     type: MsgType
@@ -139,10 +167,27 @@ class Frame(NamedTuple):
     seq: int
     send_ns: int
     payload: tuple = ()
+    boot: int = 1
+    channel: int = 0
 
 
-def encode(frame: Frame) -> bytes:
-    """Encode a frame to bytes.
+def check_key(key: bytes | None) -> bytes | None:
+    """A pre-shared key for frame authentication (None: frames carry no tag)."""
+    if key is None:
+        return None
+    if not isinstance(key, (bytes, bytearray)) or len(key) < KEY_MIN_BYTES:
+        raise FrameError("auth", f"the key must be at least {KEY_MIN_BYTES} bytes")
+    return bytes(key)
+
+
+def _seal(body: bytes, key: bytes | None) -> bytes:
+    if key is not None:
+        body = body + hmac.digest(key, body, "sha256")[:TAG_SIZE]
+    return body + CRC.pack(zlib.crc32(body))
+
+
+def encode(frame: Frame, key: bytes | None = None) -> bytes:
+    """Encode a frame to bytes (with an authentication tag when ``key`` is given).
 
     Raises
     ------
@@ -163,47 +208,56 @@ def encode(frame: Frame) -> bytes:
     if fixed is not None and n != fixed:
         raise FrameError("count", f"{t.name} carries {fixed} values, got {n}")
     if not (0 <= frame.session < U32 and 0 <= frame.site < 256 and 0 <= frame.port < 256
-            and 0 <= frame.seq < U32 and 0 <= frame.send_ns <= I64_MAX):
+            and 0 <= frame.seq < U32 and 0 <= frame.send_ns <= I64_MAX and 0 < frame.boot < U32
+            and 0 <= frame.channel < 256):
         raise FrameError("range", f"header field out of range in {frame!r}")
+    flags = FLAG_TAG if key is not None else 0
     try:
         if t in _INT_TYPES:
             for v in payload:
                 if not 0 <= v <= I64_MAX:
                     raise FrameError("range", f"timestamp {v!r} outside [0, 2**63)")
-            body = _FULL_INTS[n].pack(MAGIC, PROTOCOL_VERSION, t, frame.session, frame.site,
-                                      frame.port, n, 0, frame.seq, frame.send_ns, *payload)
+            body = _FULL_INTS[n].pack(MAGIC, PROTOCOL_VERSION, t, frame.session, frame.site, frame.port, n, flags,
+                                      frame.channel, _RESERVED, frame.seq, frame.boot, frame.send_ns, *payload)
         else:
             for v in payload:
                 if not math.isfinite(v):
                     raise FrameError("nonfinite", f"payload value {v!r}")
-            body = _FULL_FLOATS[n].pack(MAGIC, PROTOCOL_VERSION, t, frame.session, frame.site,
-                                        frame.port, n, 0, frame.seq, frame.send_ns, *payload)
+            body = _FULL_FLOATS[n].pack(MAGIC, PROTOCOL_VERSION, t, frame.session, frame.site, frame.port, n,
+                                        flags, frame.channel, _RESERVED, frame.seq, frame.boot, frame.send_ns,
+                                        *payload)
     except struct.error as exc:
         raise FrameError("range", str(exc)) from None
-    return body + CRC.pack(zlib.crc32(body))
+    return _seal(body, key)
 
 
 class SampleEncoder:
     """Encodes one site's SAMPLES frames without building a :class:`Frame` each period.
 
     The same bytes as ``encode(Frame(SAMPLES, session, site, port, seq, send_ns,
-    values))``, with the layout precompiled for the value count, for the 1 kHz
-    send path.
+    values, boot, channel), key)``, with the layout precompiled for the value
+    count, for the 1 kHz send path.
 
     Parameters
     ----------
     session, site, port : int
     n_values : int
         Values per frame, 0..MAX_VALUES.
+    boot, channel : int
+    key : bytes or None
     """
 
-    __slots__ = ("session", "site", "port", "n_values", "_pack")
+    __slots__ = ("session", "site", "port", "n_values", "boot", "channel", "key", "_pack", "_flags")
 
-    def __init__(self, session: int, site: int, port: int, n_values: int) -> None:
-        if not (0 <= session < U32 and 0 <= site < 256 and 0 <= port < 256 and 0 <= n_values <= MAX_VALUES):
-            raise FrameError("range", f"session {session}, site {site}, port {port}, {n_values} values")
+    def __init__(self, session: int, site: int, port: int, n_values: int, *, boot: int, channel: int = 0,
+                 key: bytes | None = None) -> None:
+        if not (0 <= session < U32 and 0 <= site < 256 and 0 <= port < 256 and 0 <= n_values <= MAX_VALUES
+                and 0 < boot < U32 and 0 <= channel < 256):
+            raise FrameError("range", f"session {session}, site {site}, port {port}, {n_values} values, boot {boot}")
         self.session, self.site, self.port, self.n_values = session, site, port, n_values
+        self.boot, self.channel, self.key = boot, channel, check_key(key)
         self._pack = _FULL_FLOATS[n_values].pack
+        self._flags = FLAG_TAG if key is not None else 0
 
     def encode(self, seq: int, send_ns: int, values) -> bytes:
         """One SAMPLES frame; raises :class:`FrameError` like :func:`encode`."""
@@ -214,11 +268,12 @@ class SampleEncoder:
         if not (0 <= seq < U32 and 0 <= send_ns <= I64_MAX):
             raise FrameError("range", f"seq {seq}, send_ns {send_ns}")
         body = self._pack(MAGIC, PROTOCOL_VERSION, MsgType.SAMPLES, self.session, self.site, self.port,
-                          self.n_values, 0, seq, send_ns, *values)
-        return body + CRC.pack(zlib.crc32(body))
+                          self.n_values, self._flags, self.channel, _RESERVED, seq, self.boot, send_ns, *values)
+        return _seal(body, self.key)
 
 
-def decode(data: bytes, session: int | None = None, max_abs: float = 1e6) -> Frame:
+def decode(data: bytes, session: int | None = None, max_abs: float = 1e6, *, channel: int | None = None,
+           key: bytes | None = None) -> Frame:
     """Decode and validate one frame.
 
     Parameters
@@ -226,10 +281,13 @@ def decode(data: bytes, session: int | None = None, max_abs: float = 1e6) -> Fra
     data : bytes-like
         Exactly one frame.
     session : int or None
-        Expected session id; ``None`` accepts any (e.g. a listener that learns
-        the session from the first HELLO).
+        Expected session id; ``None`` accepts any.
     max_abs : float
         Largest accepted magnitude of a float payload value (SI units).
+    channel : int or None
+        Expected channel kind; ``None`` accepts any.
+    key : bytes or None
+        With a key every frame must carry a valid tag; without one, none may.
 
     Returns
     -------
@@ -241,28 +299,43 @@ def decode(data: bytes, session: int | None = None, max_abs: float = 1e6) -> Fra
         With ``reason`` one of :data:`REASONS`.
     """
     size = len(data)
+    if size >= 3:
+        if bytes(data[0:2]) != MAGIC:
+            raise FrameError("magic", f"{bytes(data[0:2])!r}")
+        if data[2] != PROTOCOL_VERSION:
+            raise FrameError("version", f"version {data[2]}, this build speaks {PROTOCOL_VERSION}")
     if size < MIN_FRAME_SIZE:
         raise FrameError("short", f"{size} bytes < {MIN_FRAME_SIZE}")
-    magic, version, mtype, sess, site, port, n, flags, seq, send_ns = HEADER.unpack_from(data, 0)
-    if magic != MAGIC:
-        raise FrameError("magic", f"{bytes(magic)!r}")
-    if version != PROTOCOL_VERSION:
-        raise FrameError("version", f"version {version}, this build speaks {PROTOCOL_VERSION}")
-    if n > MAX_VALUES or size != HEADER_SIZE + 8 * n + CRC_SIZE:
+    (magic, version, mtype, sess, site, port, n, flags, chan, reserved, seq, boot,
+     send_ns) = HEADER.unpack_from(data, 0)
+    tagged = bool(flags & FLAG_TAG)
+    body_end = HEADER_SIZE + 8 * n
+    if n > MAX_VALUES or size != body_end + (TAG_SIZE if tagged else 0) + CRC_SIZE:
         raise FrameError("length", f"{size} bytes for {n} values")
     end = size - CRC_SIZE
     (crc,) = CRC.unpack_from(data, end)
-    if zlib.crc32(memoryview(data)[:end]) != crc:
+    view = memoryview(data)
+    if zlib.crc32(view[:end]) != crc:
         raise FrameError("crc", "checksum mismatch")
+    if key is not None:
+        if not tagged:
+            raise FrameError("auth", "frame without an authentication tag (this site requires one)")
+        want = hmac.digest(key, view[:body_end], "sha256")[:TAG_SIZE]
+        if not hmac.compare_digest(want, bytes(view[body_end:body_end + TAG_SIZE])):
+            raise FrameError("auth", "authentication tag mismatch")
+    elif tagged:
+        raise FrameError("auth", "frame carries an authentication tag but this site has no key")
     mt = _BY_VALUE[mtype]
     if mt is None:
         raise FrameError("type", f"unknown message type {mtype}")
     if session is not None and sess != session:
         raise FrameError("session", f"session 0x{sess:08x}, expected 0x{session:08x}")
-    if flags:
-        raise FrameError("flags", f"reserved flags 0x{flags:02x}")
-    if send_ns < 0:
-        raise FrameError("range", f"send_ns {send_ns} < 0")
+    if channel is not None and chan != channel:
+        raise FrameError("channel", f"channel kind {chan}, expected {channel}")
+    if flags & ~FLAG_TAG or reserved != _RESERVED:
+        raise FrameError("flags", f"reserved flags 0x{flags:02x} / bytes {bytes(reserved)!r}")
+    if send_ns < 0 or boot == 0:
+        raise FrameError("range", f"send_ns {send_ns}, boot {boot}")
     mtype = mt
     fixed = _FIXED_COUNT.get(mtype)
     if fixed is not None:
@@ -281,7 +354,7 @@ def decode(data: bytes, session: int | None = None, max_abs: float = 1e6) -> Fra
                 if math.isfinite(v):
                     raise FrameError("range", f"|{v}| > max_abs={max_abs}")
                 raise FrameError("nonfinite", f"value {v}")
-    return Frame(mtype, sess, site, port, seq, send_ns, payload)
+    return Frame(mtype, sess, site, port, seq, send_ns, payload, boot, chan)
 
 
 class Decoder:
@@ -293,6 +366,10 @@ class Decoder:
         Expected session id (None: any).
     max_abs : float
         Largest accepted float magnitude (see :func:`decode`).
+    channel : int or None
+        Expected channel kind (None: any).
+    key : bytes or None
+        Pre-shared key: every frame must carry a valid tag (None: no tags).
 
     Attributes
     ----------
@@ -304,20 +381,30 @@ class Decoder:
         The most recent rejection (for a log line off the loop).
     """
 
-    def __init__(self, session: int | None = None, max_abs: float = 1e6) -> None:
+    def __init__(self, session: int | None = None, max_abs: float = 1e6, *, channel: int | None = None,
+                 key: bytes | None = None) -> None:
         if session is not None and not 0 <= session < U32:
             raise ValueError(f"session {session!r} must be a u32")
         if not (max_abs > 0 and math.isfinite(max_abs)):
             raise ValueError(f"max_abs {max_abs!r} must be finite and > 0")
         self.session = session
+        self.channel = channel
+        self.key = check_key(key)
         self.max_abs = float(max_abs)
         self.counts: dict = {"accepted": 0, "rejected": {r: 0 for r in REASONS}}
         self.last_error: FrameError | None = None
 
+    def check(self, data) -> Frame | None:
+        """Decode ``data`` without counting (a link's handshake): the frame, or None."""
+        try:
+            return decode(data, self.session, self.max_abs, channel=self.channel, key=self.key)
+        except Exception:  # noqa: BLE001 - a handshake frame is either good or not
+            return None
+
     def feed(self, data) -> Frame | None:
         """Decode ``data``; return the frame, or None if rejected (and counted)."""
         try:
-            frame = decode(data, self.session, self.max_abs)
+            frame = decode(data, self.session, self.max_abs, channel=self.channel, key=self.key)
         except FrameError as exc:
             self.last_error = exc
             rej = self.counts["rejected"]
@@ -339,12 +426,12 @@ class Decoder:
 # --- clock ping/pong ----------------------------------------------------------
 
 
-def ping(session: int, site: int, port: int, seq: int, t1_ns: int) -> Frame:
+def ping(session: int, site: int, port: int, seq: int, t1_ns: int, *, boot: int = 1, channel: int = 0) -> Frame:
     """A PING frame sent at ``t1_ns`` (sender's monotonic clock, int ns)."""
-    return Frame(MsgType.PING, session, site, port, seq, t1_ns, (int(t1_ns),))
+    return Frame(MsgType.PING, session, site, port, seq, t1_ns, (int(t1_ns),), boot, channel)
 
 
-def pong(ping_frame: Frame, site: int, port: int, t2_ns: int, t3_ns: int) -> Frame:
+def pong(ping_frame: Frame, site: int, port: int, t2_ns: int, t3_ns: int, *, boot: int = 1) -> Frame:
     """The PONG answering ``ping_frame``.
 
     Parameters
@@ -357,11 +444,13 @@ def pong(ping_frame: Frame, site: int, port: int, t2_ns: int, t3_ns: int) -> Fra
         When the PING was received (responder's clock, ns).
     t3_ns : int
         When this PONG is sent (responder's clock, ns), >= t2_ns.
+    boot : int
+        The responder's incarnation.
     """
     if ping_frame.type != MsgType.PING:
         raise FrameError("type", f"pong() needs a PING, got {ping_frame.type!r}")
     return Frame(MsgType.PONG, ping_frame.session, site, port, ping_frame.seq, t3_ns,
-                 (int(ping_frame.payload[0]), int(t2_ns), int(t3_ns)))
+                 (int(ping_frame.payload[0]), int(t2_ns), int(t3_ns)), boot, ping_frame.channel)
 
 
 def ping_time(frame: Frame) -> int:

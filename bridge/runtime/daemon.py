@@ -2,22 +2,34 @@
 
 A :class:`Daemon` goes through one lifecycle, each phase a method:
 
-1. :meth:`~Daemon.build` -- every device from the registry (no device is
-   special-cased), the link, the site (devices, channel half, supervisor,
-   receiver), the monitor and the control socket; a bad value is a
-   :class:`~hapbridge.errors.ConfigError` before anything is opened;
+1. :meth:`~Daemon.build` -- the start-up checks first (:mod:`hapbridge.bridge.preflight`:
+   the output folder writable, the control socket free, the listening ports
+   free), so a daemon that cannot run creates no file and opens no device;
+   then every device from the registry (no device is special-cased), the link,
+   the site (devices, channel half, supervisor, receiver), the monitor and the
+   control socket; a bad value is a :class:`~hapbridge.errors.ConfigError`;
 2. :meth:`~Daemon.open_devices` -- configured (talking, no forces), so a missing
    library or an unplugged device is reported at once;
-3. :meth:`~Daemon.connect` -- open the link and wait up to ``loop.wait_peer_s``
-   for the peer (the loop starts in the safe state either way);
+3. :meth:`~Daemon.connect` -- open the link, then the records file and rerun,
+   and wait up to ``loop.wait_peer_s`` for the peer (the loop starts in the
+   safe state either way);
 4. :meth:`~Daemon.run` -- activate the devices and run the 1 kHz loop on its
    own thread (SCHED_FIFO and CPU affinity where permitted) until the
-   duration, a signal, ``hapbridge stop`` or a safety rule ends it;
+   duration, a signal, ``hapbridge stop`` or a safety rule ends it: every
+   force is ramped out over ``safety.ramp_ms`` first (the loop keeps stepping
+   while it does);
 5. :meth:`~Daemon.stop` -- zero forces, goodbye to the peer, devices closed,
    the sender drained, the link closed;
-6. :meth:`~Daemon.flush` -- records (``records.npz``, ``run.rrd``) and
-   ``stats.json`` written;
+6. :meth:`~Daemon.flush` -- the last records, ``stats.json`` (written
+   atomically; the monitor rewrites it every 2 s during the run, so a killed
+   daemon leaves a recent one) and ``timing.npz``;
 7. :meth:`~Daemon.report` -- the summary line.
+
+The records are streamed to ``records.arrow`` during the run (bounded memory;
+after a ``kill -9`` everything up to the last half second or so is readable
+and ``hapbridge audit`` runs on it). A disk that fills up stops the records
+with an event; the loop goes on safely, and the run ends with exit status 6
+and a message saying what was lost.
 
 Threads: the loop thread (:meth:`hapbridge.bridge.runtime.site.Site.step`
 each period); the link's receive thread(s) (decode, answer pings:
@@ -46,17 +58,18 @@ import time
 
 import numpy as np
 
+from hapbridge.bridge import preflight
 from hapbridge.bridge.config import SiteConfig, check_controller_weights, make_delay_profile
 from hapbridge.bridge.net.clock_sync import ClockOffsetEstimator
-from hapbridge.bridge.net.links import make_link
+from hapbridge.bridge.net.links import make_link, psk_of
 from hapbridge.bridge.runtime.control_socket import ControlServer
-from hapbridge.bridge.runtime.monitor import Monitor, save_records
+from hapbridge.bridge.runtime.monitor import Monitor
 from hapbridge.bridge.runtime.rt_loop import LoopStats, RtLoop
 from hapbridge.bridge.runtime.sender import Outbox, Sender
 from hapbridge.bridge.runtime.site import Site
 from hapbridge.bridge.runtime.stats import site_stats
 from hapbridge.drivers import registry
-from hapbridge.errors import ConfigError, DeviceError, HapbridgeError, SafetyError
+from hapbridge.errors import ConfigError, DeviceError, HapbridgeError, OutputError, SafetyError
 from hapbridge.outputs import write_json
 from hapbridge.realtime import GcWatch, freeze_gc, setup_thread
 
@@ -81,6 +94,9 @@ class Daemon:
     def __init__(self, cfg: SiteConfig, *, stop_event: threading.Event | None = None) -> None:
         self.cfg = cfg
         self.stop_event = stop_event if stop_event is not None else threading.Event()
+        """Set to ask for a stop (any thread); the loop ramps the forces out, then ends."""
+        self.loop_stop = threading.Event()
+        """Set when the loop must end now (the ramp is done, or the loop failed)."""
         self.stop_reason = "duration"
         self.warnings: list[str] = []
         self.devices: list = []
@@ -94,8 +110,8 @@ class Daemon:
         self.loop_stats: LoopStats | None = None
         self.loop_error: BaseException | None = None
         self.realtime: list = []
-        self.records = None
         self.link_stats: dict = {}
+        self._shutdown_started_ns: int | None = None
         self.stats: dict | None = None
         self.gc_watch = GcWatch()
         self.t_start_ns = time.perf_counter_ns()
@@ -111,8 +127,11 @@ class Daemon:
     # --- 1. build -----------------------------------------------------------------------
 
     def build(self) -> None:
-        """Build (and so validate) everything; nothing is opened yet."""
+        """Check, then build (and so validate) everything; nothing is opened yet."""
         cfg = self.cfg
+        preflight.check_out_dir(cfg.out_dir, cfg.out_dir_key)
+        preflight.check_control_socket(cfg.control_socket)
+        preflight.check_listen_ports(cfg.link, cfg.role)
         self.warnings += check_controller_weights(cfg.controller, cfg.role)
         profile = None
         if cfg.delay is not None:
@@ -131,14 +150,13 @@ class Daemon:
         link_cfg = {"session_id": cfg.session, **cfg.link}
         self.link = make_link(link_cfg, role=cfg.role)
         outbox = Outbox()
-        self.site = Site(cfg, self.devices, outbox, delay_profile=profile, clock_sync=ClockOffsetEstimator())
+        self.site = Site(cfg, self.devices, outbox, delay_profile=profile, clock_sync=ClockOffsetEstimator(),
+                         key=psk_of(cfg.link))
         self.link.set_handler(self.site.receiver.on_frame)
+        self.link.set_handshake(self._hello_bytes, self.site.receiver.check_hello)
         cfg.out_dir.mkdir(parents=True, exist_ok=True)
-        # the control socket first: a second daemon on the same socket is refused before it
-        # touches the first one's files
         self.control = ControlServer(cfg.control_socket, self.request_stop, self.status)
-        self.monitor = Monitor(self.site, cfg.monitor, cfg.out_dir)
-        self.warnings += self.monitor.messages
+        self.monitor = Monitor(self.site, cfg.monitor, cfg.out_dir, meta=self.site.meta(), refresh=self._refresh)
         # With SCHED_FIFO for the loop, the threads it shares the GIL with get a lower
         # FIFO priority too: a normal thread holding the GIL while preempted by other
         # processes would otherwise make the loop wait (priority inversion).
@@ -147,6 +165,15 @@ class Daemon:
         if helper:
             self.site.receiver.on_link_thread = lambda: setup_thread(helper)
         self.sender = Sender(outbox, self.link, helper)
+
+    def _hello_bytes(self) -> bytes:
+        """This site's HELLO, for the link's handshake."""
+        from hapbridge.bridge.net import protocol
+
+        site = self.site
+        return protocol.encode(protocol.Frame(protocol.MsgType.HELLO, site.session, site.site_id, 0, 0,
+                                              time.perf_counter_ns(), (float(site.n),), site.boot, site.channel),
+                               key=site.key)
 
     def status(self) -> dict:
         """What ``hapbridge status`` shows."""
@@ -169,6 +196,7 @@ class Daemon:
         cfg = self.cfg
         self.control.start()
         self.link.open()
+        self.warnings += self.monitor.open()  # the records file and rerun, once the link could open
         self.sender.start()
         self.monitor.start()
         t_wait = time.monotonic() + cfg.loop.wait_peer_s
@@ -191,7 +219,7 @@ class Daemon:
                        f"{cfg.role} site, {cfg.n_local} port(s), link {cfg.link['kind']}")
         site.hello(time.perf_counter_ns())
         self.gc_watch.__enter__()
-        self.loop = RtLoop(cfg.loop.period_ns, self._step, spin_ns=int(cfg.loop.spin_us * 1e3), stop=self.stop_event)
+        self.loop = RtLoop(cfg.loop.period_ns, self._step, spin_ns=int(cfg.loop.spin_us * 1e3), stop=self.loop_stop)
         self.loop_thread = threading.Thread(target=self._loop_main, name=f"hapbridge-rt-{cfg.role}", daemon=True)
         self.loop_thread.start()
         while self.loop_thread.is_alive():
@@ -212,14 +240,26 @@ class Daemon:
         except BaseException as exc:  # noqa: BLE001 - reported after a clean shutdown
             self.loop_error = exc
             self.stop_event.set()
+            self.loop_stop.set()
 
     def _step(self, now_ns: int, late_ns: int) -> None:
         site = self.site
+        if self.stop_event.is_set() and not site.shutdown_requested:
+            site.shutdown_requested = True  # ramp every force out before the loop ends
+            self._shutdown_started_ns = now_ns
         site.step(now_ns, late_ns)
         if self._deadline_ns and now_ns >= self._deadline_ns:
             self.stop_event.set()
         if site.sup.stop_reason is not None:
             self.request_stop(site.sup.stop_reason)
+        if site.shutdown_requested and (site.sup.forces_out or
+                                        now_ns - self._shutdown_started_ns > self._shutdown_limit_ns):
+            self.loop_stop.set()
+
+    @property
+    def _shutdown_limit_ns(self) -> int:
+        """The longest a stop waits for the ramp (the ramp time and a few periods)."""
+        return int(self.cfg.safety.ramp_ms * 1e6) + 10 * self.cfg.loop.period_ns
 
     # --- 5. stop ------------------------------------------------------------------------
 
@@ -228,6 +268,9 @@ class Daemon:
         self.stop_event.set()
         if self.loop_thread is not None and self.loop_thread.is_alive():
             self.loop_thread.join(2.0)
+        self.loop_stop.set()  # a loop that did not end by itself (hung): stop it; forces are zeroed below
+        if self.loop_thread is not None and self.loop_thread.is_alive():
+            self.loop_thread.join(1.0)
         self.gc_watch.__exit__()
         site = self.site
         if site is None:
@@ -245,7 +288,8 @@ class Daemon:
         site.recorder.flush_partial()
         if self.sender is not None and self.sender.is_alive():
             self.sender.finish(1.0)  # everything queued, the goodbye included, is sent first
-        self.records = self.monitor.finish() if self.monitor is not None else None
+        if self.monitor is not None:
+            self.monitor.finish()
         if self.link is not None:
             self.link_stats = self.link.stats
             self.link.close()
@@ -255,29 +299,37 @@ class Daemon:
     # --- 6. flush -----------------------------------------------------------------------
 
     def flush(self) -> None:
-        """Write ``stats.json`` and, when recording, ``records.npz``."""
-        cfg, site = self.cfg, self.site
-        records = self.records if self.records is not None else np.zeros((0, len(site.columns)))
-        self.stats = self._stats(records)
-        write_json(cfg.out_dir / "stats.json", self.stats)
-        if cfg.monitor.record:
-            rx = site.receiver
-            save_records(cfg.out_dir / "records.npz", site, records, self.monitor.offset_history,
-                         {"offset_ns": rx.offset_ns, "offset_valid": rx.offset_valid})
-            # when the loop's neighbours held the GIL: for finding where late steps come from
-            np.savez_compressed(cfg.out_dir / "timing.npz",
-                                monitor_drains_ns=np.array(self.monitor.drain_windows, dtype=np.int64).reshape(-1, 2),
-                                gc_ns=np.array(self.gc_watch.windows, dtype=np.int64).reshape(-1, 3))
+        """Write ``stats.json`` (atomically) and ``timing.npz``.
 
-    def _stats(self, records: np.ndarray) -> dict:
-        cfg, site = self.cfg, self.site
+        Raises
+        ------
+        OutputError
+            When the records or the stats could not be written (what is on disk
+            stays readable: the records up to the failure, the last stats).
+        """
+        cfg = self.cfg
+        self.stats = self._stats()
+        try:
+            write_json(cfg.out_dir / "stats.json", self.stats)
+            if self.monitor is not None:
+                # when the loop's neighbours held the GIL: for finding where late steps come from
+                np.savez_compressed(cfg.out_dir / "timing.npz",
+                                    monitor_drains_ns=np.array(self.monitor.drain_windows, np.int64).reshape(-1, 2),
+                                    gc_ns=np.array(self.gc_watch.windows, dtype=np.int64).reshape(-1, 3))
+        except OSError as exc:
+            raise OutputError(f"the run's stats could not be written to {cfg.out_dir} ({exc.strerror or exc}); "
+                              "the last complete stats.json written during the run is kept") from None
+        if self.monitor is not None and self.monitor.recording_error is not None:
+            raise OutputError(f"recording stopped during the run: {self.monitor.recording_error}; records.arrow "
+                              "holds every step before that, stats.json is complete")
+
+    def _refresh(self) -> None:
+        """The monitor thread's periodic stats.json (recent delay percentiles only: cheap)."""
+        write_json(self.cfg.out_dir / "stats.json", self._stats(recent=10_000))
+
+    def _stats(self, recent: int | None = None) -> dict:
+        cfg, site, mon = self.cfg, self.site, self.monitor
         rx = site.receiver
-        fresh_col = site.columns.index("fresh_samples")
-        if records.shape[0]:
-            first = records[:, fresh_col].nonzero()[0]
-            missed = int((records[first[0]:, fresh_col] == 0).sum()) if first.size else int(records.shape[0])
-        else:
-            missed = 0
         if self.loop_stats is not None:
             loop_d = self.loop_stats.as_dict()
         elif self.loop is not None:
@@ -285,11 +337,16 @@ class Daemon:
         else:
             loop_d = {"rate_hz": cfg.loop.rate_hz, "steps": 0, "overruns": 0,
                       "period_error_us": {"p50": None, "p99": None, "max": None}}
-        loop_d["missed_remote_samples"] = missed
+        loop_d["missed_remote_samples"] = mon.missed_remote if mon is not None else 0
         loop_d["realtime"] = [r.detail for r in self.realtime]
         loop_d["records_dropped"] = site.recorder.dropped_rows
+        loop_d["records_written"] = mon.writer.rows if (mon is not None and mon.writer is not None) else 0
+        loop_d["recording_error"] = mon.recording_error if mon is not None else None
+        loop_d["dt_bounded_steps"] = site.dt_bounded_steps
+        loop_d["max_step_ms"] = site.max_step_ns * 1e-6
+        loop_d["samples_held_back"] = site.samples_held_back
         loop_d["gc"] = self.gc_watch.summary()
-        drains = [(e - s) * 1e-6 for s, e in self.monitor.drain_windows] if self.monitor is not None else []
+        drains = [(e - s) * 1e-6 for s, e in list(mon.drain_windows)] if mon is not None else []
         loop_d["monitor_drain_ms"] = {"count": len(drains), "p50": float(np.median(drains)) if drains else None,
                                       "max": max(drains) if drains else None}
         link_stats = self.link_stats
@@ -298,8 +355,14 @@ class Daemon:
             "kind": cfg.link["kind"], "sent": link_stats.get("sent", 0),
             "send_dropped": link_stats.get("send_dropped", 0), "received": link_stats.get("received", 0),
             "rejected": sum(rej.values()), "rejected_reasons": {k: v for k, v in rej.items() if v},
+            "samples_received": rx.samples_received,
             "lost": rx.seq.lost, "reordered": rx.seq.reordered, "duplicates": rx.seq.duplicates,
-            "accepted": rx.seq.accepted, "inbox_dropped": rx.inbox_dropped, "outbox_dropped": site.outbox.dropped,
+            "accepted": rx.seq.accepted, "too_old": rx.seq.too_old, "stale": rx.dropped["stale"],
+            "dropped_reasons": {**{k: v for k, v in rx.dropped.items() if k != "stale"},
+                                "seq_jump": rx.seq.seq_jumps, "invalid": site.sup.remote_invalid,
+                                "after_last_step": rx.unprocessed},
+            "resyncs": rx.seq.resyncs, "peer_boot": rx.peer_boot, "peer_restarts": rx.peer_restarts,
+            "peer_refused": rx.boot_rejected, "outbox_dropped": site.outbox.dropped,
             "pings_sent": site.ping_seq, "pings_answered": rx.pings_answered, "pongs": rx.pongs,
             "peer_bye": rx.bye_seen, "link_stats": link_stats,
         }
@@ -308,13 +371,13 @@ class Daemon:
         clock_d = {"offset_us": rx.offset_ns * 1e-3 if rx.offset_valid else None,
                    "uncertainty_us": unc * 1e-3 if (unc is not None and rx.offset_valid) else None,
                    "offset_valid": rx.offset_valid, "estimator": type(cs).__name__ if cs is not None else None}
-        ecol = site.columns.index("energy_j")
         return site_stats(
             role=cfg.role, duration_s=(time.perf_counter_ns() - self.t_start_ns) * 1e-9, loop=loop_d, link=link_d,
-            clock=clock_d, delay=site.delay_summary(), safety=site.sup.summary(site.t0_ns or 0),
+            clock=clock_d, delay=site.delay_summary(recent), safety=site.sup.summary(site.t0_ns or 0),
             extra={"stop_reason": self.stop_reason, "warnings": self.warnings, "session": cfg.session,
+                   "boot": site.boot, "complete": recent is None,
                    "channel": {"local_energy_final_j": site.energy_j,
-                               "local_energy_min_j": float(records[:, ecol].min()) if records.shape[0] else None},
+                               "local_energy_min_j": mon.energy_min_j if mon is not None else None},
                    "error": repr(self.loop_error) if self.loop_error is not None else None},
         )
 

@@ -8,6 +8,12 @@ spring-damper at their first reading, scaled by the port's fault ramp and
 clamped to ``min(config limit, device spec)``. No device is special-cased by
 name: everything comes from its spec and its config entry.
 
+The slew limit is the last line of defence on every actuator: whatever
+computed it, the command vector never changes by more than
+``max_force_step_n`` from one period to the next (counted and recorded when it
+cuts), so no software path -- a stall, a bad sample, a bug -- can step a device
+in a person's hand.
+
 Faults are classified by exception type (:mod:`hapbridge.errors`):
 :class:`~hapbridge.errors.DeviceNonFiniteError` counts as a non-finite input,
 every other :class:`~hapbridge.errors.DeviceError` as a device fault; a
@@ -29,7 +35,7 @@ from __future__ import annotations
 
 import math
 
-from hapbridge.bridge.config import DeviceConfig
+from hapbridge.bridge.config import DEFAULT_FORCE_STEP_FRACTION, DeviceConfig
 from hapbridge.bridge.runtime.safety import SafetySupervisor, limit_for
 from hapbridge.drivers.base import HapticDevice, Status
 from hapbridge.errors import DeviceError, DeviceNonFiniteError, HapbridgeError
@@ -81,6 +87,9 @@ class DeviceIO:
         self.axis = cfg.axis
         self.sign = cfg.sign
         self.limit_n = limit_for(cfg.max_force_n, spec.max_force_n)
+        self.max_step_n = (cfg.max_force_step_n if cfg.max_force_step_n is not None
+                           else DEFAULT_FORCE_STEP_FRACTION * self.limit_n)
+        self.slew_limited = 0.0
         self.k_hold = cfg.hold_stiffness_n_per_m
         self.b_hold = cfg.hold_damping_ns_per_m
         self.max_x = max_position_m
@@ -181,12 +190,28 @@ class DeviceIO:
             s = lim / norm if lim > 0.0 else 0.0
             for a in range(self.dof):
                 u[a] *= s
-        self.cmd = u
+        self.cmd = self._slew(u)
 
     def set_faulted(self) -> None:
         """A faulted port: ramp the last good command toward zero."""
         g = self.dev_gain
-        self.cmd = [c * g for c in self.last_cmd]
+        self.cmd = self._slew([c * g for c in self.last_cmd])
+
+    def _slew(self, u: list) -> list:
+        """``u`` moved at most ``max_step_n`` away from the last applied command."""
+        last = self.last_cmd
+        d2 = 0.0
+        for a in range(self.dof):
+            d = u[a] - last[a]
+            d2 += d * d
+        lim = self.max_step_n
+        if d2 <= lim * lim:
+            self.slew_limited = 0.0
+            return u
+        self.slew_limited = 1.0
+        self.sup.force_slew_limited += 1
+        k = lim / math.sqrt(d2)
+        return [last[a] + (u[a] - last[a]) * k for a in range(self.dof)]
 
     # --- phase 3: write ---------------------------------------------------------------
 

@@ -1,10 +1,15 @@
 """Live monitoring and records of one site, all off the real-time thread.
 
 The monitor thread wakes every ``batch_ms``: it takes the filled record chunks
-from the site's :class:`~hapbridge.bridge.runtime.site.Recorder` (returning them to the
-pool), keeps them for ``records.npz``, sends them to rerun in batches
-(``send_columns``, ~0.1-1.4 us per sample instead of ~42 us per ``rr.log``,
-docs/realtime.md), logs new safety events as text, and sends the clock-offset pings.
+from the site's :class:`~hapbridge.bridge.runtime.recorder.Recorder` (returning
+them to the pool), appends them to ``records.arrow``
+(:mod:`~hapbridge.bridge.runtime.record_file`: streamed, so a crash loses only
+the last fraction of a second, and nothing is kept in memory), sends them to
+rerun in batches (``send_columns``, ~0.1-1.4 us per sample instead of ~42 us per
+``rr.log``, docs/realtime.md), logs new safety events as text, sends the
+clock-offset pings and the periodic HELLO, and every ``refresh_s`` lets the
+daemon rewrite ``stats.json``. A write that fails (disk full) stops the
+records with an event and an error; monitoring never stops the loop.
 
 rerun sinks (``[monitor] rerun``): ``off``; ``save`` (``run.rrd`` in the output
 folder); ``spawn`` (a local viewer, plus the file); ``connect`` (a viewer at
@@ -210,69 +215,112 @@ class Monitor(threading.Thread):
     site : hapbridge.bridge.runtime.site.Site
     cfg : MonitorConfig
     out_dir : Path
+    meta : mapping
+        Run metadata stored with the records (role, session, period, ports ...).
     clock : callable
         Monotonic ns clock (ping send times).
+    refresh : callable, optional
+        Called every ``refresh_s`` on this thread (the daemon rewrites stats.json).
     """
 
-    def __init__(self, site, cfg: MonitorConfig, out_dir: Path, *, clock=time.perf_counter_ns) -> None:
+    def __init__(self, site, cfg: MonitorConfig, out_dir: Path, *, meta: dict | None = None,
+                 clock=time.perf_counter_ns, refresh=None, refresh_s: float = 2.0, hello_s: float = 1.0) -> None:
         super().__init__(name=f"hapbridge-monitor-{site.role}", daemon=True)
         self.site = site
         self.cfg = cfg
         self.out_dir = out_dir
+        self.meta = dict(meta or {})
         self.clock = clock
-        self.chunks: list[np.ndarray] = []
+        self.refresh = refresh
+        self.refresh_s = refresh_s
+        self.hello_s = hello_s
         self.stop_event = threading.Event()
         self.sink: RerunSink | None = None
+        self.writer = None
         self.messages: list[str] = []
         self.errors = 0
+        self.recording_error: str | None = None
+        """Why the records stopped being written (disk full ...), None while they are."""
         self._events_sent = 0
-        self.offset_history: list[tuple[int, int, int]] = []  # (t_ns, offset_ns, uncertainty_ns)
         self.drain_windows: deque = deque(maxlen=200_000)
         """(start_ns, end_ns) of every drain: when this thread held the GIL for batch work."""
+        # running aggregates of the records (nothing of them is kept in memory)
+        self.rows = 0
+        self.energy_min_j: float | None = None
+        self.missed_remote = 0
+        self._seen_fresh = False
+        cols = site.columns
+        self._k_energy, self._k_fresh = cols.index("energy_j"), cols.index("fresh_samples")
+
+    priority = 0
+    """SCHED_FIFO priority of this thread (0: normal scheduler)."""
+
+    def open(self) -> list[str]:
+        """Create the records file and the rerun sinks (after the start-up checks)."""
+        cfg, site = self.cfg, self.site
+        if cfg.record:
+            from hapbridge.bridge.runtime.record_file import RecordWriter
+
+            self.writer = RecordWriter(self.out_dir / "records.arrow", site.columns, self.meta)
         if cfg.rerun != "off":
             try:
-                self.sink = RerunSink(cfg, site.role, site.n, site.columns, out_dir / "run.rrd",
+                self.sink = RerunSink(cfg, site.role, site.n, site.columns, self.out_dir / "run.rrd",
                                       eps=site.cfg.controller.eps)
                 self.messages.extend(self.sink.messages)
             except Exception as exc:  # noqa: BLE001 - monitoring must never stop a run
                 self.messages.append(f"rerun monitoring disabled: {type(exc).__name__}: {exc}")
                 self.sink = None
-
-    priority = 0
-    """SCHED_FIFO priority of this thread (0: normal scheduler)."""
+        return self.messages
 
     def run(self) -> None:
         if self.priority > 0:
             setup_thread(self.priority)
         period = self.cfg.batch_ms * 1e-3
         ping_every_ns = int(1e9 / self.cfg.ping_hz)
-        next_ping = 0
+        hello_every_ns = int(self.hello_s * 1e9)
+        refresh_every_ns = int(self.refresh_s * 1e9)
+        now = self.clock()
+        next_ping = next_hello = now
+        next_refresh = now + refresh_every_ns
         while not self.stop_event.wait(min(period, ping_every_ns * 1e-9)):
             now = self.clock()
             if now >= next_ping:
                 self.site.ping(now)
                 next_ping = now + ping_every_ns
-                rx = self.site.receiver
-                cs = rx.clock_sync
-                if rx.offset_valid and cs is not None:
-                    self.offset_history.append((now, rx.offset_ns, int(cs.uncertainty_ns or 0)))
+            if now >= next_hello:
+                self.site.hello(now)
+                next_hello = now + hello_every_ns
             self.drain()
+            if self.refresh is not None and now >= next_refresh:
+                next_refresh = now + refresh_every_ns
+                try:
+                    self.refresh()
+                except Exception as exc:  # noqa: BLE001 - a failed refresh must not stop monitoring
+                    self.errors += 1
+                    log.warning("stats refresh failed: %s: %s", type(exc).__name__, exc)
 
     def drain(self) -> None:
-        """Take the filled chunks and the new events (also called once after the loop)."""
+        """Take the filled chunks: aggregates, records file, rerun; then the new events."""
         t_start = self.clock()
+        site = self.site
         try:
-            chunks = self.site.recorder.take()
-            self.chunks.extend(chunks)
+            chunks = site.recorder.take()
+            for c in chunks:
+                self._aggregate(c)
+                if self.writer is not None and self.recording_error is None:
+                    try:
+                        self.writer.write(c)
+                    except OSError as exc:
+                        self._recording_failed(exc)
             if self.sink is not None:
-                if self.sink.t0_ns == 0.0 and self.site.t0_ns is not None:
-                    self.sink.t0_ns = float(self.site.t0_ns)
+                if self.sink.t0_ns == 0.0 and site.t0_ns is not None:
+                    self.sink.t0_ns = float(site.t0_ns)
                 for c in chunks:
                     self.sink.log_chunk(c)
-                events = self.site.sup.events
+                events = site.sup.events
                 while self._events_sent < len(events):
                     t, kind, detail = events[self._events_sent]
-                    self.sink.log_event((t - (self.site.t0_ns or 0)) * 1e-9, kind, detail)
+                    self.sink.log_event((t - (site.t0_ns or 0)) * 1e-9, kind, detail)
                     self._events_sent += 1
         except Exception as exc:  # noqa: BLE001 - monitoring must never stop a run
             self.errors += 1
@@ -280,38 +328,40 @@ class Monitor(threading.Thread):
                 log.error("monitoring failed (the run goes on): %s: %s", type(exc).__name__, exc)
         self.drain_windows.append((t_start, self.clock()))
 
-    def finish(self) -> np.ndarray:
-        """Stop the thread, drain what is left, close rerun; return all records (rows x columns)."""
+    def _aggregate(self, c: np.ndarray) -> None:
+        self.rows += c.shape[0]
+        e = c[:, self._k_energy]
+        e = e[np.isfinite(e)]
+        if e.size:
+            m = float(e.min())
+            self.energy_min_j = m if self.energy_min_j is None else min(self.energy_min_j, m)
+        fresh = c[:, self._k_fresh]
+        if not self._seen_fresh:
+            first = np.flatnonzero(fresh)
+            if not first.size:
+                return
+            self._seen_fresh = True
+            fresh = fresh[first[0]:]
+        self.missed_remote += int((fresh == 0).sum())
+
+    def _recording_failed(self, exc: OSError) -> None:
+        self.recording_error = f"{exc.strerror or exc} writing {self.out_dir / 'records.arrow'}"
+        self.site.sup.event(self.clock(), "recording_failed",
+                            f"{self.recording_error}; records stop here, the loop goes on")
+        log.error("recording stopped: %s (the loop goes on; the file holds everything written before)",
+                  self.recording_error)
+        self.writer.close()
+
+    def finish(self) -> None:
+        """Stop the thread, drain what is left, close the records file and rerun."""
         self.stop_event.set()
         if self.is_alive():
             self.join(timeout=5.0)
         self.drain()
+        if self.writer is not None:
+            self.writer.close()
         if self.sink is not None:
             try:
                 self.sink.close()
             except Exception:  # noqa: BLE001
                 pass
-        if self.chunks:
-            return np.concatenate(self.chunks, axis=0)
-        return np.zeros((0, len(self.site.columns)))
-
-
-def save_records(path: Path, site, records: np.ndarray, offset_history, extra: dict) -> None:
-    """Write the per-step port records of a site (``records.npz``) for the audit.
-
-    Arrays: ``data`` (steps x columns), ``columns`` (names), ``offset`` (rows of
-    t_ns, offset_ns = remote - local, uncertainty_ns), scalars ``role``,
-    ``dt_s``, ``n_ports``, ``session``, ``t0_ns``, ``records_format``
-    (:data:`~hapbridge.bridge.runtime.recorder.RECORDS_FORMAT`).
-    """
-    from hapbridge.bridge.runtime.recorder import RECORDS_FORMAT
-
-    off = np.array(offset_history, dtype=np.int64).reshape(-1, 3)
-    np.savez_compressed(
-        path, data=records, columns=np.array(site.columns), offset=off, role=np.array(site.role),
-        dt_s=np.array(site.dt_s), n_ports=np.array(site.n), session=np.array(site.cfg.session),
-        t0_ns=np.array(site.t0_ns or 0, dtype=np.int64),
-        final_offset_ns=np.array(extra.get("offset_ns", 0), dtype=np.int64),
-        offset_valid=np.array(bool(extra.get("offset_valid", False))),
-        records_format=np.array(RECORDS_FORMAT),
-    )

@@ -23,24 +23,25 @@ from collections.abc import Sequence
 
 import numpy as np
 
-RECORDS_FORMAT = 2
-"""Version of the record layout (1: the unit-less ``in{i}``/``out{i}`` columns of the first daemon)."""
-
 CHUNK_STEPS = 500
 """Steps per record chunk (0.5 s at 1 kHz)."""
 
-SITE_COLUMNS = ("t_ns", "late_us", "remote_gain", "fresh_samples", "delay_net_ms", "delay_emul_ms",
-                "delay_total_ms", "safe", "power_w", "energy_j", "delay_rate")
-"""Per step: local monotonic clock (ns), loop lateness (us), the supervisor's remote
-gain ``g`` (0..1), samples released this step, delays of the newest released sample
-(ms; NaN when none), safe state (0/1), local channel power (W) and its integral (J),
-the latest measured ``|dT/dt|`` of the total delay (dimensionless; NaN before the first
-estimate)."""
+SITE_COLUMNS = ("t_ns", "late_us", "step_dt_ms", "remote_gain", "fresh_samples", "delay_net_ms", "delay_emul_ms",
+                "delay_total_ms", "remote_age_ms", "safe", "power_w", "energy_j", "delay_rate", "clock_offset_us",
+                "clock_uncertainty_us")
+"""Per step: local monotonic clock (ns), loop lateness (us), the time step the laws
+integrated over (ms; bounded, see ``loop.max_step_periods``), the supervisor's remote
+gain ``g`` (0..1), fresh samples released this step, delays of the newest released
+sample (ms; NaN when none), the age of the remote sample in use (ms, emulated delay
+excluded), safe state (0/1), local channel power (W) and its integral (J), the latest
+measured ``|dT/dt|`` of the total delay (dimensionless; NaN before the first estimate),
+the clock offset estimate (remote - local, us) and its uncertainty (NaN while none)."""
 
-DEVICE_COLUMNS = ("pos_m", "vel_m_s", "cmd_n", "dev_gain", "fmeas_n", "fsens")
+DEVICE_COLUMNS = ("pos_m", "vel_m_s", "cmd_n", "dev_gain", "slew_limited", "fmeas_n", "fsens")
 """Per port: channel-axis position (m) and velocity (m/s), actuator command on the channel
-axis after gains and clamp (N), the port's fault-ramp gain (0..1), measured contact force
-(N, 0.0 unless ``fsens`` is 1) and the force-sensor flag (1 valid, 0 none, -1 missing)."""
+axis after gains, clamp and slew limit (N), the port's fault-ramp gain (0..1), whether the
+slew limit cut this step's command (0/1), measured contact force (N, 0.0 unless ``fsens``
+is 1) and the force-sensor flag (1 valid, 0 none, -1 missing)."""
 
 
 def port_column(name: str, i: int) -> str:

@@ -43,14 +43,19 @@ class Ramp:
         Time for a full 0 -> 1 or 1 -> 0 move.
     value : float
         Start value.
+    max_step_ns : int, optional
+        One update advances the ramp by at most this much time, however long
+        since the previous one (after a stall the ramp goes on from where it
+        was, one loop period per update, instead of jumping to its target).
     """
 
-    def __init__(self, ramp_ns: int, value: float = 0.0) -> None:
+    def __init__(self, ramp_ns: int, value: float = 0.0, max_step_ns: int | None = None) -> None:
         if ramp_ns <= 0:
             raise ValueError("ramp_ns must be > 0")
         self.ramp_ns = int(ramp_ns)
         self.value = float(value)
         self.target = float(value)
+        self.max_step_ns = max_step_ns
         self._t_ns: int | None = None
 
     def update(self, now_ns: int) -> float:
@@ -59,6 +64,8 @@ class Ramp:
             self._t_ns = now_ns
         dt = now_ns - self._t_ns
         self._t_ns = now_ns
+        if self.max_step_ns is not None and dt > self.max_step_ns:
+            dt = self.max_step_ns
         if dt > 0 and self.value != self.target:
             step = dt / self.ramp_ns
             if self.value < self.target:
@@ -86,6 +93,9 @@ class SafetySupervisor:
     on_delay_rate : {"warn", "refuse", "safe"}
         The policy when a measured ``|dT/dt|`` exceeds ``eps``
         (:data:`DELAY_RATE_ACTIONS`); ``refuse`` sets :attr:`stop_reason`.
+    period_ns : int, optional
+        The loop period: every ramp moves by at most one period's worth per
+        update (see :class:`Ramp`).
     max_events : int
         Events kept (the count goes on beyond it).
 
@@ -98,14 +108,19 @@ class SafetySupervisor:
     """
 
     def __init__(self, n_ports: int, watchdog_ns: int, ramp_ns: int, recover_samples: int = 50, *,
-                 eps: float = 1.0, on_delay_rate: str = "warn", max_events: int = 10000) -> None:
+                 eps: float = 1.0, on_delay_rate: str = "warn", period_ns: int | None = None,
+                 max_events: int = 10000) -> None:
         if on_delay_rate not in DELAY_RATE_ACTIONS:
             raise ValueError(f"on_delay_rate {on_delay_rate!r} must be one of {DELAY_RATE_ACTIONS}")
         self.watchdog_ns = int(watchdog_ns)
         self.ramp_ns = int(ramp_ns)
         self.recover_samples = int(recover_samples)
-        self.remote = Ramp(ramp_ns, 0.0)  # starts safe: nothing received yet
-        self.devices = [Ramp(ramp_ns, 1.0) for _ in range(n_ports)]
+        self.remote = Ramp(ramp_ns, 0.0, period_ns)  # starts safe: nothing received yet
+        self.devices = [Ramp(ramp_ns, 1.0, period_ns) for _ in range(n_ports)]
+        self.loop_stalls = 0
+        self.stall_max_ms = 0.0
+        self._stall_hold_ns: int | None = None  # after a stall: safe until then at least
+        self.shutting_down = False
         self.faulted = [False] * n_ports
         self._good = [0] * n_ports
         self.last_fresh_ns: int | None = None
@@ -123,6 +138,7 @@ class SafetySupervisor:
         self.nonfinite_inputs = 0
         self.remote_invalid = 0
         self.force_clamps = 0
+        self.force_slew_limited = 0  # commands the slew limit cut
         self.sensor_missing = 0  # samples whose attached force sensor gave no valid value
         self.sensor_missing_per_port = [0] * n_ports
         self._sensor_missing_now = [False] * n_ports
@@ -167,8 +183,35 @@ class SafetySupervisor:
             if self.on_delay_rate == "safe":
                 self.forced_safe = False
 
+    def loop_stall(self, now_ns: int, gap_ns: int) -> None:
+        """This site's own loop did not step for ``gap_ns`` (the process was stopped or
+        starved): a fault. The remote signals are ramped out, and they come back with a
+        ramp-in only after fresh samples have flowed again for a whole ramp time."""
+        self.loop_stalls += 1
+        self.stall_max_ms = max(self.stall_max_ms, gap_ns * 1e-6)
+        self.event(now_ns, "loop_stall", f"no loop step for {gap_ns * 1e-6:.1f} ms; safe state, then recovery")
+        self._stall_hold_ns = now_ns + self.ramp_ns
+
+    def begin_shutdown(self, now_ns: int) -> None:
+        """Ramp every force out (a stop that is not an emergency): remote gain and every
+        device's gain go to 0 over the ramp time."""
+        if not self.shutting_down:
+            self.shutting_down = True
+            self.event(now_ns, "shutdown", "ramping every force out")
+        for ramp in self.devices:
+            ramp.update(now_ns)
+            ramp.target = 0.0
+
+    @property
+    def forces_out(self) -> bool:
+        """Every remote and device gain has reached 0 (after :meth:`begin_shutdown`)."""
+        return self.remote.value == 0.0 and all(r.value == 0.0 for r in self.devices)
+
     def update(self, now_ns: int) -> float:
         """Run the watchdog for this period and return the remote gain ``g`` in [0, 1]."""
+        if self._stall_hold_ns is not None and now_ns >= self._stall_hold_ns and self.last_fresh_ns is not None \
+                and self.last_fresh_ns >= self._stall_hold_ns - self.ramp_ns:
+            self._stall_hold_ns = None  # fresh samples since the stall, for a ramp time: it may recover
         stale = self.last_fresh_ns is None or now_ns - self.last_fresh_ns > self.watchdog_ns
         if stale and not self.tripped and self.ever_connected:
             self.tripped = True
@@ -181,7 +224,7 @@ class SafetySupervisor:
         elif not stale and self.tripped:
             self.tripped = False
             self.event(now_ns, "watchdog_recover", "fresh remote samples again; ramping in")
-        safe = stale or self.estopped or self.forced_safe
+        safe = stale or self.estopped or self.forced_safe or self.shutting_down or self._stall_hold_ns is not None
         self.remote.update(now_ns)
         self.remote.target = 0.0 if safe else 1.0
         return self.remote.update(now_ns)
@@ -214,7 +257,8 @@ class SafetySupervisor:
         if self._good[port] >= self.recover_samples:
             self.faulted[port] = False
             self.devices[port].update(now_ns)
-            self.devices[port].target = 1.0
+            if not self.shutting_down:
+                self.devices[port].target = 1.0
             self.event(now_ns, "device_recover", f"port {port}: {self.recover_samples} good readings; ramping in")
             return True
         return False
@@ -265,6 +309,9 @@ class SafetySupervisor:
             "device_faults": self.device_faults,
             "remote_invalid": self.remote_invalid,
             "force_clamps": self.force_clamps,
+            "force_slew_limited": self.force_slew_limited,
+            "loop_stalls": self.loop_stalls,
+            "loop_stall_max_ms": self.stall_max_ms,
             "sensor_missing": self.sensor_missing,
             "sensor_missing_per_port": list(self.sensor_missing_per_port),
             "events_total": self.n_events,

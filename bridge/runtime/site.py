@@ -15,12 +15,23 @@ consistent period):
 2. **compute** the supervisor's remote gain ``g`` and every port's law;
 3. **write** every device, send this period's values, record the step.
 
-Time step: the ports and the energy integral use the actual time since the
-previous step, the time each command was really held.
+Time step: the energy integral counts the actual time since the previous step
+(the time each command was really held), but no control law integrates over
+more than ``loop.max_step_periods`` periods in one step (counted in
+``dt_bounded_steps``). A gap longer than ``loop.stall_periods`` periods is a
+stall of this site's own loop: a fault for the supervisor (safe state, ramps,
+recovery once fresh samples flow again).
+
+Identity: the site draws a random ``boot`` (its incarnation) when it is built;
+every frame carries it. It sends samples only while its peer has identified
+itself with a HELLO (:attr:`Receiver.peer_ready`); it says HELLO at start,
+every second (from the monitor thread) and at once to a new peer.
 """
 
 from __future__ import annotations
 
+import math
+import secrets
 import time
 from collections.abc import Callable, Sequence
 
@@ -29,12 +40,19 @@ from hapbridge.bridge.net import protocol
 from hapbridge.bridge.runtime.device_io import DeviceIO
 from hapbridge.bridge.runtime.ports import make_half
 from hapbridge.bridge.runtime.receiver import Receiver
-from hapbridge.bridge.runtime.recorder import Recorder, record_columns
+from hapbridge.bridge.runtime.recorder import SITE_COLUMNS, Recorder, record_columns
 from hapbridge.bridge.runtime.safety import SafetySupervisor
 from hapbridge.bridge.runtime.sender import Outbox
 from hapbridge.drivers.base import HapticDevice
 
 SITE_IDS = {"master": 0, "slave": 1}
+NAN = math.nan
+_N_SITE = len(SITE_COLUMNS)
+
+
+def new_boot() -> int:
+    """A random incarnation id: a nonzero u32."""
+    return secrets.randbelow((1 << 32) - 1) + 1
 
 
 class Site:
@@ -51,62 +69,89 @@ class Site:
         ``profile(t_s) -> delay_s``: emulated delay added at this receiver.
     clock_sync : object, optional
         Offset estimator (see :class:`~hapbridge.bridge.runtime.receiver.Receiver`).
+    key : bytes, optional
+        Pre-shared key authenticating every frame (``[link] psk_file``).
+    boot : int, optional
+        This site's incarnation (random by default).
     clock : callable
         Monotonic ns clock, used off the loop thread (ping and pong send times).
     """
 
     def __init__(self, cfg: SiteConfig, devices: Sequence[HapticDevice], outbox: Outbox, *,
-                 delay_profile: Callable[[float], float] | None = None, clock_sync=None,
-                 clock: Callable[[], int] = time.perf_counter_ns) -> None:
+                 delay_profile: Callable[[float], float] | None = None, clock_sync=None, key: bytes | None = None,
+                 boot: int | None = None, clock: Callable[[], int] = time.perf_counter_ns) -> None:
         self.cfg = cfg
         self.role = cfg.role
         self.site_id = SITE_IDS[cfg.role]
         self.session = cfg.session
+        self.boot = boot if boot is not None else new_boot()
+        self.key = key
+        self.channel = protocol.CHANNELS["tdpc"]
         self.n = n = cfg.n_local
         self.dt_s = cfg.loop.dt_s
         self.period_ns = cfg.loop.period_ns
+        self.max_step_ns = cfg.loop.max_step_periods * self.period_ns
+        self.stall_ns = cfg.loop.stall_periods * self.period_ns
         self.outbox = outbox
         self.clock = clock
         s = cfg.safety
-        self.sup = SafetySupervisor(n, int(s.watchdog_ms * 1e6), int(s.ramp_ms * 1e6), s.recover_samples,
-                                    eps=cfg.controller.eps, on_delay_rate=s.on_delay_rate)
+        watchdog_ns = int(s.watchdog_ms * 1e6)
+        self.sup = SafetySupervisor(n, watchdog_ns, int(s.ramp_ms * 1e6), s.recover_samples,
+                                    eps=cfg.controller.eps, on_delay_rate=s.on_delay_rate, period_ns=self.period_ns)
         self.devices = list(devices)
         self.io = [DeviceIO(i, d, dev, self.sup, max_position_m=s.max_position_m, max_velocity_m_s=s.max_velocity_m_s)
                    for i, (d, dev) in enumerate(zip(cfg.devices, self.devices))]
         self.half = make_half(cfg.controller, cfg.role, n)
-        self.receiver = Receiver(session=cfg.session, site_id=self.site_id, n_values=self.half.n_remote, sup=self.sup,
-                                 outbox=outbox, max_remote_abs=s.max_remote_abs, delay_profile=delay_profile,
-                                 clock_sync=clock_sync, clock=clock)
+        self.receiver = Receiver(session=cfg.session, site_id=self.site_id, boot=self.boot, channel=self.channel,
+                                 n_values=self.half.n_remote, sup=self.sup, outbox=outbox,
+                                 max_remote_abs=s.max_remote_abs, stale_ns=watchdog_ns, delay_profile=delay_profile,
+                                 clock_sync=clock_sync, key=key, clock=clock)
+        self.receiver.on_new_peer = self.hello
         self.columns = record_columns(n, self.half.columns)
         self.recorder = Recorder(self.columns)
         self._row = [0.0] * len(self.columns)
-        self._samples = protocol.SampleEncoder(cfg.session, self.site_id, 0, n)
+        self._samples = protocol.SampleEncoder(cfg.session, self.site_id, 0, n, boot=self.boot,
+                                               channel=self.channel, key=key)
         self.prev_ns: int | None = None
         self.elapsed_ns = self.period_ns
         self.energy_j = 0.0
         self.t0_ns: int | None = None
         self.steps = 0
+        self.dt_bounded_steps = 0
+        self.samples_held_back = 0  # periods with no identified peer: nothing sent
         self.seq_out = 0
         self.ping_seq = 0
+        self.shutdown_requested = False
 
     # --- the real-time step ------------------------------------------------------------
 
     def step(self, now_ns: int, late_ns: int = 0) -> None:
         """One control period at ``now_ns`` (see the module docstring)."""
+        sup = self.sup
         if self.t0_ns is None:
             self.t0_ns = now_ns
-        self.elapsed_ns = now_ns - self.prev_ns if self.prev_ns is not None else self.period_ns
+        elapsed = now_ns - self.prev_ns if self.prev_ns is not None else self.period_ns
         self.prev_ns = now_ns
-        dt = self.elapsed_ns * 1e-9
-        io, half, sup = self.io, self.half, self.sup
+        self.elapsed_ns = elapsed
+        if elapsed > self.stall_ns:
+            sup.loop_stall(now_ns, elapsed)
+        step_ns = elapsed
+        if step_ns > self.max_step_ns:
+            step_ns = self.max_step_ns
+            self.dt_bounded_steps += 1
+        dt = step_ns * 1e-9
+        if self.shutdown_requested and not sup.shutting_down:
+            sup.begin_shutdown(now_ns)
+        io, half = self.io, self.half
         # 1. read
         for i, d in enumerate(io):
             if d.read(now_ns):
                 half.restart(i, d.x_m)
-        fresh, dn, de, dtot = self.receiver.release(now_ns)
+        rx = self.receiver
+        fresh, dn, de, dtot = rx.release(now_ns)
         # 2. compute
         g = sup.update(now_ns)
-        remote = self.receiver.values
+        remote = rx.values
         half.begin()
         for i, d in enumerate(io):
             if d.usable:
@@ -118,16 +163,22 @@ class Site:
         for d in io:
             d.write(now_ns)
         power = half.power_w
-        self.energy_j += power * dt
-        self.seq_out = seq = (self.seq_out + 1) % protocol.U32
-        self.outbox.put(self._samples.encode(seq, now_ns, half.sent))
+        self.energy_j += power * elapsed * 1e-9
+        if rx.peer_ready:
+            self.seq_out = seq = (self.seq_out + 1) % protocol.U32
+            self.outbox.put(self._samples.encode(seq, now_ns, half.sent))
+        else:
+            self.samples_held_back += 1
+        cs = rx.clock_sync
+        unc = cs.uncertainty_ns if (cs is not None and rx.offset_valid) else None
         row = self._row
-        row[0:11] = (float(now_ns), late_ns * 1e-3, g, float(fresh), dn, de, dtot, float(sup.safe), power,
-                     self.energy_j, self.receiver.rate_abs)
-        k = 11
+        row[0:_N_SITE] = (float(now_ns), late_ns * 1e-3, dt * 1e3, g, float(fresh), dn, de, dtot,
+                          rx.held_age_ms(now_ns), float(sup.safe), power, self.energy_j, rx.rate_abs,
+                          rx.offset_ns * 1e-3 if rx.offset_valid else NAN, unc * 1e-3 if unc is not None else NAN)
+        k = _N_SITE
         for d, values in zip(io, half.values):
-            row[k:k + 6] = (d.x_m, d.v_m_s, d.applied_n, d.dev_gain, d.fmeas_n, d.fsens)
-            k += 6
+            row[k:k + 7] = (d.x_m, d.v_m_s, d.applied_n, d.dev_gain, d.slew_limited, d.fmeas_n, d.fsens)
+            k += 7
             n_v = len(values)
             row[k:k + n_v] = values
             k += n_v
@@ -135,7 +186,8 @@ class Site:
         self.steps += 1
 
     def zero_forces(self) -> None:
-        """Command zero force to every active device (e-stop, shutdown)."""
+        """Command zero force to every active device (the last resort of a stop; the
+        normal stop ramps the forces out first, see :attr:`shutdown_requested`)."""
         for d in self.io:
             d.zero()
 
@@ -145,14 +197,21 @@ class Site:
         """Queue one clock ping (from the monitor thread); its t1 is taken by the
         sender thread as it sends."""
         self.ping_seq = seq = (self.ping_seq + 1) % protocol.U32
-        session, site_id, clock = self.session, self.site_id, self.clock
-        self.outbox.put(lambda: protocol.encode(protocol.ping(session, site_id, 0, seq, clock())))
+        session, site_id, clock, boot, key = self.session, self.site_id, self.clock, self.boot, self.key
+        self.outbox.put(lambda: protocol.encode(protocol.ping(session, site_id, 0, seq, clock(), boot=boot),
+                                                key=key))
 
     def hello(self, now_ns: int, bye: bool = False) -> None:
         """Queue a HELLO (or the BYE of a deliberate stop)."""
         t = protocol.MsgType.BYE if bye else protocol.MsgType.HELLO
-        self.outbox.put(protocol.encode(protocol.Frame(t, self.session, self.site_id, 0, 0, now_ns,
-                                                       (float(self.n),))))
+        self.outbox.put(protocol.encode(protocol.Frame(t, self.session, self.site_id, 0, 0, now_ns, (float(self.n),),
+                                                       self.boot, self.channel), key=self.key))
 
-    def delay_summary(self) -> dict:
-        return self.receiver.delay_summary(self.cfg.controller.eps)
+    def meta(self) -> dict:
+        """The run metadata stored with the records (read back by the audit)."""
+        return {"role": self.role, "session": self.session, "dt_s": self.dt_s, "n_ports": self.n,
+                "boot": self.boot, "channel": self.channel,
+                "devices": [d.name for d in self.cfg.devices]}
+
+    def delay_summary(self, recent: int | None = None) -> dict:
+        return self.receiver.delay_summary(self.cfg.controller.eps, recent)

@@ -42,6 +42,14 @@ class Ring:
         i = self.n % self.capacity
         return np.concatenate([self.buf[i:], self.buf[:i]])
 
+    def tail(self, k: int) -> np.ndarray:
+        """The newest ``k`` values (a copy), oldest first -- without copying the whole ring."""
+        k = min(int(k), self.n, self.capacity)
+        end = self.n % self.capacity
+        if k <= end:
+            return self.buf[end - k:end].copy()
+        return np.concatenate([self.buf[self.capacity - (k - end):], self.buf[:end]])
+
 
 def percentiles(values: np.ndarray, qs=(50, 99)) -> dict:
     """``{"p50": .., "p99": .., "max": ..}`` of the finite values (None when empty)."""
@@ -56,25 +64,48 @@ def percentiles(values: np.ndarray, qs=(50, 99)) -> dict:
 
 class SeqTracker:
     """Sequence accounting of one received stream: accepted (newest), duplicate,
-    reordered (late but unseen), lost (never seen), with u32 wrap-around.
+    reordered (late but unseen), lost (never seen), too old, held jumps, with u32
+    wrap-around.
 
     A 64-frame window of seen sequence numbers distinguishes a duplicate from a
     late (reordered) frame; a gap is counted as lost until the late frame fills it.
+
+    A frame more than ``max_jump`` ahead of the newest is not adopted on its own
+    word (one forged or corrupted frame must not move the stream out of the
+    real sender's reach): it becomes a candidate, and only ``confirm``
+    consecutive frames continuing from it move the stream there (``resyncs``);
+    otherwise it is dropped (``seq_jumps``). :meth:`reset` forgets the stream
+    (a new peer).
+
+    Parameters
+    ----------
+    max_jump : int
+        Largest forward gap taken at once (frames; 1 s of loss at 1 kHz).
+    confirm : int
+        Consecutive frames that confirm a larger jump.
     """
 
-    __slots__ = ("highest", "window", "accepted", "duplicates", "reordered", "lost", "too_old")
+    __slots__ = ("highest", "window", "accepted", "duplicates", "reordered", "lost", "too_old", "seq_jumps",
+                 "resyncs", "max_jump", "confirm", "_cand", "_cand_n", "_cand_age")
 
-    def __init__(self) -> None:
+    def __init__(self, max_jump: int = 1000, confirm: int = 3) -> None:
+        self.max_jump = int(max_jump)
+        self.confirm = int(confirm)
+        self.accepted = self.duplicates = self.reordered = self.lost = self.too_old = 0
+        self.seq_jumps = self.resyncs = 0
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the stream (the counters are kept)."""
         self.highest: int | None = None
         self.window = 0  # bit k set: seq highest-k was seen
-        self.accepted = 0
-        self.duplicates = 0
-        self.reordered = 0
-        self.lost = 0
-        self.too_old = 0
+        self._cand: int | None = None
+        self._cand_n = 0
+        self._cand_age = 0
 
     def observe(self, seq: int) -> int:
-        """Classify ``seq``: 1 newest (use it), 0 duplicate, -1 late (reordered or too old)."""
+        """Classify ``seq``: 1 newest (use it), 0 duplicate, -1 late (reordered, too old
+        or an unconfirmed jump: not used)."""
         if self.highest is None:
             self.highest, self.window = seq, 1
             self.accepted += 1
@@ -84,11 +115,14 @@ class SeqTracker:
             self.duplicates += 1
             return 0
         if d < HALF:  # newer
+            if d > self.max_jump:
+                return self._jump(seq)
             if d > 1:
                 self.lost += d - 1
             self.window = ((self.window << d) | 1) & ((1 << 64) - 1) if d < 64 else 1
             self.highest = seq
             self.accepted += 1
+            self._age_candidate()
             return 1
         back = U32 - d  # how far behind the newest
         if back >= 64:
@@ -103,9 +137,30 @@ class SeqTracker:
         self.lost -= 1
         return -1
 
+    def _jump(self, seq: int) -> int:
+        cand = self._cand
+        if cand is not None and (seq - cand) % U32 == self._cand_n:
+            self._cand_n += 1
+            if self._cand_n >= self.confirm:  # the sender really is there now
+                self.resyncs += 1
+                self.highest, self.window = seq, (1 << self._cand_n) - 1
+                self.accepted += 1
+                self._cand = None
+                return 1
+        else:
+            self._cand, self._cand_n, self._cand_age = seq, 1, 0
+        self.seq_jumps += 1
+        return -1
+
+    def _age_candidate(self) -> None:
+        if self._cand is not None:
+            self._cand_age += 1
+            if self._cand_age > 4 * self.confirm:  # the real stream went on without it: forget it
+                self._cand = None
+
     def as_dict(self) -> dict:
         return {"accepted": self.accepted, "duplicates": self.duplicates, "reordered": self.reordered,
-                "lost": self.lost, "too_old": self.too_old}
+                "lost": self.lost, "too_old": self.too_old, "seq_jumps": self.seq_jumps, "resyncs": self.resyncs}
 
 
 class DelayRate:
@@ -125,14 +180,18 @@ class DelayRate:
 
     def __init__(self, block_ns: int = 50_000_000) -> None:
         self.block_ns = int(block_ns)
+        self.abs_max = 0.0
+        self.updates = 0
+        self.reset()
+
+    def reset(self) -> None:
+        """Start the estimate again (a new peer); the maximum and the update count are kept."""
         self._start: int | None = None
         self._sum = 0.0
         self._n = 0
         self._prev_mean: float | None = None
         self._prev_t = 0.0
         self.rate = 0.0
-        self.abs_max = 0.0
-        self.updates = 0
 
     def add(self, send_ns: int, delay_ns: float) -> bool:
         """Add one sample; True when a new rate was computed."""

@@ -7,10 +7,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from hapbridge.analysis.audit import FORMAT1_COLUMNS, audit
-from hapbridge.bridge.runtime.monitor import save_records
+from hapbridge.analysis.audit import audit
+from hapbridge.analysis.records import FORMAT1_COLUMNS
 
-from ..bridge.runtime.harness import Pair, load_template
+from ..bridge.runtime.harness import Pair, load_template, save_old_npz_records, save_site_records
 
 MS = 1_000_000
 
@@ -25,9 +25,7 @@ def _run_pair(steps=1500, shift_slave_clock_ns=0):
 
 
 def _save(site, rows, folder: Path, offset_ns=None):
-    folder.mkdir(parents=True, exist_ok=True)
-    hist = [] if offset_ns is None else [(int(rows[-1, 0]), offset_ns, 1000)]
-    save_records(folder / "records.npz", site, rows, hist, {"offset_ns": offset_ns or 0, "offset_valid": offset_ns is not None})
+    save_site_records(site, rows, folder, offset_ns)
 
 
 def test_audit_adds_both_sites_local_energies(tmp_path):
@@ -72,31 +70,22 @@ def test_audit_refuses_swapped_folders(tmp_path):
         audit(tmp_path / "s", tmp_path / "m")
 
 
-def test_audit_reads_records_of_the_first_daemon_format(tmp_path):
-    """Records format 1 (columns x0, in0, pc0, port0, g, fresh, no records_format key)
-    give the same certificate as today's."""
+@pytest.mark.parametrize("records_format", [1, 2])
+def test_audit_reads_the_records_npz_of_earlier_daemons(tmp_path, records_format):
+    """Records of the earlier daemons (records.npz; format 1: columns x0, in0, pc0, port0, g,
+    fresh) give the same certificate as today's records.arrow."""
     p = _run_pair(steps=800)
     for role, site in (("master", p.master), ("slave", p.slave)):
-        _save(site, p.records(role)[0], tmp_path / role)
+        rows = p.records(role)[0]
+        _save(site, rows, tmp_path / role)
+        save_old_npz_records(site, rows, tmp_path / f"old_{role}", records_format=records_format)
     new, _, e_new = audit(tmp_path / "master", tmp_path / "slave")
-    back = {v: k for k, v in FORMAT1_COLUMNS["site"].items()}
-    for role in ("master", "slave"):
-        back_port = {v: k for k, v in FORMAT1_COLUMNS[role].items()}
-        z = np.load(tmp_path / role / "records.npz")
-        old_cols = []
-        for c in (str(c) for c in z["columns"]):
-            if "[" in c:
-                name, i = c[:-1].split("[")
-                c = f"{back_port.get(name, name)}{i}"
-            old_cols.append(back.get(c, c))
-        arrays = {k: z[k] for k in z.files if k != "records_format"}
-        arrays["columns"] = np.array(old_cols)
-        (tmp_path / f"old_{role}").mkdir()
-        np.savez_compressed(tmp_path / f"old_{role}" / "records.npz", **arrays)
-    assert "in0" in old_cols and "fresh" in old_cols
     old, _, e_old = audit(tmp_path / "old_master", tmp_path / "old_slave")
     np.testing.assert_array_equal(e_old, e_new)
     assert old["ports"] == new["ports"] and old["channel_energy_min_j"] == new["channel_energy_min_j"]
+    if records_format == 1:
+        z = np.load(tmp_path / "old_master" / "records.npz")
+        assert "in0" in [str(c) for c in z["columns"]] and "records_format" not in z.files
 
 
 def test_audit_says_clearly_when_records_are_of_a_newer_format(tmp_path):
@@ -105,6 +94,8 @@ def test_audit_says_clearly_when_records_are_of_a_newer_format(tmp_path):
     p = _run_pair(steps=200)
     for role, site in (("master", p.master), ("slave", p.slave)):
         _save(site, p.records(role)[0], tmp_path / role)
+    (tmp_path / "slave" / "records.arrow").unlink()
+    save_old_npz_records(p.slave, p.records("slave")[0], tmp_path / "slave", records_format=2)
     z = np.load(tmp_path / "slave" / "records.npz")
     arrays = {k: z[k] for k in z.files}
     arrays["records_format"] = np.array(99)

@@ -107,7 +107,7 @@ def test_audit_of_a_folder_without_records_exits_2(tmp_path, capsys):
     (tmp_path / "m").mkdir()
     (tmp_path / "s").mkdir()
     assert cli.main(["audit", str(tmp_path / "m"), str(tmp_path / "s")]) == 2
-    assert "records.npz" in capsys.readouterr().err
+    assert "records.arrow" in capsys.readouterr().err
 
 
 # short output/socket paths (pytest's tmp paths under xdist exceed the unix socket limit); nothing is written

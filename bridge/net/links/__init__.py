@@ -28,6 +28,8 @@ Example::
     reconnect_max_s = 2.0       # back-off ceiling of the connecting side
     # inproc
     name = "demo"           # both roles of one name in one process are paired
+    # any kind: authenticate every frame with a pre-shared key (both sites the same file)
+    psk_file = "lab.psk"    # 32+ random bytes as hex: python -c "import secrets; print(secrets.token_hex(32))"
     # any kind: injected faults (tests, demos)
     faults = { loss = 0.01, duplicate = 0.0, reorder = 0.0, delay_s = 0.0, seed = 1, direction = "send" }
 
@@ -39,6 +41,7 @@ and the slave connects on 127.0.0.1:7450.
 from __future__ import annotations
 
 import importlib
+import os
 from collections.abc import Mapping
 from typing import Any
 
@@ -82,6 +85,7 @@ def make_link(cfg: Mapping[str, Any], role: str = "master", *, path: str = "link
     kind = t.string("kind", DEFAULT_LINK, choices=sorted(KINDS))
     namespace_of(t)
     t.integer("session_id", 0, minimum=0, maximum=(1 << 32) - 1)
+    psk_of(t)
     faults_cfg = t.table("faults", required=False) if t.has("faults") else None
     module = importlib.import_module(KINDS[kind])
     link = module.from_config(t, role)
@@ -91,6 +95,29 @@ def make_link(cfg: Mapping[str, Any], role: str = "master", *, path: str = "link
 
         link = FaultyLink.from_config(link, faults_cfg)
     return link
+
+
+def psk_of(t: Table | Mapping[str, Any]) -> bytes | None:
+    """The pre-shared key named by ``psk_file`` (None without one).
+
+    The file holds at least 32 bytes as hexadecimal digits (whitespace ignored).
+    """
+    if not isinstance(t, Table):
+        t = Table(t, "link")
+    path = t.raw("psk_file", None)
+    if path is None:
+        return None
+    if not isinstance(path, str) or not os.path.isfile(path):
+        raise ConfigError(t.key("psk_file"), path, "must be the path of an existing key file")
+    try:
+        text = "".join(open(path, encoding="ascii").read().split())
+        key = bytes.fromhex(text)
+    except (OSError, UnicodeDecodeError, ValueError):
+        raise ConfigError(t.key("psk_file"), path, "must hold the key as hexadecimal digits") from None
+    if len(key) < 32:
+        raise ConfigError(t.key("psk_file"), path, f"holds {len(key)} bytes; a key needs at least 32 "
+                                                   "(python -c \"import secrets; print(secrets.token_hex(32))\")")
+    return key
 
 
 def namespace_of(t: Table) -> str:

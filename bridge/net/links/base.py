@@ -11,6 +11,9 @@ Contract (every link, checked by ``tests/bridge_link``)::
 
     link.set_handler(fn)   # fn(data: bytes, recv_ns: int); called on a link
                            # thread; must return quickly (hand the frame on)
+    link.set_handshake(hello, check)  # optional: a connection-oriented link sends
+                           # hello() first and adopts a peer only once its first
+                           # frame passes check(frame) (TCP); others ignore it
     link.open()            # may raise LinkError; returns without a peer
     ok = link.send(data)   # never blocks for long; False = dropped (counted)
     link.connected()       # a peer is present now
@@ -69,6 +72,16 @@ class Link:
         if not callable(fn):
             raise TypeError(f"handler must be callable, got {fn!r}")
         self._handler = fn
+
+    def set_handshake(self, hello: Callable[[], bytes], check: Callable[[bytes], bool]) -> None:
+        """Identify peers before anything flows: ``hello()`` is this end's first frame on
+        a new connection, ``check(frame)`` says whether a peer's first frame identifies
+        it. Links without connections (zenoh, in-process) keep nothing of it; the site
+        itself waits for the peer's HELLO before it sends samples."""
+        self._hello, self._check = hello, check
+
+    _hello: Callable[[], bytes] | None = None
+    _check: Callable[[bytes], bool] | None = None
 
     def open(self) -> "Link":
         """Open the link (bind/connect/declare). Raises LinkError on failure."""

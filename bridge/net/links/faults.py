@@ -220,6 +220,11 @@ class FaultyLink(Link):
             self.inner.set_handler(self._deliver)
         self.inner.open()
 
+    def set_handshake(self, hello, check) -> None:
+        """The handshake is the inner link's (faults act on what flows after it)."""
+        super().set_handshake(hello, check)
+        self.inner.set_handshake(hello, check)
+
     def _on_inner_receive(self, data: bytes, recv_ns: int) -> None:
         self._rx.push((data, recv_ns))
 
@@ -244,6 +249,9 @@ class FaultyLink(Link):
         inner = self.inner.stats
         d["inner"] = inner
         d["reconnects"] = inner.get("reconnects", 0)
+        for k, v in inner.items():
+            if k.startswith("handshake_"):
+                d[k] = v
         d.update({f"fault_{k}": v for k, v in self.faults.items()})
         d.update({f"fault_rx_{k}": v for k, v in self.faults_received.items()})
         return d

@@ -9,12 +9,26 @@ unfinished when the peer goes away are counted in ``stats["partial"]``.
 One side listens (``listen="127.0.0.1:7450"``; a bare ``":7450"`` or
 ``"7450"`` binds 127.0.0.1: loopback unless you name another address), the
 other connects (``connect="host:port"``) and reconnects with exponential
-back-off (50 ms doubling up to ``reconnect_max_s``). The listener keeps the
-newest connection (a restarted peer replaces its dead one). A reader thread
-per connection delivers frames; ``send`` writes from the caller's thread with
-``MSG_DONTWAIT``: a frame that does not fit in the socket buffer is dropped
-(``send`` returns False) instead of blocking the loop; a frame accepted in
-part is finished before the next one (so the stream never tears).
+back-off (50 ms doubling up to ``reconnect_max_s``).
+
+Handshake (:meth:`~hapbridge.bridge.net.links.base.Link.set_handshake`): the
+connecting side sends its HELLO first; the listener holds every new connection
+as *pending* -- nothing is sent to it -- until its first frame passes the
+site's check (a HELLO of the right session, channel and key) within
+``handshake_timeout_s``; a connection that stays silent, sends something else,
+or exceeds the pending limit is closed and counted (``handshake_timeout``,
+``handshake_failed``, ``handshake_refused``). An identified connection becomes
+the peer only when there is none, or when the current one has been silent for
+``replace_after_s`` (a restarted peer replaces its dead connection; a stray
+client never displaces a live one: ``handshake_busy``). The listener then
+answers with its own HELLO, and the connecting side in turn treats its
+connection as up only once that answer passed the check.
+
+A reader thread per connection delivers frames; ``send`` writes from the
+caller's thread with ``MSG_DONTWAIT``: a frame that does not fit in the socket
+buffer is dropped (``send`` returns False) instead of blocking the loop; a
+frame accepted in part is finished before the next one (so the stream never
+tears).
 
 Example::
 
@@ -24,6 +38,7 @@ Example::
 
 from __future__ import annotations
 
+import selectors
 import socket
 import struct
 import threading
@@ -37,6 +52,8 @@ LENGTH = struct.Struct("<H")
 DEFAULT_PORT = 7450
 DEFAULT_HOST = "127.0.0.1"
 _INITIAL_BACKOFF_S = 0.05
+MAX_PENDING = 16
+"""Connections at most waiting for their handshake at once; more are closed at once."""
 
 
 def parse_address(key: str, value) -> tuple[str, int]:
@@ -65,6 +82,17 @@ def parse_address(key: str, value) -> tuple[str, int]:
     return host, int(port_s)
 
 
+class _Pending:
+    """A connection waiting for its first frame."""
+
+    __slots__ = ("sock", "buf", "deadline")
+
+    def __init__(self, sock: socket.socket, deadline: float) -> None:
+        self.sock = sock
+        self.buf = bytearray()
+        self.deadline = deadline
+
+
 class TcpLink(Link):
     """A TCP link end.
 
@@ -79,12 +107,18 @@ class TcpLink(Link):
         Largest back-off between connection attempts (s).
     max_frame_bytes : int
         Largest accepted frame; a longer length prefix resets the connection.
+    handshake_timeout_s : float
+        How long a new connection may take to identify itself.
+    replace_after_s : float
+        An identified new connection replaces the current peer only when that
+        has been silent this long.
     """
 
     kind = "tcp"
 
     def __init__(self, role: str = "master", *, listen: str | None = None, connect: str | None = None,
-                 reconnect_max_s: float = 2.0, max_frame_bytes: int = protocol.MAX_FRAME_SIZE) -> None:
+                 reconnect_max_s: float = 2.0, max_frame_bytes: int = protocol.MAX_FRAME_SIZE,
+                 handshake_timeout_s: float = 1.0, replace_after_s: float = 0.5) -> None:
         super().__init__(role)
         if (listen is None) == (connect is None):
             raise ConfigError("link.listen", listen, "give exactly one of listen / connect for a TCP link")
@@ -96,10 +130,16 @@ class TcpLink(Link):
             raise ConfigError("link.max_frame_bytes", max_frame_bytes, "must be 1..65535")
         self.reconnect_max_s = float(reconnect_max_s)
         self.max_frame_bytes = int(max_frame_bytes)
-        self._counters.update({"bad_length": 0, "partial": 0, "connects": 0, "send_errors": 0})
+        self.handshake_timeout_s = float(handshake_timeout_s)
+        self.replace_after_s = float(replace_after_s)
+        self._counters.update({"bad_length": 0, "partial": 0, "connects": 0, "send_errors": 0,
+                               "handshake_timeout": 0, "handshake_failed": 0, "handshake_refused": 0,
+                               "handshake_busy": 0})
         self._server: socket.socket | None = None
         self._bound: tuple[str, int] | None = None
         self._sock: socket.socket | None = None
+        self._identified = False  # connecting side: the listener's HELLO passed the check
+        self._last_rx_ns = 0
         self._send_lock = threading.Lock()
         self._pending = b""
         self._stop = threading.Event()
@@ -122,11 +162,11 @@ class TcpLink(Link):
             srv.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
             try:
                 srv.bind((host, port))
-                srv.listen(2)
+                srv.listen(16)
             except OSError as exc:
                 srv.close()
                 raise LinkError(f"tcp link: cannot listen on {host}:{port} ({exc.strerror or exc})") from None
-            srv.settimeout(0.2)
+            srv.setblocking(False)
             self._server = srv
             self._bound = srv.getsockname()[:2]
             target = self._accept_loop
@@ -141,7 +181,7 @@ class TcpLink(Link):
         with self._conn_cv:
             self._conn_cv.notify_all()
         if self._server is not None:  # first, so a peer cannot reconnect meanwhile
-            self._shutdown(self._server)  # shutdown wakes accept() and stops listening at once
+            self._shutdown(self._server)
         self._drop_connection(None)
         for t in self._threads + self._readers:
             if t is not threading.current_thread():
@@ -155,7 +195,7 @@ class TcpLink(Link):
         sock.setsockopt(socket.SOL_SOCKET, socket.SO_KEEPALIVE, 1)
         sock.settimeout(None)
 
-    def _adopt(self, sock: socket.socket) -> None:
+    def _adopt(self, sock: socket.socket, leftover: bytes = b"", *, identified: bool = True) -> None:
         self._tune(sock)
         # count first: whoever sees connected() also sees the counters
         if self._counters["connects"] > 0:
@@ -165,9 +205,12 @@ class TcpLink(Link):
             old = self._sock
             self._sock = sock
             self._pending = b""
+            self._identified = identified
+            self._last_rx_ns = time.perf_counter_ns()
         if old is not None:
             self._shutdown(old)
-        reader = threading.Thread(target=self._read_loop, args=(sock,), name=f"tcp-read-{self.role}", daemon=True)
+        reader = threading.Thread(target=self._read_loop, args=(sock, bytearray(leftover)),
+                                  name=f"tcp-read-{self.role}", daemon=True)
         self._readers = [r for r in self._readers if r.is_alive()] + [reader]
         reader.start()
 
@@ -189,6 +232,7 @@ class TcpLink(Link):
             if sock is None or cur is sock:
                 self._sock = None
                 self._pending = b""
+                self._identified = False
             else:
                 cur = None
         target = sock if sock is not None else cur
@@ -197,22 +241,102 @@ class TcpLink(Link):
         with self._conn_cv:
             self._conn_cv.notify_all()
 
+    def _first_frame(self, buf: bytearray) -> tuple[bytes | None, bool]:
+        """(the first length-prefixed frame of ``buf`` or None, whether ``buf`` is broken)."""
+        if len(buf) < LENGTH.size:
+            return None, False
+        (n,) = LENGTH.unpack_from(buf, 0)
+        if n == 0 or n > self.max_frame_bytes:
+            return None, True
+        if len(buf) < LENGTH.size + n:
+            return None, False
+        return bytes(buf[LENGTH.size:LENGTH.size + n]), False
+
     def _accept_loop(self) -> None:
         srv = self._server
-        while not self._stop.is_set():
+        sel = selectors.DefaultSelector()
+        sel.register(srv, selectors.EVENT_READ, None)
+        pending: dict[socket.socket, _Pending] = {}
+
+        def close_pending(p: _Pending, counter: str) -> None:
+            sel.unregister(p.sock)
+            del pending[p.sock]
+            self._shutdown(p.sock)
+            self._count(counter)
+
+        try:
+            while not self._stop.is_set():
+                for key, _ in sel.select(timeout=0.05):
+                    if key.data is None:
+                        try:
+                            sock, _ = srv.accept()
+                        except (BlockingIOError, InterruptedError):
+                            continue
+                        except OSError:
+                            if self._stop.is_set():
+                                return
+                            continue
+                        if self._check is None:  # no handshake configured: the old behaviour
+                            self._adopt(sock)
+                            continue
+                        if len(pending) >= MAX_PENDING:
+                            self._shutdown(sock)
+                            self._count("handshake_refused")
+                            continue
+                        sock.setblocking(False)
+                        p = _Pending(sock, time.monotonic() + self.handshake_timeout_s)
+                        pending[sock] = p
+                        sel.register(sock, selectors.EVENT_READ, p)
+                        continue
+                    p = key.data
+                    try:
+                        chunk = p.sock.recv(4096)
+                    except (BlockingIOError, InterruptedError):
+                        continue
+                    except OSError:
+                        chunk = b""
+                    if not chunk:
+                        close_pending(p, "handshake_failed")
+                        continue
+                    p.buf += chunk
+                    frame, broken = self._first_frame(p.buf)
+                    if broken:
+                        close_pending(p, "handshake_failed")
+                    elif frame is not None:
+                        sel.unregister(p.sock)
+                        del pending[p.sock]
+                        self._handshake_done(p, frame)
+                now = time.monotonic()
+                for p in [p for p in pending.values() if now > p.deadline]:
+                    close_pending(p, "handshake_timeout")
+        finally:
+            for p in list(pending.values()):
+                self._shutdown(p.sock)
+            sel.close()
+
+    def _handshake_done(self, p: _Pending, frame: bytes) -> None:
+        """A pending connection sent its first frame: adopt it, or close it and count why."""
+        if not self._check(frame):
+            self._shutdown(p.sock)
+            self._count("handshake_failed")
+            return
+        cur = self._sock
+        silent_s = (time.perf_counter_ns() - self._last_rx_ns) * 1e-9
+        if cur is not None and silent_s < self.replace_after_s:
+            self._shutdown(p.sock)
+            self._count("handshake_busy")  # a live peer is not displaced
+            return
+        sock = p.sock
+        sock.setblocking(True)
+        if self._hello is not None:
             try:
-                sock, _ = srv.accept()
-            except socket.timeout:
-                continue
+                msg = self._hello()
+                sock.sendall(LENGTH.pack(len(msg)) + msg)
             except OSError:
-                if self._stop.is_set():
-                    return
-                time.sleep(0.05)
-                continue
-            if self._stop.is_set():
                 self._shutdown(sock)
+                self._count("handshake_failed")
                 return
-            self._adopt(sock)
+        self._adopt(sock, leftover=bytes(p.buf))
 
     def _connect_loop(self) -> None:
         backoff = _INITIAL_BACKOFF_S
@@ -225,6 +349,9 @@ class TcpLink(Link):
                 continue
             try:
                 sock = socket.create_connection((host, port), timeout=1.0)
+                if self._hello is not None:
+                    msg = self._hello()
+                    sock.sendall(LENGTH.pack(len(msg)) + msg)
             except OSError:
                 self._stop.wait(backoff)
                 backoff = min(backoff * 2, self.reconnect_max_s)
@@ -232,26 +359,31 @@ class TcpLink(Link):
             if self._stop.is_set():
                 self._shutdown(sock)
                 return
-            self._adopt(sock)
+            self._adopt(sock, identified=self._check is None)
 
-    def _read_loop(self, sock: socket.socket) -> None:
-        buf = bytearray()
+    def _read_loop(self, sock: socket.socket, buf: bytearray) -> None:
         maxlen = self.max_frame_bytes
         unpack = LENGTH.unpack_from
         hdr = LENGTH.size
         recv = sock.recv
+        first = True
         while True:
-            try:
-                chunk = recv(65536)
-            except OSError:
-                chunk = b""
-            if not chunk:
-                if buf:
-                    self._count("partial")
-                self._drop_connection(sock)
-                return
+            if buf and first:
+                chunk = b""  # the bytes that came with the handshake are handled first
+            else:
+                try:
+                    chunk = recv(65536)
+                except OSError:
+                    chunk = b""
+                if not chunk:
+                    if buf:
+                        self._count("partial")
+                    self._drop_connection(sock)
+                    return
+            first = False
             recv_ns = time.perf_counter_ns()
-            if not buf and len(chunk) > hdr:
+            self._last_rx_ns = recv_ns
+            if not buf and len(chunk) > hdr and self._identified:
                 # fast path: the chunk is exactly one whole frame (the usual case at 1 kHz)
                 (n,) = unpack(chunk, 0)
                 if n == len(chunk) - hdr and n <= maxlen:
@@ -269,7 +401,15 @@ class TcpLink(Link):
                 if size - pos - hdr < n:
                     break
                 start = pos + hdr
-                self._deliver(bytes(buf[start:start + n]), recv_ns)
+                frame = bytes(buf[start:start + n])
+                if not self._identified:
+                    # connecting side: the listener's first frame must identify it
+                    if self._check is not None and not self._check(frame):
+                        self._count("handshake_failed")
+                        self._drop_connection(sock)
+                        return
+                    self._identified = True
+                self._deliver(frame, recv_ns)
                 pos = start + n
             if pos:
                 del buf[:pos]
@@ -282,8 +422,8 @@ class TcpLink(Link):
             return False
         with self._send_lock:
             sock = self._sock
-            if sock is None:
-                return False
+            if sock is None or not self._identified:
+                return False  # nothing goes to a socket whose peer has not identified itself
             try:
                 if self._pending:
                     k = sock.send(self._pending, socket.MSG_DONTWAIT)
@@ -305,7 +445,7 @@ class TcpLink(Link):
         return False
 
     def connected(self) -> bool:
-        return self._sock is not None
+        return self._sock is not None and self._identified
 
 
 def from_config(t, role: str) -> TcpLink:
@@ -330,4 +470,6 @@ def from_config(t, role: str) -> TcpLink:
     return TcpLink(role, listen=listen, connect=connect,
                    reconnect_max_s=t.number("reconnect_max_s", 2.0, positive=True, le=60.0),
                    max_frame_bytes=t.integer("max_frame_bytes", protocol.MAX_FRAME_SIZE, minimum=protocol.MIN_FRAME_SIZE,
-                                             maximum=0xFFFF))
+                                             maximum=0xFFFF),
+                   handshake_timeout_s=t.number("handshake_timeout_s", 1.0, positive=True, le=30.0),
+                   replace_after_s=t.number("replace_after_s", 0.5, positive=True, le=60.0))

@@ -33,18 +33,21 @@ def frames(draw):
         payload = (draw(ns), t2, draw(st.integers(t2, 2**63 - 1)))
     else:
         payload = tuple(draw(st.lists(finite, max_size=p.MAX_VALUES)))
-    return p.Frame(mtype, draw(u32), draw(u8), draw(u8), draw(u32), draw(ns), payload)
+    return p.Frame(mtype, draw(u32), draw(u8), draw(u8), draw(u32), draw(ns), payload,
+                   draw(st.integers(1, 2**32 - 1)), draw(st.sampled_from(sorted(p.CHANNELS.values()))))
 
 
 def build(**kw) -> bytes:
     """Encode a SAMPLES frame with header fields overridden, re-computing the CRC."""
     fields = dict(magic=p.MAGIC, version=p.PROTOCOL_VERSION, type=int(p.MsgType.SAMPLES), session=SESSION,
-                  site=0, port=1, flags=0, seq=7, send_ns=1000, payload=(0.1, -2.0, 0.05), kind="d")
+                  site=0, port=1, flags=0, channel=0, reserved=b"\0\0\0", seq=7, boot=9, send_ns=1000,
+                  payload=(0.1, -2.0, 0.05), kind="d", tag=b"")
     fields.update(kw)
     n = fields.get("count", len(fields["payload"]))
     body = p.HEADER.pack(fields["magic"], fields["version"], fields["type"], fields["session"], fields["site"],
-                         fields["port"], n, fields["flags"], fields["seq"], fields["send_ns"])
-    body += struct.pack(f"<{len(fields['payload'])}{fields['kind']}", *fields["payload"])
+                         fields["port"], n, fields["flags"], fields["channel"], fields["reserved"], fields["seq"],
+                         fields["boot"], fields["send_ns"])
+    body += struct.pack(f"<{len(fields['payload'])}{fields['kind']}", *fields["payload"]) + fields["tag"]
     return body + p.CRC.pack(zlib.crc32(body))
 
 
@@ -62,14 +65,17 @@ def test_round_trip_is_exact(frame):
 
 def test_documented_example_and_layout():
     f = p.Frame(type=p.MsgType.SAMPLES, session=SESSION, site=0, port=1, seq=7, send_ns=123456789,
-                payload=(0.1, -2.0, 0.05))
+                payload=(0.1, -2.0, 0.05), boot=9)
     data = p.encode(f)
-    assert data[:2] == b"HB" and data[2] == 1 and data[3] == p.MsgType.SAMPLES
+    assert data[:2] == b"HB" and data[2] == 2 and data[3] == p.MsgType.SAMPLES
     assert struct.unpack_from("<I", data, 4)[0] == SESSION
-    assert struct.unpack_from("<q", data, 16)[0] == 123456789
-    assert struct.unpack_from("<3d", data, 24) == (0.1, -2.0, 0.05)
+    assert data[11] == 0 and data[12] == p.CHANNELS["tdpc"] and data[13:16] == b"\0\0\0"
+    assert struct.unpack_from("<II", data, 16) == (7, 9)
+    assert struct.unpack_from("<q", data, 24)[0] == 123456789
+    assert struct.unpack_from("<3d", data, 32) == (0.1, -2.0, 0.05)
     assert struct.unpack_from("<I", data, len(data) - 4)[0] == zlib.crc32(data[:-4])
     assert data == build(send_ns=123456789)
+    assert len(data) == 60 and p.HEADER_SIZE == 32
 
 
 def test_ping_pong_helpers_exact_ns():
@@ -91,12 +97,13 @@ def test_ping_pong_helpers_exact_ns():
 def rejections() -> dict[str, bytes]:
     good = build()
     crc_bad = bytearray(good)
-    crc_bad[30] ^= 0x01
+    crc_bad[40] ^= 0x01
     pong_bad = build(type=int(p.MsgType.PONG), payload=(1, 10, 5), kind="q")
     return {
         "short": good[:10],
         "magic": build(magic=b"XX"),
-        "version": build(version=2),
+        "version": build(version=1),
+        "version_future": build(version=3),
         "length": good + b"\0",
         "crc": bytes(crc_bad),
         "type": build(type=99),
@@ -105,6 +112,10 @@ def rejections() -> dict[str, bytes]:
         "nonfinite": build(payload=(0.0, math.nan)),
         "range": build(payload=(2e6,)),
         "flags": build(flags=4),
+        "flags_reserved": build(reserved=b"\0\x01\0"),
+        "range_boot": build(boot=0),
+        "channel": build(channel=1),
+        "auth": build(flags=p.FLAG_TAG, tag=b"\0" * p.TAG_SIZE),
         "range_pong": pong_bad,
         "range_negative_ts": build(type=int(p.MsgType.PING), payload=(-5,), kind="q"),
         "nonfinite_inf": build(payload=(math.inf,)),
@@ -117,9 +128,9 @@ def test_every_reason_raises_and_is_counted(name, data):
     reason = name.split("_")[0]
     assert reason in p.REASONS
     with pytest.raises(FrameError) as e:
-        p.decode(data, session=SESSION)
+        p.decode(data, session=SESSION, channel=0)
     assert e.value.reason == reason
-    dec = p.Decoder(session=SESSION, max_abs=1e6)
+    dec = p.Decoder(session=SESSION, max_abs=1e6, channel=0)
     assert dec.feed(data) is None
     assert dec.counts["accepted"] == 0
     assert dec.counts["rejected"][reason] == 1
@@ -229,3 +240,54 @@ def test_fuzz_random_and_mutated_frames_never_crash():
         assert counts["rejected"][reason] > 0, (reason, counts)
     assert counts["accepted"] > 0
     print(f"fuzz: {n_total} inputs in {elapsed:.1f} s, {counts}")
+
+
+KEY = bytes(range(32))
+
+
+def test_authenticated_frames_round_trip_and_every_forgery_is_refused():
+    f = p.Frame(p.MsgType.SAMPLES, SESSION, 1, 0, 11, 5000, (1.0, -2.0), boot=77)
+    data = p.encode(f, key=KEY)
+    assert len(data) == p.HEADER_SIZE + 16 + p.TAG_SIZE + p.CRC_SIZE and data[11] == p.FLAG_TAG
+    assert p.decode(data, session=SESSION, key=KEY) == f
+    reasons = {}
+    for name, frame_bytes, key in (
+        ("wrong key", data, bytes(32)),
+        ("no tag where one is required", p.encode(f), KEY),
+        ("a tag where none is expected", data, None),
+    ):
+        with pytest.raises(FrameError) as e:
+            p.decode(frame_bytes, session=SESSION, key=key)
+        reasons[name] = e.value.reason
+    # a changed value with the CRC made good again: only the tag tells
+    forged = bytearray(data)
+    forged[p.HEADER_SIZE] ^= 0x40
+    forged[-4:] = p.CRC.pack(zlib.crc32(bytes(forged[:-4])))
+    with pytest.raises(FrameError) as e:
+        p.decode(bytes(forged), session=SESSION, key=KEY)
+    reasons["changed value"] = e.value.reason
+    assert set(reasons.values()) == {"auth"}, reasons
+    with pytest.raises(FrameError):
+        p.Decoder(session=SESSION, key=b"short")
+
+
+def test_a_version_1_frame_is_refused_by_its_version():
+    """The layout of version 1 (24-byte header: no flags bits, channel, boot) is counted as 'version'."""
+    body = struct.pack("<2sBBIBBBBIq2d", b"HB", 1, int(p.MsgType.SAMPLES), SESSION, 1, 0, 2, 0, 5, 1000, 0.5, 0.25)
+    v1 = body + p.CRC.pack(zlib.crc32(body))
+    dec = p.Decoder(session=SESSION)
+    assert dec.feed(v1) is None and dec.counts["rejected"]["version"] == 1
+    assert dec.feed(body[:3]) is None and dec.counts["rejected"]["version"] == 2  # said even when cut short
+
+
+@settings(max_examples=100, deadline=None)
+@given(st.lists(finite, min_size=0, max_size=p.MAX_VALUES), u32, ns, st.integers(1, 2**32 - 1),
+       st.booleans())
+def test_sample_encoder_writes_the_bytes_encode_writes(values, seq, send_ns, boot, keyed):
+    key = KEY if keyed else None
+    enc = p.SampleEncoder(SESSION, 1, 0, len(values), boot=boot, channel=1, key=key)
+    ref = p.encode(p.Frame(p.MsgType.SAMPLES, SESSION, 1, 0, seq, send_ns, tuple(values), boot, 1), key=key)
+    assert enc.encode(seq, send_ns, values) == ref
+    if values:
+        with pytest.raises(FrameError):
+            enc.encode(seq, send_ns, [math.nan] + values[1:])

@@ -129,14 +129,14 @@ def peer_closed(s: socket.socket) -> bool:
         return True
 
 
-@pytest.mark.parametrize("prefix", [struct.pack("<H", 0), struct.pack("<H", 0xFFFF), struct.pack("<H", 285)])
+@pytest.mark.parametrize("prefix", [struct.pack("<H", 0), struct.pack("<H", 0xFFFF), struct.pack("<H", p.MAX_FRAME_SIZE + 1)])
 def test_bad_length_prefix_resets_and_counts(server, collector, wait_until, prefix):
     c = collector()
     srv = server()
     srv.set_handler(c)
     srv.open()
     s = raw_client(srv.address[1])
-    s.sendall(struct.pack("<H", 52) + frame(1) + prefix + b"\x01" * 40)
+    s.sendall(struct.pack("<H", len(frame(1))) + frame(1) + prefix + b"\x01" * 40)
     assert peer_closed(s)
     s.close()
     assert wait_until(lambda: srv.stats["bad_length"] == 1)
@@ -154,7 +154,7 @@ def test_partial_frame_at_disconnect_is_counted(server, collector, wait_until):
     srv.set_handler(c)
     srv.open()
     s = raw_client(srv.address[1])
-    s.sendall(struct.pack("<H", 52) + frame(1)[:20])
+    s.sendall(struct.pack("<H", len(frame(1))) + frame(1)[:20])
     s.close()
     assert wait_until(lambda: srv.stats["partial"] == 1)
     assert c.items == []
@@ -207,7 +207,7 @@ def test_send_never_blocks_and_never_tears_the_stream(wait_until):
     pos, got = 0, []
     while pos < len(buf):
         (n,) = struct.unpack_from("<H", buf, pos)
-        assert n == p.MAX_FRAME_SIZE
+        assert n == p.HEADER_SIZE + 8 * p.MAX_VALUES + p.CRC_SIZE  # a whole untagged frame of 32 values
         got.append(p.decode(bytes(buf[pos + 2:pos + 2 + n])).seq)
         pos += 2 + n
     assert pos == len(buf)

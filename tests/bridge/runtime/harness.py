@@ -105,6 +105,8 @@ class Pair:
         self.period_ns = self.master.period_ns
         self.k = 0
         self.rows = {"master": [], "slave": []}
+        for site in (self.master, self.slave):  # what the daemon does before its loop starts
+            site.hello(self.clock())
 
     def step(self, n: int = 1) -> None:
         for _ in range(n):
@@ -129,3 +131,55 @@ class Pair:
         self.rows[role] = chunks
         data = np.concatenate(chunks) if chunks else np.zeros((0, len(site.columns)))
         return data, {c: i for i, c in enumerate(site.columns)}
+
+
+def save_site_records(site: Site, rows, folder: Path, offset_ns: int | None = None) -> Path:
+    """Write a fake-clock site's records as the daemon does (records.arrow), optionally
+    with a constant clock-offset estimate in every row (remote - local, ns)."""
+    import numpy as np
+
+    from hapbridge.bridge.runtime.record_file import RecordWriter
+
+    folder.mkdir(parents=True, exist_ok=True)
+    rows = np.array(rows, dtype=float)
+    col = {c: i for i, c in enumerate(site.columns)}
+    if offset_ns is not None:
+        rows[:, col["clock_offset_us"]] = offset_ns * 1e-3
+        rows[:, col["clock_uncertainty_us"]] = 1.0
+    w = RecordWriter(folder / "records.arrow", site.columns, site.meta())
+    for k in range(0, rows.shape[0], 500):
+        w.write(rows[k:k + 500])
+    w.close()
+    return folder
+
+
+def save_old_npz_records(site: Site, rows, folder: Path, *, records_format: int) -> Path:
+    """Write records as the earlier daemons did (records.npz, format 1 or 2), to test
+    that the audit still reads them."""
+    import numpy as np
+
+    from hapbridge.analysis.records import FORMAT1_COLUMNS
+
+    folder.mkdir(parents=True, exist_ok=True)
+    cols = list(site.columns)
+    keep = [k for k, c in enumerate(cols) if c not in ("step_dt_ms", "remote_age_ms", "clock_offset_us",
+                                                       "clock_uncertainty_us") and not c.startswith("slew_limited")]
+    cols = [cols[k] for k in keep]
+    if records_format == 1:
+        back_site = {v: k for k, v in FORMAT1_COLUMNS["site"].items()}
+        back_port = {v: k for k, v in FORMAT1_COLUMNS[site.role].items()}
+        old = []
+        for c in cols:
+            if "[" in c:
+                name, i = c[:-1].split("[")
+                c = f"{back_port.get(name, name)}{i}"
+            old.append(back_site.get(c, c))
+        cols = old
+    arrays = dict(data=np.asarray(rows)[:, keep], columns=np.array(cols), offset=np.zeros((0, 3), dtype=np.int64),
+                  role=np.array(site.role), dt_s=np.array(site.dt_s), n_ports=np.array(site.n),
+                  session=np.array(site.session), t0_ns=np.array(site.t0_ns or 0, dtype=np.int64),
+                  final_offset_ns=np.array(0, dtype=np.int64), offset_valid=np.array(False))
+    if records_format == 2:
+        arrays["records_format"] = np.array(2)
+    np.savez_compressed(folder / "records.npz", **arrays)
+    return folder

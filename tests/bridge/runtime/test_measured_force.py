@@ -9,7 +9,8 @@ import pytest
 
 from hapbridge.analysis.audit import audit
 from hapbridge.bridge.config import MonitorConfig
-from hapbridge.bridge.runtime.monitor import Monitor, save_records
+from hapbridge.analysis.records import load_records
+from hapbridge.bridge.runtime.monitor import Monitor
 from hapbridge.bridge.runtime.device_io import FSENS_MISSING, FSENS_NONE, FSENS_VALID
 from hapbridge.drivers.base import DeviceSpec, HapticDevice, Sample
 from hapbridge.errors import DeviceDisconnectedError
@@ -17,7 +18,7 @@ from hapbridge.drivers.force_sensor.attach import SensorizedDevice
 from hapbridge.drivers.registry import create
 from hapbridge.sim_devices.clock import FakeClock
 
-from .harness import Pair, load_template
+from .harness import Pair, load_template, save_old_npz_records, save_site_records
 
 MS = 1_000_000
 WALL_X_M = 0.01
@@ -131,8 +132,8 @@ def test_audit_reports_measured_force_and_reads_old_records_without_the_columns(
     p = _pair(steps=2500)
     for role, site in (("master", p.master), ("slave", p.slave)):
         data, _ = p.records(role)
-        (tmp_path / role).mkdir()
-        save_records(tmp_path / role / "records.npz", site, data, [], {"offset_ns": 0, "offset_valid": False})
+        save_site_records(site, data, tmp_path / role)
+        save_old_npz_records(site, data, tmp_path / f"npz_{role}", records_format=2)
     res, _, _ = audit(tmp_path / "master", tmp_path / "slave")
     slave_ports = [q for q in res["ports"] if q["site"] == "slave"]
     ds, cs = p.records("slave")
@@ -142,9 +143,9 @@ def test_audit_reports_measured_force_and_reads_old_records_without_the_columns(
 
     # records from before the columns existed: drop delay_rate, fmeas*, fsens*
     for role in ("master", "slave"):
-        z = np.load(tmp_path / role / "records.npz")
+        z = np.load(tmp_path / f"npz_{role}" / "records.npz")
         cols = [str(c) for c in z["columns"]]
-        keep = [k for k, c in enumerate(cols) if not (c.startswith(("fmeas", "fsens")) or c == "delay_rate")]
+        keep = [k for k, c in enumerate(cols) if not (c.startswith(("fmeas_n", "fsens")) or c == "delay_rate")]
         arrays = {k: z[k] for k in z.files}
         arrays["data"] = z["data"][:, keep]
         arrays["columns"] = np.array([cols[k] for k in keep])
@@ -164,7 +165,8 @@ def test_monitor_plots_contact_force_only_where_valid_and_the_delay_rate(tmp_pat
     s["delay"] = {"forward": {"kind": "constant", "value_s": 0.01}}
     p = Pair(m, s, net_delay_ns=MS, slave_devices=devs, clock=clock)
     site = p.slave
-    mon = Monitor(site, MonitorConfig(rerun="save", batch_ms=50.0), tmp_path)
+    mon = Monitor(site, MonitorConfig(rerun="save", batch_ms=50.0), tmp_path, meta=site.meta())
+    mon.open()
     for k in range(1500):  # Pair.step, but the monitor (not the Pair) takes the slave's records
         cells[0].unplugged = 600 <= k < 900
         p.m2s.deliver()
@@ -179,7 +181,8 @@ def test_monitor_plots_contact_force_only_where_valid_and_the_delay_rate(tmp_pat
         if k % 400 == 0:
             mon.drain()
     site.recorder.flush_partial()
-    rows = mon.finish()
+    mon.finish()
+    rows, _, _ = load_records(tmp_path)
     assert rows.shape[0] == 1500
     chunks = rerun.chunk.RrdReader(str(tmp_path / "run.rrd")).stream().to_chunks()
     n_rows: dict[str, int] = {}

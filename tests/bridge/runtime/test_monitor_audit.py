@@ -8,7 +8,8 @@ from pathlib import Path
 import pytest
 
 from hapbridge.bridge.config import MonitorConfig
-from hapbridge.bridge.runtime.monitor import Monitor, RerunSink, save_records
+from hapbridge.analysis.records import load_records
+from hapbridge.bridge.runtime.monitor import Monitor, RerunSink
 
 from .harness import Pair, load_template
 
@@ -24,10 +25,10 @@ def _run_pair(steps=1500, shift_slave_clock_ns=0):
     return p
 
 
-def _save(site, rows, folder: Path, offset_ns=None):
-    folder.mkdir(parents=True, exist_ok=True)
-    hist = [] if offset_ns is None else [(int(rows[-1, 0]), offset_ns, 1000)]
-    save_records(folder / "records.npz", site, rows, hist, {"offset_ns": offset_ns or 0, "offset_valid": offset_ns is not None})
+def _monitor(site, cfg, out: Path) -> Monitor:
+    mon = Monitor(site, cfg, out, meta=site.meta())
+    mon.open()
+    return mon
 
 
 def test_monitor_writes_an_rrd_with_every_series(tmp_path):
@@ -35,15 +36,16 @@ def test_monitor_writes_an_rrd_with_every_series(tmp_path):
 
     p = _run_pair(steps=10)  # a site; the monitor reads its recorder
     site = p.master
-    mon = Monitor(site, MonitorConfig(rerun="save", batch_ms=50.0), tmp_path)
+    mon = _monitor(site, MonitorConfig(rerun="save", batch_ms=50.0), tmp_path)
     for k in range(1200):
         site.step(p.clock(), 0)
         p.clock.advance_ns(MS)
         if k % 400 == 0:
             mon.drain()
     site.recorder.flush_partial()
-    rows = mon.finish()
-    assert rows.shape[0] >= 1200 and site.recorder.dropped_rows == 0
+    mon.finish()
+    rows, _, meta = load_records(tmp_path)  # streamed to records.arrow as it went
+    assert rows.shape[0] >= 1200 and site.recorder.dropped_rows == 0 and meta["role"] == "master"
     chunks = rerun.chunk.RrdReader(str(tmp_path / "run.rrd")).stream().to_chunks()
     paths = {str(c.entity_path) for c in chunks}
     for want in ("/master/port0/pos_m", "/master/port1/pobs_w", "/master/channel/energy_local_j",
@@ -103,7 +105,8 @@ def _step_with_monitor(p, site, mon, steps=1200):
         if k % 400 == 0:
             mon.drain()
     site.recorder.flush_partial()
-    return mon.finish()
+    mon.finish()
+    return load_records(mon.out_dir)[0]
 
 
 def test_connect_mode_streams_to_a_real_grpc_server(tmp_path):
@@ -130,8 +133,8 @@ def test_connect_mode_streams_to_a_real_grpc_server(tmp_path):
         p = _run_pair(steps=10)
         site = p.master
         (tmp_path / "site").mkdir()
-        mon = Monitor(site, MonitorConfig(rerun="connect", url=f"rerun+http://127.0.0.1:{port}/proxy", batch_ms=50.0),
-                      tmp_path / "site")
+        mon = _monitor(site, MonitorConfig(rerun="connect", url=f"rerun+http://127.0.0.1:{port}/proxy", batch_ms=50.0),
+                       tmp_path / "site")
         assert mon.sink is not None, mon.messages
         rows = _step_with_monitor(p, site, mon)
         assert rows.shape[0] >= 1200 and mon.errors == 0 and mon.sink is not None
@@ -161,7 +164,7 @@ def test_spawn_without_a_display_says_so_and_keeps_the_file(tmp_path, monkeypatc
         monkeypatch.delenv(k, raising=False)
     p = _run_pair(steps=10)
     site = p.master
-    mon = Monitor(site, MonitorConfig(rerun="spawn", port=_free_port(), batch_ms=50.0), tmp_path)
+    mon = _monitor(site, MonitorConfig(rerun="spawn", port=_free_port(), batch_ms=50.0), tmp_path)
     assert any("needs a display" in m and "run.rrd" in m for m in mon.messages), mon.messages
     _step_with_monitor(p, site, mon, steps=600)
     assert "/master/port0/pos_m" in _entities(tmp_path / "run.rrd")

@@ -16,6 +16,7 @@ from hapbridge import cli
 from hapbridge.bridge import launch
 from hapbridge.cli import demo
 from hapbridge.analysis.audit import audit
+from hapbridge.analysis.records import load_records
 
 pytestmark = pytest.mark.slow  # end-to-end runs of several seconds each
 
@@ -94,9 +95,8 @@ def _start(tmp_path, **kw):
 
 
 def _records(folder: Path):
-    z = np.load(folder / "records.npz")
-    cols = {str(c): i for i, c in enumerate(z["columns"])}
-    return z["data"], cols
+    data, cols, _ = load_records(folder)
+    return data, cols
 
 
 def _trip_checks(out, watchdog_ms, ramp_ms=20.0):

@@ -1,0 +1,253 @@
+"""The bridge under real faults, as two daemon processes: a stalled site, a restarted
+peer, a forged frame, stray TCP connections, a crash. A person's hand is on the
+device in every case: the command never steps by more than the slew limit in one
+period, and a stale remote sample never drives the channel."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from hapbridge.analysis.audit import audit
+from hapbridge.analysis.records import load_records
+from hapbridge.bridge import launch
+
+pytestmark = pytest.mark.slow
+
+WATCHDOG_MS = 100.0
+SLEW_N = 1.0  # default max_force_step_n: 10 % of the 10 N limit of the sim configs
+
+
+def _start(tmp_path, link="tcp", **kw):
+    out = tmp_path / "run"
+    m_cfg, s_cfg = launch.site_configs(out, link=link, rerun="off", watchdog_ms=WATCHDOG_MS, **kw)
+    master = launch.SiteProcess(m_cfg, out / "master", launch.control_socket_of(m_cfg))
+    slave = launch.SiteProcess(s_cfg, out / "slave", launch.control_socket_of(s_cfg))
+    assert launch.wait_connected([master, slave], 30.0), master.log_text() + slave.log_text()
+    return out, m_cfg, s_cfg, master, slave
+
+
+def _wait_contact(master, timeout_s=8.0):
+    t_end = time.monotonic() + timeout_s
+    while time.monotonic() < t_end:
+        st = master.status()
+        if st and max(st["remote"]) > 0.15:
+            return True
+        time.sleep(0.05)
+    return False
+
+
+def _stop(*sites):
+    for s in sites:
+        if s.proc.poll() is None:
+            os.kill(s.proc.pid, signal.SIGCONT)
+            s.stop()
+    return [s.wait(20) for s in sites]
+
+
+def _command_steps(data, c, n_ports=2):
+    return max(float(np.nanmax(np.abs(np.diff(data[:, c[f"cmd_n[{i}]"]])))) for i in range(n_ports))
+
+
+def _stale_used(data, c, watchdog_ms=WATCHDOG_MS):
+    """Steps that used a remote sample older than the watchdog while not in the safe state."""
+    age = data[:, c["remote_age_ms"]]
+    return int(np.sum((data[:, c["safe"]] == 0) & (data[:, c["remote_gain"]] > 0) & (age > watchdog_ms + 1.0)))
+
+
+def test_a_site_resumed_after_a_stall_never_steps_its_command(tmp_path):
+    """SIGSTOP the slave for 150 ms mid contact and continue it: the step after the gap
+    uses no old sample as fresh, the stall is a fault (safe state, then recovery), and
+    the command moves by at most the slew limit per period."""
+    out, _, _, master, slave = _start(tmp_path)
+    try:
+        assert _wait_contact(master), master.log_text()
+        time.sleep(0.3)
+        os.kill(slave.proc.pid, signal.SIGSTOP)
+        time.sleep(0.15)
+        os.kill(slave.proc.pid, signal.SIGCONT)
+        time.sleep(1.0)
+    finally:
+        codes = _stop(master, slave)
+    assert codes == [0, 0], master.log_text() + slave.log_text()
+    data, c, _ = load_records(out / "slave")
+    assert _command_steps(data, c) <= SLEW_N + 1e-9
+    assert _stale_used(data, c) == 0
+    st = json.loads((out / "slave" / "stats.json").read_text())
+    kinds = [e["kind"] for e in st["safety"]["events"]]
+    assert "loop_stall" in kinds and "watchdog_recover" in kinds, kinds
+    assert st["loop"]["dt_bounded_steps"] >= 1
+
+
+def test_a_restarted_peer_is_followed_at_once(tmp_path):
+    """Kill the slave after a few seconds and start a new one: the master follows the new
+    slave within a second (not for as long as the old one had run), and every frame it
+    dropped is in a counter with its reason."""
+    out, _, s_cfg, master, slave = _start(tmp_path)
+    try:
+        time.sleep(4.0)
+        os.kill(slave.proc.pid, signal.SIGKILL)
+        slave.wait(5)
+        time.sleep(0.5)
+        slave2 = launch.SiteProcess(s_cfg, out / "slave2", launch.control_socket_of(s_cfg))
+        assert launch.wait_connected([master, slave2], 20.0), master.log_text() + slave2.log_text()
+        time.sleep(2.0)
+    finally:
+        codes = _stop(master, slave2)
+    assert codes == [0, 0], master.log_text()
+    data, c, _ = load_records(out / "master")
+    d2, c2, _ = load_records(out / "slave2")
+    t_restart = d2[0, c2["t_ns"]]  # the new slave's first step (one host: one clock)
+    t = data[:, c["t_ns"]]
+    # the master follows the new slave within a second of its first step (not for as long as the old one ran)
+    back = t[(t > t_restart) & (data[:, c["safe"]] == 0) & (data[:, c["remote_gain"]] == 1.0)]
+    assert back.size and (back[0] - t_restart) * 1e-9 < 1.0, (back[:1] - t_restart) * 1e-9
+    st = json.loads((out / "master" / "stats.json").read_text())
+    link = st["link"]
+    assert link["peer_restarts"] >= 1
+    # frames the master received but did not use are all counted by reason
+    used_or_counted = (link["accepted"] + link["duplicates"] + link["reordered"] + link["too_old"]
+                       + link["stale"] + sum(link["dropped_reasons"].values()))
+    assert used_or_counted >= link["samples_received"]
+
+
+def _forge(session: int, seq: int, value: float, boot: int = 0x1234) -> bytes:
+    from hapbridge.bridge.net import protocol
+
+    return protocol.encode(protocol.Frame(protocol.MsgType.SAMPLES, session, 1, 0, seq, time.perf_counter_ns(),
+                                          (value, value), boot=boot))
+
+
+def test_one_forged_frame_does_not_lock_out_the_peer(tmp_path):
+    """A rogue zenoh session publishes one right-session SAMPLES frame with seq 2**31 - 1:
+    the master is not kept safe, and the forged value never reaches its ports."""
+    import tomllib
+
+    import zenoh
+
+    from hapbridge.bridge.net.links.zenoh_link import build_config, key_prefix
+
+    out, m_cfg, _, master, slave = _start(tmp_path, link="zenoh")
+    cfg = tomllib.loads(m_cfg.read_text())
+    try:
+        t_end = time.monotonic() + 10.0  # the slave's incarnation, as a sniffer of the wire would learn it
+        while not (out / "slave" / "stats.json").is_file() and time.monotonic() < t_end:
+            time.sleep(0.1)
+        boot = json.loads((out / "slave" / "stats.json").read_text())["boot"]
+        rogue = zenoh.open(build_config(mode="peer", listen=[], connect=cfg["link"]["listen"]))
+        try:
+            pub = rogue.declare_publisher(f"{key_prefix('demo', cfg['session'])}/s2m")
+            time.sleep(0.5)
+            t_forged = time.perf_counter_ns()
+            pub.put(_forge(cfg["session"], 2**31 - 1, 77.0, boot=boot))     # the peer's boot, seq far ahead
+            pub.put(_forge(cfg["session"], 2**31 - 1, 77.0, boot=boot ^ 1))  # another incarnation
+            time.sleep(2.0)
+        finally:
+            rogue.close()
+    finally:
+        codes = _stop(master, slave)
+    assert codes == [0, 0], master.log_text()
+    data, c, _ = load_records(out / "master")
+    after = data[:, c["t_ns"]] > t_forged
+    assert np.mean(data[after, c["safe"]]) < 0.02
+    assert np.nanmax(np.abs(data[after, c["f_mc_n[0]"]])) < 20.0  # 77 N x 0.5 + 77 N x 0.5 never arrived
+    st = json.loads((out / "master" / "stats.json").read_text())
+    assert st["link"]["dropped_reasons"]["seq_jump"] >= 1 and st["link"]["dropped_reasons"]["unknown_boot"] >= 1
+
+
+def test_stray_tcp_connections_neither_displace_the_peer_nor_receive_samples(tmp_path):
+    """Connect to the master's port every 2 ms for 2 s without sending a byte: no watchdog
+    trip on either site, no reconnect, the strays are closed and counted, and an idle
+    stray socket receives nothing."""
+    import tomllib
+
+    out, m_cfg, _, master, slave = _start(tmp_path)
+    host, port = tomllib.loads(m_cfg.read_text())["link"]["listen"].rsplit(":", 1)
+    held = socket.create_connection((host, int(port)))
+    held.settimeout(0.5)
+    try:
+        t_end = time.monotonic() + 2.0
+        while time.monotonic() < t_end:
+            s = socket.create_connection((host, int(port)))
+            s.close()
+            time.sleep(0.002)
+        try:
+            got = held.recv(65536)
+        except socket.timeout:
+            got = b""
+        time.sleep(0.5)
+    finally:
+        held.close()
+        codes = _stop(master, slave)
+    assert codes == [0, 0]
+    assert got == b""  # nothing streamed to a socket that never identified itself
+    stats = {role: json.loads((out / role / "stats.json").read_text()) for role in ("master", "slave")}
+    stalls = sum(st["safety"]["loop_stalls"] for st in stats.values())
+    for role, st in stats.items():
+        # one connection from start to end: the peer was never displaced
+        assert st["link"]["link_stats"]["connects"] == 1 and st["link"]["link_stats"]["reconnects"] == 0
+        # (a loaded machine may stall a loop; only then may a watchdog trip)
+        assert st["safety"]["watchdog_trips"] <= stalls, (role, st["safety"]["events"][:5])
+    ls = json.loads((out / "master" / "stats.json").read_text())["link"]["link_stats"]
+    assert ls["handshake_failed"] + ls["handshake_timeout"] >= 100
+
+
+def test_a_killed_site_leaves_an_auditable_record(tmp_path):
+    """SIGKILL both sites mid run: the records up to about a second before the kill and a
+    recent stats.json are on disk, and hapbridge audit runs on them."""
+    out, _, _, master, slave = _start(tmp_path)
+    try:
+        time.sleep(3.0)
+        t_kill = time.perf_counter_ns()
+        for s in (master, slave):
+            os.kill(s.proc.pid, signal.SIGKILL)
+    finally:
+        for s in (master, slave):
+            s.wait(10)
+    for role in ("master", "slave"):
+        data, c, meta = load_records(out / role)
+        assert (t_kill - data[-1, c["t_ns"]]) * 1e-9 < 1.0, role
+        st = json.loads((out / role / "stats.json").read_text())  # complete JSON, refreshed during the run
+        assert st["loop"]["steps"] > 1000
+    result, _, _ = audit(out / "master", out / "slave")
+    assert result["overlap_s"] > 1.5 and result["passive"]
+
+
+def test_unwritable_output_is_refused_before_anything_starts(tmp_path):
+    f = tmp_path / "a_file"
+    f.write_text("x")
+    m_cfg, _ = launch.site_configs(tmp_path / "cfg", link="tcp", rerun="save")
+    for out in (f / "sub", Path("/proc/hapbridge-out")):
+        p = subprocess.run([sys.executable, "-m", "hapbridge.cli", "run", "--config", str(m_cfg), "--out", str(out),
+                            "--duration", "1"], capture_output=True, text=True, timeout=60)
+        assert p.returncode == 2, p.stderr
+        assert "Traceback" not in p.stderr and "--out" in p.stderr and "writable" in p.stderr
+
+
+def test_a_refused_second_daemon_leaves_the_first_ones_recording_alone(tmp_path):
+    out = tmp_path / "run"
+    m_cfg, s_cfg = launch.site_configs(out, link="tcp", rerun="save", watchdog_ms=WATCHDOG_MS)
+    master = launch.SiteProcess(m_cfg, out / "master", launch.control_socket_of(m_cfg))
+    slave = launch.SiteProcess(s_cfg, out / "slave", launch.control_socket_of(s_cfg))
+    try:
+        assert launch.wait_connected([master, slave], 30.0)
+        p = subprocess.run([sys.executable, "-m", "hapbridge.cli", "run", "--config", str(m_cfg), "--out",
+                            str(out / "master"), "--duration", "1"], capture_output=True, text=True, timeout=60)
+        assert p.returncode == 2 and "in use" in p.stderr and "Traceback" not in p.stderr
+        time.sleep(1.0)
+    finally:
+        codes = _stop(master, slave)
+    assert codes == [0, 0]
+    import rerun.chunk
+
+    chunks = rerun.chunk.RrdReader(str(out / "master" / "run.rrd")).stream().to_chunks()
+    assert sum(ch.num_rows for ch in chunks if not ch.is_static) > 1000
