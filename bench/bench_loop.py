@@ -15,9 +15,9 @@
    ``timing.npz``.
 3. Watchdog reaction: in a second run the slave process is frozen (SIGSTOP)
    for 0.3 s, 10 times (quick: 3); for every cut the master's reaction time
-   is the time from its last fresh remote sample to its watchdog trip
-   (target <= watchdog + 2 ms), and the time until the remote force it
-   displays is zero (watchdog + ramp + a period).
+   is the age of its newest remote sample when its watchdog trips (target
+   <= watchdog + 2 ms), and the time from that sample's sending until the
+   remote force it displays is zero (watchdog + ramp + a period).
 
 Targets (issue: on this 2-core machine, both sites): period error p99 <= 100 us,
 max <= 2 ms.
@@ -165,14 +165,15 @@ def _watchdog(out: Path, cuts: int) -> dict:
     st = json.loads((out / "master" / "stats.json").read_text())
     d, cols, _ = load_records(out / "master")
     t = d[:, cols["t_ns"]]
-    fresh = d[:, cols["fresh_samples"]] > 0
+    age = d[:, cols["remote_age_ms"]]
     ramp_ms = 20.0
     reaction, zero_after = [], []
     for e in st["safety"]["events"]:
         if e["kind"] != "watchdog_trip":
             continue
-        last = t[fresh & (t < e["t_ns"])].max()
-        reaction.append((e["t_ns"] - last) * 1e-6)
+        i = int(np.searchsorted(t, e["t_ns"]))
+        last = e["t_ns"] - age[i] * 1e6  # when the newest sample was sent (local clock)
+        reaction.append(age[i])
         after = t >= e["t_ns"]
         f = np.abs(d[after, cols["f_mc_n[0]"]]) + np.abs(d[after, cols["f_mc_n[1]"]])
         idx = np.nonzero(f == 0.0)[0]

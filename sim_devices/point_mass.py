@@ -13,7 +13,10 @@ Time comes from a clock (``perf_counter_ns`` by default, a
 :class:`~hapbridge.sim_devices.clock.FakeClock` in simulations and tests): each
 ``read()`` or ``command_force()`` first integrates the plant up to the clock's
 present, so the double runs in real time inside a daemon and in virtual time in
-the scenario runner, with the same code.
+the scenario runner, with the same code. The operator's or environment's own
+time (a hand's reference ``x_h(t)``) starts when the device is activated: a
+site opens its devices before it waits for its peer, and the simulated hand
+waits with it.
 """
 
 from __future__ import annotations
@@ -108,6 +111,7 @@ class PointMassDevice(HapticDevice):
         self._u = np.zeros(dof)
         self._t_ns = 0
         self._t0_ns = 0
+        self._live = False
         self._connected = True
         self.catch_up_skips = 0
 
@@ -152,19 +156,21 @@ class PointMassDevice(HapticDevice):
         n = max(1, int(round(dt / self.h_s)))
         h = dt / n
         m, c, u, x, v = self.mass_kg, self.friction, self._u, self.x, self.v
-        t = (self._t_ns - self._t0_ns) * 1e-9
+        live = self._live
+        t = (self._t_ns - self._t0_ns) * 1e-9 if live else 0.0
+        th = h if live else 0.0  # the operator's time stands still until the device is activated
         ext = self.external
         for _ in range(n):
             a = (u + ext.force(t, x, v) - c * v) / m
             v = v + h * a
             x = x + h * v
-            t += h
+            t += th
         self.x, self.v = x, v
         self._t_ns = now
 
     def time_s(self) -> float:
-        """Plant time since open (s)."""
-        return (self._t_ns - self._t0_ns) * 1e-9
+        """The operator's and environment's time (s): since activation, 0 before."""
+        return (self._t_ns - self._t0_ns) * 1e-9 if self._live else 0.0
 
     # --- hooks ------------------------------------------------------------------
 
@@ -174,6 +180,17 @@ class PointMassDevice(HapticDevice):
         self.x = self._x0.copy()
         self.v = np.zeros_like(self._x0)
         self._u = np.zeros_like(self._x0)
+
+    def _activate(self) -> None:
+        # the operator's or environment's time starts when the device goes live (a site
+        # opens its devices before it waits for its peer; the simulated hand waits too)
+        self._advance()
+        self._t0_ns = self._t_ns
+        self._live = True
+
+    def _deactivate(self) -> None:
+        self._advance()
+        self._live = False
 
     def _close(self) -> None:
         self._u = np.zeros_like(self._x0)

@@ -197,6 +197,7 @@ class Daemon:
         self.control.start()
         self.link.open()
         self.warnings += self.monitor.open()  # the records file and rerun, once the link could open
+        self._refresh()  # a complete stats.json from the start: a crash or a full disk never leaves none
         self.sender.start()
         self.monitor.start()
         t_wait = time.monotonic() + cfg.loop.wait_peer_s
@@ -309,6 +310,10 @@ class Daemon:
         """
         cfg = self.cfg
         self.stats = self._stats()
+        problems = []
+        if self.monitor is not None and self.monitor.recording_error is not None:
+            problems.append(f"recording stopped during the run ({self.monitor.recording_error}): records.arrow "
+                            "holds every step before that")
         try:
             write_json(cfg.out_dir / "stats.json", self.stats)
             if self.monitor is not None:
@@ -317,11 +322,10 @@ class Daemon:
                                     monitor_drains_ns=np.array(self.monitor.drain_windows, np.int64).reshape(-1, 2),
                                     gc_ns=np.array(self.gc_watch.windows, dtype=np.int64).reshape(-1, 3))
         except OSError as exc:
-            raise OutputError(f"the run's stats could not be written to {cfg.out_dir} ({exc.strerror or exc}); "
-                              "the last complete stats.json written during the run is kept") from None
-        if self.monitor is not None and self.monitor.recording_error is not None:
-            raise OutputError(f"recording stopped during the run: {self.monitor.recording_error}; records.arrow "
-                              "holds every step before that, stats.json is complete")
+            problems.append(f"the final stats could not be written ({exc.strerror or exc}): the last complete "
+                            "stats.json written during the run is kept")
+        if problems:
+            raise OutputError(f"outputs in {cfg.out_dir}: " + "; ".join(problems))
 
     def _refresh(self) -> None:
         """The monitor thread's periodic stats.json (recent delay percentiles only: cheap)."""

@@ -307,7 +307,9 @@ class Receiver:
             fresh += 1
             dn, de, dt = net * 1e-6, emul * 1e-6, total * 1e-6
         if fresh:
-            sup.remote_fresh(now_ns)
+            # the watchdog counts from the sample's origin, not from its release: it trips
+            # exactly when the sample in use is older than the watchdog (the age rule)
+            sup.remote_fresh(self._held_origin_ns)
         return fresh, dn, de, dt
 
     def held_age_ms(self, now_ns: int) -> float:

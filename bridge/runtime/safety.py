@@ -83,7 +83,7 @@ class SafetySupervisor:
     n_ports : int
         Local ports (devices).
     watchdog_ns : int
-        No fresh valid remote sample for longer than this -> safe state.
+        The remote sample in use older than this (by its send time) -> safe state.
     ramp_ns : int
         Ramp time of every transition.
     recover_samples : int
@@ -156,9 +156,12 @@ class SafetySupervisor:
 
     # --- remote side --------------------------------------------------------------
 
-    def remote_fresh(self, now_ns: int) -> None:
-        """A fresh, valid remote sample was released to the controller at ``now_ns``."""
-        self.last_fresh_ns = now_ns
+    def remote_fresh(self, origin_ns: int) -> None:
+        """A fresh, valid remote sample was released to the controller; ``origin_ns`` is
+        when it was sent (local clock, emulated delay added): the watchdog trips when the
+        sample in use gets older than ``watchdog_ns``."""
+        if self.last_fresh_ns is None or origin_ns > self.last_fresh_ns:
+            self.last_fresh_ns = origin_ns
         self.ever_connected = True
 
     def remote_bad(self, now_ns: int, detail: str, *, nonfinite: bool) -> None:
@@ -220,7 +223,7 @@ class SafetySupervisor:
             else:
                 self.watchdog_trips += 1
                 self.event(now_ns, "watchdog_trip",
-                           f"no fresh remote sample for {(now_ns - self.last_fresh_ns) * 1e-6:.1f} ms")
+                           f"the newest remote sample is {(now_ns - self.last_fresh_ns) * 1e-6:.1f} ms old")
         elif not stale and self.tripped:
             self.tripped = False
             self.event(now_ns, "watchdog_recover", "fresh remote samples again; ramping in")

@@ -8,7 +8,6 @@ import numpy as np
 import pytest
 
 from hapbridge.analysis.audit import audit
-from hapbridge.analysis.records import FORMAT1_COLUMNS
 
 from ..bridge.runtime.harness import Pair, load_template, save_old_npz_records, save_site_records
 

@@ -75,6 +75,14 @@ BAD = [
     ("master", _set(["monitor", "rerun"], "tv"), "monitor.rerun", "must be one of"),
     ("master", _set(["link", "kind"], "pigeon"), "link.kind", "must be one of"),
     ("master", _set(["link"], "tcp"), "link", "must be a table"),
+    # inputs that escaped the validators of the first daemon
+    ("master", _set(["loop", "rate_hz"], 0.01), "loop.rate_hz", "100 .. 20000 Hz"),
+    ("master", _set(["loop", "duration_s"], 1e300), "loop.duration_s", "30 days"),
+    ("master", _set(["controller", "alpha_f"], [[0.5, -0.5], [0.5, 0.5]]), "controller.alpha_f", "must be >= 0"),
+    ("master", _set(["out_dir"], 123), "out_dir", "must be a string"),
+    ("master", _set(["loop", "stall_periods"], 1), "loop.stall_periods", ">= 2"),
+    ("master", _set(["devices", 0, "max_force_step_n"], 0.0), "devices[0].max_force_step_n", "> 0"),
+    ("master", _set(["link", "psk_file"], "/nonexistent/lab.psk"), "link.psk_file", "existing key file"),
 ]
 
 
@@ -87,6 +95,36 @@ def test_bad_site_config_exits_2_naming_key_and_rule(tmp_path, capsys, role, mut
     assert code == 2, err
     assert "error:" in err and key in err and rule in err, err
     assert "Traceback" not in err
+
+
+def test_a_huge_unknown_key_gives_a_short_error_line(tmp_path, capsys):
+    data = load_template("master")
+    data["k" * 6_000_000] = 1
+    path = tmp_path / "site.toml"
+    path.write_text(tomli_w.dumps(data))
+    code = cli.main(["run", "--config", str(path), "--out", str(tmp_path / "o")])
+    err = capsys.readouterr().err
+    assert code == 2 and "unknown key" in err and len(err) < 2000 and "6000000 characters" in err
+
+
+def test_overrides_are_checked_too(tmp_path, capsys):
+    path = tmp_path / "site.toml"
+    path.write_text(tomli_w.dumps(load_template("master")))
+    for dur in ("1e300", "nan", "-1"):
+        assert cli.main(["run", "--config", str(path), "--out", str(tmp_path / "o"), "--duration", dur]) == 2
+        err = capsys.readouterr().err
+        assert "--duration" in err and "Traceback" not in err
+    assert not (tmp_path / "o").exists()  # refused before anything was created
+
+
+@pytest.mark.parametrize("command", ["run", "sim"])
+def test_a_config_that_is_not_utf8_text_exits_2(tmp_path, capsys, command):
+    path = tmp_path / "latin1.toml"
+    path.write_bytes('title = "Großmutter \xe9"\n'.encode("latin-1"))
+    args = ["run", "--config", str(path)] if command == "run" else ["sim", str(path), "--out", str(tmp_path / "o")]
+    assert cli.main(args) == 2
+    err = capsys.readouterr().err
+    assert "not UTF-8" in err and len(err.strip().splitlines()) == 1
 
 
 def test_missing_and_malformed_files_exit_2(tmp_path, capsys):

@@ -271,3 +271,90 @@ def test_stream_split_at_random_points_reassembles_exactly(server, collector, wa
     assert c.data == frames
     assert srv.stats["bad_length"] == 0 and srv.stats["partial"] == 0
     s.close()
+
+
+# --- the handshake: peers identify themselves before anything flows -----------------------
+
+
+def _hello(boot: int):
+    return lambda: p.encode(p.Frame(p.MsgType.HELLO, 7, 0, 0, 0, 1, (1.0,), boot=boot))
+
+
+def _is_hello(data: bytes) -> bool:
+    try:
+        return p.decode(data, session=7).type is p.MsgType.HELLO
+    except Exception:  # noqa: BLE001
+        return False
+
+
+def _identified(link, boot):
+    link.set_handshake(_hello(boot), _is_hello)
+    return link
+
+
+def test_a_silent_stray_gets_nothing_and_is_closed_after_the_handshake_timeout(server, collector, wait_until):
+    srv = _identified(server(handshake_timeout_s=0.3), 1)
+    srv.set_handler(collector())
+    srv.open()
+    stray = raw_client(srv.address[1])
+    stray.settimeout(2.0)
+    t0 = time.monotonic()
+    assert srv.send(frame(1)) is False  # no identified peer: nothing goes anywhere
+    assert stray.recv(65536) == b""  # closed without a byte
+    assert 0.25 < time.monotonic() - t0 < 1.5
+    assert wait_until(lambda: srv.stats["handshake_timeout"] == 1) and not srv.connected()
+
+
+def test_a_peer_is_adopted_after_its_hello_and_a_second_one_does_not_displace_it(server, collector, wait_until):
+    got = collector()
+    srv = _identified(server(), 1)
+    srv.set_handler(got)
+    srv.open()
+    a_got = collector()
+    a = _identified(connect_to(srv), 2)
+    a.set_handler(a_got)
+    a.open()
+    assert wait_until(lambda: srv.connected() and a.connected())
+    assert _is_hello(a_got.data[0])  # the listener answered with its own HELLO
+    b = _identified(connect_to(srv), 3)
+    b.open()
+    stop = threading.Event()
+
+    def stream():  # the live peer keeps talking
+        i = 100
+        while not stop.is_set():
+            a.send(frame(i))
+            i += 1
+            time.sleep(0.001)
+
+    th = threading.Thread(target=stream)
+    th.start()
+    try:
+        assert wait_until(lambda: srv.stats["handshake_busy"] >= 1)  # b was identified, then refused
+        time.sleep(0.2)
+        assert srv.stats["reconnects"] == 0 and a.connected()
+        n = len(got.items)
+        assert wait_until(lambda: len(got.items) > n + 20)  # a's frames keep arriving
+    finally:
+        stop.set()
+        th.join()
+        b.close()  # first: it keeps retrying, and would be adopted once a is gone
+        a.close()
+    # the first peer gone: a new one is adopted
+    c = _identified(connect_to(srv), 4)
+    c.open()
+    try:
+        assert wait_until(lambda: c.connected() and srv.stats["reconnects"] == 1)
+    finally:
+        c.close()
+
+
+def test_a_first_frame_that_is_not_a_hello_closes_the_connection(server, collector, wait_until):
+    srv = _identified(server(), 1)
+    srv.set_handler(got := collector())
+    srv.open()
+    s = raw_client(srv.address[1])
+    s.sendall(struct.pack("<H", len(frame(1))) + frame(1))  # samples, no HELLO
+    s.settimeout(2.0)
+    assert s.recv(65536) == b""
+    assert wait_until(lambda: srv.stats["handshake_failed"] == 1) and got.items == []

@@ -119,3 +119,39 @@ def test_install_and_restore_handlers_leave_sigint_default_handler_alone():
         assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
     finally:
         signal.signal(signal.SIGINT, before)
+
+
+def test_sigterm_is_honoured_within_a_second_at_the_slowest_allowed_rate(tmp_path):
+    """At 100 Hz (the lowest loop rate a config may ask for) a SIGTERM still ends the run,
+    forces ramped out, within a second."""
+    import subprocess
+    import sys
+
+    import tomli_w
+
+    d = load_template("master")
+    d["loop"].update(rate_hz=100.0, spin_us=200.0, wait_peer_s=0.0, priority=0)
+    d["link"] = {"kind": "tcp", "listen": "127.0.0.1:0"}
+    d["monitor"] = {"rerun": "off"}
+    d.pop("delay", None)
+    d["control_socket"] = tempfile.mktemp(prefix="hb-", suffix=".sock", dir="/tmp")
+    cfg = tmp_path / "slow.toml"
+    cfg.write_text(tomli_w.dumps(d))
+    p = subprocess.Popen([sys.executable, "-m", "hapbridge.cli", "run", "--config", str(cfg), "--out",
+                          str(tmp_path / "o"), "--quiet"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        t_end = time.monotonic() + 30
+        while not (tmp_path / "o" / "stats.json").exists() and time.monotonic() < t_end:
+            time.sleep(0.05)
+        time.sleep(0.5)
+        t0 = time.monotonic()
+        p.send_signal(signal.SIGTERM)
+        code = p.wait(10)
+        took = time.monotonic() - t0
+    finally:
+        if p.poll() is None:
+            p.kill()
+    assert code == 0, p.stderr.read()
+    assert took < 1.0, took
+    st = json.loads((tmp_path / "o" / "stats.json").read_text())
+    assert st["stop_reason"] == "SIGTERM" and st["loop"]["rate_hz"] == 100.0

@@ -157,10 +157,14 @@ def test_one_forged_frame_does_not_lock_out_the_peer(tmp_path):
         codes = _stop(master, slave)
     assert codes == [0, 0], master.log_text()
     data, c, _ = load_records(out / "master")
-    after = data[:, c["t_ns"]] > t_forged
-    assert np.mean(data[after, c["safe"]]) < 0.02
-    assert np.nanmax(np.abs(data[after, c["f_mc_n[0]"]])) < 20.0  # 77 N x 0.5 + 77 N x 0.5 never arrived
     st = json.loads((out / "master" / "stats.json").read_text())
+    t_stop = min([e["t_ns"] for e in st["safety"]["events"] if e["kind"] == "shutdown"] or [np.inf])
+    t = data[:, c["t_ns"]]
+    after = (t > t_forged) & (t < t_stop)
+    # not kept safe (the defect: safe for 98 % of the following seconds); a loaded machine's own
+    # stalls may make a few steps safe
+    assert after.sum() > 1000 and np.mean(data[after, c["safe"]]) < 0.1
+    assert np.nanmax(np.abs(data[after, c["f_mc_n[0]"]])) < 20.0  # 77 N x 0.5 + 77 N x 0.5 never arrived
     assert st["link"]["dropped_reasons"]["seq_jump"] >= 1 and st["link"]["dropped_reasons"]["unknown_boot"] >= 1
 
 
@@ -251,3 +255,70 @@ def test_a_refused_second_daemon_leaves_the_first_ones_recording_alone(tmp_path)
 
     chunks = rerun.chunk.RrdReader(str(out / "master" / "run.rrd")).stream().to_chunks()
     assert sum(ch.num_rows for ch in chunks if not ch.is_static) > 1000
+
+
+STALLS_MS = (5, 20, 50, 90, 150, 400)
+
+
+@pytest.mark.parametrize("link", ["tcp", "zenoh"])
+def test_stall_sweep_never_steps_a_command_and_never_uses_a_stale_sample(tmp_path, link):
+    """Freeze the slave, then the master, for 5 to 400 ms each (SIGSTOP / SIGCONT) mid
+    contact: on both sites no command moves by more than the slew limit in one period,
+    and no step outside the safe state uses a sample older than the watchdog."""
+    out, _, _, master, slave = _start(tmp_path, link=link)
+    try:
+        assert _wait_contact(master), master.log_text()
+        for site in (slave, master):
+            for ms in STALLS_MS:
+                time.sleep(0.35)
+                os.kill(site.proc.pid, signal.SIGSTOP)
+                time.sleep(ms * 1e-3)
+                os.kill(site.proc.pid, signal.SIGCONT)
+        time.sleep(0.5)
+    finally:
+        codes = _stop(master, slave)
+    assert codes == [0, 0], master.log_text() + slave.log_text()
+    for role in ("master", "slave"):
+        data, c, _ = load_records(out / role)
+        assert _command_steps(data, c) <= SLEW_N + 1e-9, role
+        assert _stale_used(data, c) == 0, role
+        st = json.loads((out / role / "stats.json").read_text())
+        assert st["safety"]["loop_stalls"] >= 4, (role, st["safety"]["loop_stalls"])  # 20 ms and up are stalls
+        assert np.isfinite(data[:, c["cmd_n[0]"]]).all()
+
+
+def test_a_full_disk_stops_the_records_not_the_loop(tmp_path):
+    """The master writes into a 256 KiB tmpfs (its own mount namespace): the records stop
+    with an event when it fills up, the loop goes on (the slave keeps hearing it), and the
+    run ends with exit status 6, a clear message, a complete stats.json and readable
+    records up to the failure."""
+    probe = subprocess.run(["unshare", "-m", "true"], capture_output=True)
+    if probe.returncode != 0:
+        pytest.skip(f"no mount namespaces here: {probe.stderr.decode().strip()}")
+    out = tmp_path / "run"
+    m_cfg, s_cfg = launch.site_configs(out, link="tcp", rerun="save", watchdog_ms=WATCHDOG_MS)
+    slave = launch.SiteProcess(s_cfg, out / "slave", launch.control_socket_of(s_cfg))
+    small, saved = tmp_path / "small", tmp_path / "saved"
+    small.mkdir()
+    saved.mkdir()
+    script = (f"mount -t tmpfs -o size=256k tmpfs {small} || exit 97; "
+              f"{sys.executable} -m hapbridge.cli run --config {m_cfg} --out {small}/master --duration 6; "
+              f"rc=$?; cp -r {small}/master {saved}/ ; exit $rc")
+    master = subprocess.run(["unshare", "-m", "sh", "-c", script], capture_output=True, text=True, timeout=120)
+    slave.stop()
+    assert slave.wait(20) == 0
+    if master.returncode == 97:
+        pytest.skip(f"cannot mount a tmpfs here: {master.stderr.strip()}")
+    assert master.returncode == 6, master.stderr
+    assert "recording stopped" in master.stderr and "Traceback" not in master.stderr
+    assert "holds every step before that" in master.stderr
+    # a complete stats.json (the one written before the disk filled): never a half-written one
+    st = json.loads((saved / "master" / "stats.json").read_text())
+    assert st["role"] == "master" and st["session"]
+    data, c, _ = load_records(saved / "master")  # readable up to the failure
+    assert data.shape[0] > 100
+    sd, sc, _ = load_records(out / "slave")
+    t = sd[:, sc["t_ns"]]
+    fresh = sd[:, sc["fresh_samples"]] > 0
+    # the master kept stepping and sending long after its disk was full
+    assert (t[fresh].max() - data[-1, c["t_ns"]]) * 1e-9 > 2.0

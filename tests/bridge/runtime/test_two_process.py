@@ -106,13 +106,13 @@ def _trip_checks(out, watchdog_ms, ramp_ms=20.0):
     trip = [e for e in st["safety"]["events"] if e["kind"] == "watchdog_trip"][0]
     data, c = _records(out / "master")
     t = data[:, c["t_ns"]]
-    fresh_t = t[(data[:, c["fresh_samples"]] > 0) & (t < trip["t_ns"])]
-    last_fresh = fresh_t.max()
     i_trip = int(np.searchsorted(t, trip["t_ns"]))
     late_ms = data[i_trip, c["late_us"]] * 1e-3
-    # safe state within one period after the timeout (plus that step's own scheduling lateness)
-    dt_ms = (trip["t_ns"] - last_fresh) * 1e-6
-    assert watchdog_ms < dt_ms <= watchdog_ms + PERIOD_MS + late_ms + 1e-6, (dt_ms, late_ms)
+    # safe state in the first step whose remote sample is older than the watchdog: within one
+    # period of the timeout (plus that step's own scheduling lateness)
+    age = data[:, c["remote_age_ms"]]
+    assert watchdog_ms < age[i_trip] <= watchdog_ms + PERIOD_MS + late_ms + 1e-6, (age[i_trip], late_ms)
+    assert age[i_trip - 1] <= watchdog_ms + 1e-6
     # the remote force at both masters is ramped to exactly zero within the ramp after the trip
     recover = [e["t_ns"] for e in st["safety"]["events"] if e["kind"] == "watchdog_recover" and e["t_ns"] > trip["t_ns"]]
     end = recover[0] if recover else t[-1] + 1
