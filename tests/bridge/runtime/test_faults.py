@@ -322,3 +322,83 @@ def test_a_full_disk_stops_the_records_not_the_loop(tmp_path):
     fresh = sd[:, sc["fresh_samples"]] > 0
     # the master kept stepping and sending long after its disk was full
     assert (t[fresh].max() - data[-1, c["t_ns"]]) * 1e-9 > 2.0
+
+
+def test_a_spoofed_liveliness_token_gets_no_samples(tmp_path):
+    """zenoh without TLS: a rogue session declares the slave's liveliness token and listens
+    on the master's key. The master's link says 'connected', but no peer said HELLO, so the
+    master sends no sample and stays safe."""
+    import tomllib
+
+    import zenoh
+
+    from hapbridge.bridge.net import protocol
+    from hapbridge.bridge.net.links.zenoh_link import build_config, key_prefix
+
+    out = tmp_path / "run"
+    m_cfg, _ = launch.site_configs(out, link="zenoh", rerun="off", watchdog_ms=WATCHDOG_MS,
+                                   overrides={"master": {"loop": {"wait_peer_s": 0.0}}})
+    cfg = tomllib.loads(m_cfg.read_text())
+    master = launch.SiteProcess(m_cfg, out / "master", launch.control_socket_of(m_cfg))
+    got = []
+    try:
+        t_end = time.monotonic() + 20.0
+        while master.status() is None and time.monotonic() < t_end:
+            time.sleep(0.1)
+        rogue = zenoh.open(build_config(mode="peer", listen=[], connect=cfg["link"]["listen"]))
+        prefix = key_prefix("demo", cfg["session"])
+        try:
+            token = rogue.liveliness().declare_token(f"{prefix}/alive/slave")
+            sub = rogue.declare_subscriber(f"{prefix}/m2s", lambda s: got.append(s.payload.to_bytes()))
+            time.sleep(2.0)
+            status = master.status()
+            sub.undeclare()
+            token.undeclare()
+        finally:
+            rogue.close()
+    finally:
+        master.stop()
+        code = master.wait(20)
+    assert code == 0, master.log_text()
+    assert status["connected"] and status["safe"]  # the token is seen, the peer is not trusted
+    types = [protocol.decode(d).type for d in got]
+    assert protocol.MsgType.SAMPLES not in types and protocol.MsgType.HELLO in types
+    st = json.loads((out / "master" / "stats.json").read_text())
+    assert st["loop"]["samples_held_back"] > 1000 and st["link"]["peer_boot"] is None
+
+
+def test_sites_with_a_pre_shared_key_refuse_frames_without_it(tmp_path):
+    """Both sites authenticate every frame with the key of psk_file; a rogue's frame
+    without the tag is refused ('auth'), and the two sites run as usual."""
+    import secrets
+    import tomllib
+
+    import zenoh
+
+    from hapbridge.bridge.net.links.zenoh_link import build_config, key_prefix
+
+    psk = tmp_path / "lab.psk"
+    psk.write_text(secrets.token_hex(32) + "\n")
+    out, m_cfg, _, master, slave = _start(tmp_path, link="zenoh",
+                                          overrides={r: {"link": {"psk_file": str(psk)}} for r in ("master", "slave")})
+    cfg = tomllib.loads(m_cfg.read_text())
+    try:
+        rogue = zenoh.open(build_config(mode="peer", listen=[], connect=cfg["link"]["listen"]))
+        try:
+            pub = rogue.declare_publisher(f"{key_prefix('demo', cfg['session'])}/s2m")
+            time.sleep(0.5)
+            for k in range(5):
+                pub.put(_forge(cfg["session"], 10 + k, 77.0))
+            time.sleep(1.0)
+        finally:
+            rogue.close()
+    finally:
+        codes = _stop(master, slave)
+    assert codes == [0, 0], master.log_text()
+    st = json.loads((out / "master" / "stats.json").read_text())
+    ss = json.loads((out / "slave" / "stats.json").read_text())
+    assert st["link"]["rejected_reasons"].get("auth", 0) >= 5
+    stalls = st["safety"]["loop_stalls"] + ss["safety"]["loop_stalls"]  # a loaded machine's own hiccups
+    assert st["safety"]["watchdog_trips"] <= stalls and st["link"]["accepted"] > 1000
+    a, _, _ = audit(out / "master", out / "slave")
+    assert a["passive"]
