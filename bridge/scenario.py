@@ -115,6 +115,13 @@ class Table:
             raise ConfigError(self.key(name), v, f"must be a number or a list of {count} numbers")
         return [check_number(self.key(name), x, positive=positive, nonneg=nonneg) for x in items]
 
+    def vector(self, name: str, n: int, default: Any = ..., *, positive: bool = False, nonneg: bool = False) -> list[float]:
+        """A list of exactly ``n`` finite numbers (each checked like :meth:`number`)."""
+        v = self.raw(name, default)
+        if not isinstance(v, (list, tuple)) or len(v) != n:
+            raise ConfigError(self.key(name), v, f"must be a list of {n} numbers")
+        return [check_number(self.key(name), x, positive=positive, nonneg=nonneg) for x in v]
+
     def matrix(self, name: str, rows: int, cols: int, default: Any = ..., *, what: str = "") -> np.ndarray:
         """A list of ``rows`` lists of ``cols`` finite numbers."""
         v = self.raw(name, default)
@@ -133,6 +140,17 @@ class Table:
         if unknown:
             k = unknown[0]
             raise ConfigError(self.key(k), self.data[k], f"unknown key; known keys here: {sorted(self.used)}")
+
+
+def overridden_choice(t: Table, name: str, default: str, choices: Sequence[str], override: str | None,
+                      flag: str = "--controller") -> str:
+    """``t.string(name, default, choices)``, replaced by a command-line ``override`` (checked, named ``flag``)."""
+    value = t.string(name, default, choices=list(choices))
+    if override is None:
+        return value
+    if override not in choices:
+        raise ConfigError(flag, override, f"must be one of {list(choices)}")
+    return override
 
 
 def check_number(key: str, v: Any, *, positive: bool = False, nonneg: bool = False,

@@ -103,6 +103,26 @@ def _vector(t: Table, name: str, n: int, default: Any = ...) -> np.ndarray:
     return np.array([check_number(t.key(name), x) for x in v])
 
 
+def parse_model(root: Table, default_table: str) -> MobileManipulatorParams:
+    """The ``[model]`` table: ``table = "5.1" | "6.1"`` and any of :data:`MODEL_FIELDS` as overrides."""
+    mt = root.table("model")
+    table = mt.string("table", default_table, choices=["5.1", "6.1"])
+    kw = {f: mt.number(f) for f in MODEL_FIELDS if mt.has(f)}
+    mt.reject_unknown()
+    try:
+        return (MobileManipulatorParams.table_5_1 if table == "5.1" else MobileManipulatorParams.table_6_1)(**kw)
+    except ConfigError as exc:
+        raise ConfigError(f"model.{exc.key}", exc.value, exc.rule) from None
+
+
+def robot_tables(root: Table) -> list[Table]:
+    """The ``[[robots]]`` array as tables ``robots[i]`` (at least two robots)."""
+    robots = root.raw("robots", required=True)
+    if not isinstance(robots, list) or len(robots) < 2:
+        raise ConfigError("robots", robots, "must be an array of at least 2 [[robots]] tables")
+    return [Table(r, f"robots[{i}]") for i, r in enumerate(robots)]
+
+
 def parse_scenario(data: dict, overrides: dict | None = None) -> MobileScenario:
     """Validate a ``kind = "mobile"`` scenario table; apply CLI overrides.
 
@@ -143,28 +163,14 @@ def parse_scenario(data: dict, overrides: dict | None = None) -> MobileScenario:
                           controller, f"must be one of {list(CONTROLLERS[chapter])} for chapter {chapter}")
     run.reject_unknown()
 
-    mt = root.table("model")
-    table = mt.string("table", "5.1" if chapter == 5 else "6.1", choices=["5.1", "6.1"])
-    kw = {}
-    for f in MODEL_FIELDS:
-        if mt.has(f):
-            kw[f] = mt.number(f)
-    mt.reject_unknown()
-    try:
-        params = (MobileManipulatorParams.table_5_1 if table == "5.1" else MobileManipulatorParams.table_6_1)(**kw)
-    except ConfigError as exc:
-        raise ConfigError(f"model.{exc.key}", exc.value, exc.rule) from None
-
-    robots = root.raw("robots", required=True)
-    if not isinstance(robots, list) or len(robots) < 2:
-        raise ConfigError("robots", robots, "must be an array of at least 2 [[robots]] tables")
+    params = parse_model(root, "5.1" if chapter == 5 else "6.1")
+    robots = robot_tables(root)
     n = len(robots)
     if chapter == 5 and n != 2:
         raise ConfigError("robots", f"{n} robots", "chapter 5 is two robots")
     q0 = []
     scales = []
-    for i, r in enumerate(robots):
-        rt = Table(r, f"robots[{i}]")
+    for rt in robots:
         q0.append(_vector(rt, "q0", 5))
         scales.append(rt.number("estimate_scale", 0.5, positive=True))
         rt.reject_unknown()
@@ -327,16 +333,7 @@ class RunResult:
 
 def _wrong_estimate(params: MobileManipulatorParams, scale: float) -> MobileManipulatorParams:
     """The robot the controller believes in: the true geometry, every mass and inertia x ``scale``."""
-    p = params
-    wrong = MobileManipulatorParams(**{**{f: getattr(p, f) for f in MODEL_FIELDS},
-                                       "link1_com_m": p.link1_com_m, "link2_com_m": p.link2_com_m,
-                                       "platform_mass_kg": p.platform_mass_kg * scale,
-                                       "link1_mass_kg": p.link1_mass_kg * scale,
-                                       "link2_mass_kg": p.link2_mass_kg * scale,
-                                       "platform_inertia_kgm2": p.platform_inertia_kgm2 * scale,
-                                       "link1_inertia_kgm2": p.link1_inertia_kgm2 * scale,
-                                       "link2_inertia_kgm2": p.link2_inertia_kgm2 * scale})
-    return wrong
+    return params.with_inertia_scale(scale)
 
 
 def simulate(sc: MobileScenario, *, progress: bool = True) -> RunResult:

@@ -447,44 +447,143 @@ class CooperativeTeam:
         """
         g = self.gains
         jt = j.transpose(0, 2, 1)
-        minv_jt = np.matmul(m_hat_inv, jt)                       # (N, n, 3)
-        lam = _inv3(np.matmul(j, minv_jt))                       # (N, 3, 3)
-        j_o = np.matmul(minv_jt, lam)                            # (6.31)
-        n_proj = self._eye(j.shape[2]) - np.matmul(j_o, j)       # N = I - J_o J
-        # damped platform inverse J_p^T (J_p J_p^T + k^2 I)^{-1} v_p, closed form for
-        # the 2 x 2 Gram matrix, on Python floats (a handful of agents; J_p is 2 x 4)
-        k2 = 1e-6
-        zeta = []
-        for ((a0, a1, a2, a3), (b0, b1, b2, b3)), (v0, v1) in zip(jp.tolist(), vp_ref.tolist()):
-            a = a0 * a0 + a1 * a1 + a2 * a2 + a3 * a3 + k2
-            b = a0 * b0 + a1 * b1 + a2 * b2 + a3 * b3
-            c = b0 * b0 + b1 * b1 + b2 * b2 + b3 * b3 + k2
-            det = a * c - b * b
-            w0, w1 = (c * v0 - b * v1) / det, (a * v1 - b * v0) / det
-            zeta.append((a0 * w0 + b0 * w1, a1 * w0 + b1 * w1, a2 * w0 + b2 * w1, a3 * w0 + b3 * w1))
-        eta_r = (np.matmul(j_o, self.v_r[:, :, None]) + np.matmul(n_proj, np.array(zeta)[:, :, None]))[:, :, 0]
+        j_o, n_proj = batched_null_space(j, m_hat_inv)                    # (6.31), N = I - J_o J
+        zeta = batched_platform_inverse(jp, vp_ref)                      # J_p^+ v_p
+        eta_r = (np.matmul(j_o, self.v_r[:, :, None]) + np.matmul(n_proj, zeta[:, :, None]))[:, :, 0]
         eta_r_dot = filtered_rate(eta_r, self.eta_r_prev, self.eta_r_dot, dt_s, g.ref_filter_s)
         self.eta_r_prev = eta_r
         self.eta_r_dot = eta_r_dot
         s = eta - eta_r
         self.s = s
         y = regressor(eta_r, eta_r_dot)                          # (N, n, p)
-        s_col = s[:, :, None]
         force = g.k * self.e_x - g.sync_gain * tau_sm - h_d
-        null = np.matmul(n_proj.transpose(0, 2, 1), np.matmul(m_hat, np.matmul(n_proj, s_col)))
-        tau = (np.matmul(y, self.theta_hat[:, :, None]) - np.matmul(jt, force[:, :, None])
-               - g.k_null * null)[:, :, 0]
+        null = batched_null_space_inertia(n_proj, m_hat, s)
+        tau = np.matmul(y, self.theta_hat[:, :, None])[:, :, 0] - np.matmul(jt, force[:, :, None])[:, :, 0] \
+            - g.k_null * null
         grad = np.matmul(s[:, None, :], y)[:, 0, :]              # Y^T s
         self.theta_hat = np.minimum(np.maximum(self.theta_hat - (dt_s / g.gamma) * grad, self.lower), self.upper)
         return tau
 
-    _eyes: dict = {}
 
-    @classmethod
-    def _eye(cls, n: int) -> np.ndarray:
-        """A cached read-only identity (n, n)."""
-        e = cls._eyes.get(n)
-        if e is None:
-            e = cls._eyes[n] = np.eye(n)
-            e.flags.writeable = False
-        return e
+_EYES: dict = {}
+
+
+def _eye(n: int) -> np.ndarray:
+    """A cached read-only identity (n, n)."""
+    e = _EYES.get(n)
+    if e is None:
+        e = _EYES[n] = np.eye(n)
+        e.flags.writeable = False
+    return e
+
+
+def batched_null_space(j: np.ndarray, m_inv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`dynamically_consistent_inverse` and :func:`null_space_projector` of N agents at once.
+
+    ``J_o = M^{-1} J^T (J M^{-1} J^T)^{-1}`` (6.31) and ``N = I - J_o J``, with
+    the 3 x 3 inverse by the adjugate (:func:`_inv3`): the task is the
+    end-effector position (k = 3).
+
+    Parameters
+    ----------
+    j : ndarray, shape (N, 3, n)
+        Task Jacobians.
+    m_inv : ndarray, shape (N, n, n)
+        Inverse inertias (the controller's estimate).
+
+    Returns
+    -------
+    j_o : ndarray, shape (N, n, 3)
+    n_proj : ndarray, shape (N, n, n)
+    """
+    minv_jt = np.matmul(m_inv, j.transpose(0, 2, 1))                 # (N, n, 3)
+    lam = _inv3(np.matmul(j, minv_jt))                                # (N, 3, 3)
+    j_o = np.matmul(minv_jt, lam)                                     # (6.31)
+    return j_o, _eye(j.shape[2]) - np.matmul(j_o, j)
+
+
+def batched_platform_inverse(jp: np.ndarray, vp: np.ndarray, damping: float = 1e-3) -> np.ndarray:
+    """:func:`damped_pinv_apply` of N platform Jacobians at once: ``J_p^T (J_p J_p^T + k^2 I)^{-1} v_p``.
+
+    The closed form of the 2 x 2 Gram matrix on Python floats (a handful of
+    agents; ``J_p`` is 2 x 4).
+
+    Parameters
+    ----------
+    jp : ndarray, shape (N, 2, 4)
+    vp : ndarray, shape (N, 2)
+        Platform reference velocities (m/s).
+    damping : float
+        ``k``.
+
+    Returns
+    -------
+    ndarray, shape (N, 4)
+    """
+    k2 = damping * damping
+    zeta = []
+    for ((a0, a1, a2, a3), (b0, b1, b2, b3)), (v0, v1) in zip(jp.tolist(), vp.tolist()):
+        a = a0 * a0 + a1 * a1 + a2 * a2 + a3 * a3 + k2
+        b = a0 * b0 + a1 * b1 + a2 * b2 + a3 * b3
+        c = b0 * b0 + b1 * b1 + b2 * b2 + b3 * b3 + k2
+        det = a * c - b * b
+        w0, w1 = (c * v0 - b * v1) / det, (a * v1 - b * v0) / det
+        zeta.append((a0 * w0 + b0 * w1, a1 * w0 + b1 * w1, a2 * w0 + b2 * w1, a3 * w0 + b3 * w1))
+    return np.array(zeta)
+
+
+def batched_null_space_inertia(n_proj: np.ndarray, m: np.ndarray, s: np.ndarray) -> np.ndarray:
+    """``N^T M N s`` of N agents, shape (N, n): the null-space part of a velocity
+    error weighted by the inertia (the ``k_null`` term of (6.39)-(6.44)).
+
+    Parameters
+    ----------
+    n_proj : ndarray, shape (N, n, n)
+    m : ndarray, shape (N, n, n)
+    s : ndarray, shape (N, n)
+    """
+    return np.matmul(n_proj.transpose(0, 2, 1), np.matmul(m, np.matmul(n_proj, s[:, :, None])))[:, :, 0]
+
+
+
+
+def null_space_inertia_along(m_d: list, s) -> list[list[float]]:
+    """``N^T M N s`` of N agents whose task has the one-dimensional null space ``span(d)``.
+
+    When ``null(J) = span(d)``, the dynamically consistent projector of (6.31)
+    is the ``M``-orthogonal projection onto ``d``, ``N = d (d^T M d)^{-1} d^T M``,
+    so ``N^T M N s = M d (d^T M s) / (d^T M d)``: the value of
+    :func:`batched_null_space_inertia` without the inverse of ``J M^{-1} J^T``
+    (tested equal). For the mobile manipulators of chapters 5-7 the
+    end-effector task's null space is ``d = [0, 1, -1, 0]`` (turn the base,
+    counter-turn the arm) wherever ``cos theta_1 != 0``; callers check
+    ``J d = 0`` (:func:`is_null_direction`).
+
+    Parameters
+    ----------
+    m_d : list of (list of float, float), length N
+        ``(M d, d^T M d)`` per agent (:func:`inertia_along`; ``M`` changes slowly, callers cache it).
+    s : (N, n) nested sequence or ndarray
+
+    Returns
+    -------
+    list of list of float, shape (N, n)
+    """
+    out = []
+    for (md, dmd), si in zip(m_d, s.tolist() if isinstance(s, np.ndarray) else s):
+        c = sum(a * b for a, b in zip(md, si)) / dmd
+        out.append([c * a for a in md])
+    return out
+
+
+def inertia_along(m: np.ndarray, d: tuple[float, ...]) -> list[tuple[list[float], float]]:
+    """``(M d, d^T M d)`` of N agents (``m`` (N, n, n)), for :func:`null_space_inertia_along`."""
+    out = []
+    for md in np.matmul(m, np.asarray(d, dtype=float)).tolist():
+        out.append((md, sum(a * b for a, b in zip(d, md))))
+    return out
+
+
+def is_null_direction(j: np.ndarray, d: tuple[float, ...], tol: float = 1e-12) -> bool:
+    """True when ``|J_i d| <= tol`` (every entry, m/s per unit) for every agent."""
+    return max(abs(x) for x in np.matmul(j, np.asarray(d, dtype=float)).ravel().tolist()) <= tol

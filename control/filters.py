@@ -92,3 +92,92 @@ class DifferentiatingLowPass:
             self.v += self.a * ((x - self.x_prev) / self.dt - self.v)
         self.x_prev = x
         return self.v
+
+
+class CriticalLowPass2:
+    """``1 / (tau s + 1)^2`` on ``n`` channels, exact zero-order-hold discretisation.
+
+    The chapter-7 filters ``H_f`` (7.33) and ``H_r`` (7.51) are this filter.
+    State per channel: output ``y`` and its rate ``v``; with the input ``u``
+    held over a step of ``dt``::
+
+        [y', v'] = Phi [y, v] + g u,
+        Phi = exp(-h) [[1 + h, dt], [-h / tau, 1 - h]],   h = dt / tau,
+        g   = [1 - (1 + h) exp(-h), (h / tau) exp(-h)]
+
+    (the exact step response of the filter over one period). Because the map
+    is exact for a held input, filtering both sides of a linear relation
+    ``F[k] = phi[k]^T theta`` keeps ``F_f = phi_f^T theta`` exactly (7.33),
+    provided both filters start from consistent states (:meth:`reset`).
+
+    Parameters
+    ----------
+    tau_s : float
+        Time constant (s), > 0.
+    dt_s : float
+        Step (s), > 0.
+    n : int
+        Channels.
+    """
+
+    __slots__ = ("tau_s", "dt_s", "n", "p11", "p12", "p21", "p22", "g1", "g2", "y", "v", "ready")
+
+    def __init__(self, tau_s: float, dt_s: float, n: int) -> None:
+        if not (math.isfinite(tau_s) and tau_s > 0):
+            raise ConfigError("filter_time_constant_s", tau_s, "must be a finite number > 0")
+        if not (math.isfinite(dt_s) and dt_s > 0):
+            raise ConfigError("dt_s", dt_s, "must be a finite number > 0")
+        self.tau_s, self.dt_s, self.n = float(tau_s), float(dt_s), int(n)
+        h = dt_s / tau_s
+        e = math.exp(-h)
+        self.p11, self.p12 = e * (1.0 + h), e * dt_s
+        self.p21, self.p22 = -e * h / tau_s, e * (1.0 - h)
+        self.g1, self.g2 = 1.0 - (1.0 + h) * e, (h / tau_s) * e
+        self.y = [0.0] * self.n
+        self.v = [0.0] * self.n
+        self.ready = False
+
+    def reset(self, u) -> None:
+        """Start at rest on the input ``u`` (n floats): ``y = u``, ``v = 0`` (steady state)."""
+        self.y = [float(x) for x in u]
+        self.v = [0.0] * self.n
+        self.ready = True
+
+    def step(self, u) -> tuple[list[float], list[float], list[float]]:
+        """Advance one step with ``u`` (n floats) held over it.
+
+        The first call starts the filter at rest on ``u`` (:meth:`reset`).
+
+        Returns
+        -------
+        y, v : list of float, shape (n,)
+            Output and its rate at the **start** of the step (the state the
+            input ``u`` has not yet moved).
+        a_mean : list of float, shape (n,)
+            Mean second derivative over the step, ``(v' - v) / dt``: what a
+            zero-order-hold command should produce over the period (see
+            :meth:`instantaneous_acceleration` for the sampled value).
+        """
+        if not self.ready:
+            self.reset(u)
+        p11, p12, p21, p22, g1, g2 = self.p11, self.p12, self.p21, self.p22, self.g1, self.g2
+        inv_dt = 1.0 / self.dt_s
+        y0, v0 = self.y, self.v
+        y1, v1, a = [], [], []
+        for y, v, x in zip(y0, v0, u):
+            vn = p21 * y + p22 * v + g2 * x
+            y1.append(p11 * y + p12 * v + g1 * x)
+            v1.append(vn)
+            a.append((vn - v) * inv_dt)
+        self.y, self.v = y1, v1
+        return y0, v0, a
+
+    def instantaneous_acceleration(self, u) -> list[float]:
+        """``y_dd = (u - y) / tau^2 - 2 v / tau`` at the current state (n floats):
+        the filter's second derivative at the sampling instant, which jumps
+        with every step of a held input (the sampled-``H_r`` bias, docs/arc.md).
+        Call it before :meth:`step` of the same input."""
+        if not self.ready:
+            self.reset(u)
+        tau = self.tau_s
+        return [(x - y) / (tau * tau) - 2.0 * v / tau for y, v, x in zip(self.y, self.v, u)]

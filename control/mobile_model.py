@@ -123,6 +123,17 @@ class MobileManipulatorParams:
         """Joint 2 to link-2 centre of mass, ``L_2`` of (A.3) (m)."""
         return self.link2_length_m / 2 if self.link2_com_m is None else float(self.link2_com_m)
 
+    def with_inertia_scale(self, scale: float) -> "MobileManipulatorParams":
+        """The same geometry with every mass and inertia multiplied by ``scale`` (> 0):
+        the robot a controller with a wrong model believes in."""
+        from dataclasses import replace
+
+        return replace(self, platform_mass_kg=self.platform_mass_kg * scale, link1_mass_kg=self.link1_mass_kg * scale,
+                       link2_mass_kg=self.link2_mass_kg * scale,
+                       platform_inertia_kgm2=self.platform_inertia_kgm2 * scale,
+                       link1_inertia_kgm2=self.link1_inertia_kgm2 * scale,
+                       link2_inertia_kgm2=self.link2_inertia_kgm2 * scale)
+
     @classmethod
     def table_5_1(cls, **overrides: float) -> "MobileManipulatorParams":
         """Table 5.1 (links 1 m), with optional overrides."""

@@ -29,3 +29,28 @@ class FakeClock:
     def sleep_until(self, deadline_ns: int) -> None:
         if deadline_ns > self.now_ns:
             self.now_ns = int(deadline_ns)
+
+
+MAX_CATCH_UP_S = 0.5
+"""A gap between two calls of a clocked double longer than this is a stalled
+process: the plant jumps to the present holding its state (and counts it)."""
+
+
+def catch_up(now_ns: int, last_ns: int, substep_s: float, max_gap_s: float = MAX_CATCH_UP_S) -> tuple[int, float]:
+    """How a double integrates from ``last_ns`` to the clock's ``now_ns``.
+
+    Returns
+    -------
+    n : int
+        Sub-steps to take (0: nothing to do; -1: a stall longer than ``max_gap_s``,
+        jump without integrating).
+    h_s : float
+        Their length, ``(now - last) / n`` (s), as close to ``substep_s`` as an integer count allows.
+    """
+    dt = (now_ns - last_ns) * 1e-9
+    if dt <= 0.0:
+        return 0, 0.0
+    if dt > max_gap_s:
+        return -1, 0.0
+    n = max(1, int(round(dt / substep_s)))
+    return n, dt / n

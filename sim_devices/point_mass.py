@@ -27,11 +27,8 @@ import numpy as np
 
 from ..drivers.base import Clock, DeviceSpec, HapticDevice, Sample, Status, monotonic_ns
 from ..drivers.errors import ConfigError, DeviceDisconnectedError
+from .clock import catch_up
 from .models import FreeSpace, ForceModel, Ramp, Sine, Step, make_environment, make_operator
-
-# Beyond this gap between two calls the plant is not integrated step by step
-# (a stalled process); it jumps, holding its state, and counts the event.
-_MAX_CATCH_UP_S = 0.5
 
 # Reference types whose equal instances give equal samples (frozen dataclasses
 # of numbers): PointMassPlant precomputes one reference term for all equal ones.
@@ -142,15 +139,12 @@ class PointMassDevice(HapticDevice):
 
     def _advance(self) -> None:
         now = self.clock()
-        dt = (now - self._t_ns) * 1e-9
-        if dt <= 0.0:
+        n, h = catch_up(now, self._t_ns, self.h_s)
+        if n <= 0:
+            if n < 0:
+                self.catch_up_skips += 1
+                self._t_ns = now
             return
-        if dt > _MAX_CATCH_UP_S:
-            self.catch_up_skips += 1
-            self._t_ns = now
-            return
-        n = max(1, int(round(dt / self.h_s)))
-        h = dt / n
         m, c, u, x, v = self.mass_kg, self.friction, self._u, self.x, self.v
         t = (self._t_ns - self._t0_ns) * 1e-9
         ext = self.external
