@@ -73,11 +73,19 @@ class NullSpaceBases:
         self.vp_ref = np.zeros((graph.n_agents, 2))
         self.m_hat = self.m_hat_inv = None
         self._m_d = None
+        self._rank1 = False
 
-    def set_inertia(self, m_hat: np.ndarray, m_hat_inv: np.ndarray) -> None:
-        """A new inertia estimate (N, 4, 4) and its inverse; call it when the estimate is re-evaluated."""
+    def set_inertia(self, m_hat: np.ndarray, m_hat_inv: np.ndarray, j: np.ndarray) -> None:
+        """A new inertia estimate (N, 4, 4), its inverse and the Jacobians (N, 3, 4) it was taken at.
+
+        Call it whenever the estimate is re-evaluated (every ``m_hat_period_s``).
+        It also checks there that ``J d = 0`` for ``d = [0, 1, -1, 0]`` (which the
+        closed form of the null-space term needs; it holds identically for the
+        chapter-4 robot, whose ``omega`` and ``theta_1_dot`` columns are equal).
+        """
         self.m_hat, self.m_hat_inv = m_hat, m_hat_inv
         self._m_d = inertia_along(m_hat, NULL_DIRECTION)
+        self._rank1 = is_null_direction(j, NULL_DIRECTION)
 
     def torque(self, *, eta: np.ndarray, j: np.ndarray, jp: np.ndarray, xp_m: np.ndarray, xp_d_m: np.ndarray,
                xp_d_mps: np.ndarray) -> np.ndarray:
@@ -104,7 +112,7 @@ class NullSpaceBases:
             vp = vp + self.g_c * self.consensus(xp_dot, self.bus)       # (6.44), each agent hears its neighbours
         self.vp_ref = vp
         s = eta - batched_platform_inverse(jp, vp)
-        if is_null_direction(j, NULL_DIRECTION):        # the closed form of N^T M N s (rank-1 null space)
+        if self._rank1:                                 # the closed form of N^T M N s (rank-1 null space)
             return -self.k_pv * np.array(null_space_inertia_along(self._m_d, s))
         _, n_proj = batched_null_space(j, self.m_hat_inv)   # e.g. at theta_1 = +-90 deg
         return -self.k_pv * batched_null_space_inertia(n_proj, self.m_hat, s)

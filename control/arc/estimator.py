@@ -224,6 +224,7 @@ class EnvironmentEstimator:
         self.gamma = [[[(float(covariance0) if self.lower[ix[r]] < self.upper[ix[r]] else fixed_c) if r == c else 0.0
                         for c in est] for r in est] for ix, est, *_ in self._blocks]
         self.filter = CriticalLowPass2(filter_time_constant_s, dt_s, 4 * N_AXES)
+        self._fast = True            # unrolled 2 x 2 blocks (tests compare them with the generic path)
         self.regressor_f = [[0.0, 0.0, 0.0] for _ in range(N_AXES)]
         self.prediction_error_n = [0.0] * N_AXES
         self.forgetting_capped_steps = 0
@@ -267,9 +268,15 @@ class EnvironmentEstimator:
             if not est:
                 continue
             g = self.gamma[a]
-            phi = [phi3[k] for k in est]
-            w = [sum(gr * p for gr, p in zip(row, phi)) for row in g]                       # Gamma phi
-            p = sum(x * v for x, v in zip(phi, w))
+            if self._fast and est == [0, 1]:                    # the 2 x 2 block of section 7.3, unrolled
+                p0, p1 = phi3[0], phi3[1]
+                (g00, g01), (_, g11) = g
+                w = [g00 * p0 + g01 * p1, g01 * p0 + g11 * p1]
+                p = p0 * w[0] + p1 * w[1]
+            else:
+                phi = [phi3[k] for k in est]
+                w = [sum(gr * v for gr, v in zip(row, phi)) for row in g]                   # Gamma phi
+                p = sum(x * v for x, v in zip(phi, w))
             rho = 1.0 + nu * p
             c = sign * eps / rho
             rate = [c * x for x in w]                                                       # Gamma gamma_e (7.35), (7.37)
@@ -282,6 +289,17 @@ class EnvironmentEstimator:
             if frozen:
                 continue
             kk = dt / (rho + dt * p)                                                        # data term of (7.36)
+            if self._fast and est == [0, 1]:
+                w0, w1 = w
+                n00, n01, n11 = g00 - kk * w0 * w0, g01 - kk * w0 * w1, g11 - kk * w1 * w1
+                f = self.forget
+                if not self.printed_rule:
+                    lam = 0.5 * (n00 + n11) + math.sqrt(0.25 * (n00 - n11) * (n00 - n11) + n01 * n01)
+                    if f * lam > self.zeta:                                                 # stop the forgetting at the bound
+                        f = max(1.0, self.zeta / lam)
+                        capped = True
+                self.gamma[a] = [[f * n00, f * n01], [f * n01, f * n11]]
+                continue
             gn = [[gr - kk * wr * ws for gr, ws in zip(row, w)] for row, wr in zip(g, w)]
             f = self.forget
             if not self.printed_rule:

@@ -325,15 +325,19 @@ class MasterARC:
         s = [ed[0] + k1[0] * e[0], ed[1] + k1[1] * e[1]]                                  # (7.42)
         xr_d = (xdot_md[0] - k1[0] * e[0], xdot_md[1] - k1[1] * e[1])
         xr_dd = (xddot_md[0] - k1[0] * ed[0], xddot_md[1] - k1[1] * ed[1])
-        row1, row2 = self.regressor(q, qd, jac, xr_d, xr_dd)
+        (a0, a1, a2, a3), (b0, b1, b2, b3) = self.regressor(q, qd, jac, xr_d, xr_dd)
         th = self.theta
-        norm = math.sqrt(sum(v * v for v in row1) + sum(v * v for v in row2))
+        t0, t1, t2, t3 = th
+        norm = math.sqrt(a0 * a0 + a1 * a1 + a2 * a2 + a3 * a3 + b0 * b0 + b1 * b1 + b2 * b2 + b3 * b3)
         k, capped = robust_gain(norm, self.range_norm, self.sigma, self.k_max)
         self.capped_steps += capped
-        u = [sum(a * b for a, b in zip(row1, th)) - f_h_n[0] - k * s[0] - self.kp[0] * s[0],
-             sum(a * b for a, b in zip(row2, th)) - f_h_n[1] - k * s[1] - self.kp[1] * s[1]]   # (7.44)
+        s0, s1 = s
+        u = [a0 * t0 + a1 * t1 + a2 * t2 + a3 * t3 - f_h_n[0] - (k + self.kp[0]) * s0,
+             b0 * t0 + b1 * t1 + b2 * t2 + b3 * t3 - f_h_n[1] - (k + self.kp[1]) * s1]     # (7.44)
         c = self.sign
-        rate = [c * g * (r1 * s[0] + r2 * s[1]) for g, r1, r2 in zip(self.gain, row1, row2)]
+        g0, g1, g2, g3 = self.gain
+        rate = [c * g0 * (a0 * s0 + b0 * s1), c * g1 * (a1 * s0 + b1 * s1), c * g2 * (a2 * s0 + b2 * s1),
+                c * g3 * (a3 * s0 + b3 * s1)]                                               # P(-Gamma_m phi_m s_m)
         self.theta = projected_step(th, project_componentwise(rate, th, self.lower, self.upper), dt_s,
                                     self.lower, self.upper)
         self.s = s

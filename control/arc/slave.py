@@ -28,7 +28,7 @@ from ..filters import CriticalLowPass2
 from .projection import project_componentwise, projected_step
 from .robust import robust_gain
 
-__all__ = ["ObjectReference", "ObjectARC", "object_state_from_grasps", "ACCELERATION_FEEDFORWARD"]
+__all__ = ["ObjectReference", "ObjectARC", "ObjectFromGrasps", "object_state_from_grasps", "ACCELERATION_FEEDFORWARD"]
 
 ACCELERATION_FEEDFORWARD = ("step-mean", "sampled")
 
@@ -149,47 +149,59 @@ class ObjectARC:
         return u
 
 
-def object_state_from_grasps(ee_pos_m: Sequence[Sequence[float]], ee_vel_mps: Sequence[Sequence[float]],
-                             grasp_points_m: Sequence[Sequence[float]]) -> tuple[list[float], list[float]]:
+class ObjectFromGrasps:
     """The object's pose ``[x, y, z, psi]`` and its rate from the end-effectors of a rigid grasp.
 
     The kinematic chain (7.5)/(7.6) for point grasps ``p_EE_i = p_o + R_z(psi) r_i``:
     ``psi`` from the planar Procrustes fit of the grasp points to the
     end-effectors about their centroids, ``p_o = mean(p_EE) - R_z(psi) mean(r)``;
-    rates by the same fit on the velocities. Exact for a rigid grasp.
+    the rates by the same fit on the velocities. Exact for a rigid grasp. The
+    grasp geometry is fixed, so its centroid and spread are computed once.
 
     Parameters
     ----------
-    ee_pos_m, ee_vel_mps : (N, 3) nested sequences
-        End-effector positions (m) and velocities (m/s), world frame.
-    grasp_points_m : (N, 3) nested sequence
+    grasp_points_m : (N, 3) array_like
         Grasp points in the object frame (N >= 2, not all on one vertical).
-
-    Returns
-    -------
-    pose : list of float, shape (4,)
-    twist : list of float, shape (4,)
     """
-    n = len(grasp_points_m)
-    pc = [sum(p[k] for p in ee_pos_m) / n for k in range(3)]
-    vc = [sum(v[k] for v in ee_vel_mps) / n for k in range(3)]
-    rc = [sum(r[k] for r in grasp_points_m) / n for k in range(3)]
-    sc = cc = 0.0
-    for p, r in zip(ee_pos_m, grasp_points_m):
-        dx, dy = p[0] - pc[0], p[1] - pc[1]
-        rx, ry = r[0] - rc[0], r[1] - rc[1]
-        cc += rx * dx + ry * dy
-        sc += rx * dy - ry * dx
-    psi = math.atan2(sc, cc)
-    c, s = math.cos(psi), math.sin(psi)
-    num = den = 0.0
-    for v, r in zip(ee_vel_mps, grasp_points_m):
-        rx, ry = r[0] - rc[0], r[1] - rc[1]
-        wx, wy = c * rx - s * ry, s * rx + c * ry                  # R r about the centroid
-        num += wx * (v[1] - vc[1]) - wy * (v[0] - vc[0])
-        den += wx * wx + wy * wy
-    psid = num / den
-    rcx, rcy = c * rc[0] - s * rc[1], s * rc[0] + c * rc[1]
-    pose = [pc[0] - rcx, pc[1] - rcy, pc[2] - rc[2], psi]
-    twist = [vc[0] + psid * rcy, vc[1] - psid * rcx, vc[2], psid]
-    return pose, twist
+
+    def __init__(self, grasp_points_m) -> None:
+        pts = [[float(v) for v in r] for r in grasp_points_m]
+        n = len(pts)
+        self.n = n
+        self.rc = [sum(r[k] for r in pts) / n for k in range(3)]
+        self.arms = [(r[0] - self.rc[0], r[1] - self.rc[1]) for r in pts]       # planar arms about the centroid
+        self.spread = sum(x * x + y * y for x, y in self.arms)
+        if not self.spread > 0.0:
+            raise ValueError("grasp points on one vertical: the object's yaw is not observable")
+
+    def __call__(self, ee_pos_m, ee_vel_mps) -> tuple[list[float], list[float]]:
+        """``(pose, twist)`` (4 floats each) from end-effector positions and velocities ((N, 3) nested floats)."""
+        n = self.n
+        pcx = pcy = pcz = vcx = vcy = vcz = 0.0
+        for (px, py, pz), (vx, vy, vz) in zip(ee_pos_m, ee_vel_mps):
+            pcx += px
+            pcy += py
+            pcz += pz
+            vcx += vx
+            vcy += vy
+            vcz += vz
+        pcx, pcy, pcz, vcx, vcy, vcz = pcx / n, pcy / n, pcz / n, vcx / n, vcy / n, vcz / n
+        sc = cc = 0.0
+        for (rx, ry), (px, py, _) in zip(self.arms, ee_pos_m):
+            dx, dy = px - pcx, py - pcy
+            cc += rx * dx + ry * dy
+            sc += rx * dy - ry * dx
+        psi = math.atan2(sc, cc)
+        c, s = math.cos(psi), math.sin(psi)
+        num = 0.0
+        for (rx, ry), (vx, vy, _) in zip(self.arms, ee_vel_mps):
+            num += (c * rx - s * ry) * (vy - vcy) - (s * rx + c * ry) * (vx - vcx)   # (R r) x (v - v_c)
+        psid = num / self.spread
+        rc = self.rc
+        rcx, rcy = c * rc[0] - s * rc[1], s * rc[0] + c * rc[1]
+        return ([pcx - rcx, pcy - rcy, pcz - rc[2], psi], [vcx + psid * rcy, vcy - psid * rcx, vcz, psid])
+
+
+def object_state_from_grasps(ee_pos_m, ee_vel_mps, grasp_points_m) -> tuple[list[float], list[float]]:
+    """:class:`ObjectFromGrasps` for a one-off evaluation (builds the geometry each call)."""
+    return ObjectFromGrasps(grasp_points_m)(ee_pos_m, ee_vel_mps)

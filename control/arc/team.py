@@ -37,7 +37,7 @@ from ..mobile_model import MobileManipulatorModel, MobileManipulatorParams, Team
 from .bases import NullSpaceBases
 from .distribution import internal_force, slave_weights, squeeze_forces, weighted_pseudo_inverse
 from .estimator import EnvironmentEstimator
-from .slave import ObjectARC, ObjectReference, object_state_from_grasps
+from .slave import ObjectARC, ObjectFromGrasps, ObjectReference
 
 __all__ = ["HoldGains", "SlaveTeamARC", "AXES"]
 
@@ -108,7 +108,7 @@ class SlaveTeamARC:
         self.task = [AXES[a] for a in axes]
         self.held = 1 - self.task[0] if self.task[1] == 2 else 1 - self.task[1]   # the horizontal axis not in the task
         self.grasp = np.asarray(grasp_points_m, dtype=float)
-        self.grasp_list = self.grasp.tolist()
+        self.grasp_kinematics = ObjectFromGrasps(self.grasp)
         self.rest = [float(v) for v in rest_pose]
         self.platform_home = np.asarray(platform_home_m, dtype=float)
         # task displacement -> horizontal platform displacement (the vertical axis moves no base)
@@ -168,7 +168,7 @@ class SlaveTeamARC:
         ee, j, jp = self.team_model.kinematics(q)
         self._ee, self._j, self._jp = ee, j, jp
         ee_vel = np.matmul(j, eta[:, :, None])[:, :, 0]
-        self.pose, self.twist = object_state_from_grasps(ee.tolist(), ee_vel.tolist(), self.grasp_list)
+        self.pose, self.twist = self.grasp_kinematics(ee.tolist(), ee_vel.tolist())
         a0, a1 = self.task
         self.x_o = [self.pose[a0] - self.rest[a0], self.pose[a1] - self.rest[a1]]
         self.xdot_o = [self.twist[a0], self.twist[a1]]
@@ -177,7 +177,7 @@ class SlaveTeamARC:
                 h = model.H(qi)
                 self.m_hat[i] = h.T @ model.mass_matrix(qi) @ h
             self.m_hat_inv[:] = np.linalg.inv(self.m_hat)
-            self.bases_law.set_inertia(self.m_hat, self.m_hat_inv)
+            self.bases_law.set_inertia(self.m_hat, self.m_hat_inv, j)
 
     def estimate(self, f_e_n: Sequence[float]) -> list[float]:
         """Environment estimator (7.33)-(7.37) on the sensed object state; returns ``theta_e_hat`` (6)."""

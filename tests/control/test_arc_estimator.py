@@ -186,3 +186,15 @@ def test_bad_estimator_settings_are_config_errors_naming_the_key():
         estimator(covariance_bound=0.0)
     with pytest.raises(ConfigError, match="sign"):
         estimator(sign="minus")
+
+
+def test_unrolled_blocks_equal_the_generic_code():
+    """The 2 x 2 fast path (the section-7.3 box) computes what the generic block code computes."""
+    fast, generic = estimator(), estimator()
+    generic._fast = False
+    for est in (fast, generic):
+        run(est, 3.0, excitation)
+    np.testing.assert_allclose(fast.theta, generic.theta, rtol=1e-13, atol=1e-13)
+    for gf, gg in zip(fast.gamma, generic.gamma):
+        np.testing.assert_allclose(gf, gg, rtol=1e-12)
+    assert fast.forgetting_capped_steps == generic.forgetting_capped_steps

@@ -178,7 +178,7 @@ def test_null_space_bases_do_not_accelerate_the_end_effectors():
         eta = rng.normal(size=(3, 4))
         _, j, jp = team.kinematics(q)
         m = np.array([model.H(qi).T @ model.mass_matrix(qi) @ model.H(qi) for qi in q])
-        bases.set_inertia(m, np.linalg.inv(m))
+        bases.set_inertia(m, np.linalg.inv(m), j)
         tau = bases.torque(eta=eta, j=j, jp=jp, xp_m=q[:, :2], xp_d_m=q[:, :2] + 0.1, xp_d_mps=np.array([0.1, 0.0]))
         acc = np.matmul(j, np.linalg.solve(m, tau[:, :, None]))[:, :, 0]
         np.testing.assert_allclose(acc, 0.0, atol=1e-9 * np.abs(tau).max())
