@@ -21,6 +21,7 @@ ENTRY_POINT_GROUP = "hapbridge.devices"
 BUILTIN_DEVICES: dict[str, str] = {
     # doubles
     "point-mass": "hapbridge.sim_devices.point_mass:PointMassDevice",
+    "master-arm": "hapbridge.sim_devices.master_arm:MasterArmDevice",   # 2-DOF planar arm of thesis 7.3
     # real drivers
     "novint-falcon": "hapbridge.drivers.falcon.device:FalconDevice",
     "phantom-omni": "hapbridge.drivers.omni.device:OmniDevice",

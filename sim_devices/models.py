@@ -70,14 +70,8 @@ class Trace:
     and held constant outside its time range."""
 
     def __init__(self, file: str | Path) -> None:
-        path = Path(file)
+        rows = _csv_rows(file, "reference.file")
         try:
-            rows = [r for r in csv.reader(path.open()) if r and not r[0].lstrip().startswith("#")]
-        except OSError as exc:
-            raise ConfigError("reference.file", str(file), f"cannot be read ({exc.strerror})") from None
-        try:
-            if rows and not _is_number(rows[0][0]):
-                rows = rows[1:]
             data = np.array([[float(r[0]), float(r[1])] for r in rows])
         except (ValueError, IndexError):
             raise ConfigError("reference.file", str(file), "must hold two numeric columns t_s,x_m") from None
@@ -88,6 +82,16 @@ class Trace:
 
     def __call__(self, t_s: float) -> float:
         return float(np.interp(t_s, self.t, self.x))
+
+
+def _csv_rows(file: str | Path, key: str) -> list[list[str]]:
+    """The rows of a CSV file without ``#`` comments, blank lines and a non-numeric header row."""
+    try:
+        with Path(file).open() as fh:
+            rows = [r for r in csv.reader(fh) if r and not r[0].lstrip().startswith("#")]
+    except OSError as exc:
+        raise ConfigError(key, str(file), f"cannot be read ({exc.strerror})") from None
+    return rows[1:] if rows and not _is_number(rows[0][0]) else rows
 
 
 def _is_number(s: str) -> bool:
@@ -258,3 +262,163 @@ def make_operator(cfg: Mapping[str, Any], *, base_dir: Path | None = None, key: 
             raise ConfigError(f"{key}.{k}", None, "is required")
     ref = make_reference(cfg["reference"], base_dir=base_dir, key=f"{key}.reference")
     return SpringDamperOperator(cfg["stiffness_n_per_m"], cfg["damping_ns_per_m"], ref, cfg.get("axis", 0))
+
+
+# --- operator as a force signal (chapter 7) ----------------------------------------
+
+
+class ForceSignalOperator:
+    """The operator as a force on the end-effector that does not depend on the
+    device's motion: section 7.3's simulated human input
+    ``F_h = [0.5 sin(pi t), sin(pi t)]`` N, plus an optional aperiodic **probe**.
+
+    Per axis ``a``::
+
+        F_h,a(t) = A_a sin(w_a t + phi_a) + sum_k (P / K) sin(2 pi f_ak t + psi_ak)
+
+    The probe (``P = probe_amplitude_n``, ``K = probe_components``) has
+    frequencies drawn once in ``[probe_min_hz, probe_max_hz]`` (one per
+    sub-band, random offset) and random phases from ``probe_seed``: no common
+    period, so a cross-correlation of signals driven by it has one peak (the
+    thesis' input alone has period 2 s, and lags that are multiples of 1 s are
+    ambiguous with it; docs/arc.md).
+
+    Parameters
+    ----------
+    amplitude_n, omega_rad_per_s : sequence of float, shape (dof,)
+    phase_rad : sequence of float, shape (dof,), optional
+    probe_amplitude_n : float
+        Peak bound of the probe per axis (N), >= 0.
+    probe_min_hz, probe_max_hz : float
+    probe_components : int
+    probe_seed : int
+    """
+
+    def __init__(self, amplitude_n, omega_rad_per_s, phase_rad=None, *, probe_amplitude_n: float = 0.0,
+                 probe_min_hz: float = 0.1, probe_max_hz: float = 1.5, probe_components: int = 8,
+                 probe_seed: int = 0) -> None:
+        dof = len(amplitude_n)
+        phase_rad = [0.0] * dof if phase_rad is None else phase_rad
+        for key, v in (("amplitude_n", amplitude_n), ("omega_rad_per_s", omega_rad_per_s), ("phase_rad", phase_rad)):
+            if len(v) != dof or not all(isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
+                                        for x in v):
+                raise ConfigError(f"operator.{key}", list(v), f"must be {dof} finite numbers (one per axis)")
+        for key, v in (("probe_amplitude_n", probe_amplitude_n), ("probe_min_hz", probe_min_hz),
+                       ("probe_max_hz", probe_max_hz)):
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
+                raise ConfigError(f"operator.{key}", v, "must be a finite number >= 0")
+        if not probe_max_hz > probe_min_hz:
+            raise ConfigError("operator.probe_max_hz", probe_max_hz, f"must be > probe_min_hz = {probe_min_hz}")
+        if isinstance(probe_components, bool) or not isinstance(probe_components, int) or probe_components < 1:
+            raise ConfigError("operator.probe_components", probe_components, "must be an integer >= 1")
+        if isinstance(probe_seed, bool) or not isinstance(probe_seed, int) or probe_seed < 0:
+            raise ConfigError("operator.probe_seed", probe_seed, "must be an integer >= 0")
+        self.dof = dof
+        self.sines = [(float(a), float(w), float(p)) for a, w, p in zip(amplitude_n, omega_rad_per_s, phase_rad)]
+        rng = np.random.default_rng(probe_seed)
+        k = probe_components
+        self.probe = []
+        for _ in range(dof):
+            f = probe_min_hz + (probe_max_hz - probe_min_hz) * (np.arange(k) + rng.random(k)) / k
+            self.probe.append([(probe_amplitude_n / k, 2.0 * math.pi * fk, 2.0 * math.pi * rng.random())
+                               for fk in f.tolist()] if probe_amplitude_n > 0 else [])
+
+    def value(self, t_s: float) -> list[float]:
+        """``F_h(t)`` (dof floats, N)."""
+        sin = math.sin
+        out = []
+        for (a, w, p), probe in zip(self.sines, self.probe):
+            f = a * sin(w * t_s + p)
+            for b, wk, pk in probe:
+                f += b * sin(wk * t_s + pk)
+            out.append(f)
+        return out
+
+    def force(self, t_s: float, x_m: np.ndarray, v_m: np.ndarray) -> np.ndarray:
+        return np.array(self.value(t_s))
+
+    contact_force = force
+
+
+class ForceTraceOperator:
+    """The operator force read from a CSV file of ``t_s, f_1_n, ..., f_dof_n`` rows,
+    linearly interpolated and held outside its time range."""
+
+    def __init__(self, file: str | Path, dof: int) -> None:
+        rows = _csv_rows(file, "operator.file")
+        try:
+            data = np.array([[float(x) for x in r[:dof + 1]] for r in rows])
+        except (ValueError, IndexError):
+            raise ConfigError("operator.file", str(file), f"must hold {dof + 1} numeric columns t_s, f_n ...") from None
+        if data.ndim != 2 or data.shape[0] < 2 or data.shape[1] != dof + 1 or not np.all(np.diff(data[:, 0]) > 0) \
+                or not np.isfinite(data).all():
+            raise ConfigError("operator.file", str(file), f"needs >= 2 finite rows of {dof + 1} columns, t_s increasing")
+        self.dof = dof
+        self.t = data[:, 0]
+        self.f = [data[:, 1 + a] for a in range(dof)]
+
+    def value(self, t_s: float) -> list[float]:
+        return [float(np.interp(t_s, self.t, f)) for f in self.f]
+
+    def force(self, t_s: float, x_m: np.ndarray, v_m: np.ndarray) -> np.ndarray:
+        return np.array(self.value(t_s))
+
+    contact_force = force
+
+
+class NoOperator:
+    """Nobody holds the device (``F_h = 0``)."""
+
+    def __init__(self, dof: int) -> None:
+        self.dof = dof
+
+    def value(self, t_s: float) -> list[float]:
+        return [0.0] * self.dof
+
+    def force(self, t_s: float, x_m: np.ndarray, v_m: np.ndarray) -> np.ndarray:
+        return np.zeros(self.dof)
+
+    contact_force = force
+
+
+def make_force_operator(cfg: Mapping[str, Any] | None, dof: int, *, base_dir: Path | None = None,
+                        key: str = "operator"):
+    """Build a force-signal operator: ``{kind = "sines", amplitude_n, omega_rad_per_s, phase_rad, probe_*}``,
+    ``{kind = "trace", file}`` or ``{kind = "none"}`` (also for ``None``)."""
+    if cfg is None:
+        return NoOperator(dof)
+    if not isinstance(cfg, Mapping):
+        raise ConfigError(key, cfg, "must be a table with kind one of ['none', 'sines', 'trace']")
+    kind = cfg.get("kind", "sines")
+    args = {k: v for k, v in cfg.items() if k != "kind"}
+    if kind == "none":
+        if args:
+            k = sorted(args)[0]
+            raise ConfigError(f"{key}.{k}", args[k], "unknown key for kind 'none'")
+        return NoOperator(dof)
+    if kind == "trace":
+        if set(args) != {"file"}:
+            extra = sorted(set(args) - {"file"})
+            raise ConfigError(f"{key}.{extra[0]}" if extra else f"{key}.file", args.get(extra[0]) if extra else None,
+                              "kind 'trace' takes exactly one key, file")
+        f = Path(args["file"])
+        if not f.is_absolute() and base_dir is not None:
+            f = base_dir / f
+        return ForceTraceOperator(f, dof)
+    if kind != "sines":
+        raise ConfigError(f"{key}.kind", kind, "must be one of ['none', 'sines', 'trace']")
+    allowed = {"amplitude_n", "omega_rad_per_s", "phase_rad", "probe_amplitude_n", "probe_min_hz", "probe_max_hz",
+               "probe_components", "probe_seed"}
+    for k in args:
+        if k not in allowed:
+            raise ConfigError(f"{key}.{k}", args[k], f"unknown key for kind 'sines'; allowed: {sorted(allowed)}")
+    for k in ("amplitude_n", "omega_rad_per_s"):
+        if k not in args:
+            raise ConfigError(f"{key}.{k}", None, "is required")
+        if not isinstance(args[k], (list, tuple)) or len(args[k]) != dof:
+            raise ConfigError(f"{key}.{k}", args[k], f"must be a list of {dof} numbers (one per axis)")
+    try:
+        op = ForceSignalOperator(**args)
+    except ConfigError as exc:
+        raise ConfigError(exc.key.replace("operator", key, 1), exc.value, exc.rule) from None
+    return op
