@@ -242,19 +242,23 @@ def save_rrd_series(path: Path, app_id: str, t_s: np.ndarray, series: Mapping[st
 
     rec = rr.RecordingStream(app_id)
     rec.save(str(path))
-    t_s = np.asarray(t_s, dtype=float)
-    for entity, values in series.items():
-        values = np.asarray(values, dtype=float)
-        ok = np.isfinite(values)
-        if not ok.any():
-            continue
-        rec.send_columns(
-            entity,
-            indexes=[rr.TimeColumn("t", duration=t_s[ok])],
-            columns=rr.Scalars.columns(scalars=values[ok]),
-        )
+    send_scalar_series(rec, t_s, series)
     for t, entity, text in events:
         rec.set_time("t", duration=float(t))
         rec.log(entity, rr.TextLog(text))
     rec.flush()
     rec.disconnect()
+
+
+def send_scalar_series(rec, t_s: np.ndarray, series: Mapping[str, np.ndarray]) -> None:
+    """Send scalar time series to an open rerun recording in batches (``send_columns``) on the
+    ``t`` timeline; non-finite samples are dropped (callers count them in their summaries)."""
+    import rerun as rr
+
+    t_s = np.asarray(t_s, dtype=float)
+    for entity, values in series.items():
+        values = np.asarray(values, dtype=float)
+        ok = np.isfinite(values)
+        if ok.any():
+            rec.send_columns(entity, indexes=[rr.TimeColumn("t", duration=t_s[ok])],
+                             columns=rr.Scalars.columns(scalars=values[ok]))

@@ -21,6 +21,7 @@ from .scenario import load_toml
 RUNNERS: dict[str, str] = {
     "tdpc": "hapbridge.bridge.sim_tdpc",       # chapter 3: n masters x m slaves, TDPC
     "mobile": "hapbridge.bridge.sim_mobile",   # chapters 5-6: cooperative mobile manipulators
+    "arc": "hapbridge.bridge.sim_arc",         # chapter 7: ARC of one master and N mobile-manipulator slaves
 }
 
 
@@ -28,7 +29,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("scenario", type=Path, help="scenario TOML file")
     p.add_argument("--out", type=Path, required=True, help="output folder (summary.json, figures, run.rrd)")
     p.add_argument("--duration", type=float, default=None, metavar="S", help="override run.duration_s")
-    p.add_argument("--controller", default=None, help="override the controller (tdpc: none|tdpc-switching|tdpc-conventional)")
+    p.add_argument("--controller", default=None,
+                   help="override the controller (tdpc: none|tdpc-switching|tdpc-conventional; "
+                        "arc: arc|force-feedback)")
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     p.add_argument("--no-rrd", action="store_true", help="skip the rerun recording")
 
@@ -43,6 +46,6 @@ def run(args: argparse.Namespace) -> int:
                  "figures": not args.no_figures, "rrd": not args.no_rrd}
     summary = module.run_scenario(data, source=args.scenario, out_dir=args.out, overrides=overrides)
     print(f"summary: {args.out / 'summary.json'}")
-    if summary.get("nonfinite_values"):
+    if summary.get("nonfinite_values") or summary.get("nonfinite_steps"):
         return 1
     return 0

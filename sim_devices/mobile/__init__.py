@@ -5,8 +5,8 @@ constrained multi-robot physics is :mod:`.sim`, environments on the object
 are :mod:`.environment`. API: ``docs/mobile_api.md``.
 """
 
-from .environment import FreeSpace, WallContact
+from .environment import FreeSpace, LinearContact, WallContact
 from .sim import MobileSim, ObjectSetup, RobotSensors, RobotSetup, StepOutput, TeamSensors
 
-__all__ = ["FreeSpace", "WallContact", "MobileSim", "ObjectSetup", "RobotSensors", "RobotSetup", "StepOutput",
+__all__ = ["FreeSpace", "LinearContact", "WallContact", "MobileSim", "ObjectSetup", "RobotSensors", "RobotSetup", "StepOutput",
            "TeamSensors"]

@@ -15,7 +15,7 @@ import numpy as np
 
 from ...drivers.errors import ConfigError
 
-__all__ = ["FreeSpace", "WallContact"]
+__all__ = ["FreeSpace", "LinearContact", "WallContact"]
 
 
 class FreeSpace:
@@ -79,3 +79,57 @@ class WallContact:
         """Energy stored in the spring, ``k d^2 / 2`` for ``d > 0`` (J)."""
         d = self.penetration_m(pose)
         return 0.5 * self.stiffness_npm * d * d if d > 0.0 else 0.0
+
+
+class LinearContact:
+    """Chapter 7's remote environment (7.4): a bilateral linear contact on two world
+    axes of the object's centre,
+
+        F_e = B_e x_dot + K_e (x - x_rest) + C_e     (per axis),
+
+    which the object feels as ``-F_e`` (7.3). ``B_e`` may be negative (section
+    7.3 has ``B_e2 = -30`` N s/m: an active environment that feeds energy in).
+
+    Parameters
+    ----------
+    axes : sequence of int, length 2
+        World axes (0 = x, 1 = y, 2 = z) of the contact.
+    rest_m : array_like, shape (3,)
+        Object position at which the contact exerts ``C_e`` only.
+    damping_ns_per_m, stiffness_n_per_m, offset_n : sequence of float, length 2
+        ``B_e``, ``K_e``, ``C_e``.
+    """
+
+    def __init__(self, axes, rest_m, damping_ns_per_m, stiffness_n_per_m, offset_n=(0.0, 0.0)) -> None:
+        axes = [int(a) for a in axes]
+        if len(axes) != 2 or len(set(axes)) != 2 or any(a not in (0, 1, 2) for a in axes):
+            raise ConfigError("environment.axes", axes, "must be two distinct world axes in 0..2")
+        for key, v in (("damping_ns_per_m", damping_ns_per_m), ("stiffness_n_per_m", stiffness_n_per_m),
+                       ("offset_n", offset_n)):
+            if len(v) != 2 or not all(isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
+                                      for x in v):
+                raise ConfigError(f"environment.{key}", list(v), "must be 2 finite numbers (one per task axis)")
+        rest = np.asarray(rest_m, dtype=float).reshape(-1)
+        if rest.shape != (3,) or not np.all(np.isfinite(rest)):
+            raise ConfigError("environment.rest_m", rest_m, "must be 3 finite numbers")
+        self.axes = axes
+        self.rest = [float(rest[a]) for a in axes]
+        self.b = [float(x) for x in damping_ns_per_m]
+        self.k = [float(x) for x in stiffness_n_per_m]
+        self.c = [float(x) for x in offset_n]
+
+    def contact_force(self, pose: np.ndarray, twist: np.ndarray) -> list[float]:
+        """``F_e`` on the two axes (N): what a force sensor between object and environment reads."""
+        return [self.b[i] * float(twist[a]) + self.k[i] * (float(pose[a]) - self.rest[i]) + self.c[i]
+                for i, a in enumerate(self.axes)]
+
+    def wrench(self, pose: np.ndarray, twist: np.ndarray) -> np.ndarray:
+        """``-F_e`` on the object, as a wrench ``[f_x, f_y, f_z, m_z]`` (4,)."""
+        out = np.zeros(4)
+        for a, f in zip(self.axes, self.contact_force(pose, twist)):
+            out[a] = -f
+        return out
+
+    def potential_energy_j(self, pose: np.ndarray) -> float:
+        """``K_e d^2 / 2`` summed over the axes (J), ``d`` from the rest point."""
+        return sum(0.5 * k * (float(pose[a]) - r) ** 2 for k, a, r in zip(self.k, self.axes, self.rest))
