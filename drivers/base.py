@@ -142,13 +142,17 @@ class Sample:
     gimbal_rad: np.ndarray | None = None
 
     def is_finite(self) -> bool:
-        """True when every numeric field is finite."""
-        arrays = [self.position_m, self.velocity_m_s]
-        if self.force_n is not None:
-            arrays.append(self.force_n)
-        if self.gimbal_rad is not None:
-            arrays.append(self.gimbal_rad)
-        return all(bool(np.isfinite(a).all()) for a in arrays)
+        """True when every numeric field is finite.
+
+        The fields hold a few numbers each: checking them as Python floats is
+        several times cheaper on the 1 kHz path than ``np.isfinite(a).all()``
+        per field, and never warns.
+        """
+        isfinite = math.isfinite
+        for a in (self.position_m, self.velocity_m_s, self.force_n, self.gimbal_rad):
+            if a is not None and not all(map(isfinite, a.ravel().tolist())):
+                return False
+        return True
 
 
 @dataclass(frozen=True, slots=True)
