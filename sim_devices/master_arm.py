@@ -2,7 +2,10 @@
 
 Physics: a two-link arm in a vertical plane (joint 1 at the base, gravity
 along ``-y``), its rigid-body dynamics from Pinocchio (an engine independent of
-the controller's closed-form model in :mod:`hapbridge.control.arc.master`)::
+the controller's closed-form regressor in :mod:`hapbridge.control.arc.master`;
+only the geometry -- forward kinematics and Jacobian, known to both -- is the
+shared :class:`~hapbridge.control.arc.master.PlanarArm`, tested against
+Pinocchio's frames)::
 
     M(q) q_dd + C(q, q_dot) q_dot + G(q) = J(q)^T (u + F_h(t)) - b q_dot + tau_stop(q, q_dot)
 
@@ -36,6 +39,7 @@ from typing import Any
 import numpy as np
 import pinocchio as pin
 
+from ..control.arc.master import PlanarArm
 from ..drivers.base import Clock, DeviceSpec, HapticDevice, Sample, Status, monotonic_ns
 from ..drivers.errors import ConfigError, DeviceDisconnectedError
 from .clock import catch_up
@@ -161,6 +165,7 @@ class MasterArmDevice(HapticDevice):
                                             base_dir=base_dir, key="device.operator")
         self.model, self._ee = build_arm_model(masses, inertias, coms, lengths, g)
         self.data = self.model.createData()
+        self.geometry = PlanarArm(lengths[0], lengths[1], coms[0], coms[1], g)
         self.h_s = 1.0 / (rate * substeps)
         self.clock: Clock = clock or monotonic_ns
         self.home_q = np.array(home)
@@ -199,10 +204,11 @@ class MasterArmDevice(HapticDevice):
 
     # --- physics ---------------------------------------------------------------------
 
-    def _kinematics(self, q: np.ndarray) -> tuple[list[float], list[list[float]]]:
-        """End-effector position (2 floats) and Jacobian (2 x 2 nested floats), one Pinocchio call."""
-        j = pin.computeFrameJacobian(self.model, self.data, q, self._ee, pin.LOCAL_WORLD_ALIGNED)
-        return self.data.oMf[self._ee].translation.tolist()[:2], j[:2].tolist()
+    def _kinematics(self, q) -> tuple[list[float], list[list[float]]]:
+        """End-effector position (2 floats) and Jacobian (2 x 2 nested floats) of the arm's geometry
+        (closed forms, tested equal to Pinocchio's frame placement and Jacobian)."""
+        j11, j12, j21, j22 = self.geometry.jacobian(q)
+        return list(self.geometry.forward(q)), [[j11, j12], [j21, j22]]
 
     def _operator_force(self, t_s: float) -> list[float]:
         """``F_h(t)`` (2 floats), evaluated once per instant (the read and the next sub-step share it)."""
@@ -244,8 +250,8 @@ class MasterArmDevice(HapticDevice):
             qd = [qd[0] + h * acc[0], qd[1] + h * acc[1]]
             q = [q[0] + h * qd[0], q[1] + h * qd[1]]
             t += h
-            self.q = np.array(q)
-            self._x, (j0, j1) = self._kinematics(self.q)
+            self._x, (j0, j1) = self._kinematics(q)
+        self.q = np.array(q)
         self.qd = np.array(qd)
         self._j = [j0, j1]
         self._t_ns = now

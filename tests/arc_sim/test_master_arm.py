@@ -134,13 +134,13 @@ def test_probe_has_no_period_where_the_thesis_input_has_one():
     """The section-7.3 input repeats every 2 s; the probe does not (its autocorrelation at 2 s is small)."""
     t = np.arange(0.0, 60.0, 0.01)
     thesis = ForceSignalOperator([0.5, 1.0], [math.pi, math.pi])
-    probe = ForceSignalOperator([0.0, 0.0], [math.pi, math.pi], probe_amplitude_n=0.1, probe_seed=7)
+    probe = ForceSignalOperator([0.0, 0.0], [math.pi, math.pi], probe_amplitude_n=0.2, probe_seed=7)
     lag = 200
     for op, check in ((thesis, lambda r: r > 0.999), (probe, lambda r: abs(r) < 0.5)):
         f = np.array([op.value(x) for x in t])
         for axis in range(2):
             assert check(np.corrcoef(f[:-lag, axis], f[lag:, axis])[0, 1])
-    assert np.abs(f).max() <= 0.1 + 1e-12                      # the probe's peak bound per axis
+    assert np.abs(f).max() <= 0.2 + 1e-12                      # the probe peak bound per axis
 
 
 @pytest.mark.parametrize("options, key", [
@@ -161,3 +161,16 @@ def test_bad_options_are_config_errors_naming_the_key(options, key):
 
 def test_registered_under_its_type_name():
     assert registry.device_class("master-arm") is MasterArmDevice
+
+
+def test_reported_kinematics_are_pinocchios_frame_of_the_simulated_arm():
+    """The double's closed-form geometry equals Pinocchio's end-effector frame of its own model."""
+    dev, clock = arm(operator={"kind": "none"})
+    for _ in range(300):
+        dev.read()
+        clock.advance(DT)
+    s = dev.read()
+    j = pin.computeFrameJacobian(dev.model, dev.data, dev.q, dev._ee, pin.LOCAL_WORLD_ALIGNED)[:2]
+    x = dev.data.oMf[dev._ee].translation[:2]
+    np.testing.assert_allclose(s.position_m, x - np.array(dev.home_x), atol=1e-14)
+    np.testing.assert_allclose(s.velocity_m_s, j @ dev.qd, atol=1e-12)
