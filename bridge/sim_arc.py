@@ -367,6 +367,10 @@ def _check_grasp_matches(sc: ArcScenario) -> None:
 def build_master_site(sc: ArcScenario, clock) -> tuple[Any, TargetImpedance, MasterARC]:
     """The master device (from the registry, on ``clock``), the target (7.40) and the master law (7.44)."""
     opts = dict(sc.master_device["options"])
+    op = opts.get("operator")
+    if isinstance(op, dict) and isinstance(op.get("file"), str) and sc.base_dir is not None \
+            and not Path(op["file"]).is_absolute():
+        opts["operator"] = {**op, "file": str(sc.base_dir / op["file"])}   # relative to the scenario's folder
     try:
         dev = registry.create(sc.master_device["type"], opts, clock=clock)
     except ConfigError as exc:
@@ -736,6 +740,19 @@ def cross_correlation_lag_s(x: np.ndarray, y: np.ndarray, dt_s: float, max_lag_s
 
 LAG_MIN_CORRELATION = 0.7
 """A cross-correlation lag is reported only when the normalised correlation at its peak reaches this."""
+LAG_MIN_APERIODIC_SHARE = 1e-3
+"""... and when at least this share of each signal's power is left after the periodic input is projected
+out (the shipped 0.2 N probe leaves ~4e-3; the thesis' input alone leaves 6e-7 to 1.3e-4: docs/arc.md)."""
+
+
+def aperiodic_share(x: np.ndarray, dt_s: float, omegas_rad_per_s) -> float:
+    """The share of the (de-meaned) power of ``x`` left after :func:`remove_periodic`."""
+    x = np.asarray(x, dtype=float)
+    total = float(np.sum((x - x.mean(axis=0)) ** 2))
+    if total == 0.0:
+        return 0.0
+    r = remove_periodic(x, dt_s, omegas_rad_per_s)
+    return float(np.sum(r * r)) / total
 
 
 def _lead_beyond_delay(f_hat: np.ndarray, f_e: np.ndarray, t: np.ndarray, t_f: np.ndarray, after: np.ndarray,
@@ -806,13 +823,17 @@ def summarize(sc: ArcScenario, res: RunResult) -> dict:
         if not enough:
             notes[name] = f"not measured: fewer than {2 * sc.lag_search_s:g} s of samples after run.transient_s"
             return None
-        lag, peak = cross_correlation_lag_s(x[after_f], y[after_f], dt, sc.lag_search_s, periodic)
-        if not math.isfinite(lag):
-            notes[name] = "not measured: no aperiodic part to correlate (add a probe to the operator)"
+        xa, ya = x[after_f], y[after_f]
+        share = min(aperiodic_share(xa, dt, periodic), aperiodic_share(ya, dt, periodic))
+        if not share >= LAG_MIN_APERIODIC_SHARE:
+            notes[name] = (f"not measured: only {share:.1e} of the signal power is not the periodic input "
+                           f"(< {LAG_MIN_APERIODIC_SHARE:g}); a lag that is a multiple of the input's period cannot "
+                           "be told from another -- add a probe to the operator")
             return None
-        if peak < LAG_MIN_CORRELATION:
+        lag, peak = cross_correlation_lag_s(xa, ya, dt, sc.lag_search_s, periodic)
+        if not (math.isfinite(lag) and peak >= LAG_MIN_CORRELATION):
             notes[name] = (f"not a single lag: the correlation peaks at {1e3 * lag:.1f} ms with only {peak:.2f} "
-                           f"(< {LAG_MIN_CORRELATION}); a time-varying delay warps one signal against the other")
+                           f"(< {LAG_MIN_CORRELATION}); e.g. a time-varying delay warps one signal against the other")
             return None
         return 1e3 * lag
 

@@ -145,10 +145,12 @@ class EnvironmentEstimator:
     covariance0_fixed : float
         ``Gamma_e(0)`` on the fixed ones (``lower == upper``, the ``C_e`` of
         section 7.3). 0 (default) makes them known: their constant regressor
-        column then drops out of ``Gamma phi`` and of the normalisation
-        ``1 + nu phi^T Gamma phi``; ``covariance0`` gives the literal
-        ``Gamma_e(0) = c I`` on all six, where that column dominates the
-        normalisation (docs/arc.md has the effect).
+        column drops out of ``Gamma phi`` and of the normalisation
+        ``1 + nu phi^T Gamma phi``, and each axis is a 2 x 2 block. A value > 0
+        (e.g. ``covariance0``: the literal ``Gamma_e(0) = c I`` on all six)
+        keeps them in 3 x 3 blocks held by an equality in the projection; in
+        section 7.3 both give estimates within 0.008 of each other
+        (docs/arc.md); the 3 x 3 form costs more per step.
     forgetting_per_s : float
         ``alpha`` (1/s), >= 0.
     covariance_bound : float

@@ -109,3 +109,12 @@ def test_cli_runs_a_short_arc_scenario_with_every_contract_key(tmp_path, capsys)
     assert s["controller"] == "arc" and s["failure"] is None and s["bounded"] is True
     assert s["duration_s"] == pytest.approx(0.3)
     assert s["lag_notes"]["force_prediction_lag_ms"].startswith("not measured")   # too short, and it says so
+
+
+def test_operator_trace_file_is_read_relative_to_the_scenario(tmp_path, capsys):
+    (tmp_path / "push.csv").write_text("t_s,f_0_n,f_1_n\n0.0,0.0,0.0\n1.0,0.5,1.0\n")
+    p = broken(tmp_path, set_in(["master", "options", "operator"], {"kind": "trace", "file": "push.csv"}))
+    code = main(["sim", str(p), "--out", str(tmp_path / "out"), "--duration", "0.2", "--no-figures", "--no-rrd"])
+    assert code == 0, capsys.readouterr().err
+    s = json.loads((tmp_path / "out" / "summary.json").read_text())
+    assert s["failure"] is None

@@ -198,3 +198,25 @@ def test_unrolled_blocks_equal_the_generic_code():
     for gf, gg in zip(fast.gamma, generic.gamma):
         np.testing.assert_allclose(gf, gg, rtol=1e-12)
     assert fast.forgetting_capped_steps == generic.forgetting_capped_steps
+
+
+def test_what_the_lock_up_costs_is_averaging_of_measurement_noise():
+    """The printed rule freezes Gamma_e at zeta_M: a constant-gain normalised gradient. Without noise it
+    converges fast; with 0.2 N of force-sensor noise its estimates jitter many times more than least
+    squares, whose covariance keeps shrinking (docs/arc.md)."""
+    spread = {}
+    for rule in ("corrected", "printed"):
+        rng = np.random.default_rng(3)
+        est = estimator(covariance_rule=rule)
+        tail = []
+        for k in range(15000):
+            x, v = excitation(k * DT)
+            f = environment_force(TRUE, x, v)
+            est.update(x, v, [f[0] + 0.2 * rng.normal(), f[1] + 0.2 * rng.normal()])
+            if k >= 10000:
+                tail.append(est.theta[:4])
+        tail = np.array(tail)
+        trend = np.polynomial.polynomial.polyfit(np.arange(len(tail)), tail, 1)      # least squares still converges:
+        fit = np.polynomial.polynomial.polyval(np.arange(len(tail)), trend).T       # compare the jitter about the trend
+        spread[rule] = np.std(tail - fit, axis=0)
+    assert np.all(spread["printed"] > 5.0 * spread["corrected"])            # 40x for B_e, 8-12x for K_e

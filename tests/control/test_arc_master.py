@@ -66,7 +66,8 @@ def test_cartesian_regressor_is_7_27(seed):
 
 def closed_loop(theta_hat, gain, *, seconds, sign="corrected", sigma=20.0, cap=100.0, offset_m=(0.004, -0.006)):
     """The master double under the ARC law (shipped sigma and cap) tracking a moving target that starts
-    off the arm. Returns V = 1/2 s^T M_c s (true M_c) per step and the parameter errors per step."""
+    off the arm. Returns V = 1/2 s^T M_c s (true M_c) per step, the parameter errors per step, the
+    largest M_c eigenvalue met and the number of commands the device clamped."""
     clock = FakeClock()
     dev = MasterArmDevice(clock=clock, operator={"kind": "sines", "amplitude_n": [0.5, 1.0],
                                                  "omega_rad_per_s": [math.pi, math.pi]})
@@ -74,7 +75,7 @@ def closed_loop(theta_hat, gain, *, seconds, sign="corrected", sigma=20.0, cap=1
                     [75, 37.5], sigma, cap, sign)
     dev.open()
     dev.activate()
-    v, err = [], []
+    v, err, mu, clamped = [], [], 0.0, 0
     for k in range(int(seconds / DT)):
         t = k * DT
         s = dev.read()
@@ -86,29 +87,53 @@ def closed_loop(theta_hat, gain, *, seconds, sign="corrected", sigma=20.0, cap=1
         m11, m12, m22 = ARM.cartesian_inertia(q, TRUE)
         sm = law.s
         v.append(0.5 * (m11 * sm[0] ** 2 + 2 * m12 * sm[0] * sm[1] + m22 * sm[1] ** 2))
+        mu = max(mu, 0.5 * (m11 + m22) + math.sqrt(0.25 * (m11 - m22) ** 2 + m12 ** 2))
         err.append(np.subtract(law.theta, TRUE))
-        dev.command_force(u)
+        clamped += dev.command_force(u).clamped
         clock.advance(DT)
     dev.close()
-    return np.array(v), np.array(err)
+    return np.array(v), np.array(err), mu, clamped
 
 
 def test_lyapunov_function_does_not_grow_with_exact_parameters():
     """(7.48) with theta_tilde = 0: V_dot = -s^T (K_p + k) s <= 0. On the double at 1 kHz, V never
     grows by more than the O(dt) effect of the held command (relative 2e-3 in a step, a few steps)
-    until it reaches the discretisation floor, and ends 1e-4 of where it started.
-
-    (With theta_hat wrong the theorem needs (7.46a), i.e. the uncapped h^2 / (4 sigma); at 1 kHz that
-    gain reaches ~2.5e5 N s/m in this transient, k dt / M_c ~ 12, a discrete instability: the
-    closed-loop version of the robust bound cannot be run -- docs/arc.md. (7.46) itself is tested
-    pointwise in test_arc_projection.py.)"""
-    v, _ = closed_loop(TRUE, [0.0] * 4, seconds=1.0)
+    until it reaches the discretisation floor, and ends 1e-4 of where it started."""
+    v, _, _, _ = closed_loop(TRUE, [0.0] * 4, seconds=1.0)
     assert v[0] > 1.0
     above = v[:-1] > 1e-4 * v[0]
     growth = np.diff(v)[above]
     assert np.all(growth <= 2e-3 * v[:-1][above])
     assert growth[growth > 0].sum() <= 1e-2 * v[0]
     assert v[-1] < 1e-4 * v[0]
+
+
+def test_lyapunov_function_falls_beyond_the_robust_bound_with_wrong_fixed_parameters():
+    """(7.48)-(7.50): theta_hat wrong and not adapted, so V_dot <= -lambda_m V + sigma_m with
+    lambda_m = 2 sigma_min(K_p) / mu_m2: V falls whenever V > sigma_m / lambda_m and ends below it.
+    (The cap voids (7.46a) in the capped steps; the decrease holds here anyway, but for the O(dt)
+    start-up steps.)"""
+    sigma = 20.0
+    v, _, mu, _ = closed_loop([0.5, 0.5, 0.1, 0.1], [0.0] * 4, seconds=1.0, sigma=sigma)
+    bound = sigma / (2 * 37.5 / mu)
+    assert v[0] > bound
+    beyond = v[:-1] > bound
+    growth = np.diff(v)[beyond]
+    assert np.count_nonzero(growth > 0) <= 5 and np.all(growth <= 2e-3 * v[:-1][beyond])
+    assert v[-200:].max() < bound
+
+
+def test_uncapped_robust_gain_loses_the_decrease_to_the_discrete_loop():
+    """Without the cap, h^2 / (4 sigma) follows |phi_m|^2 up to ~1e6 N s/m in this transient
+    (k dt / M_c ~ 90): the law is discretely unstable, the device's 40 N limit clamps a large part of
+    the commands and V grows in many steps -- the pitfall the cap avoids (docs/arc.md)."""
+    v, _, _, clamped = closed_loop(TRUE, [0.0] * 4, seconds=1.0, cap=1e12)
+    above = v[:-1] > 1e-4 * v[0]
+    growth = np.diff(v)[above]
+    assert clamped > 200
+    assert np.count_nonzero(growth > 0) > 50 and (growth / v[:-1][above]).max() > 0.5   # up to +100 % in a step
+    _, _, _, clamped_capped = closed_loop(TRUE, [0.0] * 4, seconds=1.0)
+    assert clamped_capped < 0.2 * clamped
 
 
 def test_printed_sign_of_7_44_drives_the_estimate_the_wrong_way():
@@ -119,8 +144,8 @@ def test_printed_sign_of_7_44_drives_the_estimate_the_wrong_way():
     start = np.array([0.8, 0.8, 0.25, 0.15])
     vt = lambda e: 0.5 * np.sum(e * e / gain, axis=-1)
     v0 = vt(start - TRUE)
-    v_c, err_c = closed_loop(start, gain, seconds=1.5, offset_m=(0.0, -0.01))
-    v_p, err_p = closed_loop(start, gain, seconds=1.5, sign="printed", offset_m=(0.0, -0.01))
+    v_c, err_c, _, _ = closed_loop(start, gain, seconds=1.5, offset_m=(0.0, -0.01))
+    v_p, err_p, _, _ = closed_loop(start, gain, seconds=1.5, sign="printed", offset_m=(0.0, -0.01))
     assert vt(err_c[-1]) < 0.2 * v0 and (v_c + vt(err_c))[-1] < 0.2 * (v_c[0] + v0)
     assert vt(err_p[-1]) > 10.0 * v0
     on_box = np.isclose(err_p[-1] + TRUE, [0.1, 0.1, 0.01, 0.01]) | np.isclose(err_p[-1] + TRUE, [5.0, 5.0, 1.0, 1.0])
