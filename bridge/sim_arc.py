@@ -853,7 +853,7 @@ def summarize(sc: ArcScenario, res: RunResult) -> dict:
     summary = {
         "scenario": sc.title,
         "controller": sc.mode,
-        "duration_s": sim_time,
+        "duration_s": round(sim_time, 9),
         "dt_s": dt,
         "n_robots": n,
         "delay_s": float(np.mean(tf)) if tf.size else None,

@@ -2,7 +2,6 @@
 undelayed force prediction, the lead over the slave's force, the baseline's round trip and failure,
 parameter convergence, bounded signals -- and the outputs a run writes."""
 
-import math
 from pathlib import Path
 
 import numpy as np
