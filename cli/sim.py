@@ -18,7 +18,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("scenario", type=Path, help="scenario TOML file")
     p.add_argument("--out", type=Path, required=True, help="output folder (summary.json, figures, run.rrd)")
     p.add_argument("--duration", type=float, default=None, metavar="S", help="override run.duration_s")
-    p.add_argument("--controller", default=None, help="override the controller (tdpc: none|tdpc-switching|tdpc-conventional)")
+    p.add_argument("--controller", default=None,
+                   help="override the controller (tdpc: none|tdpc-switching|tdpc-conventional; "
+                        "arc: arc|force-feedback)")
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     p.add_argument("--no-rrd", action="store_true", help="skip the rerun recording")
 
@@ -28,6 +30,6 @@ def run(args: argparse.Namespace) -> int:
                  "figures": not args.no_figures, "rrd": not args.no_rrd}
     summary = run_file(args.scenario, args.out, overrides)
     print(f"summary: {args.out / 'summary.json'}")
-    if summary.get("nonfinite_values"):
+    if summary.get("nonfinite_values") or summary.get("nonfinite_steps"):
         return 1
     return 0

@@ -18,6 +18,7 @@ from hapbridge.validate import load_toml
 RUNNERS: dict[str, str] = {
     "tdpc": "hapbridge.offline.tdpc",       # chapter 3: n masters x m slaves, TDPC
     "mobile": "hapbridge.offline.mobile",   # chapters 5-6: cooperative mobile manipulators
+    "arc": "hapbridge.offline.arc",         # chapter 7: ARC of one master and N mobile-manipulator slaves
 }
 
 

@@ -5,8 +5,8 @@ constrained multi-robot physics is :mod:`.sim`, environments on the object
 are :mod:`.environment`. API: ``docs/mobile_api.md``.
 """
 
-from hapbridge.sim_devices.mobile.environment import FreeSpace, WallContact
+from hapbridge.sim_devices.mobile.environment import FreeSpace, LinearContact, WallContact
 from hapbridge.sim_devices.mobile.sim import MobileSim, ObjectSetup, RobotSensors, RobotSetup, StepOutput, TeamSensors
 
-__all__ = ["FreeSpace", "WallContact", "MobileSim", "ObjectSetup", "RobotSensors", "RobotSetup", "StepOutput",
+__all__ = ["FreeSpace", "LinearContact", "WallContact", "MobileSim", "ObjectSetup", "RobotSensors", "RobotSetup", "StepOutput",
            "TeamSensors"]
