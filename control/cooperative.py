@@ -44,7 +44,7 @@ import numpy as np
 
 from hapbridge.errors import ConfigError
 from hapbridge.control.adaptive import projected_gradient_step
-from hapbridge.control.filters import filtered_rate
+from hapbridge.control.filters import filtered_rate, low_pass_coefficient_tau
 
 
 # --- decoupling --------------------------------------------------------------
@@ -238,10 +238,12 @@ class CooperativeGains:
     sync_gain : float
         Scale of ``tau_sm`` (N s/m); the thesis adds (6.23) with unit weight.
     ref_filter_s : float
-        Time constant (s) of the filter on the differentiated reference.
+        Time constant (s) of the filter on the differentiated reference
+        (:func:`~hapbridge.control.filters.filtered_rate`).
     force_filter_s : float
         Time constant (s) of the first-order filter on the measured force
-        before it enters (6.55) (0 = raw). With a rigid grasp the force
+        before it enters (6.55) (0 = raw;
+        :func:`~hapbridge.control.filters.low_pass_coefficient_tau`). With a rigid grasp the force
         answers the torque within one step; unfiltered, the loop
         ``torque -> force -> v_r -> torque`` is an algebraic loop.
     """
@@ -318,7 +320,7 @@ class CooperativeController:
         if self.h_f is None or g.force_filter_s <= 0:
             self.h_f = h.copy()
         else:
-            self.h_f = self.h_f + (dt_s / (g.force_filter_s + dt_s)) * (h - self.h_f)
+            self.h_f = self.h_f + low_pass_coefficient_tau(g.force_filter_s, dt_s) * (h - self.h_f)
         self.v_r = force_feedback_reference(x_ma_d_dot, x_ma, x_ma_d, self.h_f, h_d, g.k_a, g.k_b)
         self.e_x = j @ eta - self.v_r
         return self.e_x
@@ -430,7 +432,7 @@ class CooperativeTeam:
         if self.h_f is None or g.force_filter_s <= 0:
             self.h_f = h.copy()
         else:
-            self.h_f = self.h_f + (dt_s / (g.force_filter_s + dt_s)) * (h - self.h_f)
+            self.h_f = self.h_f + low_pass_coefficient_tau(g.force_filter_s, dt_s) * (h - self.h_f)
         self.v_r = x_ma_d_dot - g.k_a * (x_ma - x_ma_d) - g.k_b * (self.h_f - h_d)          # (6.55)
         self.e_x = np.matmul(j, eta[:, :, None])[:, :, 0] - self.v_r
         return self.e_x

@@ -2,7 +2,7 @@
 
 The thesis' experiments (section 3.3.2) obtain velocities by differentiating
 positions and passing them through a single-pole filter (printed as
-``1/(s+3)``; as tdpc.md says, the cutoff is treated as a setting and the filter
+``1/(s+3)``; as docs/tdpc.md says, the cutoff is treated as a setting and the filter
 is normalised to unit DC gain, ``w_c / (s + w_c)``).
 """
 
@@ -15,37 +15,60 @@ import numpy as np
 from hapbridge.errors import ConfigError
 
 
-def low_pass_coefficient(cutoff_rad_per_s: float, dt: float) -> float:
-    """Exact (zero-order-hold) discretisation of ``w_c / (s + w_c)``.
+def low_pass_coefficient(cutoff_rad_per_s: float, dt_s: float) -> float:
+    """Gain of the first-order low-pass ``w_c / (s + w_c)`` discretised exactly
+    for an input held over each step (zero-order hold).
+
+    The filter is ``y[k+1] = y[k] + a (u[k] - y[k])`` with ``a = 1 - exp(-w_c dt)``:
+    its step response at the samples is the continuous ``1 - exp(-w_c t_k)``
+    for any step, where the forward-Euler gain ``w_c dt / (1 + w_c dt)`` is only
+    its first-order approximation. This is the one low-pass coefficient of the
+    package: the control filters, the reference-rate filters of chapters 5/6,
+    the Falcon velocity estimate and the force-sensor channels all use it.
 
     Parameters
     ----------
     cutoff_rad_per_s : float
-        ``w_c`` (rad/s), > 0.
-    dt : float
-        Sample period (s), > 0.
+        ``w_c`` (rad/s), >= 0 (a cutoff in Hz is ``2 pi f_c``).
+    dt_s : float
+        Step (s), >= 0.
 
     Returns
     -------
     float
-        ``a = 1 - exp(-w_c dt)`` for ``y[k+1] = y[k] + a (u[k] - y[k])``.
+        ``a`` in ``[0, 1)``; 0 for a zero cutoff or a zero step (the output holds).
     """
-    return 1.0 - math.exp(-cutoff_rad_per_s * dt)
+    return 1.0 - math.exp(-cutoff_rad_per_s * dt_s)
+
+
+def low_pass_coefficient_tau(tau_s: float, dt_s: float) -> float:
+    """:func:`low_pass_coefficient` for a time constant: ``w_c = 1 / tau_s``.
+
+    Parameters
+    ----------
+    tau_s : float
+        Time constant (s), > 0.
+    dt_s : float
+        Step (s), >= 0.
+    """
+    return low_pass_coefficient(1.0 / tau_s, dt_s)
 
 
 def filtered_rate(x: np.ndarray, x_prev: np.ndarray | None, rate_prev: np.ndarray | None,
                   dt_s: float, tau_s: float) -> np.ndarray:
     """Rate of a reference signal: backward difference through a first-order
-    low-pass of time constant ``tau_s`` (forward-Euler form)::
+    low-pass of time constant ``tau_s``::
 
-        r[k] = r[k-1] + a ((x[k] - x[k-1]) / dt - r[k-1]),   a = dt / (tau + dt)
+        r[k] = r[k-1] + a ((x[k] - x[k-1]) / dt - r[k-1]),   a = 1 - exp(-dt / tau)
+
+    (:func:`low_pass_coefficient_tau`).
 
     Parameters
     ----------
     x, x_prev : ndarray, same shape
         This and the previous sample; ``x_prev = None`` on the first call gives zeros.
     rate_prev : ndarray or None
-        ``r[k-1]``.
+        ``r[k-1]``; ``None`` (the second call) gives the unfiltered difference.
     dt_s, tau_s : float
         Sample period (s, > 0) and filter time constant (s); ``tau_s <= 0``
         returns the unfiltered difference.
@@ -55,7 +78,7 @@ def filtered_rate(x: np.ndarray, x_prev: np.ndarray | None, rate_prev: np.ndarra
     raw = (x - x_prev) / dt_s
     if tau_s <= 0 or rate_prev is None:
         return raw
-    return rate_prev + (dt_s / (tau_s + dt_s)) * (raw - rate_prev)
+    return rate_prev + low_pass_coefficient_tau(tau_s, dt_s) * (raw - rate_prev)
 
 
 class DifferentiatingLowPass:

@@ -26,9 +26,11 @@ Lifecycle (see :mod:`hapbridge.drivers.base`):
 
 Velocity is estimated from the timestamped positions: the finite difference
 ``(p_k - p_{k-1}) / (t_k - t_{k-1})`` through a first-order low-pass,
-``v_k = v_{k-1} + alpha (dp/dt - v_{k-1})``, ``alpha = dt / (dt + 1/(2 pi f_c))``
-with cutoff ``velocity_cutoff_hz`` (default 50 Hz: encoder quantisation of
-~0.036 deg per count makes raw differences noisy at 1 kHz).
+``v_k = v_{k-1} + alpha (dp/dt - v_{k-1})``, ``alpha = 1 - exp(-2 pi f_c dt)``
+(:func:`hapbridge.control.filters.low_pass_coefficient`, exact for the step
+``dt`` measured between the two packets), with cutoff ``velocity_cutoff_hz``
+(default 50 Hz: encoder quantisation of ~0.036 deg per count makes raw
+differences noisy at 1 kHz).
 
 Force: ``command_force(f)`` stores ``f`` (device frame, N); each cycle the
 I/O thread turns it into motor commands at the newest position
@@ -47,6 +49,7 @@ from typing import Any
 
 import numpy as np
 
+from hapbridge.control.filters import low_pass_coefficient
 from hapbridge.drivers.base import DeviceSpec, HapticDevice, Sample, Status
 from hapbridge.errors import (
     ConfigError,
@@ -71,14 +74,6 @@ FALCON_SPEC = DeviceSpec(
 
 PACING_SPIN_S = 0.0001
 """Default polling window before each packet deadline (s); see :mod:`.timing`."""
-
-
-def lowpass_alpha(dt_s: float, cutoff_hz: float) -> float:
-    """Gain of the first-order low-pass ``y += alpha (x - y)`` for step ``dt_s`` and cutoff ``cutoff_hz``."""
-    if dt_s <= 0.0:
-        return 0.0
-    tau = 1.0 / (2.0 * math.pi * cutoff_hz)
-    return dt_s / (dt_s + tau)
 
 
 def _positive(key: str, value: Any, *, integer: bool = False, allow_zero: bool = False) -> None:
@@ -510,7 +505,8 @@ class FalconDevice(HapticDevice):
                 dt = (t_ns - self._t_ns) * 1e-9
                 if dt > 0:
                     v_raw = (p_dev - self._p_dev) / dt
-                    self._v_dev = self._v_dev + lowpass_alpha(dt, cutoff_hz) * (v_raw - self._v_dev)
+                    a = low_pass_coefficient(2.0 * math.pi * cutoff_hz, dt)
+                    self._v_dev = self._v_dev + a * (v_raw - self._v_dev)
             self._fk_failed = False
             self._pos_valid = True
             self._p_kin = fk.position_m
@@ -525,4 +521,4 @@ class FalconDevice(HapticDevice):
             self._io_error = exc
 
 
-__all__ = ["FALCON_SPEC", "FalconDevice", "lowpass_alpha"]
+__all__ = ["FALCON_SPEC", "FalconDevice"]

@@ -18,7 +18,8 @@ channel force, discretised exactly for a step held over ``dt``::
     y_k = y_{k-1} + alpha (x_k - y_{k-1}),   alpha = 1 - exp(-2 pi f_c dt)
 
 so its step response at the samples is ``1 - exp(-2 pi f_c t_k)``, the
-continuous one. (The thesis filters in analogue before its Q8 card, section
+continuous one (``alpha`` is :func:`hapbridge.control.filters.low_pass_coefficient`
+at ``w_c = 2 pi f_c``). (The thesis filters in analogue before its Q8 card, section
 3.3.2; this is the digital stand-in.) Channel forces land on Cartesian axes
 (``axis``), giving ``force_n`` of shape (3,): ``force_n = A f`` with
 ``A[axis_c, c] = 1``.
@@ -47,6 +48,7 @@ from typing import Any
 
 import numpy as np
 
+from hapbridge.control.filters import low_pass_coefficient
 from hapbridge.errors import ConfigError
 
 FORMAT_VERSION = 1
@@ -143,18 +145,6 @@ def two_point(counts_1: float, force_1_n: float, counts_2: float, force_2_n: flo
     slope = (force_2_n - force_1_n) / (counts_2 - counts_1)
     offset = counts_1 - force_1_n / slope
     return float(offset), float(abs(slope)), 1 if slope > 0 else -1
-
-
-def lowpass_alpha(cutoff_hz: float, dt_s: float) -> float:
-    """Gain ``alpha = 1 - exp(-2 pi f_c dt)`` of the exact first-order step.
-
-    A cutoff of 0 means no filtering (alpha = 1).
-    """
-    if cutoff_hz <= 0.0:
-        return 1.0
-    if dt_s <= 0.0:
-        return 0.0
-    return -math.expm1(-2.0 * math.pi * cutoff_hz * dt_s)
 
 
 @dataclass(frozen=True, slots=True)
@@ -365,6 +355,7 @@ class ChannelLowPass:
 
     def __init__(self, cutoff_hz: float, n_channels: int) -> None:
         self.cutoff_hz = float(cutoff_hz)
+        self._cutoff_rad_per_s = 2.0 * math.pi * self.cutoff_hz
         self.y = np.zeros(n_channels)
         self._primed = np.zeros(n_channels, dtype=bool)
 
@@ -378,7 +369,7 @@ class ChannelLowPass:
             self.y[channel] = x
             self._primed[channel] = True
         else:
-            self.y[channel] += lowpass_alpha(self.cutoff_hz, dt_s) * (x - self.y[channel])
+            self.y[channel] += low_pass_coefficient(self._cutoff_rad_per_s, dt_s) * (x - self.y[channel])
         return float(self.y[channel])
 
 
@@ -399,7 +390,6 @@ __all__ = [
     "SHEET_KEYS",
     "default_calibration",
     "load_calibration",
-    "lowpass_alpha",
     "save_calibration",
     "sheet_scale_n_per_count",
     "tare_offsets",

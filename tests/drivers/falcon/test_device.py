@@ -24,7 +24,8 @@ from hapbridge.errors import (
     DeviceTimeoutError,
 )
 from hapbridge.drivers.falcon import protocol as P
-from hapbridge.drivers.falcon.device import FalconDevice, lowpass_alpha
+from hapbridge.drivers.falcon import kinematics as K
+from hapbridge.drivers.falcon.device import FalconDevice
 from hapbridge.sim_devices.falcon import FakeFtdiBackend, FalconWire, PtyFalcon
 
 FAST = {"probe_cycles": 3, "homing_timeout_s": 10.0, "disconnect_timeout_s": 1.0}
@@ -247,10 +248,30 @@ def test_velocity_estimate_follows_motion(rigs, firmware_file):
     assert _wait(lambda: r.dev.read().velocity_m_s[0] > 0.02, 1.0)
 
 
-def test_lowpass_gain_closed_form():
-    assert lowpass_alpha(0.001, 50.0) == pytest.approx(0.001 / (0.001 + 1 / (2 * np.pi * 50)))
-    assert lowpass_alpha(0.0, 50.0) == 0.0
-    assert 0.0 < lowpass_alpha(1e-3, 1.0) < lowpass_alpha(1e-3, 100.0) < 1.0
+def test_velocity_filter_is_the_exact_first_order_step():
+    """The I/O thread's velocity estimate, fed packets by hand at irregular steps:
+    each update uses the exact gain ``1 - exp(-2 pi f_c dt)`` for the measured
+    ``dt`` (control.filters.low_pass_coefficient), not a forward-Euler gain
+    (at 50 Hz and 1 ms: 0.270 against 0.239)."""
+    cutoff_hz = 50.0
+    dev = FalconDevice(velocity_cutoff_hz=cutoff_hz)
+
+    def feed(position_m, t_ns):
+        enc = K.angles_to_encoders(K.inverse_kinematics(np.asarray(position_m) + K.WORKSPACE_ORIGIN_M))
+        dev._update(P.DevicePacket(tuple(int(e) for e in enc), homing_status=P.HOMED_ALL), t_ns,
+                    np.zeros(3, dtype=np.int64), cutoff_hz)
+        return dev._p_dev.copy()
+
+    t_ns, v = 0, np.zeros(3)
+    p = feed([0.0, 0.0, 0.0], t_ns)
+    for k, h_ns in enumerate([1_000_000, 700_000, 1_300_000, 1_000_000, 2_500_000, 400_000], start=1):
+        t_ns += h_ns
+        p_next = feed([0.002 * k, -0.001 * k, 0.0], t_ns)   # encoder-quantised positions
+        dt = h_ns * 1e-9
+        v = v + (1.0 - np.exp(-2 * np.pi * cutoff_hz * dt)) * ((p_next - p) / dt - v)
+        p = p_next
+        np.testing.assert_allclose(dev._v_dev, v, rtol=1e-12, atol=1e-12)
+    assert dev._v_dev[0] > 0.5 and dev._v_dev[1] < -0.25   # 2 and -1 m/s through the filter
 
 
 def test_buttons_reach_the_samples(kind, rigs, firmware_file):
