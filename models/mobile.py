@@ -40,6 +40,7 @@ __all__ = [
     "TeamModel",
     "add_mobile_manipulator",
     "build_model",
+    "ee_kinematics",
     "nonholonomic_basis",
     "nonholonomic_basis_dot",
 ]
@@ -283,6 +284,78 @@ def nonholonomic_basis_dot(theta_b: float, omega: float) -> np.ndarray:
     return out
 
 
+def ee_kinematics(geometry: list[tuple[float, float]], q: list[float], eta: list[float] | None = None) -> tuple:
+    """End-effector kinematics (A.3) of several robots in closed form, on Python floats.
+
+    The one copy of these formulas: the simulator's step and the controllers'
+    :meth:`TeamModel.kinematics` both call it (tests compare it with
+    Pinocchio's frame placement, Jacobian and classical acceleration). For robot
+    ``i`` with links ``(l1, l2)``, ``q_i = [x, y, theta_b, theta_1, theta_2]``,
+    ``psi = theta_b + theta_1``, ``c2, s2 = cos, sin theta_2``::
+
+        p_EE  = [x + l2 c2 cos psi,  y + l2 c2 sin psi,  l1 + l2 s2]
+        J_eta = d p_EE/dq H = [[cos theta_b, -l2 c2 sin psi, -l2 c2 sin psi, -l2 s2 cos psi],
+                               [sin theta_b,  l2 c2 cos psi,  l2 c2 cos psi, -l2 s2 sin psi],
+                               [0,            0,              0,              l2 c2         ]]
+
+    (columns ``v, omega, theta_1_dot, theta_2_dot``), and with ``eta_i = [v,
+    omega, theta_1_dot, theta_2_dot]`` the velocity ``J_eta eta`` and the
+    classical acceleration for ``eta_dot = 0``, ``J_eta_dot eta``.
+
+    Lists of floats in and out: for a few robots scalar math beats dozens of
+    tiny numpy calls, and the callers scatter the results into their own work
+    arrays.
+
+    Parameters
+    ----------
+    geometry : list of (l1, l2)
+        Link lengths (m) of each robot, ``link1_length_m`` and ``link2_length_m``.
+    q : list of float
+        ``[q_0, q_1, ...]`` flattened, at least ``5 N`` entries (more are ignored).
+    eta : list of float, optional
+        ``[eta_0, eta_1, ...]`` flattened, at least ``4 N`` entries.
+
+    Returns
+    -------
+    ee_pos : list, 3 N
+        ``p_EE`` of each robot (m).
+    j_eta : list, 9 N
+        The non-zero entries of each ``J_eta``, row by row:
+        ``J00, J01, J02, J03, J10, J11, J12, J13, J23``.
+    base_cs : list, 2 N
+        ``cos theta_b, sin theta_b`` of each robot, the entries of ``H`` (4.22).
+    ee_vel, ee_acc : list, 3 N each
+        ``J_eta eta`` (m/s) and ``J_eta_dot eta`` (m/s^2); empty without ``eta``.
+    base_acc : list, 2 N
+        ``H_dot eta`` on the base rows, ``[-sin theta_b, cos theta_b] v omega``
+        (m/s^2); empty without ``eta``.
+    """
+    cos, sin = math.cos, math.sin
+    ee_pos, j_eta, base_cs, ee_vel, ee_acc, base_acc = [], [], [], [], [], []
+    for i, (l1, l2) in enumerate(geometry):
+        iq = NQ * i
+        x, y, th, th1, th2 = q[iq:iq + NQ]
+        cb, sb = cos(th), sin(th)
+        psi = th + th1
+        cp, sp = cos(psi), sin(psi)
+        l2c2, l2s2 = l2 * cos(th2), l2 * sin(th2)
+        j01, j11, j03, j13 = -l2c2 * sp, l2c2 * cp, -l2s2 * cp, -l2s2 * sp
+        ee_pos += (x + l2c2 * cp, y + l2c2 * sp, l1 + l2s2)
+        j_eta += (cb, j01, j01, j03, sb, j11, j11, j13, l2c2)
+        base_cs += (cb, sb)
+        if eta is not None:
+            iv = NETA * i
+            v, w, th1d, th2d = eta[iv:iv + NETA]
+            vw = v * w
+            psid = w + th1d
+            ee_vel += (cb * v + j01 * psid + j03 * th2d, sb * v + j11 * psid + j13 * th2d, l2c2 * th2d)
+            sq, cross = th2d * th2d + psid * psid, 2.0 * th2d * psid
+            ee_acc += (-sb * vw - l2c2 * cp * sq + l2s2 * sp * cross,
+                       cb * vw - l2c2 * sp * sq - l2s2 * cp * cross, -l2s2 * th2d * th2d)
+            base_acc += (-sb * vw, cb * vw)
+    return ee_pos, j_eta, base_cs, ee_vel, ee_acc, base_acc
+
+
 def _vec(x: object, n: int, name: str) -> np.ndarray:
     a = np.asarray(x, dtype=float).reshape(-1)
     if a.shape != (n,):
@@ -493,8 +566,8 @@ class TeamModel:
     only (``q``, ``eta``; nothing of the simulator): the end-effector position
     (A.3), its Jacobian in ``eta`` (``J_q H``, (4.24)), the platform Jacobian
     and the reduced regressor (4.30) of every robot. The kinematics are the
-    closed forms of (A.3) (tested equal to :class:`MobileManipulatorModel`'s
-    Pinocchio values); the regressors come from ONE Pinocchio call on a model
+    closed forms of (A.3) (:func:`ee_kinematics`, tested equal to
+    :class:`MobileManipulatorModel`'s Pinocchio values); the regressors come from ONE Pinocchio call on a model
     holding the N robots as independent branches (its joint-torque regressor
     is block diagonal: robot ``i``'s rows depend only on robot ``i``'s bodies).
     Batching is a computational device: each robot's numbers are exactly its
@@ -521,8 +594,15 @@ class TeamModel:
         model.gravity = pin.Motion(np.array([0.0, 0.0, -params.gravity_mps2]), np.zeros(3))
         self.pin_model = model
         self.pin_data = model.createData()
-        self._l1 = float(params.link1_length_m)
-        self._l2 = float(params.link2_length_m)
+        self._geometry = [(float(params.link1_length_m), float(params.link2_length_m))] * n
+        # kinematics() returns views of one buffer [p_EE (3N) | J (12N) | J_p (8N)]; these are
+        # the places of ee_kinematics' outputs in it (all of p_EE, J's 9 non-zero entries per
+        # robot, and the cos, sin entries of J_p), so one scatter fills it
+        j_nonzero = np.arange(n)[:, None] * 3 * NETA + np.array([0, 1, 2, 3, 4, 5, 6, 7, 11])
+        jp_nonzero = np.arange(n)[:, None] * 2 * NETA + np.array([0, NETA])
+        self._kin_scatter = np.concatenate([np.arange(3 * n), 3 * n + j_nonzero.reshape(-1),
+                                            15 * n + jp_nonzero.reshape(-1)])
+        self._kin_zeros = np.zeros(23 * n)
         self.n_params = 3 * N_BODY_PARAMS
         self._agents = np.arange(n)
         # flat indices into the team regressor (5N, 5N*10) of robot i's block
@@ -537,12 +617,8 @@ class TeamModel:
         self._ht_flat = np.array([[NETA * NQ * i, NETA * NQ * i + 1] for i in range(n)]).reshape(-1)
 
     def kinematics(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """End-effector positions and Jacobians of every robot (closed forms of (A.3)).
-
-        ``p_EE = [x + l2 c2 cos psi, y + l2 c2 sin psi, l1 + l2 s2]`` with
-        ``psi = theta_b + theta_1``; ``J = d p_EE/dq H`` (columns v, omega,
-        theta_1_dot, theta_2_dot); ``J_p = H[:2]``. Evaluated on Python floats
-        (for a few robots this beats dozens of tiny numpy calls).
+        """End-effector positions and Jacobians of every robot (closed forms of (A.3),
+        :func:`ee_kinematics`); ``J_p = H[:2]``.
 
         Parameters
         ----------
@@ -555,21 +631,14 @@ class TeamModel:
             ``p_EE_dot = J eta``.
         jp : ndarray (N, 2, 4)
             ``[x_dot, y_dot] = J_p eta``.
+
+        The three are views of one new buffer per call.
         """
-        l1, l2 = self._l1, self._l2
-        cos, sin = math.cos, math.sin
-        ee, j, jp = [], [], []
-        for x, y, th, th1, th2 in q.tolist():
-            cb, sb = cos(th), sin(th)
-            cp, sp = cos(th + th1), sin(th + th1)
-            l2c2, l2s2 = l2 * cos(th2), l2 * sin(th2)
-            ee += (x + l2c2 * cp, y + l2c2 * sp, l1 + l2s2)
-            j += (cb, -l2c2 * sp, -l2c2 * sp, -l2s2 * cp,
-                  sb, l2c2 * cp, l2c2 * cp, -l2s2 * sp,
-                  0.0, 0.0, 0.0, l2c2)
-            jp += (cb, 0.0, 0.0, 0.0, sb, 0.0, 0.0, 0.0)
+        ee, j_eta, base_cs, _, _, _ = ee_kinematics(self._geometry, q.ravel().tolist())
         n = self.n_robots
-        return np.array(ee).reshape(n, 3), np.array(j).reshape(n, 3, NETA), np.array(jp).reshape(n, 2, NETA)
+        buf = self._kin_zeros.copy()
+        buf[self._kin_scatter] = ee + j_eta + base_cs
+        return buf[:3 * n].reshape(n, 3), buf[3 * n:15 * n].reshape(n, 3, NETA), buf[15 * n:].reshape(n, 2, NETA)
 
     def regressor(self, q: np.ndarray, eta: np.ndarray, eta_dot: np.ndarray) -> np.ndarray:
         """Reduced regressors ``Y_bar_i`` (N, 4, 30) of (4.30), one Pinocchio call.

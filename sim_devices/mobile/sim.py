@@ -2,8 +2,8 @@
 optionally holding one object rigidly at their end-effectors.
 
 This is the slave-site physics of thesis chapters 5-7, kept separate from the
-controllers' model (:mod:`hapbridge.models.mobile` only supplies the
-geometry). All robots and the object live in ONE Pinocchio model so each step
+controllers' model (:mod:`hapbridge.models.mobile` supplies the geometry and
+the closed-form end-effector kinematics (A.3), nothing of the dynamics). All robots and the object live in ONE Pinocchio model so each step
 costs a handful of C++ calls:
 
 - robot i: ``q_i = [x, y, theta_b, theta_1, theta_2]``, reduced velocity
@@ -51,7 +51,14 @@ import numpy as np
 import pinocchio as pin
 
 from hapbridge.errors import ConfigError, DeviceCommandError, DeviceFaultError
-from hapbridge.models.mobile import NETA, NQ, MobileManipulatorParams, RobotIndices, add_mobile_manipulator
+from hapbridge.models.mobile import (
+    NETA,
+    NQ,
+    MobileManipulatorParams,
+    RobotIndices,
+    add_mobile_manipulator,
+    ee_kinematics,
+)
 from hapbridge.sim_devices.mobile.environment import FreeSpace
 
 __all__ = ["RobotSetup", "ObjectSetup", "RobotSensors", "TeamSensors", "StepOutput", "MobileSim"]
@@ -429,22 +436,23 @@ class MobileSim:
         self._lu = eigenpy.PartialPivLU(self.nnu + self.nc)
         self._rhs = np.zeros(self.nnu + self.nc)
         # closed-form end-effector kinematics (A.3) of each robot's Pinocchio branch
-        # (same geometry: add_mobile_manipulator), evaluated on Python floats (for a
-        # few robots, scalar math beats dozens of tiny numpy calls) and written into
-        # the work arrays with one fancy-index assignment each
+        # (same geometry: add_mobile_manipulator) from models.mobile.ee_kinematics, on
+        # Python floats, written into the work arrays with one fancy-index assignment each
         nr = NETA * n
         self._geom = [(float(p.link1_length_m), float(p.link2_length_m)) for p in self.params]
         self._h_flat = np.array([[(NQ * i) * self.nnu + NETA * i, (NQ * i + 1) * self.nnu + NETA * i]
                                  for i in range(n)]).reshape(-1)        # H entries cos, sin of each base
         self._a0_idx = np.array([[NQ * i, NQ * i + 1] for i in range(n)]).reshape(-1)
         self._a0 = np.zeros(self.nq)                      # H_dot nu (base x, y rows only)
+        # places in Jc of ee_kinematics' J_eta entries (9 per robot, all robots), then of
+        # the object's yaw column (2 per grasp), so one scatter writes both
         jc_idx = []
         for i in range(n):
             r0, c0 = 3 * i, NETA * i
             jc_idx += [(r0, c0), (r0, c0 + 1), (r0, c0 + 2), (r0, c0 + 3),
                        (r0 + 1, c0), (r0 + 1, c0 + 1), (r0 + 1, c0 + 2), (r0 + 1, c0 + 3), (r0 + 2, c0 + 3)]
-            if obj is not None:
-                jc_idx += [(r0, nr + 3), (r0 + 1, nr + 3)]
+        if obj is not None:
+            jc_idx += [(r, nr + 3) for r in range(3 * n) if r % 3 < 2]     # rows x, y of each grasp
         self._jc_flat = np.array([r * self.nnu + c for r, c in jc_idx], dtype=np.intp)
         self._jc = np.zeros((max(self.nc, 3 * n), self.nnu))   # Jc = d phi/dq H (robot blocks, object columns)
         if obj is not None:
@@ -494,40 +502,18 @@ class MobileSim:
         """Model terms at the current ``(q, nu)``, cached in ``self._ev`` for the
         next integration step and for the outputs.
 
-        Pinocchio gives ``M`` (crba) and ``h = C q_dot + G + M H_dot nu`` (rnea);
-        the end-effector position, ``J_eta = d p_EE/dq H``, the classical
-        acceleration ``gamma = J_eta_dot nu`` and the grasp terms are the closed
-        forms of (A.3) (tested equal to Pinocchio's frame placement, Jacobian
-        and classical acceleration, tests/mobile_model/test_sim.py).
+        Pinocchio gives ``M`` (crba) and ``h = C q_dot + G + M H_dot nu`` (rnea).
+        The end-effector position, ``J_eta = d p_EE/dq H`` and the classical
+        acceleration ``gamma = J_eta_dot nu`` are the closed forms of (A.3),
+        :func:`hapbridge.models.mobile.ee_kinematics` (tested equal to
+        Pinocchio's frame placement, Jacobian and classical acceleration in
+        tests/sim_devices/test_mobile_sim.py); the grasp terms are closed forms too.
         """
         model, data = self.model, self.data
         q, nu = self.q, self.nu
         n, nr = self.n_robots, NETA * self.n_robots
         ql, nl = q.tolist(), nu.tolist()
-        cos, sin = math.cos, math.sin
-        hv, a0v, jcv = [], [], []
-        ee_pos, ee_vel, gamma = [], [], []
-        for i, (l1, l2) in enumerate(self._geom):
-            iq, iv = NQ * i, NETA * i
-            x, y, th, th1, th2 = ql[iq:iq + NQ]
-            v, w, th1d, th2d = nl[iv:iv + NETA]
-            cb, sb = cos(th), sin(th)
-            psi = th + th1
-            cp, sp = cos(psi), sin(psi)
-            l2c2, l2s2 = l2 * cos(th2), l2 * sin(th2)
-            vw = v * w
-            hv += (cb, sb)
-            a0v += (-sb * vw, cb * vw)
-            j01, j11, j03, j13 = -l2c2 * sp, l2c2 * cp, -l2s2 * cp, -l2s2 * sp
-            jcv += (cb, j01, j01, j03, sb, j11, j11, j13, l2c2)
-            psid = w + th1d
-            ee_pos += (x + l2c2 * cp, y + l2c2 * sp, l1 + l2s2)
-            ee_vel += (cb * v + j01 * psid + j03 * th2d, sb * v + j11 * psid + j13 * th2d, l2c2 * th2d)
-            sq, cross = th2d * th2d + psid * psid, 2.0 * th2d * psid
-            gamma += (-sb * vw - l2c2 * cp * sq + l2s2 * sp * cross,
-                      cb * vw - l2c2 * sp * sq - l2s2 * cp * cross, -l2s2 * th2d * th2d)
-            if self.has_object:
-                jcv += (0.0, 0.0)           # yaw column, filled below
+        ee_pos, jcv, hv, ee_vel, gamma, a0v = ee_kinematics(self._geom, ql, nl)
         h = self._H
         h.flat[self._h_flat] = hv
         a0 = self._a0
@@ -547,20 +533,20 @@ class MobileSim:
             io = self._iq_obj
             xo, yo, zo, pso = ql[io:io + 4]
             vxo, vyo, vzo, psod = nl[nr:nr + 4]
-            c, s_ = cos(pso), sin(pso)
+            c, s_ = math.cos(pso), math.sin(pso)
             psid2 = psod * psod
-            rw, phi, jcnu = [], [], []
+            rw, phi, jcnu, yaw = [], [], [], []
             for i, (gx, gy, gz) in enumerate(self._grasp_list):
                 k = 3 * i
                 rx, ry = c * gx - s_ * gy, s_ * gx + c * gy
                 rw += (rx, ry, gz)
-                jcv[11 * i + 9], jcv[11 * i + 10] = ry, -rx
+                yaw += (ry, -rx)
                 gamma[k] += psid2 * rx                 # minus the grasp point's centripetal acceleration
                 gamma[k + 1] += psid2 * ry
                 phi += (ee_pos[k] - xo - rx, ee_pos[k + 1] - yo - ry, ee_pos[k + 2] - zo - gz)
                 # Jc nu = EE velocity - grasp point velocity
                 jcnu += (ee_vel[k] - (vxo - psod * ry), ee_vel[k + 1] - (vyo + psod * rx), ee_vel[k + 2] - vzo)
-            self._jc.flat[self._jc_flat] = jcv
+            self._jc.flat[self._jc_flat] = jcv + yaw
             ev["jc"], ev["rw"] = self._jc, np.array(rw).reshape(n, 3)
             ev["phi_l"], ev["jcnu_l"], ev["phi"] = phi, jcnu, np.array(phi)
         ev["gamma_l"] = gamma

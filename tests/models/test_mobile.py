@@ -202,6 +202,36 @@ def test_terms_agree_with_the_single_purpose_methods(model):
         np.testing.assert_allclose(t.H, model.H(q), atol=0)
 
 
+def test_closed_form_ee_kinematics_equal_pinocchio():
+    """ee_kinematics (A.3), the one closed form the simulator and TeamModel share, for
+    robots of two geometries at once: position, J_eta, H entries, velocity, classical
+    acceleration J_eta_dot eta and the base rows of H_dot eta, against each robot's
+    Pinocchio model."""
+    from hapbridge.models.mobile import ee_kinematics
+
+    models = [MODELS["5.1"], MODELS["6.1"], MODELS["5.1"]]
+    geometry = [(m.params.link1_length_m, m.params.link2_length_m) for m in models]
+    rng = np.random.default_rng(5)
+    for _ in range(20):
+        states = [_state(rng) for _ in models]
+        q = np.concatenate([s[0] for s in states])
+        eta = np.concatenate([s[1] for s in states])
+        ee, j_eta, cs, vel, acc, base_acc = ee_kinematics(geometry, q.tolist(), eta.tolist())
+        assert (len(ee), len(j_eta), len(cs), len(vel), len(acc), len(base_acc)) == (9, 27, 6, 9, 9, 6)
+        for i, (m, (qi, ei, _)) in enumerate(zip(models, states)):
+            jq = m.ee_jacobian_eta(qi)
+            np.testing.assert_allclose(ee[3 * i:3 * i + 3], m.ee_position(qi), atol=1e-12)
+            np.testing.assert_allclose(j_eta[9 * i:9 * i + 9], np.concatenate([jq[:2].ravel(), jq[2, 3:]]), atol=1e-12)
+            np.testing.assert_allclose(jq[2, :3], 0.0, atol=1e-12)     # the entries left out are zero
+            np.testing.assert_allclose(cs[2 * i:2 * i + 2], m.H(qi)[:2, 0], atol=0)
+            np.testing.assert_allclose(vel[3 * i:3 * i + 3], jq @ ei, atol=1e-12)
+            np.testing.assert_allclose(acc[3 * i:3 * i + 3], m.ee_jdot_eta(qi, ei), atol=1e-11)
+            np.testing.assert_allclose(base_acc[2 * i:2 * i + 2], m.task_jdot_eta(qi, ei)[:2], atol=1e-12)
+        # without eta: the same positions and Jacobians, no rates
+        ee0, j0, cs0, vel0, acc0, base0 = ee_kinematics(geometry, q.tolist())
+        assert (ee0, j0, cs0) == (ee, j_eta, cs) and vel0 == acc0 == base0 == []
+
+
 @pytest.mark.parametrize("table", sorted(MODELS))
 def test_team_model_equals_each_robots_model(table):
     """TeamModel (closed-form kinematics, one regressor call for N robots) gives each
