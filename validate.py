@@ -1,16 +1,19 @@
 """Strict reading of TOML files and the typed look-ups every config reader uses.
 
-One module for every layer (drivers, bridge, offline runners): a :class:`Table`
-remembers its dotted path and which keys were read, so unknown keys are refused
-by name, and every check names the key, the value and the rule
+One module for every layer (drivers, simulated devices, models, control,
+bridge, offline runners): a :class:`Table` remembers its dotted path and which
+keys were read, so unknown keys are refused by name; the ``check_*`` functions
+validate one value given as a Python argument (a constructor's keyword, a
+dataclass field). Every check names the key, the value and the rule
 (:class:`~hapbridge.errors.ConfigError`; the CLI turns it into exit status 2).
 """
 
 from __future__ import annotations
 
 import math
+import numbers
 import tomllib
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -19,18 +22,19 @@ import numpy as np
 from hapbridge.errors import ConfigError
 
 
-def load_toml(path: str | Path) -> dict[str, Any]:
-    """Read a TOML file; a missing file or a syntax error is a :class:`ConfigError`."""
+def load_toml(path: str | Path, *, key: str = "file") -> dict[str, Any]:
+    """Read a TOML file; a missing file or a syntax error is a :class:`ConfigError`
+    naming ``key`` (e.g. ``"calibration_file"``) and the path."""
     p = Path(path)
     try:
         with p.open("rb") as fh:
             return tomllib.load(fh)
     except FileNotFoundError:
-        raise ConfigError("file", str(p), "does not exist") from None
+        raise ConfigError(key, str(p), "does not exist") from None
     except OSError as exc:
-        raise ConfigError("file", str(p), f"cannot be read ({exc.strerror})") from None
+        raise ConfigError(key, str(p), f"cannot be read ({exc.strerror})") from None
     except tomllib.TOMLDecodeError as exc:
-        raise ConfigError("file", str(p), f"is not valid TOML ({exc})") from None
+        raise ConfigError(key, str(p), f"is not valid TOML ({exc})") from None
 
 
 class Table:
@@ -80,14 +84,7 @@ class Table:
         return check_number(self.key(name), v, positive=positive, nonneg=nonneg, lt=lt, le=le)
 
     def integer(self, name: str, default: Any = ..., *, minimum: int | None = None, maximum: int | None = None) -> int:
-        v = self.raw(name, default)
-        if isinstance(v, bool) or not isinstance(v, int):
-            raise ConfigError(self.key(name), v, "must be an integer")
-        if minimum is not None and v < minimum:
-            raise ConfigError(self.key(name), v, f"must be >= {minimum}")
-        if maximum is not None and v > maximum:
-            raise ConfigError(self.key(name), v, f"must be <= {maximum}")
-        return v
+        return check_integer(self.key(name), self.raw(name, default), minimum=minimum, maximum=maximum)
 
     def string(self, name: str, default: Any = ..., *, choices: Sequence[str] | None = None) -> str:
         v = self.raw(name, default)
@@ -98,10 +95,7 @@ class Table:
         return v
 
     def boolean(self, name: str, default: Any = ...) -> bool:
-        v = self.raw(name, default)
-        if not isinstance(v, bool):
-            raise ConfigError(self.key(name), v, "must be true or false")
-        return v
+        return check_boolean(self.key(name), self.raw(name, default))
 
     def per_item(self, name: str, count: int, default: Any = ..., *, positive: bool = False, nonneg: bool = False) -> list[float]:
         """A scalar (same for every item) or a list of ``count`` numbers."""
@@ -124,17 +118,25 @@ class Table:
                 check_number(self.key(name), x)
         return np.array(v, dtype=float)
 
-    def reject_unknown(self) -> None:
-        unknown = sorted(set(self.data) - self.used)
+    def reject_unknown(self, known: Iterable[str] | None = None) -> None:
+        """Refuse the first key that was not read, or, with ``known``, that is
+        not one of ``known`` (to refuse a misspelt key before reading any value)."""
+        known = self.used if known is None else set(known)
+        unknown = sorted(set(self.data) - known)
         if unknown:
             k = unknown[0]
-            raise ConfigError(self.key(k), self.data[k], f"unknown key; known keys here: {sorted(self.used)}")
+            raise ConfigError(self.key(k), self.data[k], f"unknown key; known keys here: {sorted(known)}")
+
+
+def _is_number(v: Any) -> bool:
+    """A real number that is not a bool (Python or numpy scalar)."""
+    return isinstance(v, numbers.Real) and not isinstance(v, (bool, np.bool_))
 
 
 def check_number(key: str, v: Any, *, positive: bool = False, nonneg: bool = False,
                  lt: float | None = None, le: float | None = None) -> float:
     """Return ``v`` as a float after checking it is a finite number within bounds."""
-    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+    if not _is_number(v) or not math.isfinite(v):
         raise ConfigError(key, v, "must be a finite number")
     if positive and not v > 0:
         raise ConfigError(key, v, "must be > 0")
@@ -145,3 +147,42 @@ def check_number(key: str, v: Any, *, positive: bool = False, nonneg: bool = Fal
     if le is not None and not v <= le:
         raise ConfigError(key, v, f"must be <= {le}")
     return float(v)
+
+
+def check_integer(key: str, v: Any, *, minimum: int | None = None, maximum: int | None = None) -> int:
+    """Return ``v`` as an int after checking it is an integer (not a bool) within bounds."""
+    if not isinstance(v, numbers.Integral) or isinstance(v, (bool, np.bool_)):
+        raise ConfigError(key, v, "must be an integer")
+    if minimum is not None and v < minimum:
+        raise ConfigError(key, v, f"must be >= {minimum}")
+    if maximum is not None and v > maximum:
+        raise ConfigError(key, v, f"must be <= {maximum}")
+    return int(v)
+
+
+def check_boolean(key: str, v: Any) -> bool:
+    """Return ``v`` after checking it is ``True`` or ``False``."""
+    if not isinstance(v, bool):
+        raise ConfigError(key, v, "must be true or false")
+    return v
+
+
+def check_array(key: str, v: Any, shape: tuple[int, ...], *, positive: bool = False, nonneg: bool = False) -> np.ndarray:
+    """Return ``v`` as a new float array of ``shape`` after checking every entry is
+    a finite number (and > 0 or >= 0 when asked).
+
+    The rule names the shape: ``"must be 3 finite numbers"``, ``"must be 2 x 3
+    finite numbers >= 0"``. A numpy value is shown as a list in the message.
+    """
+    bound = " > 0" if positive else " >= 0" if nonneg else ""
+    count = " x ".join(str(n) for n in shape)
+    rule = f"must be {count} finite number{'' if count == '1' else 's'}{bound}"
+    shown = v.tolist() if isinstance(v, np.ndarray) else v
+    try:
+        a = np.array(v, dtype=float)
+    except (TypeError, ValueError):
+        raise ConfigError(key, shown, rule) from None
+    if a.shape != tuple(shape) or not np.isfinite(a).all() or (positive and not (a > 0).all()) \
+            or (nonneg and not (a >= 0).all()):
+        raise ConfigError(key, shown, rule)
+    return a

@@ -12,7 +12,7 @@ import math
 
 import numpy as np
 
-from hapbridge.errors import ConfigError
+from hapbridge.validate import check_number
 
 
 def low_pass_coefficient(cutoff_rad_per_s: float, dt_s: float) -> float:
@@ -96,10 +96,8 @@ class DifferentiatingLowPass:
     __slots__ = ("a", "dt", "x_prev", "v")
 
     def __init__(self, cutoff_rad_per_s: float, dt: float) -> None:
-        if not (math.isfinite(cutoff_rad_per_s) and cutoff_rad_per_s > 0):
-            raise ConfigError("velocity_filter_rad_per_s", cutoff_rad_per_s, "must be a finite number > 0")
-        if not (math.isfinite(dt) and dt > 0):
-            raise ConfigError("dt", dt, "must be a finite number > 0")
+        check_number("velocity_filter_rad_per_s", cutoff_rad_per_s, positive=True)
+        check_number("dt", dt, positive=True)
         self.a = low_pass_coefficient(cutoff_rad_per_s, dt)
         self.dt = dt
         self.x_prev: float | None = None

@@ -26,6 +26,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from hapbridge.errors import ConfigError
+from hapbridge.validate import check_array, check_number
 
 
 @dataclass(frozen=True)
@@ -123,8 +124,7 @@ def make_graph(weights, *, delay_s=0.0, in_degree=None, key: str = "graph") -> G
     if w.ndim != 2 or w.shape[0] != w.shape[1] or w.shape[0] < 1:
         raise ConfigError(f"{key}.weights", shown, "must be a square N x N matrix")
     n = w.shape[0]
-    if not np.all(np.isfinite(w)) or np.any(w < 0):
-        raise ConfigError(f"{key}.weights", shown, "entries must be finite and >= 0")
+    w = check_array(f"{key}.weights", weights, (n, n), nonneg=True)
     if np.any(np.diag(w) != 0):
         raise ConfigError(f"{key}.weights", shown, "must have a zero diagonal (no self loops)")
     try:
@@ -142,12 +142,7 @@ def make_graph(weights, *, delay_s=0.0, in_degree=None, key: str = "graph") -> G
     if in_degree is None:
         deg = w.sum(axis=1) if n > 1 else np.ones(1)
     else:
-        try:
-            deg = np.asarray(in_degree, dtype=float)
-        except (TypeError, ValueError):
-            raise ConfigError(f"{key}.in_degree", in_degree, f"must be {n} finite numbers > 0") from None
-        if deg.shape != (n,) or not np.all(np.isfinite(deg)) or np.any(deg <= 0):
-            raise ConfigError(f"{key}.in_degree", in_degree, f"must be {n} finite numbers > 0")
+        deg = check_array(f"{key}.in_degree", in_degree, (n,), positive=True)
     return Graph(weights=w, in_degree=deg, delay_s=d)
 
 
@@ -230,10 +225,8 @@ class DelayedSignals:
     """
 
     def __init__(self, n_agents: int, dim: int, dt_s: float, max_delay_s: float) -> None:
-        if not dt_s > 0:
-            raise ValueError(f"dt_s = {dt_s!r}: must be > 0")
-        if not max_delay_s >= 0:
-            raise ValueError(f"max_delay_s = {max_delay_s!r}: must be >= 0")
+        check_number("dt_s", dt_s, positive=True)
+        check_number("max_delay_s", max_delay_s, nonneg=True)
         self.dt_s = float(dt_s)
         self.size = int(np.ceil(max_delay_s / dt_s - 1e-9)) + 2
         self.buf = np.zeros((self.size, n_agents, dim))

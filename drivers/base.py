@@ -28,7 +28,6 @@ in the device frame.
 from __future__ import annotations
 
 import enum
-import math
 import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
@@ -37,6 +36,7 @@ from typing import Any, ClassVar
 import numpy as np
 
 from hapbridge.errors import ConfigError, DeviceCommandError, DeviceNonFiniteError, DeviceStateError
+from hapbridge.validate import check_number
 
 Clock = Callable[[], int]
 """A function returning a monotonic time in integer nanoseconds."""
@@ -106,9 +106,7 @@ class DeviceSpec:
             raise ConfigError("spec.dof", (self.sensed_dof, self.actuated_dof), "DOF must be 0..3")
         for name in ("max_force_n", "max_stiffness_n_per_m", "max_damping_ns_per_m",
                      "workspace_radius_m", "nominal_rate_hz"):
-            v = getattr(self, name)
-            if not (math.isfinite(v) and v >= 0):
-                raise ConfigError(f"spec.{name}", v, "must be finite and >= 0")
+            check_number(f"spec.{name}", getattr(self, name), nonneg=True)
 
 
 @dataclass(slots=True)

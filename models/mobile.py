@@ -30,6 +30,7 @@ import numpy as np
 import pinocchio as pin
 
 from hapbridge.errors import ConfigError
+from hapbridge.validate import check_integer, check_number
 
 __all__ = [
     "MobileManipulatorParams",
@@ -101,14 +102,9 @@ class MobileManipulatorParams:
             value = getattr(self, f.name)
             if value is None and f.name in ("link1_com_m", "link2_com_m"):
                 continue
-            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-                raise ConfigError(f.name, value, "must be a finite number")
             strict = f.name.endswith("mass_kg") or f.name in (
                 "wheel_radius_m", "half_track_m", "link1_length_m", "link2_length_m")
-            if strict and value <= 0:
-                raise ConfigError(f.name, value, "must be > 0")
-            if value < 0:
-                raise ConfigError(f.name, value, "must be >= 0")
+            check_number(f.name, value, positive=strict, nonneg=not strict)
         for com, length in (("link1_com_m", "link1_length_m"), ("link2_com_m", "link2_length_m")):
             value = getattr(self, com)
             if value is not None and value > getattr(self, length):
@@ -584,8 +580,7 @@ class TeamModel:
     """
 
     def __init__(self, params: MobileManipulatorParams, n_robots: int) -> None:
-        if isinstance(n_robots, bool) or not isinstance(n_robots, int) or n_robots < 1:
-            raise ConfigError("n_robots", n_robots, "must be an integer >= 1")
+        check_integer("n_robots", n_robots, minimum=1)
         self.params = params
         self.n_robots = n = n_robots
         model = pin.Model()

@@ -22,6 +22,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from hapbridge.errors import ConfigError
+from hapbridge.validate import Table, check_number
 
 
 class ForceModel(Protocol):
@@ -115,8 +116,8 @@ def make_reference(cfg: Mapping[str, Any], *, base_dir: Path | None = None, key:
     except TypeError as exc:
         raise ConfigError(key, dict(cfg), f"wrong fields for kind {kind!r}: {exc}") from None
     for k, v in args.items():
-        if k != "file" and not (isinstance(v, (int, float)) and math.isfinite(v)):
-            raise ConfigError(f"{key}.{k}", v, "must be a finite number")
+        if k != "file":
+            check_number(f"{key}.{k}", v)
     return ref
 
 
@@ -139,8 +140,8 @@ class SpringDamperOperator:
     """
 
     def __init__(self, stiffness_n_per_m: float, damping_ns_per_m: float, reference, axis: int = 0) -> None:
-        if stiffness_n_per_m < 0 or damping_ns_per_m < 0:
-            raise ConfigError("operator", (stiffness_n_per_m, damping_ns_per_m), "stiffness and damping must be >= 0")
+        check_number("operator.stiffness_n_per_m", stiffness_n_per_m, nonneg=True)
+        check_number("operator.damping_ns_per_m", damping_ns_per_m, nonneg=True)
         self.k = float(stiffness_n_per_m)
         self.b = float(damping_ns_per_m)
         self.reference = reference
@@ -190,13 +191,9 @@ class Wall:
     }
 
     def __init__(self, position_m: float, stiffness_n_per_m: float, damping_ns_per_m: float = 0.0, axis: int = 0) -> None:
-        for name, v in (("position_m", position_m), ("stiffness_n_per_m", stiffness_n_per_m), ("damping_ns_per_m", damping_ns_per_m)):
-            if not math.isfinite(v):
-                raise ConfigError(f"environment.{name}", v, "must be finite")
-        if stiffness_n_per_m < 0:
-            raise ConfigError("environment.stiffness_n_per_m", stiffness_n_per_m, "must be >= 0")
-        if damping_ns_per_m < 0:
-            raise ConfigError("environment.damping_ns_per_m", damping_ns_per_m, "must be >= 0")
+        check_number("environment.position_m", position_m)
+        check_number("environment.stiffness_n_per_m", stiffness_n_per_m, nonneg=True)
+        check_number("environment.damping_ns_per_m", damping_ns_per_m, nonneg=True)
         self.x_w = float(position_m)
         self.k = float(stiffness_n_per_m)
         self.b = float(damping_ns_per_m)
@@ -226,9 +223,7 @@ def make_environment(cfg: Mapping[str, Any] | None, *, key: str = "environment")
         return FreeSpace()
     kind = cfg.get("kind", "free")
     if kind == "free":
-        extra = set(cfg) - {"kind"}
-        if extra:
-            raise ConfigError(f"{key}.{sorted(extra)[0]}", cfg[sorted(extra)[0]], "unknown key for kind 'free'")
+        Table(cfg, key).reject_unknown({"kind"})
         return FreeSpace()
     if kind != "wall":
         raise ConfigError(f"{key}.kind", kind, "must be 'free' or 'wall'")
@@ -238,10 +233,7 @@ def make_environment(cfg: Mapping[str, Any] | None, *, key: str = "environment")
         if preset not in Wall.PRESETS:
             raise ConfigError(f"{key}.preset", preset, f"must be one of {sorted(Wall.PRESETS)}")
         args = {**Wall.PRESETS[preset], **args}
-    allowed = {"position_m", "stiffness_n_per_m", "damping_ns_per_m", "axis"}
-    for k in args:
-        if k not in allowed:
-            raise ConfigError(f"{key}.{k}", args[k], f"unknown key for kind 'wall'; allowed: {sorted(allowed | {'preset'})}")
+    Table(args, key).reject_unknown({"position_m", "stiffness_n_per_m", "damping_ns_per_m", "axis", "preset"})
     if "position_m" not in args or "stiffness_n_per_m" not in args:
         raise ConfigError(key, dict(cfg), "a wall needs position_m and stiffness_n_per_m (or a preset)")
     return Wall(**args)
@@ -249,12 +241,8 @@ def make_environment(cfg: Mapping[str, Any] | None, *, key: str = "environment")
 
 def make_operator(cfg: Mapping[str, Any], *, base_dir: Path | None = None, key: str = "operator") -> SpringDamperOperator:
     """Build a spring-damper operator from ``{stiffness_n_per_m, damping_ns_per_m, reference}``."""
-    allowed = {"stiffness_n_per_m", "damping_ns_per_m", "reference", "axis"}
-    for k in cfg:
-        if k not in allowed:
-            raise ConfigError(f"{key}.{k}", cfg[k], f"unknown key; allowed: {sorted(allowed)}")
-    for k in ("stiffness_n_per_m", "damping_ns_per_m", "reference"):
-        if k not in cfg:
-            raise ConfigError(f"{key}.{k}", None, "is required")
-    ref = make_reference(cfg["reference"], base_dir=base_dir, key=f"{key}.reference")
-    return SpringDamperOperator(cfg["stiffness_n_per_m"], cfg["damping_ns_per_m"], ref, cfg.get("axis", 0))
+    t = Table(cfg, key)
+    t.reject_unknown({"stiffness_n_per_m", "damping_ns_per_m", "reference", "axis"})
+    k, b = t.raw("stiffness_n_per_m", required=True), t.raw("damping_ns_per_m", required=True)
+    ref = make_reference(t.raw("reference", required=True), base_dir=base_dir, key=f"{key}.reference")
+    return SpringDamperOperator(k, b, ref, t.raw("axis", 0))

@@ -18,7 +18,6 @@ the scenario runner, with the same code.
 
 from __future__ import annotations
 
-import math
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -28,6 +27,7 @@ import numpy as np
 from hapbridge.drivers.base import Clock, DeviceSpec, HapticDevice, Sample, Status, monotonic_ns
 from hapbridge.errors import ConfigError, DeviceDisconnectedError
 from hapbridge.sim_devices.models import ForceModel, FreeSpace, Ramp, Sine, Step, make_environment, make_operator
+from hapbridge.validate import check_integer, check_number
 
 # Beyond this gap between two calls the plant is not integrated step by step
 # (a stalled process); it jumps, holding its state, and counts the event.
@@ -81,14 +81,10 @@ class PointMassDevice(HapticDevice):
         super().__init__()
         if dof not in (1, 2, 3):
             raise ConfigError("device.dof", dof, "must be 1, 2 or 3")
-        if not (mass_kg > 0 and math.isfinite(mass_kg)):
-            raise ConfigError("device.mass_kg", mass_kg, "must be finite and > 0")
-        if not (friction_ns_per_m >= 0 and math.isfinite(friction_ns_per_m)):
-            raise ConfigError("device.friction_ns_per_m", friction_ns_per_m, "must be finite and >= 0")
-        if not (isinstance(substeps, int) and substeps >= 1):
-            raise ConfigError("device.substeps", substeps, "must be an integer >= 1")
-        if not (nominal_rate_hz > 0 and math.isfinite(nominal_rate_hz)):
-            raise ConfigError("device.nominal_rate_hz", nominal_rate_hz, "must be finite and > 0")
+        check_number("device.mass_kg", mass_kg, positive=True)
+        check_number("device.friction_ns_per_m", friction_ns_per_m, nonneg=True)
+        check_integer("device.substeps", substeps, minimum=1)
+        check_number("device.nominal_rate_hz", nominal_rate_hz, positive=True)
         self.spec = DeviceSpec(
             model="point-mass", manufacturer="hapbridge (simulated)", sensed_dof=dof, actuated_dof=dof,
             max_force_n=float(max_force_n), max_stiffness_n_per_m=1e6, max_damping_ns_per_m=1e4,
@@ -249,10 +245,8 @@ class PointMassPlant:
         n = len(mass_kg)
         if len(externals) != n:
             raise ConfigError("plant.externals", len(externals), f"must give one model per mass ({n})")
-        if not (isinstance(substeps, int) and substeps >= 1):
-            raise ConfigError("plant.substeps", substeps, "must be an integer >= 1")
-        if not (dt_s > 0 and math.isfinite(dt_s)):
-            raise ConfigError("plant.dt_s", dt_s, "must be finite and > 0")
+        check_integer("plant.substeps", substeps, minimum=1)
+        check_number("plant.dt_s", dt_s, positive=True)
         c_all = np.broadcast_to(np.asarray(friction_ns_per_m, dtype=float), (n,))
         self.n, self.dt_s, self.substeps = n, float(dt_s), substeps
         self.h_s = h = dt_s / substeps
@@ -268,8 +262,7 @@ class PointMassPlant:
         ts = None                       # sub-step times of the horizon, shared by every operator
         ref_cache: dict = {}            # identical operators share one precomputed reference term
         for i, (m, ext) in enumerate(zip(mass_kg, externals)):
-            if not (m > 0 and math.isfinite(m)):
-                raise ConfigError("plant.mass_kg", m, "must be finite and > 0")
+            check_number("plant.mass_kg", m, positive=True)
             c = float(c_all[i])
             if ext is None or isinstance(ext, FreeSpace):
                 kind, k_lin, b_lin = "free", 0.0, 0.0

@@ -64,6 +64,7 @@ from hapbridge.errors import (
 from hapbridge.drivers.falcon import kinematics as K
 from hapbridge.drivers.falcon import protocol as P
 from hapbridge.realtime import request_fifo, set_timer_slack, wait_until_ns
+from hapbridge.validate import check_boolean, check_integer, check_number
 
 FALCON_SPEC = DeviceSpec(
     model="Novint Falcon", manufacturer="Novint Technologies", sensed_dof=3, actuated_dof=3,
@@ -74,13 +75,6 @@ FALCON_SPEC = DeviceSpec(
 
 PACING_SPIN_S = 0.0001
 """Default polling window before each packet deadline (s); see :mod:`.timing`."""
-
-
-def _positive(key: str, value: Any, *, integer: bool = False, allow_zero: bool = False) -> None:
-    ok_type = isinstance(value, int) if integer else isinstance(value, (int, float))
-    if isinstance(value, bool) or not ok_type or not math.isfinite(value) or value < 0 or (value == 0 and not allow_zero):
-        kind = "an integer" if integer else "a finite number"
-        raise ConfigError(f"device.{key}", value, f"must be {kind} {'>= 0' if allow_zero else '> 0'}")
 
 
 class FalconDevice(HapticDevice):
@@ -166,22 +160,20 @@ class FalconDevice(HapticDevice):
             raise ConfigError("device.transport", transport, 'must be "usb" or "serial"')
         if transport == "serial" and not (isinstance(serial_port, str) and serial_port):
             raise ConfigError("device.serial_port", serial_port, 'is required (a tty path) with transport = "serial"')
+        given = locals()
         for key in ("skip_firmware", "home_on_open", "require_homing", "detach_kernel_driver"):
-            if not isinstance(locals()[key], bool):
-                raise ConfigError(f"device.{key}", locals()[key], "must be true or false")
+            check_boolean(f"device.{key}", given[key])
         for key in ("homing_timeout_s", "rate_hz", "reply_timeout_s", "disconnect_timeout_s", "velocity_cutoff_hz",
                     "max_force_n"):
-            _positive(key, locals()[key])
+            check_number(f"device.{key}", given[key], positive=True)
         for key in ("firmware_attempts", "probe_cycles"):
-            _positive(key, locals()[key], integer=True)
-        _positive("usb_index", usb_index, integer=True, allow_zero=True)
-        _positive("pacing_spin_s", pacing_spin_s, allow_zero=True)
-        if isinstance(realtime_priority, bool) or not isinstance(realtime_priority, int) or not 0 <= realtime_priority <= 99:
-            raise ConfigError("device.realtime_priority", realtime_priority, "must be an integer in 0..99 (0: normal scheduler)")
+            check_integer(f"device.{key}", given[key], minimum=1)
+        check_integer("device.usb_index", usb_index, minimum=0)
+        check_number("device.pacing_spin_s", pacing_spin_s, nonneg=True)
+        check_integer("device.realtime_priority", realtime_priority, minimum=0, maximum=99)   # 0: normal scheduler
         if pacing_spin_s * rate_hz >= 1.0:
             raise ConfigError("device.pacing_spin_s", pacing_spin_s, f"must be below one period (1/rate_hz = {1.0 / rate_hz} s)")
-        if isinstance(motor_command_limit, bool) or not isinstance(motor_command_limit, int) or not 1 <= motor_command_limit <= K.INT16_MAX:
-            raise ConfigError("device.motor_command_limit", motor_command_limit, f"must be an integer in 1..{K.INT16_MAX}")
+        check_integer("device.motor_command_limit", motor_command_limit, minimum=1, maximum=K.INT16_MAX)
         if max_force_n > FALCON_SPEC.max_force_n:
             raise ConfigError("device.max_force_n", max_force_n, f"must be <= {FALCON_SPEC.max_force_n} N (CHAI3D's Falcon limit)")
         if usb_backend is not None and not hasattr(usb_backend, "enumerate_devices"):

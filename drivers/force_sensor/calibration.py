@@ -40,7 +40,6 @@ Every value is unit-suffixed in the TOML file::
 from __future__ import annotations
 
 import math
-import tomllib
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -50,22 +49,11 @@ import numpy as np
 
 from hapbridge.control.filters import low_pass_coefficient
 from hapbridge.errors import ConfigError
+from hapbridge.validate import Table, check_number, load_toml
 
 FORMAT_VERSION = 1
 AXES = ("x", "y", "z")
 SHEET_KEYS = ("capacity_n", "rated_output_mv_per_v", "excitation_v", "gain", "adc_counts_per_v")
-
-
-def _positive(key: str, v: Any) -> float:
-    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
-        raise ConfigError(key, v, "must be a finite number > 0")
-    return float(v)
-
-
-def _finite(key: str, v: Any) -> float:
-    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-        raise ConfigError(key, v, "must be a finite number")
-    return float(v)
 
 
 def sheet_scale_n_per_count(capacity_n: float, rated_output_mv_per_v: float, excitation_v: float,
@@ -93,7 +81,7 @@ def sheet_scale_n_per_count(capacity_n: float, rated_output_mv_per_v: float, exc
     """
     vals = {}
     for name, v in zip(SHEET_KEYS, (capacity_n, rated_output_mv_per_v, excitation_v, gain, adc_counts_per_v)):
-        vals[name] = _positive(f"{key}.{name}", v)
+        vals[name] = check_number(f"{key}.{name}", v, positive=True)
     counts_at_capacity = (vals["rated_output_mv_per_v"] * 1e-3 * vals["excitation_v"] * vals["gain"]
                           * vals["adc_counts_per_v"])
     return vals["capacity_n"] / counts_at_capacity
@@ -136,7 +124,7 @@ def two_point(counts_1: float, force_1_n: float, counts_2: float, force_2_n: flo
         When the loads or the counts are equal (no line through them).
     """
     for k, v in (("counts_1", counts_1), ("force_1_n", force_1_n), ("counts_2", counts_2), ("force_2_n", force_2_n)):
-        _finite(f"two_point.{k}", v)
+        check_number(f"two_point.{k}", v)
     if force_1_n == force_2_n:
         raise ConfigError("two_point.force_2_n", force_2_n, "must differ from force_1_n")
     if counts_1 == counts_2:
@@ -191,8 +179,7 @@ class Calibration:
     def __post_init__(self) -> None:
         if not self.channels:
             raise ConfigError("calibration.channels", [], "needs at least one channel")
-        if not (math.isfinite(self.cutoff_hz) and self.cutoff_hz >= 0):
-            raise ConfigError("calibration.cutoff_hz", self.cutoff_hz, "must be finite and >= 0 (0 = off)")
+        check_number("calibration.cutoff_hz", self.cutoff_hz, nonneg=True)
         n = len(self.channels)
         a = np.zeros((3, n))
         for c, ch in enumerate(self.channels):
@@ -243,22 +230,16 @@ class Calibration:
     @classmethod
     def from_table(cls, table: Mapping[str, Any], *, key: str = "calibration") -> "Calibration":
         """Build from a config table (strict: unknown keys are refused by name)."""
-        if not isinstance(table, Mapping):
-            raise ConfigError(key, table, "must be a table")
-        allowed = {"version", "cutoff_hz", "channels"}
-        for k in table:
-            if k not in allowed:
-                raise ConfigError(f"{key}.{k}", table[k], f"unknown key; allowed: {sorted(allowed)}")
-        version = table.get("version", FORMAT_VERSION)
+        t = Table(table, key)
+        t.reject_unknown({"version", "cutoff_hz", "channels"})
+        version = t.raw("version", FORMAT_VERSION)
         if version != FORMAT_VERSION:
-            raise ConfigError(f"{key}.version", version, f"this hapbridge reads calibration version {FORMAT_VERSION}")
-        cutoff = table.get("cutoff_hz", 0.0)
-        if isinstance(cutoff, bool) or not isinstance(cutoff, (int, float)) or not math.isfinite(cutoff) or cutoff < 0:
-            raise ConfigError(f"{key}.cutoff_hz", cutoff, "must be a finite number >= 0 (0 = off)")
-        chans = table.get("channels")
+            raise ConfigError(t.key("version"), version, f"this hapbridge reads calibration version {FORMAT_VERSION}")
+        cutoff = t.number("cutoff_hz", 0.0, nonneg=True)           # 0 = no digital low-pass
+        chans = t.raw("channels", None)
         if not isinstance(chans, list) or not chans:
-            raise ConfigError(f"{key}.channels", chans, "must be a non-empty array of tables ([[channels]])")
-        return cls(tuple(_channel_from_table(c, f"{key}.channels[{i}]") for i, c in enumerate(chans)), float(cutoff))
+            raise ConfigError(t.key("channels"), chans, "must be a non-empty array of tables ([[channels]])")
+        return cls(tuple(_channel_from_table(c, f"{key}.channels[{i}]") for i, c in enumerate(chans)), cutoff)
 
     def to_table(self) -> dict[str, Any]:
         """The TOML table (``version``, ``cutoff_hz``, ``channels``)."""
@@ -273,61 +254,38 @@ class Calibration:
         }
 
 
-def _channel_from_table(t: Any, key: str) -> ChannelCalibration:
-    if not isinstance(t, Mapping):
-        raise ConfigError(key, t, "must be a table")
-    allowed = {"axis", "sign", "offset_counts", "scale_n_per_count", "sheet", "source"}
-    for k in t:
-        if k not in allowed:
-            raise ConfigError(f"{key}.{k}", t[k], f"unknown key; allowed: {sorted(allowed)}")
-    axis = t.get("axis", "z")
+def _channel_from_table(table: Any, key: str) -> ChannelCalibration:
+    t = Table(table, key)
+    t.reject_unknown({"axis", "sign", "offset_counts", "scale_n_per_count", "sheet", "source"})
+    axis = t.raw("axis", "z")
     if isinstance(axis, str) and axis in AXES:
         axis_i = AXES.index(axis)
     elif isinstance(axis, int) and not isinstance(axis, bool) and 0 <= axis <= 2:
         axis_i = axis
     else:
-        raise ConfigError(f"{key}.axis", axis, "must be 'x', 'y' or 'z' (or 0, 1, 2)")
-    sign = t.get("sign", 1)
+        raise ConfigError(t.key("axis"), axis, "must be 'x', 'y' or 'z' (or 0, 1, 2)")
+    sign = t.raw("sign", 1)
     if sign not in (1, -1) or isinstance(sign, bool):
-        raise ConfigError(f"{key}.sign", sign, "must be 1 or -1")
-    offset = _finite(f"{key}.offset_counts", t.get("offset_counts", 0.0))
-    if "scale_n_per_count" in t and "sheet" in t:
-        raise ConfigError(f"{key}.sheet", t["sheet"], "give scale_n_per_count or a sheet, not both")
-    if "sheet" in t:
-        sheet = t["sheet"]
-        if not isinstance(sheet, Mapping):
-            raise ConfigError(f"{key}.sheet", sheet, "must be a table")
-        for k in sheet:
-            if k not in SHEET_KEYS:
-                raise ConfigError(f"{key}.sheet.{k}", sheet[k], f"unknown key; allowed: {list(SHEET_KEYS)}")
-        for k in SHEET_KEYS:
-            if k not in sheet:
-                raise ConfigError(f"{key}.sheet.{k}", None, "is required")
-        scale = sheet_scale_n_per_count(*(sheet[k] for k in SHEET_KEYS), key=f"{key}.sheet")
+        raise ConfigError(t.key("sign"), sign, "must be 1 or -1")
+    offset = t.number("offset_counts", 0.0)
+    if t.has("scale_n_per_count") and t.has("sheet"):
+        raise ConfigError(t.key("sheet"), t.data["sheet"], "give scale_n_per_count or a sheet, not both")
+    if t.has("sheet"):
+        sheet = t.table("sheet")
+        sheet.reject_unknown(SHEET_KEYS)
+        scale = sheet_scale_n_per_count(*(sheet.raw(k, required=True) for k in SHEET_KEYS), key=sheet.path)
         source = "sheet"
-    elif "scale_n_per_count" in t:
-        scale = _positive(f"{key}.scale_n_per_count", t["scale_n_per_count"])
-        source = t.get("source", "given")
+    elif t.has("scale_n_per_count"):
+        scale = t.number("scale_n_per_count", positive=True)
+        source = t.string("source", "given")
     else:
-        raise ConfigError(f"{key}.scale_n_per_count", None, "is required (or a sheet table)")
-    if not isinstance(source, str):
-        raise ConfigError(f"{key}.source", source, "must be a string")
+        raise ConfigError(t.key("scale_n_per_count"), None, "is required (or a sheet table)")
     return ChannelCalibration(axis_i, int(sign), offset, scale, source)
 
 
 def load_calibration(path: str | Path) -> Calibration:
     """Read a calibration TOML file (missing file or bad TOML -> ConfigError)."""
-    p = Path(path)
-    try:
-        with p.open("rb") as fh:
-            data = tomllib.load(fh)
-    except FileNotFoundError:
-        raise ConfigError("calibration_file", str(p), "does not exist") from None
-    except OSError as exc:
-        raise ConfigError("calibration_file", str(p), f"cannot be read ({exc.strerror})") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError("calibration_file", str(p), f"is not valid TOML ({exc})") from None
-    return Calibration.from_table(data, key=str(p))
+    return Calibration.from_table(load_toml(path, key="calibration_file"), key=str(Path(path)))
 
 
 def save_calibration(cal: Calibration, path: str | Path, *, comment: str = "") -> None:

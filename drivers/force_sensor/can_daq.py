@@ -28,6 +28,7 @@ from hapbridge.drivers.force_sensor.calibration import Calibration
 from hapbridge.drivers.force_sensor.can_protocol import CanIdMap
 from hapbridge.drivers.force_sensor.sensor_base import StreamingForceSensor
 from hapbridge.drivers.force_sensor.serial_daq import open_error
+from hapbridge.validate import check_integer
 
 
 class CanForceSensor(StreamingForceSensor):
@@ -65,8 +66,8 @@ class CanForceSensor(StreamingForceSensor):
             raise ConfigError(f"{key}.interface", interface, "must be a python-can interface name")
         if not isinstance(channel, (str, int)) or isinstance(channel, bool):
             raise ConfigError(f"{key}.channel", channel, "must be a string")
-        if bitrate is not None and (isinstance(bitrate, bool) or not isinstance(bitrate, int) or bitrate <= 0):
-            raise ConfigError(f"{key}.bitrate", bitrate, "must be an integer > 0 (bit/s)")
+        if bitrate is not None:
+            check_integer(f"{key}.bitrate", bitrate, minimum=1)     # bit/s
         if bus_options is not None and not isinstance(bus_options, Mapping):
             raise ConfigError(f"{key}.bus_options", bus_options, "must be a table")
         if not isinstance(can_ids, (list, tuple)):

@@ -22,6 +22,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 from hapbridge.errors import ConfigError, ProtocolError
+from hapbridge.validate import check_integer
 
 PAYLOAD = struct.Struct("<iBBH")
 DLC = PAYLOAD.size  # 8
@@ -98,8 +99,7 @@ class CanIdMap:
         if not ids:
             raise ConfigError("device.can_ids", ids, "needs one CAN id per channel")
         for i in ids:
-            if isinstance(i, bool) or not isinstance(i, int) or not 0 <= i <= limit:
-                raise ConfigError("device.can_ids", ids, f"each id must be an integer 0..0x{limit:X}")
+            check_integer("device.can_ids", i, minimum=0, maximum=limit)
         if len(set(ids)) != len(ids):
             raise ConfigError("device.can_ids", ids, "ids must all be different")
         self.can_ids = tuple(ids)

@@ -28,7 +28,6 @@ Rules of :meth:`read` (never a silent zero force):
 from __future__ import annotations
 
 import inspect
-import math
 import threading
 from collections.abc import Mapping
 from pathlib import Path
@@ -52,6 +51,7 @@ from hapbridge.errors import (
     DeviceStateError,
     DeviceTimeoutError,
 )
+from hapbridge.validate import check_integer, check_number
 
 STATUS_SATURATED = 0x01
 STATUS_ADC_FAULT = 0x02
@@ -114,13 +114,10 @@ class StreamingForceSensor(HapticDevice):
                  raw_counts: bool = False, model: str = "FUTEK LLB-130 via DAQ") -> None:
         super().__init__()
         key = f"device({self.type_name})"
-        if isinstance(n_channels, bool) or not isinstance(n_channels, int) or not 1 <= n_channels <= 8:
-            raise ConfigError(f"{key}.n_channels", n_channels, "must be an integer 1..8")
+        check_integer(f"{key}.n_channels", n_channels, minimum=1, maximum=8)
         for name, v in (("rate_hz", rate_hz), ("stale_ms", stale_ms), ("open_timeout_s", open_timeout_s)):
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
-                raise ConfigError(f"{key}.{name}", v, "must be a finite number > 0")
-        if isinstance(saturation_counts, bool) or not isinstance(saturation_counts, int) or saturation_counts <= 0:
-            raise ConfigError(f"{key}.saturation_counts", saturation_counts, "must be an integer > 0")
+            check_number(f"{key}.{name}", v, positive=True)
+        check_integer(f"{key}.saturation_counts", saturation_counts, minimum=1)
         if calibration is None and not raw_counts:
             raise ConfigError(f"{key}.calibration", None,
                               "is required: give a calibration table or calibration_file "
@@ -209,8 +206,7 @@ class StreamingForceSensor(HapticDevice):
             When they do not arrive within ``timeout_s`` (default: twice the
             nominal time plus one second).
         """
-        if isinstance(n_samples, bool) or not isinstance(n_samples, int) or n_samples < 1:
-            raise ConfigError("tare_samples", n_samples, "must be an integer >= 1")
+        check_integer("tare_samples", n_samples, minimum=1)
         if self._state is DeviceState.CLOSED:
             raise DeviceStateError("collect_counts() on a closed device")
         if timeout_s is None:

@@ -30,6 +30,7 @@ from hapbridge.errors import (
 from hapbridge.drivers.force_sensor.calibration import Calibration
 from hapbridge.drivers.force_sensor.sensor_base import StreamingForceSensor
 from hapbridge.drivers.force_sensor.serial_protocol import Frame, StreamDecoder
+from hapbridge.validate import check_integer
 
 _NOT_FOUND = {errno.ENOENT, errno.ENODEV, errno.ENXIO}
 _PERMISSION = {errno.EACCES, errno.EPERM}
@@ -74,8 +75,7 @@ class SerialForceSensor(StreamingForceSensor):
                  raw_counts: bool = False) -> None:
         if not isinstance(port, str) or not port:
             raise ConfigError("device(force-sensor-serial).port", port, "must be a serial device path")
-        if isinstance(baudrate, bool) or not isinstance(baudrate, int) or baudrate <= 0:
-            raise ConfigError("device(force-sensor-serial).baudrate", baudrate, "must be an integer > 0")
+        check_integer("device(force-sensor-serial).baudrate", baudrate, minimum=1)
         super().__init__(n_channels=n_channels, calibration=calibration, rate_hz=rate_hz, stale_ms=stale_ms,
                          open_timeout_s=open_timeout_s, saturation_counts=saturation_counts, raw_counts=raw_counts,
                          model="FUTEK LLB-130 via serial DAQ")

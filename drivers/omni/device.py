@@ -73,6 +73,7 @@ import numpy as np
 from hapbridge.drivers.base import DeviceSpec, DeviceState, HapticDevice, Sample, Status, monotonic_ns
 from hapbridge.errors import ConfigError, DeviceBusyError, DeviceError, DeviceFaultError, DeviceNotFoundError, DeviceStateError, DeviceTimeoutError
 from hapbridge.drivers.omni import libhd as hd
+from hapbridge.validate import check_integer, check_number
 
 MM_TO_M = 1e-3
 """libHD reports millimetres; one metre is 1000 mm (not 100: a known bug elsewhere)."""
@@ -257,15 +258,13 @@ class OmniDevice(HapticDevice):
             raise ConfigError("device.library_path", library_path, "must be a path to libHD.so")
         if device_name is not None and not isinstance(device_name, str):
             raise ConfigError("device.device_name", device_name, "must be a string (an OpenHaptics configuration name)")
-        if scheduler_rate_hz is not None and not (isinstance(scheduler_rate_hz, int) and 100 <= scheduler_rate_hz <= 2000):
-            raise ConfigError("device.scheduler_rate_hz", scheduler_rate_hz, "must be an integer in 100..2000 (Hz)")
-        if max_force_n is not None and not (isinstance(max_force_n, (int, float)) and math.isfinite(max_force_n) and max_force_n > 0):
-            raise ConfigError("device.max_force_n", max_force_n, "must be finite and > 0 (N)")
-        for key, value in (("stall_timeout_s", stall_timeout_s), ("start_timeout_s", start_timeout_s)):
-            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
-                raise ConfigError(f"device.{key}", value, "must be finite and > 0 (s)")
-        if not (isinstance(scheduler_priority, int) and 0 <= scheduler_priority <= 0xFFFF):
-            raise ConfigError("device.scheduler_priority", scheduler_priority, "must be an integer in 0..65535")
+        if scheduler_rate_hz is not None:
+            check_integer("device.scheduler_rate_hz", scheduler_rate_hz, minimum=100, maximum=2000)
+        if max_force_n is not None:
+            check_number("device.max_force_n", max_force_n, positive=True)
+        check_number("device.stall_timeout_s", stall_timeout_s, positive=True)
+        check_number("device.start_timeout_s", start_timeout_s, positive=True)
+        check_integer("device.scheduler_priority", scheduler_priority, minimum=0, maximum=0xFFFF)
         if calibration_style not in self._CALIBRATION_STYLES:
             raise ConfigError("device.calibration_style", calibration_style, f"must be one of {sorted(self._CALIBRATION_STYLES)}")
         self.library_path = None if library_path is None else os.fspath(library_path)

@@ -9,11 +9,11 @@ with the contact sitting on the object's centre.
 
 from __future__ import annotations
 
-import math
 
 import numpy as np
 
 from hapbridge.errors import ConfigError
+from hapbridge.validate import check_array, check_number
 
 __all__ = ["FreeSpace", "WallContact"]
 
@@ -47,15 +47,12 @@ class WallContact:
     """
 
     def __init__(self, normal: np.ndarray, offset_m: float, stiffness_npm: float, damping_nspm: float = 0.0) -> None:
-        n = np.asarray(normal, dtype=float).reshape(-1)
-        if n.shape != (3,) or not np.all(np.isfinite(n)) or np.linalg.norm(n) < 1e-12:
-            raise ConfigError("wall.normal", normal, "must be a finite non-zero 3-vector")
-        for key, value in (("wall.offset_m", offset_m), ("wall.stiffness_npm", stiffness_npm),
-                           ("wall.damping_nspm", damping_nspm)):
-            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-                raise ConfigError(key, value, "must be a finite number")
-            if key != "wall.offset_m" and value < 0:
-                raise ConfigError(key, value, "must be >= 0")
+        n = check_array("wall.normal", normal, (3,))
+        if np.linalg.norm(n) < 1e-12:
+            raise ConfigError("wall.normal", n.tolist(), "must be a non-zero 3-vector")
+        check_number("wall.offset_m", offset_m)
+        check_number("wall.stiffness_npm", stiffness_npm, nonneg=True)
+        check_number("wall.damping_nspm", damping_nspm, nonneg=True)
         self.normal = n / np.linalg.norm(n)
         self.offset_m = float(offset_m)
         self.stiffness_npm = float(stiffness_npm)

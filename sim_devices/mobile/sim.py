@@ -60,6 +60,7 @@ from hapbridge.models.mobile import (
     ee_kinematics,
 )
 from hapbridge.sim_devices.mobile.environment import FreeSpace
+from hapbridge.validate import check_array, check_integer, check_number
 
 __all__ = ["RobotSetup", "ObjectSetup", "RobotSensors", "TeamSensors", "StepOutput", "MobileSim"]
 
@@ -86,22 +87,6 @@ class _cached:
         value = self.func(obj)
         obj.__dict__[self.name] = value   # later reads find the instance attribute first
         return value
-
-
-def _finite_vector(value: object, n: int, key: str) -> np.ndarray:
-    try:
-        a = np.asarray(value, dtype=float).reshape(-1)
-    except (TypeError, ValueError):
-        raise ConfigError(key, value, f"must be {n} numbers") from None
-    if a.shape != (n,) or not np.all(np.isfinite(a)):
-        raise ConfigError(key, value, f"must be {n} finite numbers")
-    return a
-
-
-def _positive(value: object, key: str) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0:
-        raise ConfigError(key, value, "must be a finite number > 0")
-    return float(value)
 
 
 @dataclass(frozen=True)
@@ -323,17 +308,11 @@ class MobileSim:
         robots = list(robots)
         if not robots:
             raise ConfigError("robots", robots, "needs at least one robot")
-        self.dt_s = _positive(dt_s, "dt_s")
-        if isinstance(substeps, bool) or not isinstance(substeps, int) or substeps < 1:
-            raise ConfigError("substeps", substeps, "must be an integer >= 1")
-        self.substeps = substeps
-        if isinstance(drift_beta, bool) or not isinstance(drift_beta, (int, float)) \
-                or not math.isfinite(drift_beta) or not 0.0 <= drift_beta <= 1.0:
-            raise ConfigError("drift_beta", drift_beta, "must be a number in [0, 1]")
-        if baumgarte_omega_rps is not None and (
-                isinstance(baumgarte_omega_rps, bool) or not isinstance(baumgarte_omega_rps, (int, float))
-                or not math.isfinite(baumgarte_omega_rps) or baumgarte_omega_rps < 0):
-            raise ConfigError("baumgarte_omega_rps", baumgarte_omega_rps, "must be a finite number >= 0 (or None)")
+        self.dt_s = check_number("dt_s", dt_s, positive=True)
+        self.substeps = check_integer("substeps", substeps, minimum=1)
+        check_number("drift_beta", drift_beta, nonneg=True, le=1.0)
+        if baumgarte_omega_rps is not None:
+            check_number("baumgarte_omega_rps", baumgarte_omega_rps, nonneg=True)
         self.environment = FreeSpace() if environment is None else environment
         if not callable(getattr(self.environment, "wrench", None)):
             raise ConfigError("environment", environment, "must have a wrench(pose, twist) method")
@@ -353,13 +332,13 @@ class MobileSim:
         model = pin.Model()
         model.name = "mobile_team"
         self._idx: list[RobotIndices] = [add_mobile_manipulator(model, r.params, f"r{i}_") for i, r in enumerate(robots)]
-        q0 = np.concatenate([_finite_vector(r.q0, NQ, f"robots[{i}].q0") for i, r in enumerate(robots)])
-        nu0 = [_finite_vector(r.eta0, NETA, f"robots[{i}].eta0") for i, r in enumerate(robots)]
+        q0 = np.concatenate([check_array(f"robots[{i}].q0", r.q0, (NQ,)) for i, r in enumerate(robots)])
+        nu0 = [check_array(f"robots[{i}].eta0", r.eta0, (NETA,)) for i, r in enumerate(robots)]
         self._iq_obj = model.nq
         if obj is not None:
-            m_o = _positive(obj.mass_kg, "object.mass_kg")
-            i_o = _positive(obj.inertia_kgm2, "object.inertia_kgm2")
-            pose0 = _finite_vector(obj.pose0, 4, "object.pose0")
+            m_o = check_number("object.mass_kg", obj.mass_kg, positive=True)
+            i_o = check_number("object.inertia_kgm2", obj.inertia_kgm2, positive=True)
+            pose0 = check_array("object.pose0", obj.pose0, (4,))
             eye = pin.SE3.Identity()
             jx = model.addJoint(0, pin.JointModelPX(), eye, "obj_x")
             jy = model.addJoint(jx, pin.JointModelPY(), eye, "obj_y")
@@ -384,12 +363,7 @@ class MobileSim:
             if obj.grasp_points_m is None:
                 grasp = (ee0 - pose0[:3]) @ rot  # rows: R^T (p - p_o)
             else:
-                try:
-                    grasp = np.asarray(obj.grasp_points_m, dtype=float)
-                except (TypeError, ValueError):
-                    grasp = None
-                if grasp is None or grasp.shape != (n, 3) or not np.all(np.isfinite(grasp)):
-                    raise ConfigError("object.grasp_points_m", obj.grasp_points_m, f"must be {n} finite 3-vectors")
+                grasp = check_array("object.grasp_points_m", obj.grasp_points_m, (n, 3))
                 mismatch = np.linalg.norm(pose0[:3] + grasp @ rot.T - ee0, axis=1)
                 if np.max(mismatch) > GRASP_TOLERANCE_M:
                     worst = int(np.argmax(mismatch))
