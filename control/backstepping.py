@@ -7,7 +7,7 @@ q_a_dot]``. The virtual velocity is
 
     eta_c = Delta^+ (r)        with   Delta^+ = Delta^T (Delta Delta^T + k^2 I)^{-1}   (5.23), (5.25)
 
-Deviation (see docs/mobile_control.md and spec/mobile.md): the printed
+Deviation (see docs/mobile_control.md): the printed
 ``Psi_dot_d + K e`` mixes velocity and position rows -- the first two entries
 of ``Psi`` are already velocities. The target used here is
 
@@ -38,7 +38,8 @@ Stage 2 (adaptive torque, (5.27)-(5.38)): with ``eta_e = eta - eta_c`` (5.28)
 where ``Y p = M_bar eta_c_dot + C_bar eta_c + G_bar`` (property 3, (4.30)).
 ``eta_c_dot`` is not available in closed form through the damped inverse; it is
 the backward difference of ``eta_c`` over the explicit step ``dt``, smoothed by
-a first-order filter of time constant ``tau_f_s`` (0 = raw difference).
+a first-order filter of time constant ``eta_c_filter_s``
+(:func:`~hapbridge.control.filters.filtered_rate`; 0 = raw difference).
 
 Pure math: numpy arrays in, numpy arrays out; no clocks, explicit ``dt``.
 """
@@ -53,45 +54,6 @@ import numpy as np
 
 from hapbridge.control.adaptive import projected_gradient_step
 from hapbridge.control.filters import filtered_rate
-
-
-def dls_inverse(delta: np.ndarray, damping: float) -> np.ndarray:
-    """Damped least-squares inverse ``Delta^T (Delta Delta^T + k^2 I)^{-1}`` (5.25).
-
-    Parameters
-    ----------
-    delta : ndarray, shape (m, n)
-    damping : float
-        ``k`` (same unit as the entries of ``Delta``); ``k = 0`` gives the
-        Moore-Penrose right inverse when ``Delta`` has full row rank.
-
-    Returns
-    -------
-    ndarray, shape (n, m)
-    """
-    m = delta.shape[0]
-    a = delta @ delta.T + (damping * damping) * np.eye(m)
-    return np.linalg.solve(a, delta).T  # (A^{-1} Delta)^T = Delta^T A^{-1}, A symmetric
-
-
-def decoupling_matrix(h: np.ndarray, j_ee_q: np.ndarray) -> np.ndarray:
-    """``Delta = d f / d q H(q)`` (5.18) for ``Psi = [x_dot, y_dot, p_EE]``.
-
-    Parameters
-    ----------
-    h : ndarray, shape (n_q, n_eta)
-        ``H(q)`` of ``q_dot = H eta`` (4.24); rows 0 and 1 are ``x_dot, y_dot``
-        of the base.
-    j_ee_q : ndarray, shape (3, n_q)
-        End-effector position Jacobian with respect to ``q`` (m per unit of q).
-
-    Returns
-    -------
-    ndarray, shape (5, n_eta)
-        The base-velocity rows are ``H[0:2]`` (``x_dot = v cos theta``,
-        ``y_dot = v sin theta``); the end-effector rows are ``J_EE H``.
-    """
-    return np.vstack((h[0:2], j_ee_q @ h))
 
 
 def kinematic_target(base_vel_d, p_ee_d, p_ee_d_dot, p_ee, gain: float,
@@ -123,7 +85,23 @@ def kinematic_target(base_vel_d, p_ee_d, p_ee_d_dot, p_ee, gain: float,
 
 
 def kinematic_control(delta: np.ndarray, target: np.ndarray, damping: float) -> np.ndarray:
-    """Virtual velocity ``eta_c = Delta^+ r`` (5.23) with the DLS inverse (5.25), shape (n_eta,)."""
+    """Virtual velocity ``eta_c = Delta^+ r`` (5.23) with the damped least-squares
+    inverse ``Delta^+ = Delta^T (Delta Delta^T + k^2 I)^{-1}`` (5.25), without forming it.
+
+    Parameters
+    ----------
+    delta : ndarray, shape (m, n_eta)
+        ``Delta(q)`` (5.18).
+    target : ndarray, shape (m,)
+        :func:`kinematic_target`.
+    damping : float
+        ``k`` (same unit as the entries of ``Delta``); ``k = 0`` gives the
+        Moore-Penrose right inverse when ``Delta`` has full row rank.
+
+    Returns
+    -------
+    ndarray, shape (n_eta,)
+    """
     m = delta.shape[0]
     a = delta @ delta.T + (damping * damping) * np.eye(m)
     return delta.T @ np.linalg.solve(a, target)
@@ -201,7 +179,7 @@ def set_rate_in_null_space(delta: np.ndarray, eta_c: np.ndarray, rate_target: fl
 #: ``[v, omega, theta_1_dot, theta_2_dot]`` direction that turns the base and
 #: counter-turns the first arm joint: in the null space of ``Delta`` (5.18) of
 #: :class:`~hapbridge.models.mobile.MobileManipulatorModel` at every ``q``
-#: (tests/mobile_ctrl/test_laws.py checks ``Delta @ TURN_COUNTER_TURN == 0``).
+#: (tests/control/test_cooperative_laws.py checks ``Delta @ TURN_COUNTER_TURN == 0``).
 TURN_COUNTER_TURN = np.array([0.0, 1.0, -1.0, 0.0])
 
 
@@ -236,22 +214,6 @@ def set_rate_along(delta: np.ndarray, eta_c: np.ndarray, rate_target: float, dir
     if d_index == 0.0 or float(np.abs(delta @ direction).max()) > atol * max(scale, 1.0):
         return set_rate_in_null_space(delta, eta_c, rate_target, index=index)
     return eta_c + direction * ((rate_target - float(eta_c[index])) / d_index)
-
-
-def adaptive_torque(y: np.ndarray, p_hat: np.ndarray, eta_e: np.ndarray, k1: np.ndarray) -> np.ndarray:
-    """``tau_bar = Y p_hat - K_1 eta_e`` (5.35)/(5.38), shape (n_eta,).
-
-    Parameters
-    ----------
-    y : ndarray, shape (n_eta, p)
-        Regressor ``Y(q, q_dot, eta_c, eta_c_dot)``.
-    p_hat : ndarray, shape (p,)
-    eta_e : ndarray, shape (n_eta,)
-        ``eta - eta_c`` (5.28).
-    k1 : ndarray, shape (n_eta, n_eta)
-        ``K_1``, positive definite.
-    """
-    return y @ p_hat - k1 @ eta_e
 
 
 @dataclass

@@ -399,8 +399,9 @@ class CooperativeTeam:
     Same equations, same memory, one set of stacked arrays: every per-agent
     matrix product becomes one batched ``matmul`` (the 3 x 3 inverse of
     (6.31) one batched ``inv``), which removes most of the per-call overhead
-    that dominates small-matrix numpy. ``tests/mobile_ctrl`` checks that it
-    reproduces ``N`` independent :class:`CooperativeController` step by step.
+    that dominates small-matrix numpy. ``tests/control/test_cooperative_laws.py``
+    checks that it reproduces ``N`` independent :class:`CooperativeController`
+    step by step.
     Each agent still uses only its own signals and its neighbours' delayed
     ``e_x`` (passed in as ``tau_sm``); batching is a computational device.
 

@@ -74,7 +74,8 @@ FALCON_SPEC = DeviceSpec(
 """CHAI3D's figures for the Falcon (cHapticDeviceInfo)."""
 
 PACING_SPIN_S = 0.0001
-"""Default polling window before each packet deadline (s); see :mod:`.timing`."""
+"""Default polling window before each packet deadline (s); see :func:`hapbridge.realtime.wait_until_ns`
+and docs/realtime.md."""
 
 
 class FalconDevice(HapticDevice):
@@ -401,7 +402,7 @@ class FalconDevice(HapticDevice):
         :mod:`hapbridge.bridge.runtime.rt_loop`). The waits release the GIL: the
         reply wait blocks in ``select``/the USB read, the pacing wait sleeps
         with 1 ns timer slack and polls the last ``pacing_spin_s`` with
-        ``time.sleep(0)`` (:mod:`.timing`).
+        ``time.sleep(0)`` (:func:`hapbridge.realtime.wait_until_ns`, docs/realtime.md).
         """
         set_timer_slack(1)
         if self.realtime_priority > 0:

@@ -5,7 +5,7 @@ The Falcon is a three-leg parallel (delta) mechanism. R. E. Stamper's thesis
 with only translational degrees of freedom", ch. 3) gives a closed-form inverse
 kinematics per leg; the forward kinematics has no closed form and is solved
 here by Newton's method on the inverse. Geometry constants are the ones
-libnifalcon measured (``FalconGeometry.h``; see /work/shared/spec/devices.md).
+libnifalcon measured (``FalconGeometry.h``; see docs/falcon.md).
 
 Frames and units
 ----------------
@@ -56,7 +56,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-# --- geometry (m), libnifalcon FalconGeometry.h via devices.md -----------------
+# --- geometry (m), libnifalcon FalconGeometry.h --------------------------------
 
 A_M = 0.060
 """Leg base to knee (upper arm length)."""

@@ -1,7 +1,7 @@
 """Novint Falcon wire protocol: pure codecs and the firmware-loading state machine.
 
 Facts (libnifalcon, ``FalconFirmwareNovintSDK.cpp``, ``FalconCommLibUSB.cpp``,
-``FalconFirmware.cpp``; /work/shared/spec/devices.md) — the code is ours.
+``FalconFirmware.cpp``; summarised in docs/falcon.md) — the code is ours.
 
 Runtime packets are 16 bytes, ``'<'`` + 14 body bytes + ``'>'``. Body bytes
 1-12 carry one nibble each plus 0x41 (``'A'``..``'P'``): three 16-bit values,
@@ -410,7 +410,9 @@ def enter_normal_mode(transport: Transport) -> None:
 
 def load_firmware(transport: Transport, firmware: bytes, *, attempts: int = 5, handshake_tries: int = 100,
                   reply_timeout_s: float = 0.05, chunk_timeout_s: float = 0.5) -> FirmwareLoadReport:
-    """Load the firmware image (steps 1-5 of devices.md), retrying whole attempts.
+    """Load the firmware image, retrying whole attempts: steps 1-3
+    (:func:`enter_firmware_mode`), step 4 (the image in chunks, each echoed),
+    step 5 (:func:`enter_normal_mode`).
 
     Each chunk of :data:`FIRMWARE_CHUNK` bytes is written and its echo read
     back and compared byte for byte; a mismatch or a short echo fails the

@@ -608,7 +608,7 @@ class MobileSim:
     def _substep(self, tau_bar_robots: np.ndarray, ext: np.ndarray, dt: float) -> None:
         """One semi-implicit Euler step from the cached evaluation ``self._ev``."""
         q, nu, ev = self.q, self.nu, self._ev
-        nr, nc, nnu = NETA * self.n_robots, self.nc, self.nnu
+        nr, nnu = NETA * self.n_robots, self.nnu
         tic = _ns()
         h = ev["h"]
         rhs = self._rhs

@@ -6,7 +6,7 @@ from hypothesis import given, settings, strategies as st
 from hypothesis.extra.numpy import arrays
 
 from hapbridge.control.adaptive import parameter_box, projected_gradient_step
-from hapbridge.control.backstepping import (BacksteppingController, BacksteppingGains, dls_inverse,
+from hapbridge.control.backstepping import (BacksteppingController, BacksteppingGains,
                                             heading_rate_target, kinematic_control, kinematic_target,
                                             set_rate_in_null_space, wrap_angle)
 from hapbridge.control.backstepping import TURN_COUNTER_TURN, set_rate_along
@@ -24,11 +24,14 @@ def spd(rng, n):
 
 # --- chapter 5 -------------------------------------------------------------------
 
-def test_dls_inverse_without_damping_is_the_right_pseudo_inverse():
+def test_kinematic_law_without_damping_applies_the_right_pseudo_inverse():
     rng = np.random.default_rng(1)
     d = rng.normal(size=(3, 4))
-    np.testing.assert_allclose(dls_inverse(d, 0.0), np.linalg.pinv(d), atol=1e-10)
-    np.testing.assert_allclose(d @ dls_inverse(d, 0.0), np.eye(3), atol=1e-10)
+    for _ in range(5):
+        r = rng.normal(size=3)
+        eta = kinematic_control(d, r, 0.0)
+        np.testing.assert_allclose(eta, np.linalg.pinv(d) @ r, atol=1e-10)   # minimum-norm solution
+        np.testing.assert_allclose(d @ eta, r, atol=1e-10)
 
 
 @settings(max_examples=60, deadline=None)

@@ -58,7 +58,7 @@ def test_slave_identity_with_applied_force(v_sc, x_err, v_s, b, eps, kp, kd):
 
 
 def test_slave_loop_resolution_keeps_drive():
-    # The trap named in tdpc.md: recomputing from v_sc - f_tent/b cancels the drive.
+    # The trap named in docs/tdpc.md: recomputing from v_sc - f_tent/b cancels the drive.
     sp = tdpc.SlavePort(b_ns_per_m=2.5, mode="switching", p_n_per_m=370.0, d_ns_per_m=2.5)
     f = sp.step(0.0, -0.01, 0.0, 0.001)        # x_cmd - x_s = 0.01, v_sc = 0: observer < 0
     assert sp.active
@@ -209,7 +209,7 @@ def test_channel_energy_nonnegative_for_arbitrary_port_signals(n_m, n_s):
 @settings(max_examples=300, deadline=None, derandomize=True)
 @given(v_m=small.filter(lambda v: abs(v) > 1e-6), f_mc=finite, b=b_vals)
 def test_master_feels_damping_when_returned_force_is_small(v_m, f_mc, b):
-    # tdpc.md: with eps = 0 the master PO is negative iff |f_mc + b v_m| < sqrt(2) b |v_m|
+    # docs/tdpc.md: with eps = 0 the master PO is negative iff |f_mc + b v_m| < sqrt(2) b |v_m|
     mp = tdpc.MasterPort(b, 0.0, "switching")
     mp.step(v_m, f_mc, 0.001)
     lhs, rhs = abs(f_mc + b * v_m), math.sqrt(2) * b * abs(v_m)

@@ -31,7 +31,7 @@ def test_types_have_the_vendor_sizes():
     ("HD_ILLEGAL_BEGIN", 0x0400), ("HD_SCHEDULER_FULL", 0x0501), ("HD_INVALID_LICENSE", 0x0600),
 ])
 def test_constants_match_the_vendor_header(name, value):
-    # Values from devices.md (taken from hdDefines.h v3.00.66); mock headers online differ.
+    # Values of OpenHaptics' hdDefines.h v3.00.66; mock headers found online differ.
     assert getattr(hd, name) == value
 
 
