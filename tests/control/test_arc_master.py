@@ -61,8 +61,9 @@ def test_cartesian_regressor_is_7_27(seed):
     gc = ji.T @ g
     np.testing.assert_allclose([np.dot(r1, TRUE), np.dot(r2, TRUE)], mc @ xr_dd + cc @ xr_d + gc,
                                rtol=1e-6, atol=1e-6)
+    # to rounding relative to the matrix's size (an off-diagonal entry can be a near-cancellation)
     np.testing.assert_allclose(np.array(ARM.cartesian_inertia(q, TRUE))[[0, 1, 2]], [mc[0, 0], mc[0, 1], mc[1, 1]],
-                               rtol=1e-12)
+                               rtol=1e-12, atol=1e-12 * float(np.abs(mc).max()))
 
 
 def closed_loop(theta_hat, gain, *, seconds, sign="corrected", sigma=20.0, cap=100.0, offset_m=(0.004, -0.006)):
