@@ -41,26 +41,39 @@ from typing import Any
 
 import numpy as np
 
+from hapbridge.analysis.lags import (
+    LAG_MIN_APERIODIC_SHARE,
+    LAG_MIN_CORRELATION,
+    aperiodic_share,
+    cross_correlation_lag_s,
+    lead_beyond_delay,
+)
 from hapbridge.bridge.delay import DelayProfile, profile_from_table
-from hapbridge.control.arc.estimator import THETA_E_NAMES, EnvironmentEstimator, environment_force, predict_force
-from hapbridge.control.arc.master import MasterARC, PlanarArm, TargetImpedance
-from hapbridge.control.arc.slave import ACCELERATION_FEEDFORWARD, ObjectARC, ObjectReference
-from hapbridge.control.arc.team import AXES, HoldGains, SlaveTeamARC
-from hapbridge.control.cooperative import check_grasp
-from hapbridge.control.graph import DelayedSignals, Graph, graph_from_laplacian, make_graph
+from hapbridge.control.arc.estimator import THETA_E_NAMES, environment_force, predict_force
+from hapbridge.control.arc.master import MasterARC, TargetImpedance
+from hapbridge.control.arc.settings import (
+    make_master_law,
+    make_target,
+    make_team_laws,
+    parse_bases,
+    parse_estimator,
+    parse_gains,
+    parse_master,
+    parse_slave,
+    parse_target,
+)
+from hapbridge.control.graph import DelayedSignals, Graph
 from hapbridge.drivers import registry
 from hapbridge.errors import ConfigError, DeviceCommandError, DeviceError
 from hapbridge.models.mobile import MobileManipulatorParams
-from hapbridge.offline.mobile import parse_model, robot_tables
 from hapbridge.offline.progress import Progress
 from hapbridge.outputs import write_json
+from hapbridge.sim_devices.mobile.team_setup import build_team_sim, parse_team
 from hapbridge.validate import Table, check_number, overridden_choice
 
 MODES = ("arc", "force-feedback")
 """``arc``: parameter transmission and force prediction (chapter 7); ``force-feedback``:
 the baseline with the delayed measured force fed to the master's target."""
-LITERAL_TARGET = {"mass_kg": [2.0, 2.0], "damping_ns_per_m": [0.0, 0.0], "gravity_n": [0.0, 2.0 * 9.8]}
-"""Section 7.3's printed target impedance: M_d = diag(2, 2), C_d = 0, G_d = [0, 2 * 9.8]."""
 
 
 # --- configuration -----------------------------------------------------------
@@ -123,135 +136,6 @@ class ArcScenario:
         return [*e["damping_ns_per_m"], *e["stiffness_n_per_m"], *e["offset_n"]]
 
 
-def _choice(t: Table, name: str, default: str, choices) -> str:
-    return t.string(name, default, choices=list(choices))
-
-
-def _target(ct: Table) -> dict:
-    tt = ct.table("target", required=False)
-    literal = tt.boolean("literal", False)
-    if literal:
-        for k in ("damping_ns_per_m", "gravity_n", "mass_kg"):
-            if tt.has(k):
-                raise ConfigError(tt.key(k), tt.raw(k), "cannot be combined with literal = true (the printed values)")
-        tt.reject_unknown()
-        return {"literal": True, **LITERAL_TARGET}
-    out = {"literal": False, "mass_kg": tt.vector("mass_kg", 2, [2.0, 2.0], positive=True),
-           "damping_ns_per_m": tt.vector("damping_ns_per_m", 2, [10.0, 50.0]),
-           "gravity_n": tt.vector("gravity_n", 2, [0.0, 0.0])}
-    tt.reject_unknown()
-    return out
-
-
-def _box(t: Table, stem: str, unit: str, initial, lo, hi) -> tuple[list, list, list]:
-    """``<stem>_initial_<unit>``, ``<stem>_min_<unit>``, ``<stem>_max_<unit>`` (2 numbers each), checked."""
-    i = t.vector(f"{stem}_initial_{unit}", 2, initial)
-    a = t.vector(f"{stem}_min_{unit}", 2, lo)
-    b = t.vector(f"{stem}_max_{unit}", 2, hi)
-    for k in range(2):
-        if a[k] > b[k]:
-            raise ConfigError(t.key(f"{stem}_min_{unit}"), a, f"entry {k} exceeds {stem}_max_{unit} = {b}")
-        if not a[k] <= i[k] <= b[k]:
-            raise ConfigError(t.key(f"{stem}_initial_{unit}"), i, f"entry {k} is outside [{a[k]}, {b[k]}]")
-    return i, a, b
-
-
-def _master(ct: Table) -> dict:
-    mt = ct.table("master", required=False)
-    m_i, m_lo, m_hi = _box(mt, "mass", "kg", [0.5, 0.5], [0.1, 0.1], [5.0, 5.0])
-    i_i, i_lo, i_hi = _box(mt, "inertia", "kgm2", [0.1, 0.1], [0.01, 0.01], [1.0, 1.0])
-    out = {
-        "link_lengths_m": mt.vector("link_lengths_m", 2, [0.1, 0.1], positive=True),
-        "link_coms_m": mt.vector("link_coms_m", 2, [0.05, 0.05], nonneg=True),
-        "gravity_mps2": mt.number("gravity_mps2", 9.8, nonneg=True),
-        "home_q_rad": mt.vector("home_q_rad", 2, [0.0, math.pi / 2]),
-        "k_m1_per_s": mt.vector("k_m1_per_s", 2, [150.0, 150.0], positive=True),
-        "k_p_ns_per_m": mt.vector("k_p_ns_per_m", 2, [75.0, 37.5], positive=True),
-        "adaptation_gain": mt.vector("adaptation_gain", 4, [2.0, 2.0, 4.0, 4.0], nonneg=True),
-        "theta_initial": [*m_i, *i_i], "theta_min": [*m_lo, *i_lo], "theta_max": [*m_hi, *i_hi],
-        "robust_sigma_w": mt.number("robust_sigma_w", 20.0, positive=True),
-        "robust_gain_max_ns_per_m": mt.number("robust_gain_max_ns_per_m", 100.0, nonneg=True),
-        "sign": _choice(mt, "sign", "corrected", ("corrected", "printed")),
-    }
-    mt.reject_unknown()
-    return out
-
-
-def _estimator(ct: Table) -> dict:
-    et = ct.table("estimator", required=False)
-    b = _box(et, "damping", "ns_per_m", [80.0, 0.0], [0.0, -40.0], [100.0, 100.0])
-    k = _box(et, "stiffness", "n_per_m", [80.0, 3.0], [0.0, 0.0], [80.0, 80.0])
-    c = _box(et, "offset", "n", [0.0, 0.0], [0.0, 0.0], [0.0, 0.0])
-    out = {
-        "filter_time_constant_s": et.number("filter_time_constant_s", 0.005, positive=True),
-        "forgetting_per_s": et.number("forgetting_per_s", 0.02, nonneg=True),
-        "covariance_bound": et.number("covariance_bound", 5000.0, positive=True),
-        "normalisation": et.number("normalisation", 0.1, nonneg=True),
-        "covariance_initial": et.number("covariance_initial", 5000.0, positive=True),
-        "covariance_initial_fixed": et.number("covariance_initial_fixed", 0.0, nonneg=True),
-        "theta_initial": [*b[0], *k[0], *c[0]], "theta_min": [*b[1], *k[1], *c[1]],
-        "theta_max": [*b[2], *k[2], *c[2]],
-        "sign": _choice(et, "sign", "corrected", ("corrected", "printed")),
-        "covariance_rule": _choice(et, "covariance_rule", "corrected", ("corrected", "printed")),
-        "projection": _choice(et, "projection", "gamma", ("gamma", "componentwise")),
-    }
-    et.reject_unknown()
-    return out
-
-
-def _slave(ct: Table, n: int) -> dict:
-    st = ct.table("slave", required=False)
-    m_i, m_lo, m_hi = _box(st, "mass", "kg", [5.0, 5.0], [1.0, 1.0], [100.0, 100.0])
-    g_i, g_lo, g_hi = _box(st, "gravity", "n", [0.0, 49.0], [-50.0, 0.0], [50.0, 300.0])
-    out = {
-        "filter_time_constant_s": st.number("filter_time_constant_s", 0.005, positive=True),
-        "acceleration_feedforward": _choice(st, "acceleration_feedforward", "step-mean", ACCELERATION_FEEDFORWARD),
-        "k_s1_per_s": st.vector("k_s1_per_s", 2, [50.0, 150.0], positive=True),
-        "k_d_ns_per_m": st.vector("k_d_ns_per_m", 2, [250.0, 375.0], positive=True),
-        "adaptation_gain": st.vector("adaptation_gain", 4, [20.0, 20.0, 200.0, 200.0], nonneg=True),
-        "theta_initial": [*m_i, *g_i], "theta_min": [*m_lo, *g_lo], "theta_max": [*m_hi, *g_hi],
-        "robust_sigma_w": st.number("robust_sigma_w", 100.0, positive=True),
-        "robust_gain_max_ns_per_m": st.number("robust_gain_max_ns_per_m", 250.0, nonneg=True),
-        "hold": HoldGains(st.number("hold_stiffness_n_per_m", 2000.0, nonneg=True),
-                          st.number("hold_damping_ns_per_m", 400.0, nonneg=True),
-                          st.number("hold_yaw_stiffness_nm_per_rad", 400.0, nonneg=True),
-                          st.number("hold_yaw_damping_nms_per_rad", 80.0, nonneg=True)),
-        "distribution_weights": st.vector("distribution_weights", n, [1.0] * n, positive=True),
-        "squeeze_force_n": st.number("squeeze_force_n", 0.0),
-    }
-    st.reject_unknown()
-    return out
-
-
-def _bases(ct: Table, n: int) -> dict:
-    bt = ct.table("bases", required=False)
-    out = {
-        "k_pv_per_s": bt.number("k_pv_per_s", 10.0, nonneg=True),
-        "k_bp_per_s": bt.number("k_bp_per_s", 14.0, nonneg=True),
-        "consensus_gain": bt.number("consensus_gain", 1.0, nonneg=True),
-        "inertia_estimate_scale": bt.vector("inertia_estimate_scale", n, [1.0] * n, positive=True),
-        "m_hat_period_s": bt.number("m_hat_period_s", 0.01, positive=True),
-    }
-    bt.reject_unknown()
-    return out
-
-
-def _graph(root: Table, n: int) -> Graph:
-    gt = root.table("graph")
-    delay = gt.number("delay_s", nonneg=True)
-    if gt.has("laplacian") == gt.has("weights"):
-        raise ConfigError("graph", sorted(gt.data), "give exactly one of 'laplacian' or 'weights'")
-    if gt.has("laplacian"):
-        g = graph_from_laplacian(gt.matrix("laplacian", n, n, what="N x N Laplacian, L = D - W"), delay_s=delay,
-                                 key="graph")
-    else:
-        g = make_graph(gt.matrix("weights", n, n, what="N x N adjacency"), delay_s=delay, key="graph")
-    if gt.has("in_degree"):
-        g = make_graph(g.weights, delay_s=delay, in_degree=gt.raw("in_degree"), key="graph")
-    gt.reject_unknown()
-    return g
-
-
 def parse_scenario(data: dict, overrides: dict | None = None, *, base_dir: Path | None = None) -> ArcScenario:
     """Validate a ``kind = "arc"`` scenario; apply the CLI overrides (``duration_s``, ``controller``).
 
@@ -291,33 +175,7 @@ def parse_scenario(data: dict, overrides: dict | None = None, *, base_dir: Path 
     backward = profile_from_table(dly.table("backward"), base_dir=base_dir)
     dly.reject_unknown()
 
-    params = parse_model(root, "6.1")
-    robots = robot_tables(root)
-    n = len(robots)
-    q0 = []
-    for rt in robots:
-        q0.append(rt.vector("q0", 5))
-        rt.reject_unknown()
-    q0 = np.array(q0)
-
-    ot = root.table("object")
-    m_o = ot.number("mass_kg", positive=True)
-    i_o = ot.number("inertia_kgm2", positive=True)
-    pose0 = np.array(ot.vector("pose0", 4))
-    grasp = ot.matrix("grasp_points_m", n, 3, what="one [x, y, z] grasp point per robot, object frame")
-    check_grasp(grasp, key="object.grasp_points_m")
-    axes = ot.raw("task_axes", ["x", "z"])
-    if not isinstance(axes, list) or len(axes) != 2 or len(set(axes)) != 2 or any(a not in AXES for a in axes) \
-            or "z" not in axes:
-        raise ConfigError("object.task_axes", axes, 'must be two distinct of "x", "y", "z", including "z"')
-    ot.reject_unknown()
-
-    et = root.table("environment")
-    env = {"damping_ns_per_m": et.vector("damping_ns_per_m", 2), "stiffness_n_per_m": et.vector("stiffness_n_per_m", 2),
-           "offset_n": et.vector("offset_n", 2, [0.0, 0.0])}
-    et.reject_unknown()
-
-    graph = _graph(root, n)
+    team = parse_team(root)
 
     dev = root.table("master")
     dev_type = dev.string("type", "master-arm")
@@ -328,13 +186,12 @@ def parse_scenario(data: dict, overrides: dict | None = None, *, base_dir: Path 
 
     ct = root.table("controller")
     mode = overridden_choice(ct, "mode", "arc", MODES, overrides.get("controller"))
-    k_m = ct.number("k_m", 10.0, positive=True)
-    k_f = ct.number("k_f", 0.1, nonneg=True)
-    target = _target(ct)
-    master = _master(ct)
-    estimator = _estimator(ct)
-    slave = _slave(ct, n)
-    bases = _bases(ct, n)
+    k_m, k_f = parse_gains(ct)
+    target = parse_target(ct)
+    master = parse_master(ct)
+    estimator = parse_estimator(ct)
+    slave = parse_slave(ct, team.n_robots)
+    bases = parse_bases(ct, team.n_robots)
     ct.reject_unknown()
     root.reject_unknown()
 
@@ -342,25 +199,11 @@ def parse_scenario(data: dict, overrides: dict | None = None, *, base_dir: Path 
                      transient_s=transient, pe_window_s=pe_window, lag_search_s=lag_search, substeps=substeps,
                      drift_beta=drift_beta, bounds=bounds, delay_forward=forward, delay_backward=backward, k_m=k_m,
                      k_f=k_f, target=target, master=master, estimator=estimator, slave=slave, bases=bases,
-                     master_device={"type": dev_type, "options": dev_opts}, params=params, q0=q0,
-                     object_mass_kg=m_o, object_inertia_kgm2=i_o, object_pose0=pose0, grasp_points_m=grasp,
-                     task_axes=axes, environment=env, graph=graph, base_dir=base_dir)
-    _check_grasp_matches(sc)
+                     master_device={"type": dev_type, "options": dev_opts}, params=team.params, q0=team.q0,
+                     object_mass_kg=team.object_mass_kg, object_inertia_kgm2=team.object_inertia_kgm2,
+                     object_pose0=team.object_pose0, grasp_points_m=team.grasp_points_m, task_axes=team.task_axes,
+                     environment=team.environment, graph=team.graph, base_dir=base_dir)
     return sc
-
-
-def _check_grasp_matches(sc: ArcScenario) -> None:
-    """The grasp points must sit on the robots' initial end-effectors (1 mm), as the simulator requires."""
-    from hapbridge.models.mobile import TeamModel
-
-    ee, _, _ = TeamModel(sc.params, sc.n_robots).kinematics(sc.q0)
-    c, s = math.cos(sc.object_pose0[3]), math.sin(sc.object_pose0[3])
-    rot = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-    mismatch = np.linalg.norm(sc.object_pose0[:3] + sc.grasp_points_m @ rot.T - ee, axis=1)
-    if mismatch.max() > 1e-3:
-        i = int(np.argmax(mismatch))
-        raise ConfigError(f"robots[{i}].q0", sc.q0[i].tolist(),
-                          f"puts end-effector {i} {mismatch[i]:.4g} m from object.grasp_points_m[{i}] (must be within 1 mm)")
 
 
 # --- building the two sites ------------------------------------------------------
@@ -380,46 +223,13 @@ def build_master_site(sc: ArcScenario, clock) -> tuple[Any, TargetImpedance, Mas
     if dev.spec.actuated_dof < 2 or dev.spec.sensed_dof < 2 or not dev.spec.has_force_sensor:
         raise ConfigError("master.type", sc.master_device["type"],
                           "the ARC master needs 2 sensed and actuated axes and a measured operator force")
-    t = sc.target
-    target = TargetImpedance(t["mass_kg"], t["damping_ns_per_m"], t["gravity_n"], sc.k_f)
-    m = sc.master
-    arm = PlanarArm(m["link_lengths_m"][0], m["link_lengths_m"][1], m["link_coms_m"][0], m["link_coms_m"][1],
-                    m["gravity_mps2"])
-    law = MasterARC(arm, m["home_q_rad"], m["theta_initial"], m["theta_min"], m["theta_max"], m["adaptation_gain"],
-                    m["k_m1_per_s"], m["k_p_ns_per_m"], m["robust_sigma_w"], m["robust_gain_max_ns_per_m"], m["sign"])
-    return dev, target, law
+    return dev, make_target(sc.target, sc.k_f), make_master_law(sc.master)
 
 
 def build_slave_site(sc: ArcScenario):
     """The simulated robots + object + environment, and the slave laws."""
-    from hapbridge.sim_devices.mobile import LinearContact, MobileSim, ObjectSetup, RobotSetup
-
-    axes = [AXES[a] for a in sc.task_axes]
-    env = sc.environment
-    environment = LinearContact(axes, sc.object_pose0[:3], env["damping_ns_per_m"], env["stiffness_n_per_m"],
-                                env["offset_n"])
-    sim = MobileSim([RobotSetup(sc.params, q) for q in sc.q0],
-                    ObjectSetup(sc.object_mass_kg, sc.object_inertia_kgm2, sc.object_pose0, sc.grasp_points_m),
-                    environment=environment, dt_s=sc.dt_s, substeps=sc.substeps, drift_beta=sc.drift_beta)
-    e, s, b = sc.estimator, sc.slave, sc.bases
-    estimator = EnvironmentEstimator(e["theta_initial"], e["theta_min"], e["theta_max"],
-                                     covariance0=e["covariance_initial"],
-                                     covariance0_fixed=e["covariance_initial_fixed"],
-                                     forgetting_per_s=e["forgetting_per_s"],
-                                     covariance_bound=e["covariance_bound"], normalisation=e["normalisation"],
-                                     filter_time_constant_s=e["filter_time_constant_s"], dt_s=sc.dt_s, sign=e["sign"],
-                                     covariance_rule=e["covariance_rule"], projection=e["projection"])
-    team = SlaveTeamARC(
-        params=sc.params, m_hat_params=[sc.params.with_inertia_scale(x) for x in b["inertia_estimate_scale"]],
-        grasp_points_m=sc.grasp_points_m, rest_pose=sc.object_pose0, task_axes=sc.task_axes,
-        platform_home_m=sc.q0[:, 0:2],
-        reference=ObjectReference(s["filter_time_constant_s"], sc.dt_s, sc.k_m, s["acceleration_feedforward"]),
-        estimator=estimator,
-        object_arc=ObjectARC(s["k_s1_per_s"], s["k_d_ns_per_m"], s["theta_initial"], s["theta_min"], s["theta_max"],
-                             s["adaptation_gain"], s["robust_sigma_w"], s["robust_gain_max_ns_per_m"]),
-        hold=s["hold"], distribution_weights=s["distribution_weights"], squeeze_n=s["squeeze_force_n"],
-        graph=sc.graph, k_pv_per_s=b["k_pv_per_s"], k_bp_per_s=b["k_bp_per_s"],
-        consensus_gain=b["consensus_gain"], dt_s=sc.dt_s, m_hat_period_s=b["m_hat_period_s"])
+    sim, environment = build_team_sim(sc, dt_s=sc.dt_s, substeps=sc.substeps, drift_beta=sc.drift_beta)
+    team = make_team_laws(estimator=sc.estimator, slave=sc.slave, bases=sc.bases, k_m=sc.k_m, team=sc, dt_s=sc.dt_s)
     return sim, environment, team
 
 
@@ -685,101 +495,6 @@ def simulate(sc: ArcScenario, *, progress: bool = True) -> RunResult:
 # --- summary -------------------------------------------------------------------------
 
 
-def remove_periodic(x: np.ndarray, dt_s: float, omegas_rad_per_s, harmonics: int = 5) -> np.ndarray:
-    """``x`` (K, m) minus its least-squares fit by ``sin``/``cos`` at every ``k w`` (``k = 1..harmonics``)."""
-    x = np.asarray(x, dtype=float)
-    t = np.arange(x.shape[0]) * dt_s
-    w = sorted({round(k * float(o), 12) for o in omegas_rad_per_s if o > 0 for k in range(1, harmonics + 1)})
-    if not w:
-        return x - x.mean(axis=0)
-    basis = np.column_stack([np.ones_like(t)] + [f(v * t) for v in w for f in (np.sin, np.cos)])
-    coef, *_ = np.linalg.lstsq(basis, x, rcond=None)
-    return x - basis @ coef
-
-
-def cross_correlation_lag_s(x: np.ndarray, y: np.ndarray, dt_s: float, max_lag_s: float,
-                            periodic_rad_per_s=()) -> tuple[float, float]:
-    """Lag of ``y`` behind ``x`` at the peak of their cross-correlation (s; > 0: ``y`` later).
-
-    A periodic input correlates equally at every multiple of its period (the
-    section-7.3 input has period 2 s: a lag of 2 s reads as 0). So the known
-    periodic components (``periodic_rad_per_s`` and their harmonics) are
-    first projected out of both signals (:func:`remove_periodic`), and the lag
-    is the one of what remains, the part the aperiodic probe drives. The
-    correlation is summed over the columns, each lag normalised by its overlap
-    (unbiased) and by the signals' powers (1 = identical shapes); the peak
-    within ``+- max_lag_s`` (at most a third of the record) is refined by a
-    parabola through its neighbours.
-
-    Returns
-    -------
-    lag_s : float
-        ``nan`` when nothing aperiodic is left to correlate.
-    peak : float
-        The normalised correlation at the peak.
-    """
-    x = remove_periodic(x, dt_s, periodic_rad_per_s)
-    y = remove_periodic(y, dt_s, periodic_rad_per_s)
-    n = x.shape[0]
-    m = int(min(round(max_lag_s / dt_s), n // 3))
-    power = math.sqrt(float((x * x).sum()) * float((y * y).sum())) / max(n, 1)
-    if m < 1 or not power > 1e-18:
-        return math.nan, math.nan
-    size = 1 << int(np.ceil(np.log2(2 * n)))
-    cc = np.zeros(2 * m + 1)
-    for c in range(x.shape[1]):
-        full = np.fft.irfft(np.conj(np.fft.rfft(x[:, c], size)) * np.fft.rfft(y[:, c], size), size)
-        cc += np.concatenate((full[-m:], full[:m + 1]))            # lags -m .. m: sum_t x(t) y(t + lag)
-    cc /= (n - np.abs(np.arange(-m, m + 1))) * power
-    i = int(np.argmax(cc))
-    frac = 0.0
-    if 0 < i < 2 * m:
-        a, b, c = cc[i - 1], cc[i], cc[i + 1]
-        den = a - 2 * b + c
-        frac = 0.5 * (a - c) / den if den != 0 else 0.0
-    return (i - m + frac) * dt_s, float(cc[i])
-
-
-LAG_MIN_CORRELATION = 0.7
-"""A cross-correlation lag is reported only when the normalised correlation at its peak reaches this."""
-LAG_MIN_APERIODIC_SHARE = 1e-3
-"""... and when at least this share of each signal's power is left after the periodic input is projected
-out (the shipped 0.2 N probe leaves ~4e-3; the thesis' input alone leaves 6e-7 to 1.3e-4: docs/arc.md)."""
-
-
-def aperiodic_share(x: np.ndarray, dt_s: float, omegas_rad_per_s) -> float:
-    """The share of the (de-meaned) power of ``x`` left after :func:`remove_periodic`."""
-    x = np.asarray(x, dtype=float)
-    total = float(np.sum((x - x.mean(axis=0)) ** 2))
-    if total == 0.0:
-        return 0.0
-    r = remove_periodic(x, dt_s, omegas_rad_per_s)
-    return float(np.sum(r * r)) / total
-
-
-def _lead_beyond_delay(f_hat: np.ndarray, f_e: np.ndarray, t: np.ndarray, t_f: np.ndarray, after: np.ndarray,
-                       dt: float, max_s: float = 0.1) -> dict:
-    """How far the prediction leads the slave's force *beyond* the forward delay, for any delay profile.
-
-    The slave's ``F_e(t)`` is the environment's answer to the master position
-    sent at ``t - T_f(t)``; with the estimate converged it equals the
-    prediction made then, ``F_e_hat(t - T_f(t) - delta)``, where ``delta`` is
-    what ``H_r`` and the object's tracking add. ``delta`` is the offset in
-    ``[0, max_s]`` that minimises the RMS of the difference (no cross-correlation:
-    this holds for a time-varying ``T_f`` too).
-    """
-    if after.sum() < 10:
-        return {"force_prediction_lead_beyond_delay_ms": None, "slave_force_vs_delayed_prediction_rms_n": None}
-    best = (math.inf, 0.0)
-    te = t[after]
-    for delta in np.arange(0.0, max_s + dt / 2, dt):
-        ts = te - t_f[after] - delta
-        pred = np.column_stack([np.interp(ts, t, f_hat[:, a]) for a in range(2)])
-        err = float(np.sqrt(np.mean(np.sum((f_e[after] - pred) ** 2, axis=1))))
-        best = min(best, (err, float(delta)))
-    return {"force_prediction_lead_beyond_delay_ms": 1e3 * best[1], "slave_force_vs_delayed_prediction_rms_n": best[0]}
-
-
 def _rms(x: np.ndarray) -> float | None:
     return float(np.sqrt(np.mean(np.square(x)))) if x.size else None
 
@@ -874,7 +589,7 @@ def summarize(sc: ArcScenario, res: RunResult) -> dict:
         "force_prediction_lag_ms": lag_ms("force_prediction_lag_ms", f_ref, f_hat),
         "force_prediction_lead_ms": lag_ms("force_prediction_lead_ms", f_hat, f_e),
         "raw_force_lag_ms": lag_ms("raw_force_lag_ms", f_ref, f_recv),
-        **_lead_beyond_delay(f_hat, f_e, t_fast, tf, after_f, dt),
+        **lead_beyond_delay(f_hat, f_e, t_fast, tf, after_f, dt),
         "master_error_rms_m": _rms(master_err[after]) if after.any() else None,
         "object_error_rms_m": _rms(obj_err[after]) if after.any() else None,
         "internal_force_rms_n": _rms(internal[after]) if after.any() else None,

@@ -50,6 +50,7 @@ from hapbridge.errors import ConfigError, DeviceCommandError
 from hapbridge.models.mobile import MobileManipulatorModel, MobileManipulatorParams, TeamModel
 from hapbridge.offline.progress import Progress
 from hapbridge.outputs import write_json
+from hapbridge.sim_devices.mobile.team_setup import parse_model, robot_tables
 from hapbridge.validate import Table, check_number
 
 CONTROLLERS = {
@@ -59,10 +60,6 @@ CONTROLLERS = {
 """Controllers per chapter: ``cooperative`` tracks the platform trajectories in
 the null space, ``cooperative-consensus`` uses the delayed velocity consensus
 (6.44) instead."""
-
-MODEL_FIELDS = ("platform_mass_kg", "link1_mass_kg", "link2_mass_kg", "platform_inertia_kgm2",
-                "link1_inertia_kgm2", "link2_inertia_kgm2", "wheel_radius_m", "half_track_m",
-                "link1_length_m", "link2_length_m", "gravity_mps2")
 
 
 # --- configuration -----------------------------------------------------------
@@ -112,26 +109,6 @@ def _vector(t: Table, name: str, n: int, default: Any = ...) -> np.ndarray:
     if not isinstance(v, (list, tuple)) or len(v) != n:
         raise ConfigError(t.key(name), v, f"must be a list of {n} numbers")
     return np.array([check_number(t.key(name), x) for x in v])
-
-
-def parse_model(root: Table, default_table: str) -> MobileManipulatorParams:
-    """The ``[model]`` table: ``table = "5.1" | "6.1"`` and any of :data:`MODEL_FIELDS` as overrides."""
-    mt = root.table("model")
-    table = mt.string("table", default_table, choices=["5.1", "6.1"])
-    kw = {f: mt.number(f) for f in MODEL_FIELDS if mt.has(f)}
-    mt.reject_unknown()
-    try:
-        return (MobileManipulatorParams.table_5_1 if table == "5.1" else MobileManipulatorParams.table_6_1)(**kw)
-    except ConfigError as exc:
-        raise ConfigError(f"model.{exc.key}", exc.value, exc.rule) from None
-
-
-def robot_tables(root: Table) -> list[Table]:
-    """The ``[[robots]]`` array as tables ``robots[i]`` (at least two robots)."""
-    robots = root.raw("robots", required=True)
-    if not isinstance(robots, list) or len(robots) < 2:
-        raise ConfigError("robots", robots, "must be an array of at least 2 [[robots]] tables")
-    return [Table(r, f"robots[{i}]") for i, r in enumerate(robots)]
 
 
 def parse_scenario(data: dict, overrides: dict | None = None) -> MobileScenario:

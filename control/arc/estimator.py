@@ -54,7 +54,7 @@ from hapbridge.control.arc.projection import project_componentwise, project_gamm
 from hapbridge.control.filters import CriticalLowPass2
 from hapbridge.errors import ConfigError
 
-__all__ = ["THETA_E_NAMES", "environment_force", "predict_force", "lambda_max_sym", "EnvironmentEstimator"]
+__all__ = ["THETA_E_NAMES", "STATE_FROZEN", "STATE_FORGETTING_CAPPED", "environment_force", "predict_force", "lambda_max_sym", "EnvironmentEstimator"]
 
 THETA_E_NAMES = ("B_e1", "B_e2", "K_e1", "K_e2", "C_e1", "C_e2")
 """Order of ``theta_e`` (spec/arc.md): dampings (N s/m), stiffnesses (N/m), offsets (N)."""
@@ -62,6 +62,10 @@ N_AXES = 2
 SIGNS = ("corrected", "printed")
 COVARIANCE_RULES = ("corrected", "printed")
 PROJECTIONS = ("gamma", "componentwise")
+STATE_FROZEN = 1
+"""Bit of :attr:`EnvironmentEstimator.state`: the last update left ``Gamma_e`` frozen (the printed rule's lock-up)."""
+STATE_FORGETTING_CAPPED = 2
+"""Bit of :attr:`EnvironmentEstimator.state`: the last update stopped the forgetting at the covariance bound."""
 
 
 def environment_force(theta_e: Sequence[float], x_m: Sequence[float], xdot_mps: Sequence[float]) -> list[float]:
@@ -177,6 +181,8 @@ class EnvironmentEstimator:
         one axis (``"corrected"`` rule).
     frozen_steps : int
         Steps with ``Gamma_dot = 0`` under the printed rule (lock-up).
+    state : int
+        Of the last update: :data:`STATE_FROZEN` | :data:`STATE_FORGETTING_CAPPED` bits.
     """
 
     def __init__(self, theta0: Sequence[float], lower: Sequence[float], upper: Sequence[float], *,
@@ -231,6 +237,7 @@ class EnvironmentEstimator:
         self.prediction_error_n = [0.0] * N_AXES
         self.forgetting_capped_steps = 0
         self.frozen_steps = 0
+        self.state = 0
 
     def covariance_max_eig(self) -> float:
         """``lambda_max(Gamma_e)`` over both blocks."""
@@ -311,4 +318,5 @@ class EnvironmentEstimator:
                     capped = True
             self.gamma[a] = [[f * x for x in row] for row in gn]
         self.forgetting_capped_steps += capped
+        self.state = (STATE_FROZEN if frozen else 0) | (STATE_FORGETTING_CAPPED if capped else 0)
         return theta

@@ -35,7 +35,7 @@ from hapbridge.control.arc.projection import project_componentwise, projected_st
 from hapbridge.control.arc.robust import robust_gain
 from hapbridge.errors import ConfigError
 
-__all__ = ["PlanarArm", "TargetImpedance", "MasterARC", "SIGNS"]
+__all__ = ["PlanarArm", "TargetImpedance", "MasterARC", "CartesianMasterARC", "SIGNS"]
 
 SIGNS = ("corrected", "printed")
 
@@ -343,3 +343,49 @@ class MasterARC:
         self.s = s
         self.robust_gain = k
         return u
+
+
+class CartesianMasterARC(MasterARC):
+    """The master law (7.42)-(7.46) for a device whose dynamics are not modelled: a
+    Phantom Omni or a Novint Falcon on two of its axes.
+
+    Its Cartesian dynamics on the two axes are taken as a mass and a constant
+    force per axis (gravity of the moving parts, spring offsets)::
+
+        M_c x_dd + G_c = u_mc + F_hc,   M_c = diag(m_1, m_2),  G_c = [g_1, g_2]
+
+    so property 2 reads ``M_c x_r_dd + G_c = phi_m^T theta_m`` with
+    ``theta_m = [m_1, m_2, g_1, g_2]`` (kg, kg, N, N) and::
+
+        phi_m^T = [[x_r_dd,1  0  1  0], [0  x_r_dd,2  0  1]]
+
+    The law, its adaptation, projection and robust term are :class:`MasterARC`'s;
+    what the model leaves out (friction, the linkage's configuration-dependent
+    inertia, Coriolis terms) is the bounded disturbance the robust term (7.46)
+    is there for. No geometry and no inverse kinematics: positions come from the
+    device in its own frame (from where it started), so it never has a
+    singularity of its own.
+
+    Parameters
+    ----------
+    theta0, lower, upper : sequence of float, shape (4,)
+        ``[m_1, m_2, g_1, g_2]`` initial estimate and box.
+    adaptation_gain, k_m1_per_s, k_p_ns_per_m, robust_sigma_w, robust_gain_max_ns_per_m, sign
+        As :class:`MasterARC`.
+    """
+
+    def __init__(self, theta0: Sequence[float], lower: Sequence[float], upper: Sequence[float],
+                 adaptation_gain: Sequence[float], k_m1_per_s: Sequence[float], k_p_ns_per_m: Sequence[float],
+                 robust_sigma_w: float, robust_gain_max_ns_per_m: float, sign: str = "corrected") -> None:
+        super().__init__(PlanarArm(), (0.0, math.pi / 2), theta0, lower, upper, adaptation_gain, k_m1_per_s,
+                         k_p_ns_per_m, robust_sigma_w, robust_gain_max_ns_per_m, sign)
+        self.arm = None
+        self.home = (0.0, 0.0)
+
+    def joint_state(self, x_m, xdot_mps):
+        """No joint space: the model is Cartesian."""
+        return None, None, None
+
+    def regressor(self, q, qd, jac, xr_d, xr_dd):
+        """``phi_m^T`` (2 x 4) of the Cartesian model (see the class notes)."""
+        return (xr_dd[0], 0.0, 1.0, 0.0), (0.0, xr_dd[1], 0.0, 1.0)

@@ -5,7 +5,7 @@ import math
 import numpy as np
 import pytest
 
-from hapbridge.offline.arc import cross_correlation_lag_s
+from hapbridge.analysis.lags import cross_correlation_lag_s
 from hapbridge.sim_devices.models import ForceSignalOperator
 
 DT = 2e-3
