@@ -100,7 +100,7 @@ def test_diagonal_gamma_projection_is_the_componentwise_stop(seed, n):
 
 
 def test_componentwise_stop_breaks_7_32_with_a_full_gamma():
-    """Why the estimator uses the Gamma-weighted projection (spec/arc.md pitfall): with the
+    """Why the estimator uses the Gamma-weighted projection (docs/arc.md section 4): with the
     RLS covariance full, stopping components at their bounds violates (7.32) in many cases."""
     rng = np.random.default_rng(11)
     violations = 0
