@@ -2,8 +2,8 @@
 
 Implements ``docs/tdpc.md`` (thesis chapter 3, equations 3.19-3.44). Pure math: no I/O, no clocks; every stateful step takes ``dt``.
 
-Conventions (tdpc.md)
----------------------
+Conventions (docs/tdpc.md)
+--------------------------
 - Master i: ``m a = f_h - f_m``; the port returns the displayed force
   ``f_m = f_mc + f_pc`` (so the master's actuator command is ``-f_m``).
 - Slave j: ``m a = f_s - f_e``; the port returns the slave-controller force
@@ -35,7 +35,7 @@ applied force::
     P_obs,s + v_pc f_s = (f_s - b v_sc)^2/(2b) - b eps v_sc^2/2
 
 The slave-side algebraic loop (``f_s`` depends on ``v_pc = f_s/b`` through the
-PD law on ``v_sc - v_pc``) is resolved exactly as tdpc.md prescribes: the
+PD law on ``v_sc - v_pc``) is resolved exactly as docs/tdpc.md prescribes: the
 tentative force ``f_tent`` (v_pc = 0) is observed; if the observer is negative
 the applied force is ``f_s = f_tent / (1 + K_d/b)`` and ``v_pc = f_s/b``; the
 reported ``p_obs`` is then re-evaluated with the applied ``f_s`` so the identity
@@ -59,6 +59,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from hapbridge.errors import ConfigError
+from hapbridge.validate import check_number
 
 MODES = ("none", "switching", "conventional")
 """Passivity-controller modes of a port."""
@@ -151,14 +152,14 @@ def weighted_sum(alpha_row: Sequence[float], values: Sequence[float]) -> float:
 
 
 def _check_port_params(b: float, eps: float, mode: str, where: str) -> tuple[float, float]:
-    if not (isinstance(b, (int, float)) and math.isfinite(b) and b > 0):
-        raise ConfigError(f"{where}.b_ns_per_m", b, "must be a finite number > 0")
-    if not (isinstance(eps, (int, float)) and math.isfinite(eps) and 0.0 <= eps < 2.0):
-        raise ConfigError(f"{where}.eps", eps, "must be in [0, 2): with eps >= 2 both observers are negative "
+    b = check_number(f"{where}.b_ns_per_m", b, positive=True)
+    eps = check_number(f"{where}.eps", eps, nonneg=True)
+    if not eps < 2.0:
+        raise ConfigError(f"{where}.eps", eps, "must be < 2: with eps >= 2 both observers are negative "
                           "for any nonzero signal and the controllers never switch off")
     if mode not in MODES:
         raise ConfigError(f"{where}.mode", mode, f"must be one of {list(MODES)}")
-    return float(b), float(eps)
+    return b, eps
 
 
 # --- ports ---------------------------------------------------------------------
@@ -281,12 +282,9 @@ class SlavePort:
     def __init__(self, b_ns_per_m: float = 2.5, eps: float = 0.0, mode: str = "switching",
                  p_n_per_m: float = 370.0, d_ns_per_m: float = 2.5, x_cmd_m: float = 0.0) -> None:
         self.b, self.eps = _check_port_params(b_ns_per_m, eps, mode, "slave")
-        for key, v in (("p_n_per_m", p_n_per_m), ("d_ns_per_m", d_ns_per_m)):
-            if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
-                raise ConfigError(f"slave.controller.{key}", v, "must be a finite number >= 0")
         self.mode = mode
-        self.kp = float(p_n_per_m)
-        self.kd = float(d_ns_per_m)
+        self.kp = check_number("slave.controller.p_n_per_m", p_n_per_m, nonneg=True)
+        self.kd = check_number("slave.controller.d_ns_per_m", d_ns_per_m, nonneg=True)
         self.gain = 1.0 / (1.0 + self.kd / self.b)
         self._c = 2.0 - self.eps
         self._inv2b = 0.5 / self.b
@@ -357,7 +355,7 @@ class WeightCheck:
     Attributes
     ----------
     per_port_ok : bool
-        Every port meets its own condition (tdpc.md, (3.12) as an inequality).
+        Every port meets its own condition (docs/tdpc.md, (3.12) as an inequality).
     aggregate_ok : bool
         The thesis' summed condition (3.36) holds (weaker, not sufficient).
     per_port_values : dict
@@ -419,7 +417,7 @@ class WeightCheck:
 def check_weights(alpha_v, alpha_f, b_masters, b_slaves, *, tol: float = 1e-9) -> WeightCheck:
     """Check the channel weights against the per-port and the aggregate conditions.
 
-    Per port (tdpc.md; Cauchy-Schwarz in (3.10)-(3.14), (3.34)-(3.35))::
+    Per port (docs/tdpc.md; Cauchy-Schwarz in (3.10)-(3.14), (3.34)-(3.35))::
 
         slave j:   n_s * sum_i alpha_f[i][j]^2 * b_j / b_i <= 1
         master i:  n_m * sum_j alpha_v[j][i]^2 * b_i / b_j <= 1
