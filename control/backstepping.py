@@ -231,7 +231,8 @@ class BacksteppingGains:
     gamma : float
         ``Gamma = gamma I`` in (5.38) (the law uses ``Gamma^{-1}``).
     eta_c_filter_s : float
-        Time constant (s) of the filter on the differentiated ``eta_c``.
+        Time constant (s) of the filter on the differentiated ``eta_c``
+        (0 = the raw difference).
     heading_gain_per_s : float
         ``k_theta`` (1/s) of the heading task (not in the thesis); 0 = off,
         i.e. exactly the printed kinematic stage (5.23)/(5.25).
@@ -241,7 +242,7 @@ class BacksteppingGains:
     kinematic_gain: float = 250.0
     k1: float = 80.0
     gamma: float = 10.0
-    eta_c_filter_s: float = 0.0
+    eta_c_filter_s: float = 0.05
     heading_gain_per_s: float = 0.0
 
 

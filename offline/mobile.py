@@ -231,13 +231,14 @@ def parse_scenario(data: dict, overrides: dict | None = None) -> MobileScenario:
 
     if chapter == 5:
         bt = ctrl
+        d = BacksteppingGains
         sc.backstepping = BacksteppingGains(
-            damping=bt.number("damping", 1.01, nonneg=True),
-            kinematic_gain=bt.number("kinematic_gain", 250.0, positive=True),
-            k1=bt.number("k1", 80.0, positive=True),
-            gamma=bt.number("gamma", 10.0, positive=True),
-            eta_c_filter_s=bt.number("eta_c_filter_s", 0.05, nonneg=True),
-            heading_gain_per_s=bt.number("heading_gain_per_s", 0.0, nonneg=True))   # 0 = printed law
+            damping=bt.number("damping", d.damping, nonneg=True),
+            kinematic_gain=bt.number("kinematic_gain", d.kinematic_gain, positive=True),
+            k1=bt.number("k1", d.k1, positive=True),
+            gamma=bt.number("gamma", d.gamma, positive=True),
+            eta_c_filter_s=bt.number("eta_c_filter_s", d.eta_c_filter_s, nonneg=True),
+            heading_gain_per_s=bt.number("heading_gain_per_s", d.heading_gain_per_s, nonneg=True))   # 0 = printed law
         mc = bt.raw("max_correction_mps", 1.0)
         sc.max_correction_mps = None if mc is False else check_number(bt.key("max_correction_mps"), mc, positive=True)
         bt.reject_unknown()
@@ -245,16 +246,17 @@ def parse_scenario(data: dict, overrides: dict | None = None) -> MobileScenario:
             raise ConfigError("graph", data["graph"], "is a chapter-6 table; not allowed with chapter = 5")
     else:
         ct = ctrl
+        d = CooperativeGains
         sc.cooperative = CooperativeGains(
-            k=ct.number("k", 100.0, positive=True),
-            gamma=ct.number("gamma", 20.0, positive=True),
-            k_a=ct.number("k_a", 2.0, positive=True),
-            k_b=ct.number("k_b", 8.0, nonneg=True),
-            k_bp=ct.number("k_bp", 1.0, nonneg=True),
-            k_null=ct.number("k_null", 5.0, positive=True),
-            sync_gain=ct.number("sync_gain", 1.0, nonneg=True),
-            ref_filter_s=ct.number("ref_filter_s", 0.01, nonneg=True),
-            force_filter_s=ct.number("force_filter_s", 0.05, nonneg=True))
+            k=ct.number("k", d.k, positive=True),
+            gamma=ct.number("gamma", d.gamma, positive=True),
+            k_a=ct.number("k_a", d.k_a, positive=True),
+            k_b=ct.number("k_b", d.k_b, nonneg=True),
+            k_bp=ct.number("k_bp", d.k_bp, nonneg=True),
+            k_null=ct.number("k_null", d.k_null, positive=True),
+            sync_gain=ct.number("sync_gain", d.sync_gain, nonneg=True),
+            ref_filter_s=ct.number("ref_filter_s", d.ref_filter_s, nonneg=True),
+            force_filter_s=ct.number("force_filter_s", d.force_filter_s, nonneg=True))
         ct.reject_unknown()
         gt = root.table("graph")
         if isinstance(gt.data.get("delay_s"), list):  # per-edge delays T_ij (s), N x N
