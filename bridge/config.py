@@ -41,6 +41,30 @@ Example (master site)::
     kind = "constant"
     value_s = 0.05
 
+A site runs one of two channels, chosen by ``[controller] mode``: the
+switching TDPC above (``none``, ``switching``, ``conventional``: n masters x m
+slaves, one device per port) or chapter 7's adaptive robust control
+(``mode = "arc"``, docs/arc_bridge.md): the master site has one device on two
+named axes, the slave site no device but a simulated team of mobile
+manipulators::
+
+    # master site                              # slave site
+    [controller]                               [controller]
+    mode = "arc"                               mode = "arc"
+    k_m = 10.0                                 k_m = 10.0
+    k_f = 0.1                                  [controller.estimator]  ...
+    [controller.target]  ...                   [controller.slave]      ...
+    [controller.master]  ...                   [controller.bases]      ...
+    [[devices]]                                [plant]
+    type = "master-arm"                        kind = "mobile-team"
+    axes = [0, 1]                              [plant.model]  ...
+    signs = [1, 1]                             [[plant.robots]] ...   (object, environment, graph)
+
+The chapter-7 keys are the scenario files' (``kind = "arc"``), read by the
+same functions (:mod:`hapbridge.control.arc.settings`,
+:mod:`hapbridge.sim_devices.mobile.team_setup`). A key of the other channel,
+a table of the other site or a second device is refused naming the key.
+
 Every key is checked; a wrong one is a :class:`ConfigError` naming the key,
 the value and the rule (the CLI turns it into exit status 2). Each default is
 stated once, in the dataclass field; the parsers read it from there. The
@@ -61,9 +85,9 @@ the working directory (where the run is started).
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Mapping
-import dataclasses
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -165,6 +189,7 @@ class ControllerConfig:
     p_n_per_m: float = 370.0
     d_ns_per_m: float = 2.5
     weights_condition: str = "per-port"
+    channel = "tdpc"
 
     @property
     def n_masters(self) -> int:
@@ -173,6 +198,57 @@ class ControllerConfig:
     @property
     def n_slaves(self) -> int:
         return int(self.alpha_v.shape[0])
+
+
+@dataclass(frozen=True)
+class ArcControllerConfig:
+    """Chapter 7's adaptive robust control on this site (docs/arc_bridge.md).
+
+    Attributes
+    ----------
+    k_m, k_f : float
+        Position scale master -> object and force scale object -> master (both sites).
+    target, master : dict or None
+        The target impedance (7.40) and the master law (7.42)-(7.46)
+        (:func:`~hapbridge.control.arc.settings.parse_target`,
+        :func:`~hapbridge.control.arc.settings.parse_master`); master site only.
+    estimator, slave, bases : dict or None
+        The environment estimator, the object law with its distribution, the
+        platforms' control; slave site only.
+    """
+
+    k_m: float
+    k_f: float
+    target: dict | None = None
+    master: dict | None = None
+    estimator: dict | None = None
+    slave: dict | None = None
+    bases: dict | None = None
+    mode: str = "arc"
+    channel = "arc"
+    eps = math.inf
+    """No delay-rate bound: chapter 7 has no passivity observers (the rate is measured and reported)."""
+
+
+@dataclass(frozen=True)
+class PlantConfig:
+    """The slave site's simulated plant (``[plant]``): ``kind = "mobile-team"``.
+
+    Attributes
+    ----------
+    team : TeamSetup
+        The robots, the object, the environment and the slaves' graph
+        (:func:`~hapbridge.sim_devices.mobile.team_setup.parse_team`).
+    substeps : int
+        Physics sub-steps per loop period.
+    drift_beta : float
+        The simulator's grasp drift correction (docs/mobile_model.md).
+    """
+
+    team: Any
+    substeps: int = 1
+    drift_beta: float = 0.3
+    kind: str = "mobile-team"
 
 
 @dataclass(frozen=True)
@@ -203,6 +279,10 @@ class DeviceConfig:
         Local spring-damper holding the other axes at their start position.
     options : mapping
         Passed to the device's ``from_config``.
+    axes, signs : tuple
+        The device axes the channel uses and their signs: ``(axis,)`` and
+        ``(sign,)`` for a TDPC port; the two named axes (``axes = [0, 1]``,
+        ``signs = [1, 1]``) of the ARC master.
     """
 
     name: str
@@ -215,6 +295,14 @@ class DeviceConfig:
     hold_stiffness_n_per_m: float = 200.0
     hold_damping_ns_per_m: float = 2.0
     options: Mapping[str, Any] = field(default_factory=dict)
+    axes: tuple[int, ...] | None = None
+    signs: tuple[float, ...] | None = None
+
+    def __post_init__(self) -> None:
+        if self.axes is None:
+            object.__setattr__(self, "axes", (self.axis,))
+        if self.signs is None:
+            object.__setattr__(self, "signs", (self.sign,))
 
 
 @dataclass(frozen=True)
@@ -237,6 +325,10 @@ class SafetyConfig:
     on_delay_rate : str
         What to do when the measured delay rate exceeds ``eps``:
         ``warn`` (event only), ``refuse`` (stop the run) or ``safe`` (safe state).
+    max_reference_speed_m_s : float
+        ARC slave site: the object reference input never moves faster than this
+        (object scale), so a recovery after a stale master position blends the
+        new position in without a jump.
     """
 
     watchdog_ms: float = 100.0
@@ -246,6 +338,7 @@ class SafetyConfig:
     max_remote_abs: float = 1000.0
     recover_samples: int = 50
     on_delay_rate: str = "warn"
+    max_reference_speed_m_s: float = 0.5
 
 
 @dataclass(frozen=True)
@@ -306,12 +399,14 @@ class SiteConfig:
         The file it was read from.
     out_dir_key : str
         Where ``out_dir`` came from, for messages: ``out_dir`` or ``--out``.
+    plant : PlantConfig or None
+        The ARC slave site's simulated team (no devices then).
     """
 
     role: str
     session: int
     loop: LoopConfig
-    controller: ControllerConfig
+    controller: ControllerConfig | ArcControllerConfig
     safety: SafetyConfig
     monitor: MonitorConfig
     devices: tuple[DeviceConfig, ...]
@@ -321,14 +416,17 @@ class SiteConfig:
     control_socket: Path
     source: Path | None = None
     out_dir_key: str = "out_dir"
+    plant: PlantConfig | None = None
+
+    @property
+    def channel(self) -> str:
+        """``"tdpc"`` or ``"arc"``."""
+        return self.controller.channel
 
     @property
     def n_local(self) -> int:
-        return len(self.devices)
-
-    @property
-    def n_remote(self) -> int:
-        return self.controller.n_slaves if self.role == "master" else self.controller.n_masters
+        """Local ports: one per device, or one for the slave site's plant."""
+        return len(self.devices) if self.plant is None else 1
 
 
 def load_site_config(path: str | Path, *, overrides: Mapping[str, Any] | None = None) -> SiteConfig:
@@ -365,19 +463,38 @@ def parse_site_config(data: Mapping[str, Any], *, source: Path | None = None,
     if overrides.get("duration_s") is not None:
         loop = dataclasses.replace(loop, duration_s=check_duration("--duration", overrides["duration_s"]))
 
-    dev_list = root.raw("devices", required=True)
-    if not isinstance(dev_list, list) or not dev_list:
-        raise ConfigError("devices", dev_list, "must be a non-empty array of tables ([[devices]])")
-    devices = [_parse_device(d, i, base_dir) for i, d in enumerate(dev_list)]
-    ports = sorted(d.port for d in devices)
-    if ports != list(range(len(devices))):
-        raise ConfigError("devices.port", [d.port for d in devices], f"ports must be exactly 0..{len(devices) - 1}, each once")
-    names = [d.name for d in devices]
-    if len(set(names)) != len(names):
-        raise ConfigError("devices.name", names, "device names must be unique")
-    devices.sort(key=lambda d: d.port)
+    ct = root.table("controller")
+    arc = ct.raw("mode", "switching") == "arc"
+    plant = None
+    if arc and role == "slave":
+        plant = _parse_plant(root)
+        if root.has("devices"):
+            raise ConfigError("devices", root.raw("devices"), 'an ARC slave site drives its [plant] (kind = "mobile-team"), '
+                              "not haptic devices: remove [[devices]]")
+        devices = []
+    else:
+        if root.has("plant"):
+            raise ConfigError("plant", root.raw("plant"), "a mobile-team plant belongs to the slave site of an ARC "
+                              'channel (role = "slave", [controller] mode = "arc")')
+        dev_list = root.raw("devices", required=True)
+        if not isinstance(dev_list, list) or not dev_list:
+            raise ConfigError("devices", dev_list, "must be a non-empty array of tables ([[devices]])")
+        devices = [_parse_device(d, i, base_dir, arc=arc) for i, d in enumerate(dev_list)]
+        if arc and len(devices) != 1:
+            raise ConfigError("devices", [d.name for d in devices], "an ARC master site has exactly one device (the "
+                              "master, on two named axes)")
+        ports = sorted(d.port for d in devices)
+        if ports != list(range(len(devices))):
+            raise ConfigError("devices.port", [d.port for d in devices], f"ports must be exactly 0..{len(devices) - 1}, each once")
+        names = [d.name for d in devices]
+        if len(set(names)) != len(names):
+            raise ConfigError("devices.name", names, "device names must be unique")
+        devices.sort(key=lambda d: d.port)
 
-    controller = _parse_controller(root.table("controller"), role, len(devices))
+    if arc:
+        controller = _parse_arc_controller(ct, role, plant)
+    else:
+        controller = _parse_controller(ct, role, len(devices))
 
     link = root.raw("link", required=True)
     if not isinstance(link, Mapping):
@@ -435,7 +552,7 @@ def parse_site_config(data: Mapping[str, Any], *, source: Path | None = None,
         role=role, session=session, loop=loop, controller=controller, safety=safety, monitor=monitor,
         devices=tuple(devices), link=dict(link), delay=delay, out_dir=out_dir,
         control_socket=control_socket, source=source,
-        out_dir_key="--out" if overrides.get("out_dir") else "out_dir",
+        out_dir_key="--out" if overrides.get("out_dir") else "out_dir", plant=plant,
     )
 
 
@@ -516,6 +633,51 @@ def _parse_controller(t: Table, role: str, n_local: int) -> ControllerConfig:
     return cfg
 
 
+TDPC_KEYS = ("alpha_v", "alpha_f", "b_ns_per_m", "b_remote_ns_per_m", "eps", "p_n_per_m", "d_ns_per_m",
+             "weights_condition")
+"""``[controller]`` keys of the TDPC channel (refused with ``mode = "arc"``)."""
+
+
+def _parse_arc_controller(t: Table, role: str, plant: PlantConfig | None) -> ArcControllerConfig:
+    """``[controller]`` with ``mode = "arc"``: the chapter-7 tables of this site (see the module docstring)."""
+    from hapbridge.control.arc import settings
+
+    t.string("mode", choices=["arc"])
+    for k in TDPC_KEYS:
+        if t.has(k):
+            raise ConfigError(t.key(k), t.raw(k), 'is a TDPC key: mode = "arc" runs chapter 7\'s control (k_m, k_f '
+                              "and the [controller.target|master|estimator|slave|bases] tables)")
+    mine, theirs = ((settings.MASTER_TABLES, settings.SLAVE_TABLES) if role == "master"
+                    else (settings.SLAVE_TABLES, settings.MASTER_TABLES))
+    for k in theirs:
+        if t.has(k):
+            other = "slave" if role == "master" else "master"
+            raise ConfigError(t.key(k), t.raw(k), f"belongs to the {other} site's config (the {k} law runs there)")
+    k_m, k_f = settings.parse_gains(t)
+    if role == "master":
+        cfg = ArcControllerConfig(k_m, k_f, target=settings.parse_target(t), master=settings.parse_master(t))
+    else:
+        n = plant.team.n_robots
+        cfg = ArcControllerConfig(k_m, k_f, estimator=settings.parse_estimator(t), slave=settings.parse_slave(t, n),
+                                  bases=settings.parse_bases(t, n))
+    t.reject_unknown()
+    return cfg
+
+
+def _parse_plant(root: Table) -> PlantConfig:
+    """``[plant]`` of an ARC slave site: ``kind = "mobile-team"`` and the team's tables under it."""
+    from hapbridge.sim_devices.mobile.team_setup import parse_team
+
+    pt = root.table("plant")
+    pt.string("kind", choices=["mobile-team"])
+    d = PlantConfig
+    substeps = pt.integer("substeps", d.substeps, minimum=1, maximum=20)
+    beta = pt.number("drift_beta", d.drift_beta, nonneg=True, le=1.0)
+    team = parse_team(pt)
+    pt.reject_unknown()
+    return PlantConfig(team, substeps, beta)
+
+
 def check_controller_weights(cfg: ControllerConfig, role: str, *, key: str = "controller") -> list[str]:
     """Check the weights per port (docs/tdpc.md) under ``cfg.weights_condition``.
 
@@ -528,16 +690,35 @@ def check_controller_weights(cfg: ControllerConfig, role: str, *, key: str = "co
     return [warning] if warning else []
 
 
-def _parse_device(d: Any, i: int, base_dir: Path) -> DeviceConfig:
+def _parse_device(d: Any, i: int, base_dir: Path, *, arc: bool = False) -> DeviceConfig:
     t = Table(d, f"devices[{i}]")
     d = DeviceConfig
     name = t.string("name", f"device{i}")
     type_name = t.string("type")
-    port = t.integer("port", minimum=0)
-    axis = t.integer("axis", d.axis, minimum=0, maximum=2)
-    sign = t.number("sign", d.sign)
-    if sign not in (1.0, -1.0):
-        raise ConfigError(t.key("sign"), sign, "must be 1 or -1")
+    port = t.integer("port", 0 if arc else ..., minimum=0)
+    axes = signs = None
+    if arc:
+        for k in ("axis", "sign"):
+            if t.has(k):
+                raise ConfigError(t.key(k), t.raw(k), f'the ARC master uses two axes: give axes = [a, b] and signs = [+-1, +-1] '
+                                  f"instead of {k}")
+        raw = t.raw("axes", [0, 1])
+        if not (isinstance(raw, list) and len(raw) == 2 and raw[0] != raw[1]
+                and all(isinstance(a, int) and not isinstance(a, bool) and 0 <= a <= 2 for a in raw)):
+            raise ConfigError(t.key("axes"), raw, "must be two different device axes in 0..2")
+        axes = tuple(raw)
+        signs = tuple(t.vector("signs", 2, [1.0, 1.0]))
+        if any(x not in (1.0, -1.0) for x in signs):
+            raise ConfigError(t.key("signs"), list(signs), "must be two of 1 or -1")
+        axis, sign = axes[0], signs[0]
+    else:
+        for k in ("axes", "signs"):
+            if t.has(k):
+                raise ConfigError(t.key(k), t.raw(k), "a TDPC port uses one axis: give axis and sign")
+        axis = t.integer("axis", d.axis, minimum=0, maximum=2)
+        sign = t.number("sign", d.sign)
+        if sign not in (1.0, -1.0):
+            raise ConfigError(t.key("sign"), sign, "must be 1 or -1")
     max_force = t.number("max_force_n", d.max_force_n, positive=True)
     step = t.number("max_force_step_n", positive=True) if t.has("max_force_step_n") else None
     k_hold = t.number("hold_stiffness_n_per_m", d.hold_stiffness_n_per_m, nonneg=True)
@@ -547,7 +728,7 @@ def _parse_device(d: Any, i: int, base_dir: Path) -> DeviceConfig:
         raise ConfigError(t.key("options"), options, "must be a table")
     t.reject_unknown()
     return DeviceConfig(name, type_name, port, axis, sign, max_force, step, k_hold, b_hold,
-                        resolve_option_paths(options, base_dir))
+                        resolve_option_paths(options, base_dir), axes, signs)
 
 
 def is_path_key(key: str) -> bool:
@@ -592,6 +773,7 @@ def _parse_safety(t: Table) -> SafetyConfig:
         max_remote_abs=t.number("max_remote_abs", d.max_remote_abs, positive=True),
         recover_samples=t.integer("recover_samples", d.recover_samples, minimum=1),
         on_delay_rate=t.string("on_delay_rate", d.on_delay_rate, choices=DELAY_RATE_ACTIONS),
+        max_reference_speed_m_s=t.number("max_reference_speed_m_s", d.max_reference_speed_m_s, positive=True),
     )
     t.reject_unknown()
     return s

@@ -5,7 +5,7 @@ Every message between two sites is one *frame* (the byte layout is in
 
     offset size  field
     0      2     magic    b"HB"
-    2      1     version  PROTOCOL_VERSION (2)
+    2      1     version  PROTOCOL_VERSION (3)
     3      1     type     MsgType
     4      4     session  u32, experiment/session id (both sites must agree)
     8      1     site     u8, sender site (0 = master site, 1 = slave site, ...)
@@ -22,8 +22,25 @@ Every message between two sites is one *frame* (the byte layout is in
     32+8n  16    tag      (flags bit 0 only) HMAC-SHA256(key, bytes [0, 32+8n)), first 16 bytes
     ...    4     crc      u32, zlib.crc32 of every byte before it
 
-All integers are little-endian. Version 1 (24-byte header, no boot, no
-channel, no tag) is refused with the reason ``version``.
+All integers are little-endian. Any other version is refused with the
+reason ``version``: version 1 (24-byte header, no boot, no channel, no tag)
+and version 2 (this header, but a HELLO that named only the port count and no
+ARC payloads).
+
+Payloads (SAMPLES, in :data:`LAYOUTS` order, SI units)::
+
+    tdpc  master -> slave  v_m,i of every master port (m/s)
+    tdpc  slave -> master  f_s,j of every slave port (N)
+    arc   master -> slave  x_m (2, m): the master position on its two axes
+    arc   slave -> master  theta_e_hat (6: B_e1, B_e2, K_e1, K_e2, C_e1, C_e2), the
+                           estimator state bits, F_e (2, N) and x_o (2, m) for
+                           monitoring only (the master law never reads them)
+
+HELLO and BYE carry :func:`hello_payload`: ``(n_ports, values per SAMPLES
+frame, channel parameter)`` with the parameter ``k_m`` for ARC and 0 for
+TDPC; a receiver adopts a peer only when the values per frame are what it
+expects and the parameter is its own (two sites configured differently never
+exchange samples).
 
 ``encode`` builds a frame; ``decode`` checks length, magic, version, CRC,
 authentication, type, session, channel, per-type value count, finiteness and
@@ -65,12 +82,20 @@ from typing import NamedTuple
 from hapbridge.errors import FrameError
 
 MAGIC = b"HB"
-PROTOCOL_VERSION = 2
+PROTOCOL_VERSION = 3
 MAX_VALUES = 32
 """Largest payload value count of one frame."""
 
 CHANNELS = {"tdpc": 0, "arc": 1}
 """Channel kind byte: which control scheme's values a frame carries."""
+ARC_MASTER_VALUES = ("x_m0_m", "x_m1_m")
+"""An ARC master site's SAMPLES payload."""
+ARC_SLAVE_VALUES = ("B_e1", "B_e2", "K_e1", "K_e2", "C_e1", "C_e2", "estimator_state", "f_e0_n", "f_e1_n",
+                    "x_o0_m", "x_o1_m")
+"""An ARC slave site's SAMPLES payload (theta_e_hat, its state bits, then monitoring only)."""
+LAYOUTS = {("tdpc", "master"): "v_m_s per master port", ("tdpc", "slave"): "f_n per slave port",
+           ("arc", "master"): ARC_MASTER_VALUES, ("arc", "slave"): ARC_SLAVE_VALUES}
+"""What a site of each channel and role sends in SAMPLES."""
 
 FLAG_TAG = 0x01
 TAG_SIZE = 16
@@ -169,6 +194,12 @@ class Frame(NamedTuple):
     payload: tuple = ()
     boot: int = 1
     channel: int = 0
+
+
+def hello_payload(n_ports: int, n_values: int, parameter: float = 0.0) -> tuple[float, float, float]:
+    """The payload of a HELLO or BYE: the sender's port count, its values per SAMPLES
+    frame and its channel parameter (``k_m`` for ARC, 0 for TDPC)."""
+    return (float(n_ports), float(n_values), float(parameter))
 
 
 def check_key(key: bytes | None) -> bytes | None:

@@ -132,11 +132,12 @@ class Daemon:
         preflight.check_out_dir(cfg.out_dir, cfg.out_dir_key)
         preflight.check_control_socket(cfg.control_socket)
         preflight.check_listen_ports(cfg.link, cfg.role)
-        self.warnings += check_controller_weights(cfg.controller, cfg.role)
+        if cfg.channel == "tdpc":
+            self.warnings += check_controller_weights(cfg.controller, cfg.role)
         profile = None
         if cfg.delay is not None:
             profile = make_delay_profile(cfg.delay, key="delay")
-            if profile.max_rate() > cfg.controller.eps:
+            if cfg.channel == "tdpc" and profile.max_rate() > cfg.controller.eps:
                 msg = (f"emulated delay rate bound {profile.max_rate():.3g} exceeds controller.eps = "
                        f"{cfg.controller.eps} (the varying-delay observers need eps >= |dT/dt|)")
                 if cfg.safety.on_delay_rate == "refuse":
@@ -168,12 +169,7 @@ class Daemon:
 
     def _hello_bytes(self) -> bytes:
         """This site's HELLO, for the link's handshake."""
-        from hapbridge.bridge.net import protocol
-
-        site = self.site
-        return protocol.encode(protocol.Frame(protocol.MsgType.HELLO, site.session, site.site_id, 0, 0,
-                                              time.perf_counter_ns(), (float(site.n),), site.boot, site.channel),
-                               key=site.key)
+        return self.site.hello_bytes(time.perf_counter_ns())
 
     def status(self) -> dict:
         """What ``hapbridge status`` shows."""
@@ -217,7 +213,7 @@ class Daemon:
         for w in self.warnings:
             log.warning("%s", w)
         site.sup.event(time.perf_counter_ns(), "start",
-                       f"{cfg.role} site, {cfg.n_local} port(s), link {cfg.link['kind']}")
+                       f"{cfg.role} site, {cfg.channel} channel, {cfg.n_local} port(s), link {cfg.link['kind']}")
         site.hello(time.perf_counter_ns())
         self.gc_watch.__enter__()
         self.loop = RtLoop(cfg.loop.period_ns, self._step, spin_ns=int(cfg.loop.spin_us * 1e3), stop=self.loop_stop)

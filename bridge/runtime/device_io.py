@@ -1,7 +1,8 @@
 """One local device on its channel port: what a site reads from it and writes to it.
 
 A :class:`DeviceIO` reads the device's sample and keeps the channel-axis
-position and velocity (sign applied), the measured contact force where a
+position and velocity (sign applied; an ARC master has two channel axes,
+``cfg.axes``, kept in :attr:`DeviceIO.x` / :attr:`DeviceIO.v` / :attr:`DeviceIO.f`), the measured contact force where a
 sensor is attached, and whether the reading may be used; it writes the
 channel-axis command, holding the device's other axes with a local
 spring-damper at their first reading, scaled by the port's fault ramp and
@@ -78,14 +79,20 @@ class DeviceIO:
     def __init__(self, index: int, cfg: DeviceConfig, dev: HapticDevice, sup: SafetySupervisor, *,
                  max_position_m: float, max_velocity_m_s: float) -> None:
         spec = dev.spec
-        if spec.actuated_dof <= cfg.axis or spec.sensed_dof <= cfg.axis:
-            raise HapbridgeError(f"devices[{index}] ({cfg.name}, type {cfg.type}): axis {cfg.axis} is not both sensed "
-                                 f"and actuated (sensed_dof {spec.sensed_dof}, actuated_dof {spec.actuated_dof})")
+        for a in cfg.axes:
+            if spec.actuated_dof <= a or spec.sensed_dof <= a:
+                raise HapbridgeError(f"devices[{index}] ({cfg.name}, type {cfg.type}): axis {a} is not both sensed "
+                                     f"and actuated (sensed_dof {spec.sensed_dof}, actuated_dof {spec.actuated_dof})")
         self.index = index
         self.dev = dev
         self.sup = sup
         self.axis = cfg.axis
         self.sign = cfg.sign
+        self.axes = tuple(cfg.axes)
+        self.signs = tuple(cfg.signs)
+        self.x = [NAN] * len(self.axes)
+        self.v = [NAN] * len(self.axes)
+        self.f = [0.0] * len(self.axes)
         self.limit_n = limit_for(cfg.max_force_n, spec.max_force_n)
         self.max_step_n = (cfg.max_force_step_n if cfg.max_force_step_n is not None
                            else DEFAULT_FORCE_STEP_FRACTION * self.limit_n)
@@ -108,6 +115,7 @@ class DeviceIO:
         self.cmd: list[float] = self.last_cmd
         self.dev_gain = 1.0
         self.applied_n = 0.0
+        self.applied = [0.0] * len(self.axes)
 
     # --- phase 1: read --------------------------------------------------------------
 
@@ -128,10 +136,21 @@ class DeviceIO:
             self.pos, self.vel = pos, vel
             if self.has_sensor:
                 self._measured_force(smp, now_ns)
-            if abs(x) <= self.max_x and abs(v) <= self.max_v:
+            ok = abs(x) <= self.max_x and abs(v) <= self.max_v
+            if len(self.axes) > 1:
+                xs, vs = self.x, self.v
+                for k, (a, sg) in enumerate(zip(self.axes, self.signs)):
+                    xs[k], vs[k] = sg * pos[a], sg * vel[a]
+                    ok = ok and abs(xs[k]) <= self.max_x and abs(vs[k]) <= self.max_v
+            else:
+                self.x[0], self.v[0] = x, v
+            if ok:
                 self.ok = True
             else:
-                sup.device_bad(i, now_ns, f"reading out of range (x = {x:.4g} m, v = {v:.4g} m/s)",
+                bad = [(a, p_, w) for a, p_, w in zip(self.axes, self.x, self.v) if not (abs(p_) <= self.max_x
+                                                                                       and abs(w) <= self.max_v)]
+                a, x, v = bad[0] if bad else (self.axis, x, v)
+                sup.device_bad(i, now_ns, f"reading out of range (axis {a}: x = {x:.4g} m, v = {v:.4g} m/s)",
                                nonfinite=not (math.isfinite(x) and math.isfinite(v)))
         except DeviceError as exc:
             sup.device_bad(i, now_ns, f"{type(exc).__name__}: {exc}", nonfinite=isinstance(exc, DeviceNonFiniteError))
@@ -160,9 +179,16 @@ class DeviceIO:
             detail = "no force in the sample"
         elif axis >= f.shape[0]:
             detail = "the force has no component on the channel axis"
+        elif max(self.axes) >= f.shape[0]:
+            detail = "the force has no component on a channel axis"
         else:
             fa = float(f[axis])
-            if math.isfinite(fa):
+            fs = self.f
+            good = math.isfinite(fa)
+            for k, (a, sg) in enumerate(zip(self.axes, self.signs)):
+                fs[k] = sg * float(f[a])
+                good = good and math.isfinite(fs[k])
+            if good:
                 self.sup.sensor_ok(self.index)
                 self.fmeas_n, self.fsens = self.sign * fa, FSENS_VALID
                 return
@@ -179,6 +205,10 @@ class DeviceIO:
         kh, bh = self.k_hold, self.b_hold
         for a in range(self.dof):
             u[a] = self.sign * u_axis_n if a == axis else kh * (hx[a] - pos[a]) - bh * vel[a]
+        self._limit_and_slew(u)
+
+    def _limit_and_slew(self, u: list) -> None:
+        """Scale ``u`` by the port's ramp gain, clamp its norm to the limit, slew-limit it."""
         g = self.dev_gain
         if g < 1.0:
             for a in range(self.dof):
@@ -191,6 +221,18 @@ class DeviceIO:
             for a in range(self.dof):
                 u[a] *= s
         self.cmd = self._slew(u)
+
+    def set_command_axes(self, u_axes_n) -> None:
+        """The command on every channel axis (:attr:`axes`, signs applied) of a usable
+        device; its other axes are held. Limits, ramp and slew as :meth:`set_command`."""
+        u = self.u
+        hx, pos, vel = self.hold_x, self.pos, self.vel
+        kh, bh = self.k_hold, self.b_hold
+        for a in range(self.dof):
+            u[a] = kh * (hx[a] - pos[a]) - bh * vel[a]
+        for a, sg, ua in zip(self.axes, self.signs, u_axes_n):
+            u[a] = sg * ua
+        self._limit_and_slew(u)
 
     def set_faulted(self) -> None:
         """A faulted port: ramp the last good command toward zero."""
@@ -218,6 +260,8 @@ class DeviceIO:
     def write(self, now_ns: int) -> None:
         """Command this period's force (when the device is active)."""
         self.applied_n = 0.0
+        if len(self.applied) > 1:
+            self.applied = [0.0] * len(self.axes)
         dev = self.dev
         try:
             if dev.is_active:
@@ -227,6 +271,7 @@ class DeviceIO:
                 applied = res.applied_n.tolist()
                 self.last_cmd = applied
                 self.applied_n = applied[self.axis] * self.sign
+                self.applied = [applied[a] * sg for a, sg in zip(self.axes, self.signs)]
         except DeviceError as exc:
             self.sup.device_bad(self.index, now_ns, f"command failed: {type(exc).__name__}: {exc}", nonfinite=False)
 

@@ -14,11 +14,30 @@ Local channel power (3.26): master site ``sum_i v_m,i f_m,i``, slave site
 ``-sum_j v_s,j f_s,j`` with ``v_s = v_sc - v_pc``; the audit adds both sites'
 integrals into E(t).
 
-A half has ``n_ports`` local ports and expects ``n_remote`` values per remote
-sample; :meth:`compute` is one port's law for one period and returns the
-channel-axis command, :meth:`hold` a port whose device is faulted (its
-reading is never used). Its record columns carry units and never change
-unit with the site's role (:attr:`columns`).
+The channel-half interface (what :class:`~hapbridge.bridge.runtime.site.Site`
+calls, the same for the ARC halves of :mod:`hapbridge.bridge.runtime.arc`), one
+period at a time:
+
+- ``read(now_ns)`` -- read every local device (or plant);
+- ``compute(remote, g, dt_s)`` -- every law, with the newest remote values and
+  the supervisor's remote gain ``g``;
+- ``write(now_ns)`` -- command every device;
+- ``record(row, k, remote)`` -- write this period's values into the record
+  row from column ``k`` on, in :attr:`columns` order;
+- ``zero()`` -- zero force on every active device (last resort of a stop).
+
+Attributes: ``n_ports`` (local ports, the supervisor's), ``n_remote``
+(values per remote sample), ``sent`` (this period's values to send),
+``send_ok`` (whether to send them), ``power_w`` (local channel power, NaN
+where the channel defines none), ``columns`` (the full record column names,
+units in every name, never changing unit with the role), ``parameter``
+(the channel parameter of the HELLO) and ``meta`` (what the records' metadata
+adds).
+
+A TDPC half has ``n_ports`` local ports and expects ``n_remote`` values per
+remote sample; :meth:`TdpcMasterHalf.port_law` is one port's law for one
+period and returns the channel-axis command, :meth:`TdpcMasterHalf.hold` a
+port whose device is faulted (its reading is never used).
 """
 
 from __future__ import annotations
@@ -26,12 +45,58 @@ from __future__ import annotations
 import math
 
 from hapbridge.bridge.config import ControllerConfig
+from hapbridge.bridge.runtime.device_io import DeviceIO
+from hapbridge.bridge.runtime.recorder import DEVICE_COLUMNS, port_column
 from hapbridge.control import tdpc
 
 NAN = math.nan
 
 
-class TdpcMasterHalf:
+class _TdpcPorts:
+    """The read / compute / write / record of the channel-half interface for one
+    device per port (see the module docstring); a subclass gives each port's law."""
+
+    send_ok = True
+    parameter = 0.0
+    meta: dict = {}
+
+    def attach(self, io: list[DeviceIO]) -> None:
+        """The ports' devices, in port order."""
+        self.io = io
+        self.columns = [port_column(c, i) for i in range(self.n_ports) for c in (*DEVICE_COLUMNS, *self.port_columns)]
+
+    def read(self, now_ns: int) -> None:
+        for i, d in enumerate(self.io):
+            if d.read(now_ns):
+                self.restart(i, d.x_m)
+
+    def compute(self, remote: list, g: float, dt_s: float) -> None:
+        self.power_w = 0.0
+        for i, d in enumerate(self.io):
+            if d.usable:
+                d.set_command(self.port_law(i, d.x_m, d.v_m_s, remote, g, dt_s))
+            else:
+                self.hold(i)
+                d.set_faulted()
+
+    def write(self, now_ns: int) -> None:
+        for d in self.io:
+            d.write(now_ns)
+
+    def record(self, row: list, k: int, remote: list) -> None:
+        for d, values in zip(self.io, self.values):
+            row[k:k + 7] = (d.x_m, d.v_m_s, d.applied_n, d.dev_gain, d.slew_limited, d.fmeas_n, d.fsens)
+            k += 7
+            n_v = len(values)
+            row[k:k + n_v] = values
+            k += n_v
+
+    def zero(self) -> None:
+        for d in self.io:
+            d.zero()
+
+
+class TdpcMasterHalf(_TdpcPorts):
     """The master ports of the master site.
 
     Parameters
@@ -51,7 +116,7 @@ class TdpcMasterHalf:
     """
 
     role = "master"
-    columns = ("f_mc_n", "f_pc_n", "f_m_n", "v_sent_m_s", "pobs_w", "pc_active", "diss_j")
+    port_columns = ("f_mc_n", "f_pc_n", "f_m_n", "v_sent_m_s", "pobs_w", "pc_active", "diss_j")
     """Per-port record columns: received force command, PC force, displayed force (N),
     velocity sent to the slave site (m/s; 0 while faulted), observer (W), PC active (0/1),
     cumulative PC dissipation (J)."""
@@ -63,18 +128,14 @@ class TdpcMasterHalf:
         self.n_ports = n_ports
         self.n_remote = ctrl.n_slaves
         self.sent = [0.0] * n_ports
-        self.values = [(NAN,) * len(self.columns)] * n_ports
-        self.power_w = 0.0
-
-    def begin(self) -> None:
-        """Start a period (before the ports' :meth:`compute` / :meth:`hold`)."""
+        self.values = [(NAN,) * len(self.port_columns)] * n_ports
         self.power_w = 0.0
 
     def restart(self, i: int, x_m: float) -> None:
         """Re-base port ``i`` (its device just started or recovered)."""
         self.ports[i].reset()
 
-    def compute(self, i: int, x_m: float, v_m_s: float, remote: list, g: float, dt_s: float) -> float:
+    def port_law(self, i: int, x_m: float, v_m_s: float, remote: list, g: float, dt_s: float) -> float:
         """Port ``i``'s law this period; returns its channel-axis actuator command (N)."""
         port = self.ports[i]
         f_mc = 0.0
@@ -94,7 +155,7 @@ class TdpcMasterHalf:
         self.values[i] = (NAN, NAN, NAN, 0.0, port.p_obs, 1.0 if port.active else 0.0, port.dissipated_j)
 
 
-class TdpcSlaveHalf:
+class TdpcSlaveHalf(_TdpcPorts):
     """The slave ports of the slave site, each with its PD slave controller.
 
     Parameters and attributes as :class:`TdpcMasterHalf`; ``sent`` is ``f_s,j`` (N)
@@ -102,7 +163,7 @@ class TdpcSlaveHalf:
     """
 
     role = "slave"
-    columns = ("v_sc_m_s", "v_pc_m_s", "f_s_n", "f_sent_n", "x_cmd_m", "pobs_w", "pc_active", "diss_j")
+    port_columns = ("v_sc_m_s", "v_pc_m_s", "f_s_n", "f_sent_n", "x_cmd_m", "pobs_w", "pc_active", "diss_j")
     """Per-port record columns: received velocity command, PC velocity (m/s), applied
     slave-controller force, force sent to the master site (N; 0 while faulted), commanded
     position (m), observer (W), PC active (0/1), cumulative PC dissipation (J)."""
@@ -114,17 +175,14 @@ class TdpcSlaveHalf:
         self.n_ports = n_ports
         self.n_remote = ctrl.n_masters
         self.sent = [0.0] * n_ports
-        self.values = [(NAN,) * len(self.columns)] * n_ports
-        self.power_w = 0.0
-
-    def begin(self) -> None:
+        self.values = [(NAN,) * len(self.port_columns)] * n_ports
         self.power_w = 0.0
 
     def restart(self, j: int, x_m: float) -> None:
         """Re-base port ``j`` on the slave's position (it holds where it is)."""
         self.ports[j].reset(x_m)
 
-    def compute(self, j: int, x_m: float, v_m_s: float, remote: list, g: float, dt_s: float) -> float:
+    def port_law(self, j: int, x_m: float, v_m_s: float, remote: list, g: float, dt_s: float) -> float:
         port = self.ports[j]
         v_sc = 0.0
         for a, v in zip(self.alpha[j], remote):
@@ -144,6 +202,8 @@ class TdpcSlaveHalf:
                           port.dissipated_j)
 
 
-def make_half(ctrl: ControllerConfig, role: str, n_ports: int):
-    """The channel half of a site (by role)."""
-    return (TdpcMasterHalf if role == "master" else TdpcSlaveHalf)(ctrl, n_ports)
+def make_tdpc_half(ctrl: ControllerConfig, role: str, io: list[DeviceIO]):
+    """The TDPC half of a site (by role) on its ports' devices."""
+    half = (TdpcMasterHalf if role == "master" else TdpcSlaveHalf)(ctrl, len(io))
+    half.attach(io)
+    return half

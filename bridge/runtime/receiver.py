@@ -8,7 +8,12 @@ the order they came -- to a bounded inbox (``deque(maxlen)``: the oldest are
 dropped and counted, never blocking). The loop thread calls
 :meth:`Receiver.release` once per period and handles them in order.
 
-The peer: a HELLO names the peer's incarnation (its ``boot``). Samples of any
+The peer: a HELLO names the peer's incarnation (its ``boot``), its values per
+sample and its channel parameter (:func:`~hapbridge.bridge.net.protocol.hello_payload`);
+a HELLO whose values per sample or parameter differ from this site's
+expectation is refused and counted (``peer_mismatch``: the two configs
+disagree on the ports or on ``k_m``), so such a peer never gets or gives a
+sample. Samples of any
 other incarnation are dropped. A HELLO with a new boot is a restarted peer: it
 is adopted -- the sequence tracking, the pending samples and the delay-rate
 state start again -- when the current peer has gone quiet (no sample for the
@@ -95,17 +100,21 @@ class Receiver:
         Pre-shared key: every frame must carry a valid authentication tag.
     clock : callable
         Monotonic ns clock, used on the link thread (pong send times).
+    parameter : float
+        The channel parameter a peer's HELLO must carry (``k_m`` for ARC, 0 for TDPC).
     """
 
     def __init__(self, *, session: int, site_id: int, boot: int, channel: int, n_values: int,
                  sup: SafetySupervisor, outbox: Outbox, max_remote_abs: float, stale_ns: int,
                  delay_profile: Callable[[float], float] | None = None, clock_sync=None, key: bytes | None = None,
-                 clock: Callable[[], int] = time.perf_counter_ns) -> None:
+                 clock: Callable[[], int] = time.perf_counter_ns, parameter: float = 0.0) -> None:
         self.session = session
         self.site_id = site_id
         self.boot = boot
         self.channel = channel
         self.n_values = n_values
+        self.parameter = float(parameter)
+        self.peer_mismatch = 0
         self.sup = sup
         self.outbox = outbox
         self.max_remote_abs = float(max_remote_abs)
@@ -151,7 +160,18 @@ class Receiver:
     def check_hello(self, data: bytes) -> bool:
         """For a link's handshake: ``data`` is a valid HELLO of this session, channel and key."""
         frame = self.decoder.check(data)
-        return frame is not None and frame.type == _HELLO
+        return frame is not None and frame.type == _HELLO and self.mismatch(frame) is None
+
+    def mismatch(self, frame) -> str | None:
+        """Why a HELLO's peer cannot be this site's peer (None: it can)."""
+        pl = frame.payload
+        if len(pl) != 3:
+            return f"a HELLO with {len(pl)} values (a different build or protocol)"
+        if pl[1] != self.n_values:
+            return f"the peer sends {pl[1]:g} values per sample, this site expects {self.n_values} (port counts differ)"
+        if pl[2] != self.parameter:
+            return f"the peer's channel parameter is {pl[2]:g}, this site's {self.parameter:g} (k_m differs)"
+        return None
 
     # --- link thread ------------------------------------------------------------------
 
@@ -196,6 +216,12 @@ class Receiver:
     # --- loop thread ------------------------------------------------------------------
 
     def _hello(self, frame, now_ns: int) -> None:
+        why = self.mismatch(frame)
+        if why is not None:
+            self.peer_mismatch += 1
+            if self.peer_mismatch == 1:
+                self.sup.event(now_ns, "peer_mismatch", f"HELLO refused (boot {frame.boot:08x}): {why}")
+            return
         self.hello_seen = True
         boot = frame.boot
         if boot == self.peer_boot:

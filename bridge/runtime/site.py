@@ -1,7 +1,9 @@
 """One site's control step, one loop period at a time.
 
-A :class:`Site` owns this site's devices (:class:`~hapbridge.bridge.runtime.device_io.DeviceIO`),
-its half of the channel (:mod:`hapbridge.bridge.runtime.ports`), the safety
+A :class:`Site` owns this site's devices (:class:`~hapbridge.bridge.runtime.device_io.DeviceIO`)
+or plant (:mod:`hapbridge.bridge.runtime.plant`), its half of the channel
+(TDPC: :mod:`hapbridge.bridge.runtime.ports`; ARC: :mod:`hapbridge.bridge.runtime.arc`;
+both behind the channel-half interface of :mod:`~hapbridge.bridge.runtime.ports`), the safety
 supervisor, the receive side (:class:`~hapbridge.bridge.runtime.receiver.Receiver`,
 fed by the link thread) and the send side (an
 :class:`~hapbridge.bridge.runtime.sender.Outbox` drained by the sender thread).
@@ -11,9 +13,10 @@ Everything it shares with other threads goes through bounded buffers.
 write (the order is the same for every device, so several devices see one
 consistent period):
 
-1. **read** every device, and release the remote sample that is due;
-2. **compute** the supervisor's remote gain ``g`` and every port's law;
-3. **write** every device, send this period's values, record the step.
+1. **read** every device (or the plant), and release the remote sample that is due;
+2. **compute** the supervisor's remote gain ``g`` and the channel half's laws;
+3. **write** every device (the plant steps its physics), send this period's
+   values, record the step.
 
 Time step: the energy integral counts the actual time since the previous step
 (the time each command was really held), but no control law integrates over
@@ -38,9 +41,9 @@ from collections.abc import Callable, Sequence
 from hapbridge.bridge.config import SiteConfig
 from hapbridge.bridge.net import protocol
 from hapbridge.bridge.runtime.device_io import DeviceIO
-from hapbridge.bridge.runtime.ports import make_half
+from hapbridge.bridge.runtime.ports import make_tdpc_half
 from hapbridge.bridge.runtime.receiver import Receiver
-from hapbridge.bridge.runtime.recorder import SITE_COLUMNS, Recorder, record_columns
+from hapbridge.bridge.runtime.recorder import SITE_COLUMNS, Recorder
 from hapbridge.bridge.runtime.safety import SafetySupervisor
 from hapbridge.bridge.runtime.sender import Outbox
 from hapbridge.drivers.base import HapticDevice
@@ -62,7 +65,8 @@ class Site:
     ----------
     cfg : SiteConfig
     devices : sequence of HapticDevice
-        One per port, in port order (opened and activated before the loop).
+        One per port, in port order (opened and activated before the loop);
+        none on an ARC slave site, which builds its plant from ``cfg.plant``.
     outbox : Outbox
         Where outgoing frames go.
     delay_profile : callable, optional
@@ -86,7 +90,7 @@ class Site:
         self.session = cfg.session
         self.boot = boot if boot is not None else new_boot()
         self.key = key
-        self.channel = protocol.CHANNELS["tdpc"]
+        self.channel = protocol.CHANNELS[cfg.channel]
         self.n = n = cfg.n_local
         self.dt_s = cfg.loop.dt_s
         self.period_ns = cfg.loop.period_ns
@@ -101,16 +105,29 @@ class Site:
         self.devices = list(devices)
         self.io = [DeviceIO(i, d, dev, self.sup, max_position_m=s.max_position_m, max_velocity_m_s=s.max_velocity_m_s)
                    for i, (d, dev) in enumerate(zip(cfg.devices, self.devices))]
-        self.half = make_half(cfg.controller, cfg.role, n)
+        self.plant = None
+        if cfg.channel == "tdpc":
+            self.half = make_tdpc_half(cfg.controller, cfg.role, self.io)
+        elif cfg.role == "master":
+            from hapbridge.bridge.runtime.arc import ArcMasterHalf
+
+            self.half = ArcMasterHalf(cfg.controller, self.io[0], self.sup, device_type=cfg.devices[0].type)
+        else:
+            from hapbridge.bridge.runtime.arc import ArcSlaveHalf
+            from hapbridge.bridge.runtime.plant import MobileTeamPlant
+
+            p = cfg.plant
+            self.plant = MobileTeamPlant(p.team, dt_s=self.dt_s, substeps=p.substeps, drift_beta=p.drift_beta)
+            self.half = ArcSlaveHalf(cfg.controller, self.plant, self.sup, s, self.dt_s)
         self.receiver = Receiver(session=cfg.session, site_id=self.site_id, boot=self.boot, channel=self.channel,
                                  n_values=self.half.n_remote, sup=self.sup, outbox=outbox,
                                  max_remote_abs=s.max_remote_abs, stale_ns=watchdog_ns, delay_profile=delay_profile,
-                                 clock_sync=clock_sync, key=key, clock=clock)
+                                 clock_sync=clock_sync, key=key, clock=clock, parameter=self.half.parameter)
         self.receiver.on_new_peer = self.hello
-        self.columns = record_columns(n, self.half.columns)
+        self.columns = [*SITE_COLUMNS, *self.half.columns]
         self.recorder = Recorder(self.columns)
         self._row = [0.0] * len(self.columns)
-        self._samples = protocol.SampleEncoder(cfg.session, self.site_id, 0, n, boot=self.boot,
+        self._samples = protocol.SampleEncoder(cfg.session, self.site_id, 0, len(self.half.sent), boot=self.boot,
                                                channel=self.channel, key=key)
         self.prev_ns: int | None = None
         self.elapsed_ns = self.period_ns
@@ -142,29 +159,20 @@ class Site:
         dt = step_ns * 1e-9
         if self.shutdown_requested and not sup.shutting_down:
             sup.begin_shutdown(now_ns)
-        io, half = self.io, self.half
+        half = self.half
         # 1. read
-        for i, d in enumerate(io):
-            if d.read(now_ns):
-                half.restart(i, d.x_m)
+        half.read(now_ns)
         rx = self.receiver
         fresh, dn, de, dtot = rx.release(now_ns)
         # 2. compute
         g = sup.update(now_ns)
         remote = rx.values
-        half.begin()
-        for i, d in enumerate(io):
-            if d.usable:
-                d.set_command(half.compute(i, d.x_m, d.v_m_s, remote, g, dt))
-            else:
-                half.hold(i)
-                d.set_faulted()
+        half.compute(remote, g, dt)
         # 3. write, send, record
-        for d in io:
-            d.write(now_ns)
+        half.write(now_ns)
         power = half.power_w
         self.energy_j += power * elapsed * 1e-9
-        if rx.peer_ready:
+        if rx.peer_ready and half.send_ok:
             self.seq_out = seq = (self.seq_out + 1) % protocol.U32
             self.outbox.put(self._samples.encode(seq, now_ns, half.sent))
         else:
@@ -175,21 +183,14 @@ class Site:
         row[0:_N_SITE] = (float(now_ns), late_ns * 1e-3, dt * 1e3, g, float(fresh), dn, de, dtot,
                           rx.held_age_ms(now_ns), float(sup.safe), power, self.energy_j, rx.rate_abs,
                           rx.offset_ns * 1e-3 if rx.offset_valid else NAN, unc * 1e-3 if unc is not None else NAN)
-        k = _N_SITE
-        for d, values in zip(io, half.values):
-            row[k:k + 7] = (d.x_m, d.v_m_s, d.applied_n, d.dev_gain, d.slew_limited, d.fmeas_n, d.fsens)
-            k += 7
-            n_v = len(values)
-            row[k:k + n_v] = values
-            k += n_v
+        half.record(row, _N_SITE, remote)
         self.recorder.write(row)
         self.steps += 1
 
     def zero_forces(self) -> None:
         """Command zero force to every active device (the last resort of a stop; the
         normal stop ramps the forces out first, see :attr:`shutdown_requested`)."""
-        for d in self.io:
-            d.zero()
+        self.half.zero()
 
     # --- send side, off the loop thread --------------------------------------------------
 
@@ -203,15 +204,20 @@ class Site:
 
     def hello(self, now_ns: int, bye: bool = False) -> None:
         """Queue a HELLO (or the BYE of a deliberate stop)."""
+        self.outbox.put(self.hello_bytes(now_ns, bye))
+
+    def hello_bytes(self, now_ns: int, bye: bool = False) -> bytes:
+        """This site's HELLO (or BYE): its ports, values per sample and channel parameter."""
         t = protocol.MsgType.BYE if bye else protocol.MsgType.HELLO
-        self.outbox.put(protocol.encode(protocol.Frame(t, self.session, self.site_id, 0, 0, now_ns, (float(self.n),),
-                                                       self.boot, self.channel), key=self.key))
+        pl = protocol.hello_payload(self.n, len(self.half.sent), self.half.parameter)
+        return protocol.encode(protocol.Frame(t, self.session, self.site_id, 0, 0, now_ns, pl, self.boot,
+                                              self.channel), key=self.key)
 
     def meta(self) -> dict:
         """The run metadata stored with the records (read back by the audit)."""
         return {"role": self.role, "session": self.session, "dt_s": self.dt_s, "n_ports": self.n,
-                "boot": self.boot, "channel": self.channel,
-                "devices": [d.name for d in self.cfg.devices]}
+                "boot": self.boot, "channel": self.channel, "channel_kind": self.cfg.channel,
+                "devices": [d.name for d in self.cfg.devices], **self.half.meta}
 
     def delay_summary(self, recent: int | None = None) -> dict:
         return self.receiver.delay_summary(self.cfg.controller.eps, recent)

@@ -67,7 +67,7 @@ def test_documented_example_and_layout():
     f = p.Frame(type=p.MsgType.SAMPLES, session=SESSION, site=0, port=1, seq=7, send_ns=123456789,
                 payload=(0.1, -2.0, 0.05), boot=9)
     data = p.encode(f)
-    assert data[:2] == b"HB" and data[2] == 2 and data[3] == p.MsgType.SAMPLES
+    assert data[:2] == b"HB" and data[2] == 3 and data[3] == p.MsgType.SAMPLES
     assert struct.unpack_from("<I", data, 4)[0] == SESSION
     assert data[11] == 0 and data[12] == p.CHANNELS["tdpc"] and data[13:16] == b"\0\0\0"
     assert struct.unpack_from("<II", data, 16) == (7, 9)
@@ -103,7 +103,8 @@ def rejections() -> dict[str, bytes]:
         "short": good[:10],
         "magic": build(magic=b"XX"),
         "version": build(version=1),
-        "version_future": build(version=3),
+        "version_future": build(version=p.PROTOCOL_VERSION + 1),
+        "version_2": build(version=2),
         "length": good + b"\0",
         "crc": bytes(crc_bad),
         "type": build(type=99),
@@ -143,6 +144,7 @@ def test_wrong_session_and_version_are_ignored_and_counted_amid_good_frames():
     good = [p.encode(p.Frame(p.MsgType.SAMPLES, SESSION, 1, 0, i, 1000 + i, (float(i),))) for i in range(10)]
     other = p.encode(p.Frame(p.MsgType.SAMPLES, SESSION + 1, 1, 0, 99, 1, (1.0,)))
     future = build(version=p.PROTOCOL_VERSION + 1)
+    v2 = build(version=2)   # the previous version: same header, older HELLO and no ARC payloads
     accepted = []
     for i, g in enumerate(good):
         accepted.append(dec.feed(g))
@@ -150,11 +152,12 @@ def test_wrong_session_and_version_are_ignored_and_counted_amid_good_frames():
             assert dec.feed(other) is None
         if i % 3 == 0:
             assert dec.feed(future) is None
+            assert dec.feed(v2) is None
     assert [f.seq for f in accepted] == list(range(10))
     assert dec.counts["accepted"] == 10
     assert dec.counts["rejected"]["session"] == 5
-    assert dec.counts["rejected"]["version"] == 4
-    assert dec.rejected == 9
+    assert dec.counts["rejected"]["version"] == 8
+    assert dec.rejected == 13
     # session=None accepts any session
     assert p.Decoder(session=None).feed(other).session == SESSION + 1
 

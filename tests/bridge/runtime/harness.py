@@ -22,8 +22,9 @@ from hapbridge.sim_devices.clock import FakeClock
 import tomllib
 
 
-def load_template(role: str) -> dict:
-    with (CONFIG_DIR / f"sim_{role}.toml").open("rb") as fh:
+def load_template(role: str, channel: str = "tdpc") -> dict:
+    """A shipped site config: ``configs/sim_<role>.toml`` (TDPC) or ``configs/arc_<role>.toml``."""
+    with (CONFIG_DIR / f"{'sim' if channel == 'tdpc' else 'arc'}_{role}.toml").open("rb") as fh:
         return tomllib.load(fh)
 
 

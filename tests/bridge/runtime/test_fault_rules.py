@@ -167,7 +167,8 @@ def test_a_restarted_peer_is_adopted_when_the_old_one_is_quiet_and_refused_while
     rx = p.master.receiver
     old = p.slave.boot
     # a second incarnation says HELLO while the real slave is still sending: refused
-    intruder = protocol.encode(protocol.Frame(protocol.MsgType.HELLO, p.slave.session, 1, 0, 0, p.clock(), (2.0,),
+    intruder = protocol.encode(protocol.Frame(protocol.MsgType.HELLO, p.slave.session, 1, 0, 0, p.clock(),
+                                              protocol.hello_payload(p.slave.n, len(p.slave.half.sent)),
                                               boot=old ^ 0x5A5A))
     rx.on_frame(intruder, p.clock())
     p.step(50)
@@ -196,3 +197,24 @@ def test_nothing_is_sent_before_the_peer_said_hello():
     assert p.master.receiver.peer_boot is None
     assert p.master.samples_held_back == 100 and p.master.seq_out == 0  # the master sent no sample
     assert math.isnan(p.master.receiver.held_age_ms(p.clock()))
+
+
+def test_a_hello_of_a_differently_configured_peer_is_refused_and_counted():
+    """Values per sample or channel parameter that differ from this site's expectation (the two
+    configs disagree on port counts or k_m): the peer is never adopted, nothing is sent to it."""
+    p = _pair()
+    p.step(300)
+    rx = p.master.receiver
+    real = rx.peer_boot
+    for payload in (protocol.hello_payload(p.slave.n, len(p.slave.half.sent) + 1),   # one more port
+                    protocol.hello_payload(p.slave.n, len(p.slave.half.sent), 10.0),  # another channel parameter
+                    (2.0,)):                                                         # a version-2 HELLO payload
+        bad = protocol.encode(protocol.Frame(protocol.MsgType.HELLO, p.slave.session, 1, 0, 0, p.clock(), payload,
+                                             boot=real ^ 0x1111))
+        rx.on_frame(bad, p.clock())
+        p.step(5)
+    assert rx.peer_mismatch == 3 and rx.peer_boot == real and rx.boot_rejected == 0
+    kinds = [k for _, k, _ in p.master.sup.events]
+    assert kinds.count("peer_mismatch") == 1
+    assert not rx.check_hello(protocol.encode(protocol.Frame(protocol.MsgType.HELLO, p.slave.session, 1, 0, 0,
+                                                             p.clock(), (2.0,), boot=5)))
