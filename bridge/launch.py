@@ -27,8 +27,8 @@ from typing import Any
 
 import tomli_w
 
-from hapbridge.bridge.runtime.control_socket import request
 from hapbridge.bridge.net.links import DEFAULT_LINK
+from hapbridge.bridge.runtime.control_socket import request
 from hapbridge.errors import ConfigError, HapbridgeError
 
 CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs"

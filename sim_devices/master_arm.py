@@ -23,6 +23,10 @@ position **relative to its home pose** and its velocity (Cartesian, the
 device frame), and the operator force measured by a handle force sensor.
 ``command_force`` takes the Cartesian actuator force ``u_mc`` of (7.2).
 
+Until :meth:`activate` the arm rests at home (in its cradle: a site opens its
+devices and then waits for its peer, and an uncommanded arm must not fall onto
+its stops meanwhile); its physics and the operator's time start at activation.
+
 Time comes from a clock, as for :class:`~hapbridge.sim_devices.point_mass.PointMassDevice`:
 each ``read()`` / ``command_force()`` first integrates up to the clock's present
 (real time in a daemon, a :class:`~hapbridge.sim_devices.clock.FakeClock` in
@@ -268,6 +272,16 @@ class MasterArmDevice(HapticDevice):
         self.q = self.home_q.copy()
         self.qd = np.zeros(2)
         self._u = [0.0, 0.0]
+        self._x, self._j = self._kinematics(self.q)
+        self._f_h_t = math.nan
+
+    def _activate(self) -> None:
+        # Until it is activated the arm rests at home in its cradle (a site opens its devices,
+        # then waits for its peer: an uncommanded arm would otherwise fall onto its end stops
+        # meanwhile); the operator's time starts when the device goes live, as the point mass's.
+        self._t0_ns = self._t_ns = self.clock()
+        self.q = self.home_q.copy()
+        self.qd = np.zeros(2)
         self._x, self._j = self._kinematics(self.q)
         self._f_h_t = math.nan
 

@@ -16,6 +16,17 @@ recorded ``f_hat`` is the prediction at the master's own motion,
 ``F_e_ref``). The law needs the operator's force ``F_h``: a sample without a
 valid force is a device fault (the command ramps out, nothing is sent).
 
+The target is re-based on the master's measured state (``x_md = x_m``,
+``x_md_dot = x_m_dot``) whenever the law could not follow the device: at
+start, after a device fault, and after a step later than
+``loop.max_step_periods`` (a stalled or starved process). The master moved on
+its own meanwhile; tracking the stale target would make the high-gain law
+(7.44) push the hand back to where it was, up to the force limit. And while
+the device cannot apply the law's command (it was cut by the force or the
+slew limit), ``theta_m_hat`` is held: the tracking error then measures the
+saturation, and adapting on it winds the estimate up to its bounds (a
+deviation from (7.44), docs/arc_bridge.md).
+
 Slave site (:class:`ArcSlaveHalf`), the mobile-team plant::
 
     x_in    = reference input: the received x_m, frozen while it is stale     (see below)
@@ -90,7 +101,8 @@ class ArcMasterHalf:
     and object position (monitoring), the received theta_e_hat and its state bits, the
     master model's estimate, the robust gain, s_m, the fault-ramp gain, slew flag, sensor flag."""
 
-    def __init__(self, ctrl: ArcControllerConfig, io: DeviceIO, sup: SafetySupervisor, *, device_type: str) -> None:
+    def __init__(self, ctrl: ArcControllerConfig, io: DeviceIO, sup: SafetySupervisor, *, device_type: str,
+                 max_step_ns: int) -> None:
         if not io.has_sensor:
             raise ConfigError("devices[0].type", device_type, "the ARC master law needs the operator's force F_h "
                               "(7.40): use a device with a force sensor (the master-arm double, or type = "
@@ -114,6 +126,10 @@ class ArcMasterHalf:
         self.f_env = [0.0, 0.0]
         self.f_hat = [0.0, 0.0]
         self.x = self.v = [NAN, NAN]
+        self.max_step_ns = int(max_step_ns)
+        self.prev_ns: int | None = None
+        self.rebased = 0
+        """Times the target was re-based on the master's state (start, recovery, late steps)."""
         self.meta = {"master_model": ctrl.master["model"], "k_m": ctrl.k_m, "k_f": ctrl.k_f,
                      "axes": list(io.axes), "signs": list(io.signs)}
 
@@ -122,6 +138,8 @@ class ArcMasterHalf:
     def read(self, now_ns: int) -> None:
         io = self.io
         restart = io.read(now_ns)
+        late = self.prev_ns is not None and now_ns - self.prev_ns > self.max_step_ns
+        self.prev_ns = now_ns
         if io.ok and io.fsens != FSENS_VALID:
             self.sup.device_bad(0, now_ns, "no valid operator force F_h in the sample (the ARC master law needs it)",
                                 nonfinite=False)
@@ -133,10 +151,11 @@ class ArcMasterHalf:
             x0 = self.x0
             self.x = [io.x[0] - x0[0], io.x[1] - x0[1]]
             self.v = io.v
-            if restart:
-                # the target starts where the master is, at rest: the law never sees a jump
+            if restart or late:
+                # the target starts from the master's state: the law never sees a jump
                 self.target.x = list(self.x)
-                self.target.v = [0.0, 0.0]
+                self.target.v = list(self.v)
+                self.rebased += 1
         else:
             self.x = self.v = [NAN, NAN]
 
@@ -152,7 +171,8 @@ class ArcMasterHalf:
         fe = predict_force(theta, tgt.x, tgt.v, k_m)                     # (7.39) on the target state
         self.f_env = fe = [g * fe[0], g * fe[1]]
         self.x_md, self.v_md, a_md = tgt.step(f_h, fe, dt_s)              # (7.40)
-        self.u = u = self.law.step(x, v, f_h, self.x_md, self.v_md, a_md, dt_s)   # (7.42)-(7.46)
+        held = io.clamped or io.slew_limited > 0.0        # the device did not apply the last command
+        self.u = u = self.law.step(x, v, f_h, self.x_md, self.v_md, a_md, dt_s, adapt=not held)   # (7.42)-(7.46)
         self.f_hat = predict_force(theta, x, v, k_m)
         if not (math.isfinite(u[0]) and math.isfinite(u[1])):
             self.sup.device_bad(0, 0, "the master law gave a non-finite force", nonfinite=True)

@@ -13,8 +13,9 @@ A :class:`Daemon` goes through one lifecycle, each phase a method:
 3. :meth:`~Daemon.connect` -- open the link, then the records file and rerun,
    and wait up to ``loop.wait_peer_s`` for the peer (the loop starts in the
    safe state either way);
-4. :meth:`~Daemon.run` -- activate the devices and run the 1 kHz loop on its
-   own thread (SCHED_FIFO and CPU affinity where permitted) until the
+4. :meth:`~Daemon.run` -- run the 1 kHz loop on its own thread (SCHED_FIFO
+   and CPU affinity where permitted; the devices are activated on that thread
+   right before its first step) until the
    duration, a signal, ``hapbridge stop`` or a safety rule ends it: every
    force is ramped out over ``safety.ramp_ms`` first (the loop keeps stepping
    while it does);
@@ -206,10 +207,10 @@ class Daemon:
     # --- 4. run -------------------------------------------------------------------------
 
     def run(self) -> None:
-        """Activate the devices and run the loop until it is stopped."""
+        """Run the loop until it is stopped (the loop thread activates the devices just
+        before its first step: a device under gravity is never left uncommanded while
+        the loop thread starts)."""
         cfg, site = self.cfg, self.site
-        for dev in self.devices:
-            dev.activate()
         for w in self.warnings:
             log.warning("%s", w)
         site.sup.event(time.perf_counter_ns(), "start",
@@ -233,6 +234,8 @@ class Daemon:
         self._deadline_ns = self._t_loop0_ns + duration_ns if duration_ns else 0
         freeze_gc()
         try:
+            for dev in self.devices:
+                dev.activate()
             self.loop_stats = self.loop.run()
         except BaseException as exc:  # noqa: BLE001 - reported after a clean shutdown
             self.loop_error = exc

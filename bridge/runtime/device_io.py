@@ -97,6 +97,8 @@ class DeviceIO:
         self.max_step_n = (cfg.max_force_step_n if cfg.max_force_step_n is not None
                            else DEFAULT_FORCE_STEP_FRACTION * self.limit_n)
         self.slew_limited = 0.0
+        self.clamped = False
+        """The last command was cut by the force limit (before the slew limit)."""
         self.k_hold = cfg.hold_stiffness_n_per_m
         self.b_hold = cfg.hold_damping_ns_per_m
         self.max_x = max_position_m
@@ -215,6 +217,7 @@ class DeviceIO:
                 u[a] *= g
         norm = math.sqrt(sum(x * x for x in u)) if self.dof > 1 else abs(u[0])
         lim = self.limit_n
+        self.clamped = norm > lim
         if norm > lim:
             self.sup.force_clamps += 1
             s = lim / norm if lim > 0.0 else 0.0

@@ -33,10 +33,10 @@ in the plot, never a zero; ``/<role>/port<i>/fsens`` shows the flag (1 valid,
 
 from __future__ import annotations
 
+import logging
 import os
 import shutil
 import sys
-import logging
 import threading
 import time
 from collections import deque

@@ -111,7 +111,8 @@ class Site:
         elif cfg.role == "master":
             from hapbridge.bridge.runtime.arc import ArcMasterHalf
 
-            self.half = ArcMasterHalf(cfg.controller, self.io[0], self.sup, device_type=cfg.devices[0].type)
+            self.half = ArcMasterHalf(cfg.controller, self.io[0], self.sup, device_type=cfg.devices[0].type,
+                                      max_step_ns=self.max_step_ns)
         else:
             from hapbridge.bridge.runtime.arc import ArcSlaveHalf
             from hapbridge.bridge.runtime.plant import MobileTeamPlant

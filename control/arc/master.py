@@ -248,6 +248,8 @@ class MasterARC:
         ``k`` of the last step (N s/m).
     capped_steps : int
         Steps at which ``k`` was capped ((7.46a) not guaranteed there).
+    held_steps : int
+        Steps at which the caller held the adaptation (``adapt = False``).
     """
 
     def __init__(self, arm: PlanarArm, home_q_rad: Sequence[float], theta0: Sequence[float],
@@ -271,6 +273,7 @@ class MasterARC:
         self.s = [0.0, 0.0]
         self.robust_gain = 0.0
         self.capped_steps = 0
+        self.held_steps = 0
 
     def joint_state(self, x_m: Sequence[float], xdot_mps: Sequence[float]
                     ) -> tuple[tuple[float, float], tuple[float, float], tuple[float, float, float, float]]:
@@ -301,8 +304,14 @@ class MasterARC:
                 tuple((-j12 * a + j11 * b) / det for a, b in zip(y1, y2)))
 
     def step(self, x_m: Sequence[float], xdot_mps: Sequence[float], f_h_n: Sequence[float],
-             x_md: Sequence[float], xdot_md: Sequence[float], xddot_md: Sequence[float], dt_s: float) -> list[float]:
+             x_md: Sequence[float], xdot_md: Sequence[float], xddot_md: Sequence[float], dt_s: float,
+             adapt: bool = True) -> list[float]:
         """The actuator force ``u_mc`` (N, Cartesian) for this period; updates ``theta_m_hat``.
+
+        ``adapt = False`` holds ``theta_m_hat`` for this period: the caller passes it
+        while the device could not apply the last command (force limit, slew
+        limit), when ``s_m`` measures the actuator's saturation, not the model's
+        error, and adapting on it winds the estimate up to its bounds.
 
         Parameters
         ----------
@@ -338,8 +347,11 @@ class MasterARC:
         g0, g1, g2, g3 = self.gain
         rate = [c * g0 * (a0 * s0 + b0 * s1), c * g1 * (a1 * s0 + b1 * s1), c * g2 * (a2 * s0 + b2 * s1),
                 c * g3 * (a3 * s0 + b3 * s1)]                                               # P(-Gamma_m phi_m s_m)
-        self.theta = projected_step(th, project_componentwise(rate, th, self.lower, self.upper), dt_s,
-                                    self.lower, self.upper)
+        if adapt:
+            self.theta = projected_step(th, project_componentwise(rate, th, self.lower, self.upper), dt_s,
+                                        self.lower, self.upper)
+        else:
+            self.held_steps += 1
         self.s = s
         self.robust_gain = k
         return u
