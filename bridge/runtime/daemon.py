@@ -365,7 +365,8 @@ class Daemon:
                                 "seq_jump": rx.seq.seq_jumps, "invalid": site.sup.remote_invalid,
                                 "after_last_step": rx.unprocessed},
             "resyncs": rx.seq.resyncs, "peer_boot": rx.peer_boot, "peer_restarts": rx.peer_restarts,
-            "peer_refused": rx.boot_rejected, "outbox_dropped": site.outbox.dropped,
+            "peer_refused": rx.boot_rejected, "peer_mismatch": rx.peer_mismatch,
+            "outbox_dropped": site.outbox.dropped,
             "pings_sent": site.ping_seq, "pings_answered": rx.pings_answered, "pongs": rx.pongs,
             "peer_bye": rx.bye_seen, "link_stats": link_stats,
         }
