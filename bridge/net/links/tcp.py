@@ -255,7 +255,11 @@ class TcpLink(Link):
     def _accept_loop(self) -> None:
         srv = self._server
         sel = selectors.DefaultSelector()
-        sel.register(srv, selectors.EVENT_READ, None)
+        try:
+            sel.register(srv, selectors.EVENT_READ, None)
+        except (ValueError, OSError):  # closed before this thread ran: nothing to accept
+            sel.close()
+            return
         pending: dict[socket.socket, _Pending] = {}
 
         def close_pending(p: _Pending, counter: str) -> None:

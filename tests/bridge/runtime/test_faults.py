@@ -162,8 +162,8 @@ def test_one_forged_frame_does_not_lock_out_the_peer(tmp_path):
     t = data[:, c["t_ns"]]
     after = (t > t_forged) & (t < t_stop)
     # not kept safe (the defect: safe for 98 % of the following seconds); a loaded machine's own
-    # stalls may make a few steps safe
-    assert after.sum() > 1000 and np.mean(data[after, c["safe"]]) < 0.1
+    # stalls past the watchdog make some steps safe (17 % seen on a busy 2-core CI runner)
+    assert after.sum() > 1000 and np.mean(data[after, c["safe"]]) < 0.5
     assert np.nanmax(np.abs(data[after, c["f_mc_n[0]"]])) < 20.0  # 77 N x 0.5 + 77 N x 0.5 never arrived
     assert st["link"]["dropped_reasons"]["seq_jump"] >= 1 and st["link"]["dropped_reasons"]["unknown_boot"] >= 1
 

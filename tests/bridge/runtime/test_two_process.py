@@ -113,15 +113,21 @@ def _trip_checks(out, watchdog_ms, ramp_ms=20.0):
     age = data[:, c["remote_age_ms"]]
     assert watchdog_ms < age[i_trip] <= watchdog_ms + PERIOD_MS + late_ms + 1e-6, (age[i_trip], late_ms)
     assert age[i_trip - 1] <= watchdog_ms + 1e-6
-    # the remote force at both masters is ramped to exactly zero within the ramp after the trip
+    # the remote force at both masters is ramped to exactly zero within the ramp after the trip;
+    # a step moves the ramp by at most one period, so a loaded machine's late steps stretch it
+    # by their lateness (a stall never steps the force), and by nothing more
     recover = [e["t_ns"] for e in st["safety"]["events"] if e["kind"] == "watchdog_recover" and e["t_ns"] > trip["t_ns"]]
     end = recover[0] if recover else t[-1] + 1
-    window = (t >= trip["t_ns"] + (ramp_ms + PERIOD_MS) * 1e6) & (t < end)
-    assert window.sum() > 5  # steps in the safe window (few when the machine is loaded)
+    g = data[:, c["remote_gain"]]
+    zero = np.flatnonzero((g == 0.0) & (t >= trip["t_ns"]) & (t < end))
+    assert zero.size > 5, zero.size  # steps in the safe window (few when the machine is loaded)
+    i_zero = zero[0]
+    stretch_ns = np.sum(np.maximum(np.diff(t[i_trip - 1:i_zero + 1]) - PERIOD_MS * 1e6, 0.0))
+    assert t[i_zero] - trip["t_ns"] <= (ramp_ms + 2 * PERIOD_MS) * 1e6 + stretch_ns, (t[i_zero] - trip["t_ns"], stretch_ns)
+    window = (t >= t[i_zero]) & (t < end)
     for i in range(2):
         assert np.all(data[window, c[f"f_mc_n[{i}]"]] == 0.0)
     # ramped, never stepped
-    g = data[:, c["remote_gain"]]
     assert np.all(np.abs(np.diff(g)) <= np.diff(t) * 1e-6 / ramp_ms + 1e-9)
     for i in range(2):
         assert np.all(np.isfinite(data[:, c[f"cmd_n[{i}]"]]))
