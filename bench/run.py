@@ -3,7 +3,8 @@
 Every ``bench/bench_*.py`` module defines ``run(quick: bool) -> dict``; its
 result is printed and saved as ``bench/results/<name>.json`` together with the
 machine it ran on. ``python -m bench.run`` runs all, ``python -m bench.run tdpc``
-one, ``--quick`` shortens each for a smoke check.
+one (``arc-loop`` and ``arc_loop`` name the same module), ``--quick`` shortens
+each for a smoke check.
 """
 
 from __future__ import annotations
@@ -37,7 +38,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--quick", action="store_true", help="short runs (smoke check)")
     args = parser.parse_args(argv)
     available = sorted(p.stem[len("bench_"):] for p in HERE.glob("bench_*.py"))
-    names = args.names or available
+    names = [n.replace("-", "_") for n in args.names] or available
     unknown = [n for n in names if n not in available]
     if unknown:
         print(f"unknown benchmark(s) {unknown}; available: {available}", file=sys.stderr)
