@@ -9,9 +9,13 @@ What it does: the master and slave sites of ``configs/arc_master.toml`` /
 ``configs/arc_slave.toml`` (rerun off) on one fake clock, stepped in lock-step,
 every frame moved to the other site's ``on_frame`` one period later (the
 daemon's link thread does that; here it is timed on its own, not in the step).
-After a warm-up it alternates blocks of plain steps (the step's real cost, no
-timers) and blocks of instrumented steps, in which the bench -- not the loop
-code -- wraps the objects' methods with ``perf_counter_ns``:
+Like the daemon's loop thread, it asks for SCHED_FIFO priority 50 and paces the
+pair of steps to absolute 1 ms deadlines with the daemon's wait (sleep, then
+spin 200 us), so the steps meet the caches and the scheduler as in a run, and a
+machine busy with other processes delays them less. After a warm-up it
+alternates blocks of plain steps (the step's real cost, no timers) and blocks
+of instrumented steps, in which the bench -- not the loop code -- wraps the
+objects' methods with ``perf_counter_ns``:
 
 - ``physics``: the team simulator's step (``MobileSim.step``); its own
   ``timing_ns`` gives the sub-split model / solve / integrate / outputs;
@@ -46,6 +50,7 @@ from hapbridge.bridge.config import parse_site_config
 from hapbridge.bridge.runtime.sender import Outbox
 from hapbridge.bridge.runtime.site import Site
 from hapbridge.drivers import registry
+from hapbridge.realtime import setup_thread, wait_until_ns
 from hapbridge.sim_devices.clock import FakeClock
 
 ns = time.perf_counter_ns
@@ -112,7 +117,13 @@ class Pair:
         self.in_flight[key] = [it() if callable(it) else it for it in q]
         q.clear()
 
+    deadline_ns = 0
+    """Wall-clock deadline of the next pair of steps (0: unpaced)."""
+
     def step(self, out: np.ndarray | None = None, k: int = 0) -> None:
+        if self.deadline_ns:
+            self.deadline_ns = max(self.deadline_ns + 1_000_000, ns() - 1_000_000)   # never a burst
+            wait_until_ns(self.deadline_ns, 200_000, yield_gil=False)
         self._move(self.master, self.slave, "slave")
         self._move(self.slave, self.master, "master")
         now = self.clock()
@@ -153,11 +164,13 @@ def restore(site: Site, undo: list) -> None:
 
 
 def main(steps: int, rounds: int) -> dict:
+    realtime = [r.detail for r in setup_thread(50)]
     pair = Pair()
     for _ in range(1500):                       # the team settles, the link is up
         pair.step()
     gc.collect()
     gc.freeze()
+    pair.deadline_ns = ns()
     block = max(1, steps // rounds)
     plain = np.zeros((block * rounds, 2))
     inst = np.zeros((block * rounds, 2))
@@ -192,7 +205,7 @@ def main(steps: int, rounds: int) -> dict:
 
     rest = inst[:, 0] - sum(stage.values())
     return {
-        "steps": int(block * rounds), "rounds": rounds,
+        "steps": int(block * rounds), "rounds": rounds, "realtime": realtime, "paced_to_ms": True,
         "slave_step_plain_us": q(plain[:, 0]), "slave_step_instrumented_us": q(inst[:, 0]),
         "master_step_plain_us": q(plain[:, 1]),
         "stages_us": {**{k: q(v) for k, v in stage.items()}, "site_rest": q(rest)},

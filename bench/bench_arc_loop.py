@@ -92,10 +92,14 @@ def _late_causes(folder: Path, bare_late_ns: np.ndarray, threshold_us: float) ->
             "with_bare_loop_late": int(bare.sum()), "unexplained": int((~(monitor | gc_hit | bare)).sum())}
 
 
-def _two_sites(out: Path, duration_s: float, env: dict | None) -> dict:
-    """One run of the two daemons (and the bare loop beside them); their numbers."""
+def _two_sites(out: Path, duration_s: float, env: dict | None, *, rerun: str = "save",
+               overrides: dict | None = None) -> dict:
+    """One run of the two daemons (and the bare loop beside them); their numbers.
+
+    ``rerun`` and ``overrides`` (``{"master": {...}, "slave": {...}}``) are passed to
+    :func:`hapbridge.bridge.launch.site_configs`, for experiments beside the shipped setup."""
     load0 = _load()
-    m_cfg, s_cfg = launch.site_configs(out, channel="arc", rerun="save")
+    m_cfg, s_cfg = launch.site_configs(out, channel="arc", rerun=rerun, overrides=overrides)
     bare = _bare_loop(duration_s + 15.0)  # covers the sites' start-up and stop too
     master = launch.SiteProcess(m_cfg, out / "master", launch.control_socket_of(m_cfg), env=env)
     slave = launch.SiteProcess(s_cfg, out / "slave", launch.control_socket_of(s_cfg), env=env)
@@ -124,7 +128,8 @@ def _two_sites(out: Path, duration_s: float, env: dict | None) -> dict:
                      "records_dropped": lp["records_dropped"], "gc": lp["gc"],
                      "monitor_drain_ms": lp["monitor_drain_ms"],
                      "watchdog_trips": st["safety"]["watchdog_trips"],
-                     "late_steps": [_late_causes(out / role, bare_late, t) for t in LATE_US]}
+                     "late_steps": ([_late_causes(out / role, bare_late, t) for t in LATE_US]
+                                    if (out / role / "records.arrow").exists() else None)}
     return res
 
 
@@ -154,11 +159,13 @@ def _print_loop(name: str, r: dict) -> None:
     for role in ("master", "slave"):
         s = r[role]
         pe = s["period_error_us"]
-        c3 = s["late_steps"][0]
+        c3 = s["late_steps"][0] if s["late_steps"] else None
+        causes = (f">= 300 us: {c3['late_steps']} steps in {c3['episodes']} episodes (bare loop late too "
+                  f"{c3['with_bare_loop_late']}, monitor drain {c3['with_monitor_drain']}, gc {c3['with_gc']})"
+                  if c3 else "no records")
         print(f"   {name:9s} {role:6s}: period error p50 {pe['p50']:.1f} us, p99 {pe['p99']:.1f} us, max "
               f"{pe['max']:.0f} us; overruns {s['overruns']} / {s['steps']} ({100 * s['overrun_rate']:.2f} %); "
-              f">= 300 us: {c3['late_steps']} steps in {c3['episodes']} episodes (bare loop late too "
-              f"{c3['with_bare_loop_late']}, monitor drain {c3['with_monitor_drain']}, gc {c3['with_gc']})", flush=True)
+              f"{causes}", flush=True)
     b = r["bare_loop_beside"]["period_error_us"]
     print(f"   {name:9s} bare loop beside: p99 {b['p99']:.1f} us, max {b['max']:.0f} us, overruns "
           f"{r['bare_loop_beside']['overruns']}; load {r['load_average_start']} -> {r['load_average_end']}", flush=True)
