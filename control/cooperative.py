@@ -522,16 +522,22 @@ def batched_platform_inverse(jp: np.ndarray, vp: np.ndarray, damping: float = 1e
     -------
     ndarray, shape (N, 4)
     """
+    return np.array(platform_inverse_rows(jp.tolist(), vp.tolist(), damping))
+
+
+def platform_inverse_rows(jp: list, vp: list, damping: float = 1e-3) -> list[tuple[float, ...]]:
+    """:func:`batched_platform_inverse` on nested Python floats (``jp`` (N, 2, 4), ``vp`` (N, 2))
+    for callers that go on with floats; the same numbers, N tuples of 4."""
     k2 = damping * damping
     zeta = []
-    for ((a0, a1, a2, a3), (b0, b1, b2, b3)), (v0, v1) in zip(jp.tolist(), vp.tolist()):
+    for ((a0, a1, a2, a3), (b0, b1, b2, b3)), (v0, v1) in zip(jp, vp):
         a = a0 * a0 + a1 * a1 + a2 * a2 + a3 * a3 + k2
         b = a0 * b0 + a1 * b1 + a2 * b2 + a3 * b3
         c = b0 * b0 + b1 * b1 + b2 * b2 + b3 * b3 + k2
         det = a * c - b * b
         w0, w1 = (c * v0 - b * v1) / det, (a * v1 - b * v0) / det
         zeta.append((a0 * w0 + b0 * w1, a1 * w0 + b1 * w1, a2 * w0 + b2 * w1, a3 * w0 + b3 * w1))
-    return np.array(zeta)
+    return zeta
 
 
 def batched_null_space_inertia(n_proj: np.ndarray, m: np.ndarray, s: np.ndarray) -> np.ndarray:

@@ -398,6 +398,10 @@ class MobileManipulatorModel:
         # prismatic joints' bodies are empty and dropped from the regressor.
         self._param_cols = slice(2 * N_BODY_PARAMS, 5 * N_BODY_PARAMS)
         self.n_params = 3 * N_BODY_PARAMS
+        # Pinocchio 4's crba fills the whole symmetric matrix (lower triangle copied from the
+        # upper); older versions filled the upper triangle only. Check once, mirror only then.
+        m = pin.crba(self.pin_model, self.pin_data, np.array([0.1, -0.2, 0.3, 0.4, -0.5]))
+        self._mirror = not np.array_equal(m, m.T)
 
     # --- constraint and input maps ----------------------------------------
 
@@ -438,7 +442,8 @@ class MobileManipulatorModel:
     def mass_matrix(self, q: np.ndarray) -> np.ndarray:
         """``M(q)`` (5, 5), symmetric positive definite."""
         m = np.array(pin.crba(self.pin_model, self.pin_data, _vec(q, NQ, "q")))
-        m[_LOWER_5] = m.T[_LOWER_5]      # crba fills the upper triangle; mirror it (exact copy)
+        if self._mirror:
+            m[_LOWER_5] = m.T[_LOWER_5]  # this crba filled the upper triangle only; mirror it (exact copy)
         return m
 
     def coriolis_matrix(self, q: np.ndarray, q_dot: np.ndarray) -> np.ndarray:

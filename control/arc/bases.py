@@ -33,10 +33,10 @@ import numpy as np
 from hapbridge.control.cooperative import (
     batched_null_space,
     batched_null_space_inertia,
-    batched_platform_inverse,
     inertia_along,
     is_null_direction,
     null_space_inertia_along,
+    platform_inverse_rows,
     platform_tracking_velocity,
 )
 from hapbridge.control.graph import DelayedConsensus, DelayedSignals, Graph
@@ -118,8 +118,11 @@ class NullSpaceBases:
         if self.g_c:
             vp = vp + self.g_c * self.consensus(xp_dot, self.bus)       # (6.44), each agent hears its neighbours
         self.vp_ref = vp
-        s = eta - batched_platform_inverse(jp, vp)
+        zeta = platform_inverse_rows(jp.tolist(), vp.tolist())          # J_p^+ v_p
         if self._rank1:                                 # the closed form of N^T M N s (rank-1 null space)
-            return -self.k_pv * np.array(null_space_inertia_along(self._m_d, s))
+            s = [[e - z for e, z in zip(er, zr)] for er, zr in zip(eta.tolist(), zeta)]
+            k = -self.k_pv
+            return np.array([[k * x for x in row] for row in null_space_inertia_along(self._m_d, s)])
+        s = eta - np.array(zeta)
         _, n_proj = batched_null_space(j, self.m_hat_inv)   # e.g. at theta_1 = +-90 deg
         return -self.k_pv * batched_null_space_inertia(n_proj, self.m_hat, s)

@@ -50,7 +50,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 
-from hapbridge.control.arc.projection import project_componentwise, project_gamma, projected_step
+from hapbridge.control.arc.projection import project_componentwise, project_gamma, projected_step, projected_step2
 from hapbridge.control.filters import CriticalLowPass2
 from hapbridge.errors import ConfigError
 
@@ -241,6 +241,11 @@ class EnvironmentEstimator:
 
     def covariance_max_eig(self) -> float:
         """``lambda_max(Gamma_e)`` over both blocks."""
+        if self._fast and len(self.gamma) == 2 and len(self.gamma[0]) == len(self.gamma[1]) == 2:
+            (a0, b0), (_, c0) = self.gamma[0]         # lambda_max_sym of the two 2 x 2 blocks, inlined
+            (a1, b1), (_, c1) = self.gamma[1]
+            return max(0.5 * (a0 + c0) + math.sqrt(0.25 * (a0 - c0) * (a0 - c0) + b0 * b0),
+                       0.5 * (a1 + c1) + math.sqrt(0.25 * (a1 - c1) * (a1 - c1) + b1 * b1))
         return max((lambda_max_sym(g) for g in self.gamma if g), default=0.0)
 
     def update(self, x_m: Sequence[float], xdot_mps: Sequence[float], force_n: Sequence[float]) -> list[float]:
@@ -289,12 +294,20 @@ class EnvironmentEstimator:
             rho = 1.0 + nu * p
             c = sign * eps / rho
             rate = [c * x for x in w]                                                       # Gamma gamma_e (7.35), (7.37)
-            th = [theta[ix[k]] for k in est]
-            if equality or any(t >= h or t <= l for t, l, h in zip(th, lo, hi)):          # on a face: (7.31)
-                rate = (project_gamma(g, rate, th, lo, hi) if self.gamma_projection
-                        else project_componentwise(rate, th, lo, hi))
-            for k, v in zip(est, projected_step(th, rate, dt, lo, hi)):
-                theta[ix[k]] = v
+            if self._fast and est == [0, 1] and not equality:
+                # the 2 x 2 block again: the same projection, and projected_step of two entries written out
+                t0, t1 = theta[ix[0]], theta[ix[1]]
+                if t0 >= hi[0] or t0 <= lo[0] or t1 >= hi[1] or t1 <= lo[1]:               # on a face: (7.31)
+                    rate = (project_gamma(g, rate, [t0, t1], lo, hi) if self.gamma_projection
+                            else project_componentwise(rate, [t0, t1], lo, hi))
+                theta[ix[0]], theta[ix[1]] = projected_step2(t0, t1, rate[0], rate[1], dt, lo, hi)
+            else:
+                th = [theta[ix[k]] for k in est]
+                if equality or any(t >= h or t <= l for t, l, h in zip(th, lo, hi)):      # on a face: (7.31)
+                    rate = (project_gamma(g, rate, th, lo, hi) if self.gamma_projection
+                            else project_componentwise(rate, th, lo, hi))
+                for k, v in zip(est, projected_step(th, rate, dt, lo, hi)):
+                    theta[ix[k]] = v
             if frozen:
                 continue
             kk = dt / (rho + dt * p)                                                        # data term of (7.36)

@@ -43,7 +43,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-__all__ = ["project_componentwise", "project_gamma", "projected_step", "clip_to_box"]
+__all__ = ["project_componentwise", "project_gamma", "projected_step", "projected_step2", "clip_to_box"]
 
 
 def project_componentwise(update: Sequence[float], theta: Sequence[float], lower: Sequence[float],
@@ -181,3 +181,17 @@ def projected_step(theta: Sequence[float], direction: Sequence[float], dt_s: flo
             x = t                      # a non-finite rate never moves the estimate
         out.append(hi if x > hi else lo if x < lo else x)
     return out
+
+
+def projected_step2(t0: float, t1: float, d0: float, d1: float, dt_s: float, lower: Sequence[float],
+                    upper: Sequence[float]) -> tuple[float, float]:
+    """:func:`projected_step` of two entries on floats (the
+    same numbers without its loop and lists, for the 2 x 2 blocks of the 1 kHz path)."""
+    x0, x1 = t0 + dt_s * d0, t1 + dt_s * d1
+    if not math.isfinite(x0):
+        x0 = t0                        # a non-finite rate never moves the estimate
+    if not math.isfinite(x1):
+        x1 = t1
+    lo0, lo1 = lower
+    hi0, hi1 = upper
+    return (hi0 if x0 > hi0 else lo0 if x0 < lo0 else x0), (hi1 if x1 > hi1 else lo1 if x1 < lo1 else x1)

@@ -123,6 +123,10 @@ class SlaveTeamARC:
         self.m_hat_every = max(1, int(round(m_hat_period_s / dt_s)))
         self.m_hat = np.zeros((n, 4, 4))
         self.m_hat_inv = np.zeros((n, 4, 4))
+        # work arrays of the estimate: every robot's H (only the base cos, sin entries change) and M
+        self._h_all = np.zeros((n, 5, 4))
+        self._h_all[:, 2, 1] = self._h_all[:, 3, 2] = self._h_all[:, 4, 3] = 1.0
+        self._m_all = np.zeros((n, 5, 5))
         # A_s at the held yaw (the hold keeps the yaw there; docs/arc.md) and its weighted inverse (7.60)
         self.a_s = grasp_matrix(self.grasp, self.rest[3])
         self.a_pinv = weighted_pseudo_inverse(self.a_s, slave_weights(distribution_weights))
@@ -173,11 +177,21 @@ class SlaveTeamARC:
         self.x_o = [self.pose[a0] - self.rest[a0], self.pose[a1] - self.rest[a1]]
         self.xdot_o = [self.twist[a0], self.twist[a1]]
         if self.k % self.m_hat_every == 0:
-            for i, (model, qi) in enumerate(zip(self.m_hat_models, q)):
-                h = model.H(qi)
-                self.m_hat[i] = h.T @ model.mass_matrix(qi) @ h
-            self.m_hat_inv[:] = np.linalg.inv(self.m_hat)
-            self.bases_law.set_inertia(self.m_hat, self.m_hat_inv, j)
+            self._update_inertia(q, j)
+
+    def _update_inertia(self, q: np.ndarray, j: np.ndarray) -> None:
+        """``M_hat_i = H_i^T M_i(q_i) H_i`` of every robot's (wrong) model, its inverse, and the
+        bases law's terms from them; the products are one stacked ``matmul`` each (the same
+        products, robot by robot, as ``H.T @ M @ H``)."""
+        h, m = self._h_all, self._m_all
+        for i, (model, qi) in enumerate(zip(self.m_hat_models, q)):
+            th = float(qi[2])
+            h[i, 0, 0] = math.cos(th)                 # H(q) of (4.22)/(4.24)
+            h[i, 1, 0] = math.sin(th)
+            m[i] = model.mass_matrix(qi)
+        np.matmul(np.matmul(h.transpose(0, 2, 1), m), h, out=self.m_hat)
+        self.m_hat_inv[:] = np.linalg.inv(self.m_hat)
+        self.bases_law.set_inertia(self.m_hat, self.m_hat_inv, j)
 
     def estimate(self, f_e_n: Sequence[float]) -> list[float]:
         """Environment estimator (7.33)-(7.37) on the sensed object state; returns ``theta_e_hat`` (6)."""

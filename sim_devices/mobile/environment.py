@@ -118,15 +118,17 @@ class LinearContact:
 
     def contact_force(self, pose: np.ndarray, twist: np.ndarray) -> list[float]:
         """``F_e`` on the two axes (N): what a force sensor between object and environment reads."""
-        return [self.b[i] * float(twist[a]) + self.k[i] * (float(pose[a]) - self.rest[i]) + self.c[i]
-                for i, a in enumerate(self.axes)]
+        # one conversion to Python floats instead of one numpy scalar per entry (1 kHz path)
+        p = pose.tolist() if isinstance(pose, np.ndarray) else [float(x) for x in pose]
+        v = twist.tolist() if isinstance(twist, np.ndarray) else [float(x) for x in twist]
+        return [self.b[i] * v[a] + self.k[i] * (p[a] - self.rest[i]) + self.c[i] for i, a in enumerate(self.axes)]
 
     def wrench(self, pose: np.ndarray, twist: np.ndarray) -> np.ndarray:
         """``-F_e`` on the object, as a wrench ``[f_x, f_y, f_z, m_z]`` (4,)."""
-        out = np.zeros(4)
+        out = [0.0, 0.0, 0.0, 0.0]
         for a, f in zip(self.axes, self.contact_force(pose, twist)):
             out[a] = -f
-        return out
+        return np.array(out)
 
     def potential_energy_j(self, pose: np.ndarray) -> float:
         """``K_e d^2 / 2`` summed over the axes (J), ``d`` from the rest point."""

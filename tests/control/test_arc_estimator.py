@@ -8,6 +8,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from hapbridge.control.arc.estimator import EnvironmentEstimator, environment_force, lambda_max_sym, predict_force
+from hapbridge.control.arc.projection import projected_step, projected_step2
 from hapbridge.control.filters import CriticalLowPass2
 from hapbridge.errors import ConfigError
 
@@ -198,6 +199,25 @@ def test_unrolled_blocks_equal_the_generic_code():
     for gf, gg in zip(fast.gamma, generic.gamma):
         np.testing.assert_allclose(gf, gg, rtol=1e-12)
     assert fast.forgetting_capped_steps == generic.forgetting_capped_steps
+
+
+finite_or_not = st.one_of(st.floats(-1e3, 1e3), st.sampled_from([math.inf, -math.inf, math.nan]))
+
+
+@settings(max_examples=300, deadline=None)
+@given(t=st.lists(st.floats(-50.0, 150.0), min_size=2, max_size=2), d=st.lists(finite_or_not, min_size=2, max_size=2),
+       dt=st.sampled_from([1e-3, 0.1, 1.0]))
+def test_two_entry_projected_step_is_projected_step_exactly(t, d, dt):
+    lo, hi = [0.0, -40.0], [100.0, 80.0]
+    assert list(projected_step2(t[0], t[1], d[0], d[1], dt, lo, hi)) == projected_step(t, d, dt, lo, hi)
+
+
+def test_inlined_eigenvalue_is_lambda_max_sym_of_the_blocks_exactly():
+    est = estimator()
+    for k in range(3000):
+        x, v = excitation(k * DT)
+        est.update(x, v, environment_force(TRUE, x, v))
+        assert est.covariance_max_eig() == max(lambda_max_sym(g) for g in est.gamma)
 
 
 def test_what_the_lock_up_costs_is_averaging_of_measurement_noise():

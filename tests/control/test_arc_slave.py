@@ -20,9 +20,11 @@ from hapbridge.control.arc.slave import ObjectARC, ObjectReference, object_state
 from hapbridge.control.cooperative import (
     batched_null_space,
     batched_null_space_inertia,
+    batched_platform_inverse,
     grasp_matrix,
     inertia_along,
     null_space_inertia_along,
+    platform_inverse_rows,
 )
 from hapbridge.control.graph import graph_from_laplacian
 from hapbridge.models.mobile import MobileManipulatorModel, MobileManipulatorParams, TeamModel
@@ -196,3 +198,36 @@ def test_null_space_bases_do_not_accelerate_the_end_effectors():
         _, n_proj = batched_null_space(j, np.linalg.inv(m))
         np.testing.assert_allclose(null_space_inertia_along(inertia_along(m, NULL_DIRECTION), eta),
                                    batched_null_space_inertia(n_proj, m, eta), atol=1e-10)
+
+
+@settings(max_examples=50, deadline=None)
+@given(seed=st.integers(0, 2**31))
+def test_platform_inverse_on_floats_is_the_batched_one_exactly(seed):
+    rng = np.random.default_rng(seed)
+    jp, vp = rng.normal(size=(3, 2, 4)), rng.normal(size=(3, 2))
+    assert np.array_equal(np.array(platform_inverse_rows(jp.tolist(), vp.tolist())), batched_platform_inverse(jp, vp))
+
+
+def test_team_inertia_estimate_is_each_robots_h_t_m_h_exactly():
+    """SlaveTeamARC's stacked inertia estimate gives, robot by robot, the floats of
+    ``H.T @ M @ H`` of that robot's own model (mass_matrix mirrors only where crba needs it)."""
+    from hapbridge.bridge.config import load_site_config
+    from hapbridge.bridge.launch import CONFIG_DIR
+    from hapbridge.control.arc import settings as arc_settings
+
+    cfg = load_site_config(CONFIG_DIR / "arc_slave.toml", overrides={"out_dir": "/tmp/hb-test-unused"})
+    c = cfg.controller
+    laws = arc_settings.make_team_laws(estimator=c.estimator, slave=c.slave, bases=c.bases, k_m=c.k_m,
+                                       team=cfg.plant.team, dt_s=cfg.loop.dt_s)
+    rng = np.random.default_rng(5)
+    for _ in range(200):
+        q = rng.uniform(-3.0, 3.0, (laws.n, 5))
+        q.flags.writeable = False
+        _, j, _ = laws.team_model.kinematics(q)
+        laws._update_inertia(q, j)
+        for i, model in enumerate(laws.m_hat_models):
+            h = model.H(q[i])
+            m = model.mass_matrix(q[i])
+            assert np.array_equal(m, m.T)
+            assert np.array_equal(laws.m_hat[i], h.T @ m @ h)
+        assert np.array_equal(laws.m_hat_inv, np.linalg.inv(laws.m_hat))
