@@ -300,7 +300,8 @@ class ArcSlaveHalf:
         vals = [remote[0], remote[1], *self.x_in, *laws.x_od, *laws.xdot_od, *laws.x_o, *laws.xdot_o, *f_e,
                 *laws.theta_e, float(self.state), laws.estimator.covariance_max_eig(), *laws.u_s,
                 th_o[0], th_o[1], th_o[2], th_o[3], *truth.object_pose.tolist(), self.gain,
-                float(np.abs(tau).max()), self._internal(truth), truth.grasp_drift_max_m, self.plant.plant_time_s]
+                max(map(abs, tau.ravel().tolist())), self._internal(truth), truth.grasp_drift_max_m,
+                self.plant.plant_time_s]
         vals += truth.q.ravel().tolist()
         vals += truth.ee_pos_m.ravel().tolist()
         vals += laws.xp_d.ravel().tolist()
@@ -308,14 +309,18 @@ class ArcSlaveHalf:
         row[k:k + len(vals)] = vals
 
     INTERNAL_EVERY = 10
-    """The internal force (a least-squares split of the grasp forces, ~80 us) is recorded every
-    this many steps (NaN in between): it is monitoring, and the loop has no time for it each period."""
+    """The internal force (a least-squares split of the grasp forces, ~25 us, ~100 us in the loop)
+    is recorded every this many steps (NaN in between): it is monitoring, and the loop has no time
+    for it each period."""
 
     def _internal(self, truth) -> float:
         self._k_internal = k = (self._k_internal + 1) % self.INTERNAL_EVERY
         return float(np.linalg.norm(truth.internal_force_n)) if k == 0 else NAN
 
-    _k_internal = -1
+    _k_internal = 4
+    """Half a cycle out of phase with the slave laws' inertia estimate (every
+    ``m_hat_period_s`` = 10 steps from the first), so the two never load one step:
+    the first internal force is recorded at the sixth step."""
 
     def zero(self) -> None:
         self.plant.command(np.zeros_like(self.tau))
