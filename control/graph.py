@@ -295,13 +295,14 @@ class DelayedConsensus:
         delays = sorted({float(d) for d in graph.delay_s[mask]})
         self.groups = [(d, np.where(mask & (graph.delay_s == d), w, 0.0)) for d in delays]
         self.self_weight = w.sum(axis=1)[:, None]
+        self._minus_self_weight = -self.self_weight      # negated once, not every period
 
     def __call__(self, own, bus: DelayedSignals) -> np.ndarray:
         """``u`` (N, m) from the agents' current signals ``own`` (N, m) and the bus.
 
         ``own = 0`` gives the pure delayed average (the velocity consensus (6.44)).
         """
-        u = -self.self_weight * own
+        u = self._minus_self_weight * own
         for d, wd in self.groups:
             u += wd @ bus.read_all(d)
         return u
