@@ -16,7 +16,8 @@ alternating round by round so that both see the same machine load:
    max (lateness of each step's start against its absolute deadline) and the
    overruns; from ``records.arrow`` and ``timing.npz`` the late steps
    (>= 300 us, the target, and >= 1 ms) and whether they came with a monitor
-   drain, a garbage collection or a late step of the bare loop.
+   drain (against the share of all steps that start in one: what chance would
+   give), a garbage collection or a late step of the bare loop.
 2. The cost split of the slave step, in-process: the same ``Site.step`` on a
    fake clock (no threads, no sockets), instrumented by the bench
    (:mod:`bench.arc_step_split`), not by timers in the loop code: physics
@@ -87,8 +88,11 @@ def _late_causes(folder: Path, bare_late_ns: np.ndarray, threshold_us: float) ->
         bare = near <= 2_000_000
     idx = np.flatnonzero(late)
     episodes = int(1 + np.count_nonzero(np.diff(idx) > 1)) if idx.size else 0
+    # the share of all steps that start in a drain window: what "with_monitor_drain" would be by chance
+    in_drain = _overlaps(d[:, cols["t_ns"]].astype(np.int64), tm["monitor_drains_ns"])
     return {"threshold_us": threshold_us, "late_steps": int(idx.size), "episodes": episodes,
-            "with_monitor_drain": int(monitor.sum()), "with_gc": int(gc_hit.sum()),
+            "with_monitor_drain": int(monitor.sum()), "steps_in_drain_windows_share": float(in_drain.mean()),
+            "with_gc": int(gc_hit.sum()),
             "with_bare_loop_late": int(bare.sum()), "unexplained": int((~(monitor | gc_hit | bare)).sum())}
 
 
@@ -161,7 +165,8 @@ def _print_loop(name: str, r: dict) -> None:
         pe = s["period_error_us"]
         c3 = s["late_steps"][0] if s["late_steps"] else None
         causes = (f">= 300 us: {c3['late_steps']} steps in {c3['episodes']} episodes (bare loop late too "
-                  f"{c3['with_bare_loop_late']}, monitor drain {c3['with_monitor_drain']}, gc {c3['with_gc']})"
+                  f"{c3['with_bare_loop_late']}, in a monitor drain {c3['with_monitor_drain']} -- all steps: "
+                  f"{100 * c3['steps_in_drain_windows_share']:.1f} % --, gc {c3['with_gc']})"
                   if c3 else "no records")
         print(f"   {name:9s} {role:6s}: period error p50 {pe['p50']:.1f} us, p99 {pe['p99']:.1f} us, max "
               f"{pe['max']:.0f} us; overruns {s['overruns']} / {s['steps']} ({100 * s['overrun_rate']:.2f} %); "
