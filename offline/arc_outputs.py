@@ -12,9 +12,9 @@ import numpy as np
 
 from hapbridge.control.arc.estimator import THETA_E_NAMES
 from hapbridge.offline.recording import send_scalar_series
+from hapbridge.sim_devices.mobile import scene
 
 AXIS = ("axis 0 (x)", "axis 1 (z)")
-COLORS = [(230, 80, 60), (60, 160, 230), (90, 200, 90), (200, 160, 40), (160, 90, 200)]
 
 
 def _axis_names(sc) -> tuple[str, str]:
@@ -175,13 +175,8 @@ def blueprint(n_robots: int):
                                         column_shares=[2, 3]), collapse_panels=True)
 
 
-def _quat_z(yaw: np.ndarray) -> np.ndarray:
-    h = 0.5 * np.asarray(yaw)
-    return np.stack((np.zeros_like(h), np.zeros_like(h), np.sin(h), np.cos(h)), axis=-1)
-
-
 def save_rrd(sc, res, path: Path) -> None:
-    """Scalars (batched ``send_columns``), the blueprint and a decimated 3-D scene."""
+    """Scalars, the blueprint and the decimated 3-D scene (:mod:`~hapbridge.sim_devices.mobile.scene`), batched with ``send_columns``."""
     import rerun as rr
 
     r = res.rec
@@ -210,30 +205,17 @@ def save_rrd(sc, res, path: Path) -> None:
             series[f"slaves/robot{i}/ee_force/{lbl}"] = r["grasp_force"][:, i, c]
     series["slaves/internal_force"] = np.linalg.norm(r["internal"], axis=1)
     send_scalar_series(rec, t, series)
-    # the 3-D scene
-    l1 = sc.params.link1_length_m
+    # the 3-D scene (shared with the ARC slave site's live monitor), decimated to rrd_hz
     every = max(1, int(round((1.0 / sc.rrd_hz) / (t[1] - t[0])))) if t.size > 1 else 1
-    a0, a1 = (("xyz".index(a)) for a in sc.task_axes)
+    a0, a1 = ("xyz".index(a) for a in sc.task_axes)
     desired = np.tile(sc.object_pose0[:3], (t.size, 1))
     desired[:, a0] += r["x_od"][:, 0]
     desired[:, a1] += r["x_od"][:, 1]
-    rec.log("world/desired_object_path", rr.LineStrips3D([desired], colors=[(150, 150, 150)]), static=True)
-    for k in range(0, t.size, every):
-        rec.set_time("t", duration=float(t[k]))
-        q = r["q"][k]
-        base = np.column_stack((q[:, 0], q[:, 1], np.full(n, 0.15)))
-        rec.log("world/bases", rr.Boxes3D(centers=base, half_sizes=[[0.4, 0.3, 0.15]] * n,
-                                          quaternions=_quat_z(q[:, 2]), colors=[COLORS[i % 5] for i in range(n)],
-                                          labels=[f"robot {i}" for i in range(n)]))
-        ee = r["ee"][k]
-        strips = [np.vstack(([q[i, 0], q[i, 1], 0.3], [q[i, 0], q[i, 1], l1], ee[i])) for i in range(n)]
-        rec.log("world/arms", rr.LineStrips3D(strips, radii=0.03, colors=[COLORS[i % 5] for i in range(n)]))
-        rec.log("world/object", rr.LineStrips3D([np.vstack((ee, ee[:1]))], radii=0.04, colors=[(240, 200, 40)]))
-        centre = r["pose"][k, 0:3]
-        rec.log("world/object/centre", rr.Points3D([centre], radii=0.06))
-        rec.log("world/grasp_forces", rr.Arrows3D(origins=ee, vectors=r["grasp_force"][k] * 0.01))
-        fe = np.zeros(3)
-        fe[a0], fe[a1] = -r["f_e"][k]
-        rec.log("world/environment_force", rr.Arrows3D(origins=[centre], vectors=[fe * 0.02], colors=[(200, 0, 0)]))
+    scene.log_desired_path(rec, "world", desired)
+    scene.log_static(rec, "world", n)
+    k = slice(0, t.size, every)
+    scene.send_frames(rec, "world", t[k], q=r["q"][k], ee_m=r["ee"][k], object_pose=r["pose"][k],
+                      grasp_force_n=r["grasp_force"][k], f_e_n=r["f_e"][k], task_axes=sc.task_axes,
+                      link1_length_m=sc.params.link1_length_m)
     rec.flush()
     rec.disconnect()
