@@ -42,6 +42,7 @@ from hapbridge.bridge.config import ArcControllerConfig, SafetyConfig
 from hapbridge.bridge.net import protocol
 from hapbridge.bridge.runtime.device_io import FSENS_VALID, DeviceIO
 from hapbridge.bridge.runtime.plant import MobileTeamPlant
+from hapbridge.bridge.runtime.rerun_layout import RerunLayout, site_series, site_views
 from hapbridge.bridge.runtime.safety import SafetySupervisor
 from hapbridge.control.arc import settings
 from hapbridge.control.arc.estimator import THETA_E_NAMES, predict_force
@@ -61,6 +62,16 @@ assert len(THETA_E_NAMES) == 6
 
 def _axes(stem: str, unit: str) -> tuple[str, str]:
     return f"{stem}0_{unit}", f"{stem}1_{unit}"
+
+
+def _site_only_layout(role: str) -> RerunLayout:
+    """The site's series only (ARC has no channel power)."""
+    def blueprint():
+        import rerun.blueprint as rrb
+
+        return rrb.Blueprint(rrb.Vertical(*site_views(role, channel_energy=False)), collapse_panels=True)
+
+    return RerunLayout(role, *site_series(role, channel_energy=False), blueprint=blueprint)
 
 
 class ArcMasterHalf:
@@ -176,6 +187,9 @@ class ArcMasterHalf:
 
     def zero(self) -> None:
         self.io.zero()
+
+    def rerun_layout(self) -> RerunLayout:
+        return _site_only_layout(self.role)
 
 
 class ArcSlaveHalf:
@@ -319,3 +333,6 @@ class ArcSlaveHalf:
 
     def zero(self) -> None:
         self.plant.command(np.zeros_like(self.tau))
+
+    def rerun_layout(self) -> RerunLayout:
+        return _site_only_layout(self.role)

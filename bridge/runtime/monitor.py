@@ -19,16 +19,16 @@ file). ``spawn`` needs the ``rerun`` viewer binary on PATH and a display: on
 Linux without ``DISPLAY``/``WAYLAND_DISPLAY`` it does not try (the viewer would
 die after a 6 s wait) and falls back to the file with a message saying so.
 
-A shipped blueprint lays out per-port positions, forces (with the measured
-contact force where a sensor is attached), PO and dissipation, local channel
-energy, delays and the measured delay rate ``|dT/dt|`` against ``eps``, loop
-timing and safety.
-
-Per port every record column ``name[i]`` is the entity ``/<role>/port<i>/<name>``
-(units in the name). The measured contact force (``/<role>/port<i>/fmeas_n``) is
-sent only for steps whose sensor flag is valid: a missing sensor value is a gap
-in the plot, never a zero; ``/<role>/port<i>/fsens`` shows the flag (1 valid,
-0 none, -1 missing).
+What goes to rerun is the channel half's :class:`~hapbridge.bridge.runtime.rerun_layout.RerunLayout`
+(``site.half.rerun_layout()``): which record columns go to which entity paths,
+reference lines, the 3-D scene (ARC slave) and the shipped blueprint. The sink
+treats every channel alike: a series is sent only for the steps where its value
+is finite and its validity flag (if any) holds -- a missing value is a gap in the
+plot, never a zero; a scene is drawn from the record rows at most ``scene.hz``
+frames per second of the ``t`` timeline. TDPC (:mod:`~hapbridge.bridge.runtime.ports`):
+every per-port column ``name[i]`` is ``/<role>/port<i>/<name>``; ARC
+(:mod:`~hapbridge.bridge.runtime.arc`, docs/arc_bridge.md "Monitoring"):
+``/<role>/<group>/<column>``.
 """
 
 from __future__ import annotations
@@ -45,32 +45,10 @@ from pathlib import Path
 import numpy as np
 
 from hapbridge.bridge.config import MonitorConfig
+from hapbridge.bridge.runtime.rerun_layout import RerunLayout
 from hapbridge.realtime import setup_thread
 
 log = logging.getLogger(__name__)
-
-# entity path (under /<role>/) -> record column
-_SITE_SERIES = {
-    "channel/power_w": "power_w",
-    "channel/energy_local_j": "energy_j",
-    "delay/network_ms": "delay_net_ms",
-    "delay/emulated_ms": "delay_emul_ms",
-    "delay/total_ms": "delay_total_ms",
-    "delay_rate/abs_dT_dt": "delay_rate",
-    "loop/late_us": "late_us",
-    "safety/remote_gain": "remote_gain",
-    "safety/safe": "safe",
-}
-# per port the entity is /<role>/port<i>/<column name>; these are sent only where the
-# flag column says the value is valid (column -> (flag column, valid flag value))
-_PORT_MASKED = {"fmeas_n": ("fsens", 1.0)}
-# what the shipped blueprint shows per port, by role: (view name, columns)
-_PORT_VIEWS = {
-    "master": (("motion", ("pos_m", "vel_m_s")), ("forces", ("cmd_n", "f_m_n", "f_mc_n", "fmeas_n")),
-               ("PO / PC", ("pobs_w", "diss_j", "pc_active"))),
-    "slave": (("motion", ("pos_m", "vel_m_s", "v_sc_m_s", "v_pc_m_s")), ("forces", ("cmd_n", "f_s_n", "fmeas_n")),
-              ("PO / PC", ("pobs_w", "diss_j", "pc_active"))),
-}
 
 
 def has_display() -> bool:
@@ -80,50 +58,36 @@ def has_display() -> bool:
     return any(os.environ.get(k) for k in ("DISPLAY", "WAYLAND_DISPLAY", "WAYLAND_SOCKET"))
 
 
-def blueprint(role: str, n_ports: int):
-    """The shipped rerun blueprint of a site."""
-    import rerun.blueprint as rrb
-
-    port_views = []
-    for i in range(n_ports):
-        base = f"/{role}/port{i}"
-        port_views.append(rrb.Vertical(*(
-            rrb.TimeSeriesView(origin=base, contents=[f"{base}/{c}" for c in cols], name=f"{role} {i}: {name}")
-            for name, cols in _PORT_VIEWS[role])))
-    site_views = rrb.Vertical(
-        rrb.TimeSeriesView(origin=f"/{role}/channel", name="local channel energy / power"),
-        rrb.TimeSeriesView(origin=f"/{role}/delay", name="delays (ms)"),
-        rrb.TimeSeriesView(origin=f"/{role}/delay_rate", name="delay rate |dT/dt| and eps"),
-        rrb.TimeSeriesView(origin=f"/{role}/loop", name="loop lateness (us)"),
-        rrb.TimeSeriesView(origin=f"/{role}/safety", name="safety"),
-        rrb.TextLogView(origin=f"/{role}/events", name="safety events"),
-    )
-    return rrb.Blueprint(rrb.Horizontal(*port_views, site_views), collapse_panels=True)
-
-
 class RerunSink:
     """One site's rerun recording stream with the configured sinks.
 
     Parameters
     ----------
     cfg : MonitorConfig
-    role : str
-    n_ports : int
+    layout : RerunLayout
+        What to send (the channel half's ``rerun_layout()``).
     columns : list of str
-        Record column names (see :func:`hapbridge.bridge.runtime.recorder.record_columns`).
+        Record column names (the site's ``columns``).
     rrd_path : Path
         The .rrd every mode except ``off`` also writes.
+
+    Raises
+    ------
+    ValueError
+        When the layout names a column the site does not record.
     """
 
-    def __init__(self, cfg: MonitorConfig, role: str, n_ports: int, columns: list[str], rrd_path: Path,
-                 *, recording_id: str | None = None, eps: float | None = None) -> None:
+    def __init__(self, cfg: MonitorConfig, layout: RerunLayout, columns: list[str], rrd_path: Path,
+                 *, recording_id: str | None = None) -> None:
         import rerun as rr
 
         self.rr = rr
-        self.role = role
-        self.col = {c: k for k, c in enumerate(columns)}
-        self.n_ports = n_ports
-        self.eps = eps
+        self.role = role = layout.role
+        self.col = col = {c: k for k, c in enumerate(columns)}
+        missing = sorted({c for s in layout.series for c in (s.column, *(s.valid or ())[:1], s.with_finite)
+                          if c is not None and c not in col})
+        if missing:
+            raise ValueError(f"the rerun layout of the {role} site names columns it does not record: {missing}")
         self.messages: list[str] = []
         self.rec = rr.RecordingStream(f"hapbridge-{role}", recording_id=recording_id)
         sinks = [rr.FileSink(str(rrd_path))]
@@ -149,46 +113,62 @@ class RerunSink:
                 self.messages.append(f"rerun server bound to {cfg.bind}:{cfg.port}: reachable from other hosts")
             else:
                 self.messages.append(f"rerun server on rerun+http://{cfg.bind}:{cfg.port}/proxy")
-        self.rec.set_sinks(*sinks, default_blueprint=blueprint(role, n_ports))
+        self.rec.set_sinks(*sinks, default_blueprint=layout.blueprint() if layout.blueprint is not None else None)
         self.samples = 0
-        # per-port series: every column named "<name>[<i>]" goes to /<role>/port<i>/<name>
-        self._port_series, self._port_masked = [], []
-        for c, k in self.col.items():
-            if "[" not in c:
-                continue
-            name, i = c[:-1].split("[")
-            entity = f"/{role}/port{i}/{name}"
-            if name in _PORT_MASKED:
-                flag, valid = _PORT_MASKED[name]
-                self._port_masked.append((entity, k, self.col[f"{flag}[{i}]"], valid))
-            else:
-                self._port_series.append((entity, k))
+        self._scalars = rr.Scalars.descriptor_scalars()
+        self._k_t = col["t_ns"]
+        # (entity, column, flag column or -1, flag value, column that must be finite or -1, scale)
+        self._series = [(s.entity, col[s.column], col[s.valid[0]] if s.valid else -1, s.valid[1] if s.valid else 0.0,
+                         col[s.with_finite] if s.with_finite else -1, float(s.scale)) for s in layout.series]
+        self._constants = [(c.entity, float(c.value)) for c in layout.constants if np.isfinite(c.value)]
+        self.scene = layout.scene
+        self._scene_frame = -np.inf
+        if self.scene is not None:
+            self.scene.log_static(self.rec)
 
     def log_chunk(self, data: np.ndarray) -> None:
-        """Send one chunk of records (rows = steps) with ``send_columns``."""
-        if data.shape[0] == 0:
-            return
-        t_s = (data[:, self.col["t_ns"]] - self.t0_ns) * 1e-9
-        for entity, c in _SITE_SERIES.items():
-            if c in self.col:
-                self._send(f"/{self.role}/{entity}", t_s, data[:, self.col[c]])
-        if self.eps is not None and "delay_rate" in self.col:
-            self._send(f"/{self.role}/delay_rate/eps", t_s[[0, -1]], np.full(2, float(self.eps)))
-        for (entity, k) in self._port_series:
-            self._send(entity, t_s, data[:, k])
-        for (entity, k, kf, valid) in self._port_masked:
-            self._send(entity, t_s, data[:, k], data[:, kf] == valid)
-        self.samples += data.shape[0]
-
-    def _send(self, entity: str, t_s: np.ndarray, values: np.ndarray, mask: np.ndarray | None = None) -> None:
-        ok = np.isfinite(values)
-        if mask is not None:
-            ok &= mask
-        if not ok.any():
+        """Send one chunk of records (rows = steps): ``send_columns`` per series, the
+        reference lines over the chunk, the scene's frames."""
+        n = data.shape[0]
+        if n == 0:
             return
         rr = self.rr
-        self.rec.send_columns(entity, indexes=[rr.TimeColumn("t", duration=t_s[ok])],
-                              columns=rr.Scalars.columns(scalars=values[ok]))
+        t_s = (data[:, self._k_t] - self.t0_ns) * 1e-9
+        t_all = None  # one time column for every series without a gap in this chunk
+        for entity, k, kf, valid, kn, scale in self._series:
+            v = data[:, k]
+            ok = np.isfinite(v)
+            if kf >= 0:
+                ok &= data[:, kf] == valid
+            if kn >= 0:
+                ok &= np.isfinite(data[:, kn])
+            if scale != 1.0:
+                v = v * scale
+            if ok.all():
+                if t_all is None:
+                    t_all = rr.TimeColumn("t", duration=t_s)
+                self._send(entity, t_all, v)
+            elif ok.any():
+                self._send(entity, rr.TimeColumn("t", duration=t_s[ok]), v[ok])
+        if self._constants:
+            ends = rr.TimeColumn("t", duration=t_s[[0, -1]])
+            for entity, value in self._constants:
+                self._send(entity, ends, np.full(2, value))
+        if self.scene is not None:
+            frame = np.floor(t_s * self.scene.hz)
+            first = np.empty(n, dtype=bool)   # the first row of every frame period not drawn yet
+            first[0] = frame[0] > self._scene_frame
+            first[1:] = frame[1:] > frame[:-1]
+            self._scene_frame = frame[-1]
+            if first.any():
+                self.scene.send(self.rec, t_s[first], data[first], self.col)
+        self.samples += n
+
+    def _send(self, entity: str, t, values: np.ndarray) -> None:
+        # a ComponentColumn of a ScalarBatch: the same data as Scalars.columns(), half its Python cost
+        rr = self.rr
+        self.rec.send_columns(entity, indexes=[t], columns=[rr.ComponentColumn(self._scalars,
+                                                                               rr.components.ScalarBatch(values))])
 
     def log_event(self, t_s: float, kind: str, detail: str) -> None:
         rr = self.rr
@@ -264,8 +244,7 @@ class Monitor(threading.Thread):
             self.writer = RecordWriter(self.out_dir / "records.arrow", site.columns, self.meta)
         if cfg.rerun != "off":
             try:
-                self.sink = RerunSink(cfg, site.role, site.n, site.columns, self.out_dir / "run.rrd",
-                                      eps=site.cfg.controller.eps)
+                self.sink = RerunSink(cfg, site.half.rerun_layout(), site.columns, self.out_dir / "run.rrd")
                 self.messages.extend(self.sink.messages)
             except Exception as exc:  # noqa: BLE001 - monitoring must never stop a run
                 self.messages.append(f"rerun monitoring disabled: {type(exc).__name__}: {exc}")

@@ -26,6 +26,9 @@ period at a time:
   row from column ``k`` on, in :attr:`columns` order;
 - ``zero()`` -- zero force on every active device (last resort of a stop).
 
+- ``rerun_layout()`` -- what the monitor sends to rerun and the shipped
+  blueprint (:mod:`~hapbridge.bridge.runtime.rerun_layout`; called off the loop).
+
 Attributes: ``n_ports`` (local ports, the supervisor's), ``n_remote``
 (values per remote sample), ``sent`` (this period's values to send),
 ``send_ok`` (whether to send them), ``power_w`` (local channel power, NaN
@@ -45,11 +48,14 @@ from __future__ import annotations
 import math
 
 from hapbridge.bridge.config import ControllerConfig
-from hapbridge.bridge.runtime.device_io import DeviceIO
+from hapbridge.bridge.runtime.device_io import FSENS_VALID, DeviceIO
 from hapbridge.bridge.runtime.recorder import DEVICE_COLUMNS, port_column
+from hapbridge.bridge.runtime.rerun_layout import RerunLayout, Series, site_series, site_views
 from hapbridge.control import tdpc
 
 NAN = math.nan
+_PORT_MASKED = {"fmeas_n": ("fsens", FSENS_VALID)}
+"""Port columns sent to rerun only where another port column has a value: column -> (flag column, value)."""
 
 
 class _TdpcPorts:
@@ -95,6 +101,31 @@ class _TdpcPorts:
         for d in self.io:
             d.zero()
 
+    def rerun_layout(self) -> RerunLayout:
+        """Every column ``name[i]`` is the series ``/<role>/port<i>/<name>``; the measured
+        contact force only where its sensor flag is valid (``fsens``: 1 valid, 0 none, -1
+        missing); the delay-rate bound ``eps`` as a line beside the measured rate."""
+        role = self.role
+        series, constants = site_series(role, eps=self.eps)
+        for i in range(self.n_ports):
+            for name in (*DEVICE_COLUMNS, *self.port_columns):
+                flag = _PORT_MASKED.get(name)
+                series.append(Series(f"/{role}/port{i}/{name}", port_column(name, i),
+                                     valid=(port_column(flag[0], i), flag[1]) if flag else None))
+        return RerunLayout(role, series, constants, blueprint=self.rerun_blueprint)
+
+    def rerun_blueprint(self):
+        """Per port a column of :attr:`rerun_views`, then the site's views."""
+        import rerun.blueprint as rrb
+
+        role, port_views = self.role, []
+        for i in range(self.n_ports):
+            base = f"/{role}/port{i}"
+            port_views.append(rrb.Vertical(*(
+                rrb.TimeSeriesView(origin=base, contents=[f"{base}/{c}" for c in cols], name=f"{role} {i}: {name}")
+                for name, cols in self.rerun_views)))
+        return rrb.Blueprint(rrb.Horizontal(*port_views, rrb.Vertical(*site_views(role))), collapse_panels=True)
+
 
 class TdpcMasterHalf(_TdpcPorts):
     """The master ports of the master site.
@@ -120,8 +151,12 @@ class TdpcMasterHalf(_TdpcPorts):
     """Per-port record columns: received force command, PC force, displayed force (N),
     velocity sent to the slave site (m/s; 0 while faulted), observer (W), PC active (0/1),
     cumulative PC dissipation (J)."""
+    rerun_views = (("motion", ("pos_m", "vel_m_s")), ("forces", ("cmd_n", "f_m_n", "f_mc_n", "fmeas_n")),
+                   ("PO / PC", ("pobs_w", "diss_j", "pc_active")))
+    """What the shipped blueprint shows per port: (view name, port columns)."""
 
     def __init__(self, ctrl: ControllerConfig, n_ports: int) -> None:
+        self.eps = ctrl.eps
         self.ports = [tdpc.MasterPort(b_ns_per_m=ctrl.b_ns_per_m[i], eps=ctrl.eps, mode=ctrl.mode)
                       for i in range(n_ports)]
         self.alpha = [[float(a) for a in ctrl.alpha_f[i]] for i in range(n_ports)]
@@ -167,8 +202,12 @@ class TdpcSlaveHalf(_TdpcPorts):
     """Per-port record columns: received velocity command, PC velocity (m/s), applied
     slave-controller force, force sent to the master site (N; 0 while faulted), commanded
     position (m), observer (W), PC active (0/1), cumulative PC dissipation (J)."""
+    rerun_views = (("motion", ("pos_m", "vel_m_s", "v_sc_m_s", "v_pc_m_s")), ("forces", ("cmd_n", "f_s_n", "fmeas_n")),
+                   ("PO / PC", ("pobs_w", "diss_j", "pc_active")))
+    """What the shipped blueprint shows per port: (view name, port columns)."""
 
     def __init__(self, ctrl: ControllerConfig, n_ports: int) -> None:
+        self.eps = ctrl.eps
         self.ports = [tdpc.SlavePort(b_ns_per_m=ctrl.b_ns_per_m[j], eps=ctrl.eps, mode=ctrl.mode,
                                      p_n_per_m=ctrl.p_n_per_m, d_ns_per_m=ctrl.d_ns_per_m) for j in range(n_ports)]
         self.alpha = [[float(a) for a in ctrl.alpha_v[j]] for j in range(n_ports)]

@@ -10,6 +10,7 @@ import pytest
 from hapbridge.bridge.config import MonitorConfig
 from hapbridge.analysis.records import load_records
 from hapbridge.bridge.runtime.monitor import Monitor, RerunSink
+from hapbridge.bridge.runtime.rerun_layout import RerunLayout
 
 from .harness import Pair, load_template
 
@@ -69,7 +70,7 @@ def test_serve_binds_loopback_unless_configured(tmp_path):
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
-    sink = RerunSink(MonitorConfig(rerun="serve", port=port), "master", 1, ["t_ns"], tmp_path / "run.rrd")
+    sink = RerunSink(MonitorConfig(rerun="serve", port=port), RerunLayout("master"), ["t_ns"], tmp_path / "run.rrd")
     try:
         import time
 
@@ -175,7 +176,8 @@ def test_spawn_without_the_viewer_binary_says_so(tmp_path, monkeypatch):
     empty = tmp_path / "empty-bin"
     empty.mkdir()
     monkeypatch.setenv("PATH", str(empty))
-    sink = RerunSink(MonitorConfig(rerun="spawn", port=_free_port()), "master", 1, ["t_ns"], tmp_path / "run.rrd")
+    sink = RerunSink(MonitorConfig(rerun="spawn", port=_free_port()), RerunLayout("master"), ["t_ns"],
+                     tmp_path / "run.rrd")
     try:
         assert any("needs the rerun viewer binary" in m for m in sink.messages), sink.messages
     finally:
