@@ -1,4 +1,5 @@
-"""Reading a .rrd back in tests: entity paths, rows per entity, the scalars of a series."""
+"""Reading a .rrd back in tests: entity paths, rows per entity, the scalars of a series, the
+view names of its blueprint."""
 
 from __future__ import annotations
 
@@ -8,13 +9,26 @@ from pathlib import Path
 import numpy as np
 
 
-def chunks(path: Path) -> list:
-    """Every chunk of the recording (a streamed .rrd has no footer: rerun warns "legacy format")."""
+def chunks(path: Path, *, blueprint: bool = False) -> list:
+    """Every chunk of the recording, or of its (first) blueprint (a streamed .rrd has no
+    footer: rerun warns that it reads it up to its last complete message)."""
     import rerun.chunk
 
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        return rerun.chunk.RrdReader(str(path)).stream().to_chunks()
+        reader = rerun.chunk.RrdReader(str(path))
+        store = reader.blueprints()[0] if blueprint else None
+        return reader.stream(store=store).to_chunks()
+
+
+def blueprint_view_names(path: Path) -> set[str]:
+    """The display names of the views of the recording's blueprint."""
+    names = set()
+    for c in chunks(path, blueprint=True):
+        rb = c.to_record_batch()
+        if "ViewBlueprint:display_name" in rb.schema.names:
+            names.update(n for row in rb.column("ViewBlueprint:display_name").to_pylist() for n in row or ())
+    return names
 
 
 def entity_paths(path: Path) -> set[str]:

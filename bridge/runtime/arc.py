@@ -30,6 +30,12 @@ and the new position blends in with the ramp on recovery; the input moves at
 most ``safety.max_reference_speed_m_s / k_m`` per second, so the object
 reference never jumps. A plant that fails (non-finite state, a failed
 simulation step) ramps its torques out and sends nothing.
+
+Monitoring: each half's ``rerun_layout()`` maps its record columns to
+``/<role>/<group>/<column>`` and ships a blueprint; the slave's also draws the
+team's 3-D scene (:class:`TeamScene`, :mod:`~hapbridge.sim_devices.mobile.scene`)
+from the record rows on the monitor thread. What each view shows:
+docs/arc_bridge.md, "Monitoring".
 """
 
 from __future__ import annotations
@@ -42,11 +48,12 @@ from hapbridge.bridge.config import ArcControllerConfig, SafetyConfig
 from hapbridge.bridge.net import protocol
 from hapbridge.bridge.runtime.device_io import FSENS_VALID, DeviceIO
 from hapbridge.bridge.runtime.plant import MobileTeamPlant
-from hapbridge.bridge.runtime.rerun_layout import RerunLayout, site_series, site_views
+from hapbridge.bridge.runtime.rerun_layout import Constant, RerunLayout, Series, site_series, site_views
 from hapbridge.bridge.runtime.safety import SafetySupervisor
 from hapbridge.control.arc import settings
 from hapbridge.control.arc.estimator import THETA_E_NAMES, predict_force
 from hapbridge.errors import ConfigError, DeviceError, DeviceNonFiniteError
+from hapbridge.sim_devices.mobile import scene
 
 NAN = math.nan
 THETA_COLUMNS = ("theta_B_e1_ns_per_m", "theta_B_e2_ns_per_m", "theta_K_e1_n_per_m", "theta_K_e2_n_per_m",
@@ -64,14 +71,39 @@ def _axes(stem: str, unit: str) -> tuple[str, str]:
     return f"{stem}0_{unit}", f"{stem}1_{unit}"
 
 
-def _site_only_layout(role: str) -> RerunLayout:
-    """The site's series only (ARC has no channel power)."""
-    def blueprint():
-        import rerun.blueprint as rrb
+def _robot_columns(n: int) -> dict[str, list[str]]:
+    """The slave's per-robot record columns, robot-major: ``q`` (5 each), ``ee``, ``xpd``, ``fgrasp``."""
+    return {"q": [f"q{i}_{c}" for i in range(n) for c in ("x_m", "y_m", "theta_rad", "q1_rad", "q2_rad")],
+            "ee": [f"ee{i}_{c}_m" for i in range(n) for c in "xyz"],
+            "xpd": [f"xpd{i}_{c}_m" for i in range(n) for c in "xy"],
+            "fgrasp": [f"fgrasp{i}_{c}_n" for i in range(n) for c in "xyz"]}
 
-        return rrb.Blueprint(rrb.Vertical(*site_views(role, channel_energy=False)), collapse_panels=True)
 
-    return RerunLayout(role, *site_series(role, channel_energy=False), blueprint=blueprint)
+def _series(role: str, group: str, columns, **kw) -> list[Series]:
+    """``/<role>/<group>/<column>`` for every column."""
+    return [Series(f"/{role}/{group}/{c}", c, **kw) for c in columns]
+
+
+def _view(role: str, group: str, columns, name: str):
+    """A time-series view of some of a group's series."""
+    import rerun.blueprint as rrb
+
+    return rrb.TimeSeriesView(origin=f"/{role}/{group}", contents=[f"/{role}/{group}/{c}" for c in columns], name=name)
+
+
+def _per_axis(role: str, group: str, stems, name: str):
+    """Axis 0 and axis 1 side by side: the ``<stem><axis>_<unit>`` columns of ``stems`` ((stem, unit) pairs)."""
+    import rerun.blueprint as rrb
+
+    return rrb.Horizontal(*(_view(role, group, [_axes(s, u)[a] for s, u in stems], f"{name}, axis {a}")
+                            for a in (0, 1)))
+
+
+def _theta_views(role: str, what: str, truth: bool) -> list:
+    """theta_e_hat in three views (dampings, stiffnesses, offsets), with the truth lines where known."""
+    names = ("dampings B_e (N s/m)", "stiffnesses K_e (N/m)", "offsets C_e (N)")
+    return [_view(role, "theta_e", [*cols, *((f"true/{c}" for c in cols) if truth else ())], f"{what} {name}")
+            for name, cols in zip(names, (THETA_COLUMNS[0:2], THETA_COLUMNS[2:4], THETA_COLUMNS[4:6]))]
 
 
 class ArcMasterHalf:
@@ -189,7 +221,47 @@ class ArcMasterHalf:
         self.io.zero()
 
     def rerun_layout(self) -> RerunLayout:
-        return _site_only_layout(self.role)
+        """``/master/<group>/<record column>`` (docs/arc_bridge.md "Monitoring"): position (x_md, x_m),
+        operator (F_h, where the sensor flag is valid), force (F_e_hat at x_m, F_env driving the
+        target, the received F_e), command (u_m, applied), theta_e (received, and the state bits),
+        model (theta_m_hat), law (robust gain, s_m), remote (received x_o); the received values
+        only once a remote sample exists (before it they are the zeros they start from)."""
+        r = "master"
+        series, constants = site_series(r, channel_energy=False)   # ARC has no channel power
+        rx = {"with_finite": "remote_age_ms"}
+        series += _series(r, "position", (*_axes("x_md", "m"), *_axes("x_m", "m")))
+        series += _series(r, "operator", _axes("f_h", "n"), valid=("fsens", FSENS_VALID))
+        series += _series(r, "force", (*_axes("f_hat", "n"), *_axes("f_env", "n")))
+        series += _series(r, "force", _axes("f_recv", "n"), **rx)
+        series += _series(r, "command", (*_axes("u_m", "n"), *_axes("cmd", "n")))
+        series += _series(r, "theta_e", (*THETA_COLUMNS, "estimator_state"), **rx)
+        series += _series(r, "model", ("theta_m0", "theta_m1", "theta_m2", "theta_m3"))
+        series += _series(r, "law", ("robust_gain_ns_per_m", *_axes("s_m", "m_s")))
+        series += _series(r, "remote", _axes("x_o_recv", "m"), **rx)
+        series += _series(r, "safety", ("dev_gain", "slew_limited", "fsens"))
+        return RerunLayout(r, series, constants, blueprint=self.rerun_blueprint)
+
+    def rerun_blueprint(self):
+        """Master motion and forces, what the slave site sent, the site's views."""
+        import rerun.blueprint as rrb
+
+        r = "master"
+        model = "m1, m2 (kg), I1, I2 (kg m^2)" if self.meta["master_model"] == "planar-arm" else "m1, m2 (kg), g1, g2 (N)"
+        motion = rrb.Vertical(
+            _per_axis(r, "position", (("x_md", "m"), ("x_m", "m")), "target x_md (7.40) vs master x_m (m)"),
+            _per_axis(r, "force", (("f_hat", "n"), ("f_env", "n"), ("f_recv", "n")),
+                      "F_e_hat at x_m, F_env driving the target vs received F_e (N)"),
+            _view(r, "operator", _axes("f_h", "n"), "operator force F_h (N)"),
+            _view(r, "command", (*_axes("u_m", "n"), *_axes("cmd", "n")), "master law u_m and applied command (N)"))
+        remote = rrb.Vertical(
+            *_theta_views(r, "received theta_e_hat:", truth=False),
+            _view(r, "theta_e", ("estimator_state",), "received estimator state bits"),
+            _view(r, "model", ("theta_m0", "theta_m1", "theta_m2", "theta_m3"), f"master model theta_m_hat: {model}"),
+            rrb.Tabs(_view(r, "law", ("robust_gain_ns_per_m",), "robust gain (N s/m)"),
+                     _view(r, "law", _axes("s_m", "m_s"), "master law s_m (m/s)")),
+            _view(r, "remote", _axes("x_o_recv", "m"), "received object position x_o (m)"))
+        return rrb.Blueprint(rrb.Horizontal(motion, remote, rrb.Vertical(*site_views(r, channel_energy=False)),
+                                            column_shares=[3, 2, 2]), collapse_panels=True)
 
 
 class ArcSlaveHalf:
@@ -235,11 +307,7 @@ class ArcSlaveHalf:
             *_axes("x_o", "m"), *_axes("v_o", "m_s"), *_axes("f_e", "n"), *THETA_COLUMNS, "estimator_state",
             "gamma_max", *_axes("u_s", "n"), "theta_o0", "theta_o1", "theta_o2", "theta_o3",
             "obj_x_m", "obj_y_m", "obj_z_m", "obj_psi_rad", "plant_gain", "tau_max_nm", "internal_force_n",
-            "grasp_drift_m", "plant_time_s",
-            *(f"q{i}_{c}" for i in range(n) for c in ("x_m", "y_m", "theta_rad", "q1_rad", "q2_rad")),
-            *(f"ee{i}_{c}_m" for i in range(n) for c in "xyz"),
-            *(f"xpd{i}_{c}_m" for i in range(n) for c in "xy"),
-            *(f"fgrasp{i}_{c}_n" for i in range(n) for c in "xyz"))
+            "grasp_drift_m", "plant_time_s", *(c for cols in _robot_columns(n).values() for c in cols))
         """Record columns: received master position, the reference input after the hold and
         speed limit, H_r's reference, the object on the task axes (from rest), the measured
         F_e, theta_e_hat and the state bits, lambda_max(Gamma_e), the object law, its
@@ -247,6 +315,7 @@ class ArcSlaveHalf:
         the internal force, the grasp drift, the simulated time; per robot q, the end
         effector, the platform reference and the grasp force (truth)."""
         self.meta = {**plant.meta(), "k_m": ctrl.k_m}
+        self.covariance_bound = ctrl.estimator["covariance_bound"]
 
     def read(self, now_ns: int) -> None:
         sup = self.sup
@@ -335,4 +404,77 @@ class ArcSlaveHalf:
         self.plant.command(np.zeros_like(self.tau))
 
     def rerun_layout(self) -> RerunLayout:
-        return _site_only_layout(self.role)
+        """``/slave/<group>/<record column>`` (docs/arc_bridge.md "Monitoring"): force (F_e measured),
+        theta_e (the estimate; ``theta_e/true/*`` the simulated truth), object (x_o, x_od, and
+        ``k_m_x_in*`` / ``k_m_x_recv*``: the reference input and the received position times k_m,
+        in object units), estimator (state bits, lambda_max(Gamma_e), ``zeta_M``), law (u_s,
+        theta_o_hat, largest torque), grasp (internal force, drift), safety (plant gain); the
+        3-D scene below ``/slave/world`` at 25 frames per second."""
+        r = "slave"
+        series, constants = site_series(r, channel_energy=False)   # ARC has no channel power
+        series += _series(r, "force", _axes("f_e", "n"))
+        series += _series(r, "theta_e", THETA_COLUMNS)
+        constants += [Constant(f"/{r}/theta_e/true/{c}", v) for c, v in zip(THETA_COLUMNS, self.meta["theta_e_true"])]
+        series += _series(r, "object", (*_axes("x_o", "m"), *_axes("x_od", "m")))
+        series += [Series(f"/{r}/object/k_m_{c}", c, scale=self.k_m) for c in _axes("x_in", "m")]
+        series += [Series(f"/{r}/object/k_m_{c}", c, scale=self.k_m, with_finite="remote_age_ms")
+                   for c in _axes("x_recv", "m")]
+        series += _series(r, "estimator", ("estimator_state", "gamma_max"))
+        constants.append(Constant(f"/{r}/estimator/zeta_M", self.covariance_bound))
+        series += _series(r, "law", (*_axes("u_s", "n"), "theta_o0", "theta_o1", "theta_o2", "theta_o3", "tau_max_nm"))
+        series += _series(r, "grasp", ("internal_force_n", "grasp_drift_m"))
+        series += _series(r, "safety", ("plant_gain",))
+        return RerunLayout(r, series, constants, blueprint=self.rerun_blueprint,
+                           scene=TeamScene(self.n, self.meta["task_axes"], self.meta["link1_length_m"]))
+
+    def rerun_blueprint(self):
+        """The 3-D scene and F_e, the object and the estimator, the laws and the site's views."""
+        import rerun.blueprint as rrb
+
+        r = "slave"
+        world = rrb.Vertical(rrb.Spatial3DView(origin=f"/{r}/world", name="team, object, grasp and environment forces"),
+                             _view(r, "force", _axes("f_e", "n"), "F_e measured (N)"), row_shares=[3, 1])
+        estimates = rrb.Vertical(
+            _per_axis(r, "object", (("x_o", "m"), ("x_od", "m"), ("k_m_x_in", "m"), ("k_m_x_recv", "m")),
+                      "object x_o, x_od = H_r[k_m x_in], k_m x_in, k_m x_recv (m)"),
+            *_theta_views(r, "theta_e_hat vs truth:", truth=True),
+            _view(r, "estimator", ("estimator_state",),
+                  "state bits: 1 Gamma_e frozen, 2 forgetting capped, 4 reference held, 8 speed limited"),
+            _view(r, "estimator", ("gamma_max", "zeta_M"), "lambda_max(Gamma_e) and its bound zeta_M"))
+        laws = rrb.Vertical(
+            _view(r, "law", _axes("u_s", "n"), "object law u_s (N)"),
+            _view(r, "law", ("tau_max_nm",), "largest |tau| (N m)"),
+            rrb.Tabs(_view(r, "law", ("theta_o0", "theta_o1", "theta_o2", "theta_o3"),
+                           "object theta_o_hat: m_S0, m_S1 (kg), g_S0, g_S1 (N)"),
+                     _view(r, "grasp", ("internal_force_n",), "internal force (N, every 10th step)"),
+                     _view(r, "grasp", ("grasp_drift_m",), "grasp drift (m)")),
+            *site_views(r, channel_energy=False))
+        return rrb.Blueprint(rrb.Horizontal(world, estimates, laws, column_shares=[3, 3, 2]), collapse_panels=True)
+
+
+class TeamScene:
+    """The slave site's 3-D scene from its record rows (:mod:`~hapbridge.sim_devices.mobile.scene`),
+    below ``/slave/world``, at most :attr:`hz` frames per second; drawn by the monitor thread."""
+
+    hz = 25.0
+    root = "/slave/world"
+
+    def __init__(self, n_robots: int, task_axes, link1_length_m: float) -> None:
+        self.n = n_robots
+        self.task_axes = tuple(task_axes)
+        self.link1_length_m = float(link1_length_m)
+        self._robot = _robot_columns(n_robots)
+
+    def log_static(self, rec) -> None:
+        scene.log_static(rec, self.root, self.n)
+
+    def send(self, rec, t_s: np.ndarray, rows: np.ndarray, col: dict[str, int]) -> None:
+        k, n, rc = rows.shape[0], self.n, self._robot
+
+        def take(names, shape):
+            return rows[:, [col[c] for c in names]].reshape(shape)
+
+        scene.send_frames(rec, self.root, t_s, q=take(rc["q"], (k, n, 5)), ee_m=take(rc["ee"], (k, n, 3)),
+                          object_pose=take(("obj_x_m", "obj_y_m", "obj_z_m", "obj_psi_rad"), (k, 4)),
+                          grasp_force_n=take(rc["fgrasp"], (k, n, 3)), f_e_n=take(_axes("f_e", "n"), (k, 2)),
+                          task_axes=self.task_axes, link1_length_m=self.link1_length_m)

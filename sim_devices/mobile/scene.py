@@ -105,11 +105,11 @@ def send_frames(rec, root: str, t_s: np.ndarray, *, q: np.ndarray, ee_m: np.ndar
         xy, z = q[ok][:, :, 0:2], np.ones(q[ok].shape[:2] + (1,))
         strips = np.stack((np.concatenate((xy, BASE_TOP_M * z), axis=2),
                            np.concatenate((xy, link1_length_m * z), axis=2), ee_m[ok]), axis=2)   # (K', N, 3, 3)
-        send("arms", ok, n, rr.LineStrips3D.columns(strips=list(strips.reshape(-1, 3, 3))))
+        send("arms", ok, n, rr.LineStrips3D.columns(strips=strips.reshape(-1, 3, 3)))
     ok = finite(ee_m)
     if ok.any():
         loops = np.concatenate((ee_m[ok], ee_m[ok][:, :1]), axis=1)          # (K', N + 1, 3)
-        send("object", ok, 1, rr.LineStrips3D.columns(strips=list(loops)))
+        send("object", ok, 1, rr.LineStrips3D.columns(strips=loops))
     ok = finite(object_pose)
     if ok.any():
         send("object/centre", ok, 1, rr.Points3D.columns(positions=object_pose[ok, 0:3]))

@@ -93,10 +93,15 @@ class Wire:
 
 
 class Pair:
-    """A master site and a slave site on one fake clock."""
+    """A master site and a slave site on one fake clock.
+
+    Every step takes the sites' record chunks into :attr:`rows` (see :meth:`records`),
+    unless ``take_records`` is false: then they wait in the recorders for a monitor.
+    """
 
     def __init__(self, master_data: dict, slave_data: dict, *, net_delay_ns: int = 200_000, wire_kw=None,
-                 master_devices=None, slave_devices=None, clock: FakeClock | None = None) -> None:
+                 master_devices=None, slave_devices=None, clock: FakeClock | None = None,
+                 take_records: bool = True) -> None:
         self.clock = clock if clock is not None else FakeClock(1_000_000_000)
         self.master = make_site(master_data, self.clock, devices=master_devices)
         self.slave = make_site(slave_data, self.clock, devices=slave_devices)
@@ -106,6 +111,7 @@ class Pair:
         self.period_ns = self.master.period_ns
         self.k = 0
         self.rows = {"master": [], "slave": []}
+        self.take_records = take_records
         for site in (self.master, self.slave):  # what the daemon does before its loop starts
             site.hello(self.clock())
 
@@ -120,8 +126,9 @@ class Pair:
             self.s2m.enqueue()
             self.k += 1
             self.clock.advance_ns(self.period_ns)
-            for role, site in (("master", self.master), ("slave", self.slave)):
-                self.rows[role].extend(site.recorder.take())
+            if self.take_records:
+                for role, site in (("master", self.master), ("slave", self.slave)):
+                    self.rows[role].extend(site.recorder.take())
 
     def records(self, role: str):
         import numpy as np
