@@ -12,6 +12,14 @@ configured once by the command line.
   thread hands to the ``zenoh`` logger, so they reach the same handlers (and
   standard output keeps working for the commands' own summaries).
 
+- A run started by hand also logs into its output folder's ``daemon.log``
+  (:func:`log_to_file`), unless its standard error already goes to that very
+  file (``hapbridge demo`` starts each site with its output redirected there,
+  so the lines would be written twice) -- and not under journald, where the
+  journal keeps the service's log (``journalctl -u hapbridge@SITE``).
+- A command's closing error line (:func:`report_error`) goes to standard error
+  as it is (with ``<3>`` under journald) and into the log file.
+
 The human summaries the commands print stay on standard output; logging goes
 to standard error.
 """
@@ -28,7 +36,9 @@ from pathlib import Path
 LEVELS = ("DEBUG", "INFO", "WARNING", "ERROR")
 _SYSLOG_PRIORITY = {logging.DEBUG: 7, logging.INFO: 6, logging.WARNING: 4, logging.ERROR: 3, logging.CRITICAL: 2}
 _configured: list[logging.Handler] = []
+_files: list[logging.Handler] = []
 _zenoh_routed = False
+LOGGERS = ("hapbridge", "zenoh")
 
 
 class _Formatter(logging.Formatter):
@@ -47,15 +57,19 @@ class _Formatter(logging.Formatter):
         return text
 
 
-def under_journald(stream=None) -> bool:
-    """True when ``stream`` (standard error by default) is connected to the journal."""
-    value = os.environ.get("JOURNAL_STREAM", "")
-    stream = stream if stream is not None else sys.stderr
+def _file_id(stream) -> tuple[int, int] | None:
+    """(device, inode) of the file an open stream writes to, None when it has none."""
     try:
         st = os.fstat(stream.fileno())
     except (AttributeError, OSError, ValueError):
-        return False
-    return value == f"{st.st_dev}:{st.st_ino}"
+        return None
+    return st.st_dev, st.st_ino
+
+
+def under_journald(stream=None) -> bool:
+    """True when ``stream`` (standard error by default) is connected to the journal."""
+    ident = _file_id(stream if stream is not None else sys.stderr)
+    return ident is not None and os.environ.get("JOURNAL_STREAM", "") == f"{ident[0]}:{ident[1]}"
 
 
 def configure(level: str = "INFO", *, stream=None, file: Path | None = None) -> None:
@@ -78,7 +92,7 @@ def configure(level: str = "INFO", *, stream=None, file: Path | None = None) -> 
         fh = logging.FileHandler(file, encoding="utf-8")
         fh.setFormatter(_Formatter(False))
         handlers.append(fh)
-    for name in ("hapbridge", "zenoh"):
+    for name in LOGGERS:
         logger = logging.getLogger(name)
         for h in _configured:
             logger.removeHandler(h)
@@ -89,6 +103,62 @@ def configure(level: str = "INFO", *, stream=None, file: Path | None = None) -> 
     for h in _configured:
         h.close()
     _configured[:] = handlers
+    _files[:] = [h for h in handlers if isinstance(h, logging.FileHandler)]
+
+
+def same_file(stream, path: Path) -> bool:
+    """True when ``stream`` (an open file) writes into the file at ``path``."""
+    try:
+        st = os.stat(path)
+    except OSError:
+        return False
+    return _file_id(stream) == (st.st_dev, st.st_ino)
+
+
+def log_to_file(path: Path, *, stream=None) -> bool:
+    """Also log (with timestamps) into ``path``, truncated -- unless ``stream``
+    (standard error by default) already writes into that file. Returns whether
+    a file handler was added.
+
+    Call it after :func:`configure`, once the run's output folder has passed its
+    start-up checks (so a refused run never truncates another run's log).
+    """
+    stream = stream if stream is not None else sys.stderr
+    path = Path(path)
+    if same_file(stream, path):
+        return False
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fh = logging.FileHandler(path, mode="w", encoding="utf-8")
+    fh.setFormatter(_Formatter(False))
+    for name in LOGGERS:
+        logging.getLogger(name).addHandler(fh)
+    _configured.append(fh)
+    _files.append(fh)
+    return True
+
+
+def close_files() -> None:
+    """Close the log files (the stream handler stays)."""
+    for h in _files:
+        for name in LOGGERS:
+            logging.getLogger(name).removeHandler(h)
+        h.close()
+        if h in _configured:
+            _configured.remove(h)
+    _files.clear()
+
+
+def report_error(text: str, *, stream=None) -> None:
+    """A command's closing error line: on ``stream`` (standard error) as it is --
+    ``<3>`` first under journald, so the journal marks it an error -- and in every
+    log file :func:`configure` or :func:`log_to_file` opened."""
+    stream = stream if stream is not None else sys.stderr
+    prefix = f"<{_SYSLOG_PRIORITY[logging.ERROR]}>" if under_journald(stream) else ""
+    print(prefix + text, file=stream)
+    if _files:
+        record = logging.LogRecord("hapbridge.cli", logging.ERROR, __file__, 0, "%s", (text,), None)
+        for h in _files:
+            h.handle(record)
 
 
 _ZENOH_LINE = re.compile(r"^\S+\s+(TRACE|DEBUG|INFO|WARN|ERROR)\s+(?:\S+\s+)?(\S+?):\s+(.*)$")

@@ -10,6 +10,8 @@ another daemon that is already running with the same folder.
   created (tried with a temporary file that is removed again).
 - :func:`check_control_socket`: no running daemon answers on the control socket.
 - :func:`check_listen_ports`: the TCP ports this site listens on are free.
+- :func:`check_site`: all three, in that order (what ``hapbridge run`` and the
+  daemon call first).
 """
 
 from __future__ import annotations
@@ -106,3 +108,11 @@ def check_listen_ports(link: Mapping[str, Any], role: str) -> None:
                                                               "another port") from None
         finally:
             s.close()
+
+
+def check_site(cfg) -> None:
+    """The start-up checks of a :class:`~hapbridge.bridge.config.SiteConfig`: output
+    folder, control socket, listening ports (each raises :class:`ConfigError`)."""
+    check_out_dir(cfg.out_dir, cfg.out_dir_key)
+    check_control_socket(cfg.control_socket)
+    check_listen_ports(cfg.link, cfg.role)

@@ -60,11 +60,13 @@ def main(argv: list[str] | None = None) -> int:
     try:
         return int(importlib.import_module(args._module).run(args) or 0)
     except HapbridgeError as exc:
-        print(f"hapbridge {args.command}: error: {exc}", file=sys.stderr)
+        logs.report_error(f"hapbridge {args.command}: error: {exc}")
         return exc.exit_code
     except KeyboardInterrupt:
         print(f"hapbridge {args.command}: interrupted", file=sys.stderr)
         return 130
+    finally:
+        logs.close_files()
 
 
 if __name__ == "__main__":

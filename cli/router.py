@@ -10,6 +10,7 @@ It runs until SIGINT or SIGTERM and exits 0.
 
 from __future__ import annotations
 
+from hapbridge import logs
 from hapbridge.bridge.net.router import DEFAULT_LISTEN, main
 from hapbridge.errors import ConfigError
 
@@ -38,4 +39,5 @@ def run(args) -> int:
                 raise ConfigError(flag, path, "must be the path of an existing PEM file (all three TLS flags together)")
         tls = {"root_ca": args.tls_root_ca, "cert": args.tls_cert, "key": args.tls_key,
                "mutual": not args.no_mtls, "verify_name": True}
+    logs.route_zenoh()
     return main(args.listen or [DEFAULT_LISTEN], args.connect, lease_ms=args.lease_ms, tls=tls)

@@ -1,5 +1,10 @@
 """``hapbridge run --config SITE.toml``: one site's daemon (:mod:`hapbridge.bridge.runtime.daemon`).
 
+A run started by hand logs into ``OUT/daemon.log`` as well as on standard
+error (:func:`hapbridge.logs.log_to_file`); under systemd the journal keeps the
+log instead. The service passes ``--control-socket`` to put the socket under
+its runtime directory (``/run/hapbridge/SITE/control.sock``).
+
 Example::
 
     hapbridge run --config configs/sim_master.toml --out out/master --duration 10
@@ -11,6 +16,7 @@ import argparse
 from pathlib import Path
 
 from hapbridge import logs
+from hapbridge.bridge import preflight
 from hapbridge.bridge.config import load_site_config
 from hapbridge.bridge.runtime.daemon import main
 
@@ -19,12 +25,18 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", type=Path, required=True, help="the site config (TOML)")
     p.add_argument("--out", type=Path, default=None, help="output folder (overrides out_dir)")
     p.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S seconds (overrides loop.duration_s)")
+    p.add_argument("--control-socket", type=Path, default=None, metavar="PATH",
+                   help="the control socket (overrides control_socket; default OUT/control.sock)")
     p.add_argument("--quiet", action="store_true", help="no summary line at the end")
 
 
 def run(args: argparse.Namespace) -> int:
-    cfg = load_site_config(args.config, overrides={"out_dir": str(args.out) if args.out else None,
-                                                   "duration_s": args.duration})
+    cfg = load_site_config(args.config, overrides={
+        "out_dir": str(args.out) if args.out else None, "duration_s": args.duration,
+        "control_socket": str(args.control_socket) if args.control_socket else None})
+    preflight.check_site(cfg)  # before the log file: a refused run leaves nothing behind, truncates no log
+    if not logs.under_journald():
+        logs.log_to_file(cfg.out_dir / "daemon.log")
     if cfg.link["kind"] == "zenoh":
         logs.route_zenoh()
     return main(cfg, quiet=args.quiet)

@@ -64,6 +64,7 @@ from hapbridge.bridge.net.clock_sync import ClockOffsetEstimator
 from hapbridge.bridge.net.links import make_link, psk_of
 from hapbridge.bridge.runtime.control_socket import ControlServer
 from hapbridge.bridge.runtime.monitor import Monitor
+from hapbridge.bridge.runtime.notify import Notifier
 from hapbridge.bridge.runtime.rt_loop import LoopStats, RtLoop
 from hapbridge.bridge.runtime.sender import Outbox, Sender
 from hapbridge.bridge.runtime.site import Site
@@ -89,10 +90,15 @@ class Daemon:
     cfg : SiteConfig
     stop_event : threading.Event, optional
         Set it (from any thread) to stop the run.
+    notifier : Notifier, optional
+        systemd notifications (:mod:`~hapbridge.bridge.runtime.notify`); default from
+        ``NOTIFY_SOCKET``, which does nothing outside a service.
     """
 
-    def __init__(self, cfg: SiteConfig, *, stop_event: threading.Event | None = None) -> None:
+    def __init__(self, cfg: SiteConfig, *, stop_event: threading.Event | None = None,
+                 notifier: Notifier | None = None) -> None:
         self.cfg = cfg
+        self.notifier = notifier if notifier is not None else Notifier.from_environ()
         self.stop_event = stop_event if stop_event is not None else threading.Event()
         """Set to ask for a stop (any thread); the loop ramps the forces out, then ends."""
         self.loop_stop = threading.Event()
@@ -129,9 +135,7 @@ class Daemon:
     def build(self) -> None:
         """Check, then build (and so validate) everything; nothing is opened yet."""
         cfg = self.cfg
-        preflight.check_out_dir(cfg.out_dir, cfg.out_dir_key)
-        preflight.check_control_socket(cfg.control_socket)
-        preflight.check_listen_ports(cfg.link, cfg.role)
+        preflight.check_site(cfg)
         self.warnings += check_controller_weights(cfg.controller, cfg.role)
         profile = None
         if cfg.delay is not None:
@@ -200,6 +204,7 @@ class Daemon:
         self._refresh()  # a complete stats.json from the start: a crash or a full disk never leaves none
         self.sender.start()
         self.monitor.start()
+        self.notifier.ready(self)  # READY=1: devices open and configured; the watchdog thread starts
         t_wait = time.monotonic() + cfg.loop.wait_peer_s
         while not self.stop_event.is_set() and not self.link.connected() and time.monotonic() < t_wait:
             self.stop_event.wait(0.02)
@@ -266,6 +271,7 @@ class Daemon:
 
     def stop(self) -> None:
         """Zero forces, say goodbye, close devices, drain the sender, close the link."""
+        self.notifier.stopping(self.stop_reason)
         self.stop_event.set()
         if self.loop_thread is not None and self.loop_thread.is_alive():
             self.loop_thread.join(2.0)
