@@ -19,6 +19,9 @@ sleeps first.
   halves the sleep error), SCHED_FIFO and CPU affinity for the calling
   thread; each request gives a :class:`RealtimeResult` saying what was done or
   why not; nothing raises.
+- :func:`lock_memory` locks the process' pages in RAM (``mlockall``) so a page
+  of the loop's is never swapped out -- only where the lock cannot later make an
+  allocation fail (no memlock limit, or root).
 - :func:`freeze_gc` collects once and moves every object made during set-up
   out of the collector's sight, so a loop meets only short generation-0 pauses.
 """
@@ -34,6 +37,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 _PR_SET_TIMERSLACK = 29
+_MCL_CURRENT, _MCL_FUTURE, _MCL_ONFAULT = 1, 2, 4
 
 
 @dataclass(frozen=True)
@@ -43,7 +47,7 @@ class RealtimeResult:
     Attributes
     ----------
     what : str
-        ``"timer_slack"``, ``"fifo"`` or ``"affinity"``.
+        ``"timer_slack"``, ``"fifo"``, ``"affinity"`` or ``"memlock"``.
     ok : bool
         The request was granted.
     detail : str
@@ -98,8 +102,51 @@ def pin_cpu(cpu: int) -> RealtimeResult:
         return RealtimeResult("affinity", False, f"CPU affinity {cpu} not applied ({exc})")
 
 
-def setup_thread(priority: int = 0, cpu: int = -1) -> list[RealtimeResult]:
-    """Timer slack, and SCHED_FIFO / CPU pinning where asked, for the calling thread.
+def memlock_limit() -> int | None:
+    """The soft ``RLIMIT_MEMLOCK`` in bytes, None for unlimited."""
+    import resource
+
+    soft, _ = resource.getrlimit(resource.RLIMIT_MEMLOCK)
+    return None if soft == resource.RLIM_INFINITY else int(soft)
+
+
+def lock_memory(*, unlock: bool = False) -> RealtimeResult:
+    """``mlockall(MCL_CURRENT | MCL_FUTURE | MCL_ONFAULT)`` for the whole process; never fail.
+
+    Pages are locked as they are touched (``MCL_ONFAULT``: the process' reserved
+    but unused address space costs no RAM), and none of them is ever swapped
+    out. With ``MCL_FUTURE`` every later allocation counts against
+    ``RLIMIT_MEMLOCK``, and one beyond it would fail, so the lock is taken only
+    when there is no limit (the service's ``LimitMEMLOCK=infinity``) or as root
+    (``CAP_IPC_LOCK``); otherwise nothing changes and the result says why.
+
+    Parameters
+    ----------
+    unlock : bool
+        Undo it at once (``munlockall``): what ``hapbridge check`` does to try it.
+    """
+    if not sys.platform.startswith("linux"):
+        return RealtimeResult("memlock", False, "memory not locked (mlockall is Linux only here)")
+    limit = memlock_limit()
+    if limit is not None and os.geteuid() != 0:
+        return RealtimeResult("memlock", False, f"memory not locked: RLIMIT_MEMLOCK is {limit // 1024} KiB and a "
+                                                "locked process could then fail to allocate (the service sets "
+                                                "LimitMEMLOCK=infinity; by hand: `ulimit -l unlimited` as root, or "
+                                                "a memlock line in /etc/security/limits.d/)")
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        if libc.mlockall(_MCL_CURRENT | _MCL_FUTURE | _MCL_ONFAULT) != 0:
+            err = ctypes.get_errno()
+            return RealtimeResult("memlock", False, f"memory not locked: mlockall failed ({os.strerror(err)})")
+        if unlock:
+            libc.munlockall()
+    except (OSError, AttributeError) as exc:
+        return RealtimeResult("memlock", False, f"memory not locked ({exc})")
+    return RealtimeResult("memlock", True, "memory locked (mlockall, pages locked as touched)")
+
+
+def setup_thread(priority: int = 0, cpu: int = -1, *, lock: bool = False) -> list[RealtimeResult]:
+    """Timer slack, and SCHED_FIFO / CPU pinning / memory locking where asked, for the calling thread.
 
     Parameters
     ----------
@@ -107,6 +154,8 @@ def setup_thread(priority: int = 0, cpu: int = -1) -> list[RealtimeResult]:
         SCHED_FIFO priority 1..99; 0 leaves the scheduler alone.
     cpu : int
         CPU to pin the thread to; -1 leaves affinity alone.
+    lock : bool
+        Lock the process' memory (:func:`lock_memory`; process-wide).
 
     Returns
     -------
@@ -120,6 +169,8 @@ def setup_thread(priority: int = 0, cpu: int = -1) -> list[RealtimeResult]:
         out.append(request_fifo(priority))
     if cpu >= 0:
         out.append(pin_cpu(cpu))
+    if lock:
+        out.append(lock_memory())
     return out
 
 
@@ -220,5 +271,5 @@ class GcWatch:
         return {"collections": list(self.counts), "pause_ms_max": max(pauses) if pauses else None}
 
 
-__all__ = ["GcWatch", "RealtimeResult", "freeze_gc", "pin_cpu", "request_fifo", "set_timer_slack", "setup_thread",
-           "wait_until_ns"]
+__all__ = ["GcWatch", "RealtimeResult", "freeze_gc", "lock_memory", "memlock_limit", "pin_cpu", "request_fifo",
+           "set_timer_slack", "setup_thread", "wait_until_ns"]

@@ -2,6 +2,9 @@
 
 Examples::
 
+    hapbridge devices scan
+    hapbridge devices scan --probe --libhd /opt/OpenHaptics/lib/libHD.so --omni "Left Omni" --omni "Right Omni"
+    hapbridge devices udev-rules | sudo tee /etc/udev/rules.d/99-hapbridge.rules
     hapbridge devices list
     hapbridge devices probe point-mass --option dof=3
     hapbridge devices probe force-sensor-serial --option port=/dev/ttyACM0 --option raw_counts=true
@@ -33,81 +36,8 @@ import numpy as np
 from hapbridge import errors
 from hapbridge.drivers import registry
 from hapbridge.drivers.base import HapticDevice
-
-HINTS: list[tuple[type[BaseException], str]] = [
-    (errors.DevicePermissionError,
-     "the OS refused access. Add a udev rule, e.g. /etc/udev/rules.d/99-hapbridge.rules with\n"
-     '    SUBSYSTEM=="usb", ATTR{idVendor}=="0403", ATTR{idProduct}=="cb48", MODE="0660", GROUP="plugdev"   # Novint Falcon\n'
-     '    KERNEL=="ttyACM[0-9]*", MODE="0660", GROUP="dialout"                                               # serial DAQ\n'
-     "then `sudo udevadm control --reload && sudo udevadm trigger`, join the group "
-     "(`sudo usermod -aG plugdev,dialout $USER`) and log in again."),
-    (errors.DeviceBusyError,
-     "another driver or process holds the device: `fuser -v PORT` or `lsof PORT` names it "
-     "(ModemManager often grabs /dev/ttyACM*: `sudo systemctl stop ModemManager`)."),
-    (errors.DeviceNotFoundError,
-     "the device, port or library is not there: check the cable, the power and the name you gave."),
-    (errors.DeviceTimeoutError,
-     "the device did not answer in time: is it powered, on the right port, streaming, and does "
-     "n_channels / can_ids match its firmware?"),
-    (errors.DeviceDisconnectedError, "the device went away while in use: check the cable, the hub and the power."),
-    (errors.ProtocolError, "the bytes do not follow the protocol: wrong device on that port, or wrong firmware?"),
-    (errors.UnknownDeviceTypeError, "`hapbridge devices list` shows the known types and whether they load."),
-]
-
-# Extra words for one device family, after the hint of the error class.
-TYPE_HINTS: dict[tuple[type[BaseException], str], str] = {
-    (errors.DeviceBusyError, "novint-falcon"):
-        "For the Falcon the kernel's ftdi_sio driver may hold the USB interface: unbind it or `sudo rmmod ftdi_sio`.",
-    (errors.DeviceNotFoundError, "novint-falcon"):
-        "The Falcon is USB 0403:cb48 (`lsusb -d 0403:cb48`); pyusb needs libusb-1.0 installed.",
-    (errors.DeviceNotFoundError, "phantom-omni"):
-        "The Phantom Omni / Touch needs OpenHaptics: its installer puts libHD.so in /usr/lib (or /usr/lib64, "
-        "/opt/OpenHaptics/Developer/<version>/lib); point the driver's library option at it.",
-    (errors.DeviceNotFoundError, "force-sensor-serial"):
-        "List the ports with `ls /dev/ttyACM* /dev/ttyUSB*` (or `python -m serial.tools.list_ports`).",
-    (errors.DeviceNotFoundError, "force-sensor-can"):
-        "`ip link show` lists SocketCAN interfaces (bring one up with `sudo ip link set can0 up type can "
-        "bitrate 1000000`); slcan/pcan need their adapter and python-can extra installed.",
-    (errors.DeviceBusyError, "force-sensor-can"): "Another program may own the CAN adapter.",
-}
-
-
-def holders(path: str) -> list[str]:
-    """Processes with ``path`` open, as ``"pid 123 (name)"`` (Linux ``/proc``; those we may inspect)."""
-    import os
-
-    try:
-        target = os.path.realpath(path)
-    except (OSError, TypeError):
-        return []
-    found = []
-    for pid in os.listdir("/proc") if os.path.isdir("/proc") else []:
-        if not pid.isdigit():
-            continue
-        fd_dir = f"/proc/{pid}/fd"
-        try:
-            fds = os.listdir(fd_dir)
-        except OSError:
-            continue
-        for fd in fds:
-            try:
-                if os.readlink(f"{fd_dir}/{fd}") == target:
-                    with open(f"/proc/{pid}/comm") as fh:
-                        found.append(f"pid {pid} ({fh.read().strip()})")
-                    break
-            except OSError:
-                continue
-    return found
-
-
-def hint_for(exc: BaseException, type_name: str | None = None) -> str | None:
-    """The hint for an error of :mod:`hapbridge.errors` (and a device type), or None."""
-    for cls, text in HINTS:
-        if isinstance(exc, cls):
-            extra = TYPE_HINTS.get((cls, type_name or ""))
-            return f"{text} {extra}" if extra else text
-    return None
-
+from hapbridge.drivers.discovery import CAN_INTERFACES
+from hapbridge.drivers.hints import hint_for, holders
 
 # --- option parsing ---------------------------------------------------------------
 
@@ -264,11 +194,46 @@ def calibrate_force_sensor(dev, *, out_path: Path, tare_samples: int, two_point_
     return 0
 
 
+def scan_devices(out: TextIO, *, probe: bool, probe_s: float, can_interfaces, libhd: str | None,
+                 omni_names, **scan_kw) -> int:
+    """Print what :func:`hapbridge.drivers.discovery.scan` finds, with the snippet for each."""
+    from hapbridge.drivers import discovery
+
+    if not probe_s > 0:
+        raise errors.ConfigError("--probe-seconds", probe_s, "must be > 0")
+    found, notes = discovery.scan(probe=probe, probe_s=probe_s, can_interfaces=can_interfaces,
+                                  libhd_path=libhd, omni_names=omni_names or (None,), **scan_kw)
+    print(f"found {len(found)} device(s)" + (":" if found else ""), file=out)
+    for f in found:
+        print(f"  {f.kind:<14} {f.where}: {f.detail}", file=out)
+        for line in f.snippet.splitlines():
+            print(f"      {line}", file=out)
+        if f.problem:
+            print(f"      problem: {f.problem}", file=out)
+    for note in notes:
+        print(f"  note: {note}", file=out)
+    if found:
+        print("Falcon: `device = ...` and force sensor: `force_sensor = ...` go into the [devices.options] of a "
+              "sensorized slave (configs/lab_slave.toml); an Omni's lines into a [[devices]] entry "
+              "(configs/lab_master.toml). Then: hapbridge check --config SITE.toml", file=out)
+    return 0
+
+
 # --- argparse wiring -----------------------------------------------------------------
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     sub = parser.add_subparsers(dest="devices_action", metavar="ACTION")
+    p = sub.add_parser("scan", help="what is plugged in (Falcons, serial ports, CAN, OpenHaptics), with config snippets")
+    p.add_argument("--probe", action="store_true",
+                   help="open each serial port and listen for the force DAQ's frames (resets some boards)")
+    p.add_argument("--probe-seconds", type=float, default=0.5, metavar="S", help="listening time per port (0.5)")
+    p.add_argument("--can-interface", action="append", default=None, metavar="NAME",
+                   help=f"python-can interface to detect (repeatable; default {', '.join(CAN_INTERFACES)})")
+    p.add_argument("--libhd", default=None, metavar="PATH", help="the OpenHaptics libHD to load (default: the system's)")
+    p.add_argument("--omni", action="append", default=None, metavar="NAME",
+                   help="an OpenHaptics configuration name to open (repeatable; default the default device)")
+    sub.add_parser("udev-rules", help="print the udev rules file (udev/99-hapbridge.rules)")
     sub.add_parser("list", help="registered device types, their module and whether they load")
 
     def options(p: argparse.ArgumentParser) -> None:
@@ -307,6 +272,15 @@ def run(args: argparse.Namespace, *, out: TextIO | None = None, err: TextIO | No
     err = err or sys.stderr
     action = getattr(args, "devices_action", None)
     try:
+        if action == "scan":
+            return scan_devices(out, probe=args.probe, probe_s=args.probe_seconds,
+                                can_interfaces=args.can_interface or CAN_INTERFACES, libhd=args.libhd,
+                                omni_names=args.omni)
+        if action == "udev-rules":
+            from hapbridge.drivers.hints import udev_rules
+
+            out.write(udev_rules())
+            return 0
         if action == "list":
             return list_devices(out)
         if action == "probe":

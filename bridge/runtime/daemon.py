@@ -233,7 +233,7 @@ class Daemon:
 
     def _loop_main(self) -> None:
         cfg = self.cfg
-        self.realtime = setup_thread(cfg.loop.priority, cfg.loop.cpu)
+        self.realtime = setup_thread(cfg.loop.priority, cfg.loop.cpu, lock=cfg.loop.priority > 0)
         for r in self.realtime:  # said once, before the loop starts
             if not r.ok:
                 log.warning("%s", r.detail)

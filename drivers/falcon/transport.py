@@ -32,9 +32,9 @@ from hapbridge.errors import (
     DevicePermissionError,
 )
 from hapbridge.drivers.falcon import protocol as P
+from hapbridge.drivers.hints import UDEV_INSTALL
 
-UDEV_HINT = ("install the udev rule udev/99-novint-falcon.rules (ATTR{idVendor}==\"0403\", "
-             "ATTR{idProduct}==\"cb48\", GROUP=\"plugdev\"), add yourself to plugdev, then re-plug the Falcon")
+UDEV_HINT = UDEV_INSTALL
 
 
 def _kernel_driver_name(dev, interface: int) -> str:
@@ -100,7 +100,7 @@ class UsbTransport:
     def _translate(self, exc, what: str) -> DeviceIOError:
         code = getattr(exc, "errno", None)
         if code in (errno.EACCES, errno.EPERM):
-            return DevicePermissionError(f"permission denied {what} on the Falcon: {UDEV_HINT}")
+            return DevicePermissionError(f"permission denied {what} on the Falcon. {UDEV_HINT}")
         if code == errno.EBUSY:
             return DeviceBusyError(f"the Falcon is busy while {what}: another process or the kernel driver "
                                    "ftdi_sio holds it (close other Falcon programs, or unbind ftdi_sio)")
@@ -208,8 +208,8 @@ class SerialTransport:
         except serial.SerialException as exc:
             code = getattr(exc, "errno", None)
             if code in (errno.EACCES, errno.EPERM):
-                raise DevicePermissionError(f"permission denied opening {self.port_path}: add yourself to the "
-                                            "dialout group, or " + UDEV_HINT) from None
+                raise DevicePermissionError(f"permission denied opening {self.port_path} (the rules give the "
+                                            "Falcon's tty to plugdev). " + UDEV_HINT) from None
             if code == errno.ENOENT:
                 raise DeviceNotFoundError(f"{self.port_path} does not exist: is the Falcon bound to ftdi_sio "
                                           "(echo 0403 cb48 > /sys/bus/usb-serial/drivers/ftdi_sio/new_id)?") from None

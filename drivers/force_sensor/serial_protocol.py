@@ -135,6 +135,26 @@ def decode_frame(data: bytes | bytearray | memoryview) -> Frame:
     return Frame(seq, ts, status, _COUNTS[n].unpack_from(data, HEADER_SIZE))
 
 
+def find_channel_count(data: bytes | bytearray | memoryview) -> int | None:
+    """The channel count of the first complete frame (CRC checked) anywhere in ``data``,
+    None when there is none: how a port is recognised as the DAQ's without knowing
+    its configuration."""
+    data = bytes(data)
+    at = data.find(SYNC)
+    while at >= 0:
+        if at + HEADER_SIZE <= len(data):
+            n = data[at + 2]
+            end = at + frame_size(n) if 1 <= n <= MAX_CHANNELS else -1
+            if 0 < end <= len(data):
+                try:
+                    decode_frame(data[at:end])
+                    return n
+                except ProtocolError:
+                    pass
+        at = data.find(SYNC, at + 1)
+    return None
+
+
 @dataclass
 class DecoderStats:
     """What a :class:`StreamDecoder` saw.
