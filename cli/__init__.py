@@ -22,6 +22,7 @@ from hapbridge.logs import LEVELS
 
 COMMANDS: dict[str, tuple[str, str]] = {
     "run": ("hapbridge.cli.run", "run one site's daemon from its config"),
+    "check": ("hapbridge.cli.check", "could this site run? config, devices, link, real time, clock"),
     "stop": ("hapbridge.cli.stop", "e-stop a running daemon"),
     "status": ("hapbridge.cli.status", "show what a running daemon is doing"),
     "demo": ("hapbridge.cli.demo", "the two-site demo on simulated devices"),

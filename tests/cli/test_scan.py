@@ -10,7 +10,6 @@ import os
 import pty
 import re
 import tomllib
-from pathlib import Path
 
 import pytest
 from serial.tools.list_ports_common import ListPortInfo
@@ -23,10 +22,7 @@ from hapbridge.drivers.force_sensor.calibration import save_calibration
 from hapbridge.drivers.hints import HINTS, UDEV_RULES_FILE, udev_rules
 from hapbridge.sim_devices.daq import PtyDaqDouble
 from hapbridge.sim_devices.falcon import FakeFtdiBackend
-from hapbridge.sim_devices.omni_stub.build import build
-from hapbridge.sim_devices.omni_stub.control import StubControl
 
-BUILD_DIR = Path(__file__).resolve().parents[1] / "_build" / "omni"
 FAST_FALCON = {"probe_cycles": 3, "homing_timeout_s": 10.0, "disconnect_timeout_s": 1.0}
 
 
@@ -175,15 +171,6 @@ def test_a_socketcan_interface_that_is_down_is_listed_with_the_command_to_bring_
 
 
 # --- OpenHaptics --------------------------------------------------------------------------
-
-
-@pytest.fixture
-def stub():
-    path = build(BUILD_DIR)
-    control = StubControl(path)
-    control.reset()
-    yield path, control
-    control.reset()
 
 
 def test_omni_devices_are_opened_through_libhd_and_named_ones_too(stub):
