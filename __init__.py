@@ -10,3 +10,4 @@ Subpackages (the folders are the architecture):
 """
 
 __version__ = "0.1.0"
+"""The one version number: pyproject.toml reads it from here (``[tool.setuptools.dynamic]``)."""

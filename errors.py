@@ -8,6 +8,12 @@ project's class or the builtin. Messages name the field, the value and the rule.
 from __future__ import annotations
 
 
+RESULT_FAILED = 1
+"""Exit status of a command that finished but whose result failed the check it makes:
+``hapbridge demo`` or ``hapbridge audit --strict`` when the audit says the run was not
+passive, ``hapbridge sim`` when non-finite values were recorded."""
+
+
 class HapbridgeError(Exception):
     """Root of every error raised on purpose by hapbridge.
 
@@ -170,3 +176,40 @@ class OutputError(HapbridgeError, OSError):
     """A run's outputs (records, stats) could not be written (disk full, folder gone)."""
 
     exit_code = 6
+
+
+class SiteExitError(HapbridgeError, RuntimeError):
+    """A site daemon another command started (the demo's) ended with an error; the
+    command exits with that site's status (a site killed by a signal: 5, runtime).
+
+    Parameters
+    ----------
+    message : str
+    site_exit_code : int
+        The site process' exit status (negative: killed by that signal).
+    """
+
+    def __init__(self, message: str, site_exit_code: int) -> None:
+        super().__init__(message)
+        self.exit_code = site_exit_code if 2 <= site_exit_code <= 6 else SafetyError.exit_code
+
+
+class MissingExtraError(HapbridgeError, ImportError):
+    """A command needs an optional part of hapbridge that is not installed (exit 2).
+
+    Parameters
+    ----------
+    what : str
+        What needs it (``"the chapter-5/6 mobile scenarios"``).
+    extra : str
+        The extra that installs it (``"mobile"``).
+    module : str
+        The module that is missing.
+    """
+
+    def __init__(self, what: str, extra: str, module: str) -> None:
+        self.extra = extra
+        self.module = module
+        super().__init__(f"{what} need {module}, which is not installed: install hapbridge's [{extra}] extra "
+                         f"(in a checkout: .venv/bin/pip install -c requirements.lock -e '.[{extra}]'; "
+                         "`make venv` installs everything)")

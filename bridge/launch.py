@@ -22,6 +22,7 @@ import sys
 import tempfile
 import time
 import tomllib
+from importlib import resources
 from pathlib import Path
 from typing import Any
 
@@ -31,7 +32,9 @@ from hapbridge.bridge.runtime.control_socket import request
 from hapbridge.bridge.net.links import DEFAULT_LINK
 from hapbridge.errors import ConfigError, HapbridgeError
 
-CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs"
+CONFIG_DIR = resources.files("hapbridge") / "configs"
+"""The bundled site configs, read through :mod:`importlib.resources` (a folder on disk for
+an ordinary or editable install; use ``.open()`` / ``.read_text()``, which work for any)."""
 LINKS = ("zenoh", "tcp")
 """The links the demo can use; the first is :data:`~hapbridge.bridge.net.links.DEFAULT_LINK`."""
 

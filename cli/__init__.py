@@ -16,7 +16,7 @@ import argparse
 import importlib
 import sys
 
-from hapbridge import logs
+from hapbridge import __version__, logs
 from hapbridge.errors import HapbridgeError
 from hapbridge.logs import LEVELS
 
@@ -35,6 +35,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="hapbridge", description="Haptic teleoperation bridge.")
+    parser.add_argument("--version", action="version", version=f"hapbridge {__version__}")
     parser.add_argument("--log-level", default="INFO", choices=LEVELS, help="log level on standard error (default INFO)")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name, (module, help_text) in COMMANDS.items():
