@@ -791,11 +791,12 @@ def _save_rrd(sc: MobileScenario, res: RunResult, path: Path) -> None:
     """Scalars (batched with send_columns) and a decimated 3-D scene, after the run."""
     import rerun as rr
 
+    from hapbridge.offline.recording import open_rrd, send_series, set_time
+
     r = res.rec
     t = r["t"]
     n = sc.n_robots
-    rec = rr.RecordingStream(f"hapbridge-mobile-ch{sc.chapter}")
-    rec.save(str(path))
+    rec = open_rrd(path, f"hapbridge-mobile-ch{sc.chapter}", rrd_blueprint(n))
     series = {}
     ee_err = np.linalg.norm(r["ee"] - r["ee_d"], axis=2)
     for i in range(n):
@@ -807,11 +808,7 @@ def _save_rrd(sc: MobileScenario, res: RunResult, path: Path) -> None:
             series[f"torque/robot{i}/{c}"] = r["tau"][:, i, c]
     series["errors/object"] = np.linalg.norm(r["obj"][:, 0:3] - r["obj_d"], axis=1)
     series["force/internal"] = np.linalg.norm(r["internal"], axis=1)
-    for entity, values in series.items():
-        ok = np.isfinite(values)
-        if ok.any():
-            rec.send_columns(entity, indexes=[rr.TimeColumn("t", duration=t[ok])],
-                             columns=rr.Scalars.columns(scalars=values[ok]))
+    send_series(rec, t, series)
     # 3-D scene at rrd_hz
     l1 = sc.params.link1_length_m
     every = max(1, int(round((1.0 / sc.rrd_hz) / (t[1] - t[0])))) if t.size > 1 else 1
@@ -819,7 +816,7 @@ def _save_rrd(sc: MobileScenario, res: RunResult, path: Path) -> None:
     rec.log("world/desired_object_path", rr.LineStrips3D([path_d]), static=True)
     colors = [(230, 80, 60), (60, 160, 230), (90, 200, 90), (200, 160, 40), (160, 90, 200)]
     for k in range(0, t.size, every):
-        rec.set_time("t", duration=float(t[k]))
+        set_time(rec, t[k], k)
         q = r["q"][k]
         base = np.column_stack((q[:, 0], q[:, 1], np.full(n, 0.15)))
         rec.log("world/bases", rr.Boxes3D(centers=base, half_sizes=[[0.4, 0.3, 0.15]] * n,
@@ -836,6 +833,26 @@ def _save_rrd(sc: MobileScenario, res: RunResult, path: Path) -> None:
         rec.log("world/grasp_forces", rr.Arrows3D(origins=ee, vectors=r["grasp_force"][k] * 0.01))
     rec.flush()
     rec.disconnect()
+
+
+def rrd_blueprint(n_robots: int):
+    """The layout of ``run.rrd``: the 3-D scene beside the errors, the internal force, the
+    sliding variables, the parameter errors and the torques (``t`` timeline, ``step`` beside it)."""
+    import rerun.blueprint as rrb
+
+    return rrb.Blueprint(
+        rrb.Horizontal(
+            rrb.Spatial3DView(origin="/world", name="robots and object"),
+            rrb.Vertical(
+                rrb.TimeSeriesView(origin="/errors", name="tracking errors (m)"),
+                rrb.TimeSeriesView(origin="/force", name="internal force (N)"),
+                rrb.TimeSeriesView(origin="/sliding", name="sliding variables"),
+                rrb.TimeSeriesView(origin="/parameters", name="parameter estimates: relative error"),
+            ),
+            rrb.Vertical(*(rrb.TimeSeriesView(origin=f"/torque/robot{i}", name=f"robot {i} torques")
+                           for i in range(n_robots))),
+        ),
+        rrb.TimePanel(timeline="t"), collapse_panels=True)
 
 
 def run_scenario(data: dict, *, source=None, out_dir, overrides=None) -> dict:

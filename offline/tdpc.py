@@ -826,7 +826,32 @@ def write_rrd(path: Path, sc: TdpcScenario, res: SimResult) -> None:
     events = []
     if res.first_nonfinite_s is not None:
         events.append((res.first_nonfinite_s, "events", "first non-finite command (refused, zero force applied)"))
-    save_rrd_series(path, "hapbridge-sim-tdpc", res.t_s, series, events=events)
+    save_rrd_series(path, "hapbridge-sim-tdpc", res.t_s, series, events=events, blueprint=rrd_blueprint(sc.n_m, sc.n_s))
+
+
+def rrd_blueprint(n_m: int, n_s: int):
+    """The layout of ``run.rrd``: per master and per slave its motion, forces and PO / PC,
+    then the channel energy and the delays, on the ``t`` timeline (``step`` beside it)."""
+    import rerun.blueprint as rrb
+
+    views = {"masters": (("motion", ("x_m", "v_m")), ("forces", ("f_m", "f_mc", "f_pc")),
+                         ("PO / PC", ("p_obs_m", "diss_m", "active_m"))),
+             "slaves": (("motion", ("x_s", "v_s", "x_cmd", "v_sc", "v_pc")), ("forces", ("f_s", "f_e", "f_tent")),
+                        ("PO / PC", ("p_obs_s", "diss_s", "active_s")))}
+    columns = []
+    for group, n in (("masters", n_m), ("slaves", n_s)):
+        for i in range(n):
+            base = f"/{group}/{i}"
+            columns.append(rrb.Vertical(*(rrb.TimeSeriesView(origin=base, contents=[f"{base}/{k}" for k in keys],
+                                                             name=f"{group[:-1]} {i}: {name}")
+                                          for name, keys in views[group])))
+    columns.append(rrb.Vertical(
+        rrb.TimeSeriesView(origin="/channel", contents=["/channel/energy_j", "/channel/power_w"],
+                           name="channel energy E(t) / power"),
+        rrb.TimeSeriesView(origin="/channel", contents=["/channel/delay_fwd_s", "/channel/delay_bwd_s"],
+                           name="delays (s)"),
+        rrb.TextLogView(origin="/events", name="events")))
+    return rrb.Blueprint(rrb.Horizontal(*columns), rrb.TimePanel(timeline="t"), collapse_panels=True)
 
 
 def run_scenario(data: Mapping[str, Any], *, source: str | Path | None = None, out_dir: str | Path,

@@ -22,7 +22,17 @@ die after a 6 s wait) and falls back to the file with a message saying so.
 A shipped blueprint lays out per-port positions, forces (with the measured
 contact force where a sensor is attached), PO and dissipation, local channel
 energy, delays and the measured delay rate ``|dT/dt|`` against ``eps``, loop
-timing and safety.
+timing and safety -- one tab per site, the same blueprint from both sites.
+
+Across sites: both sites of one session record under one application id
+(:data:`APP_ID`) and one recording id (:func:`recording_id`, from ``session``),
+so their two ``.rrd`` files open as one recording in one viewer
+(``rerun master/run.rrd slave/run.rrd``), each site's entities under
+``/<role>/``. Three timelines: ``t`` (duration since the site's first step, as
+the records), ``step`` (the site's loop step index) and ``time`` (wall clock:
+``t_ns`` moved onto ``time.time_ns()`` once at start), on which the two sites
+line up as well as the two PCs' clocks agree (NTP: a millisecond or so; the
+audit aligns them exactly, with the estimated offset).
 
 Per port every record column ``name[i]`` is the entity ``/<role>/port<i>/<name>``
 (units in the name). The measured contact force (``/<role>/port<i>/fmeas_n``) is
@@ -48,6 +58,15 @@ from hapbridge.bridge.config import MonitorConfig
 from hapbridge.realtime import setup_thread
 
 log = logging.getLogger(__name__)
+
+APP_ID = "hapbridge"
+"""The rerun application id of every site (the recording id tells sessions apart)."""
+TIMELINE = "t"
+
+
+def recording_id(session: int) -> str:
+    """The rerun recording id both sites of ``session`` use."""
+    return f"hapbridge-session-{int(session)}"
 
 # entity path (under /<role>/) -> record column
 _SITE_SERIES = {
@@ -80,25 +99,28 @@ def has_display() -> bool:
     return any(os.environ.get(k) for k in ("DISPLAY", "WAYLAND_DISPLAY", "WAYLAND_SOCKET"))
 
 
-def blueprint(role: str, n_ports: int):
-    """The shipped rerun blueprint of a site."""
+def blueprint(ports: dict[str, int]):
+    """The shipped rerun blueprint: one tab per site, ``ports`` = ``{role: number of ports}``."""
     import rerun.blueprint as rrb
 
-    port_views = []
-    for i in range(n_ports):
-        base = f"/{role}/port{i}"
-        port_views.append(rrb.Vertical(*(
-            rrb.TimeSeriesView(origin=base, contents=[f"{base}/{c}" for c in cols], name=f"{role} {i}: {name}")
-            for name, cols in _PORT_VIEWS[role])))
-    site_views = rrb.Vertical(
-        rrb.TimeSeriesView(origin=f"/{role}/channel", name="local channel energy / power"),
-        rrb.TimeSeriesView(origin=f"/{role}/delay", name="delays (ms)"),
-        rrb.TimeSeriesView(origin=f"/{role}/delay_rate", name="delay rate |dT/dt| and eps"),
-        rrb.TimeSeriesView(origin=f"/{role}/loop", name="loop lateness (us)"),
-        rrb.TimeSeriesView(origin=f"/{role}/safety", name="safety"),
-        rrb.TextLogView(origin=f"/{role}/events", name="safety events"),
-    )
-    return rrb.Blueprint(rrb.Horizontal(*port_views, site_views), collapse_panels=True)
+    tabs = []
+    for role, n_ports in ports.items():
+        port_views = []
+        for i in range(n_ports):
+            base = f"/{role}/port{i}"
+            port_views.append(rrb.Vertical(*(
+                rrb.TimeSeriesView(origin=base, contents=[f"{base}/{c}" for c in cols], name=f"{role} {i}: {name}")
+                for name, cols in _PORT_VIEWS[role])))
+        site_views = rrb.Vertical(
+            rrb.TimeSeriesView(origin=f"/{role}/channel", name=f"{role}: local channel energy / power"),
+            rrb.TimeSeriesView(origin=f"/{role}/delay", name=f"{role}: delays (ms)"),
+            rrb.TimeSeriesView(origin=f"/{role}/delay_rate", name=f"{role}: delay rate |dT/dt| and eps"),
+            rrb.TimeSeriesView(origin=f"/{role}/loop", name=f"{role}: loop lateness (us)"),
+            rrb.TimeSeriesView(origin=f"/{role}/safety", name=f"{role}: safety"),
+            rrb.TextLogView(origin=f"/{role}/events", name=f"{role}: safety events"),
+        )
+        tabs.append(rrb.Horizontal(*port_views, site_views, name=f"{role} site"))
+    return rrb.Blueprint(rrb.Tabs(*tabs), rrb.TimePanel(timeline=TIMELINE), collapse_panels=True)
 
 
 class RerunSink:
@@ -113,10 +135,19 @@ class RerunSink:
         Record column names (see :func:`hapbridge.bridge.runtime.recorder.record_columns`).
     rrd_path : Path
         The .rrd every mode except ``off`` also writes.
+    recording_id : str, optional
+        :func:`recording_id` of the session (both sites give the same); default a new one.
+    eps : float, optional
+        Drawn beside the measured delay rate.
+    n_remote_ports : int
+        The other site's ports, for its tab of the blueprint.
+    period_ns : int
+        The loop period (the ``step`` of an event).
     """
 
     def __init__(self, cfg: MonitorConfig, role: str, n_ports: int, columns: list[str], rrd_path: Path,
-                 *, recording_id: str | None = None, eps: float | None = None) -> None:
+                 *, recording_id: str | None = None, eps: float | None = None, n_remote_ports: int = 0,
+                 period_ns: int = 1_000_000) -> None:
         import rerun as rr
 
         self.rr = rr
@@ -124,8 +155,11 @@ class RerunSink:
         self.col = {c: k for k, c in enumerate(columns)}
         self.n_ports = n_ports
         self.eps = eps
+        self.period_ns = int(period_ns)
         self.messages: list[str] = []
-        self.rec = rr.RecordingStream(f"hapbridge-{role}", recording_id=recording_id)
+        self.wall_minus_mono_ns = time.time_ns() - time.perf_counter_ns()
+        """``time.time_ns() - time.perf_counter_ns()`` at start: moves ``t_ns`` onto the wall clock."""
+        self.rec = rr.RecordingStream(APP_ID, recording_id=recording_id)
         sinks = [rr.FileSink(str(rrd_path))]
         if cfg.rerun == "spawn":
             if not has_display():
@@ -149,7 +183,12 @@ class RerunSink:
                 self.messages.append(f"rerun server bound to {cfg.bind}:{cfg.port}: reachable from other hosts")
             else:
                 self.messages.append(f"rerun server on rerun+http://{cfg.bind}:{cfg.port}/proxy")
-        self.rec.set_sinks(*sinks, default_blueprint=blueprint(role, n_ports))
+        other = "slave" if role == "master" else "master"
+        ports = {"master": n_ports, "slave": n_remote_ports} if role == "master" else \
+            {"master": n_remote_ports, "slave": n_ports}
+        if not ports[other]:
+            del ports[other]
+        self.rec.set_sinks(*sinks, default_blueprint=blueprint(ports))
         self.samples = 0
         # per-port series: every column named "<name>[<i>]" goes to /<role>/port<i>/<name>
         self._port_series, self._port_masked = [], []
@@ -166,33 +205,45 @@ class RerunSink:
 
     def log_chunk(self, data: np.ndarray) -> None:
         """Send one chunk of records (rows = steps) with ``send_columns``."""
-        if data.shape[0] == 0:
+        n = data.shape[0]
+        if n == 0:
             return
-        t_s = (data[:, self.col["t_ns"]] - self.t0_ns) * 1e-9
+        t_ns = data[:, self.col["t_ns"]]
+        times = ((t_ns - self.t0_ns) * 1e-9, np.arange(self.samples, self.samples + n, dtype=np.int64),
+                 (t_ns + self.wall_minus_mono_ns).astype(np.int64).astype("datetime64[ns]"))
         for entity, c in _SITE_SERIES.items():
             if c in self.col:
-                self._send(f"/{self.role}/{entity}", t_s, data[:, self.col[c]])
+                self._send(f"/{self.role}/{entity}", times, data[:, self.col[c]])
         if self.eps is not None and "delay_rate" in self.col:
-            self._send(f"/{self.role}/delay_rate/eps", t_s[[0, -1]], np.full(2, float(self.eps)))
+            ends = tuple(t[[0, -1]] for t in times)
+            self._send(f"/{self.role}/delay_rate/eps", ends, np.full(2, float(self.eps)))
         for (entity, k) in self._port_series:
-            self._send(entity, t_s, data[:, k])
+            self._send(entity, times, data[:, k])
         for (entity, k, kf, valid) in self._port_masked:
-            self._send(entity, t_s, data[:, k], data[:, kf] == valid)
-        self.samples += data.shape[0]
+            self._send(entity, times, data[:, k], data[:, kf] == valid)
+        self.samples += n
 
-    def _send(self, entity: str, t_s: np.ndarray, values: np.ndarray, mask: np.ndarray | None = None) -> None:
+    def _send(self, entity: str, times: tuple, values: np.ndarray, mask: np.ndarray | None = None) -> None:
+        """``values`` on the three timelines ``times`` = (t_s, step, wall datetime64); non-finite
+        and masked-out samples are gaps, never sent."""
         ok = np.isfinite(values)
         if mask is not None:
             ok &= mask
         if not ok.any():
             return
         rr = self.rr
-        self.rec.send_columns(entity, indexes=[rr.TimeColumn("t", duration=t_s[ok])],
+        t_s, step, wall = times
+        self.rec.send_columns(entity, indexes=[rr.TimeColumn(TIMELINE, duration=t_s[ok]),
+                                               rr.TimeColumn("step", sequence=step[ok]),
+                                               rr.TimeColumn("time", timestamp=wall[ok])],
                               columns=rr.Scalars.columns(scalars=values[ok]))
 
     def log_event(self, t_s: float, kind: str, detail: str) -> None:
+        """A safety event at ``t_s`` after the first step (its ``step`` is the nominal one: t / period)."""
         rr = self.rr
-        self.rec.set_time("t", duration=float(t_s))
+        self.rec.set_time(TIMELINE, duration=float(t_s))
+        self.rec.set_time("step", sequence=int(round(t_s * 1e9 / self.period_ns)))
+        self.rec.set_time("time", timestamp=np.datetime64(int(self.t0_ns + t_s * 1e9 + self.wall_minus_mono_ns), "ns"))
         level = "WARN" if kind in ("watchdog_trip", "device_fault", "nonfinite_input", "remote_invalid",
                                    "delay_rate", "estop", "sensor_missing") else "INFO"
         self.rec.log(f"/{self.role}/events", rr.TextLog(f"{kind}: {detail}", level=level))
@@ -265,7 +316,8 @@ class Monitor(threading.Thread):
         if cfg.rerun != "off":
             try:
                 self.sink = RerunSink(cfg, site.role, site.n, site.columns, self.out_dir / "run.rrd",
-                                      eps=site.cfg.controller.eps)
+                                      recording_id=recording_id(site.cfg.session), eps=site.cfg.controller.eps,
+                                      n_remote_ports=site.cfg.n_remote, period_ns=site.cfg.loop.period_ns)
                 self.messages.extend(self.sink.messages)
             except Exception as exc:  # noqa: BLE001 - monitoring must never stop a run
                 self.messages.append(f"rerun monitoring disabled: {type(exc).__name__}: {exc}")
