@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from hapbridge.analysis.audit import audit
+from hapbridge.errors import RESULT_FAILED
 from hapbridge.outputs import write_json
 
 
@@ -21,7 +22,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("master_dir", type=Path, help="the master site's output folder")
     p.add_argument("slave_dir", type=Path, help="the slave site's output folder")
     p.add_argument("--out", type=Path, default=None, help="audit.json path (default: next to the two folders)")
-    p.add_argument("--strict", action="store_true", help="exit 1 when E(t) went below zero")
+    p.add_argument("--strict", action="store_true", help="exit 1 when the run was not passive (E(t) went below zero)")
 
 
 
@@ -33,4 +34,9 @@ def run(args: argparse.Namespace) -> int:
     print(f"audit: channel energy min {result['channel_energy_min_j']:.3g} J, final {result['channel_energy_final_j']:.3g} J, "
           f"{'passive' if result['passive'] else 'NOT passive'} over {result['overlap_s']:.1f} s of overlap "
           f"(clock offset {result['clock_offset_us']:.1f} us from {result['clock_offset_source']}); {out}")
-    return 1 if (args.strict and not result["passive"]) else 0
+    return exit_status(result) if args.strict else 0
+
+
+def exit_status(audit_result: dict) -> int:
+    """0 when the audit says the run was passive, :data:`~hapbridge.errors.RESULT_FAILED` (1) otherwise."""
+    return 0 if audit_result["passive"] else RESULT_FAILED

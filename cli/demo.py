@@ -9,6 +9,10 @@ with ``hapbridge stop`` (their control sockets), runs the audit, and prints a
 short summary. Writes ``DIR/master/``, ``DIR/slave/`` (each ``stats.json``,
 ``records.arrow``, ``run.rrd``, the site config used) and ``DIR/audit.json``.
 
+Exit status: 0 when the audit says the run was passive, 1 when it says it was
+not; a site that failed gives the site's own status (3 device, 4 link, 5
+runtime, 6 outputs), two sites that never connected 4 (docs/lab.md).
+
 Example::
 
     hapbridge demo --out out/demo --duration 10 --link tcp --delay-ms 50
@@ -23,7 +27,8 @@ from pathlib import Path
 
 from hapbridge.bridge.net.links import DEFAULT_LINK
 from hapbridge.bridge.launch import LINKS, SiteProcess, control_socket_of, site_configs, wait_connected
-from hapbridge.errors import ConfigError, HapbridgeError
+from hapbridge.cli.audit import exit_status
+from hapbridge.errors import ConfigError, LinkError, SiteExitError
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -37,12 +42,24 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def main(out: Path, *, duration_s: float = 10.0, link: str = DEFAULT_LINK, delay_ms: float = 0.0,
-         rerun: str = "save", quiet: bool = False, watchdog_ms: float = 100.0) -> dict:
-    """Run the demo (see the module docstring) and return the audit result plus both stats."""
+         rerun: str = "save", quiet: bool = False, watchdog_ms: float = 100.0, overrides: dict | None = None) -> dict:
+    """Run the demo (see the module docstring) and return the audit result plus both stats.
+
+    ``overrides``: ``{"master": {...}, "slave": {...}}`` tables merged into each site's
+    config (:func:`hapbridge.bridge.launch.site_configs`).
+
+    Raises
+    ------
+    SiteExitError
+        A site ended with an error (its status is the exit status).
+    LinkError
+        The two sites did not connect.
+    """
     if not (duration_s > 0 and duration_s <= 3600):
         raise ConfigError("--duration", duration_s, "must be > 0 and <= 3600 s")
     out = Path(out).resolve()
-    m_cfg, s_cfg = site_configs(out, link=link, delay_ms=delay_ms, rerun=rerun, watchdog_ms=watchdog_ms)
+    m_cfg, s_cfg = site_configs(out, link=link, delay_ms=delay_ms, rerun=rerun, watchdog_ms=watchdog_ms,
+                                overrides=overrides)
     say = (lambda *a: None) if quiet else (lambda *a: print(*a, flush=True))
     say(f"demo: starting the master and slave sites ({link}, emulated delay {delay_ms:g} ms each way) -> {out}")
     master = SiteProcess(m_cfg, out / "master", control_socket_of(m_cfg))
@@ -53,8 +70,12 @@ def main(out: Path, *, duration_s: float = 10.0, link: str = DEFAULT_LINK, delay
             for s in sites:
                 s.stop()
             codes = [s.wait(10.0) for s in sites]
-            raise HapbridgeError("the two sites did not connect within 30 s (exit codes "
-                                 f"{codes}); logs:\n--- master\n{master.log_text()}\n--- slave\n{slave.log_text()}")
+            logs = f"logs:\n--- master\n{master.log_text()}\n--- slave\n{slave.log_text()}"
+            failed = [c for c in codes if c != 0]
+            if failed:
+                raise SiteExitError(f"a site exited with {failed[0]} before the two connected (exit codes {codes}); "
+                                    + logs, failed[0])
+            raise LinkError(f"the two sites did not connect within 30 s (exit codes {codes}); " + logs)
         say(f"demo: connected; teleoperating for {duration_s:g} s")
         t_end = time.monotonic() + duration_s
         while time.monotonic() < t_end:
@@ -66,7 +87,9 @@ def main(out: Path, *, duration_s: float = 10.0, link: str = DEFAULT_LINK, delay
         slave.stop()
         codes = [s.wait(20.0) for s in sites]
     if codes != [0, 0]:
-        raise HapbridgeError(f"a site exited with {codes}; logs:\n--- master\n{master.log_text()}\n--- slave\n{slave.log_text()}")
+        first = next(c for c in codes if c != 0)
+        raise SiteExitError(f"a site exited with {codes}; logs:\n--- master\n{master.log_text()}\n--- slave\n"
+                            f"{slave.log_text()}", first)
     from hapbridge.analysis.audit import audit
     from hapbridge.outputs import write_json
 
@@ -104,5 +127,5 @@ def _f(x) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    main(args.out, duration_s=args.duration, link=args.link, delay_ms=args.delay_ms, rerun=args.rerun)
-    return 0
+    result = main(args.out, duration_s=args.duration, link=args.link, delay_ms=args.delay_ms, rerun=args.rerun)
+    return exit_status(result["audit"])

@@ -18,7 +18,8 @@ taken as a string; dotted keys make sub-tables (``device.type=point-mass``).
 
 Failures print one line naming the problem plus a hint for the usual lab
 causes (udev rule, a process holding the port, OpenHaptics not installed) and
-exit with status 2; never a traceback.
+exit with the status of the table in docs/lab.md (2 usage or configuration, 3
+device); never a traceback.
 """
 
 from __future__ import annotations
@@ -267,7 +268,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace, *, out: TextIO | None = None, err: TextIO | None = None,
         prompt: Callable[[str], str] | None = None) -> int:
-    """Run one ``devices`` action; errors become a message, a hint and exit status 2."""
+    """Run one ``devices`` action; errors become a message, a hint and their exit status (2 or 3)."""
     out = out or sys.stdout
     err = err or sys.stderr
     action = getattr(args, "devices_action", None)
@@ -301,7 +302,7 @@ def run(args: argparse.Namespace, *, out: TextIO | None = None, err: TextIO | No
             who = holders(port) if isinstance(port, str) else []
             if who:
                 print(f"  {port} is open in: {', '.join(who)}", file=err)
-        return 2
+        return exc.exit_code
     except (EOFError, KeyboardInterrupt):
         print(f"hapbridge devices {action}: interrupted", file=err)
         return 130

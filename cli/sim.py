@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from hapbridge.errors import RESULT_FAILED
 from hapbridge.offline import run_file
 
 
@@ -29,5 +30,5 @@ def run(args: argparse.Namespace) -> int:
     summary = run_file(args.scenario, args.out, overrides)
     print(f"summary: {args.out / 'summary.json'}")
     if summary.get("nonfinite_values"):
-        return 1
+        return RESULT_FAILED
     return 0

@@ -411,8 +411,9 @@ class Daemon:
         Raises
         ------
         HapbridgeError
-            A configuration or device that cannot start (exit 2), or the loop
-            stopped on an error (forces zeroed and records saved first).
+            A configuration (exit 2), device (3) or link (4) that cannot start, or the
+            loop stopped on an error or by a safety rule (5; forces zeroed and records
+            saved first).
         """
         sys.setswitchinterval(SWITCH_INTERVAL_S)
         self.build()
@@ -429,6 +430,9 @@ class Daemon:
                 raise exc
             raise SafetyError(f"the control loop stopped on {type(exc).__name__}: {exc} "
                               "(forces zeroed, records saved)") from exc
+        if self.site.sup.stop_reason is not None:  # a safety rule refused to go on: exit 5, not 0
+            raise SafetyError(f"a safety rule stopped the run: {self.site.sup.stop_reason} (forces ramped out, "
+                              "records saved)")
         if not quiet:
             print(self.report())
         return 0
@@ -438,8 +442,8 @@ def main(cfg: SiteConfig, *, stop_event: threading.Event | None = None, quiet: b
          install_signals: bool = True) -> int:
     """Run one site until its duration, a signal, ``hapbridge stop`` or ``stop_event``.
 
-    Returns 0 after a clean stop; raises :class:`HapbridgeError` (exit 2) for a
-    configuration or device that cannot start.
+    Returns 0 after a clean stop; raises :class:`HapbridgeError` otherwise (its
+    ``exit_code``: the table in docs/lab.md).
     """
     daemon = Daemon(cfg, stop_event=stop_event)
     old = {}

@@ -74,18 +74,19 @@ def test_probe_a_double_with_options(capsys):
     assert "sensed_dof 2" in capsys.readouterr().out
 
 
-@pytest.mark.parametrize("argv, words", [
-    (["devices", "probe", "no-such-type"], ["unknown device type", "hint: `hapbridge devices list`"]),
-    (["devices", "probe", "force-sensor-serial", "-o", "port=/dev/hapbridge-none", "-o", "raw_counts=true"],
+@pytest.mark.parametrize("argv, code, words", [
+    (["devices", "probe", "no-such-type"], 2, ["unknown device type", "hint: `hapbridge devices list`"]),
+    (["devices", "probe", "force-sensor-serial", "-o", "port=/dev/hapbridge-none", "-o", "raw_counts=true"], 3,
      ["not found", "ls /dev/ttyACM*"]),
-    (["devices", "probe", "force-sensor-serial", "-o", "port=/dev/hapbridge-none"],
+    (["devices", "probe", "force-sensor-serial", "-o", "port=/dev/hapbridge-none"], 2,
      ["calibration", "is required", "raw_counts = true"]),
-    (["devices", "probe", "point-mass", "-o", "dof=7"], ["device.dof = 7"]),
-    (["devices", "probe", "point-mass", "-o", "dof"], ["--option = 'dof': must be key=value"]),
-    (["devices", "calibrate", "force-sensor", "-o", "port=/dev/x", "--out", "x.toml"], ["no scale"]),
+    (["devices", "probe", "point-mass", "-o", "dof=7"], 2, ["device.dof = 7"]),
+    (["devices", "probe", "point-mass", "-o", "dof"], 2, ["--option = 'dof': must be key=value"]),
+    (["devices", "calibrate", "force-sensor", "-o", "port=/dev/x", "--out", "x.toml"], 2, ["no scale"]),
 ])
-def test_failures_are_messages_with_exit_2(argv, words, capsys):
-    assert cli.main(argv) == 2
+def test_failures_are_messages_with_the_exit_code_of_the_table(argv, code, words, capsys):
+    """2 for a usage or configuration problem, 3 for a device that cannot be reached (docs/lab.md)."""
+    assert cli.main(argv) == code
     err = capsys.readouterr().err
     for w in words:
         assert w in err
@@ -102,7 +103,7 @@ def test_busy_port_names_the_process_that_holds_it(daq, capsys):
     with holder:
         rc = cli.main(["devices", "probe", "force-sensor-serial", "-o", f"port={daq.port}", "-o", "raw_counts=true"])
     err = capsys.readouterr().err
-    assert rc == 2 and "held by another process" in err
+    assert rc == 3 and "held by another process" in err
     assert f"pid {os.getpid()} (" in err  # this test process holds it
 
 
@@ -168,19 +169,20 @@ def test_calibrate_end_of_input_is_not_a_traceback(daq, tmp_path, monkeypatch, c
     assert not (tmp_path / "c.toml").exists()
 
 
-def test_console_script_exits_2_without_a_traceback():
+def test_console_script_exits_3_for_a_missing_port_without_a_traceback():
     p = subprocess.run([sys.executable, "-m", "hapbridge.cli", "devices", "probe", "force-sensor-serial",
                         "--option", "port=/dev/hapbridge-none", "--option", "raw_counts=true"],
                        capture_output=True, text=True, timeout=60)
-    assert p.returncode == 2
+    assert p.returncode == 3
     assert "not found" in p.stderr and "Traceback" not in p.stderr
 
 
 def test_home_falcon_reports_what_is_missing(capsys):
     rc = cli.main(["devices", "home", "falcon"])
     err = capsys.readouterr().err
-    # no Falcon (or no libusb) on a CI machine: one message and exit 2, whichever error the driver gives
-    assert rc == 2 and "hapbridge devices home: error:" in err and "Traceback" not in err
+    # no Falcon (or no libusb) on a CI machine: one message and exit 3 (a device error), or 2 when the
+    # error is in the options (no firmware_file), whichever the driver meets first
+    assert rc in (2, 3) and "hapbridge devices home: error:" in err and "Traceback" not in err
 
 
 class _HomingFalcon(HapticDevice):
