@@ -57,6 +57,33 @@ class _Formatter(logging.Formatter):
         return text
 
 
+class _LogFile(logging.FileHandler):
+    """A log file whose first failed write (a full disk) stops it quietly: one line on
+    standard error, never logging's traceback, and the run goes on logging elsewhere."""
+
+    failed = False
+
+    def emit(self, record: logging.LogRecord) -> None:
+        if not self.failed:
+            super().emit(record)
+
+    def handleError(self, record: logging.LogRecord) -> None:  # noqa: N802 - logging's name
+        if self.failed:
+            return
+        self.failed = True
+        exc = sys.exc_info()[1]
+        try:
+            sys.stderr.write(f"hapbridge: {self.baseFilename} stopped ({exc}); the log goes on here only\n")
+        except Exception:  # noqa: BLE001 - nowhere left to say it
+            pass
+
+    def close(self) -> None:
+        try:
+            super().close()
+        except OSError:  # the last buffered lines cannot be written either (the file is closed all the same)
+            pass
+
+
 def _file_id(stream) -> tuple[int, int] | None:
     """(device, inode) of the file an open stream writes to, None when it has none."""
     try:
@@ -89,7 +116,7 @@ def configure(level: str = "INFO", *, stream=None, file: Path | None = None) -> 
     handlers: list[logging.Handler] = [logging.StreamHandler(stream)]
     handlers[0].setFormatter(_Formatter(under_journald(stream)))
     if file is not None:
-        fh = logging.FileHandler(file, encoding="utf-8")
+        fh = _LogFile(file, encoding="utf-8")
         fh.setFormatter(_Formatter(False))
         handlers.append(fh)
     for name in LOGGERS:
@@ -128,7 +155,7 @@ def log_to_file(path: Path, *, stream=None) -> bool:
     if same_file(stream, path):
         return False
     path.parent.mkdir(parents=True, exist_ok=True)
-    fh = logging.FileHandler(path, mode="w", encoding="utf-8")
+    fh = _LogFile(path, mode="w", encoding="utf-8")
     fh.setFormatter(_Formatter(False))
     for name in LOGGERS:
         logging.getLogger(name).addHandler(fh)

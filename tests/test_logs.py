@@ -158,3 +158,18 @@ def test_zenoh_log_lines_reach_the_logging_handlers_and_stdout_keeps_working(tmp
     assert all(TERMINAL_LINE.match(x) for x in zenoh_lines), zenoh_lines
     assert any(re.search(r" INFO zenoh: zenoh::[\w:]+: ", x) for x in zenoh_lines), zenoh_lines
     assert "\x1b[" not in r.stderr  # zenoh's colours are stripped
+
+
+@pytest.mark.skipif(not os.path.exists("/dev/full"), reason="needs /dev/full")
+def test_a_log_file_on_a_full_disk_stops_with_one_line_and_no_traceback(capsys):
+    buf = io.StringIO()
+    logs.configure("INFO", stream=buf)
+    assert logs.log_to_file(Path("/dev/full"), stream=buf)  # every write: ENOSPC
+    for k in range(3):
+        logging.getLogger("hapbridge.bridge.runtime.monitor").error("recording stopped %d", k)
+    logs.report_error("hapbridge run: error: outputs ...")
+    logs.close_files()
+    err = capsys.readouterr().err
+    assert "Traceback" not in err and "Logging error" not in err
+    assert err.count("/dev/full stopped") == 1, err
+    assert buf.getvalue().count("recording stopped") == 3  # the terminal still gets every line
