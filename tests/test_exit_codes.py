@@ -27,7 +27,7 @@ from hapbridge.bridge.runtime.daemon import Daemon
 from hapbridge.cli import demo
 
 ROOT = Path(__file__).resolve().parents[1]
-HANG = ROOT / "tests" / "bridge" / "runtime" / "hang_daemon.py"
+FAULTY = ROOT / "tests" / "bridge" / "runtime" / "faulty_daemon.py"
 
 
 def _documented() -> dict[int, str]:
@@ -103,7 +103,7 @@ def test_4_for_a_link_that_cannot_open(tmp_path, capsys):
 def test_5_for_a_control_loop_that_crashed_mid_run(tmp_path):
     p = _site(tmp_path)
     flag = tmp_path / "crash-now"
-    proc = subprocess.Popen([sys.executable, str(HANG), "run", "--config", str(p), "--out", str(tmp_path / "out"),
+    proc = subprocess.Popen([sys.executable, str(FAULTY), "run", "--config", str(p), "--out", str(tmp_path / "out"),
                              "--duration", "20"], env={**os.environ, "HB_FAULT_FLAG": str(flag), "HB_FAULT": "crash"},
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     t_end = time.monotonic() + 30

@@ -230,7 +230,7 @@ def test_a_hung_loop_stops_the_pets_while_the_process_lives(tmp_path, systemd):
     sock_dir = tempfile.mkdtemp(prefix="hbh")
     cfg = _single_site_config(tmp_path, sock_dir)
     flag = tmp_path / "hang-now"
-    proc = subprocess.Popen([sys.executable, str(HERE / "hang_daemon.py"), "run", "--config", str(cfg),
+    proc = subprocess.Popen([sys.executable, str(HERE / "faulty_daemon.py"), "run", "--config", str(cfg),
                              "--out", str(tmp_path / "out")],
                             env=_env(systemd, 800_000, HB_FAULT_FLAG=str(flag), HB_FAULT="hang"),
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)

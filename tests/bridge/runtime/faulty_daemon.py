@@ -1,7 +1,7 @@
 """``hapbridge`` with a test switch in every device: a real daemon process whose
 device reads hang (or raise) once a flag file exists.
 
-    HB_FAULT_FLAG=/tmp/x HB_FAULT=hang python hang_daemon.py run --config SITE.toml ...
+    HB_FAULT_FLAG=/tmp/x HB_FAULT=hang python faulty_daemon.py run --config SITE.toml ...
 
 ``HB_FAULT=hang``: the next read sleeps for an hour (a driver call that never
 returns; it releases the GIL, so every other thread goes on). ``HB_FAULT=crash``:
