@@ -16,12 +16,13 @@ import argparse
 import importlib
 import sys
 
-from hapbridge import logs
+from hapbridge import __version__, logs
 from hapbridge.errors import HapbridgeError
 from hapbridge.logs import LEVELS
 
 COMMANDS: dict[str, tuple[str, str]] = {
     "run": ("hapbridge.cli.run", "run one site's daemon from its config"),
+    "check": ("hapbridge.cli.check", "could this site run? config, devices, link, real time, clock"),
     "stop": ("hapbridge.cli.stop", "e-stop a running daemon"),
     "status": ("hapbridge.cli.status", "show what a running daemon is doing"),
     "demo": ("hapbridge.cli.demo", "the two-site demo on simulated devices"),
@@ -34,6 +35,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="hapbridge", description="Haptic teleoperation bridge.")
+    parser.add_argument("--version", action="version", version=f"hapbridge {__version__}")
     parser.add_argument("--log-level", default="INFO", choices=LEVELS, help="log level on standard error (default INFO)")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name, (module, help_text) in COMMANDS.items():
@@ -60,11 +62,13 @@ def main(argv: list[str] | None = None) -> int:
     try:
         return int(importlib.import_module(args._module).run(args) or 0)
     except HapbridgeError as exc:
-        print(f"hapbridge {args.command}: error: {exc}", file=sys.stderr)
+        logs.report_error(f"hapbridge {args.command}: error: {exc}")
         return exc.exit_code
     except KeyboardInterrupt:
         print(f"hapbridge {args.command}: interrupted", file=sys.stderr)
         return 130
+    finally:
+        logs.close_files()
 
 
 if __name__ == "__main__":

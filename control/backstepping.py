@@ -46,8 +46,8 @@ Pure math: numpy arrays in, numpy arrays out; no clocks, explicit ``dt``.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 import math
+from dataclasses import dataclass
 from typing import Callable
 
 import numpy as np

@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from hapbridge.control.arc.estimator import THETA_E_NAMES
-from hapbridge.offline.recording import send_scalar_series
+from hapbridge.offline.recording import open_rrd, send_series
 from hapbridge.sim_devices.mobile import scene
 
 AXIS = ("axis 0 (x)", "axis 1 (z)")
@@ -177,13 +177,11 @@ def blueprint(n_robots: int):
 
 def save_rrd(sc, res, path: Path) -> None:
     """Scalars, the blueprint and the decimated 3-D scene (:mod:`~hapbridge.sim_devices.mobile.scene`), batched with ``send_columns``."""
-    import rerun as rr
 
     r = res.rec
     t = r["t"]
     n = sc.n_robots
-    rec = rr.RecordingStream("hapbridge-arc-ch7")
-    rec.save(str(path), default_blueprint=blueprint(n))
+    rec = open_rrd(path, "hapbridge-arc-ch7", blueprint(n))
     series = {}
     for i in range(2):
         series[f"master/force/F_h/axis{i}"] = r["f_h"][:, i]
@@ -204,7 +202,7 @@ def save_rrd(sc, res, path: Path) -> None:
         for c, lbl in enumerate("xyz"):
             series[f"slaves/robot{i}/ee_force/{lbl}"] = r["grasp_force"][:, i, c]
     series["slaves/internal_force"] = np.linalg.norm(r["internal"], axis=1)
-    send_scalar_series(rec, t, series)
+    send_series(rec, t, series)
     # the 3-D scene (shared with the ARC slave site's live monitor), decimated to rrd_hz
     every = max(1, int(round((1.0 / sc.rrd_hz) / (t[1] - t[0])))) if t.size > 1 else 1
     a0, a1 = ("xyz".index(a) for a in sc.task_axes)

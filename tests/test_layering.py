@@ -1,6 +1,7 @@
 """The package's layers: a module imports only from its own layer and the ones below.
 
-    errors, validate, realtime, outputs, logs     the base
+    errors, validate, realtime, outputs, logs,
+    extras (optional dependencies), __version__   the base
     models                                        pure model math
     control                                       pure control math (no I/O, no clocks)
     drivers                                       real devices
@@ -16,9 +17,10 @@ import ast
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
-BASE = {"errors", "validate", "realtime", "outputs", "logs"}
+BASE = {"errors", "validate", "realtime", "outputs", "logs", "extras", "__version__"}
 ALLOWED = {
     "errors": set(), "validate": {"errors"}, "realtime": {"errors"}, "outputs": {"errors"}, "logs": {"errors"},
+    "extras": {"errors"},
     "models": BASE,
     "control": BASE | {"models"},
     "drivers": BASE | {"models", "control"},

@@ -59,7 +59,14 @@ from hapbridge.bridge.config import ArcControllerConfig, SafetyConfig
 from hapbridge.bridge.net import protocol
 from hapbridge.bridge.runtime.device_io import FSENS_VALID, DeviceIO
 from hapbridge.bridge.runtime.plant import MobileTeamPlant
-from hapbridge.bridge.runtime.rerun_layout import Constant, RerunLayout, Series, site_series, site_views
+from hapbridge.bridge.runtime.rerun_layout import (
+    Constant,
+    RerunLayout,
+    Series,
+    site_series,
+    site_views,
+    two_site_blueprint,
+)
 from hapbridge.bridge.runtime.safety import SafetySupervisor
 from hapbridge.control.arc import settings
 from hapbridge.control.arc.estimator import THETA_E_NAMES, predict_force
@@ -262,26 +269,8 @@ class ArcMasterHalf:
         return RerunLayout(r, series, constants, blueprint=self.rerun_blueprint)
 
     def rerun_blueprint(self):
-        """Master motion and forces, what the slave site sent, the site's views."""
-        import rerun.blueprint as rrb
-
-        r = "master"
-        model = "m1, m2 (kg), I1, I2 (kg m^2)" if self.meta["master_model"] == "planar-arm" else "m1, m2 (kg), g1, g2 (N)"
-        motion = rrb.Vertical(
-            _per_axis(r, "position", (("x_md", "m"), ("x_m", "m")), "target x_md (7.40) vs master x_m (m)"),
-            _per_axis(r, "force", (("f_hat", "n"), ("f_env", "n"), ("f_recv", "n")),
-                      "F_e_hat at x_m, F_env driving the target vs received F_e (N)"),
-            _view(r, "operator", _axes("f_h", "n"), "operator force F_h (N)"),
-            _view(r, "command", (*_axes("u_m", "n"), *_axes("cmd", "n")), "master law u_m and applied command (N)"))
-        remote = rrb.Vertical(
-            *_theta_views(r, "received theta_e_hat:", truth=False),
-            _view(r, "theta_e", ("estimator_state",), "received estimator state bits"),
-            _view(r, "model", ("theta_m0", "theta_m1", "theta_m2", "theta_m3"), f"master model theta_m_hat: {model}"),
-            rrb.Tabs(_view(r, "law", ("robust_gain_ns_per_m",), "robust gain (N s/m)"),
-                     _view(r, "law", _axes("s_m", "m_s"), "master law s_m (m/s)")),
-            _view(r, "remote", _axes("x_o_recv", "m"), "received object position x_o (m)"))
-        return rrb.Blueprint(rrb.Horizontal(motion, remote, rrb.Vertical(*site_views(r, channel_energy=False)),
-                                            column_shares=[3, 2, 2]), collapse_panels=True)
+        """One tab per site: this master's (:func:`arc_master_tab`) and the slave site's."""
+        return two_site_blueprint({"master": arc_master_tab(), "slave": arc_slave_tab()})
 
 
 class ArcSlaveHalf:
@@ -453,28 +442,57 @@ class ArcSlaveHalf:
                            scene=TeamScene(self.n, self.meta["task_axes"], self.meta["link1_length_m"]))
 
     def rerun_blueprint(self):
-        """The 3-D scene and F_e, the object and the estimator, the laws and the site's views."""
-        import rerun.blueprint as rrb
+        """One tab per site: the master site's (:func:`arc_master_tab`) and this slave's."""
+        return two_site_blueprint({"master": arc_master_tab(), "slave": arc_slave_tab()})
 
-        r = "slave"
-        world = rrb.Vertical(rrb.Spatial3DView(origin=f"/{r}/world", name="team, object, grasp and environment forces"),
-                             _view(r, "force", _axes("f_e", "n"), "F_e measured (N)"), row_shares=[3, 1])
-        estimates = rrb.Vertical(
-            _per_axis(r, "object", (("x_o", "m"), ("x_od", "m"), ("k_m_x_in", "m"), ("k_m_x_recv", "m")),
-                      "object x_o, x_od = H_r[k_m x_in], k_m x_in, k_m x_recv (m)"),
-            *_theta_views(r, "theta_e_hat vs truth:", truth=True),
-            _view(r, "estimator", ("estimator_state",),
-                  "state bits: 1 Gamma_e frozen, 2 forgetting capped, 4 reference held, 8 speed limited"),
-            _view(r, "estimator", ("gamma_max", "zeta_M"), "lambda_max(Gamma_e) and its bound zeta_M"))
-        laws = rrb.Vertical(
-            _view(r, "law", _axes("u_s", "n"), "object law u_s (N)"),
-            _view(r, "law", ("tau_max_nm",), "largest |tau| (N m)"),
-            rrb.Tabs(_view(r, "law", ("theta_o0", "theta_o1", "theta_o2", "theta_o3"),
-                           "object theta_o_hat: m_S0, m_S1 (kg), g_S0, g_S1 (N)"),
-                     _view(r, "grasp", ("internal_force_n",), "internal force (N, every 10th step)"),
-                     _view(r, "grasp", ("grasp_drift_m",), "grasp drift (m)")),
-            *site_views(r, channel_energy=False))
-        return rrb.Blueprint(rrb.Horizontal(world, estimates, laws, column_shares=[3, 3, 2]), collapse_panels=True)
+
+def arc_master_tab():
+    """The master site's tab: motion and forces, what the slave site sent, the site's views
+    (the same on both sites: the slave does not know the master's model)."""
+    import rerun.blueprint as rrb
+
+    r = "master"
+    model = "planar arm m1, m2 (kg), I1, I2 (kg m^2) / cartesian m1, m2 (kg), g1, g2 (N)"
+    motion = rrb.Vertical(
+        _per_axis(r, "position", (("x_md", "m"), ("x_m", "m")), "target x_md (7.40) vs master x_m (m)"),
+        _per_axis(r, "force", (("f_hat", "n"), ("f_env", "n"), ("f_recv", "n")),
+                  "F_e_hat at x_m, F_env driving the target vs received F_e (N)"),
+        _view(r, "operator", _axes("f_h", "n"), "operator force F_h (N)"),
+        _view(r, "command", (*_axes("u_m", "n"), *_axes("cmd", "n")), "master law u_m and applied command (N)"))
+    remote = rrb.Vertical(
+        *_theta_views(r, "received theta_e_hat:", truth=False),
+        _view(r, "theta_e", ("estimator_state",), "received estimator state bits"),
+        _view(r, "model", ("theta_m0", "theta_m1", "theta_m2", "theta_m3"), f"master model theta_m_hat: {model}"),
+        rrb.Tabs(_view(r, "law", ("robust_gain_ns_per_m",), "robust gain (N s/m)"),
+                 _view(r, "law", _axes("s_m", "m_s"), "master law s_m (m/s)")),
+        _view(r, "remote", _axes("x_o_recv", "m"), "received object position x_o (m)"))
+    return rrb.Horizontal(motion, remote, rrb.Vertical(*site_views(r, channel_energy=False)),
+                          column_shares=[3, 2, 2], name="master site")
+
+
+def arc_slave_tab():
+    """The slave site's tab: the 3-D scene and F_e, the object and the estimator, the laws, the site's views."""
+    import rerun.blueprint as rrb
+
+    r = "slave"
+    world = rrb.Vertical(rrb.Spatial3DView(origin=f"/{r}/world", name="team, object, grasp and environment forces"),
+                         _view(r, "force", _axes("f_e", "n"), "F_e measured (N)"), row_shares=[3, 1])
+    estimates = rrb.Vertical(
+        _per_axis(r, "object", (("x_o", "m"), ("x_od", "m"), ("k_m_x_in", "m"), ("k_m_x_recv", "m")),
+                  "object x_o, x_od = H_r[k_m x_in], k_m x_in, k_m x_recv (m)"),
+        *_theta_views(r, "theta_e_hat vs truth:", truth=True),
+        _view(r, "estimator", ("estimator_state",),
+              "state bits: 1 Gamma_e frozen, 2 forgetting capped, 4 reference held, 8 speed limited"),
+        _view(r, "estimator", ("gamma_max", "zeta_M"), "lambda_max(Gamma_e) and its bound zeta_M"))
+    laws = rrb.Vertical(
+        _view(r, "law", _axes("u_s", "n"), "object law u_s (N)"),
+        _view(r, "law", ("tau_max_nm",), "largest |tau| (N m)"),
+        rrb.Tabs(_view(r, "law", ("theta_o0", "theta_o1", "theta_o2", "theta_o3"),
+                       "object theta_o_hat: m_S0, m_S1 (kg), g_S0, g_S1 (N)"),
+                 _view(r, "grasp", ("internal_force_n",), "internal force (N, every 10th step)"),
+                 _view(r, "grasp", ("grasp_drift_m",), "grasp drift (m)")),
+        *site_views(r, channel_energy=False))
+    return rrb.Horizontal(world, estimates, laws, column_shares=[3, 3, 2], name="slave site")
 
 
 class TeamScene:

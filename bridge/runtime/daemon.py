@@ -65,6 +65,7 @@ from hapbridge.bridge.net.clock_sync import ClockOffsetEstimator
 from hapbridge.bridge.net.links import make_link, psk_of
 from hapbridge.bridge.runtime.control_socket import ControlServer
 from hapbridge.bridge.runtime.monitor import Monitor
+from hapbridge.bridge.runtime.notify import Notifier
 from hapbridge.bridge.runtime.rt_loop import LoopStats, RtLoop
 from hapbridge.bridge.runtime.sender import Outbox, Sender
 from hapbridge.bridge.runtime.site import Site
@@ -90,10 +91,15 @@ class Daemon:
     cfg : SiteConfig
     stop_event : threading.Event, optional
         Set it (from any thread) to stop the run.
+    notifier : Notifier, optional
+        systemd notifications (:mod:`~hapbridge.bridge.runtime.notify`); default from
+        ``NOTIFY_SOCKET``, which does nothing outside a service.
     """
 
-    def __init__(self, cfg: SiteConfig, *, stop_event: threading.Event | None = None) -> None:
+    def __init__(self, cfg: SiteConfig, *, stop_event: threading.Event | None = None,
+                 notifier: Notifier | None = None) -> None:
         self.cfg = cfg
+        self.notifier = notifier if notifier is not None else Notifier.from_environ()
         self.stop_event = stop_event if stop_event is not None else threading.Event()
         """Set to ask for a stop (any thread); the loop ramps the forces out, then ends."""
         self.loop_stop = threading.Event()
@@ -130,9 +136,7 @@ class Daemon:
     def build(self) -> None:
         """Check, then build (and so validate) everything; nothing is opened yet."""
         cfg = self.cfg
-        preflight.check_out_dir(cfg.out_dir, cfg.out_dir_key)
-        preflight.check_control_socket(cfg.control_socket)
-        preflight.check_listen_ports(cfg.link, cfg.role)
+        preflight.check_site(cfg)
         if cfg.channel == "tdpc":
             self.warnings += check_controller_weights(cfg.controller, cfg.role)
         profile = None
@@ -197,6 +201,7 @@ class Daemon:
         self._refresh()  # a complete stats.json from the start: a crash or a full disk never leaves none
         self.sender.start()
         self.monitor.start()
+        self.notifier.ready(self)  # READY=1: devices open and configured; the watchdog thread starts
         t_wait = time.monotonic() + cfg.loop.wait_peer_s
         while not self.stop_event.is_set() and not self.link.connected() and time.monotonic() < t_wait:
             self.stop_event.wait(0.02)
@@ -225,7 +230,7 @@ class Daemon:
 
     def _loop_main(self) -> None:
         cfg = self.cfg
-        self.realtime = setup_thread(cfg.loop.priority, cfg.loop.cpu)
+        self.realtime = setup_thread(cfg.loop.priority, cfg.loop.cpu, lock=cfg.loop.priority > 0)
         for r in self.realtime:  # said once, before the loop starts
             if not r.ok:
                 log.warning("%s", r.detail)
@@ -265,6 +270,7 @@ class Daemon:
 
     def stop(self) -> None:
         """Zero forces, say goodbye, close devices, drain the sender, close the link."""
+        self.notifier.stopping(self.stop_reason)
         self.stop_event.set()
         if self.loop_thread is not None and self.loop_thread.is_alive():
             self.loop_thread.join(2.0)
@@ -405,8 +411,9 @@ class Daemon:
         Raises
         ------
         HapbridgeError
-            A configuration or device that cannot start (exit 2), or the loop
-            stopped on an error (forces zeroed and records saved first).
+            A configuration (exit 2), device (3) or link (4) that cannot start, or the
+            loop stopped on an error or by a safety rule (5; forces zeroed and records
+            saved first).
         """
         sys.setswitchinterval(SWITCH_INTERVAL_S)
         self.build()
@@ -423,6 +430,9 @@ class Daemon:
                 raise exc
             raise SafetyError(f"the control loop stopped on {type(exc).__name__}: {exc} "
                               "(forces zeroed, records saved)") from exc
+        if self.site.sup.stop_reason is not None:  # a safety rule refused to go on: exit 5, not 0
+            raise SafetyError(f"a safety rule stopped the run: {self.site.sup.stop_reason} (forces ramped out, "
+                              "records saved)")
         if not quiet:
             print(self.report())
         return 0
@@ -432,8 +442,8 @@ def main(cfg: SiteConfig, *, stop_event: threading.Event | None = None, quiet: b
          install_signals: bool = True) -> int:
     """Run one site until its duration, a signal, ``hapbridge stop`` or ``stop_event``.
 
-    Returns 0 after a clean stop; raises :class:`HapbridgeError` (exit 2) for a
-    configuration or device that cannot start.
+    Returns 0 after a clean stop; raises :class:`HapbridgeError` otherwise (its
+    ``exit_code``: the table in docs/lab.md).
     """
     daemon = Daemon(cfg, stop_event=stop_event)
     old = {}

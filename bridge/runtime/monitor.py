@@ -29,6 +29,17 @@ frames per second of the ``t`` timeline. TDPC (:mod:`~hapbridge.bridge.runtime.p
 every per-port column ``name[i]`` is ``/<role>/port<i>/<name>``; ARC
 (:mod:`~hapbridge.bridge.runtime.arc`, docs/arc_bridge.md "Monitoring"):
 ``/<role>/<group>/<column>``.
+
+Across sites: both sites of one session record under one application id
+(:data:`APP_ID`) and one recording id (:func:`recording_id`, from ``session``),
+so their two ``.rrd`` files open as one recording in one viewer
+(``rerun master/run.rrd slave/run.rrd``), each site's entities under
+``/<role>/``, and both ship the same blueprint, one tab per site. Three
+timelines: ``t`` (duration since the site's first step, as the records),
+``step`` (the site's record row) and ``time`` (wall clock: ``t_ns`` moved onto
+``time.time_ns()`` once at start), on which the two sites line up as well as the
+two PCs' clocks agree (NTP: a millisecond or so; the audit aligns them exactly,
+with the estimated offset).
 """
 
 from __future__ import annotations
@@ -50,6 +61,14 @@ from hapbridge.realtime import setup_thread
 
 log = logging.getLogger(__name__)
 
+APP_ID = "hapbridge"
+"""The rerun application id of every site (the recording id tells sessions apart)."""
+
+
+def recording_id(session: int) -> str:
+    """The rerun recording id both sites of ``session`` use."""
+    return f"hapbridge-session-{int(session)}"
+
 
 def has_display() -> bool:
     """True when a GUI viewer could open a window (always outside Linux)."""
@@ -70,6 +89,10 @@ class RerunSink:
         Record column names (the site's ``columns``).
     rrd_path : Path
         The .rrd every mode except ``off`` also writes.
+    recording_id : str, optional
+        :func:`recording_id` of the session (both sites give the same); default a new one.
+    period_ns : int
+        The loop period (the ``step`` of an event).
 
     Raises
     ------
@@ -78,7 +101,7 @@ class RerunSink:
     """
 
     def __init__(self, cfg: MonitorConfig, layout: RerunLayout, columns: list[str], rrd_path: Path,
-                 *, recording_id: str | None = None) -> None:
+                 *, recording_id: str | None = None, period_ns: int = 1_000_000) -> None:
         import rerun as rr
 
         self.rr = rr
@@ -88,8 +111,11 @@ class RerunSink:
                           if c is not None and c not in col})
         if missing:
             raise ValueError(f"the rerun layout of the {role} site names columns it does not record: {missing}")
+        self.period_ns = int(period_ns)
         self.messages: list[str] = []
-        self.rec = rr.RecordingStream(f"hapbridge-{role}", recording_id=recording_id)
+        self.wall_minus_mono_ns = time.time_ns() - time.perf_counter_ns()
+        """``time.time_ns() - time.perf_counter_ns()`` at start: moves ``t_ns`` onto the wall clock."""
+        self.rec = rr.RecordingStream(APP_ID, recording_id=recording_id)
         sinks = [rr.FileSink(str(rrd_path))]
         if cfg.rerun == "spawn":
             if not has_display():
@@ -132,9 +158,11 @@ class RerunSink:
         n = data.shape[0]
         if n == 0:
             return
-        rr = self.rr
-        t_s = (data[:, self._k_t] - self.t0_ns) * 1e-9
-        t_all = None  # one time column for every series without a gap in this chunk
+        t_ns = data[:, self._k_t]
+        t_s = (t_ns - self.t0_ns) * 1e-9
+        times = (t_s, np.arange(self.samples, self.samples + n, dtype=np.int64),
+                 (t_ns + self.wall_minus_mono_ns).astype(np.int64).astype("datetime64[ns]"))
+        t_all = None  # one set of time columns for every series without a gap in this chunk
         for entity, k, kf, valid, kn, scale in self._series:
             v = data[:, k]
             ok = np.isfinite(v)
@@ -146,12 +174,12 @@ class RerunSink:
                 v = v * scale
             if ok.all():
                 if t_all is None:
-                    t_all = rr.TimeColumn("t", duration=t_s)
+                    t_all = self._time_columns(times)
                 self._send(entity, t_all, v)
             elif ok.any():
-                self._send(entity, rr.TimeColumn("t", duration=t_s[ok]), v[ok])
+                self._send(entity, self._time_columns(times, ok), v[ok])
         if self._constants:
-            ends = rr.TimeColumn("t", duration=t_s[[0, -1]])
+            ends = self._time_columns(times, [0, -1])
             for entity, value in self._constants:
                 self._send(entity, ends, np.full(2, value))
         if self.scene is not None:
@@ -164,15 +192,25 @@ class RerunSink:
                 self.scene.send(self.rec, t_s[first], data[first], self.col)
         self.samples += n
 
-    def _send(self, entity: str, t, values: np.ndarray) -> None:
+    def _time_columns(self, times: tuple, rows=None) -> list:
+        """The ``t``, ``step`` and ``time`` (wall clock) columns of ``rows`` (all by default)."""
+        rr = self.rr
+        t_s, step, wall = times if rows is None else (x[rows] for x in times)
+        return [rr.TimeColumn("t", duration=t_s), rr.TimeColumn("step", sequence=step),
+                rr.TimeColumn("time", timestamp=wall)]
+
+    def _send(self, entity: str, indexes: list, values: np.ndarray) -> None:
         # a ComponentColumn of a ScalarBatch: the same data as Scalars.columns(), half its Python cost
         rr = self.rr
-        self.rec.send_columns(entity, indexes=[t], columns=[rr.ComponentColumn(self._scalars,
+        self.rec.send_columns(entity, indexes=indexes, columns=[rr.ComponentColumn(self._scalars,
                                                                                rr.components.ScalarBatch(values))])
 
     def log_event(self, t_s: float, kind: str, detail: str) -> None:
+        """A safety event at ``t_s`` after the first step (its ``step`` is the nominal one: t / period)."""
         rr = self.rr
         self.rec.set_time("t", duration=float(t_s))
+        self.rec.set_time("step", sequence=int(round(t_s * 1e9 / self.period_ns)))
+        self.rec.set_time("time", timestamp=np.datetime64(int(self.t0_ns + t_s * 1e9 + self.wall_minus_mono_ns), "ns"))
         level = "WARN" if kind in ("watchdog_trip", "device_fault", "nonfinite_input", "remote_invalid",
                                    "delay_rate", "estop", "sensor_missing") else "INFO"
         self.rec.log(f"/{self.role}/events", rr.TextLog(f"{kind}: {detail}", level=level))
@@ -244,7 +282,8 @@ class Monitor(threading.Thread):
             self.writer = RecordWriter(self.out_dir / "records.arrow", site.columns, self.meta)
         if cfg.rerun != "off":
             try:
-                self.sink = RerunSink(cfg, site.half.rerun_layout(), site.columns, self.out_dir / "run.rrd")
+                self.sink = RerunSink(cfg, site.half.rerun_layout(), site.columns, self.out_dir / "run.rrd",
+                                      recording_id=recording_id(site.cfg.session), period_ns=site.cfg.loop.period_ns)
                 self.messages.extend(self.sink.messages)
             except Exception as exc:  # noqa: BLE001 - monitoring must never stop a run
                 self.messages.append(f"rerun monitoring disabled: {type(exc).__name__}: {exc}")

@@ -50,7 +50,7 @@ import math
 from hapbridge.bridge.config import ControllerConfig
 from hapbridge.bridge.runtime.device_io import FSENS_VALID, DeviceIO
 from hapbridge.bridge.runtime.recorder import DEVICE_COLUMNS, port_column
-from hapbridge.bridge.runtime.rerun_layout import RerunLayout, Series, site_series, site_views
+from hapbridge.bridge.runtime.rerun_layout import RerunLayout, Series, site_series, site_views, two_site_blueprint
 from hapbridge.control import tdpc
 
 NAN = math.nan
@@ -115,16 +115,9 @@ class _TdpcPorts:
         return RerunLayout(role, series, constants, blueprint=self.rerun_blueprint)
 
     def rerun_blueprint(self):
-        """Per port a column of :attr:`rerun_views`, then the site's views."""
-        import rerun.blueprint as rrb
-
-        role, port_views = self.role, []
-        for i in range(self.n_ports):
-            base = f"/{role}/port{i}"
-            port_views.append(rrb.Vertical(*(
-                rrb.TimeSeriesView(origin=base, contents=[f"{base}/{c}" for c in cols], name=f"{role} {i}: {name}")
-                for name, cols in self.rerun_views)))
-        return rrb.Blueprint(rrb.Horizontal(*port_views, rrb.Vertical(*site_views(role))), collapse_panels=True)
+        """One tab per site: this site's ports and the remote site's (:func:`tdpc_blueprint`)."""
+        other = "slave" if self.role == "master" else "master"
+        return tdpc_blueprint({self.role: self.n_ports, other: self.n_remote})
 
 
 class TdpcMasterHalf(_TdpcPorts):
@@ -239,6 +232,27 @@ class TdpcSlaveHalf(_TdpcPorts):
         self.sent[j] = 0.0
         self.values[j] = (NAN, NAN, NAN, 0.0, port.x_cmd, port.p_obs, 1.0 if port.active else 0.0,
                           port.dissipated_j)
+
+
+def tdpc_blueprint(ports: dict[str, int]):
+    """The TDPC blueprint, ``ports`` = ``{role: number of ports}``: per site a tab with a
+    column of its half's ``rerun_views`` per port, then the site's views (a role with no
+    ports has no tab)."""
+    import rerun.blueprint as rrb
+
+    tabs = {}
+    for role, n_ports in ports.items():
+        if not n_ports:
+            continue
+        views = (TdpcMasterHalf if role == "master" else TdpcSlaveHalf).rerun_views
+        port_views = []
+        for i in range(n_ports):
+            base = f"/{role}/port{i}"
+            port_views.append(rrb.Vertical(*(
+                rrb.TimeSeriesView(origin=base, contents=[f"{base}/{c}" for c in cols], name=f"{role} {i}: {name}")
+                for name, cols in views)))
+        tabs[role] = rrb.Horizontal(*port_views, rrb.Vertical(*site_views(role)), name=f"{role} site")
+    return two_site_blueprint(tabs)
 
 
 def make_tdpc_half(ctrl: ControllerConfig, role: str, io: list[DeviceIO]):

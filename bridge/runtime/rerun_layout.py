@@ -117,3 +117,14 @@ def site_views(role: str, *, channel_energy: bool = True) -> list:
         rrb.TimeSeriesView(origin=f"/{role}/safety", name="safety"),
         rrb.TextLogView(origin=f"/{role}/events", name="safety events"),
     ]
+
+
+def two_site_blueprint(tabs: dict) -> Any:
+    """The shipped blueprint: one tab per site (``tabs``: role -> that site's container,
+    master first), the ``t`` timeline selected. Both sites of a session ship the same one, so
+    their two ``.rrd`` files open as one recording with both tabs."""
+    import rerun.blueprint as rrb
+
+    return rrb.Blueprint(rrb.Tabs(*(tabs[r] for r in ("master", "slave") if r in tabs)),
+                         rrb.TimePanel(timeline="t"), collapse_panels=True)
+

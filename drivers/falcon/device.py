@@ -51,6 +51,8 @@ import numpy as np
 
 from hapbridge.control.filters import low_pass_coefficient
 from hapbridge.drivers.base import DeviceSpec, HapticDevice, Sample, Status
+from hapbridge.drivers.falcon import kinematics as K
+from hapbridge.drivers.falcon import protocol as P
 from hapbridge.errors import (
     ConfigError,
     DeviceDisconnectedError,
@@ -61,8 +63,6 @@ from hapbridge.errors import (
     DeviceTimeoutError,
     ProtocolError,
 )
-from hapbridge.drivers.falcon import kinematics as K
-from hapbridge.drivers.falcon import protocol as P
 from hapbridge.realtime import request_fifo, set_timer_slack, wait_until_ns
 from hapbridge.validate import check_boolean, check_integer, check_number
 

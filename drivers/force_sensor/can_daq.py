@@ -23,11 +23,11 @@ from collections.abc import Mapping
 from typing import Any
 
 from hapbridge.drivers.base import monotonic_ns
-from hapbridge.errors import ConfigError, DeviceDisconnectedError, DeviceNotFoundError
 from hapbridge.drivers.force_sensor.calibration import Calibration
 from hapbridge.drivers.force_sensor.can_protocol import CanIdMap
 from hapbridge.drivers.force_sensor.sensor_base import StreamingForceSensor
 from hapbridge.drivers.force_sensor.serial_daq import open_error
+from hapbridge.errors import ConfigError, DeviceDisconnectedError, DeviceNotFoundError
 from hapbridge.validate import check_integer
 
 

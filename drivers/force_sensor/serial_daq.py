@@ -19,6 +19,9 @@ from __future__ import annotations
 import errno
 
 from hapbridge.drivers.base import monotonic_ns
+from hapbridge.drivers.force_sensor.calibration import Calibration
+from hapbridge.drivers.force_sensor.sensor_base import StreamingForceSensor
+from hapbridge.drivers.force_sensor.serial_protocol import Frame, StreamDecoder
 from hapbridge.errors import (
     ConfigError,
     DeviceBusyError,
@@ -27,9 +30,6 @@ from hapbridge.errors import (
     DeviceNotFoundError,
     DevicePermissionError,
 )
-from hapbridge.drivers.force_sensor.calibration import Calibration
-from hapbridge.drivers.force_sensor.sensor_base import StreamingForceSensor
-from hapbridge.drivers.force_sensor.serial_protocol import Frame, StreamDecoder
 from hapbridge.validate import check_integer
 
 _NOT_FOUND = {errno.ENOENT, errno.ENODEV, errno.ENXIO}

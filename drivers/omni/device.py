@@ -71,8 +71,16 @@ from ctypes import Structure, c_double, c_int, c_long, c_uint64
 import numpy as np
 
 from hapbridge.drivers.base import DeviceSpec, DeviceState, HapticDevice, Sample, Status, monotonic_ns
-from hapbridge.errors import ConfigError, DeviceBusyError, DeviceError, DeviceFaultError, DeviceNotFoundError, DeviceStateError, DeviceTimeoutError
 from hapbridge.drivers.omni import libhd as hd
+from hapbridge.errors import (
+    ConfigError,
+    DeviceBusyError,
+    DeviceError,
+    DeviceFaultError,
+    DeviceNotFoundError,
+    DeviceStateError,
+    DeviceTimeoutError,
+)
 from hapbridge.validate import check_integer, check_number
 
 MM_TO_M = 1e-3

@@ -16,11 +16,27 @@ from __future__ import annotations
 import ctypes
 import ctypes.util
 import os
-from ctypes import (CFUNCTYPE, POINTER, Structure, c_char_p, c_double, c_int, c_uint, c_ubyte, c_ulong,
-                    c_ushort, c_void_p)
+from ctypes import (
+    CFUNCTYPE,
+    POINTER,
+    Structure,
+    c_char_p,
+    c_double,
+    c_int,
+    c_ubyte,
+    c_uint,
+    c_ulong,
+    c_ushort,
+    c_void_p,
+)
 
-from hapbridge.errors import (DeviceBusyError, DeviceDisconnectedError, DeviceError, DeviceFaultError,
-                      DeviceNotFoundError)
+from hapbridge.errors import (
+    DeviceBusyError,
+    DeviceDisconnectedError,
+    DeviceError,
+    DeviceFaultError,
+    DeviceNotFoundError,
+)
 
 # --- types (hdDefines.h) ------------------------------------------------------
 

@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 
 from hapbridge.bridge import delay
+from hapbridge.errors import ConfigError
 from hapbridge.offline import delay_lines
 from hapbridge.validate import Table
-from hapbridge.errors import ConfigError
 
 THESIS_TM = {"kind": "sines", "offset_s": 0.15, "terms": [[0.02, 8.0], [0.06, 7.0], [0.07, 5.0]]}
 THESIS_TS = {"kind": "sines", "offset_s": 0.2, "terms": [[0.01, 10.0], [0.1, 6.0], [0.05, 3.0]]}

@@ -2,19 +2,35 @@
 
 import numpy as np
 import pytest
-from hypothesis import given, settings, strategies as st
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
 from hapbridge.control.adaptive import parameter_box, projected_gradient_step
-from hapbridge.control.backstepping import (BacksteppingController, BacksteppingGains,
-                                            heading_rate_target, kinematic_control, kinematic_target,
-                                            set_rate_in_null_space, wrap_angle)
-from hapbridge.control.backstepping import TURN_COUNTER_TURN, set_rate_along
-from hapbridge.models.mobile import MobileManipulatorModel, MobileManipulatorParams
-from hapbridge.control.cooperative import (check_grasp, damped_pinv_apply, decoupled_torque,
-                                           dynamically_consistent_inverse, force_feedback_reference, grasp_matrix,
-                                           load_distribution, null_space_projector, object_desired_wrench)
+from hapbridge.control.backstepping import (
+    TURN_COUNTER_TURN,
+    BacksteppingController,
+    BacksteppingGains,
+    heading_rate_target,
+    kinematic_control,
+    kinematic_target,
+    set_rate_along,
+    set_rate_in_null_space,
+    wrap_angle,
+)
+from hapbridge.control.cooperative import (
+    check_grasp,
+    damped_pinv_apply,
+    decoupled_torque,
+    dynamically_consistent_inverse,
+    force_feedback_reference,
+    grasp_matrix,
+    load_distribution,
+    null_space_projector,
+    object_desired_wrench,
+)
 from hapbridge.errors import ConfigError
+from hapbridge.models.mobile import MobileManipulatorModel, MobileManipulatorParams
 
 
 def spd(rng, n):

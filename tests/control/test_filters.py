@@ -6,8 +6,12 @@ import math
 import numpy as np
 import pytest
 
-from hapbridge.control.filters import (DifferentiatingLowPass, filtered_rate, low_pass_coefficient,
-                                      low_pass_coefficient_tau)
+from hapbridge.control.filters import (
+    DifferentiatingLowPass,
+    filtered_rate,
+    low_pass_coefficient,
+    low_pass_coefficient_tau,
+)
 from hapbridge.errors import ConfigError
 
 

@@ -2,10 +2,16 @@
 
 import numpy as np
 import pytest
-from hypothesis import given, settings, strategies as st
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
-from hapbridge.control.graph import (DelayedSignals, consensus_term, graph_from_laplacian, is_strongly_connected,
-                                     make_graph)
+from hapbridge.control.graph import (
+    DelayedSignals,
+    consensus_term,
+    graph_from_laplacian,
+    is_strongly_connected,
+    make_graph,
+)
 from hapbridge.errors import ConfigError
 
 G1_LAPLACIAN = [[1, 0, -1], [-1, 1, 0], [0, -1, 1]]  # section 6.4: 1 hears 3, 2 hears 1, 3 hears 2

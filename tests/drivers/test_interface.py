@@ -7,9 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from hapbridge.drivers import registry
-
 from hapbridge import errors
+from hapbridge.drivers import registry
 from hapbridge.drivers.base import DeviceSpec, clamp_force
 from hapbridge.sim_devices.clock import FakeClock
 from hapbridge.sim_devices.models import Ramp, Sine, Step, Trace, Wall, make_environment, make_operator, make_reference

@@ -12,8 +12,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from hapbridge.models.mobile import MobileManipulatorModel, MobileManipulatorParams
 from hapbridge.errors import ConfigError
+from hapbridge.models.mobile import MobileManipulatorModel, MobileManipulatorParams
 
 P51 = MobileManipulatorParams.table_5_1()
 P61 = MobileManipulatorParams.table_6_1()

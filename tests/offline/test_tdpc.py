@@ -11,12 +11,11 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from hapbridge import cli
-
-from hapbridge.offline import tdpc as sim_tdpc
-from hapbridge.validate import load_toml
 from hapbridge.control import tdpc
+from hapbridge.offline import tdpc as sim_tdpc
 from hapbridge.sim_devices.models import FreeSpace, Wall
 from hapbridge.sim_devices.point_mass import PointMassPlant
+from hapbridge.validate import load_toml
 
 SCENARIOS = Path(__file__).resolve().parents[2] / "scenarios"
 CASE2 = SCENARIOS / "table3_4_case2.toml"

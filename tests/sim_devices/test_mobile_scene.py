@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from hapbridge.sim_devices.mobile import scene
+
 from ..rrd_contents import chunks, temporal_rows
 
 

@@ -9,8 +9,8 @@ import math
 import numpy as np
 import pytest
 
-from hapbridge.models.mobile import MobileManipulatorModel, MobileManipulatorParams
 from hapbridge.errors import ConfigError, DeviceCommandError
+from hapbridge.models.mobile import MobileManipulatorModel, MobileManipulatorParams
 from hapbridge.sim_devices.mobile import MobileSim, ObjectSetup, RobotSetup, WallContact
 
 P = MobileManipulatorParams.table_6_1()

@@ -9,6 +9,7 @@ what was injected). No threads, no sockets: the loop logic is tested exactly.
 from __future__ import annotations
 
 import random
+import tomllib
 from collections import deque
 from pathlib import Path
 
@@ -18,8 +19,6 @@ from hapbridge.bridge.runtime.sender import Outbox
 from hapbridge.bridge.runtime.site import Site
 from hapbridge.drivers import registry
 from hapbridge.sim_devices.clock import FakeClock
-
-import tomllib
 
 
 def load_template(role: str, channel: str = "tdpc") -> dict:

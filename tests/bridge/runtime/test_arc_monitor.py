@@ -57,37 +57,47 @@ def arc_run(tmp_path_factory):
     return p, {role: mon.out_dir for role, mon in mons.items()}
 
 
-def _check_layout(site, channel: str) -> None:
-    """The blueprint builds, and each of its views shows series the layout sends."""
+def _check_layout(site, other, channel: str) -> None:
+    """The blueprint builds with a tab per site, the same from both sites, and each of its
+    views shows series the layout of the site it belongs to sends."""
+    import rerun.blueprint as rrb
+
     layout = site.half.rerun_layout()
     assert layout.role == site.role
-    views = _views(layout.blueprint())
-    assert len(views) >= 6
-    sent = _declared(layout)
-    scene_root = getattr(layout.scene, "root", None)
-    for v in views:
-        assert v.origin.startswith(f"/{site.role}/"), v.origin
-        if isinstance(v.contents, list):
-            assert set(v.contents) <= sent, (v.name, sorted(set(v.contents) - sent))
-        elif v.origin != scene_root and not v.origin.endswith("/events"):
-            assert any(e.startswith(v.origin + "/") for e in sent), (v.name, v.origin)
-    assert (scene_root is not None) == (channel == "arc" and site.role == "slave")
-    if channel == "arc":  # and each series ARC sends is in a view (TDPC also sends ports' flags unshown)
-        shown = {e for v in views if isinstance(v.contents, list) for e in v.contents}
-        below = [v.origin + "/" for v in views if not isinstance(v.contents, list)]
-        assert not {e for e in sent if e not in shown and not any(e.startswith(b) for b in below)}
+    bp = layout.blueprint()
+    assert isinstance(bp.root_container, rrb.Tabs)
+    assert [t.name for t in bp.root_container.contents] == ["master site", "slave site"]
+    assert {v.name for v in _views(bp)} == {v.name for v in _views(other.half.rerun_layout().blueprint())}
+    for tab in bp.root_container.contents:
+        role = tab.name.split()[0]
+        owner = site if role == site.role else other
+        views = _views(tab)
+        assert len(views) >= 6
+        sent = _declared(owner.half.rerun_layout())
+        scene_root = getattr(owner.half.rerun_layout().scene, "root", None)
+        for v in views:
+            assert v.origin.startswith(f"/{role}/"), v.origin
+            if isinstance(v.contents, list):
+                assert set(v.contents) <= sent, (v.name, sorted(set(v.contents) - sent))
+            elif v.origin != scene_root and not v.origin.endswith("/events"):
+                assert any(e.startswith(v.origin + "/") for e in sent), (v.name, v.origin)
+        if owner is site and channel == "arc":  # each series ARC sends is in a view (TDPC also sends ports' flags unshown)
+            shown = {e for v in views if isinstance(v.contents, list) for e in v.contents}
+            below = [v.origin + "/" for v in views if not isinstance(v.contents, list)]
+            assert not {e for e in sent if e not in shown and not any(e.startswith(b) for b in below)}
+    assert (layout.scene is not None) == (channel == "arc" and site.role == "slave")
 
 
 def test_the_arc_blueprints_build_and_show_what_their_layouts_send(arc_run):
     p, _ = arc_run
-    for site in (p.master, p.slave):
-        _check_layout(site, "arc")
+    _check_layout(p.master, p.slave, "arc")
+    _check_layout(p.slave, p.master, "arc")
 
 
 def test_the_tdpc_blueprints_build_and_show_what_their_layouts_send():
     p = _pair("tdpc")
-    for site in (p.master, p.slave):
-        _check_layout(site, "tdpc")
+    _check_layout(p.master, p.slave, "tdpc")
+    _check_layout(p.slave, p.master, "tdpc")
 
 
 def test_an_arc_pair_records_the_series_the_scene_and_the_blueprint(arc_run):

@@ -12,8 +12,8 @@ import threading
 import time
 from pathlib import Path
 
-from hapbridge.bridge.runtime import daemon
 from hapbridge.bridge.config import parse_site_config
+from hapbridge.bridge.runtime import daemon
 from hapbridge.drivers import registry
 
 from .harness import load_template

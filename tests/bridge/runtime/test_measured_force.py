@@ -8,14 +8,14 @@ import numpy as np
 import pytest
 
 from hapbridge.analysis.audit import audit
-from hapbridge.bridge.config import MonitorConfig
 from hapbridge.analysis.records import load_records
-from hapbridge.bridge.runtime.monitor import Monitor
+from hapbridge.bridge.config import MonitorConfig
 from hapbridge.bridge.runtime.device_io import FSENS_MISSING, FSENS_NONE, FSENS_VALID
+from hapbridge.bridge.runtime.monitor import Monitor
 from hapbridge.drivers.base import DeviceSpec, HapticDevice, Sample
-from hapbridge.errors import DeviceDisconnectedError
 from hapbridge.drivers.force_sensor.attach import SensorizedDevice
 from hapbridge.drivers.registry import create
+from hapbridge.errors import DeviceDisconnectedError
 from hapbridge.sim_devices.clock import FakeClock
 
 from .harness import Pair, load_template, save_old_npz_records, save_site_records

@@ -7,8 +7,8 @@ from pathlib import Path
 
 import pytest
 
-from hapbridge.bridge.config import MonitorConfig
 from hapbridge.analysis.records import load_records
+from hapbridge.bridge.config import MonitorConfig
 from hapbridge.bridge.runtime.monitor import Monitor, RerunSink
 from hapbridge.bridge.runtime.rerun_layout import RerunLayout
 

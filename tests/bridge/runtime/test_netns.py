@@ -17,8 +17,8 @@ import time
 
 import pytest
 
-from hapbridge.bridge import launch
 from hapbridge.analysis.audit import audit
+from hapbridge.bridge import launch
 
 pytestmark = [pytest.mark.slow, pytest.mark.netns]
 

@@ -134,20 +134,9 @@ def test_nan_from_a_device_gives_safe_state_and_event_and_never_a_command():
 
     t_bad = 1_000_000_000 + 500 * MS
     devs = [NanAfter(clk, t_bad, t_bad + 50 * MS), NanAfter(clk, 10**18, 10**18)]
-    p = Pair.__new__(Pair)
-    # build by hand so the devices share the pair's clock
-    clock = FakeClock(1_000_000_000)
+    clock = FakeClock(1_000_000_000)  # the devices share the pair's clock
     clock_holder["c"] = clock
-    from .harness import Wire, make_site
-
-    p.clock = clock
-    p.master = make_site(m, clock, devices=devs)
-    p.slave = make_site(s, clock)
-    p.m2s = Wire(p.master, p.slave, clock, MS)
-    p.s2m = Wire(p.slave, p.master, clock, MS)
-    p.period_ns = p.master.period_ns
-    p.k = 0
-    p.rows = {"master": [], "slave": []}
+    p = Pair(m, s, net_delay_ns=MS, master_devices=devs, clock=clock)
     p.step(1000)
     sup = p.master.sup
     kinds = [e[1] for e in sup.events]

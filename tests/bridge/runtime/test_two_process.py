@@ -12,11 +12,10 @@ import numpy as np
 import pytest
 
 from hapbridge import cli
-
-from hapbridge.bridge import launch
-from hapbridge.cli import demo
 from hapbridge.analysis.audit import audit
 from hapbridge.analysis.records import load_records
+from hapbridge.bridge import launch
+from hapbridge.cli import demo
 
 pytestmark = pytest.mark.slow  # end-to-end runs of several seconds each
 

@@ -13,6 +13,9 @@ import pytest
 
 from hapbridge.drivers import registry
 from hapbridge.drivers.base import Status
+from hapbridge.drivers.falcon import kinematics as K
+from hapbridge.drivers.falcon import protocol as P
+from hapbridge.drivers.falcon.device import FalconDevice
 from hapbridge.errors import (
     ConfigError,
     DeviceBusyError,
@@ -23,9 +26,6 @@ from hapbridge.errors import (
     DeviceStateError,
     DeviceTimeoutError,
 )
-from hapbridge.drivers.falcon import protocol as P
-from hapbridge.drivers.falcon import kinematics as K
-from hapbridge.drivers.falcon.device import FalconDevice
 from hapbridge.sim_devices.falcon import FakeFtdiBackend, FalconWire, PtyFalcon
 
 FAST = {"probe_cycles": 3, "homing_timeout_s": 10.0, "disconnect_timeout_s": 1.0}

@@ -7,8 +7,8 @@ import pytest
 
 from hapbridge.drivers import registry
 from hapbridge.drivers.base import DeviceState, Status
-from hapbridge.errors import ConfigError, DeviceDisconnectedError, DeviceTimeoutError
 from hapbridge.drivers.force_sensor.attach import SensorizedDevice
+from hapbridge.errors import ConfigError, DeviceDisconnectedError, DeviceTimeoutError
 from hapbridge.sim_devices.daq import PtyDaqDouble
 
 WALL_M = 0.002

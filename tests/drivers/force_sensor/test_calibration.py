@@ -7,9 +7,9 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from hapbridge.errors import ConfigError
 from hapbridge.drivers.force_sensor import calibration as cm
 from hapbridge.drivers.force_sensor.calibration import Calibration, ChannelCalibration
+from hapbridge.errors import ConfigError
 
 
 def test_sheet_scale_closed_form():

@@ -4,8 +4,8 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from hapbridge.errors import ConfigError, ProtocolError
 from hapbridge.drivers.force_sensor import can_protocol as cp
+from hapbridge.errors import ConfigError, ProtocolError
 
 
 @given(c=st.integers(-(1 << 31), (1 << 31) - 1), seq=st.integers(0, 1000), status=st.integers(0, 255),

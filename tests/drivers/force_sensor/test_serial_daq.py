@@ -7,6 +7,7 @@ import pytest
 
 from hapbridge.drivers import registry
 from hapbridge.drivers.base import Status
+from hapbridge.drivers.force_sensor.serial_daq import SerialForceSensor
 from hapbridge.errors import (
     ConfigError,
     DeviceBusyError,
@@ -16,7 +17,6 @@ from hapbridge.errors import (
     DeviceNotFoundError,
     DeviceTimeoutError,
 )
-from hapbridge.drivers.force_sensor.serial_daq import SerialForceSensor
 from hapbridge.sim_devices.daq import PtyDaqDouble
 
 NOISE_COUNTS = 20.0

@@ -7,8 +7,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from hapbridge.errors import ProtocolError
 from hapbridge.drivers.force_sensor import serial_protocol as sp
+from hapbridge.errors import ProtocolError
 
 counts_st = st.lists(st.integers(-(1 << 31), (1 << 31) - 1), min_size=1, max_size=8)
 

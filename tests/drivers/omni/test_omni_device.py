@@ -16,10 +16,17 @@ import numpy as np
 import pytest
 
 from hapbridge.drivers.base import DeviceState, Status
-from hapbridge.errors import (ConfigError, DeviceBusyError, DeviceDisconnectedError, DeviceFaultError,
-                                      DeviceIOError, DeviceStateError, DeviceTimeoutError)
 from hapbridge.drivers.omni import libhd as hd
 from hapbridge.drivers.omni.device import OmniDevice
+from hapbridge.errors import (
+    ConfigError,
+    DeviceBusyError,
+    DeviceDisconnectedError,
+    DeviceFaultError,
+    DeviceIOError,
+    DeviceStateError,
+    DeviceTimeoutError,
+)
 
 
 def wait_for(predicate, timeout_s=2.0):

@@ -7,9 +7,8 @@ import os
 
 import pytest
 
-from hapbridge.errors import (DeviceBusyError, DeviceDisconnectedError, DeviceFaultError,
-                                      DeviceNotFoundError)
 from hapbridge.drivers.omni import libhd as hd
+from hapbridge.errors import DeviceBusyError, DeviceDisconnectedError, DeviceFaultError, DeviceNotFoundError
 
 
 def test_types_have_the_vendor_sizes():
