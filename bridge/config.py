@@ -666,6 +666,9 @@ def _parse_arc_controller(t: Table, role: str, plant: PlantConfig | None) -> Arc
 
 def _parse_plant(root: Table) -> PlantConfig:
     """``[plant]`` of an ARC slave site: ``kind = "mobile-team"`` and the team's tables under it."""
+    from hapbridge import extras
+
+    extras.require("mobile", "an ARC slave site's mobile-team plant")
     from hapbridge.sim_devices.mobile.team_setup import parse_team
 
     pt = root.table("plant")

@@ -15,6 +15,7 @@ from typing import Any
 
 from hapbridge.drivers.base import Clock, HapticDevice
 from hapbridge.errors import ConfigError, UnknownDeviceTypeError
+from hapbridge.extras import EXTRAS
 
 ENTRY_POINT_GROUP = "hapbridge.devices"
 
@@ -59,7 +60,10 @@ def device_class(type_name: str) -> type[HapticDevice]:
         module = importlib.import_module(module_name)
         cls = getattr(module, attr)
     except (ImportError, AttributeError) as exc:
-        raise UnknownDeviceTypeError(f"device type {type_name!r} ({target}) cannot be loaded: {exc}") from exc
+        missing = getattr(exc, "name", None)
+        extra = next((e for e, mods in EXTRAS.items() if missing in mods), None)
+        hint = f" (install the [{extra}] extra: pip install 'hapbridge[{extra}]')" if extra else ""
+        raise UnknownDeviceTypeError(f"device type {type_name!r} ({target}) cannot be loaded: {exc}{hint}") from exc
     if not (isinstance(cls, type) and issubclass(cls, HapticDevice)):
         raise UnknownDeviceTypeError(f"{target} is not a HapticDevice")
     return cls

@@ -27,6 +27,7 @@ RUNNERS: dict[str, str] = {
 }
 RUNNER_EXTRAS: dict[str, tuple[str, str]] = {
     "mobile": ("mobile", "the chapter-5/6 mobile scenarios"),
+    "arc": ("mobile", "the chapter-7 ARC scenarios (mobile manipulators and the master arm)"),
 }
 """Runner kind -> (the extra it needs, what needs it): see :mod:`hapbridge.extras`."""
 

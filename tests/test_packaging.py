@@ -20,6 +20,7 @@ from packaging.utils import canonicalize_name
 
 import hapbridge
 from hapbridge import cli
+from hapbridge.bridge.launch import CONFIG_DIR
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -136,6 +137,18 @@ def test_a_missing_extra_is_named_before_the_work_starts(tmp_path, capsys, monke
     err = capsys.readouterr().err
     assert "[mobile] extra" in err and "pinocchio" in err and "Traceback" not in err
     assert len(err.strip().splitlines()) == 1
+    assert cli.main(["sim", "ch7_smms", "--out", str(tmp_path / "a"), "--no-figures", "--no-rrd"]) == 2
+    assert "[mobile] extra" in capsys.readouterr().err
+    # an ARC slave site (its simulated team) and the master-arm double name the extra too
+    assert cli.main(["run", "--config", str(CONFIG_DIR / "arc_slave.toml"), "--out", str(tmp_path / "s")]) == 2
+    err = capsys.readouterr().err
+    assert "[mobile] extra" in err and "Traceback" not in err and len(err.strip().splitlines()) == 1, err
+    from hapbridge.drivers import registry
+    from hapbridge.errors import UnknownDeviceTypeError
+
+    monkeypatch.delitem(sys.modules, "hapbridge.sim_devices.master_arm", raising=False)  # loaded by another test
+    with pytest.raises(UnknownDeviceTypeError, match=r"\[mobile\] extra"):
+        registry.create("master-arm", {})
     monkeypatch.setitem(sys.modules, "matplotlib", None)
     assert cli.main(["sim", "table3_2_case1", "--out", str(tmp_path / "f"), "--duration", "0.2", "--no-rrd"]) == 2
     err = capsys.readouterr().err
