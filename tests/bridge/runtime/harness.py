@@ -4,11 +4,20 @@ The wire moves every frame a site puts in its outbox to the other site's
 ``on_frame`` after a fixed network delay, optionally dropping, duplicating or
 swapping frames with a seeded generator (so tests can compare counters with
 what was injected). No threads, no sockets: the loop logic is tested exactly.
+
+Also the two daemon-process procedures the fault tests share with
+``bench/bench_faults.py``: a master writing onto a full disk, and how long a
+daemon takes to honour SIGTERM.
 """
 
 from __future__ import annotations
 
 import random
+import signal
+import subprocess
+import sys
+import time
+import tomllib
 from collections import deque
 from pathlib import Path
 
@@ -18,8 +27,6 @@ from hapbridge.bridge.runtime.sender import Outbox
 from hapbridge.bridge.runtime.site import Site
 from hapbridge.drivers import registry
 from hapbridge.sim_devices.clock import FakeClock
-
-import tomllib
 
 
 def load_template(role: str, channel: str = "tdpc") -> dict:
@@ -184,3 +191,39 @@ def save_old_npz_records(site: Site, rows, folder: Path, *, records_format: int)
         arrays["records_format"] = np.array(2)
     np.savez_compressed(folder / "records.npz", **arrays)
     return folder
+
+
+def master_on_a_full_disk(m_cfg: Path, small: Path, saved: Path, *, size: str = "256k", duration_s: float = 6.0,
+                          timeout_s: float = 120.0) -> subprocess.CompletedProcess:
+    """``hapbridge run --config m_cfg`` with ``--out`` on a tmpfs of ``size`` mounted at
+    ``small`` in its own mount namespace (``unshare -m``: root); what it left is copied to
+    ``saved/master`` (the tmpfs goes with the namespace). Exit 97: the tmpfs could not be
+    mounted."""
+    small.mkdir(parents=True, exist_ok=True)
+    saved.mkdir(parents=True, exist_ok=True)
+    script = (f"mount -t tmpfs -o size={size} tmpfs {small} || exit 97; "
+              f"{sys.executable} -m hapbridge.cli run --config {m_cfg} --out {small}/master --duration {duration_s:g}; "
+              f"rc=$?; cp -r {small}/master {saved}/ ; exit $rc")
+    return subprocess.run(["unshare", "-m", "sh", "-c", script], capture_output=True, text=True, timeout=timeout_s)
+
+
+def seconds_to_honour_sigterm(cfg: Path, out: Path, *, start_timeout_s: float = 30.0,
+                              exit_timeout_s: float = 10.0) -> tuple[int | None, float | None, str]:
+    """Start ``hapbridge run --config cfg --out out --quiet``, send SIGTERM 0.5 s after its
+    first stats.json, and return (exit code, seconds from the signal to the exit, stderr);
+    (None, None, stderr) when it did not exit within ``exit_timeout_s`` (then it is killed)."""
+    p = subprocess.Popen([sys.executable, "-m", "hapbridge.cli", "run", "--config", str(cfg), "--out", str(out),
+                          "--quiet"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        t_end = time.monotonic() + start_timeout_s
+        while not (out / "stats.json").exists() and time.monotonic() < t_end and p.poll() is None:
+            time.sleep(0.05)
+        time.sleep(0.5)
+        t0 = time.monotonic()
+        p.send_signal(signal.SIGTERM)
+        code = p.wait(exit_timeout_s)
+        return code, time.monotonic() - t0, p.stderr.read()
+    except subprocess.TimeoutExpired:
+        p.kill()
+        p.wait()
+        return None, None, p.stderr.read()

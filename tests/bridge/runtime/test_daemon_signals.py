@@ -12,11 +12,11 @@ import threading
 import time
 from pathlib import Path
 
-from hapbridge.bridge.runtime import daemon
 from hapbridge.bridge.config import parse_site_config
+from hapbridge.bridge.runtime import daemon
 from hapbridge.drivers import registry
 
-from .harness import load_template
+from .harness import load_template, seconds_to_honour_sigterm
 
 
 def _cfg(out: Path, sock_dir: str):
@@ -124,9 +124,6 @@ def test_install_and_restore_handlers_leave_sigint_default_handler_alone():
 def test_sigterm_is_honoured_within_a_second_at_the_slowest_allowed_rate(tmp_path):
     """At 100 Hz (the lowest loop rate a config may ask for) a SIGTERM still ends the run,
     forces ramped out, within a second."""
-    import subprocess
-    import sys
-
     import tomli_w
 
     d = load_template("master")
@@ -137,21 +134,8 @@ def test_sigterm_is_honoured_within_a_second_at_the_slowest_allowed_rate(tmp_pat
     d["control_socket"] = tempfile.mktemp(prefix="hb-", suffix=".sock", dir="/tmp")
     cfg = tmp_path / "slow.toml"
     cfg.write_text(tomli_w.dumps(d))
-    p = subprocess.Popen([sys.executable, "-m", "hapbridge.cli", "run", "--config", str(cfg), "--out",
-                          str(tmp_path / "o"), "--quiet"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    try:
-        t_end = time.monotonic() + 30
-        while not (tmp_path / "o" / "stats.json").exists() and time.monotonic() < t_end:
-            time.sleep(0.05)
-        time.sleep(0.5)
-        t0 = time.monotonic()
-        p.send_signal(signal.SIGTERM)
-        code = p.wait(10)
-        took = time.monotonic() - t0
-    finally:
-        if p.poll() is None:
-            p.kill()
-    assert code == 0, p.stderr.read()
+    code, took, stderr = seconds_to_honour_sigterm(cfg, tmp_path / "o")
+    assert code == 0, stderr
     assert took < 1.0, took
     st = json.loads((tmp_path / "o" / "stats.json").read_text())
     assert st["stop_reason"] == "SIGTERM" and st["loop"]["rate_hz"] == 100.0

@@ -21,6 +21,8 @@ from hapbridge.analysis.audit import audit
 from hapbridge.analysis.records import load_records
 from hapbridge.bridge import launch
 
+from .harness import master_on_a_full_disk
+
 pytestmark = pytest.mark.slow
 
 WATCHDOG_MS = 100.0
@@ -298,13 +300,8 @@ def test_a_full_disk_stops_the_records_not_the_loop(tmp_path):
     out = tmp_path / "run"
     m_cfg, s_cfg = launch.site_configs(out, link="tcp", rerun="save", watchdog_ms=WATCHDOG_MS)
     slave = launch.SiteProcess(s_cfg, out / "slave", launch.control_socket_of(s_cfg))
-    small, saved = tmp_path / "small", tmp_path / "saved"
-    small.mkdir()
-    saved.mkdir()
-    script = (f"mount -t tmpfs -o size=256k tmpfs {small} || exit 97; "
-              f"{sys.executable} -m hapbridge.cli run --config {m_cfg} --out {small}/master --duration 6; "
-              f"rc=$?; cp -r {small}/master {saved}/ ; exit $rc")
-    master = subprocess.run(["unshare", "-m", "sh", "-c", script], capture_output=True, text=True, timeout=120)
+    saved = tmp_path / "saved"
+    master = master_on_a_full_disk(m_cfg, tmp_path / "small", saved)
     slave.stop()
     assert slave.wait(20) == 0
     if master.returncode == 97:
