@@ -351,6 +351,7 @@ class Daemon:
         loop_d["records_dropped"] = site.recorder.dropped_rows
         loop_d["records_written"] = mon.writer.rows if (mon is not None and mon.writer is not None) else 0
         loop_d["recording_error"] = mon.recording_error if mon is not None else None
+        loop_d["rerun_chunks_skipped"] = mon.rerun_chunks_skipped if mon is not None else 0
         loop_d["dt_bounded_steps"] = site.dt_bounded_steps
         loop_d["max_step_ms"] = site.max_step_ns * 1e-6
         loop_d["samples_held_back"] = site.samples_held_back

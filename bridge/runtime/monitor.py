@@ -70,6 +70,12 @@ def recording_id(session: int) -> str:
     return f"hapbridge-session-{int(session)}"
 
 
+RERUN_BACKLOG = 4
+"""Record chunks (500 steps each) rerun may fall behind the records file before the oldest
+are left out of the rerun recording (``loop.rerun_chunks_skipped``): on a starved machine
+the live view skips ahead instead of holding the records back."""
+
+
 def has_display() -> bool:
     """True when a GUI viewer could open a window (always outside Linux)."""
     if not sys.platform.startswith("linux"):
@@ -257,6 +263,8 @@ class Monitor(threading.Thread):
         self.writer = None
         self.messages: list[str] = []
         self.errors = 0
+        self.rerun_chunks_skipped = 0
+        self._rerun_pending: deque = deque()  # written to the records file, not yet sent to rerun
         self.recording_error: str | None = None
         """Why the records stopped being written (disk full ...), None while they are."""
         self._events_sent = 0
@@ -322,19 +330,26 @@ class Monitor(threading.Thread):
         t_start = self.clock()
         site = self.site
         try:
-            chunks = site.recorder.take()
-            for c in chunks:
-                self._aggregate(c)
-                if self.writer is not None and self.recording_error is None:
-                    try:
-                        self.writer.write(c)
-                    except OSError as exc:
-                        self._recording_failed(exc)
-            if self.sink is not None:
+            pending = self._rerun_pending
+            pending.extend(self._record(site.recorder.take()))
+            if self.sink is None:
+                pending.clear()
+            else:
                 if self.sink.t0_ns == 0.0 and site.t0_ns is not None:
                     self.sink.t0_ns = float(site.t0_ns)
-                for c in chunks:
-                    self.sink.log_chunk(c)
+                # the records file first: what fills while rerun works is written before the
+                # next chunk goes to rerun, so the file trails the loop by about one chunk
+                # however slow rerun is; a rerun backlog beyond RERUN_BACKLOG chunks is left
+                # out of rerun (counted), never out of the records; at most that many chunks
+                # per drain, so events and stats.json still come round
+                for _ in range(RERUN_BACKLOG):
+                    while len(pending) > RERUN_BACKLOG:
+                        pending.popleft()
+                        self.rerun_chunks_skipped += 1
+                    if not pending:
+                        break
+                    self.sink.log_chunk(pending.popleft())
+                    pending.extend(self._record(site.recorder.take()))
                 events = site.sup.events
                 while self._events_sent < len(events):
                     t, kind, detail = events[self._events_sent]
@@ -345,6 +360,17 @@ class Monitor(threading.Thread):
             if self.errors == 1:
                 log.error("monitoring failed (the run goes on): %s: %s", type(exc).__name__, exc)
         self.drain_windows.append((t_start, self.clock()))
+
+    def _record(self, chunks: list[np.ndarray]) -> list[np.ndarray]:
+        """Aggregate ``chunks`` and append them to the records file; returns them."""
+        for c in chunks:
+            self._aggregate(c)
+            if self.writer is not None and self.recording_error is None:
+                try:
+                    self.writer.write(c)
+                except OSError as exc:
+                    self._recording_failed(exc)
+        return chunks
 
     def _aggregate(self, c: np.ndarray) -> None:
         self.rows += c.shape[0]
@@ -376,6 +402,10 @@ class Monitor(threading.Thread):
         if self.is_alive():
             self.join(timeout=5.0)
         self.drain()
+        for _ in range(len(self._rerun_pending)):  # the loop has stopped: rerun catches up
+            if not self._rerun_pending:
+                break
+            self.drain()
         if self.writer is not None:
             self.writer.close()
         if self.sink is not None:

@@ -54,6 +54,40 @@ def test_monitor_writes_an_rrd_with_every_series(tmp_path):
         assert want in paths, sorted(paths)
 
 
+def test_a_slow_rerun_never_holds_the_records_back(tmp_path):
+    """rerun taking a whole chunk's time per chunk (a starved monitor thread): the steps the
+    loop makes meanwhile reach records.arrow before the next chunk goes to rerun, a rerun
+    backlog beyond RERUN_BACKLOG is skipped in rerun and counted, and no record is lost."""
+    from hapbridge.analysis.records import load_records
+    from hapbridge.bridge.runtime import monitor as monitor_mod
+    from hapbridge.bridge.runtime.recorder import CHUNK_STEPS
+
+    p = _run_pair(steps=10)
+    site = p.master
+    mon = _monitor(site, MonitorConfig(rerun="save", batch_ms=50.0), tmp_path)
+    behind = []  # at each rerun chunk: loop steps made minus rows already in the file
+
+    def slow_log_chunk(data):
+        behind.append(site.steps - mon.writer.rows)
+        for _ in range(4 * CHUNK_STEPS if len(behind) == 1 else CHUNK_STEPS):  # the loop runs on
+            site.step(p.clock(), 0)
+            p.clock.advance_ns(MS)
+
+    for _ in range(CHUNK_STEPS + 1):
+        site.step(p.clock(), 0)
+        p.clock.advance_ns(MS)
+    mon.sink.log_chunk = slow_log_chunk
+    for _ in range(4):  # rerun slower than the loop
+        mon.drain()
+    assert len(behind) >= 6 and max(behind) <= 2 * CHUNK_STEPS, behind
+    del mon.sink.log_chunk  # the loop stops
+    site.recorder.flush_partial()
+    mon.finish()
+    rows, _, _ = load_records(tmp_path)
+    assert rows.shape[0] == site.steps and site.recorder.dropped_rows == 0
+    assert mon.rerun_chunks_skipped >= 1 and monitor_mod.RERUN_BACKLOG >= 1
+
+
 def _listening(port: int) -> set[str]:
     addrs = set()
     for line in Path("/proc/net/tcp").read_text().splitlines()[1:]:
