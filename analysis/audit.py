@@ -56,6 +56,8 @@ def load_site_records(folder: Path) -> dict:
         When the folder does not hold a site run.
     """
     folder = Path(folder)
+    if not folder.is_dir():
+        raise ConfigError("site folder", str(folder), "does not exist (give the --out folder of `hapbridge run`)")
     data, col, meta = load_records(folder)
     out = {"folder": folder, "data": data, "col": col, "columns": sorted(col, key=col.get), **meta}
     stats_path = folder / "stats.json"
@@ -88,17 +90,59 @@ def audit(master_dir: Path, slave_dir: Path) -> tuple[dict, np.ndarray, np.ndarr
     energy_j : ndarray, shape (k,)
         E(t) on it.
     """
+    m, s = load_pair(master_dir, slave_dir, channel="tdpc")
+    return audit_sites(m, s)
+
+
+def load_pair(master_dir: Path, slave_dir: Path, *, channel: str | None = None) -> tuple[dict, dict]:
+    """Both sites' records (:func:`load_site_records`), checked to be one run's two sites.
+
+    Parameters
+    ----------
+    channel : {"tdpc", "arc"}, optional
+        The channel kind the caller audits (meta ``channel_kind``; records older than the
+        ARC channel are TDPC); None accepts either, as long as both sites agree.
+
+    Raises
+    ------
+    ConfigError
+        Swapped folders, two sessions, two channel kinds, another channel kind than
+        ``channel``, or a site without a single step.
+    """
     m = load_site_records(master_dir)
     s = load_site_records(slave_dir)
     if m["role"] != "master":
         raise ConfigError("MASTER_DIR", str(master_dir), f"holds a {m['role']} site's records, expected the master's")
     if s["role"] != "slave":
         raise ConfigError("SLAVE_DIR", str(slave_dir), f"holds a {s['role']} site's records, expected the slave's")
+    km, ks = channel_kind(m), channel_kind(s)
+    if km != ks:
+        raise ConfigError("channel_kind", (km, ks), f"the master ran the {km} channel and the slave the {ks} "
+                                                    "channel: these are not one run's two sites")
+    if channel is not None and km != channel:
+        raise ConfigError("channel_kind", km, f"these are {km} records; this audit is for the {channel} channel")
     if m["session"] != s["session"]:
         raise ConfigError("session", (m["session"], s["session"]), "the two records come from different sessions")
     if m["data"].shape[0] == 0 or s["data"].shape[0] == 0:
         raise ConfigError("records", (m["data"].shape[0], s["data"].shape[0]), "a site recorded no steps")
+    return m, s
 
+
+def channel_kind(site: dict) -> str:
+    """The channel a site ran (``tdpc`` for records written before the ARC channel existed)."""
+    return str(site.get("channel_kind", "tdpc"))
+
+
+def clock_offset(m: dict, s: dict) -> dict:
+    """The slave clock's offset from the master clock (ns), from both sites' estimates.
+
+    Returns
+    -------
+    dict
+        ``offset_ns`` (slave - master: a slave time ``t`` is ``t - offset_ns`` on the
+        master clock), ``source``, and each site's own estimate (None where absent):
+        ``master_estimate_ns`` (slave - master), ``slave_estimate_ns`` (master - slave).
+    """
     th_m = _offset_estimate(m)  # slave - master
     th_s = _offset_estimate(s)  # master - slave
     if th_m is not None and th_s is not None:
@@ -109,6 +153,14 @@ def audit(master_dir: Path, slave_dir: Path) -> tuple[dict, np.ndarray, np.ndarr
         theta, source = float(-th_s), "slave site"
     else:
         theta, source = 0.0, "none (assumed 0: no clock estimate in either record)"
+    return {"offset_ns": theta, "source": source, "master_estimate_ns": th_m, "slave_estimate_ns": th_s}
+
+
+def audit_sites(m: dict, s: dict) -> tuple[dict, np.ndarray, np.ndarray]:
+    """:func:`audit` of two loaded TDPC sites (:func:`load_pair`)."""
+    clock = clock_offset(m, s)
+    theta, source = clock["offset_ns"], clock["source"]
+    th_m, th_s = clock["master_estimate_ns"], clock["slave_estimate_ns"]
 
     tm = m["data"][:, m["col"]["t_ns"]]
     ts = s["data"][:, s["col"]["t_ns"]] - theta

@@ -4,17 +4,21 @@ The section-7.3 operator input is periodic (2 s): a cross-correlation of two
 signals driven by it peaks at every multiple of the period, so a lag is read
 only from what is left after the periodic input is projected out (the part an
 aperiodic probe drives), and only when enough of the signal is left and the
-correlation is high enough (docs/arc.md).
+correlation is high enough (docs/arc.md). Across a real link the slave's
+force also carries the jitter of the received master position (broadband,
+above the probe's band); the two-site audit therefore correlates only the
+probe's band (``band_hz``, docs/arc_bridge.md).
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 
 import numpy as np
 
-__all__ = ["LAG_MIN_APERIODIC_SHARE", "LAG_MIN_CORRELATION", "aperiodic_share", "cross_correlation_lag_s",
-           "lead_beyond_delay", "remove_periodic"]
+__all__ = ["LAG_MIN_APERIODIC_SHARE", "LAG_MIN_CORRELATION", "aperiodic_share", "band_limit", "cross_correlation_lag_s",
+           "lead_beyond_delay", "measured_lag_ms", "operator_frequencies", "probe_band_hz", "remove_periodic"]
 
 
 def remove_periodic(x: np.ndarray, dt_s: float, omegas_rad_per_s, harmonics: int = 5) -> np.ndarray:
@@ -29,8 +33,19 @@ def remove_periodic(x: np.ndarray, dt_s: float, omegas_rad_per_s, harmonics: int
     return x - basis @ coef
 
 
+def band_limit(x: np.ndarray, dt_s: float, band_hz: tuple[float, float]) -> np.ndarray:
+    """``x`` (K, m) with every frequency outside ``band_hz = (lo, hi)`` removed: zero phase
+    (it delays nothing), on the record zero-padded to twice its length (no wrap-around)."""
+    x = np.asarray(x, dtype=float)
+    size = 2 * x.shape[0]
+    spec = np.fft.rfft(x, size, axis=0)
+    f = np.fft.rfftfreq(size, dt_s)
+    spec[(f < band_hz[0]) | (f > band_hz[1])] = 0.0
+    return np.fft.irfft(spec, size, axis=0)[:x.shape[0]]
+
+
 def cross_correlation_lag_s(x: np.ndarray, y: np.ndarray, dt_s: float, max_lag_s: float,
-                            periodic_rad_per_s=()) -> tuple[float, float]:
+                            periodic_rad_per_s=(), band_hz: tuple[float, float] | None = None) -> tuple[float, float]:
     """Lag of ``y`` behind ``x`` at the peak of their cross-correlation (s; > 0: ``y`` later).
 
     A periodic input correlates equally at every multiple of its period (the
@@ -41,7 +56,8 @@ def cross_correlation_lag_s(x: np.ndarray, y: np.ndarray, dt_s: float, max_lag_s
     correlation is summed over the columns, each lag normalised by its overlap
     (unbiased) and by the signals' powers (1 = identical shapes); the peak
     within ``+- max_lag_s`` (at most a third of the record) is refined by a
-    parabola through its neighbours.
+    parabola through its neighbours. With ``band_hz`` only that band of what
+    remains is correlated (:func:`band_limit`, the same on both signals).
 
     Returns
     -------
@@ -52,6 +68,8 @@ def cross_correlation_lag_s(x: np.ndarray, y: np.ndarray, dt_s: float, max_lag_s
     """
     x = remove_periodic(x, dt_s, periodic_rad_per_s)
     y = remove_periodic(y, dt_s, periodic_rad_per_s)
+    if band_hz is not None:
+        x, y = band_limit(x, dt_s, band_hz), band_limit(y, dt_s, band_hz)
     n = x.shape[0]
     m = int(min(round(max_lag_s / dt_s), n // 3))
     power = math.sqrt(float((x * x).sum()) * float((y * y).sum())) / max(n, 1)
@@ -87,6 +105,61 @@ def aperiodic_share(x: np.ndarray, dt_s: float, omegas_rad_per_s) -> float:
         return 0.0
     r = remove_periodic(x, dt_s, omegas_rad_per_s)
     return float(np.sum(r * r)) / total
+
+
+def measured_lag_ms(x: np.ndarray, y: np.ndarray, dt_s: float, max_lag_s: float, periodic_rad_per_s=(), *,
+                    band_hz: tuple[float, float] | None = None,
+                    after: str = "the transient") -> tuple[float | None, str | None]:
+    """The lag of ``y`` behind ``x`` (ms, :func:`cross_correlation_lag_s`), or ``None`` and why not.
+
+    A lag is read only when there are more than ``2 max_lag_s`` of samples, at least
+    :data:`LAG_MIN_APERIODIC_SHARE` of each signal's power is left after the periodic
+    input is projected out, and the normalised correlation peaks at
+    :data:`LAG_MIN_CORRELATION` or more.
+
+    Parameters
+    ----------
+    x, y : ndarray, shape (K, m)
+        On one uniform time grid of step ``dt_s``.
+    band_hz : (float, float), optional
+        Correlate only this band (:func:`cross_correlation_lag_s`).
+    after : str
+        What the samples come after, for the reason (e.g. ``"run.transient_s"``).
+
+    Returns
+    -------
+    lag_ms : float or None
+    note : str or None
+        The reason when ``lag_ms`` is None.
+    """
+    if not x.shape[0] > int(2 * max_lag_s / dt_s) + 10:
+        return None, f"not measured: fewer than {2 * max_lag_s:g} s of samples after {after}"
+    share = min(aperiodic_share(x, dt_s, periodic_rad_per_s), aperiodic_share(y, dt_s, periodic_rad_per_s))
+    if not share >= LAG_MIN_APERIODIC_SHARE:
+        return None, (f"not measured: only {share:.1e} of the signal power is not the periodic input "
+                      f"(< {LAG_MIN_APERIODIC_SHARE:g}); a lag that is a multiple of the input's period cannot "
+                      "be told from another -- add a probe to the operator")
+    lag, peak = cross_correlation_lag_s(x, y, dt_s, max_lag_s, periodic_rad_per_s, band_hz)
+    if not (math.isfinite(lag) and peak >= LAG_MIN_CORRELATION):
+        return None, (f"not a single lag: the correlation peaks at {1e3 * lag:.1f} ms with only {peak:.2f} "
+                      f"(< {LAG_MIN_CORRELATION}); e.g. a time-varying delay warps one signal against the other")
+    return 1e3 * lag, None
+
+
+def operator_frequencies(operator: Mapping | None) -> list[float]:
+    """The angular frequencies (rad/s) of an operator table's periodic input: ``omega_rad_per_s``
+    of a ``kind = "sines"`` operator (sim_devices.models.make_force_operator), none for others."""
+    if not isinstance(operator, Mapping) or operator.get("kind", "sines") != "sines":
+        return []
+    return [float(w) for w in operator.get("omega_rad_per_s", [])]
+
+
+def probe_band_hz(operator: Mapping | None) -> tuple[float, float] | None:
+    """``(probe_min_hz, probe_max_hz)`` of a ``sines`` operator table with a probe (the
+    defaults of :class:`~hapbridge.sim_devices.models.ForceSignalOperator`), else None."""
+    if not operator_frequencies(operator) or not float(operator.get("probe_amplitude_n", 0.0)) > 0:
+        return None
+    return float(operator.get("probe_min_hz", 0.1)), float(operator.get("probe_max_hz", 1.5))
 
 
 def lead_beyond_delay(f_hat: np.ndarray, f_e: np.ndarray, t: np.ndarray, t_f: np.ndarray, after: np.ndarray,

@@ -41,13 +41,7 @@ from typing import Any
 
 import numpy as np
 
-from hapbridge.analysis.lags import (
-    LAG_MIN_APERIODIC_SHARE,
-    LAG_MIN_CORRELATION,
-    aperiodic_share,
-    cross_correlation_lag_s,
-    lead_beyond_delay,
-)
+from hapbridge.analysis.lags import lead_beyond_delay, measured_lag_ms, operator_frequencies
 from hapbridge.bridge.delay import DelayProfile, profile_from_table
 from hapbridge.control.arc.estimator import THETA_E_NAMES, environment_force, predict_force
 from hapbridge.control.arc.master import MasterARC, TargetImpedance
@@ -531,28 +525,15 @@ def summarize(sc: ArcScenario, res: RunResult) -> dict:
     after = t >= sc.transient_s if t.size else np.zeros(0, dtype=bool)
     theta_true = sc.theta_e_true()
     f_hat, f_ref, f_e, f_recv = fast[:, 0:2], fast[:, 2:4], fast[:, 4:6], fast[:, 6:8]
-    enough = int(after_f.sum()) > int(2 * sc.lag_search_s / dt) + 10
 
     periodic = _operator_frequencies(sc)
     notes = {}
 
     def lag_ms(name, x, y):
-        if not enough:
-            notes[name] = f"not measured: fewer than {2 * sc.lag_search_s:g} s of samples after run.transient_s"
-            return None
-        xa, ya = x[after_f], y[after_f]
-        share = min(aperiodic_share(xa, dt, periodic), aperiodic_share(ya, dt, periodic))
-        if not share >= LAG_MIN_APERIODIC_SHARE:
-            notes[name] = (f"not measured: only {share:.1e} of the signal power is not the periodic input "
-                           f"(< {LAG_MIN_APERIODIC_SHARE:g}); a lag that is a multiple of the input's period cannot "
-                           "be told from another -- add a probe to the operator")
-            return None
-        lag, peak = cross_correlation_lag_s(xa, ya, dt, sc.lag_search_s, periodic)
-        if not (math.isfinite(lag) and peak >= LAG_MIN_CORRELATION):
-            notes[name] = (f"not a single lag: the correlation peaks at {1e3 * lag:.1f} ms with only {peak:.2f} "
-                           f"(< {LAG_MIN_CORRELATION}); e.g. a time-varying delay warps one signal against the other")
-            return None
-        return 1e3 * lag
+        lag, note = measured_lag_ms(x[after_f], y[after_f], dt, sc.lag_search_s, periodic, after="run.transient_s")
+        if note is not None:
+            notes[name] = note
+        return lag
 
     pred_err = np.linalg.norm(f_hat[after_f] - f_ref[after_f], axis=1)
     master_err = np.linalg.norm(r["x_m"] - r["x_md"], axis=1) if t.size else np.zeros(0)
@@ -625,11 +606,7 @@ def _operator_frequencies(sc: ArcScenario) -> list[float]:
     """The angular frequencies (rad/s) of the master operator's periodic input (a ``sines`` operator,
     the default being section 7.3's), projected out before lags are read."""
     op = sc.master_device["options"].get("operator")
-    if op is None:
-        return [math.pi]
-    if isinstance(op, dict) and op.get("kind", "sines") == "sines":
-        return [float(w) for w in op.get("omega_rad_per_s", [])]
-    return []
+    return [math.pi] if op is None else operator_frequencies(op)
 
 
 def _master_truth(sc: ArcScenario) -> tuple[float, ...]:
