@@ -161,8 +161,10 @@ class MasterArmDevice(HapticDevice):
                                max_stiffness_n_per_m=2e4, max_damping_ns_per_m=2e3,
                                workspace_radius_m=lengths[0] + lengths[1], nominal_rate_hz=rate,
                                has_force_sensor=True)
-        self.operator = make_force_operator(SECTION_7_3_OPERATOR if operator is None else operator, 2,
-                                            base_dir=base_dir, key="device.operator")
+        self.operator_table = dict(SECTION_7_3_OPERATOR if operator is None else operator)
+        """The operator's table as configured (the section-7.3 input by default): a site stores it
+        with its records, and the audit projects its periodic input out before reading lags."""
+        self.operator = make_force_operator(self.operator_table, 2, base_dir=base_dir, key="device.operator")
         self.model, self._ee = build_arm_model(masses, inertias, coms, lengths, g)
         self.data = self.model.createData()
         self.geometry = PlanarArm(lengths[0], lengths[1], coms[0], coms[1], g)

@@ -114,8 +114,8 @@ class ArcMasterHalf:
         self.f_env = [0.0, 0.0]
         self.f_hat = [0.0, 0.0]
         self.x = self.v = [NAN, NAN]
-        self.meta = {"master_model": ctrl.master["model"], "k_m": ctrl.k_m, "k_f": ctrl.k_f,
-                     "axes": list(io.axes), "signs": list(io.signs)}
+        self.meta = {"master_model": ctrl.master["model"], "k_m": ctrl.k_m, "k_f": ctrl.k_f, "axes": list(io.axes),
+                     "signs": list(io.signs), "operator": getattr(io.dev, "operator_table", None)}
 
     # --- the channel-half interface -------------------------------------------------
 
