@@ -198,9 +198,10 @@ class Site:
         """Queue one clock ping (from the monitor thread); its t1 is taken by the
         sender thread as it sends."""
         self.ping_seq = seq = (self.ping_seq + 1) % protocol.U32
-        session, site_id, clock, boot, key = self.session, self.site_id, self.clock, self.boot, self.key
-        self.outbox.put(lambda: protocol.encode(protocol.ping(session, site_id, 0, seq, clock(), boot=boot),
-                                                key=key))
+        session, site_id, clock, boot, key, channel = (self.session, self.site_id, self.clock, self.boot, self.key,
+                                                       self.channel)
+        self.outbox.put(lambda: protocol.encode(protocol.ping(session, site_id, 0, seq, clock(), boot=boot,
+                                                              channel=channel), key=key))
 
     def hello(self, now_ns: int, bye: bool = False) -> None:
         """Queue a HELLO (or the BYE of a deliberate stop)."""

@@ -288,3 +288,24 @@ def test_channel_on_a_chosen_axis_of_3dof_devices_and_other_axes_held():
     # channel position = sign * z: the slaves moved toward -z while the masters moved +y
     assert np.nanmax(ds[:, cs["pos_m[0]"]]) > 0.005
     assert min(dev.x[2] for dev in p.slave.devices) < -0.004
+
+
+@pytest.mark.parametrize("channel", ["tdpc", "arc"])
+def test_clock_pings_of_either_channel_are_answered_and_give_an_offset(channel):
+    """A ping carries its site's channel kind: a peer of the ARC channel decodes only ARC
+    frames, so a ping without it was refused (reason ``channel``) and no ARC record had a
+    clock-offset estimate."""
+    from hapbridge.bridge.net.clock_sync import ClockOffsetEstimator
+
+    p = Pair(load_template("master", channel), load_template("slave", channel))
+    for site in (p.master, p.slave):
+        site.receiver.clock_sync = ClockOffsetEstimator()
+    p.step(20)
+    for site in (p.master, p.slave):
+        site.ping(p.clock())
+    p.step(5)
+    for site in (p.master, p.slave):
+        rx = site.receiver
+        assert rx.decoder.counts["rejected"]["channel"] == 0
+        assert rx.pings_answered == 1 and rx.pongs == 1
+        assert rx.offset_valid and rx.offset_ns == 0          # one fake clock, a symmetric wire
