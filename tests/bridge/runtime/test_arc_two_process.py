@@ -30,11 +30,13 @@ from the measured backward delay (+0.9, +0.4 ms); the raw force -20..+60 ms from
 K_e2] [0.028, 0.0009, 0.24, 0.002] and [0.030, 0.0008, 0.25, 0.0025]); each loop ran at least
 90 % of the overlap's periods (99.6 and 98.8 % for the slave); nothing non-finite.
 
-Not robust to the machine's load (docs/arc_bridge_audit.md): when other processes freeze a
-site's loop for 0.3-1.2 s (loads of 10-60, watchdog trips even at 1 s) the lead is not a single
-lag (peaks 0.14-0.43), and over zenoh at a load of ~5 with the forward delay's p99 43 ms above
-its p50 the lead's peak was 0.65 (< 0.7) at the right lag (+24 ms). A failure message shows
-each site's trips, stalls, dips, overruns and latest step.
+Flaky (docs/arc_bridge_audit.md). When other processes freeze a site's loop for 0.3-1.2 s
+(loads of 10-60, watchdog trips even at 1 s) the lead is not a single lag (peaks 0.14-0.43).
+Over zenoh the lead's peak sits at the 0.7 threshold even without a stall: of three zenoh runs
+at loads of 2-7 one passed, two peaked at 0.65 and 0.68 at the right lag (+24, +33 ms), their
+forward delays' p99 43 and 14 ms above the p50 (TCP: 1-1.5 ms; both TCP runs at loads of 2-5
+passed, the second with lead +16.7 ms, fit 12 ms, received +0.0 ms, raw +17.6 ms). A failure
+message shows each site's trips, stalls, dips, overruns and latest step.
 """
 
 from __future__ import annotations
