@@ -181,7 +181,8 @@ class ArcMasterHalf:
         self.rebased = 0
         """Times the target was re-based on the master's state (start, recovery, late steps)."""
         self.meta = {"master_model": ctrl.master["model"], "k_m": ctrl.k_m, "k_f": ctrl.k_f,
-                     "axes": list(io.axes), "signs": list(io.signs)}
+                     "axes": list(io.axes), "signs": list(io.signs),
+                     "operator": getattr(io.dev, "operator_table", None)}
 
     # --- the channel-half interface -------------------------------------------------
 
