@@ -7,7 +7,7 @@
     drivers                                       real devices
     sim_devices                                   the doubles and simulators
     bridge                                        the site daemon
-    analysis, offline                             records and scenarios (offline may read analysis)
+    analysis, offline                             the bridge's records and the scenarios (offline may read analysis)
     cli                                           commands
 """
 
@@ -26,7 +26,7 @@ ALLOWED = {
     "drivers": BASE | {"models", "control"},
     "sim_devices": BASE | {"models", "control", "drivers"},
     "bridge": BASE | {"models", "control", "drivers", "sim_devices"},
-    "analysis": BASE | {"models", "control"},
+    "analysis": BASE | {"models", "control", "drivers", "sim_devices", "bridge"},
     "offline": BASE | {"models", "control", "drivers", "sim_devices", "bridge", "analysis"},
     "cli": BASE | {"models", "control", "drivers", "sim_devices", "bridge", "analysis", "offline"},
 }

@@ -30,8 +30,12 @@ from the measured backward delay (+0.9, +0.4 ms); the raw force -20..+60 ms from
 K_e2] [0.028, 0.0009, 0.24, 0.002] and [0.030, 0.0008, 0.25, 0.0025]); each loop ran at least
 90 % of the overlap's periods (99.6 and 98.8 % for the slave); nothing non-finite.
 
-The lead as one cross-correlation lag is asserted over TCP only; over zenoh the per-sample
-fit is (see below and docs/arc_bridge.md, "Audit and demo").
+The lead, the received force's lag and the raw force's round trip as whole-record
+cross-correlation lags are asserted over TCP only; over zenoh the per-sample measures are
+(the fit of F_e to the prediction sent one measured delay earlier, each received sample's
+measured age): zenoh's loopback delay jitter (p99 14-43 ms above p50) leaves those
+correlations' peaks at the 0.7 threshold (0.64-0.68 seen at the right lag), see
+docs/arc_bridge.md, "Audit and demo".
 
 Load (docs/arc_bridge.md, "Audit and demo"). When other processes freeze a site's loop for 0.3-1.2 s
 (loads of 10-60, watchdog trips even at 1 s) the lead is not a single lag (peaks 0.14-0.43).
@@ -101,7 +105,9 @@ def test_the_prediction_leads_the_slave_force_by_the_measured_forward_delay(arc_
 def test_the_received_force_is_one_backward_delay_late(arc_run):
     a = arc_run["audit"]
     bwd, fwd = a["backward_delay_ms"], a["forward_delay_ms"]
-    assert DELAY_MS <= bwd["p50"] < DELAY_MS + 10.0, bwd
+    assert DELAY_MS <= bwd["p50"] < DELAY_MS + 10.0, bwd  # per sample: F_e arrives one measured delay old
+    if arc_run["link"] != "tcp":
+        return  # the whole-record correlations below are read over TCP (zenoh's jitter: module docstring)
     assert a["received_force_lag_ms"] is not None, _context(a)
     assert -10.0 < a["received_force_lag_minus_backward_delay_ms"] < 20.0, (a["received_force_lag_ms"], bwd,
                                                                             _context(a))

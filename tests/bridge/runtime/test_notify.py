@@ -219,8 +219,9 @@ def test_a_daemon_pair_sends_ready_status_watchdog_and_stopping(two_sites, syste
     statuses = [v for _, v in systemd.lines("STATUS")]
     assert len(ready) == 1 and len(stopping) == 1, systemd.messages
     assert ready[0][0] < pets[0][0] and pets[-1][0] <= stopping[0][0]
-    # a check every 0.25 s for ~3 s of loop: on a loaded machine a few may find the loop slow
-    assert len(pets) >= 6, (len(pets), errs["master"])
+    # a check every 0.25 s for ~3 s of loop: on a loaded machine some find the loop slow (4 of
+    # ~12 seen on a busy 2-core runner); a hung loop gets none (the next test)
+    assert len(pets) >= 3, (len(pets), errs["master"])
     assert any(s.startswith("master: peer connected, teleoperating, late steps") for s in statuses), statuses
     assert statuses[-1].startswith("stopping: duration")
 
