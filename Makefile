@@ -49,12 +49,12 @@ demo: $(STAMP)
 	$(VENV)/bin/hapbridge demo --out $(OUT)
 
 test: $(STAMP)
-	$(PY) -m pytest -n 2 --dist loadfile -q
+	$(PY) -m pytest -n 2 --dist loadgroup -q
 
 # the suite without the end-to-end runs marked slow (two processes, network namespaces,
 # long scenario reproductions): for the edit-test cycle; CI runs `make test`
 test-fast: $(STAMP)
-	$(PY) -m pytest -n 2 --dist loadfile -q -m "not slow"
+	$(PY) -m pytest -n 2 --dist loadgroup -q -m "not slow"
 
 bench: $(STAMP)
 	$(PY) -m bench.run

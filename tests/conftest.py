@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import os
+import signal
 import socket
 import subprocess
 import sys
@@ -122,6 +123,52 @@ class TwoSites:
 
         data, col, _ = load_records(self.out[role])
         return sorted(col, key=col.get), data
+
+
+SITE_DAEMON_MODULES = {
+    "test_arc_faults", "test_arc_monitor", "test_arc_two_process", "test_faults", "test_netns", "test_notify",
+    "test_rerun_sites", "test_two_process", "test_daemon_falcon", "test_daemon_force", "test_daemon_omni",
+    "test_exit_codes",
+}
+"""Modules whose tests run site daemons at 1 kHz as OS processes and measure their timing."""
+
+
+def pytest_collection_modifyitems(config, items):
+    """With ``--dist loadgroup`` (``make test``): the site-daemon modules run one after the
+    other on one worker -- two pairs of 1 kHz daemons at once on a 2-core machine made each
+    other's watchdogs trip (the ARC pair alone keeps a core busy) -- and every other module
+    stays whole on one worker, as ``--dist loadfile`` would keep it."""
+    for item in items:
+        module = item.path.stem
+        item.add_marker(pytest.mark.xdist_group("site-daemons" if module in SITE_DAEMON_MODULES
+                                                else str(item.path)))
+
+
+@pytest.fixture(autouse=True)
+def _no_site_daemon_outlives_its_test(monkeypatch):
+    """Every site daemon a test starts through :class:`hapbridge.bridge.launch.SiteProcess` is
+    killed when the test ends, whatever the test did: one that fails between starting and
+    stopping its sites (a connect timeout on a loaded runner) must not leave two 1 kHz
+    daemons loading the machine for the rest of the suite (seen: 3 minutes, 9 tests failed)."""
+    from hapbridge.bridge import launch
+
+    started = []
+    init = launch.SiteProcess.__init__
+
+    def tracked(self, *args, **kwargs):
+        init(self, *args, **kwargs)
+        started.append(self)
+
+    monkeypatch.setattr(launch.SiteProcess, "__init__", tracked)
+    yield
+    for site in started:
+        if site.proc.poll() is None:
+            try:
+                os.kill(site.proc.pid, signal.SIGCONT)  # a test that froze it
+            except OSError:
+                pass
+            site.proc.kill()
+            site.proc.wait(10.0)
 
 
 @pytest.fixture
