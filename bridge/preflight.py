@@ -272,9 +272,11 @@ def device_findings(cfg, *, seconds: float = 1.0, clock=time.perf_counter_ns) ->
             except HapbridgeError as exc:
                 return out + [_fail(labels[i], exc, hint_for(exc, d.type) or "")]
         try:
-            Site(cfg, devices, Outbox())
+            site = Site(cfg, devices, Outbox())
         except HapbridgeError as exc:
             return out + [_fail("devices", exc)]
+        if site.plant is not None:
+            out.append(plant_finding(cfg, site, seconds=seconds, clock=clock))
         opened = []
         for i, (d, dev) in enumerate(zip(cfg.devices, devices)):
             try:
@@ -303,6 +305,31 @@ def device_findings(cfg, *, seconds: float = 1.0, clock=time.perf_counter_ns) ->
                 dev.close()
             except Exception:  # noqa: BLE001 - closing a half-built device must not hide the finding
                 pass
+
+
+def plant_finding(cfg, site, *, seconds: float, clock=time.perf_counter_ns) -> Finding:
+    """Step the slave site on its simulated plant (no peer yet: the reference is held) for
+    ``seconds`` of steps and compare the step's cost with the loop period: a PC too slow for
+    the team at 1 kHz is told before the run, not by its late steps."""
+    import numpy as np
+
+    period = cfg.loop.period_ns
+    n = max(50, int(seconds * cfg.loop.rate_hz))
+    cost = np.empty(n)
+    t = clock()
+    for k in range(n):
+        t0 = clock()
+        site.step(t, 0)
+        cost[k] = clock() - t0
+        t += period
+    p50, p99 = (float(np.percentile(cost, q)) * 1e-3 for q in (50, 99))
+    what = f"plant {site.plant.kind} ({site.plant.team.n_robots} robots)"
+    detail = (f"{n} site steps on the simulated team: p50 {p50:.0f} us, p99 {p99:.0f} us of the "
+              f"{period * 1e-3:.0f} us period")
+    if p99 * 1e3 < 0.8 * period:
+        return Finding(OK, what, detail)
+    return Finding(WARN, what, detail + " (steps that long make the loop late)",
+                   "a faster PC, fewer robots or a lower loop.rate_hz; rerun = \"off\" leaves the loop more of the CPU")
 
 
 class _Reads:

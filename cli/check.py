@@ -42,7 +42,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def main(cfg, *, seconds: float = 1.0, peer_timeout_s: float = 1.0, out=None) -> int:
     """Run the checks on a loaded site config, print them, return the exit status."""
     out = out or sys.stdout
-    print(f"hapbridge check {cfg.source} ({cfg.role} site, session {cfg.session}, {cfg.n_local} device(s), link "
+    what = f"a simulated {cfg.plant.kind} plant" if cfg.plant is not None else f"{len(cfg.devices)} device(s)"
+    print(f"hapbridge check {cfg.source} ({cfg.role} site, session {cfg.session}, {what}, link "
           f"{cfg.link.get('kind')}); reading the devices for {seconds:g} s ...", file=out, flush=True)
     print(f"  {preflight.OK:<4}  config: valid", file=out)
     findings = preflight.run_checks(cfg, seconds=seconds, peer_timeout_s=peer_timeout_s)

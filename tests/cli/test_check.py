@@ -69,6 +69,27 @@ def test_a_simulated_master_could_run(tmp_path, capsys):
     assert not (tmp_path / "out").exists()  # a check creates nothing
 
 
+def test_the_arc_sites_could_run_and_the_slave_s_simulated_team_is_timed(tmp_path, capsys):
+    """The ARC master reads its master-arm double like any device; the ARC slave has no device
+    but its simulated team, stepped for the check's time against the loop period."""
+    with (CONFIG_DIR / "arc_master.toml").open("rb") as fh:
+        m = tomllib.load(fh)
+    m["link"]["listen"] = [f"tcp/127.0.0.1:{free_port()}"]
+    code, lines, out = _check(capsys, _write(tmp_path, m, "m.toml"))
+    assert code == 0, out
+    ((level, detail),) = lines["devices[0] master-arm (master-arm)"]
+    assert level == "ok" and "Hz" in detail
+    with (CONFIG_DIR / "arc_slave.toml").open("rb") as fh:
+        s = tomllib.load(fh)
+    s["out_dir"] = str(tmp_path / "s_out")
+    code, lines, out = _check(capsys, _write(tmp_path, s, "s.toml"))
+    assert code == 0, out
+    assert "a simulated mobile-team plant" in out.splitlines()[0]
+    ((level, detail),) = lines["plant mobile-team (3 robots)"]
+    p50, p99 = (float(x) for x in re.search(r"p50 (\d+) us, p99 (\d+) us of the 1000 us period", detail).groups())
+    assert 0 < p50 <= p99 and level == ("ok" if p99 < 800 else "warn"), detail
+
+
 def test_a_taken_port_and_a_running_daemons_socket_fail_with_exit_2(tmp_path, capsys):
     d = _template("master")
     taken = socket.socket()
