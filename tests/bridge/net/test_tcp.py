@@ -344,7 +344,11 @@ def test_a_peer_is_adopted_after_its_hello_and_a_second_one_does_not_displace_it
     c = _identified(connect_to(srv), 4)
     c.open()
     try:
-        assert wait_until(lambda: c.connected() and srv.stats["reconnects"] == 1)
+        # adopted, and its frames are the ones that arrive (a HELLO b sent before it closed may
+        # still be adopted first on a loaded machine, then dropped: one reconnect more)
+        assert wait_until(lambda: c.connected() and srv.connected() and srv.stats["reconnects"] >= 1)
+        assert wait_until(lambda: (c.send(frame(4242)), frame(4242) in got.data)[1])
+        assert srv.stats["reconnects"] <= 2
     finally:
         c.close()
 
