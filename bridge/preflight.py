@@ -33,6 +33,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from hapbridge.bridge.runtime.control_socket import answers
 from hapbridge.errors import ConfigError
 
 
@@ -57,22 +58,10 @@ def check_out_dir(path: Path, key: str = "out_dir") -> None:
     os.unlink(probe)
 
 
-def _alive(path: Path) -> bool:
-    s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
-    s.settimeout(0.5)
-    try:
-        s.connect(str(path))
-        return True
-    except OSError:
-        return False
-    finally:
-        s.close()
-
-
 def check_control_socket(path: Path) -> None:
     """Refuse a control socket a running daemon answers on."""
     path = Path(path)
-    if (path.exists() or path.is_symlink()) and _alive(path):
+    if (path.exists() or path.is_symlink()) and answers(path):
         raise ConfigError("control_socket", str(path), "is in use by a running daemon; stop it first "
                                                        "(hapbridge stop --socket ...) or give another control_socket")
 

@@ -45,7 +45,7 @@ class ControlServer(threading.Thread):
         self._closing = threading.Event()
         self.sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
         if self.path.exists() or self.path.is_symlink():
-            if _alive(self.path):
+            if answers(self.path):
                 self.sock.close()
                 raise HapbridgeError(f"control socket {self.path} is in use by a running daemon; stop it first "
                                      "or set a different control_socket")
@@ -97,7 +97,8 @@ class ControlServer(threading.Thread):
                 pass
 
 
-def _alive(path: Path) -> bool:
+def answers(path: Path) -> bool:
+    """True when a process accepts connections on the Unix socket ``path`` (a running daemon)."""
     s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
     s.settimeout(0.5)
     try:
