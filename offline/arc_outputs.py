@@ -214,6 +214,6 @@ def save_rrd(sc, res, path: Path) -> None:
     k = slice(0, t.size, every)
     scene.send_frames(rec, "world", t[k], q=r["q"][k], ee_m=r["ee"][k], object_pose=r["pose"][k],
                       grasp_force_n=r["grasp_force"][k], f_e_n=r["f_e"][k], task_axes=sc.task_axes,
-                      link1_length_m=sc.params.link1_length_m)
+                      link1_length_m=sc.params.link1_length_m, step=np.arange(t.size)[k])
     rec.flush()
     rec.disconnect()

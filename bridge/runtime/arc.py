@@ -512,7 +512,7 @@ class TeamScene:
     def log_static(self, rec) -> None:
         scene.log_static(rec, self.root, self.n)
 
-    def send(self, rec, t_s: np.ndarray, rows: np.ndarray, col: dict[str, int]) -> None:
+    def send(self, rec, t_s: np.ndarray, rows: np.ndarray, col: dict[str, int], *, step=None, wall_ns=None) -> None:
         k, n, rc = rows.shape[0], self.n, self._robot
 
         def take(names, shape):
@@ -521,4 +521,4 @@ class TeamScene:
         scene.send_frames(rec, self.root, t_s, q=take(rc["q"], (k, n, 5)), ee_m=take(rc["ee"], (k, n, 3)),
                           object_pose=take(("obj_x_m", "obj_y_m", "obj_z_m", "obj_psi_rad"), (k, 4)),
                           grasp_force_n=take(rc["fgrasp"], (k, n, 3)), f_e_n=take(_axes("f_e", "n"), (k, 2)),
-                          task_axes=self.task_axes, link1_length_m=self.link1_length_m)
+                          task_axes=self.task_axes, link1_length_m=self.link1_length_m, step=step, wall_ns=wall_ns)

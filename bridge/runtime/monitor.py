@@ -195,7 +195,8 @@ class RerunSink:
             first[1:] = frame[1:] > frame[:-1]
             self._scene_frame = frame[-1]
             if first.any():
-                self.scene.send(self.rec, t_s[first], data[first], self.col)
+                self.scene.send(self.rec, t_s[first], data[first], self.col, step=times[1][first],
+                                wall_ns=times[2][first].astype(np.int64))
         self.samples += n
 
     def _time_columns(self, times: tuple, rows=None) -> list:

@@ -56,8 +56,9 @@ class Scene(Protocol):
     def log_static(self, rec) -> None:
         """What never changes (once, when the sink opens)."""
 
-    def send(self, rec, t_s: np.ndarray, rows: np.ndarray, col: dict[str, int]) -> None:
-        """The frames of ``rows`` (decimated record rows, every column; ``col``: column -> index) at ``t_s``."""
+    def send(self, rec, t_s: np.ndarray, rows: np.ndarray, col: dict[str, int], *, step=None, wall_ns=None) -> None:
+        """The frames of ``rows`` (decimated record rows, every column; ``col``: column -> index) at ``t_s``
+        (and at their record rows ``step`` and wall-clock times ``wall_ns``, the sink's other timelines)."""
 
 
 @dataclass(frozen=True)

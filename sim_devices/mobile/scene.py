@@ -57,8 +57,10 @@ def log_desired_path(rec, root: str, points_m: np.ndarray) -> None:
 
 
 def send_frames(rec, root: str, t_s: np.ndarray, *, q: np.ndarray, ee_m: np.ndarray, object_pose: np.ndarray,
-                grasp_force_n: np.ndarray, f_e_n: np.ndarray, task_axes, link1_length_m: float) -> None:
-    """K frames of the scene on the ``t`` timeline, one ``send_columns`` per entity.
+                grasp_force_n: np.ndarray, f_e_n: np.ndarray, task_axes, link1_length_m: float,
+                step: np.ndarray | None = None, wall_ns: np.ndarray | None = None) -> None:
+    """K frames of the scene on the ``t`` timeline (and ``step`` / ``time`` where given, as the
+    series beside it), one ``send_columns`` per entity.
 
     Parameters
     ----------
@@ -78,6 +80,10 @@ def send_frames(rec, root: str, t_s: np.ndarray, *, q: np.ndarray, ee_m: np.ndar
     task_axes : sequence of two of "x", "y", "z"
     link1_length_m : float
         Height of the shoulder drawn above each base.
+    step : ndarray of int, shape (K,), optional
+        Each frame's record row (the ``step`` timeline).
+    wall_ns : ndarray of int, shape (K,), optional
+        Each frame's wall-clock time (the ``time`` timeline).
     """
     import rerun as rr
 
@@ -91,8 +97,13 @@ def send_frames(rec, root: str, t_s: np.ndarray, *, q: np.ndarray, ee_m: np.ndar
         return ok
 
     def send(entity, ok, per_frame, columns):
-        rec.send_columns(f"{root}/{entity}", indexes=[rr.TimeColumn("t", duration=t_s[ok])],
-                         columns=columns.partition([per_frame] * int(ok.sum())))
+        indexes = [rr.TimeColumn("t", duration=t_s[ok])]
+        if step is not None:
+            indexes.append(rr.TimeColumn("step", sequence=np.asarray(step, dtype=np.int64)[ok]))
+        if wall_ns is not None:
+            wall = np.asarray(wall_ns, dtype=np.int64)[ok].astype("datetime64[ns]")
+            indexes.append(rr.TimeColumn("time", timestamp=wall))
+        rec.send_columns(f"{root}/{entity}", indexes=indexes, columns=columns.partition([per_frame] * int(ok.sum())))
 
     ok = finite(q)
     if ok.any():

@@ -206,3 +206,20 @@ def test_two_arc_daemons_write_their_rrd_with_every_series(tmp_path):
         assert _declared(site.half.rerun_layout()) <= got, sorted(_declared(site.half.rerun_layout()) - got)
     rows = temporal_rows(tmp_path / "slave" / "run.rrd")
     assert rows["/slave/world/bases"] >= 25
+
+
+def test_the_scene_is_on_the_series_timelines(arc_run):
+    """The 3-D scene's frames are on ``t``, ``step`` and ``time`` like every series, so the
+    viewer shows them whichever timeline is selected."""
+    import warnings
+
+    import rerun.chunk
+
+    _, out = arc_run
+    warnings.simplefilter("ignore")  # a streamed .rrd has no footer
+    chunks = [c for c in rerun.chunk.RrdReader(str(out["slave"] / "run.rrd")).stream().to_chunks()
+              if not c.is_static and str(c.entity_path).startswith("/slave/world/")]
+    assert chunks
+    for c in chunks:
+        assert {"t", "step", "time"} <= set(c.timeline_names), (c.entity_path, c.timeline_names)
+
