@@ -56,13 +56,12 @@ from hapbridge.control.arc.settings import (
     parse_slave,
     parse_target,
 )
-from hapbridge.control.graph import DelayedSignals, Graph
+from hapbridge.control.graph import DelayedSignals
 from hapbridge.drivers import registry
 from hapbridge.errors import ConfigError, DeviceCommandError, DeviceError
-from hapbridge.models.mobile import MobileManipulatorParams
 from hapbridge.offline.progress import Progress
 from hapbridge.outputs import write_json
-from hapbridge.sim_devices.mobile.team_setup import build_team_sim, parse_team
+from hapbridge.sim_devices.mobile.team_setup import TeamSetup, build_team_sim, parse_team
 from hapbridge.validate import Table, check_number, overridden_choice
 
 MODES = ("arc", "force-feedback")
@@ -110,24 +109,9 @@ class ArcScenario:
     slave: dict
     bases: dict
     master_device: dict
-    params: MobileManipulatorParams
-    q0: np.ndarray
-    object_mass_kg: float
-    object_inertia_kgm2: float
-    object_pose0: np.ndarray
-    grasp_points_m: np.ndarray
-    task_axes: list
-    environment: dict
-    graph: Graph
+    team: TeamSetup
+    """The robots, the object, the environment and the slaves' graph (as an ARC slave site's ``[plant]``)."""
     base_dir: Path | None = None
-
-    @property
-    def n_robots(self) -> int:
-        return int(self.q0.shape[0])
-
-    def theta_e_true(self) -> list[float]:
-        e = self.environment
-        return [*e["damping_ns_per_m"], *e["stiffness_n_per_m"], *e["offset_n"]]
 
 
 def parse_scenario(data: dict, overrides: dict | None = None, *, base_dir: Path | None = None) -> ArcScenario:
@@ -193,10 +177,7 @@ def parse_scenario(data: dict, overrides: dict | None = None, *, base_dir: Path 
                      transient_s=transient, pe_window_s=pe_window, lag_search_s=lag_search, substeps=substeps,
                      drift_beta=drift_beta, bounds=bounds, delay_forward=forward, delay_backward=backward, k_m=k_m,
                      k_f=k_f, target=target, master=master, estimator=estimator, slave=slave, bases=bases,
-                     master_device={"type": dev_type, "options": dev_opts}, params=team.params, q0=team.q0,
-                     object_mass_kg=team.object_mass_kg, object_inertia_kgm2=team.object_inertia_kgm2,
-                     object_pose0=team.object_pose0, grasp_points_m=team.grasp_points_m, task_axes=team.task_axes,
-                     environment=team.environment, graph=team.graph, base_dir=base_dir)
+                     master_device={"type": dev_type, "options": dev_opts}, team=team, base_dir=base_dir)
     return sc
 
 
@@ -222,8 +203,8 @@ def build_master_site(sc: ArcScenario, clock) -> tuple[Any, TargetImpedance, Mas
 
 def build_slave_site(sc: ArcScenario):
     """The simulated robots + object + environment, and the slave laws."""
-    sim, environment = build_team_sim(sc, dt_s=sc.dt_s, substeps=sc.substeps, drift_beta=sc.drift_beta)
-    team = make_team_laws(estimator=sc.estimator, slave=sc.slave, bases=sc.bases, k_m=sc.k_m, team=sc, dt_s=sc.dt_s)
+    sim, environment = build_team_sim(sc.team, dt_s=sc.dt_s, substeps=sc.substeps, drift_beta=sc.drift_beta)
+    team = make_team_laws(estimator=sc.estimator, slave=sc.slave, bases=sc.bases, k_m=sc.k_m, team=sc.team, dt_s=sc.dt_s)
     return sim, environment, team
 
 
@@ -332,7 +313,7 @@ def simulate(sc: ArcScenario, *, progress: bool = True) -> RunResult:
     clock = FakeClock()
     dev, target, master = build_master_site(sc, clock)
     sim, environment, team = build_slave_site(sc)
-    theta_true = sc.theta_e_true()
+    theta_true = sc.team.theta_e_true()
     k_m = sc.k_m
     arc_mode = sc.mode == "arc"
     grid = np.arange(steps + 1) * dt
@@ -351,7 +332,7 @@ def simulate(sc: ArcScenario, *, progress: bool = True) -> RunResult:
     within = True
     drift_max = 0.0
     yaw_max = 0.0
-    yaw0 = float(sc.object_pose0[3])
+    yaw0 = float(sc.team.object_pose0[3])
     ns = time.perf_counter_ns
     bar = Progress(f"arc {sc.mode}", steps) if progress else None
     dev.open()
@@ -519,11 +500,11 @@ def summarize(sc: ArcScenario, res: RunResult) -> dict:
     t = r["t"]
     dt = sc.dt_s
     fast = res.fast
-    n = sc.n_robots
+    n = sc.team.n_robots
     t_fast = np.arange(fast.shape[0]) * dt
     after_f = t_fast >= sc.transient_s
     after = t >= sc.transient_s if t.size else np.zeros(0, dtype=bool)
-    theta_true = sc.theta_e_true()
+    theta_true = sc.team.theta_e_true()
     f_hat, f_ref, f_e, f_recv = fast[:, 0:2], fast[:, 2:4], fast[:, 4:6], fast[:, 6:8]
 
     periodic = _operator_frequencies(sc)
@@ -557,7 +538,7 @@ def summarize(sc: ArcScenario, res: RunResult) -> dict:
         "delay_s": float(np.mean(tf)) if tf.size else None,
         "delay_backward_s": float(np.mean(tb)) if tb.size else None,
         "delay_profile": {"forward": sc.delay_forward.describe(), "backward": sc.delay_backward.describe()},
-        "graph_delay_s": sc.graph.max_delay_s(),
+        "graph_delay_s": sc.team.graph.max_delay_s(),
         "failed_at_s": res.failed_at_s,
         "failure": res.failure,
         "theta_e_names": list(THETA_E_NAMES),

@@ -18,7 +18,7 @@ AXIS = ("axis 0 (x)", "axis 1 (z)")
 
 
 def _axis_names(sc) -> tuple[str, str]:
-    return tuple(f"axis {i} ({a})" for i, a in enumerate(sc.task_axes))
+    return tuple(f"axis {i} ({a})" for i, a in enumerate(sc.team.task_axes))
 
 
 def figures(sc, res, out_dir: Path) -> list[str]:
@@ -30,7 +30,7 @@ def figures(sc, res, out_dir: Path) -> list[str]:
 
     r = res.rec
     t = r["t"]
-    n = sc.n_robots
+    n = sc.team.n_robots
     ax_names = _axis_names(sc)
     names: list[str] = []
     fail = res.failed_at_s
@@ -87,7 +87,7 @@ def figures(sc, res, out_dir: Path) -> list[str]:
     save(fig, "fig7_4_force_prediction.png")
     # 7.5 estimates
     fig, ax = plt.subplots(3, 2, figsize=(10, 7), sharex=True)
-    true = sc.theta_e_true()
+    true = sc.team.theta_e_true()
     lo, hi = sc.estimator["theta_min"], sc.estimator["theta_max"]
     for k, name in enumerate(THETA_E_NAMES):
         a = ax[k // 2, k % 2]
@@ -180,7 +180,7 @@ def save_rrd(sc, res, path: Path) -> None:
 
     r = res.rec
     t = r["t"]
-    n = sc.n_robots
+    n = sc.team.n_robots
     rec = open_rrd(path, "hapbridge-arc-ch7", blueprint(n))
     series = {}
     for i in range(2):
@@ -193,7 +193,7 @@ def save_rrd(sc, res, path: Path) -> None:
         series[f"object/axis{i}/x_od"] = r["x_od"][:, i]
         series[f"object/axis{i}/x_o"] = r["x_o"][:, i]
         series[f"object/axis{i}/error"] = r["x_o"][:, i] - r["x_od"][:, i]
-    true = sc.theta_e_true()
+    true = sc.team.theta_e_true()
     for k, name in enumerate(THETA_E_NAMES):
         series[f"estimate/{k}_{name}/hat"] = r["theta_e"][:, k]
         series[f"estimate/{k}_{name}/true"] = np.full(t.size, true[k])
@@ -205,15 +205,15 @@ def save_rrd(sc, res, path: Path) -> None:
     send_series(rec, t, series)
     # the 3-D scene (shared with the ARC slave site's live monitor), decimated to rrd_hz
     every = max(1, int(round((1.0 / sc.rrd_hz) / (t[1] - t[0])))) if t.size > 1 else 1
-    a0, a1 = ("xyz".index(a) for a in sc.task_axes)
-    desired = np.tile(sc.object_pose0[:3], (t.size, 1))
+    a0, a1 = ("xyz".index(a) for a in sc.team.task_axes)
+    desired = np.tile(sc.team.object_pose0[:3], (t.size, 1))
     desired[:, a0] += r["x_od"][:, 0]
     desired[:, a1] += r["x_od"][:, 1]
     scene.log_desired_path(rec, "world", desired)
     scene.log_static(rec, "world", n)
     k = slice(0, t.size, every)
     scene.send_frames(rec, "world", t[k], q=r["q"][k], ee_m=r["ee"][k], object_pose=r["pose"][k],
-                      grasp_force_n=r["grasp_force"][k], f_e_n=r["f_e"][k], task_axes=sc.task_axes,
-                      link1_length_m=sc.params.link1_length_m, step=np.arange(t.size)[k])
+                      grasp_force_n=r["grasp_force"][k], f_e_n=r["f_e"][k], task_axes=sc.team.task_axes,
+                      link1_length_m=sc.team.params.link1_length_m, step=np.arange(t.size)[k])
     rec.flush()
     rec.disconnect()
