@@ -9,16 +9,13 @@ import pytest
 
 from hapbridge.analysis.audit import audit
 
-from ..bridge.runtime.harness import Pair, load_template, save_old_npz_records, save_site_records
+from ..bridge.runtime.harness import delayed_pair, save_old_npz_records, save_site_records
 
 MS = 1_000_000
 
 
-def _run_pair(steps=1500, shift_slave_clock_ns=0):
-    m, s = load_template("master"), load_template("slave")
-    m["delay"] = {"backward": {"kind": "constant", "value_s": 0.02}}
-    s["delay"] = {"forward": {"kind": "constant", "value_s": 0.02}}
-    p = Pair(m, s, net_delay_ns=MS)
+def _run_pair(steps=1500):
+    p = delayed_pair()
     p.step(steps)
     return p
 

@@ -12,6 +12,7 @@ daemon takes to honour SIGTERM.
 
 from __future__ import annotations
 
+import os
 import random
 import signal
 import subprocess
@@ -148,6 +149,15 @@ class Pair:
         return data, {c: i for i, c in enumerate(site.columns)}
 
 
+def delayed_pair(channel: str = "tdpc", delay_s: float = 0.02, **kw) -> Pair:
+    """The shipped site configs of ``channel`` as a :class:`Pair` on the fake clock, with a constant
+    emulated delay of ``delay_s`` each way on top of the 1 ms network."""
+    m, s = load_template("master", channel), load_template("slave", channel)
+    m["delay"] = {"backward": {"kind": "constant", "value_s": delay_s}}
+    s["delay"] = {"forward": {"kind": "constant", "value_s": delay_s}}
+    return Pair(m, s, net_delay_ns=1_000_000, **kw)
+
+
 def save_site_records(site: Site, rows, folder: Path, offset_ns: int | None = None) -> Path:
     """Write a fake-clock site's records as the daemon does (records.arrow), optionally
     with a constant clock-offset estimate in every row (remote - local, ns)."""
@@ -234,3 +244,22 @@ def seconds_to_honour_sigterm(cfg: Path, out: Path, *, start_timeout_s: float = 
         p.kill()
         p.wait()
         return None, None, p.stderr.read()
+
+
+def freeze(site, seconds: float) -> None:
+    """SIGSTOP a site daemon (a :class:`~hapbridge.bridge.launch.SiteProcess`) for ``seconds``, then SIGCONT."""
+    os.kill(site.proc.pid, signal.SIGSTOP)
+    try:
+        time.sleep(seconds)
+    finally:
+        os.kill(site.proc.pid, signal.SIGCONT)
+
+
+def stop_sites(*sites) -> list[int]:
+    """Continue (a test may have frozen them) and stop every site still running; their exit codes."""
+    for s in sites:
+        if s.proc.poll() is None:
+            os.kill(s.proc.pid, signal.SIGCONT)
+            s.stop()
+    return [s.wait(20) for s in sites]
+

@@ -15,6 +15,8 @@ import pytest
 from hapbridge.analysis.records import load_records
 from hapbridge.bridge import launch
 
+from .harness import freeze, stop_sites
+
 pytestmark = pytest.mark.slow
 
 WATCHDOG_MS = 100.0
@@ -29,14 +31,6 @@ def _start(out, **kw):
     slave = launch.SiteProcess(s_cfg, out / "slave", launch.control_socket_of(s_cfg))
     assert launch.wait_connected([master, slave], 40.0), master.log_text() + slave.log_text()
     return s_cfg, master, slave
-
-
-def _stop(*sites):
-    for s in sites:
-        if s.proc.poll() is None:
-            os.kill(s.proc.pid, signal.SIGCONT)
-            s.stop()
-    return [s.wait(20) for s in sites]
 
 
 def _ramp_out_ms(dm, cm, t_from_ns):
@@ -60,12 +54,10 @@ def test_a_frozen_slave_ramps_the_predicted_force_out_the_team_holds_and_both_re
     try:
         time.sleep(4.0)
         t_stop = time.perf_counter_ns()          # one host: the daemons' clock
-        os.kill(slave.proc.pid, signal.SIGSTOP)
-        time.sleep(0.5)
-        os.kill(slave.proc.pid, signal.SIGCONT)
+        freeze(slave, 0.5)
         time.sleep(3.0)
     finally:
-        codes = _stop(master, slave)
+        codes = stop_sites(master, slave)
     assert codes == [0, 0], master.log_text() + slave.log_text()
     dm, cm, _ = load_records(out / "master")
     ds, cs, _ = load_records(out / "slave")
@@ -113,7 +105,7 @@ def test_a_killed_slave_leaves_the_master_safe_and_a_restarted_one_is_followed(t
         assert launch.wait_connected([master, slave2], 30.0), master.log_text() + slave2.log_text()
         time.sleep(2.0)
     finally:
-        codes = _stop(master, slave2)
+        codes = stop_sites(master, slave2)
     assert codes == [0, 0], master.log_text() + slave2.log_text()
     dm, cm, _ = load_records(out / "master")
     out_ms, gap_ms = _ramp_out_ms(dm, cm, t_kill + int(DELAY_MS * 1e6) + 5_000_000)

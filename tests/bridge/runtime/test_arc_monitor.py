@@ -11,17 +11,12 @@ from hapbridge.bridge.config import MonitorConfig
 from hapbridge.bridge.runtime.monitor import Monitor, RerunSink
 
 from ...rrd_contents import blueprint_view_names, entity_paths, scalars, temporal_rows
-from .harness import Pair, load_template
+from .harness import delayed_pair
 
 MS = 1_000_000
 STEPS = 600
 
 
-def _pair(channel: str, **kw) -> Pair:
-    m, s = load_template("master", channel), load_template("slave", channel)
-    m["delay"] = {"backward": {"kind": "constant", "value_s": 0.02}}
-    s["delay"] = {"forward": {"kind": "constant", "value_s": 0.02}}
-    return Pair(m, s, net_delay_ns=MS, **kw)
 
 
 def _views(item) -> list:
@@ -40,7 +35,7 @@ def _declared(layout) -> set[str]:
 @pytest.fixture(scope="module")
 def arc_run(tmp_path_factory):
     """An ARC pair on the fake clock, each site with its monitor saving run.rrd."""
-    p = _pair("arc", take_records=False)
+    p = delayed_pair("arc", take_records=False)
     mons = {}
     for site in (p.master, p.slave):
         out = tmp_path_factory.mktemp(site.role)
@@ -95,7 +90,7 @@ def test_the_arc_blueprints_build_and_show_what_their_layouts_send(arc_run):
 
 
 def test_the_tdpc_blueprints_build_and_show_what_their_layouts_send():
-    p = _pair("tdpc")
+    p = delayed_pair("tdpc")
     _check_layout(p.master, p.slave, "tdpc")
     _check_layout(p.slave, p.master, "tdpc")
 
@@ -198,7 +193,7 @@ def test_two_arc_daemons_write_their_rrd_with_every_series(tmp_path):
         codes = {role: s.wait(30.0) for role, s in sites.items()}
     logs = "\n".join(s.log_text() for s in sites.values())
     assert connected and codes == {"master": 0, "slave": 0}, logs
-    p = _pair("arc")
+    p = delayed_pair("arc")
     for site in (p.master, p.slave):
         st = json.loads((tmp_path / site.role / "stats.json").read_text())
         assert not any("rerun" in w for w in st["warnings"]), st["warnings"]

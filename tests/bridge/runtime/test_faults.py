@@ -21,7 +21,7 @@ from hapbridge.analysis.audit import audit
 from hapbridge.analysis.records import load_records
 from hapbridge.bridge import launch
 
-from .harness import master_on_a_full_disk
+from .harness import freeze, master_on_a_full_disk, stop_sites
 
 pytestmark = pytest.mark.slow
 
@@ -48,14 +48,6 @@ def _wait_contact(master, timeout_s=20.0):
     return False
 
 
-def _stop(*sites):
-    for s in sites:
-        if s.proc.poll() is None:
-            os.kill(s.proc.pid, signal.SIGCONT)
-            s.stop()
-    return [s.wait(20) for s in sites]
-
-
 def _command_steps(data, c, n_ports=2):
     return max(float(np.nanmax(np.abs(np.diff(data[:, c[f"cmd_n[{i}]"]])))) for i in range(n_ports))
 
@@ -74,12 +66,10 @@ def test_a_site_resumed_after_a_stall_never_steps_its_command(tmp_path):
     try:
         assert _wait_contact(master), master.log_text()
         time.sleep(0.3)
-        os.kill(slave.proc.pid, signal.SIGSTOP)
-        time.sleep(0.15)
-        os.kill(slave.proc.pid, signal.SIGCONT)
+        freeze(slave, 0.15)
         time.sleep(1.0)
     finally:
-        codes = _stop(master, slave)
+        codes = stop_sites(master, slave)
     assert codes == [0, 0], master.log_text() + slave.log_text()
     data, c, _ = load_records(out / "slave")
     assert _command_steps(data, c) <= SLEW_N + 1e-9
@@ -104,7 +94,7 @@ def test_a_restarted_peer_is_followed_at_once(tmp_path):
         assert launch.wait_connected([master, slave2], 20.0), master.log_text() + slave2.log_text()
         time.sleep(2.0)
     finally:
-        codes = _stop(master, slave2)
+        codes = stop_sites(master, slave2)
     assert codes == [0, 0], master.log_text()
     data, c, _ = load_records(out / "master")
     d2, c2, _ = load_records(out / "slave2")
@@ -156,7 +146,7 @@ def test_one_forged_frame_does_not_lock_out_the_peer(tmp_path):
         finally:
             rogue.close()
     finally:
-        codes = _stop(master, slave)
+        codes = stop_sites(master, slave)
     assert codes == [0, 0], master.log_text()
     data, c, _ = load_records(out / "master")
     st = json.loads((out / "master" / "stats.json").read_text())
@@ -193,7 +183,7 @@ def test_stray_tcp_connections_neither_displace_the_peer_nor_receive_samples(tmp
         time.sleep(0.5)
     finally:
         held.close()
-        codes = _stop(master, slave)
+        codes = stop_sites(master, slave)
     assert codes == [0, 0]
     assert got == b""  # nothing streamed to a socket that never identified itself
     stats = {role: json.loads((out / role / "stats.json").read_text()) for role in ("master", "slave")}
@@ -251,7 +241,7 @@ def test_a_refused_second_daemon_leaves_the_first_ones_recording_alone(tmp_path)
         assert p.returncode == 2 and "in use" in p.stderr and "Traceback" not in p.stderr
         time.sleep(1.0)
     finally:
-        codes = _stop(master, slave)
+        codes = stop_sites(master, slave)
     assert codes == [0, 0]
     import rerun.chunk
 
@@ -273,12 +263,10 @@ def test_stall_sweep_never_steps_a_command_and_never_uses_a_stale_sample(tmp_pat
         for site in (slave, master):
             for ms in STALLS_MS:
                 time.sleep(0.35)
-                os.kill(site.proc.pid, signal.SIGSTOP)
-                time.sleep(ms * 1e-3)
-                os.kill(site.proc.pid, signal.SIGCONT)
+                freeze(site, ms * 1e-3)
         time.sleep(0.5)
     finally:
-        codes = _stop(master, slave)
+        codes = stop_sites(master, slave)
     assert codes == [0, 0], master.log_text() + slave.log_text()
     for role in ("master", "slave"):
         data, c, _ = load_records(out / role)
@@ -390,7 +378,7 @@ def test_sites_with_a_pre_shared_key_refuse_frames_without_it(tmp_path):
         finally:
             rogue.close()
     finally:
-        codes = _stop(master, slave)
+        codes = stop_sites(master, slave)
     assert codes == [0, 0], master.log_text()
     st = json.loads((out / "master" / "stats.json").read_text())
     ss = json.loads((out / "slave" / "stats.json").read_text())

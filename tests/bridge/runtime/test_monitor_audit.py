@@ -12,16 +12,13 @@ from hapbridge.bridge.config import MonitorConfig
 from hapbridge.bridge.runtime.monitor import Monitor, RerunSink
 from hapbridge.bridge.runtime.rerun_layout import RerunLayout
 
-from .harness import Pair, load_template
+from .harness import delayed_pair
 
 MS = 1_000_000
 
 
-def _run_pair(steps=1500, shift_slave_clock_ns=0):
-    m, s = load_template("master"), load_template("slave")
-    m["delay"] = {"backward": {"kind": "constant", "value_s": 0.02}}
-    s["delay"] = {"forward": {"kind": "constant", "value_s": 0.02}}
-    p = Pair(m, s, net_delay_ns=MS)
+def _run_pair(steps=1500):
+    p = delayed_pair()
     p.step(steps)
     return p
 

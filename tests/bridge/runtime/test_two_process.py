@@ -17,6 +17,8 @@ from hapbridge.analysis.records import load_records
 from hapbridge.bridge import launch
 from hapbridge.cli import demo
 
+from .harness import freeze
+
 pytestmark = pytest.mark.slow  # end-to-end runs of several seconds each
 
 PERIOD_MS = 1.0
@@ -137,9 +139,7 @@ def test_slave_frozen_then_resumed_trips_and_recovers(tmp_path):
     out, master, slave = _start(tmp_path, link="tcp", watchdog_ms=100.0)
     try:
         time.sleep(1.0)
-        os.kill(slave.proc.pid, signal.SIGSTOP)
-        time.sleep(0.5)
-        os.kill(slave.proc.pid, signal.SIGCONT)
+        freeze(slave, 0.5)
         time.sleep(1.2)
     finally:
         os.kill(slave.proc.pid, signal.SIGCONT)
