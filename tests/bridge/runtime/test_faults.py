@@ -249,12 +249,12 @@ def test_a_refused_second_daemon_leaves_the_first_ones_recording_alone(tmp_path)
     assert sum(ch.num_rows for ch in chunks if not ch.is_static) > 1000
 
 
-STALLS_MS = (5, 20, 50, 90, 150, 400)
+STALLS_MS = (5, 20, 50, 90, 150, 400, 1000, 2000)
 
 
 @pytest.mark.parametrize("link", ["tcp", "zenoh"])
 def test_stall_sweep_never_steps_a_command_and_never_uses_a_stale_sample(tmp_path, link):
-    """Freeze the slave, then the master, for 5 to 400 ms each (SIGSTOP / SIGCONT) mid
+    """Freeze the slave, then the master, for 5 ms to 2 s each (SIGSTOP / SIGCONT) mid
     contact: on both sites no command moves by more than the slew limit in one period,
     and no step outside the safe state uses a sample older than the watchdog."""
     out, _, _, master, slave = _start(tmp_path, link=link)
