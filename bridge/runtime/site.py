@@ -131,7 +131,6 @@ class Site:
         self._samples = protocol.SampleEncoder(cfg.session, self.site_id, 0, len(self.half.sent), boot=self.boot,
                                                channel=self.channel, key=key)
         self.prev_ns: int | None = None
-        self.elapsed_ns = self.period_ns
         self.energy_j = 0.0
         self.t0_ns: int | None = None
         self.steps = 0
@@ -150,7 +149,6 @@ class Site:
             self.t0_ns = now_ns
         elapsed = now_ns - self.prev_ns if self.prev_ns is not None else self.period_ns
         self.prev_ns = now_ns
-        self.elapsed_ns = elapsed
         if elapsed > self.stall_ns:
             sup.loop_stall(now_ns, elapsed)
         step_ns = elapsed
