@@ -168,7 +168,9 @@ def test_two_omnis_on_the_libhd_stub_could_run(tmp_path, capsys, stub):
     assert code == 0, out
     for i, name in ((0, "master-0"), (1, "master-1")):
         ((level, detail),) = lines[f"devices[{i}] {name} (phantom-omni)"]
-        assert level == "ok", detail
+        # a starved runner reads fewer samples in the second, and the check says so (331 Hz seen
+        # beside the ARC daemon pair): a rate warning, never another one
+        assert level == "ok" or (level == "warn" and "fewer than half" in detail), detail
         assert float(re.search(r"= (\d+) Hz", detail).group(1)) > 300  # the stub's servo thread at 1 kHz
     assert not control.scheduler_running()  # closed again
     assert not control.force_output_enabled()  # never activated
@@ -209,7 +211,9 @@ def test_a_falcon_with_its_load_cell_on_the_pty_doubles_reports_rate_position_an
         code, lines, out = _check(capsys, _falcon_slave(tmp_path, falcon.slave_path, daq.port, firmware, cal))
         assert code == 0, out
         ((level, detail),) = lines["devices[0] falcon-0 (sensorized)"]
-        assert level == "ok", detail
+        # a starved runner reads fewer samples in the second, and the check says so (331 Hz seen
+        # beside the ARC daemon pair): a rate warning, never another one
+        assert level == "ok" or (level == "warn" and "fewer than half" in detail), detail
         assert float(re.search(r"= (\d+) Hz", detail).group(1)) > 300
         fx = re.search(r"force x \[([-+0-9.e]+), ([-+0-9.e]+)\]", detail)
         assert float(fx.group(1)) == pytest.approx(1.5, abs=0.01) and float(fx.group(2)) == pytest.approx(1.5, abs=0.01)
