@@ -60,7 +60,7 @@ def test_a_simulated_master_could_run(tmp_path, capsys):
     assert code == 0, out
     for i in (0, 1):
         ((level, detail),) = lines[f"devices[{i}] master-{i} (point-mass)"]
-        assert level == "ok"
+        assert level == "ok" or (level == "warn" and "fewer than half" in detail), detail  # a starved runner
         rate = float(re.search(r"= (\d+) Hz", detail).group(1))
         assert 300 <= rate <= 1100, detail  # read at the loop's 1 kHz, for 0.5 s; a loaded machine is slower
         assert "position x [" in detail
@@ -78,7 +78,7 @@ def test_the_arc_sites_could_run_and_the_slave_s_simulated_team_is_timed(tmp_pat
     code, lines, out = _check(capsys, _write(tmp_path, m, "m.toml"))
     assert code == 0, out
     ((level, detail),) = lines["devices[0] master-arm (master-arm)"]
-    assert level == "ok" and "Hz" in detail
+    assert (level == "ok" or (level == "warn" and "fewer than half" in detail)) and "Hz" in detail, detail
     with (CONFIG_DIR / "arc_slave.toml").open("rb") as fh:
         s = tomllib.load(fh)
     s["out_dir"] = str(tmp_path / "s_out")

@@ -199,7 +199,7 @@ def test_missing_port_and_busy_port(daq, tmp_path):
 
 def test_tare_zeroes_the_reading_at_rest(daq):
     with _sensor(daq) as dev:
-        offsets = dev.tare(200)
+        offsets = dev.tare(200, timeout_s=10.0)  # 0.2 s of samples; a starved runner took > 1.4 s
         assert offsets.shape == (2,)
         np.testing.assert_allclose(dev.calibration.counts_for([0.0, 0.0]), offsets)
         time.sleep(0.02)
