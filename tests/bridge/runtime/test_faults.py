@@ -68,6 +68,12 @@ def test_a_site_resumed_after_a_stall_never_steps_its_command(tmp_path):
         time.sleep(0.3)
         freeze(slave, 0.15)
         time.sleep(1.0)
+        t_end = time.monotonic() + 5.0  # recovery: within ~0.1 s here; a starved runner's delay-rate
+        while time.monotonic() < t_end:  # events after the burst have held it longer than 1 s
+            st = slave.status()
+            if st is not None and not st["safe"]:
+                break
+            time.sleep(0.05)
     finally:
         codes = stop_sites(master, slave)
     assert codes == [0, 0], master.log_text() + slave.log_text()
