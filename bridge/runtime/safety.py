@@ -215,6 +215,7 @@ class SafetySupervisor:
         if self._stall_hold_ns is not None and now_ns >= self._stall_hold_ns and self.last_fresh_ns is not None \
                 and self.last_fresh_ns >= self._stall_hold_ns - self.ramp_ns:
             self._stall_hold_ns = None  # fresh samples since the stall, for a ramp time: it may recover
+            self.event(now_ns, "stall_recover", "fresh remote samples for a ramp time since the stall; ramping in")
         stale = self.last_fresh_ns is None or now_ns - self.last_fresh_ns > self.watchdog_ns
         if stale and not self.tripped and self.ever_connected:
             self.tripped = True

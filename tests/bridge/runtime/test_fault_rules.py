@@ -89,6 +89,8 @@ def test_a_loop_stall_is_a_fault_then_recovers_with_a_ramp():
         gains.append(sup.update(t))
     assert np.all(np.abs(np.diff(gains)) <= 1 / 20 + 1e-12)
     assert min(gains) == 0.0 and gains[-1] == 1.0  # out for the ramp, back in after it
+    kinds = [e[1] for e in sup.events]
+    assert kinds.count("stall_recover") == 1 and "watchdog_trip" not in kinds  # the samples never went stale
 
 
 def test_shutdown_ramps_every_gain_out_and_nothing_ramps_back_in():

@@ -67,13 +67,14 @@ def test_a_site_resumed_after_a_stall_never_steps_its_command(tmp_path):
         assert _wait_contact(master), master.log_text()
         time.sleep(0.3)
         freeze(slave, 0.15)
-        time.sleep(1.0)
-        t_end = time.monotonic() + 5.0  # recovery: within ~0.1 s here; a starved runner's delay-rate
-        while time.monotonic() < t_end:  # events after the burst have held it longer than 1 s
+        time.sleep(0.2)
+        t_end = time.monotonic() + 5.0  # the recovery takes a ramp time of fresh samples (~0.1 s
+        while time.monotonic() < t_end:  # here); a starved runner may take longer
             st = slave.status()
             if st is not None and not st["safe"]:
                 break
             time.sleep(0.05)
+        time.sleep(0.5)  # the ramp-in
     finally:
         codes = stop_sites(master, slave)
     assert codes == [0, 0], master.log_text() + slave.log_text()
@@ -82,7 +83,15 @@ def test_a_site_resumed_after_a_stall_never_steps_its_command(tmp_path):
     assert _stale_used(data, c) == 0
     st = json.loads((out / "slave" / "stats.json").read_text())
     kinds = [e["kind"] for e in st["safety"]["events"]]
-    assert "loop_stall" in kinds and "watchdog_recover" in kinds, kinds
+    # the stall is a fault and it ends: whether the watchdog also tripped depends on whether the
+    # receiver or the loop thread ran first after SIGCONT, so only the stall's own recovery is certain
+    t = data[:, c["t_ns"]]
+    t_resumed = t[int(np.argmax(np.diff(t))) + 1]  # the first step after the longest gap: the freeze
+    ev = st["safety"]["events"]
+    assert any(e["kind"] == "loop_stall" and e["t_ns"] == t_resumed for e in ev), kinds
+    assert any(e["kind"] == "stall_recover" and e["t_ns"] > t_resumed for e in ev), kinds
+    after = t > t_resumed
+    assert np.any(after & (data[:, c["safe"]] == 0) & (data[:, c["remote_gain"]] == 1.0))  # fully back in
     assert st["loop"]["dt_bounded_steps"] >= 1
 
 
