@@ -125,23 +125,36 @@ class TwoSites:
         return sorted(col, key=col.get), data
 
 
-SITE_DAEMON_MODULES = {
-    "test_arc_faults", "test_arc_monitor", "test_arc_two_process", "test_faults", "test_netns", "test_notify",
-    "test_rerun_sites", "test_two_process", "test_daemon_falcon", "test_daemon_force", "test_daemon_omni",
-    "test_exit_codes",
+REAL_TIME_MODULES = {
+    # site daemons at 1 kHz as OS processes
+    "bridge/runtime/test_arc_faults.py", "bridge/runtime/test_arc_monitor.py", "bridge/runtime/test_arc_two_process.py",
+    "bridge/runtime/test_faults.py", "bridge/runtime/test_netns.py", "bridge/net/test_netns.py",
+    "bridge/runtime/test_notify.py", "bridge/runtime/test_rerun_sites.py", "bridge/runtime/test_two_process.py",
+    "drivers/falcon/test_daemon_falcon.py", "drivers/force_sensor/test_daemon_force.py",
+    "drivers/omni/test_daemon_omni.py", "test_exit_codes.py",
+    # device doubles and pre-flight checks at 1 kHz in threads, with rate bounds and timeouts
+    "cli/test_check.py", "cli/test_devices.py", "drivers/falcon/test_device.py", "drivers/omni/test_omni_device.py",
+    "drivers/force_sensor/test_serial_daq.py", "drivers/force_sensor/test_attach.py",
+    "bridge/runtime/test_arc_real_masters.py",
 }
-"""Modules whose tests run site daemons at 1 kHz as OS processes and measure their timing."""
+"""Test modules (paths under tests/) that run 1 kHz loops in real time and bound their timing."""
+
+TESTS = Path(__file__).resolve().parent
 
 
 def pytest_collection_modifyitems(config, items):
-    """With ``--dist loadgroup`` (``make test``): the site-daemon modules run one after the
-    other on one worker -- two pairs of 1 kHz daemons at once on a 2-core machine made each
-    other's watchdogs trip (the ARC pair alone keeps a core busy) -- and every other module
-    stays whole on one worker, as ``--dist loadfile`` would keep it."""
+    """With ``--dist loadgroup`` (``make test``) the real-time modules run one after the other
+    on one worker and every other module stays whole on one worker, as ``--dist loadfile``
+    would keep it. Two pairs of 1 kHz daemons at once on a 2-core machine made each other's
+    watchdogs trip, and a daemon pair's SCHED_FIFO loops (the ARC pair keeps ~1.5 of the two
+    cores busy) starved the device doubles of the other worker below their rate bounds; the
+    real-time modules take about as long as all the others, so the wall time is unchanged."""
+    missing = sorted(m for m in REAL_TIME_MODULES if not (TESTS / m).is_file())
+    if missing:
+        raise pytest.UsageError(f"tests/conftest.py: REAL_TIME_MODULES names no such module: {missing}")
     for item in items:
-        module = item.path.stem
-        item.add_marker(pytest.mark.xdist_group("site-daemons" if module in SITE_DAEMON_MODULES
-                                                else str(item.path)))
+        rel = item.path.resolve().relative_to(TESTS).as_posix()
+        item.add_marker(pytest.mark.xdist_group("real-time" if rel in REAL_TIME_MODULES else rel))
 
 
 @pytest.fixture(autouse=True)
