@@ -48,8 +48,9 @@ from hapbridge.analysis.records import load_records
 from hapbridge.bridge import launch
 
 REPO = Path(__file__).resolve().parent.parent
-BASELINE = "0e64171"
-"""The ARC channel as it landed, before the speed work."""
+BASELINE = os.environ.get("HAPBRIDGE_BENCH_BASELINE", "0e64171")
+"""The tree compared with this one: the ARC channel as it landed, before the speed work
+(``HAPBRIDGE_BENCH_BASELINE=<commit>`` compares with another)."""
 TARGET_P99_US = 300.0
 TARGET_OVERRUN_RATE = 0.005
 LATE_US = (300.0, 1000.0)

@@ -4,12 +4,17 @@ The monitor thread wakes every ``batch_ms``: it takes the filled record chunks
 from the site's :class:`~hapbridge.bridge.runtime.recorder.Recorder` (returning
 them to the pool), appends them to ``records.arrow``
 (:mod:`~hapbridge.bridge.runtime.record_file`: streamed, so a crash loses only
-the last fraction of a second, and nothing is kept in memory), sends them to
-rerun in batches (``send_columns``, ~0.1-1.4 us per sample instead of ~42 us per
-``rr.log``, docs/realtime.md), logs new safety events as text, sends the
+the last fraction of a second, and nothing is kept in memory), hands them to
+rerun, logs new safety events as text, sends the
 clock-offset pings and the periodic HELLO, and every ``refresh_s`` lets the
 daemon rewrite ``stats.json``. A write that fails (disk full) stops the
 records with an event and an error; monitoring never stops the loop.
+
+rerun runs in a process of its own (:mod:`~hapbridge.bridge.runtime.rerun_feeder`:
+its calls held the loop's GIL for up to ~2 ms at a time); this thread only pickles
+each chunk into a pipe, and :class:`RerunSink` -- the series in batches
+(``send_columns``, ~0.1-1.4 us per sample instead of ~42 us per ``rr.log``,
+docs/realtime.md) -- is what that process runs.
 
 rerun sinks (``[monitor] rerun``): ``off``; ``save`` (``run.rrd`` in the output
 folder); ``spawn`` (a local viewer, plus the file); ``connect`` (a viewer at
@@ -264,7 +269,7 @@ class Monitor(threading.Thread):
         self.writer = None
         self.messages: list[str] = []
         self.errors = 0
-        self.rerun_chunks_skipped = 0
+        self._skipped_here = 0  # left out of rerun by this thread's backlog rule
         self._rerun_pending: deque = deque()  # written to the records file, not yet sent to rerun
         self.recording_error: str | None = None
         """Why the records stopped being written (disk full ...), None while they are."""
@@ -280,7 +285,12 @@ class Monitor(threading.Thread):
         self._k_energy, self._k_fresh = cols.index("energy_j"), cols.index("fresh_samples")
 
     priority = 0
-    """SCHED_FIFO priority of this thread (0: normal scheduler)."""
+    """SCHED_FIFO priority of this thread and of the rerun writer's (0: normal scheduler)."""
+
+    @property
+    def rerun_chunks_skipped(self) -> int:
+        """Record chunks left out of the rerun recording (never out of the records file)."""
+        return self._skipped_here + getattr(self.sink, "skipped", 0)
 
     def open(self) -> list[str]:
         """Create the records file and the rerun sinks (after the start-up checks)."""
@@ -291,8 +301,11 @@ class Monitor(threading.Thread):
             self.writer = RecordWriter(self.out_dir / "records.arrow", site.columns, self.meta)
         if cfg.rerun != "off":
             try:
-                self.sink = RerunSink(cfg, site.half.rerun_layout(), site.columns, self.out_dir / "run.rrd",
-                                      recording_id=recording_id(site.cfg.session), period_ns=site.cfg.loop.period_ns)
+                from hapbridge.bridge.runtime.rerun_feeder import FeederSink
+
+                self.sink = FeederSink(cfg, site.half.rerun_layout(), site.columns, self.out_dir / "run.rrd",
+                                       recording_id=recording_id(site.cfg.session), period_ns=site.cfg.loop.period_ns,
+                                       priority=self.priority)
                 self.messages.extend(self.sink.messages)
             except Exception as exc:  # noqa: BLE001 - monitoring must never stop a run
                 self.messages.append(f"rerun monitoring disabled: {type(exc).__name__}: {exc}")
@@ -346,7 +359,7 @@ class Monitor(threading.Thread):
                 for _ in range(RERUN_BACKLOG):
                     while len(pending) > RERUN_BACKLOG:
                         pending.popleft()
-                        self.rerun_chunks_skipped += 1
+                        self._skipped_here += 1
                     if not pending:
                         break
                     self.sink.log_chunk(pending.popleft())

@@ -14,6 +14,7 @@ import pytest
 from hapbridge.bridge.config import MonitorConfig
 from hapbridge.bridge.runtime.monitor import APP_ID, RerunSink, recording_id
 from hapbridge.bridge.runtime.ports import tdpc_blueprint
+from hapbridge.bridge.runtime.rerun_feeder import FeederSink
 from hapbridge.bridge.runtime.rerun_layout import Constant, RerunLayout, Series
 
 rerun_chunk = pytest.importorskip("rerun.chunk")
@@ -26,14 +27,14 @@ def _reader(path: Path):
     return rerun_chunk.RrdReader(str(path))
 
 
-def _write_site(tmp_path: Path, role: str, session: int, t0_ns: float, n: int = 50) -> Path:
+def _write_site(tmp_path: Path, role: str, session: int, t0_ns: float, n: int = 50, sink_cls=RerunSink) -> Path:
     path = tmp_path / f"{role}.rrd"
     layout = RerunLayout(role, [Series(f"/{role}/port0/{c[:-3]}", c) for c in ("pos_m[0]", "cmd_n[0]")]
                          + [Series(f"/{role}/port0/fmeas_n", "fmeas_n[0]", valid=("fsens[0]", 1.0))],
                          [Constant(f"/{role}/delay_rate/eps", 1.0)],
                          blueprint=lambda: tdpc_blueprint({"master": 1 if role == "master" else 2,
                                                            "slave": 1 if role == "slave" else 2}))
-    sink = RerunSink(MonitorConfig(rerun="save"), layout, COLUMNS, path, recording_id=recording_id(session))
+    sink = sink_cls(MonitorConfig(rerun="save"), layout, COLUMNS, path, recording_id=recording_id(session))
     data = np.zeros((n, len(COLUMNS)))
     data[:, 0] = t0_ns + np.arange(n) * 1e6
     data[:, 3] = np.linspace(0.0, 0.01, n)
@@ -109,3 +110,36 @@ def test_a_demo_s_two_rrd_files_are_one_recording(tmp_path):
     recs = [_reader(tmp_path / "d" / role / "run.rrd").recordings()[0] for role in ("master", "slave")]
     assert recs[0].recording_id == recs[1].recording_id and recs[0].recording_id.startswith("hapbridge-session-")
     assert recs[0].application_id == recs[1].application_id == APP_ID
+
+
+def _content(path: Path) -> dict:
+    """entity -> (rows, the t and step timelines, every component's values) of a recording's
+    chunks; the wall-clock timeline is left out (each sink reads the wall clock when it starts)."""
+    import pyarrow as pa
+
+    out: dict = {}
+    for c in _reader(path).stream().to_chunks():
+        batch = c.to_record_batch()
+        cols = []
+        for name in sorted(batch.schema.names):
+            col = batch.column(name)
+            if "RowId" in name or name == "time" or pa.types.is_timestamp(col.type):
+                continue
+            if pa.types.is_duration(col.type):
+                col = col.cast(pa.int64())
+            cols.append((name, repr(col.to_pylist())))
+        out.setdefault(str(c.entity_path), []).append((c.num_rows, c.is_static, tuple(cols)))
+    return {k: sorted(v) for k, v in out.items() if k != "/__properties"}  # its start time: a wall clock too
+
+
+def test_the_rerun_process_writes_what_the_in_process_sink_writes(tmp_path):
+    """The daemon's sink (a child process fed through a pipe) and the in-process sink give the
+    same recording: the same entities, rows, timelines and values, and the blueprint."""
+    (tmp_path / "a").mkdir()
+    (tmp_path / "b").mkdir()
+    a = _write_site(tmp_path / "a", "slave", 9, 3e9)
+    b = _write_site(tmp_path / "b", "slave", 9, 3e9, sink_cls=FeederSink)
+    ca, cb = _content(a), _content(b)
+    assert "/slave/port0/pos_m" in ca and "/slave/events" in ca
+    assert ca == cb
+    assert len(_reader(b).blueprints()) == 1 and _reader(b).recordings()[0].recording_id == "hapbridge-session-9"
