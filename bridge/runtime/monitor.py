@@ -11,7 +11,7 @@ daemon rewrite ``stats.json``. A write that fails (disk full) stops the
 records with an event and an error; monitoring never stops the loop.
 
 rerun runs in a process of its own (:mod:`~hapbridge.bridge.runtime.rerun_feeder`:
-its calls held the loop's GIL for up to ~2 ms at a time); this thread only pickles
+its calls, up to ~2 ms each, competed for the loop's GIL); this thread only pickles
 each chunk into a pipe, and :class:`RerunSink` -- the series in batches
 (``send_columns``, ~0.1-1.4 us per sample instead of ~42 us per ``rr.log``,
 docs/realtime.md) -- is what that process runs.

@@ -3,8 +3,9 @@
 Measured on this machine (docs/arc_bridge.md, "Speed"): with rerun in the site's
 process, 70-80 % of the loop's late steps started while the monitor thread was
 sending a record chunk (~15 ms of calls per 500-row ARC slave chunk, single
-calls into rerun of up to ~2 ms with the GIL held); with rerun off the same
-pair's slave held p99 79 us. :class:`FeederSink` has the interface of
+calls into rerun took up to ~2 ms); with rerun off the same
+pair's slave held p99 79 us. With rerun here (``bench.run arc-loop``, 2 x 60 s):
+slave period error p99 1493 -> 625 us, overruns 2.67 -> 0.30 %. :class:`FeederSink` has the interface of
 :class:`~hapbridge.bridge.runtime.monitor.RerunSink` and forwards everything to
 a child process (``python -m hapbridge.bridge.runtime.rerun_feeder``) that runs
 the real sink: the site's process only pickles each chunk (a copy of ~0.4 MB)
