@@ -29,9 +29,9 @@ WATCHDOG_MS = 100.0
 SLEW_N = 1.0  # default max_force_step_n: 10 % of the 10 N limit of the sim configs
 
 
-def _start(tmp_path, link="tcp", **kw):
+def _start(tmp_path, link="tcp", rerun="off", **kw):
     out = tmp_path / "run"
-    m_cfg, s_cfg = launch.site_configs(out, link=link, rerun="off", watchdog_ms=WATCHDOG_MS, **kw)
+    m_cfg, s_cfg = launch.site_configs(out, link=link, rerun=rerun, watchdog_ms=WATCHDOG_MS, **kw)
     master = launch.SiteProcess(m_cfg, out / "master", launch.control_socket_of(m_cfg))
     slave = launch.SiteProcess(s_cfg, out / "slave", launch.control_socket_of(s_cfg))
     assert launch.wait_connected([master, slave], 30.0), master.log_text() + slave.log_text()
@@ -231,6 +231,55 @@ def test_a_killed_site_leaves_an_auditable_record(tmp_path):
         assert st["loop"]["steps"] > 1000
     result, _, _ = audit(out / "master", out / "slave")
     assert result["overlap_s"] > 1.5 and result["passive"]
+
+
+def _stat(pid: int) -> list[str] | None:
+    """Fields of /proc/<pid>/stat after the command name (state, ppid, ...); None once gone."""
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except (OSError, IndexError):
+        return None
+
+
+def _children(pid: int) -> list[int]:
+    return [int(d.name) for d in Path("/proc").iterdir()
+            if d.name.isdigit() and (st := _stat(int(d.name))) is not None and st[1] == str(pid)]
+
+
+def _running(pid: int) -> bool:
+    st = _stat(pid)
+    return st is not None and st[0] not in ("Z", "X")
+
+
+def test_a_killed_site_with_rerun_on_leaves_its_recording_to_its_rerun_process(tmp_path):
+    """SIGKILL both sites mid run with rerun saving: each site's rerun process reads what it
+    was sent to the end, finishes run.rrd and exits; the recording holds the steps up to
+    about the records' end."""
+    rerun_chunk = pytest.importorskip("rerun.chunk")
+    out, _, _, master, slave = _start(tmp_path, rerun="save")
+    try:
+        time.sleep(3.0)
+        feeders = {s: _children(s.proc.pid) for s in (master, slave)}
+        assert all(len(v) == 1 for v in feeders.values()), feeders
+        for s in (master, slave):
+            os.kill(s.proc.pid, signal.SIGKILL)
+    finally:
+        for s in (master, slave):
+            s.wait(10)
+    t_end = time.monotonic() + 30.0
+    left = [p for v in feeders.values() for p in v]
+    while left and time.monotonic() < t_end:
+        left = [p for p in left if _running(p)]
+        time.sleep(0.05)
+    assert not left, f"rerun processes outlived their sites by 30 s: {left}"
+    import warnings
+
+    warnings.simplefilter("ignore")  # a streamed .rrd has no footer
+    for role in ("master", "slave"):
+        data, c, _ = load_records(out / role)
+        rrd = rerun_chunk.RrdReader(str(out / role / "run.rrd"))
+        rows = sum(ch.num_rows for ch in rrd.stream().to_chunks() if str(ch.entity_path) == f"/{role}/port0/pos_m")
+        assert data.shape[0] - 1000 <= rows <= data.shape[0], (role, rows, data.shape[0])
 
 
 def test_unwritable_output_is_refused_before_anything_starts(tmp_path):
