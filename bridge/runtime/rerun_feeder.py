@@ -32,6 +32,7 @@ import signal
 import subprocess
 import sys
 import threading
+import time
 from collections import deque
 from pathlib import Path
 
@@ -49,8 +50,9 @@ BACKLOG = 4
 START_TIMEOUT_S = 60.0
 """How long the child may take to import rerun and open its sinks."""
 
-CLOSE_TIMEOUT_S = 30.0
-"""How long the child may take to send and flush what it received, once told to stop."""
+CLOSE_TIMEOUT_S = 15.0
+"""How long, in all, the child may take to take what is queued and flush the recording once
+told to stop; after that it is killed (a hung child must not hold up the daemon's exit)."""
 
 
 class _Given:
@@ -173,17 +175,24 @@ class FeederSink:
                 return
 
     def close(self) -> None:
-        """Send what is queued, end the child's input and wait for it to flush the recording."""
+        """Send what is queued, end the child's input and wait for it to flush the recording
+        (at most :data:`CLOSE_TIMEOUT_S` in all, then the child is killed)."""
+        deadline = time.monotonic() + CLOSE_TIMEOUT_S
         with self._cond:
             self._closing = True
             self._cond.notify()
-        self._writer.join(CLOSE_TIMEOUT_S)
+        self._writer.join(max(0.0, deadline - time.monotonic()))
+        if self._writer.is_alive():  # blocked on a pipe the child does not read: killing it ends the write
+            log.error("the rerun process took nothing for %.0f s; killed (run.rrd lacks the last %d chunk(s))",
+                      CLOSE_TIMEOUT_S, sum(1 for x in self._queue if x[0] == "chunk") + 1)
+            self._kill()
+            self._writer.join(5.0)
         try:
             self.proc.stdin.close()
         except OSError:
             pass
         try:
-            self.proc.wait(CLOSE_TIMEOUT_S)
+            self.proc.wait(max(0.1, deadline - time.monotonic()))
         except subprocess.TimeoutExpired:
             log.error("the rerun process did not finish within %.0f s; killed (run.rrd may lack its end)",
                       CLOSE_TIMEOUT_S)

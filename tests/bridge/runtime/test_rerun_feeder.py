@@ -85,6 +85,18 @@ def test_a_hung_rerun_process_holds_back_at_most_the_backlog(tmp_path):
     assert _rows(tmp_path / "run.rrd") == (40 - sink.skipped) * 500
 
 
+def test_a_rerun_process_that_never_resumes_is_killed_at_close_within_the_timeout(tmp_path, monkeypatch):
+    monkeypatch.setattr(rerun_feeder, "CLOSE_TIMEOUT_S", 1.0)
+    sink = FeederSink(MonitorConfig(rerun="save"), LAYOUT, COLUMNS, tmp_path / "run.rrd")
+    os.kill(sink.proc.pid, signal.SIGSTOP)
+    for k in range(10):
+        sink.log_chunk(_chunk(k, width=100))
+    t0 = time.perf_counter()
+    sink.close()
+    assert time.perf_counter() - t0 < 4.0
+    assert sink.proc.returncode == -signal.SIGKILL and not sink._writer.is_alive()
+
+
 def test_the_recording_keeps_what_the_child_received_when_the_site_is_killed(tmp_path):
     """kill -9 of the site's process: the child reads to the end of its input and flushes."""
     script = textwrap.dedent(f"""
