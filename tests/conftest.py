@@ -131,9 +131,11 @@ REAL_TIME_MODULES = {
     "bridge/runtime/test_faults.py", "bridge/runtime/test_netns.py", "bridge/net/test_netns.py",
     "bridge/runtime/test_notify.py", "bridge/runtime/test_rerun_sites.py", "bridge/runtime/test_two_process.py",
     "drivers/falcon/test_daemon_falcon.py", "drivers/force_sensor/test_daemon_force.py",
-    "drivers/omni/test_daemon_omni.py", "test_exit_codes.py",
+    "drivers/omni/test_daemon_omni.py", "test_exit_codes.py", "bridge/runtime/test_daemon_signals.py",
+    "test_service_unit.py",
     # device doubles and pre-flight checks at 1 kHz in threads, with rate bounds and timeouts
-    "cli/test_check.py", "cli/test_devices.py", "drivers/falcon/test_device.py", "drivers/omni/test_omni_device.py",
+    "cli/test_check.py", "cli/test_devices.py", "cli/test_scan.py", "drivers/falcon/test_device.py",
+    "drivers/omni/test_omni_device.py",
     "drivers/force_sensor/test_serial_daq.py", "drivers/force_sensor/test_attach.py",
     "bridge/runtime/test_arc_real_masters.py",
 }
