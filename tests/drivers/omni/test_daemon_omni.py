@@ -46,8 +46,11 @@ def test_master_site_runs_on_the_omni_stub(stub_path, tmp_path, two_sites):
     # loaded machine is a stall); most steps must carry readings.
     x = x_all[np.isfinite(x_all)]
     assert x.size > 0.5 * x_all.size
-    # The stub's hand pushes the stylus along +x (mm inside the stub, m in the records).
-    assert x[-1] > x[0] + 1e-3
+    # The stub's hand pushes the stylus from the origin (where the stub starts it) along +x
+    # to its +100 mm stop (mm inside the stub, m in the records): quiet, the first record
+    # is at 2.5-3.3 mm; in a CI run the site started late and the stylus was at the stop
+    # (99.3 mm) by its first record, so the end is asserted, not the distance recorded.
+    assert x[-1] > 0.05 and x[-1] >= x[0] - 1e-3, (x[0], x[-1])
     assert np.abs(x).max() < 0.2  # metres, not millimetres or centimetres
 
     counts = dict(line.split("=") for line in report.read_text().split())
