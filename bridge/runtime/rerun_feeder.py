@@ -103,7 +103,7 @@ class FeederSink:
             pickle.dump(header, self.proc.stdin, protocol=pickle.HIGHEST_PROTOCOL)
             self.proc.stdin.flush()
             reply = self._reply()
-        except (OSError, EOFError, pickle.UnpicklingError) as exc:
+        except Exception as exc:  # noqa: BLE001 - no pipe, a layout that does not pickle, no answer
             self._kill()
             raise RuntimeError(f"the rerun process did not start ({type(exc).__name__}: {exc})") from None
         self.proc.stdout.close()
@@ -119,11 +119,19 @@ class FeederSink:
 
     def _reply(self):
         result: list = []
-        reader = threading.Thread(target=lambda: result.append(pickle.load(self.proc.stdout)), daemon=True)
+
+        def read() -> None:
+            try:
+                result.append(pickle.load(self.proc.stdout))
+            except Exception:  # noqa: BLE001 - the child exited without answering: said below
+                pass
+
+        reader = threading.Thread(target=read, daemon=True)
         reader.start()
         reader.join(START_TIMEOUT_S)
         if not result:
-            raise EOFError(f"no answer within {START_TIMEOUT_S:.0f} s" if reader.is_alive() else "it exited")
+            raise EOFError(f"no answer within {START_TIMEOUT_S:.0f} s" if reader.is_alive() else
+                           f"it exited with code {self.proc.poll()}")
         return result[0]
 
     def _put(self, item) -> None:
@@ -215,7 +223,10 @@ def _serve() -> int:
     source = sys.stdin.buffer
     answer = os.fdopen(os.dup(1), "wb")
     os.dup2(2, 1)  # whatever rerun or Python print goes to the daemon's log, not into the answer pipe
-    header = pickle.load(source)
+    try:
+        header = pickle.load(source)
+    except Exception:  # noqa: BLE001 - the parent failed to send it (and says why) or died
+        return 1
     from hapbridge.bridge.runtime.monitor import RerunSink
 
     try:

@@ -148,3 +148,21 @@ def test_a_layout_naming_an_unrecorded_column_is_refused_in_the_parent(tmp_path)
     bad = RerunLayout("master", [Series("/master/port0/x", "no_such_column")])
     with pytest.raises(ValueError, match="no_such_column"):
         FeederSink(MonitorConfig(rerun="save"), bad, COLUMNS, tmp_path / "run.rrd")
+
+
+def test_a_layout_that_does_not_pickle_is_a_clear_error_and_leaves_no_process(tmp_path, monkeypatch):
+    import threading
+
+    started = []
+    real_popen = subprocess.Popen
+
+    def popen(*a, **k):
+        started.append(real_popen(*a, **k))
+        return started[-1]
+
+    monkeypatch.setattr(rerun_feeder.subprocess, "Popen", popen)
+    lock_scene = type("Scene", (), {"hz": 25.0, "lock": threading.Lock()})()  # a lock does not pickle
+    bad = RerunLayout("master", [Series("/master/port0/pos_m", "pos_m[0]")], scene=lock_scene)
+    with pytest.raises(RuntimeError, match="did not start"):
+        FeederSink(MonitorConfig(rerun="save"), bad, COLUMNS, tmp_path / "run.rrd")
+    assert len(started) == 1 and started[0].poll() is not None  # killed and reaped
