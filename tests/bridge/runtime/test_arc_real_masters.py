@@ -100,7 +100,12 @@ def test_an_omni_or_a_falcon_with_a_load_cell_is_the_arc_master(make_device, max
         daq.close()
         cleanup()
     assert data.shape[0] == STEPS
-    assert np.isfinite(data[:, [c[n] for n in site.half.columns]]).all()
+    # a read that failed (the double's I/O thread starved on a loaded runner: seen once in CI,
+    # Falcon on the pty) is a device fault and a NaN gap in that step's state, never a value;
+    # every step that read the device records finite values
+    read = np.isfinite(data[:, c["x_m0_m"]])
+    assert read.mean() > 0.9 and np.isfinite(data[read][:, [c[n] for n in site.half.columns]]).all()
+    assert read.all() or site.sup.device_faults >= 1
     fh = data[:, c["f_h0_n"]]
     ok = data[:, c["fsens"]] == 1
     assert ok[STEPS // 2:].all() and abs(np.median(fh[ok]) - PUSH_N) < 0.1  # the load cell's push is F_h
@@ -109,5 +114,3 @@ def test_an_omni_or_a_falcon_with_a_load_cell_is_the_arc_master(make_device, max
     cmd = data[:, [c["cmd0_n"], c["cmd1_n"]]]
     assert np.all(np.abs(cmd) <= max_force_n + 1e-9) and np.abs(cmd).max() > 1e-3  # the law drives the device ...
     assert max(seen) > 1e-3                                                         # ... and the driver sent it
-    x = data[:, c["x_m0_m"]]
-    assert np.isfinite(x).all()
