@@ -197,16 +197,21 @@ class TcpLink(Link):
 
     def _adopt(self, sock: socket.socket, leftover: bytes = b"", *, identified: bool = True) -> None:
         self._tune(sock)
-        # count first: whoever sees connected() also sees the counters
-        if self._counters["connects"] > 0:
-            self._count("reconnects")
-        self._count("connects")
-        with self._send_lock:
-            old = self._sock
-            self._sock = sock
-            self._pending = b""
-            self._identified = identified
-            self._last_rx_ns = time.perf_counter_ns()
+        with self._send_lock:  # the lock _close's drop takes: a connection adopted after it is closed here
+            closing = self._stop.is_set()
+            if not closing:
+                # count first: whoever sees connected() also sees the counters
+                if self._counters["connects"] > 0:
+                    self._count("reconnects")
+                self._count("connects")
+                old = self._sock
+                self._sock = sock
+                self._pending = b""
+                self._identified = identified
+                self._last_rx_ns = time.perf_counter_ns()
+        if closing:  # accepted or connected while the link closed: never left open for the peer
+            self._shutdown(sock)
+            return
         if old is not None:
             self._shutdown(old)
         reader = threading.Thread(target=self._read_loop, args=(sock, bytearray(leftover)),

@@ -447,8 +447,13 @@ def test_sites_with_a_pre_shared_key_refuse_frames_without_it(tmp_path):
     st = json.loads((out / "master" / "stats.json").read_text())
     ss = json.loads((out / "slave" / "stats.json").read_text())
     assert st["link"]["rejected_reasons"].get("auth", 0) >= 5
-    stalls = st["safety"]["loop_stalls"] + ss["safety"]["loop_stalls"]  # a loaded machine's own hiccups
-    # the sites ran as usual: ~2000 samples each way in the 2 s (> 600 under a loaded CI runner)
-    assert st["safety"]["watchdog_trips"] <= stalls and st["link"]["accepted"] > 300
+    # the sites ran as usual: ~2000 samples each way in the 2 s (> 600 under a loaded CI runner),
+    # the master safe on few of its steps after the first fresh sample (a lock-out is all of them;
+    # zenoh's own delivery gaps on a busy runner tripped the watchdog once in CI, 0 stalls)
+    data, c, _ = load_records(out / "master")
+    fresh = np.flatnonzero(data[:, c["fresh_samples"]] > 0)
+    safe_share = float(np.mean(data[fresh[0]:, c["safe"]] != 0)) if fresh.size else 1.0
+    assert safe_share < 0.25 and st["link"]["accepted"] > 300, (safe_share, st["safety"]["watchdog_trips"])
+    assert ss["link"]["accepted"] > 300
     a, _, _ = audit(out / "master", out / "slave")
     assert a["passive"]
