@@ -187,9 +187,11 @@ def test_stray_tcp_connections_neither_displace_the_peer_nor_receive_samples(tmp
     held.settimeout(0.5)
     try:
         t_end = time.monotonic() + 2.0
+        made = 0
         while time.monotonic() < t_end:
             s = socket.create_connection((host, int(port)))
             s.close()
+            made += 1
             time.sleep(0.002)
         try:
             got = held.recv(65536)
@@ -209,7 +211,9 @@ def test_stray_tcp_connections_neither_displace_the_peer_nor_receive_samples(tmp
         # (a loaded machine may stall a loop; only then may a watchdog trip)
         assert st["safety"]["watchdog_trips"] <= stalls, (role, st["safety"]["events"][:5])
     ls = json.loads((out / "master" / "stats.json").read_text())["link"]["link_stats"]
-    assert ls["handshake_failed"] + ls["handshake_timeout"] >= 100
+    # every stray is closed and counted (~1000 made on a quiet runner, 58 on a starved CI one)
+    assert made >= 20 and ls["handshake_failed"] + ls["handshake_timeout"] + ls.get("handshake_refused", 0) \
+        >= 0.9 * made, (made, ls)
 
 
 def test_a_killed_site_leaves_an_auditable_record(tmp_path):
