@@ -138,7 +138,7 @@ class LoopConfig:
     """
 
     rate_hz: float = 1000.0
-    spin_us: float = 200.0
+    spin_us: float = 50.0
     priority: int = 0
     cpu: int = -1
     duration_s: float = 0.0

@@ -1,8 +1,12 @@
 """Operator and environment models for the point-mass doubles (tables 3.1, 3.3).
 
-An *external force model* is anything with ``force(t_s, x_m, v_m) -> ndarray``
-giving the force it exerts on the device's end-effector (N), plus
-``contact_force(t_s, x_m, v_m)`` for what a load cell between them would read.
+An *external force model* gives the force it exerts on the device's
+end-effector along one axis, ``axis_force(t_s, axis, x_m, v_m) -> float`` for
+that axis' position and velocity (the models here act on each axis on its own;
+the point-mass double integrates with it in plain floats, ten sub-steps a
+millisecond), the same for every axis as ``force(t_s, x_m, v_m) -> ndarray``,
+plus ``contact_force(t_s, x_m, v_m)`` for what a load cell between them would
+read.
 
 - Operators: a spring-damper hand pulling the device toward a reference
   ``x_h(t)`` (ramp, sine, step or a CSV trace).
@@ -26,9 +30,16 @@ from hapbridge.validate import Table, check_number
 
 
 class ForceModel(Protocol):
+    def axis_force(self, t_s: float, axis: int, x_m: float, v_m: float) -> float: ...
+
     def force(self, t_s: float, x_m: np.ndarray, v_m: np.ndarray) -> np.ndarray: ...
 
     def contact_force(self, t_s: float, x_m: np.ndarray, v_m: np.ndarray) -> np.ndarray: ...
+
+
+def _per_axis(model, t_s: float, x_m: np.ndarray, v_m: np.ndarray) -> np.ndarray:
+    """``model.axis_force`` on every axis, as an array."""
+    return np.array([model.axis_force(t_s, i, float(x), float(v)) for i, (x, v) in enumerate(zip(x_m, v_m))])
 
 
 # --- references ----------------------------------------------------------------
@@ -151,13 +162,12 @@ class SpringDamperOperator:
         self.reference = reference
         self.axis = axis
 
-    def target(self, t_s: float, dof: int) -> np.ndarray:
-        xh = np.zeros(dof)
-        xh[self.axis] = self.reference(t_s)
-        return xh
+    def axis_force(self, t_s: float, axis: int, x_m: float, v_m: float) -> float:
+        xh = self.reference(t_s) if axis == self.axis else 0.0
+        return self.k * (xh - x_m) - self.b * v_m
 
     def force(self, t_s: float, x_m: np.ndarray, v_m: np.ndarray) -> np.ndarray:
-        return self.k * (self.target(t_s, x_m.shape[0]) - x_m) - self.b * v_m
+        return _per_axis(self, t_s, x_m, v_m)
 
     contact_force = force
 
@@ -167,6 +177,9 @@ class SpringDamperOperator:
 
 class FreeSpace:
     """No environment force."""
+
+    def axis_force(self, t_s: float, axis: int, x_m: float, v_m: float) -> float:
+        return 0.0
 
     def force(self, t_s: float, x_m: np.ndarray, v_m: np.ndarray) -> np.ndarray:
         return np.zeros_like(x_m)
@@ -215,6 +228,9 @@ class Wall:
         f = np.zeros_like(x_m)
         f[self.axis] = self.normal_force(float(x_m[self.axis]), float(v_m[self.axis]))
         return f
+
+    def axis_force(self, t_s: float, axis: int, x_m: float, v_m: float) -> float:
+        return -self.normal_force(x_m, v_m) if axis == self.axis else 0.0
 
     def force(self, t_s: float, x_m: np.ndarray, v_m: np.ndarray) -> np.ndarray:
         return -self.contact_force(t_s, x_m, v_m)

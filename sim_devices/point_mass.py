@@ -145,17 +145,23 @@ class PointMassDevice(HapticDevice):
                 self.catch_up_skips += 1
                 self._t_ns = now
             return
-        m, c, u, x, v = self.mass_kg, self.friction, self._u, self.x, self.v
+        m, c = self.mass_kg, self.friction
         live = self._live
         t = (self._t_ns - self._t0_ns) * 1e-9 if live else 0.0
         th = h if live else 0.0  # the operator's time stands still until the device is activated
-        ext = self.external
+        # plain floats, axis by axis: a numpy expression on a 1-3 element array costs ~1 us,
+        # which made this loop ~180 us of every 1 ms step (the same operations in the same order)
+        force = self.external.axis_force
+        x, v, u = self.x.tolist(), self.v.tolist(), self._u.tolist()
+        axes = range(len(x))
         for _ in range(n):
-            a = (u + ext.force(t, x, v) - c * v) / m
-            v = v + h * a
-            x = x + h * v
+            f = [force(t, i, x[i], v[i]) for i in axes]
+            for i in axes:
+                vi = v[i] + h * ((u[i] + f[i] - c * v[i]) / m)
+                v[i] = vi
+                x[i] = x[i] + h * vi
             t += th
-        self.x, self.v = x, v
+        self.x, self.v = np.array(x), np.array(v)
         self._t_ns = now
 
     def time_s(self) -> float:

@@ -83,7 +83,7 @@ class RtLoop:
     """
 
     def __init__(self, period_ns: int, step: StepFn, *, clock: Callable[[], int] = time.perf_counter_ns,
-                 wait: Callable[[int], None] | None = None, spin_ns: int = 200_000,
+                 wait: Callable[[int], None] | None = None, spin_ns: int = 50_000,
                  max_steps: int | None = None, stop: threading.Event | None = None) -> None:
         if period_ns <= 0:
             raise ValueError("period_ns must be > 0")

@@ -15,11 +15,7 @@ The supervisor's watchdog (1 s instead of the shipped 100 ms) and stall rule (10
 instead of 5) are relaxed, as the TDPC end-to-end test relaxes its watchdog: on this shared
 2-core machine the shipped values trip under the other developers' load (measured in a 22 s
 run: 19 and 13 watchdog trips, 31 and 38 remote-gain dips), every trip freezes the slave's
-reference, and that is the fault handling's experiment, not this one. The loops also spin
-50 us before each deadline instead of 200 us: the shipped spin buys ~0.1 ms of wake-up
-precision, which none of the millisecond bounds below can see, for ~0.25 of this machine's two
-cores (busy fraction of both cores during a 25 s TCP pair, nothing else running: 0.82-0.86 at
-200 us, 0.59 at 50 us and at 0), and the other test worker shares the machine. Everything else
+reference, and that is the fault handling's experiment, not this one. Everything else
 is the shipped configs.
 
 Bounds, and what was measured in the two passing runs of 40 s (zenoh at a load of ~7, TCP at
@@ -60,7 +56,7 @@ pytestmark = pytest.mark.slow
 
 TELEOPERATION_S = 40.0
 DELAY_MS = 500.0
-RELAXED = {role: {"loop": {"stall_periods": 100, "spin_us": 50.0}} for role in ("master", "slave")}
+RELAXED = {role: {"loop": {"stall_periods": 100}} for role in ("master", "slave")}
 THETA_BOUNDS = (1.0, 0.1, 3.0, 0.1)
 """Final |theta_e_hat - theta_e| on [B_e1, B_e2, K_e1, K_e2] (docs/arc.md: the offline 8 s bounds)."""
 
