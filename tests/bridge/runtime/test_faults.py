@@ -134,6 +134,11 @@ def _forge(session: int, seq: int, value: float, boot: int = 0x1234) -> bytes:
                                           (value, value), boot=boot))
 
 
+def _fresh(data, c, rows) -> int:
+    """Remote samples the site took as fresh on the steps ``rows``."""
+    return int(np.sum(data[rows, c["fresh_samples"]]))
+
+
 def test_one_forged_frame_does_not_lock_out_the_peer(tmp_path):
     """A rogue zenoh session publishes one right-session SAMPLES frame with seq 2**31 - 1:
     the master is not kept safe, and the forged value never reaches its ports."""
@@ -168,9 +173,12 @@ def test_one_forged_frame_does_not_lock_out_the_peer(tmp_path):
     t_stop = min([e["t_ns"] for e in st["safety"]["events"] if e["kind"] == "shutdown"] or [np.inf])
     t = data[:, c["t_ns"]]
     after = (t > t_forged) & (t < t_stop)
-    # not kept safe (the defect: safe for 98 % of the following seconds); a loaded machine's own
-    # stalls past the watchdog make some steps safe (17 % seen on a busy 2-core CI runner)
-    assert after.sum() > 1000 and np.mean(data[after, c["safe"]]) < 0.5
+    # the real peer's samples are still taken after the forged one (the defect: none for ~25 days,
+    # the master safe on 98 % of the following steps); ~2000 in the 2 s on a quiet machine, a
+    # loaded one loses some to zenoh's delivery gaps and the watchdog trips they cause (a busy
+    # CI runner: 17 % of the steps safe; beside a second daemon pair: up to 84 %)
+    assert after.sum() > 1000 and _fresh(data, c, after) >= 200
+    assert np.mean(data[after, c["safe"]]) < 0.9
     assert np.nanmax(np.abs(data[after, c["f_mc_n[0]"]])) < 20.0  # 77 N x 0.5 + 77 N x 0.5 never arrived
     assert st["link"]["dropped_reasons"]["seq_jump"] >= 1 and st["link"]["dropped_reasons"]["unknown_boot"] >= 1
 
@@ -442,6 +450,7 @@ def test_sites_with_a_pre_shared_key_refuse_frames_without_it(tmp_path):
         try:
             pub = rogue.declare_publisher(f"{key_prefix('demo', cfg['session'])}/s2m")
             time.sleep(0.5)
+            t_rogue = time.perf_counter_ns()
             for k in range(5):
                 pub.put(_forge(cfg["session"], 10 + k, 77.0))
             time.sleep(1.0)
@@ -453,13 +462,15 @@ def test_sites_with_a_pre_shared_key_refuse_frames_without_it(tmp_path):
     st = json.loads((out / "master" / "stats.json").read_text())
     ss = json.loads((out / "slave" / "stats.json").read_text())
     assert st["link"]["rejected_reasons"].get("auth", 0) >= 5
-    # the sites ran as usual: ~2000 samples each way in the 2 s (> 600 under a loaded CI runner),
-    # the master safe on few of its steps after the first fresh sample (a lock-out is all of them;
-    # zenoh's own delivery gaps on a busy runner tripped the watchdog once in CI, 0 stalls)
+    # the sites ran as usual: the tagged frames are taken both ways (~2000 each way in the 2 s,
+    # > 600 on a loaded CI runner), after the rogue's frames as before them, and the rogue's
+    # value never reaches the master's ports. Not the master's safe share: zenoh's delivery gaps
+    # on a loaded runner trip the watchdog (75 % of the steps safe in one CI run, 6 trips) while
+    # every rogue frame was refused
     data, c, _ = load_records(out / "master")
-    fresh = np.flatnonzero(data[:, c["fresh_samples"]] > 0)
-    safe_share = float(np.mean(data[fresh[0]:, c["safe"]] != 0)) if fresh.size else 1.0
-    assert safe_share < 0.25 and st["link"]["accepted"] > 300, (safe_share, st["safety"]["watchdog_trips"])
-    assert ss["link"]["accepted"] > 300
+    t = data[:, c["t_ns"]]
+    assert st["link"]["accepted"] > 300 and ss["link"]["accepted"] > 300
+    assert _fresh(data, c, t > t_rogue) >= 200
+    assert np.nanmax(np.abs(data[:, c["f_mc_n[0]"]])) < 20.0  # 77 N x 0.5 + 77 N x 0.5 never arrived
     a, _, _ = audit(out / "master", out / "slave")
     assert a["passive"]
