@@ -130,7 +130,9 @@ def test_offset_over_a_real_link_to_another_process_is_zero(kind, free_port, wai
         assert wait_until(link.connected)
         seq = 0
         deadline = time.monotonic() + 30
-        while est.count < 30 and time.monotonic() < deadline:  # a loaded host may drop a few
+        # a loaded host may drop a few, and delay all of a window's exchanges by more than 10 ms:
+        # the estimate narrows with the next quiet moment of the link (its window is the last 32)
+        while (est.count < 30 or est.uncertainty_ns >= 5_000_000) and time.monotonic() < deadline:
             link.send(p.encode(p.ping(0x5EED, 0, 0, seq, time.perf_counter_ns())))
             seq += 1
             time.sleep(0.01)
