@@ -95,7 +95,7 @@ class RtLoop:
             lambda d: wait_until_ns(d, self.spin_ns, self.clock, yield_gil=False))
         self.max_steps = max_steps
         self.stop_event = stop if stop is not None else threading.Event()
-        self.lateness_ns = np.zeros(_RING, dtype=np.int64)
+        self.lateness_ns = np.full(_RING, 0, dtype=np.int64)  # written now: no page faults in the loop
         self.steps = 0
         self.overruns = 0
         self.skipped = 0

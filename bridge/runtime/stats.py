@@ -16,8 +16,10 @@ HALF = 1 << 31
 
 
 class Ring:
-    """A preallocated float ring: ``append`` never allocates; the newest
-    ``capacity`` values are kept.
+    """A preallocated float ring: ``append`` never allocates and never page-faults
+    (every page is written once here, where ``np.zeros`` alone would leave the kernel
+    to map them one by one as the loop first reaches them); the newest ``capacity``
+    values are kept.
 
     Parameters
     ----------
@@ -28,7 +30,7 @@ class Ring:
 
     def __init__(self, capacity: int) -> None:
         self.capacity = int(capacity)
-        self.buf = np.zeros(self.capacity, dtype=np.float64)
+        self.buf = np.full(self.capacity, 0.0)
         self.n = 0
 
     def append(self, x: float) -> None:

@@ -57,6 +57,33 @@ def test_a_step_late_by_less_than_a_period_is_not_an_overrun():
     assert starts[4] == 4 * P + 500_000 and starts[5] == 5 * P
 
 
+def _minor_faults() -> int:
+    import resource
+
+    return resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+
+
+def test_the_loops_rings_never_page_fault_when_they_fill():
+    """The lateness ring and the delay rings are written once when made, so the loop
+    never meets a page fault in them (np.zeros alone maps their ~22 MB page by page
+    as the loop first reaches each one: ~1 fault per 4 KiB, ~2 MB a minute at 1 kHz)."""
+    from hapbridge.bridge.runtime import rt_loop
+    from hapbridge.bridge.runtime.receiver import DELAY_RING
+    from hapbridge.bridge.runtime.stats import Ring
+
+    ring = Ring(DELAY_RING)
+    clock = FakeClock(0)
+    loop = RtLoop(P, lambda now, late: None, clock=clock, wait=clock.sleep_until, max_steps=8)
+    n_pages = (DELAY_RING * 8 + rt_loop._RING * 8) // 4096
+    before = _minor_faults()
+    for k in range(DELAY_RING):
+        ring.append(float(k))
+    loop.lateness_ns[:] = 7  # every slot, as a run of ~17 min would
+    faults = _minor_faults() - before
+    assert faults < n_pages // 20, (faults, n_pages)
+    assert ring.values()[-1] == DELAY_RING - 1 and loop.lateness_ns[-1] == 7
+
+
 def test_stop_event_ends_the_loop():
     clock = FakeClock(0)
     box = {"k": 0}
