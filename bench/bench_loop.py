@@ -40,6 +40,7 @@ import numpy as np
 
 from hapbridge.analysis.records import load_records
 from hapbridge.bridge import launch
+from hapbridge.bridge.config import FIFO_SPIN_US
 from hapbridge.cli import demo
 
 WATCHDOG_MS = 50.0
@@ -73,7 +74,7 @@ print(json.dumps({"loop": st.as_dict(), "realtime": [r.detail for r in res],
 
 
 def _bare_loop(duration_s: float) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-c", _BARE, str(duration_s), "50", "200"], stdout=subprocess.PIPE,
+    return subprocess.Popen([sys.executable, "-c", _BARE, str(duration_s), "50", str(FIFO_SPIN_US)], stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True)
 
 

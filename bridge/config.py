@@ -109,6 +109,15 @@ LINK_TLS_FILES = ("root_ca", "cert", "key")
 """Keys of ``[link.tls]`` that are paths (relative to the config file's folder)."""
 
 
+FIFO_SPIN_US = 50.0
+"""Default spin window under SCHED_FIFO: the sleep's own wake-up error is well inside it
+(TDPC pair, 12 s: slave period error p99 3.8-4.4 us, as with 200 us, for 10-20 points of
+a core less per site; docs/realtime.md)."""
+NORMAL_SPIN_US = 200.0
+"""Default spin window under the normal scheduler, whose wake-ups are later: p99 103 us
+with 50 us, 3 us with 200 us (the same pair with ``priority = 0``)."""
+
+
 @dataclass(frozen=True)
 class LoopConfig:
     """Real-time loop settings.
@@ -117,8 +126,10 @@ class LoopConfig:
     ----------
     rate_hz : float
         Loop rate (default 1 kHz, as the thesis' sampling).
-    spin_us : float
+    spin_us : float or None
         The hybrid wait sleeps until this long before each deadline, then spins.
+        None (the default) takes :data:`FIFO_SPIN_US` when the loop thread got
+        SCHED_FIFO and :data:`NORMAL_SPIN_US` when it did not (see :meth:`spin_ns`).
     priority : int
         SCHED_FIFO priority (1..99); 0 keeps the normal scheduler.
     cpu : int
@@ -138,7 +149,7 @@ class LoopConfig:
     """
 
     rate_hz: float = 1000.0
-    spin_us: float = 50.0
+    spin_us: float | None = None
     priority: int = 0
     cpu: int = -1
     duration_s: float = 0.0
@@ -149,6 +160,13 @@ class LoopConfig:
     @property
     def period_ns(self) -> int:
         return int(round(1e9 / self.rate_hz))
+
+    def spin_ns(self, fifo: bool) -> int:
+        """The spin window (ns): ``spin_us`` when set, else by the scheduler the loop
+        thread got (``fifo``), at most half a period."""
+        if self.spin_us is not None:
+            return int(self.spin_us * 1e3)
+        return min(int((FIFO_SPIN_US if fifo else NORMAL_SPIN_US) * 1e3), self.period_ns // 2)
 
     @property
     def dt_s(self) -> float:
@@ -570,8 +588,8 @@ def _parse_loop(t: Table) -> LoopConfig:
     if not MIN_RATE_HZ <= rate <= MAX_RATE_HZ:
         raise ConfigError(t.key("rate_hz"), rate, f"must be {MIN_RATE_HZ:g} .. {MAX_RATE_HZ:g} Hz (a haptic loop; "
                                                   "below 100 Hz a period is longer than the watchdog and the ramps)")
-    spin = t.number("spin_us", d.spin_us, nonneg=True)
-    if spin * 1e-6 >= 1.0 / rate:
+    spin = t.number("spin_us", nonneg=True) if t.has("spin_us") else None
+    if spin is not None and spin * 1e-6 >= 1.0 / rate:
         raise ConfigError(t.key("spin_us"), spin, f"must be shorter than one period ({1e6 / rate:.0f} us)")
     prio = t.integer("priority", d.priority, minimum=0, maximum=99)
     cpu = t.integer("cpu", d.cpu, minimum=-1, maximum=4095)

@@ -283,7 +283,7 @@ def device_findings(cfg, *, seconds: float = 1.0, clock=time.perf_counter_ns) ->
             for i in opened:
                 stats[i].read(devices[i], clock())
             deadline += period
-            wait_until_ns(deadline, int(cfg.loop.spin_us * 1e3), clock)
+            wait_until_ns(deadline, cfg.loop.spin_ns(fifo=False), clock)  # this thread: the normal scheduler
         elapsed_s = (clock() - t0) * 1e-9
         for i in opened:
             out.append(stats[i].finding(labels[i], devices[i], cfg.safety, elapsed_s, cfg.loop.rate_hz))

@@ -222,7 +222,7 @@ class Daemon:
                        f"{cfg.role} site, {cfg.channel} channel, {cfg.n_local} port(s), link {cfg.link['kind']}")
         site.hello(time.perf_counter_ns())
         self.gc_watch.__enter__()
-        self.loop = RtLoop(cfg.loop.period_ns, self._step, spin_ns=int(cfg.loop.spin_us * 1e3), stop=self.loop_stop)
+        self.loop = RtLoop(cfg.loop.period_ns, self._step, spin_ns=cfg.loop.spin_ns(fifo=False), stop=self.loop_stop)
         self.loop_thread = threading.Thread(target=self._loop_main, name=f"hapbridge-rt-{cfg.role}", daemon=True)
         self.loop_thread.start()
         while self.loop_thread.is_alive():
@@ -234,6 +234,7 @@ class Daemon:
         for r in self.realtime:  # said once, before the loop starts
             if not r.ok:
                 log.warning("%s", r.detail)
+        self.loop.spin_ns = cfg.loop.spin_ns(fifo=any(r.what == "fifo" and r.ok for r in self.realtime))
         duration_ns = int(cfg.loop.duration_s * 1e9)
         self._t_loop0_ns = time.perf_counter_ns()
         self._deadline_ns = self._t_loop0_ns + duration_ns if duration_ns else 0
@@ -348,6 +349,7 @@ class Daemon:
                       "period_error_us": {"p50": None, "p99": None, "max": None}}
         loop_d["missed_remote_samples"] = mon.missed_remote if mon is not None else 0
         loop_d["realtime"] = [r.detail for r in self.realtime]
+        loop_d["spin_us"] = self.loop.spin_ns * 1e-3 if self.loop is not None else None  # None: not started
         loop_d["records_dropped"] = site.recorder.dropped_rows
         loop_d["records_written"] = mon.writer.rows if (mon is not None and mon.writer is not None) else 0
         loop_d["recording_error"] = mon.recording_error if mon is not None else None

@@ -24,6 +24,22 @@ def test_shipped_configs_load(name):
     assert cfg.controller.alpha_v.shape == (2, 2)
 
 
+def test_the_spin_window_follows_the_scheduler_unless_set(tmp_path):
+    """Unset, the loop spins 50 us under SCHED_FIFO and 200 us under the normal scheduler
+    (docs/realtime.md), at most half a period; a configured window is taken as it is."""
+    from hapbridge.bridge.config import LoopConfig
+
+    shipped = load_site_config(CONFIG_DIR / "sim_master.toml").loop
+    assert shipped.spin_us is None
+    assert (shipped.spin_ns(fifo=True), shipped.spin_ns(fifo=False)) == (50_000, 200_000)
+    assert LoopConfig(rate_hz=20_000.0).spin_ns(fifo=False) == 25_000
+    assert LoopConfig(spin_us=120.0).spin_ns(fifo=True) == LoopConfig(spin_us=120.0).spin_ns(fifo=False) == 120_000
+    d = _mut("master", lambda d: d["loop"].update(spin_us=0.0))
+    path = tmp_path / "m.toml"
+    path.write_text(tomli_w.dumps(d))
+    assert load_site_config(path).loop.spin_ns(fifo=True) == 0
+
+
 def _mut(role, fn):
     d = copy.deepcopy(load_template(role))
     fn(d)

@@ -58,6 +58,9 @@ def _check_flow_and_delay(result, delay_ms):
         assert {"role", "duration_s", "loop", "link", "clock", "delay_ms", "safety"} <= set(st)
         assert {"rate_hz", "steps", "overruns", "period_error_us"} <= set(st["loop"])
         assert {"p50", "p99", "max"} == set(st["loop"]["period_error_us"])
+        # the shipped configs leave the spin window to the scheduler the loop thread got
+        fifo = any(r.startswith("SCHED_FIFO priority") and "not applied" not in r for r in st["loop"]["realtime"])
+        assert st["loop"]["spin_us"] == (50.0 if fifo else 200.0), st["loop"]["realtime"]
         assert {"kind", "sent", "received", "rejected", "rejected_reasons", "lost", "reordered"} <= set(st["link"])
         assert {"offset_us", "uncertainty_us"} <= set(st["clock"])
         assert {"network", "emulated", "total", "rate_abs_max"} <= set(st["delay_ms"])
