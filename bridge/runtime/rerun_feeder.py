@@ -82,6 +82,9 @@ class FeederSink:
         When the child could not start or open its sinks.
     """
 
+    t0_ns = 0.0
+    """Local clock time (ns) of the site's first step; sent with the first chunk."""
+
     def __init__(self, cfg: MonitorConfig, layout: RerunLayout, columns: list[str], rrd_path: Path,
                  *, recording_id: str | None = None, period_ns: int = 1_000_000, priority: int = 0) -> None:
         if layout.blueprint is not None:
@@ -114,9 +117,6 @@ class FeederSink:
         self._writer = threading.Thread(target=self._write_loop, name="hapbridge-rerun-writer", daemon=True)
         self._writer.start()
 
-    t0_ns = 0.0
-    """Local clock time (ns) of the site's first step; sent with the first chunk."""
-
     def _reply(self):
         result: list = []
 
@@ -134,6 +134,10 @@ class FeederSink:
                            f"it exited with code {self.proc.poll()}")
         return result[0]
 
+    def _queued_chunks(self) -> int:
+        """Chunks waiting for the pipe (call with ``_cond`` held)."""
+        return sum(1 for x in self._queue if x[0] == "chunk")
+
     def _put(self, item) -> None:
         with self._cond:
             if self.failed is not None or self._closing:
@@ -141,7 +145,7 @@ class FeederSink:
                     self.skipped += 1
                 return
             if item[0] == "chunk":
-                chunks = sum(1 for x in self._queue if x[0] == "chunk")
+                chunks = self._queued_chunks()
                 while chunks >= BACKLOG:  # the oldest chunk goes; events and t0 stay
                     k = next(i for i, x in enumerate(self._queue) if x[0] == "chunk")
                     del self._queue[k]
@@ -176,7 +180,7 @@ class FeederSink:
             except (OSError, ValueError) as exc:  # the child died (BrokenPipe) or the pipe was closed
                 with self._cond:
                     self.failed = f"{type(exc).__name__}: {exc}"
-                    self.skipped += sum(1 for x in self._queue if x[0] == "chunk") + (item[0] == "chunk")
+                    self.skipped += self._queued_chunks() + (item[0] == "chunk")
                     self._queue.clear()
                 log.error("the rerun process stopped taking records (the run and its records go on): %s "
                           "(exit code %s)", self.failed, self.proc.poll())
@@ -192,7 +196,7 @@ class FeederSink:
         self._writer.join(max(0.0, deadline - time.monotonic()))
         if self._writer.is_alive():  # blocked on a pipe the child does not read: killing it ends the write
             log.error("the rerun process took nothing for %.0f s; killed (run.rrd lacks the last %d chunk(s))",
-                      CLOSE_TIMEOUT_S, sum(1 for x in self._queue if x[0] == "chunk") + 1)
+                      CLOSE_TIMEOUT_S, self._queued_chunks() + 1)
             self._kill()
             self._writer.join(5.0)
         try:
