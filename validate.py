@@ -22,22 +22,103 @@ import numpy as np
 from hapbridge.errors import ConfigError
 
 
-def load_toml(path: str | Path, *, key: str = "file") -> dict[str, Any]:
-    """Read a TOML file; a missing file or a syntax error is a :class:`ConfigError`
-    naming ``key`` (e.g. ``"calibration_file"``) and the path."""
+MAX_TOML_BYTES = 256 * 1024
+"""The largest TOML file read (bytes). The largest shipped config or scenario is under
+9 kB, so 256 KiB is about 30 times any real one, while tomllib parses the worst case
+in well under a second on the 2-core dev machine (about 1.3 us per byte) and memory
+stays bounded: a stream such as ``/dev/zero`` or a runaway generator is refused, never
+read to its end."""
+PIPE_TIMEOUT_S = 5.0
+"""How long a pipe (``--config <(generate)``, a FIFO) may take to deliver the whole file."""
+
+
+def read_bounded(path: str | Path, *, key: str = "file", limit: int = MAX_TOML_BYTES,
+                 timeout_s: float = PIPE_TIMEOUT_S) -> bytes:
+    """The bytes of a regular file or a pipe, at most ``limit`` of them.
+
+    Anything else (a folder, a character or block device such as ``/dev/zero``, a
+    socket) is refused before a byte is read; a file or a stream longer than
+    ``limit`` is refused after ``limit + 1`` bytes; a pipe that has not delivered
+    its whole content within ``timeout_s`` (no writer, a writer that hangs) is
+    refused too. Every refusal is a :class:`ConfigError` naming ``key`` and the
+    path, in one line.
+    """
+    import os
+    import select
+    import stat
+    import time
+
     p = Path(path)
     try:
-        with p.open("rb") as fh:
-            return tomllib.load(fh)
+        # O_NONBLOCK: opening a FIFO nobody writes to returns at once instead of blocking
+        fd = os.open(p, os.O_RDONLY | os.O_NONBLOCK | getattr(os, "O_CLOEXEC", 0) | getattr(os, "O_NOCTTY", 0))
     except FileNotFoundError:
         raise ConfigError(key, str(p), "does not exist") from None
     except OSError as exc:
         raise ConfigError(key, str(p), f"cannot be read ({exc.strerror})") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(key, str(p), f"is not valid TOML ({exc})") from None
+    try:
+        mode = os.fstat(fd).st_mode
+        if stat.S_ISDIR(mode):
+            raise ConfigError(key, str(p), "is a folder; give the TOML file")
+        if not (stat.S_ISREG(mode) or stat.S_ISFIFO(mode)):
+            kind = ("a character device" if stat.S_ISCHR(mode) else "a block device" if stat.S_ISBLK(mode)
+                    else "a socket" if stat.S_ISSOCK(mode) else "not a regular file")
+            raise ConfigError(key, str(p), f"is {kind}, not a file; give a regular file or a pipe")
+        too_big = f"is longer than {limit} bytes ({limit // 1024} KiB, validate.MAX_TOML_BYTES); a config is a " \
+                  "short hand-written file"
+        if stat.S_ISREG(mode):
+            data = os.read(fd, limit + 1)  # one read: a regular file returns what it has
+            while len(data) <= limit:
+                more = os.read(fd, limit + 1 - len(data))
+                if not more:
+                    break
+                data += more
+            if len(data) > limit:
+                raise ConfigError(key, str(p), too_big)
+            return data
+        chunks, n = [], 0
+        deadline = time.monotonic() + timeout_s
+        poller = select.poll()
+        poller.register(fd, select.POLLIN | select.POLLHUP)
+        while True:
+            left_ms = (deadline - time.monotonic()) * 1e3
+            if left_ms <= 0 or not poller.poll(left_ms):
+                got = f"{n} bytes" if n else "nothing"
+                raise ConfigError(key, str(p), f"is a pipe that gave {got} and did not end within {timeout_s:g} s "
+                                               "(validate.PIPE_TIMEOUT_S); nothing writes to it?")
+            try:
+                chunk = os.read(fd, min(65536, limit + 1 - n))
+            except BlockingIOError:
+                continue
+            if not chunk:
+                break
+            chunks.append(chunk)
+            n += len(chunk)
+            if n > limit:
+                raise ConfigError(key, str(p), too_big)
+        return b"".join(chunks)
+    except OSError as exc:
+        raise ConfigError(key, str(p), f"cannot be read ({exc.strerror})") from None
+    finally:
+        os.close(fd)
+
+
+def load_toml(path: str | Path, *, key: str = "file") -> dict[str, Any]:
+    """Read a TOML file (:func:`read_bounded`: a regular file or a pipe, at most
+    :data:`MAX_TOML_BYTES`); a missing or unreadable file, a device, a folder or a
+    syntax error is a :class:`ConfigError` naming ``key`` (e.g. ``"calibration_file"``)
+    and the path, in one line."""
+    p = Path(path)
+    raw = read_bounded(p, key=key)
+    try:
+        return tomllib.loads(raw.decode("utf-8"))
     except UnicodeDecodeError as exc:
         raise ConfigError(key, str(p), f"is not UTF-8 text (byte {exc.start}: {exc.reason}); TOML files are "
                                           "UTF-8") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(key, str(p), f"is not valid TOML ({exc})") from None
+    except RecursionError:
+        raise ConfigError(key, str(p), "is not valid TOML for this reader: arrays or tables nested too deep") from None
 
 
 class Table:
@@ -59,6 +140,12 @@ class Table:
         self.path = path
         self.used: set[str] = set()
 
+    def _misspelt(self, name: str) -> str:
+        """``"; run.duraton_s is not a key here: is it a misspelling?"``: a key of this table near the
+        missing ``name``, or nothing."""
+        near = nearest(name, [k for k in self.data if k not in self.used and isinstance(k, str)])
+        return f"; {self.key(near)} is not a key here: is it a misspelling?" if near else ""
+
     def key(self, name: str) -> str:
         return f"{self.path}.{name}" if self.path else name
 
@@ -70,14 +157,14 @@ class Table:
         if name in self.data:
             return self.data[name]
         if required or default is ...:
-            raise ConfigError(self.key(name), None, "is required")
+            raise ConfigError(self.key(name), None, "is required" + self._misspelt(name))
         return default
 
     def table(self, name: str, *, required: bool = True) -> "Table":
         self.used.add(name)
         if name not in self.data:
             if required:
-                raise ConfigError(self.key(name), None, "is required (a table)")
+                raise ConfigError(self.key(name), None, "is required (a table)" + self._misspelt(name))
             return Table({}, self.key(name))
         return Table(self.data[name], self.key(name))
 
@@ -94,7 +181,9 @@ class Table:
         if not isinstance(v, str):
             raise ConfigError(self.key(name), v, "must be a string")
         if choices is not None and v not in choices:
-            raise ConfigError(self.key(name), v, f"must be one of {list(choices)}")
+            near = nearest(v, choices)
+            raise ConfigError(self.key(name), v, f"must be one of {list(choices)}"
+                              + (f"; did you mean {near}?" if near else ""))
         return v
 
     def boolean(self, name: str, default: Any = ...) -> bool:
@@ -118,10 +207,10 @@ class Table:
     def matrix(self, name: str, rows: int, cols: int, default: Any = ..., *, what: str = "") -> np.ndarray:
         """A list of ``rows`` lists of ``cols`` finite numbers."""
         v = self.raw(name, default)
-        shape_rule = f"must be {rows} rows x {cols} columns" + (f" ({what})" if what else "")
-        if not isinstance(v, (list, tuple)) or len(v) != rows or any(
-            not isinstance(r, (list, tuple)) or len(r) != cols for r in v
-        ):
+        given = matrix_shape(v)
+        shape_rule = (f"must be {rows} rows x {cols} columns" + (f" ({what})" if what else "")
+                      + (f"; it is {given[0]} x {given[1]}" if given else "; it is not a list of equal rows"))
+        if given != (rows, cols):
             raise ConfigError(self.key(name), v, shape_rule)
         for r in v:
             for x in r:
@@ -141,7 +230,49 @@ class Table:
         unknown = sorted(set(self.data) - known)
         if unknown:
             k = unknown[0]
-            raise ConfigError(self.key(k), self.data[k], f"unknown key; known keys here: {sorted(known)}")
+            raise ConfigError(self.key(k), self.data[k], unknown_rule(k, known))
+
+
+def nearest(name: Any, known: Iterable[str]) -> str | None:
+    """The known name closest to ``name``, or None: a case slip, one slip of a key
+    (a letter missed, added, changed or two swapped: ``tpc`` -> ``tcp``), else the best
+    :func:`difflib.get_close_matches` above 0.7 (``watchdog_msec`` -> ``watchdog_ms``)."""
+    import difflib
+
+    if not isinstance(name, str) or len(name) > 200:  # no key is that long: nothing is near
+        return None
+    known = sorted(k for k in known if isinstance(k, str))
+    lowered = {k.lower(): k for k in known}
+    if name.lower() in lowered:
+        return lowered[name.lower()]
+    one_slip = [k for k in known if len(name) >= 3 and _one_slip(name, k)]
+    if len(one_slip) == 1:
+        return one_slip[0]
+    close = difflib.get_close_matches(name, known, n=1, cutoff=0.7)
+    return close[0] if close else None
+
+
+def _one_slip(a: str, b: str) -> bool:
+    """``a`` and ``b`` differ by one insertion, deletion, substitution or swap of neighbours."""
+    if a == b or abs(len(a) - len(b)) > 1:
+        return False
+    if len(a) == len(b):
+        diff = [i for i, (x, y) in enumerate(zip(a, b)) if x != y]
+        return len(diff) == 1 or (len(diff) == 2 and diff[1] == diff[0] + 1 and a[diff[0]] == b[diff[1]]
+                                  and a[diff[1]] == b[diff[0]])
+    short, long_ = (a, b) if len(a) < len(b) else (b, a)
+    i = next((k for k, (x, y) in enumerate(zip(short, long_)) if x != y), len(short))
+    return short[i:] == long_[i + 1:]
+
+
+def unknown_rule(name: Any, known: Iterable[str], *, what: str = "unknown key",
+                 listing: str = "known keys here") -> str:
+    """The rule of a refused name: ``unknown key; did you mean watchdog_ms? known keys
+    here: [...]`` (the suggestion only when one is near)."""
+    known = sorted(k for k in known if isinstance(k, str))
+    near = nearest(name, known)
+    hint = f"; did you mean {near}?" if near is not None else ""
+    return f"{what}{hint} {listing}: {known}" if hint else f"{what}; {listing}: {known}"
 
 
 def overridden_choice(t: Table, name: str, default: str, choices: Sequence[str], override: str | None,
@@ -153,6 +284,16 @@ def overridden_choice(t: Table, name: str, default: str, choices: Sequence[str],
     if override not in choices:
         raise ConfigError(flag, override, f"must be one of {list(choices)}")
     return override
+
+
+def matrix_shape(v: Any) -> tuple[int, int] | None:
+    """``(rows, columns)`` of a non-empty list of equally long, non-empty lists; None otherwise."""
+    if not isinstance(v, (list, tuple)) or not v or not all(isinstance(r, (list, tuple)) for r in v):
+        return None
+    cols = {len(r) for r in v}
+    if len(cols) != 1 or 0 in cols:
+        return None
+    return len(v), cols.pop()
 
 
 def _is_number(v: Any) -> bool:

@@ -98,7 +98,7 @@ from hapbridge.bridge.net.links import DEFAULT_LINK
 from hapbridge.bridge.runtime.safety import DELAY_RATE_ACTIONS
 from hapbridge.control.tdpc import MODES, WEIGHT_CONDITIONS, check_weights
 from hapbridge.errors import ConfigError
-from hapbridge.validate import Table, load_toml
+from hapbridge.validate import Table, load_toml, matrix_shape
 
 CONFIG_VERSION = 1
 ROLES = ("master", "slave")
@@ -462,7 +462,7 @@ def load_site_config(path: str | Path, *, overrides: Mapping[str, Any] | None = 
         Naming the key, the value and the rule.
     """
     p = Path(path)
-    return parse_site_config(load_toml(p), source=p, overrides=overrides)
+    return parse_site_config(load_toml(p, key="--config"), source=p, overrides=overrides)
 
 
 def parse_site_config(data: Mapping[str, Any], *, source: Path | None = None,
@@ -625,11 +625,7 @@ def _parse_controller(t: Table, role: str, n_local: int) -> ControllerConfig:
     if eps >= 2.0:
         raise ConfigError(t.key("eps"), eps, "must be < 2: with eps >= 2 both observers are negative for any signal "
                           "and the PCs never switch off (docs/tdpc.md)")
-    av = t.raw("alpha_v", required=True)
-    t.raw("alpha_f", required=True)  # required; its shape is checked against alpha_v below
-    if not (isinstance(av, list) and av and isinstance(av[0], list) and av[0]):
-        raise ConfigError(t.key("alpha_v"), av, "must be a non-empty matrix: n_s rows (slaves) x n_m columns (masters)")
-    n_s, n_m = len(av), len(av[0])
+    n_s, n_m = weight_shapes(t, role, n_local)
     alpha_v = t.matrix("alpha_v", n_s, n_m, what="n_s rows (slaves) x n_m columns (masters)")
     alpha_f = t.matrix("alpha_f", n_m, n_s, what="n_m rows (masters) x n_s columns (slaves), the transpose shape of alpha_v")
     for name, a in (("alpha_v", alpha_v), ("alpha_f", alpha_f)):
@@ -638,7 +634,8 @@ def _parse_controller(t: Table, role: str, n_local: int) -> ControllerConfig:
     n_expected = n_m if role == "master" else n_s
     if n_local != n_expected:
         raise ConfigError("devices", n_local, f"a {role} site with alpha_v of shape {n_s}x{n_m} needs {n_expected} "
-                                              f"devices (one per {role} port)")
+                                              f"devices (one [[devices]] per {role} port), {n_local} listed; or "
+                                              f"change alpha_v and alpha_f")
     n_remote = n_s if role == "master" else n_m
     b = tuple(t.per_item("b_ns_per_m", n_local, 2.5, positive=True))
     b_remote = tuple(t.per_item("b_remote_ns_per_m", n_remote, list(b)[0] if len(set(b)) == 1 else 2.5, positive=True))
@@ -649,6 +646,41 @@ def _parse_controller(t: Table, role: str, n_local: int) -> ControllerConfig:
     cfg = ControllerConfig(mode, b, b_remote, eps, alpha_v, alpha_f, p, dd, condition)
     check_controller_weights(cfg, role, key=t.path)
     return cfg
+
+
+def weight_shapes(t: Table, role: str, n_local: int) -> tuple[int, int]:
+    """``(n_s, n_m)`` of ``alpha_v`` (n_s x n_m) and ``alpha_f`` (n_m x n_s), naming the
+    matrix that is wrong.
+
+    When the two disagree, this site's devices (one per local port: n_m on a master
+    site, n_s on a slave site) decide which one is wrong, and the message says what it
+    must be for the devices listed; when both fit the devices and disagree on the other
+    site's ports, both are named.
+    """
+    av, af = t.raw("alpha_v", required=True), t.raw("alpha_f", required=True)
+    sv, sf = matrix_shape(av), matrix_shape(af)
+    for name, v, shape, what in (("alpha_v", av, sv, "n_s rows (one per slave) x n_m columns (one per master)"),
+                                 ("alpha_f", af, sf, "n_m rows (one per master) x n_s columns (one per slave)")):
+        if shape is None:
+            raise ConfigError(t.key(name), v, f"must be a matrix of {what}: a list of equally long lists of numbers")
+    if sv == (sf[1], sf[0]):
+        return sv  # consistent: the device count is checked against them next
+    listed = f"this {role} site lists {n_local} device(s), one per {role} port"
+    local_v, local_f = (sv[1], sf[0]) if role == "master" else (sv[0], sf[1])
+    it = "; it is {} x {}"
+    if local_f == n_local and local_v != n_local:
+        raise ConfigError(t.key("alpha_v"), av, f"must be {sf[1]} rows (slaves) x {sf[0]} columns (masters), the "
+                          f"transpose shape of alpha_f ({sf[0]} x {sf[1]}; {listed})" + it.format(*sv))
+    if local_v == n_local and local_f != n_local:
+        raise ConfigError(t.key("alpha_f"), af, f"must be {sv[1]} rows (masters) x {sv[0]} columns (slaves), the "
+                          f"transpose shape of alpha_v ({sv[0]} x {sv[1]}; {listed})" + it.format(*sf))
+    if local_v != n_local:
+        axis = "columns (one per master)" if role == "master" else "rows (one per slave)"
+        raise ConfigError(t.key("alpha_v"), av, f"must have {n_local} {axis} ({listed})" + it.format(*sv))
+    other, count_v, count_f = (("slaves", sv[0], sf[1]) if role == "master" else ("masters", sv[1], sf[0]))
+    raise ConfigError(t.key("alpha_f"), af, f"gives {count_f} {other} but alpha_v ({sv[0]} x {sv[1]}) gives "
+                      f"{count_v}: both must count the other site's ports alike (alpha_v n_s x n_m, alpha_f n_m x "
+                      f"n_s)" + it.format(*sf))
 
 
 TDPC_KEYS = ("alpha_v", "alpha_f", "b_ns_per_m", "b_remote_ns_per_m", "eps", "p_n_per_m", "d_ns_per_m",
@@ -715,6 +747,8 @@ def _parse_device(d: Any, i: int, base_dir: Path, *, arc: bool = False) -> Devic
     t = Table(d, f"devices[{i}]")
     d = DeviceConfig
     name = t.string("name", f"device{i}")
+    if not name.strip():
+        raise ConfigError(t.key("name"), name, "must not be empty (it names the device in every message)")
     type_name = t.string("type")
     port = t.integer("port", 0 if arc else ..., minimum=0)
     axes = signs = None
@@ -784,11 +818,16 @@ def resolve_option_paths(options: Any, base_dir: Path) -> Any:
     return options
 
 
+MAX_SAFETY_MS = 60_000.0
+"""The longest watchdog or ramp a site accepts (ms): a minute without a sample, or to ramp a
+force, is no safety rule any more (and a larger value would overflow the loop's ns clock)."""
+
+
 def _parse_safety(t: Table) -> SafetyConfig:
     d = SafetyConfig
     s = SafetyConfig(
-        watchdog_ms=t.number("watchdog_ms", d.watchdog_ms, positive=True),
-        ramp_ms=t.number("ramp_ms", d.ramp_ms, positive=True),
+        watchdog_ms=t.number("watchdog_ms", d.watchdog_ms, positive=True, le=MAX_SAFETY_MS),
+        ramp_ms=t.number("ramp_ms", d.ramp_ms, positive=True, le=MAX_SAFETY_MS),
         max_velocity_m_s=t.number("max_velocity_m_s", d.max_velocity_m_s, positive=True),
         max_position_m=t.number("max_position_m", d.max_position_m, positive=True),
         max_remote_abs=t.number("max_remote_abs", d.max_remote_abs, positive=True),

@@ -12,6 +12,9 @@ another daemon that is already running with the same folder.
 - :func:`check_listen_ports`: the TCP ports this site listens on are free.
 - :func:`check_site`: all three, in that order (what ``hapbridge run`` and the
   daemon call first).
+- :func:`check_buildable`: every device, the link and the site built (never opened)
+  and dropped, so ``hapbridge run`` refuses a bad device option or ``[link]`` key
+  before it creates ``daemon.log``.
 
 ``hapbridge check`` (:func:`run_checks`) reports instead of raising, one
 :class:`Finding` per check: the three above; the link (it can be built, its
@@ -85,6 +88,9 @@ def listen_addresses(link: Mapping[str, Any], role: str) -> list[tuple[str, int]
         if endpoints is None and not link.get("connect") and link.get("mode", "peer") == "peer" and role == "master":
             endpoints = [DEFAULT_PEER_ENDPOINT]
         for ep in [endpoints] if isinstance(endpoints, str) else (endpoints or []):
+            if not isinstance(ep, str):
+                raise ConfigError("link.listen", endpoints, "must be a zenoh endpoint or a list of them "
+                                                            "(\"tcp/HOST:PORT\")")
             proto, _, addr = ep.partition("/")
             if proto in ("tcp", "tls") and ":" in addr:
                 out.append(parse_address("link.listen", addr.split("#")[0]))
@@ -115,6 +121,34 @@ def check_site(cfg) -> None:
     check_out_dir(cfg.out_dir, cfg.out_dir_key)
     check_control_socket(cfg.control_socket)
     check_listen_ports(cfg.link, cfg.role)
+
+
+def check_buildable(cfg) -> None:
+    """Build every device, the link and the site of ``cfg`` as the daemon will, open
+    nothing (no device talked to, no socket, no file) and drop them again.
+
+    The values a :class:`~hapbridge.bridge.config.SiteConfig` carries through unread
+    (each device's ``options``, the ``[link]`` table) are checked by the objects they
+    build; this raises every :class:`ConfigError` the daemon's build would, before
+    ``hapbridge run`` creates its first file (``daemon.log``).
+    """
+    from hapbridge.bridge.net.links import make_link, psk_of
+    from hapbridge.bridge.runtime.sender import Outbox
+    from hapbridge.bridge.runtime.site import Site
+    from hapbridge.drivers import registry
+
+    devices = []
+    try:
+        for i, d in enumerate(cfg.devices):
+            try:
+                devices.append(registry.create(d.type, d.options))
+            except ConfigError as exc:
+                raise ConfigError(f"devices[{i}].options ({d.name})", exc.value, f"{exc.key}: {exc.rule}") from None
+        make_link({"session_id": cfg.session, **cfg.link}, role=cfg.role)
+        Site(cfg, devices, Outbox(), key=psk_of(cfg.link))
+    finally:
+        for dev in devices:
+            dev.close()
 
 
 # --- hapbridge check: everything a site needs, reported rather than raised ---------------

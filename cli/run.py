@@ -5,6 +5,11 @@ error (:func:`hapbridge.logs.log_to_file`); under systemd the journal keeps the
 log instead. The service passes ``--control-socket`` to put the socket under
 its runtime directory (``/run/hapbridge/SITE/control.sock``).
 
+The whole config is checked before anything is created: the file itself
+(:func:`hapbridge.validate.read_bounded`: a regular file or a pipe, at most
+256 KiB), every key, then the devices, the link and the site built and dropped
+(:func:`hapbridge.bridge.preflight.check_buildable`); only then ``daemon.log``.
+
 Example::
 
     hapbridge run --config configs/sim_master.toml --out out/master --duration 10
@@ -30,13 +35,24 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--quiet", action="store_true", help="no summary line at the end")
 
 
+def load_checked(config: Path, overrides: dict):
+    """The site config of ``config``, refused (:class:`~hapbridge.errors.ConfigError`, exit 2)
+    unless every part is valid and the site could start: the file, every key, the output
+    folder, control socket and ports, then the devices, the link and the site built and
+    dropped. Creates nothing."""
+    cfg = load_site_config(config, overrides=overrides)
+    preflight.check_site(cfg)  # before the log file: a refused run leaves nothing behind, truncates no log
+    preflight.check_buildable(cfg)  # device options and [link] too: nothing is created before all is valid
+    return cfg
+
+
 def run(args: argparse.Namespace) -> int:
-    cfg = load_site_config(args.config, overrides={
+    cfg = load_checked(args.config, {
         "out_dir": str(args.out) if args.out else None, "duration_s": args.duration,
         "control_socket": str(args.control_socket) if args.control_socket else None})
-    preflight.check_site(cfg)  # before the log file: a refused run leaves nothing behind, truncates no log
     if not logs.under_journald():
         logs.log_to_file(cfg.out_dir / "daemon.log")
     if cfg.link["kind"] == "zenoh":
         logs.route_zenoh()
     return main(cfg, quiet=args.quiet)
+

@@ -37,7 +37,7 @@ from typing import Any, ClassVar, NamedTuple
 import numpy as np
 
 from hapbridge.errors import ConfigError, DeviceCommandError, DeviceNonFiniteError, DeviceStateError
-from hapbridge.validate import check_number
+from hapbridge.validate import check_number, unknown_rule
 
 Clock = Callable[[], int]
 """A function returning a monotonic time in integer nanoseconds."""
@@ -234,7 +234,8 @@ class HapticDevice:
         for key in kwargs:
             if key not in params or key in ("self", "clock"):
                 allowed = sorted(k for k in params if k not in ("self", "clock", "args", "kwargs"))
-                raise ConfigError(f"device.{key}", kwargs[key], f"unknown option for {cls.type_name or cls.__name__}; allowed: {allowed}")
+                raise ConfigError(f"device.{key}", kwargs[key], unknown_rule(
+                    key, allowed, what=f"unknown option for {cls.type_name or cls.__name__}", listing="allowed"))
         if "clock" in params and clock is not None:
             kwargs["clock"] = clock
         try:

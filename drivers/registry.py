@@ -16,6 +16,7 @@ from typing import Any
 from hapbridge.drivers.base import Clock, HapticDevice
 from hapbridge.errors import ConfigError, UnknownDeviceTypeError
 from hapbridge.extras import EXTRAS
+from hapbridge.validate import nearest
 
 ENTRY_POINT_GROUP = "hapbridge.devices"
 
@@ -52,8 +53,10 @@ def device_class(type_name: str) -> type[HapticDevice]:
     try:
         target = table[type_name]
     except KeyError:
+        near = nearest(type_name, table)
         raise UnknownDeviceTypeError(
-            f"unknown device type {type_name!r}; known types: {', '.join(sorted(table))}"
+            f"unknown device type {type_name!r}{f'; did you mean {near}?' if near else ''}; known types: "
+            f"{', '.join(sorted(table))}"
         ) from None
     module_name, _, attr = target.partition(":")
     try:

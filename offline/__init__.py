@@ -25,6 +25,9 @@ RUNNERS: dict[str, str] = {
     "mobile": "hapbridge.offline.mobile",   # chapters 5-6: cooperative mobile manipulators
     "arc": "hapbridge.offline.arc",         # chapter 7: ARC of one master and N mobile-manipulator slaves
 }
+MAX_STEPS = 5e7
+"""The most control steps a scenario may ask for (13.9 h at 1 kHz): more is a typo, and a
+huge ``duration_s`` would overflow the step count."""
 RUNNER_EXTRAS: dict[str, tuple[str, str]] = {
     "mobile": ("mobile", "the chapter-5/6 mobile scenarios"),
     "arc": ("mobile", "the chapter-7 ARC scenarios (mobile manipulators and the master arm)"),
@@ -55,9 +58,9 @@ def run_file(path: str | Path, out_dir: str | Path, overrides: dict[str, Any] | 
     if not Path(path).exists() and (bundled := bundled_scenario(path)) is not None:
         with resources.as_file(bundled) as real:  # trace files are resolved next to it
             return run_file(real, out_dir, overrides)
-    data = load_toml(path)
+    data = load_toml(path, key="scenario")
     kind = data.get("kind", "tdpc")
-    if kind not in RUNNERS:
+    if not isinstance(kind, str) or kind not in RUNNERS:
         raise ConfigError("kind", kind, f"must be one of {sorted(RUNNERS)}")
     if kind in RUNNER_EXTRAS:
         extras.require(*RUNNER_EXTRAS[kind])

@@ -59,6 +59,7 @@ from hapbridge.control.arc.settings import (
 from hapbridge.control.graph import DelayedSignals
 from hapbridge.drivers import registry
 from hapbridge.errors import ConfigError, DeviceCommandError, DeviceError
+from hapbridge.offline import MAX_STEPS
 from hapbridge.offline.progress import Progress
 from hapbridge.outputs import write_json
 from hapbridge.sim_devices.mobile.team_setup import TeamSetup, build_team_sim, parse_team
@@ -133,6 +134,8 @@ def parse_scenario(data: dict, overrides: dict | None = None, *, base_dir: Path 
     if overrides.get("duration_s") is not None:
         duration = check_number("--duration", overrides["duration_s"], positive=True)
     dt = run.number("dt_s", 1e-3, positive=True, le=0.005)
+    if duration / dt > MAX_STEPS:
+        raise ConfigError("run.duration_s", duration, f"gives {duration / dt:.3g} steps; the limit is {MAX_STEPS:g}")
     record_hz = run.number("record_hz", 100.0, positive=True)
     rrd_hz = run.number("rrd_hz", 25.0, positive=True)
     transient = run.number("transient_s", 10.0, nonneg=True)
@@ -622,6 +625,7 @@ def run_scenario(data: dict, *, source=None, out_dir, overrides=None) -> dict:
     overrides = overrides or {}
     base_dir = Path(source).resolve().parent if source is not None else None
     sc = parse_scenario(data, overrides, base_dir=base_dir)
+    build_master_site(sc, None)[0].close()  # the master device's options checked before anything is created
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     res = simulate(sc, progress=True)

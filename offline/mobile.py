@@ -48,6 +48,7 @@ from hapbridge.control.cooperative import (
 from hapbridge.control.graph import DelayedConsensus, DelayedSignals, Graph, graph_from_laplacian, make_graph
 from hapbridge.errors import ConfigError, DeviceCommandError
 from hapbridge.models.mobile import MobileManipulatorModel, MobileManipulatorParams, TeamModel
+from hapbridge.offline import MAX_STEPS
 from hapbridge.offline.progress import Progress
 from hapbridge.outputs import write_json
 from hapbridge.sim_devices.mobile.team_setup import parse_model, robot_tables
@@ -131,6 +132,8 @@ def parse_scenario(data: dict, overrides: dict | None = None) -> MobileScenario:
     if overrides.get("duration_s") is not None:
         duration = check_number("--duration", overrides["duration_s"], positive=True)
     dt = run.number("dt_s", 1e-3, positive=True, le=0.01)
+    if duration / dt > MAX_STEPS:
+        raise ConfigError("run.duration_s", duration, f"gives {duration / dt:.3g} steps; the limit is {MAX_STEPS:g}")
     record_hz = run.number("record_hz", 100.0, positive=True)
     rrd_hz = run.number("rrd_hz", 30.0, positive=True)
     substeps = run.integer("substeps", 1, minimum=1, maximum=20)

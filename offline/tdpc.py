@@ -221,7 +221,7 @@ def load_scenario(data: Mapping[str, Any], *, source: str | Path | None = None,
     n_s = slaves.integer("count", minimum=1, maximum=MAX_PORTS)
 
     ch = root.table("controller")
-    if ch.data.get("mode") in OLD_MODE_NAMES:
+    if isinstance(ch.data.get("mode"), str) and ch.data["mode"] in OLD_MODE_NAMES:
         raise ConfigError(ch.key("mode"), ch.data["mode"], f"is no longer read; use \"{OLD_MODE_NAMES[ch.data['mode']]}\"")
     controller = ch.string("mode", "switching", choices=list(MODES))
     if overrides.get("controller") is not None:
@@ -289,7 +289,10 @@ def load_scenario(data: Mapping[str, Any], *, source: str | Path | None = None,
     filter_s = slaves.number("velocity_filter_rad_per_s", 0.0, nonneg=True)
     slaves.reject_unknown()
 
-    env_cfg = dict(root.raw("environment", {"kind": "free"}))
+    env_cfg = root.raw("environment", {"kind": "free"})
+    if not isinstance(env_cfg, Mapping):
+        raise ConfigError("environment", env_cfg, "must be a table (kind = \"free\" or \"wall\")")
+    env_cfg = dict(env_cfg)
     env_t = Table(env_cfg, "environment")
     if env_t.has("kind") and env_cfg["kind"] not in ("free", "wall"):
         raise ConfigError("environment.kind", env_cfg["kind"], "must be 'free' or 'wall'")

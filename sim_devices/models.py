@@ -26,7 +26,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from hapbridge.errors import ConfigError
-from hapbridge.validate import Table, check_number
+from hapbridge.validate import Table, check_number, unknown_rule
 
 
 class ForceModel(Protocol):
@@ -121,7 +121,7 @@ def make_reference(cfg: Mapping[str, Any], *, base_dir: Path | None = None, key:
     if not isinstance(cfg, Mapping) or "kind" not in cfg:
         raise ConfigError(key, cfg, f"must be a table with kind one of {sorted(kinds)}")
     kind = cfg["kind"]
-    if kind not in kinds:
+    if not isinstance(kind, str) or kind not in kinds:
         raise ConfigError(f"{key}.kind", kind, f"must be one of {sorted(kinds)}")
     args = {k: v for k, v in cfg.items() if k != "kind"}
     if kind == "trace" and "file" in args and base_dir is not None:
@@ -241,6 +241,8 @@ def make_environment(cfg: Mapping[str, Any] | None, *, key: str = "environment")
     ``{kind = "wall", position_m, stiffness_n_per_m, damping_ns_per_m, preset}``."""
     if cfg is None:
         return FreeSpace()
+    if not isinstance(cfg, Mapping):
+        raise ConfigError(key, cfg, "must be a table: {kind = \"free\"} or {kind = \"wall\", position_m, ...}")
     kind = cfg.get("kind", "free")
     if kind == "free":
         Table(cfg, key).reject_unknown({"kind"})
@@ -250,7 +252,7 @@ def make_environment(cfg: Mapping[str, Any] | None, *, key: str = "environment")
     args = {k: v for k, v in cfg.items() if k not in ("kind", "preset")}
     if "preset" in cfg:
         preset = cfg["preset"]
-        if preset not in Wall.PRESETS:
+        if not isinstance(preset, str) or preset not in Wall.PRESETS:
             raise ConfigError(f"{key}.preset", preset, f"must be one of {sorted(Wall.PRESETS)}")
         args = {**Wall.PRESETS[preset], **args}
     Table(args, key).reject_unknown({"position_m", "stiffness_n_per_m", "damping_ns_per_m", "axis", "preset"})
@@ -415,7 +417,8 @@ def make_force_operator(cfg: Mapping[str, Any] | None, dof: int, *, base_dir: Pa
                "probe_components", "probe_seed"}
     for k in args:
         if k not in allowed:
-            raise ConfigError(f"{key}.{k}", args[k], f"unknown key for kind 'sines'; allowed: {sorted(allowed)}")
+            raise ConfigError(f"{key}.{k}", args[k], unknown_rule(k, allowed, what="unknown key for kind 'sines'",
+                                                                  listing="allowed"))
     for k in ("amplitude_n", "omega_rad_per_s"):
         if k not in args:
             raise ConfigError(f"{key}.{k}", None, "is required")

@@ -31,7 +31,7 @@ from hapbridge.drivers.base import Clock, DeviceSpec, HapticDevice, Sample, Stat
 from hapbridge.errors import ConfigError, DeviceDisconnectedError
 from hapbridge.sim_devices.clock import catch_up
 from hapbridge.sim_devices.models import ForceModel, FreeSpace, Ramp, Sine, Step, make_environment, make_operator
-from hapbridge.validate import check_integer, check_number
+from hapbridge.validate import check_boolean, check_integer, check_number
 
 # Reference types whose equal instances give equal samples (frozen dataclasses
 # of numbers): PointMassPlant precomputes one reference term for all equal ones.
@@ -89,7 +89,7 @@ class PointMassDevice(HapticDevice):
             model="point-mass", manufacturer="hapbridge (simulated)", sensed_dof=dof, actuated_dof=dof,
             max_force_n=float(max_force_n), max_stiffness_n_per_m=1e6, max_damping_ns_per_m=1e4,
             workspace_radius_m=float(workspace_radius_m), nominal_rate_hz=float(nominal_rate_hz),
-            has_force_sensor=bool(force_sensor),
+            has_force_sensor=check_boolean("device.force_sensor", force_sensor),
         )
         self.mass_kg = float(mass_kg)
         self.friction = float(friction_ns_per_m)

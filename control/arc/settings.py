@@ -135,7 +135,7 @@ def parse_estimator(ct: Table) -> dict:
     c = _box(et, "offset", "n", [0.0, 0.0], [0.0, 0.0], [0.0, 0.0])
     out = {
         "filter_time_constant_s": et.number("filter_time_constant_s", 0.005, positive=True),
-        "forgetting_per_s": et.number("forgetting_per_s", 0.02, nonneg=True),
+        "forgetting_per_s": et.number("forgetting_per_s", 0.02, nonneg=True, le=1000.0),  # exp(alpha dt) stays finite
         "covariance_bound": et.number("covariance_bound", 5000.0, positive=True),
         "normalisation": et.number("normalisation", 0.1, nonneg=True),
         "covariance_initial": et.number("covariance_initial", 5000.0, positive=True),
@@ -183,7 +183,7 @@ def parse_bases(ct: Table, n: int) -> dict:
         "k_bp_per_s": bt.number("k_bp_per_s", 14.0, nonneg=True),
         "consensus_gain": bt.number("consensus_gain", 1.0, nonneg=True),
         "inertia_estimate_scale": bt.vector("inertia_estimate_scale", n, [1.0] * n, positive=True),
-        "m_hat_period_s": bt.number("m_hat_period_s", 0.01, positive=True),
+        "m_hat_period_s": bt.number("m_hat_period_s", 0.01, positive=True, le=60.0),
     }
     bt.reject_unknown()
     return out

@@ -40,6 +40,7 @@ import numpy as np
 
 from hapbridge.drivers.base import Clock, HapticDevice, Sample, Status
 from hapbridge.errors import ConfigError, DeviceError
+from hapbridge.validate import unknown_rule
 
 FAULT_POLICIES = ("flag", "raise")
 
@@ -92,7 +93,8 @@ class SensorizedDevice(HapticDevice):
         allowed = {"device", "force_sensor", "on_sensor_fault", "force_axes"}
         for k in opts:
             if k not in allowed:
-                raise ConfigError(f"device.{k}", opts[k], f"unknown option for sensorized; allowed: {sorted(allowed)}")
+                raise ConfigError(f"device.{k}", opts[k], unknown_rule(k, allowed, what="unknown option for sensorized",
+                                                                        listing="allowed"))
         parts = {}
         for name in ("device", "force_sensor"):
             table = opts.get(name)

@@ -61,7 +61,7 @@ def robot_tables(root: Table) -> list[Table]:
 def parse_graph(root: Table, n: int) -> Graph:
     """``[graph]``: ``delay_s`` and exactly one of ``laplacian`` / ``weights`` (N x N), optionally ``in_degree``."""
     gt = root.table("graph")
-    delay = gt.number("delay_s", nonneg=True)
+    delay = gt.number("delay_s", nonneg=True, le=60.0)  # a delay line of that many steps is held in memory
     if gt.has("laplacian") == gt.has("weights"):
         raise ConfigError(gt.path, sorted(gt.data), "give exactly one of 'laplacian' or 'weights'")
     if gt.has("laplacian"):

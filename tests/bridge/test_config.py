@@ -64,7 +64,27 @@ BAD = [
     ("master", _set(["loop", "bogus"], 1), "loop.bogus", "unknown key"),
     ("master", _set(["controller", "mode"], "magic"), "controller.mode", "must be one of"),
     ("master", _set(["controller", "eps"], 2.5), "controller.eps", "must be < 2"),
-    ("master", _set(["controller", "alpha_f"], [[0.5, 0.5, 0.5], [0.5, 0.5, 0.5]]), "controller.alpha_f", "rows x"),
+    # on a master site both matrices fit its 2 devices (masters); they disagree on the slaves: both named
+    ("master", _set(["controller", "alpha_f"], [[0.5, 0.5, 0.5], [0.5, 0.5, 0.5]]), "controller.alpha_f",
+     "gives 3 slaves but alpha_v (2 x 2) gives 2"),
+    # alpha_v of the wrong shape is named, with the shape it must have for the 2 devices listed (issue 21)
+    ("master", _set(["controller", "alpha_v"], [[0.5, 0.5, 0.5], [0.5, 0.5, 0.5]]), "controller.alpha_v",
+     "must be 2 rows (slaves) x 2 columns (masters), the transpose shape of alpha_f (2 x 2; this master site lists "
+     "2 device(s), one per master port); it is 2 x 3"),
+    ("slave", _set(["controller", "alpha_f"], [[0.5, 0.5, 0.5], [0.5, 0.5, 0.5]]), "controller.alpha_f",
+     "must be 2 rows (masters) x 2 columns (slaves), the transpose shape of alpha_v (2 x 2; this slave site lists "
+     "2 device(s), one per slave port); it is 2 x 3"),
+    ("slave", _set(["controller", "alpha_v"], [[0.5, 0.5], [0.5]]), "controller.alpha_v",
+     "must be a matrix of n_s rows (one per slave) x n_m columns (one per master)"),
+    ("master", _set(["safety", "watchdog_msec"], 50.0), "safety.watchdog_msec",
+     "unknown key; did you mean watchdog_ms? known keys here:"),
+    ("master", _set(["devices", 0, "options", "mas_kg"], 1.0), "mas_kg", "did you mean mass_kg?"),
+    ("master", _set(["devices", 0, "type"], "point-mas"), "point-mas", "did you mean point-mass?"),
+    ("master", _set(["link", "listn"], "127.0.0.1:7000"), "link.listn", "did you mean listen?"),
+    ("master", _set(["link", "kind"], "tpc"), "link.kind",
+     "must be one of ['inproc', 'tcp', 'zenoh']; did you mean tcp?"),
+    ("master", _set(["devices", 0, "name"], " "), "devices[0].name", "must not be empty"),
+    ("master", _set(["safety", "watchdog_ms"], 1e308), "safety.watchdog_ms", "must be <= 60000.0"),
     # the thesis' 2 masters / 3 slaves example fails the per-port test (slaves 1 and 2: 1.02, 1.23)
     ("slave", lambda d: (d["controller"].update(alpha_f=[[0.3, 0.3, 0.4], [0.4, 0.5, 0.5]],
                                                   alpha_v=[[0.3, 0.3], [0.4, 0.4], [0.5, 0.5]]),
@@ -115,12 +135,12 @@ def test_bad_site_config_exits_2_naming_key_and_rule(tmp_path, capsys, role, mut
 
 def test_a_huge_unknown_key_gives_a_short_error_line(tmp_path, capsys):
     data = load_template("master")
-    data["k" * 6_000_000] = 1
+    data["k" * 200_000] = 1  # within the size cap (validate.MAX_TOML_BYTES)
     path = tmp_path / "site.toml"
     path.write_text(tomli_w.dumps(data))
     code = cli.main(["run", "--config", str(path), "--out", str(tmp_path / "o")])
     err = capsys.readouterr().err
-    assert code == 2 and "unknown key" in err and len(err) < 2000 and "6000000 characters" in err
+    assert code == 2 and "unknown key" in err and len(err) < 2000 and "200000 characters" in err
 
 
 def test_overrides_are_checked_too(tmp_path, capsys):
