@@ -30,6 +30,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "router": ("hapbridge.cli.router", "open a zenoh router for multi-site labs"),
     "devices": ("hapbridge.cli.devices", "list, probe, home and calibrate devices"),
     "sim": ("hapbridge.cli.sim", "run a scenario in simulation (all ports in one process)"),
+    "view": ("hapbridge.cli.view", "open a run's recordings in rerun (native, or the web viewer on loopback)"),
 }
 
 

@@ -28,8 +28,13 @@ loop jitter), so the ARC demo runs 40 s by default: 30 s analysed
 (docs/arc_bridge.md, "Audit and demo": with 10 s analysed the lead was not a single lag in
 two runs of two on a loaded 2-core machine).
 
-Exit status: 0 when the audit passes (TDPC: the run was passive; ARC: no
-non-finite value in either site's records), 1 when it does not; a site that failed gives the site's own status (3 device, 4 link, 5
+It ends with the verdict (:mod:`hapbridge.analysis.verdict`: the invariants met or
+broken, the warnings to read with their thresholds), the files written and the
+command that opens both sites' recordings in one viewer (``hapbridge view DIR``).
+
+Exit status: 0 when the verdict passes (TDPC: the run was passive; ARC: no
+non-finite value in either site's records and the force prediction not delayed),
+1 when it does not; a site that failed gives the site's own status (3 device, 4 link, 5
 runtime, 6 outputs), two sites that never connected 4 (docs/lab.md).
 
 Example::
@@ -47,8 +52,9 @@ from pathlib import Path
 
 from hapbridge.bridge.launch import CHANNELS, LINKS, SiteProcess, control_socket_of, site_configs, wait_connected
 from hapbridge.bridge.net.links import DEFAULT_LINK
-from hapbridge.cli.audit import exit_status
-from hapbridge.errors import ConfigError, LinkError, SiteExitError
+from hapbridge.cli.audit import verdict_of
+from hapbridge.cli.view import closing_lines
+from hapbridge.errors import RESULT_FAILED, ConfigError, LinkError, SiteExitError
 
 DEFAULT_DURATION_S = {"tdpc": 10.0, "arc": 40.0}
 """Seconds of teleoperation per channel: the ARC audit reads its metrics after a 10 s transient."""
@@ -129,8 +135,12 @@ def main(out: Path, *, channel: str = "tdpc", duration_s: float | None = None, l
         result = _arc_audit(out, say)
     else:
         result = _tdpc_audit(out, stats, say)
-    say(f"demo: wrote {out / 'master'}, {out / 'slave'}, {out / 'audit.json'}")
-    return {"audit": result, "stats": stats}
+    judged = verdict_of(result, stats)
+    say(judged.line())
+    for line in closing_lines(out, ["master.toml", "slave.toml", "audit.json", "audit_energy.npz"],
+                              sites=("master", "slave")):
+        say(line)
+    return {"audit": result, "stats": stats, "verdict": judged}
 
 
 def _tdpc_audit(out: Path, stats: dict, say) -> dict:
@@ -145,11 +155,12 @@ def _tdpc_audit(out: Path, stats: dict, say) -> dict:
     for r in ("master", "slave"):
         st = stats[r]
         d, lp = st["delay_ms"], st["loop"]
+        delay = (f"delay received network p50 {_f(d['network']['p50'])} ms, emulated {_f(d['emulated']['p50'])} ms, "
+                 f"total p50/p99 {_f(d['total']['p50'])}/{_f(d['total']['p99'])} ms" if d["total"]["p50"] is not None
+                 else "no remote sample received (no delay to measure)")
         say(f"  {r:6s}: {lp['steps']} steps, period error p50/p99/max "
             f"{_f(lp['period_error_us']['p50'])}/{_f(lp['period_error_us']['p99'])}/{_f(lp['period_error_us']['max'])} us, "
-            f"overruns {lp['overruns']}; delay received network p50 {_f(d['network']['p50'])} ms, "
-            f"emulated {_f(d['emulated']['p50'])} ms, total p50/p99 {_f(d['total']['p50'])}/{_f(d['total']['p99'])} ms; "
-            f"watchdog trips {st['safety']['watchdog_trips']}")
+            f"overruns {lp['overruns']}; {delay}; watchdog trips {st['safety']['watchdog_trips']}")
     say(f"  channel energy E(t): min {result['channel_energy_min_j']:.4g} J, final {result['channel_energy_final_j']:.4g} J "
         f"-> {'passive' if result['passive'] else 'NOT passive'}; clock offset {result['clock_offset_us']:.1f} us")
     sensed = [q for q in result["ports"] if q.get("measured_force_recorded") and
@@ -179,4 +190,5 @@ def _f(x) -> str:
 def run(args: argparse.Namespace) -> int:
     result = main(args.out, channel=args.channel, duration_s=args.duration, link=args.link, delay_ms=args.delay_ms,
                   rerun=args.rerun)
-    return exit_status(result["audit"])
+    judged = result.get("verdict") or verdict_of(result["audit"], result.get("stats"))
+    return 0 if judged.passed else RESULT_FAILED

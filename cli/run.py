@@ -9,6 +9,9 @@ The whole config is checked before anything is created: the file itself
 (:func:`hapbridge.validate.read_bounded`: a regular file or a pipe, at most
 256 KiB), every key, then the devices, the link and the site built and dropped
 (:func:`hapbridge.bridge.preflight.check_buildable`); only then ``daemon.log``.
+After a clean stop it prints the summary, the verdict
+(:func:`hapbridge.analysis.verdict.site_run`), the files written and the command
+that opens the recording.
 
 Example::
 
@@ -54,5 +57,23 @@ def run(args: argparse.Namespace) -> int:
         logs.log_to_file(cfg.out_dir / "daemon.log")
     if cfg.link["kind"] == "zenoh":
         logs.route_zenoh()
-    return main(cfg, quiet=args.quiet)
+    code = main(cfg, quiet=args.quiet)
+    if not args.quiet:
+        for line in closing(cfg.out_dir):
+            print(line)
+    return code
 
+
+def closing(out_dir: Path) -> list[str]:
+    """The verdict of the site's run (from the stats.json it just wrote), the files, the
+    command that opens the recording."""
+    import json
+
+    from hapbridge.analysis.verdict import site_run
+    from hapbridge.cli.view import SITE_FILES, closing_lines
+
+    try:
+        stats = json.loads((out_dir / "stats.json").read_text())
+    except (OSError, ValueError) as exc:
+        return [f"verdict: not judged: {out_dir / 'stats.json'} cannot be read ({exc})"]
+    return [site_run(stats).line(), *closing_lines(out_dir, list(SITE_FILES))]

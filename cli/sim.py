@@ -1,6 +1,12 @@
 """``hapbridge sim SCENARIO.toml --out DIR``: run a scenario in one process
 (:mod:`hapbridge.offline`; the scenario's ``kind`` picks the runner).
 
+It ends with the verdict (:mod:`hapbridge.analysis.verdict`: passive, bounded,
+prediction lag, constraints, whatever the channel claims, and the warnings to read),
+the files written (figures by name) and the command that opens ``run.rrd``. Exit
+status 1 when the verdict fails (a non-finite value, not passive with PCs, a delayed
+prediction, broken constraints), 2 for a bad scenario.
+
 Example::
 
     hapbridge sim scenarios/table3_4_case2.toml --out out/case2 --duration 5
@@ -11,6 +17,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from hapbridge.analysis import verdict
+from hapbridge.cli.view import closing_lines
 from hapbridge.errors import RESULT_FAILED
 from hapbridge.offline import run_file
 
@@ -30,7 +38,8 @@ def run(args: argparse.Namespace) -> int:
     overrides = {"duration_s": args.duration, "controller": args.controller,
                  "figures": not args.no_figures, "rrd": not args.no_rrd}
     summary = run_file(args.scenario, args.out, overrides)
-    print(f"summary: {args.out / 'summary.json'}")
-    if summary.get("nonfinite_values") or summary.get("nonfinite_steps"):
-        return RESULT_FAILED
-    return 0
+    judged = verdict.scenario(summary)
+    print(judged.line())
+    for line in closing_lines(args.out, ["summary.json", *summary.get("files", [])]):
+        print(line)
+    return 0 if judged.passed else RESULT_FAILED

@@ -132,7 +132,8 @@ def test_the_demo_redirect_is_not_written_twice(tmp_path):
                               "--out", str(out), "--duration", "0.3"], stdout=fh, stderr=subprocess.STDOUT)
     text = log.read_text()
     assert rc == 0, text
-    assert text.count("no peer after 0.05 s") == 1, text
+    # the log line once (the closing verdict may quote it; that is no second log line)
+    assert sum("WARNING" in line and "no peer after 0.05 s" in line for line in text.splitlines()) == 1, text
     assert "hapbridge run (master):" in text  # the summary on stdout lands there too
 
 

@@ -391,6 +391,11 @@ class Daemon:
                    "boot": site.boot, "complete": recent is None,
                    "channel": {"local_energy_final_j": site.energy_j,
                                "local_energy_min_j": mon.energy_min_j if mon is not None else None},
+                   "limits": {"devices": [d.name for d in cfg.devices], "max_position_m": cfg.safety.max_position_m,
+                              "max_velocity_m_s": cfg.safety.max_velocity_m_s, "watchdog_ms": cfg.safety.watchdog_ms,
+                              "force_limit_n": [io.limit_n for io in site.io]},
+                   "records_abs_max": ({c: float(v) for c, v in zip(site.columns, mon.abs_max) if np.isfinite(v)}
+                                       if mon is not None else {}),
                    "error": repr(self.loop_error) if self.loop_error is not None else None},
         )
 
@@ -401,8 +406,10 @@ class Daemon:
         st = self.stats
         d, lp = st["delay_ms"]["total"], st["loop"]
         pe = lp["period_error_us"]
+        delay = (f"total delay p50 {_fmt(d['p50'])} ms" if d.get("p50") is not None
+                 else "no remote sample received (no delay to measure)")
         return (f"hapbridge run ({self.cfg.role}): {lp['steps']} steps in {st['duration_s']:.1f} s, overruns "
-                f"{lp['overruns']}, period error p99 {_fmt(pe['p99'])} us, total delay p50 {_fmt(d['p50'])} ms, "
+                f"{lp['overruns']}, period error p99 {_fmt(pe['p99'])} us, {delay}, "
                 f"watchdog trips {st['safety']['watchdog_trips']}, stop: {self.stop_reason}; "
                 f"{self.cfg.out_dir / 'stats.json'}")
 

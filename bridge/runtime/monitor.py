@@ -146,10 +146,12 @@ class RerunSink:
             sinks.append(rr.GrpcSink(cfg.url))
         elif cfg.rerun == "serve":
             sinks.append(rr.GrpcServerSink(bind_ip=cfg.bind, port=cfg.port))
+            url = f"rerun+http://{cfg.bind}:{cfg.port}/proxy"
             if cfg.bind not in ("127.0.0.1", "localhost", "::1"):
-                self.messages.append(f"rerun server bound to {cfg.bind}:{cfg.port}: reachable from other hosts")
+                self.messages.append(f"rerun server bound to {cfg.bind}:{cfg.port}: reachable from other hosts "
+                                     f"(monitor.bind; 127.0.0.1 unless configured); open it: hapbridge view {url}")
             else:
-                self.messages.append(f"rerun server on rerun+http://{cfg.bind}:{cfg.port}/proxy")
+                self.messages.append(f"rerun server on {url} (loopback only); open it: hapbridge view {url}")
         self.rec.set_sinks(*sinks, default_blueprint=layout.blueprint() if layout.blueprint is not None else None)
         self.samples = 0
         self._scalars = rr.Scalars.descriptor_scalars()
@@ -279,6 +281,8 @@ class Monitor(threading.Thread):
         # running aggregates of the records (nothing of them is kept in memory)
         self.rows = 0
         self.energy_min_j: float | None = None
+        self.abs_max = np.full(len(site.columns), np.nan)
+        """The largest finite |value| of each record column so far (NaN: none yet), for the verdict."""
         self.missed_remote = 0
         self._seen_fresh = False
         cols = site.columns
@@ -388,6 +392,10 @@ class Monitor(threading.Thread):
 
     def _aggregate(self, c: np.ndarray) -> None:
         self.rows += c.shape[0]
+        if c.shape[0]:
+            a = np.abs(c)
+            a[~np.isfinite(a)] = np.nan
+            np.fmax(self.abs_max, np.fmax.reduce(a, axis=0), out=self.abs_max)
         e = c[:, self._k_energy]
         e = e[np.isfinite(e)]
         if e.size:

@@ -108,3 +108,16 @@ def test_an_unwritable_audit_json_is_an_output_error(runs, tmp_path, capsys):
     (tmp_path / "file").write_text("a file, not a folder")
     rc, _, err = _audit(capsys, runs / "arc" / "master", runs / "arc" / "slave", "--out", tmp_path / "file" / "a.json")
     assert rc == 6 and err.count("\n") == 1 and "cannot write" in err, err
+
+
+def test_the_audit_ends_with_its_verdict_and_what_it_wrote(runs, tmp_path, capsys):
+    rc, out, err = _audit(capsys, runs / "tdpc" / "master", runs / "tdpc" / "slave", "--out", tmp_path / "t.json")
+    verdict, wrote, opens = out.strip().splitlines()[-3:]
+    assert rc == 0 and verdict.startswith("verdict: PASS: passive (E(t) min "), out
+    assert wrote == f"wrote {tmp_path}: t.json, audit_energy.npz"
+    assert opens.startswith("no rerun recording was written")  # the harness saves no run.rrd
+    rc, out, _ = _audit(capsys, runs / "arc" / "master", runs / "arc" / "slave", "--out", tmp_path / "a.json",
+                        "--strict")
+    verdict = out.strip().splitlines()[-3]
+    assert rc == 0 and verdict.startswith("verdict: PASS: bounded (no non-finite value in either site's records)")
+    assert "the prediction lag could not be judged: " in verdict  # 1.5 s of a 10 s transient: said, not hidden

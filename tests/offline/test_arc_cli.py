@@ -98,7 +98,8 @@ def test_cli_runs_a_short_arc_scenario_with_every_contract_key(tmp_path, capsys)
     code = main(["sim", str(SCENARIOS / "ch7_smms_varying_delay.toml"), "--out", str(tmp_path), "--duration", "0.3",
                  "--no-figures", "--no-rrd"])
     assert code == 0
-    assert "summary:" in capsys.readouterr().out
+    out = capsys.readouterr().out
+    assert out.startswith("verdict: PASS: bounded") and f"wrote {tmp_path}: summary.json" in out, out
     s = json.loads((tmp_path / "summary.json").read_text())
     for key in ("controller", "duration_s", "delay_s", "theta_e_true", "theta_e_final", "theta_e_error_final",
                 "theta_e_within_bounds", "force_prediction_rms_n", "force_prediction_lag_ms",

@@ -79,4 +79,5 @@ def test_cli_runs_a_short_mobile_scenario(tmp_path, capsys):
                  "--controller", "cooperative-consensus", "--no-figures", "--no-rrd"])
     assert code == 0
     assert (tmp_path / "summary.json").exists()
-    assert "summary:" in capsys.readouterr().out
+    out = capsys.readouterr().out
+    assert out.startswith("verdict: PASS: bounded") and f"wrote {tmp_path}: summary.json" in out, out

@@ -137,3 +137,15 @@ def test_nothing_is_non_finite_and_the_summary_says_what_was_measured(arc_run):
     assert f"lead over the slave's force: {'n/a' if lead is None else f'{lead:.1f} ms'};" in text
     assert "period error p50/p99/max" in text
     assert (arc_run["out"] / "audit.json").is_file()
+
+
+def test_the_demo_s_verdict_judges_what_the_audit_measured(arc_run):
+    """The verdict (analysis/verdict.py) of the same run: bounded and the prediction not
+    delayed, the ARC master's device judged against its limits from stats.json."""
+    v = arc_run["verdict"]
+    a = arc_run["audit"]
+    assert v.passed, v.line()
+    assert "bounded (no non-finite value in either site's records)" in v.met
+    assert f"force prediction not delayed (lag {a['force_prediction_lag_ms']:.3g} ms, |lag| <= 5 ms)" in v.met
+    st = arc_run["stats"]["master"]
+    assert st["limits"]["devices"] and {"x_m0_m", "x_m1_m"} <= set(st["records_abs_max"])
