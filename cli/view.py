@@ -238,12 +238,23 @@ def main(targets: list[str], *, web: bool | None = None, bind: str = "127.0.0.1"
     try:
         code = proc.wait()
     except KeyboardInterrupt:
-        proc.terminate()
-        code = proc.wait()
+        code = _end(proc)
     finally:
+        if proc.poll() is None:
+            code = _end(proc)
         if previous is not None:
             signal.signal(signal.SIGTERM, previous)
-    return 0 if code in (0, -signal.SIGINT, -signal.SIGTERM, 130) else code
+    return 0 if code in (0, -signal.SIGINT, -signal.SIGTERM, -signal.SIGKILL, 130) else code
+
+
+def _end(proc: subprocess.Popen, grace_s: float = 5.0) -> int:
+    """Terminate the viewer, then kill it if it has not ended after ``grace_s``."""
+    proc.terminate()
+    try:
+        return proc.wait(grace_s)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        return proc.wait()
 
 
 def run(args: argparse.Namespace) -> int:

@@ -119,6 +119,20 @@ def _listening_on(port: int) -> list[str]:
     return found
 
 
+def _session(sid: int) -> list[str]:
+    """The live (not zombie) processes of session ``sid``, from /proc: ``pid command``."""
+    out = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            text = stat.read_text()
+        except OSError:
+            continue
+        name, rest = text[text.index("(") + 1:text.rindex(")")], text[text.rindex(")") + 2:].split()
+        if int(rest[3]) == sid and rest[0] != "Z":  # fields after the name: state, ppid, pgrp, session
+            out.append(f"{stat.parent.name} {name}")
+    return out
+
+
 def _wait(predicate, timeout_s: float, what: str, procs=()):
     t_end = time.monotonic() + timeout_s
     while time.monotonic() < t_end:
@@ -169,16 +183,71 @@ def test_view_serves_both_sites_on_loopback_and_a_grpc_client_reads_them_back(tm
             if p is not None and p.poll() is None:
                 p.terminate()  # the view command ends its rerun child on SIGTERM
                 try:
-                    p.wait(10)
+                    p.wait(30)
                 except subprocess.TimeoutExpired:
                     p.kill()
                     p.wait()
-        try:
-            os.killpg(server.pid, 0)  # anything left of the session this test started?
-            leftover = True
+        left = _session(server.pid)  # what is left of the session this test started
+        if left:
             os.killpg(server.pid, 9)
-        except ProcessLookupError:
-            leftover = False
-    assert not leftover, "the rerun viewer outlived `hapbridge view`"
+    assert not left, f"the rerun viewer outlived `hapbridge view`: {left}"
     said = server.stdout.read()
     assert "no display" in said and f"http://127.0.0.1:{web}/?url=" in said, said
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not Path("/proc/net/tcp").exists(), reason="reads the listening sockets from /proc (Linux)")
+def test_a_live_site_serves_its_recording_on_loopback_and_says_how_to_open_it(tmp_path):
+    """``[monitor] rerun = "serve"``: the running site's gRPC server listens on 127.0.0.1 only
+    (rerun's own default is 0.0.0.0), its log names the view command, and rerun's client
+    reads the site's entities from it while it runs."""
+    import tempfile
+    import tomllib
+
+    import tomli_w
+
+    from hapbridge.bridge.launch import CONFIG_DIR
+
+    port = free_port()
+    with (CONFIG_DIR / "sim_master.toml").open("rb") as fh:
+        d = tomllib.load(fh)
+    d["link"] = {"kind": "inproc", "name": f"live-{os.getpid()}"}
+    d["loop"].update(wait_peer_s=0.0, priority=0)
+    d["monitor"] = {"rerun": "serve", "port": port}
+    d["control_socket"] = f"{tempfile.mkdtemp(prefix='hbv')}/c.sock"
+    cfg = tmp_path / "m.toml"
+    cfg.write_text(tomli_w.dumps(d))
+    env = {**os.environ, "RERUN_ANALYTICS": "0"}
+    site = subprocess.Popen([sys.executable, "-m", "hapbridge.cli", "run", "--config", str(cfg), "--out",
+                             str(tmp_path / "out"), "--duration", "60"], stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True, env=env, stdin=subprocess.DEVNULL)
+    copy = tmp_path / "live.rrd"
+    client = None
+    try:
+        _wait(lambda: _listening_on(port), 60, "the site's rerun server", [site])
+        assert set(_listening_on(port)) == {"0100007F"}
+        client = subprocess.Popen([*view.rerun_command(), "--save", str(copy), "--bind", "127.0.0.1", "--port",
+                                   str(free_port()), f"rerun+http://127.0.0.1:{port}/proxy"],
+                                  stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env,
+                                  stdin=subprocess.DEVNULL)
+
+        def arrived() -> bool:
+            try:
+                return copy.is_file() and {"/master/port0/pos_m", "/master/channel/energy_local_j"} <= \
+                    entity_paths(copy)
+            except Exception:  # noqa: BLE001 - a message half written: read it again
+                return False
+
+        _wait(arrived, 60, "the live site's entities over gRPC", [site, client])
+    finally:
+        for p in (client, site):
+            if p is not None and p.poll() is None:
+                p.terminate()
+                try:
+                    p.wait(20)
+                except subprocess.TimeoutExpired:
+                    p.kill()
+                    p.wait()
+    log = site.stdout.read()
+    assert f"rerun server on rerun+http://127.0.0.1:{port}/proxy (loopback only); open it: hapbridge view " \
+           f"rerun+http://127.0.0.1:{port}/proxy" in log, log
