@@ -6,11 +6,14 @@
 (``[monitor] rerun = "serve"``: ``rerun+http://127.0.0.1:9876/proxy``).
 
 Where the native viewer can draw (a display and a GPU render node) it opens there;
-otherwise rerun's own web viewer serves the recordings (``rerun --web-viewer``) to a
-browser, **bound to loopback** (rerun binds 0.0.0.0 unless told ``--bind``): open the
-printed address here, or from another PC through an SSH tunnel of both ports
-(``ssh -L 9090:127.0.0.1:9090 -L 9876:127.0.0.1:9876 labpc``). ``--web`` /
-``--native`` force either; ``--bind`` serves another address (with a warning).
+otherwise rerun's own web viewer serves the recordings (``rerun --serve-web``: the
+page of ``rerun --web-viewer`` without rerun starting a browser of its own, which
+on a PC without a display would be left running) **bound to loopback** (rerun binds
+0.0.0.0 unless told ``--bind``): open the printed address here (the desktop's
+browser is opened for you where there is a display), or from another PC through an SSH
+tunnel of both ports (``ssh -L 9090:127.0.0.1:9090 -L 9876:127.0.0.1:9876 labpc``).
+``--web`` / ``--native`` force either; ``--bind`` serves another address (with a
+warning).
 
 Why not always native: on a PC without a GPU the native viewer draws a black window
 (Vulkan on llvmpipe) or refuses to start (GL: "Adapter does not support drawing to
@@ -151,7 +154,7 @@ def viewer_args(sources: list[str], *, web: bool, bind: str = "127.0.0.1", port:
     them on ``bind`` (its gRPC server on ``port``, the page on ``web_port``)."""
     if not web:
         return [*rerun_command(), *sources]
-    return [*rerun_command(), "--web-viewer", "--bind", bind, "--port", str(port), "--web-viewer-port", str(web_port),
+    return [*rerun_command(), "--serve-web", "--bind", bind, "--port", str(port), "--web-viewer-port", str(web_port),
             *sources]
 
 
@@ -195,6 +198,24 @@ def closing_lines(out: Path, names: list[str], sites: tuple[str, ...] = (), view
     return lines
 
 
+def open_browser(page: str) -> bool:
+    """Open ``page`` in the desktop's browser where there is a desktop (``xdg-open`` on a
+    display; the system's on macOS and Windows), never a console browser in this terminal;
+    False when there is none (the address is printed either way)."""
+    import shutil
+
+    if sys.platform == "darwin" or sys.platform.startswith("win"):
+        import webbrowser
+
+        return webbrowser.open(page)
+    opener = shutil.which("xdg-open")
+    if opener is None or not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
+        return False
+    subprocess.Popen([opener, page], stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                     start_new_session=True)
+    return True
+
+
 def main(targets: list[str], *, web: bool | None = None, bind: str = "127.0.0.1", port: int | None = None,
          web_port: int | None = None, say=print) -> int:
     """Open ``targets`` (see the module docstring); ``web``: True / False forces the viewer,
@@ -229,6 +250,8 @@ def main(targets: list[str], *, web: bool | None = None, bind: str = "127.0.0.1"
                 "THIS_PC, then open the same address there; Ctrl-C stops")
     try:
         proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL)
+        if web:
+            open_browser(page)
     except OSError as exc:
         raise ConfigError("rerun", cmd[0], f"the rerun viewer cannot be started ({exc.strerror}); pip's rerun-sdk "
                                           "installs it") from None

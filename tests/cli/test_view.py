@@ -84,7 +84,8 @@ def test_the_native_viewer_is_chosen_only_with_a_display_and_a_gpu(tmp_path):
 
 def test_the_web_viewer_binds_loopback_unless_told_and_the_page_points_at_its_server():
     args = view.viewer_args(["a.rrd", "b.rrd"], web=True, port=9001, web_port=9002)
-    assert args[args.index("--bind") + 1] == "127.0.0.1" and "--web-viewer" in args
+    assert args[args.index("--bind") + 1] == "127.0.0.1" and "--serve-web" in args
+    assert "--web-viewer" not in args  # rerun would start a browser of its own, left running without a display
     assert args[-2:] == ["a.rrd", "b.rrd"]
     assert view.web_address("127.0.0.1", 9001, 9002) == \
         "http://127.0.0.1:9002/?url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3A9001%2Fproxy"
@@ -133,6 +134,34 @@ def _session(sid: int) -> list[str]:
     return out
 
 
+def _grpc_client(copy: Path, port: int, env: dict) -> subprocess.Popen:
+    """rerun's own client, connected to the gRPC server on ``port``, saving what it receives in ``copy``."""
+    return subprocess.Popen([*view.rerun_command(), "--save", str(copy), "--bind", "127.0.0.1", "--port",
+                             str(free_port()), f"rerun+http://127.0.0.1:{port}/proxy"], stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL, env=env, stdin=subprocess.DEVNULL)
+
+
+def _holds(copy: Path, entities: set[str]):
+    """A predicate: ``copy`` holds every one of ``entities`` (a half-written message: not yet)."""
+    def check() -> bool:
+        try:
+            return copy.is_file() and entities <= entity_paths(copy)
+        except Exception:  # noqa: BLE001 - a message half written: read it again
+            return False
+    return check
+
+
+def _stop(*procs, timeout_s: float = 30.0) -> None:
+    for p in procs:
+        if p is not None and p.poll() is None:
+            p.terminate()
+            try:
+                p.wait(timeout_s)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait()
+
+
 def _wait(predicate, timeout_s: float, what: str, procs=()):
     t_end = time.monotonic() + timeout_s
     while time.monotonic() < t_end:
@@ -166,27 +195,10 @@ def test_view_serves_both_sites_on_loopback_and_a_grpc_client_reads_them_back(tm
         assert set(_listening_on(grpc)) == {"0100007F"} and set(_listening_on(web)) == {"0100007F"}
         page = urllib.request.urlopen(f"http://127.0.0.1:{web}/", timeout=10).read().decode()
         assert "<html" in page.lower() and "rerun" in page.lower()
-        client = subprocess.Popen([*view.rerun_command(), "--save", str(copy), "--bind", "127.0.0.1",
-                                   "--port", str(free_port()), f"rerun+http://127.0.0.1:{grpc}/proxy"],
-                                  stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env,
-                                  stdin=subprocess.DEVNULL)
-
-        def arrived() -> bool:
-            try:
-                return copy.is_file() and expected <= entity_paths(copy)
-            except Exception:  # noqa: BLE001 - a message half written: read it again
-                return False
-
-        _wait(arrived, 60, "both sites' entities over gRPC", [server, client])
+        client = _grpc_client(copy, grpc, env)
+        _wait(_holds(copy, expected), 60, "both sites' entities over gRPC", [server, client])
     finally:
-        for p in (client, server):
-            if p is not None and p.poll() is None:
-                p.terminate()  # the view command ends its rerun child on SIGTERM
-                try:
-                    p.wait(30)
-                except subprocess.TimeoutExpired:
-                    p.kill()
-                    p.wait()
+        _stop(client, server)  # the view command ends its rerun child on SIGTERM
         left = _session(server.pid)  # what is left of the session this test started
         if left:
             os.killpg(server.pid, 9)
@@ -226,28 +238,30 @@ def test_a_live_site_serves_its_recording_on_loopback_and_says_how_to_open_it(tm
     try:
         _wait(lambda: _listening_on(port), 60, "the site's rerun server", [site])
         assert set(_listening_on(port)) == {"0100007F"}
-        client = subprocess.Popen([*view.rerun_command(), "--save", str(copy), "--bind", "127.0.0.1", "--port",
-                                   str(free_port()), f"rerun+http://127.0.0.1:{port}/proxy"],
-                                  stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env,
-                                  stdin=subprocess.DEVNULL)
-
-        def arrived() -> bool:
-            try:
-                return copy.is_file() and {"/master/port0/pos_m", "/master/channel/energy_local_j"} <= \
-                    entity_paths(copy)
-            except Exception:  # noqa: BLE001 - a message half written: read it again
-                return False
-
-        _wait(arrived, 60, "the live site's entities over gRPC", [site, client])
+        client = _grpc_client(copy, port, env)
+        _wait(_holds(copy, {"/master/port0/pos_m", "/master/channel/energy_local_j"}), 60,
+              "the live site's entities over gRPC", [site, client])
     finally:
-        for p in (client, site):
-            if p is not None and p.poll() is None:
-                p.terminate()
-                try:
-                    p.wait(20)
-                except subprocess.TimeoutExpired:
-                    p.kill()
-                    p.wait()
+        _stop(client, site)
     log = site.stdout.read()
     assert f"rerun server on rerun+http://127.0.0.1:{port}/proxy (loopback only); open it: hapbridge view " \
            f"rerun+http://127.0.0.1:{port}/proxy" in log, log
+
+
+def test_the_browser_is_the_desktop_s_and_only_where_there_is_a_display(tmp_path, monkeypatch):
+    """No display: nothing is started (rerun's own --web-viewer would leave a browser running
+    there). A display: ``xdg-open PAGE``, detached."""
+    bin_dir = tmp_path / "bin"
+    bin_dir.mkdir()
+    opened = tmp_path / "opened"
+    (bin_dir / "xdg-open").write_text(f"#!/bin/sh\necho \"$1\" > {opened}\n")
+    (bin_dir / "xdg-open").chmod(0o755)
+    monkeypatch.setattr(sys, "platform", "linux")
+    monkeypatch.setenv("PATH", f"{bin_dir}{os.pathsep}{os.environ['PATH']}")
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    assert view.open_browser("http://127.0.0.1:9090/") is False and not opened.exists()
+    monkeypatch.setenv("DISPLAY", ":0")
+    assert view.open_browser("http://127.0.0.1:9090/?url=x") is True
+    _wait(opened.exists, 20, "xdg-open")
+    _wait(lambda: opened.read_text().strip() == "http://127.0.0.1:9090/?url=x", 20, "the page handed to xdg-open")
