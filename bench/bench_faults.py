@@ -284,13 +284,20 @@ def _short(s: str, n: int = 300) -> str:
     return s if len(s) <= n else s[:n] + f"... ({len(s)} characters)"
 
 
-def _forged_samples(session: int, boot: int) -> bytes:
+def _forged_samples(session: int, boot: int, peer_boot: int) -> bytes:
+    """The slave's incarnation, addressed to the master's (a sniffer learns both from the wire)."""
     return protocol.encode(protocol.Frame(protocol.MsgType.SAMPLES, session, 1, 0, 2**31 - 1, _now(),
-                                          (FORGED_N, FORGED_N), boot=boot))
+                                          (FORGED_N, FORGED_N), boot=boot, peer_boot=peer_boot))
+
+
+def _slave_hello() -> protocol.Hello:
+    """The HELLO body of the shipped 2x2 TDPC slave site (as a sniffer copies it from the wire)."""
+    digest = protocol.agreement_digest(protocol.two_site_agreement("tdpc", 0.0, 2, 2, 2, 2))
+    return protocol.Hello(protocol.ROLE_BITS["slave"], 2, 2, 2, 2, 0.0, digest)
 
 
 def _slave_boot(folder: Path, timeout_s: float = 15.0) -> int:
-    """The slave's incarnation, as a sniffer of the wire would learn it (from its stats.json here)."""
+    """A site's incarnation, as a sniffer of the wire would learn it (from its stats.json here)."""
     t_end = time.monotonic() + timeout_s
     while time.monotonic() < t_end:
         try:
@@ -602,15 +609,15 @@ def _forged_tcp(tmp: Path) -> dict:
                                               overrides={"slave": {"link": {"connect": f"127.0.0.1:{relay_port}"}}})
         session = tomllib.loads(m_cfg.read_text())["session"]
         try:
-            boot = _slave_boot(out / "slave")
+            boot, m_boot = _slave_boot(out / "slave"), _slave_boot(out / "master")
             time.sleep(BASELINE_S + 0.5)
-            t_forged = relay.inject(_forged_samples(session, boot))
+            t_forged = relay.inject(_forged_samples(session, boot, m_boot))
             time.sleep(3.2)
             # the same frame from a rogue connection that says HELLO first (the slave's boot, right session)
             rogue = socket.create_connection(("127.0.0.1", port), timeout=2.0)
             hello = protocol.encode(protocol.Frame(protocol.MsgType.HELLO, session, 1, 0, 0, _now(),
-                                                   protocol.hello_payload(2, 2), boot=boot))
-            forged = _forged_samples(session, boot)
+                                                   _slave_hello(), boot=boot))
+            forged = _forged_samples(session, boot, m_boot)
             t_rogue = _now()
             rogue.sendall(struct.pack("<H", len(hello)) + hello + struct.pack("<H", len(forged)) + forged)
             got, closed = _drain(rogue, 1.0)
@@ -665,13 +672,13 @@ def _forged_zenoh(tmp: Path) -> dict:
     m_cfg, _, master, slave = _start_pair(out, "zenoh")
     cfg = tomllib.loads(m_cfg.read_text())
     try:
-        boot = _slave_boot(out / "slave")
+        boot, m_boot = _slave_boot(out / "slave"), _slave_boot(out / "master")
         rogue = zenoh.open(build_config(mode="peer", listen=[], connect=cfg["link"]["listen"]))
         try:
             pub = rogue.declare_publisher(f"{key_prefix('demo', cfg['session'])}/s2m")
             time.sleep(BASELINE_S + 0.5)
             t_forged = _now()
-            pub.put(_forged_samples(cfg["session"], boot))
+            pub.put(_forged_samples(cfg["session"], boot, m_boot))
             time.sleep(3.2)
         finally:
             rogue.close()

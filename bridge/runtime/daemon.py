@@ -160,6 +160,7 @@ class Daemon:
                          key=psk_of(cfg.link))
         self.link.set_handler(self.site.receiver.on_frame)
         self.link.set_handshake(self._hello_bytes, self.site.receiver.check_hello)
+        self.site.receiver.where = self.link.where
         cfg.out_dir.mkdir(parents=True, exist_ok=True)
         self.control = ControlServer(cfg.control_socket, self.request_stop, self.status)
         self.monitor = Monitor(self.site, cfg.monitor, cfg.out_dir, meta=self.site.meta(), refresh=self._refresh)
@@ -172,9 +173,9 @@ class Daemon:
             self.site.receiver.on_link_thread = lambda: setup_thread(helper)
         self.sender = Sender(outbox, self.link, helper)
 
-    def _hello_bytes(self) -> bytes:
-        """This site's HELLO, for the link's handshake."""
-        return self.site.hello_bytes(time.perf_counter_ns())
+    def _hello_bytes(self, peer_boot: int | None = None) -> bytes:
+        """This site's HELLO, for the link's handshake (naming ``peer_boot`` when given)."""
+        return self.site.hello_bytes(time.perf_counter_ns(), peer_boot=peer_boot)
 
     def status(self) -> dict:
         """What ``hapbridge status`` shows."""
@@ -375,6 +376,8 @@ class Daemon:
                                 "after_last_step": rx.unprocessed},
             "resyncs": rx.seq.resyncs, "peer_boot": rx.peer_boot, "peer_restarts": rx.peer_restarts,
             "peer_refused": rx.boot_rejected, "peer_mismatch": rx.peer_mismatch,
+            "refused": {k: v for k, v in rx.refused.items() if v}, "paired": rx.paired,
+            "peer_pairs": rx.peer_pairs or None,
             "outbox_dropped": site.outbox.dropped,
             "pings_sent": site.ping_seq, "pings_answered": rx.pings_answered, "pongs": rx.pongs,
             "peer_bye": rx.bye_seen, "link_stats": link_stats,

@@ -1,26 +1,38 @@
 """The receive side of a site: frames from the link thread to the loop, with
-their measured and emulated delays, the peer's identity and the age rule.
+their measured and emulated delays, the peer's identity, the pairing and the age rule.
 
 The link thread calls :meth:`Receiver.on_frame` for every frame: it decodes,
 answers clock pings and feeds clock pongs to the offset estimator at once (their
-timestamps matter), and appends every other frame -- samples, HELLO, BYE, in
-the order they came -- to a bounded inbox (``deque(maxlen)``: the oldest are
-dropped and counted, never blocking). The loop thread calls
-:meth:`Receiver.release` once per period and handles them in order.
+timestamps matter), judges every HELLO, and appends the frames the loop must
+see -- samples, accepted HELLOs, BYEs, in the order they came -- to a bounded
+inbox (``deque(maxlen)``: the oldest are dropped and counted, never blocking).
+The loop thread calls :meth:`Receiver.release` once per period and handles
+them in order.
 
-The peer: a HELLO names the peer's incarnation (its ``boot``), its values per
-sample and its channel parameter (:func:`~hapbridge.bridge.net.protocol.hello_payload`);
-a HELLO whose values per sample or parameter differ from this site's
-expectation is refused and counted (``peer_mismatch``: the two configs
-disagree on the ports or on ``k_m``), so such a peer never gets or gives a
-sample. Samples of any
-other incarnation are dropped. A HELLO with a new boot is a restarted peer: it
-is adopted -- the sequence tracking, the pending samples and the delay-rate
-state start again -- when the current peer has gone quiet (no sample for the
-watchdog time) or said goodbye; while the current peer is still sending, a
-second incarnation is refused and counted (a forged or misconfigured sender
-must not take the channel over). Until a peer has said HELLO the site sends no
-samples (:attr:`peer_ready`).
+Refusals: a HELLO (or a TCP handshake, :meth:`Receiver.check_hello`) is
+compared field by field with this site's own (:class:`~hapbridge.bridge.net.protocol.Hello`):
+protocol version, authentication, session, channel, role, port layout,
+channel parameter, then the agreement digest. Any difference is refused,
+counted in :attr:`Receiver.refused` by reason (:data:`REFUSALS`), kept as
+:attr:`Receiver.last_refusal` with a sentence that names the difference and
+the fix, and recorded once per reason as a ``peer_mismatch`` event; such a
+peer never gets or gives a sample. All of that happens on the link thread:
+the loop formats nothing for it.
+
+Identity and pairing: a HELLO names the peer's incarnation (its ``boot``) and,
+in its header, the incarnation the peer has adopted (``peer_boot``, 0 for
+none). A HELLO with a new boot is adopted when there is no peer, when the
+current peer has gone quiet (no accepted sample for the watchdog time) or has
+said goodbye; while the current peer is still sending, a second incarnation is
+refused and counted (``busy``: a forged or misconfigured sender must not take
+the channel over). The site is *paired* while the adopted peer names this
+site's boot in its HELLOs and samples (:attr:`Receiver.paired`): only then
+does it send samples, and only samples addressed to this incarnation
+(``peer_boot`` = its boot) from the adopted one are used. A twin that hears a
+stream meant for another incarnation drops every sample of it at once
+(``not_paired``) and stays in the safe state -- zero remote force, held
+position -- until that pairing ends (a BYE, or silence longer than the
+watchdog, after which its counterpart adopts it on its next HELLO).
 
 Delays: each received sample's network one-way delay is
 ``recv_ns - (send_ns - offset_ns)`` with ``offset_ns`` = remote clock - local
@@ -47,25 +59,54 @@ delay, ``dT/dt < 0``), while holding the last value when nothing arrives is
 from __future__ import annotations
 
 import math
+import threading
 import time
 from collections import deque
 from collections.abc import Callable
+from typing import NamedTuple
 
 from hapbridge.bridge.net import protocol
 from hapbridge.bridge.runtime.safety import SafetySupervisor
 from hapbridge.bridge.runtime.sender import Outbox
 from hapbridge.bridge.runtime.stats import DelayRate, Ring, SeqTracker, percentiles
-from hapbridge.errors import HapbridgeError
+from hapbridge.errors import FrameError, HapbridgeError
 
 DELAY_RING = 600_000
 """Delay samples kept for the summaries (~10 min at 1 kHz)."""
 
-DROP_REASONS = ("unknown_boot", "stale", "seq_jump", "inbox_full", "pending_full")
+DROP_REASONS = ("unknown_boot", "not_paired", "stale", "seq_jump", "inbox_full", "pending_full")
 """Why a received sample was not used (besides duplicates, reordering, too old and
-the supervisor's invalid values), each counted in :attr:`Receiver.dropped`."""
+the supervisor's invalid values), each counted in :attr:`Receiver.dropped`:
+``unknown_boot`` from an incarnation this site has not adopted; ``not_paired``
+addressed to another incarnation than this site's (its sender is paired elsewhere)."""
+
+MISMATCHES = ("version", "auth", "hello", "session", "channel", "role", "ports", "parameter", "digest")
+"""Refusals of a peer configured (or built) differently: the two sites can never pair."""
+REFUSALS = (*MISMATCHES, "busy", "paired")
+"""Every reason a peer is refused, counted in :attr:`Receiver.refused`: the :data:`MISMATCHES`;
+``busy`` a second incarnation while this site's peer is live; ``paired`` the counterpart
+has adopted another incarnation (a TCP handshake's answer said so)."""
 
 _SAMPLES, _HELLO, _BYE, _PING, _PONG = (protocol.MsgType.SAMPLES, protocol.MsgType.HELLO, protocol.MsgType.BYE,
                                         protocol.MsgType.PING, protocol.MsgType.PONG)
+_NAMED_REJECTIONS = frozenset(("version", "auth", "hello", "session", "channel"))
+"""Decoder rejections that say something about a peer's configuration (named, not only counted)."""
+_ROLE_OF_BITS = {1: "master", 2: "slave", 3: "master and slave"}
+
+
+def role_of(bits: int) -> str:
+    """``"master"``, ``"slave"`` or ``"master and slave"`` for a HELLO's roles bits."""
+    return _ROLE_OF_BITS.get(bits, f"roles 0x{bits:02x}")
+
+
+class Refusal(NamedTuple):
+    """One refused peer: when (ns, this site's clock), why (:data:`REFUSALS`), the sentence
+    that names it and the fix, and the refused incarnation (0 when unknown)."""
+
+    t_ns: int
+    reason: str
+    text: str
+    boot: int = 0
 
 
 class Receiver:
@@ -99,22 +140,42 @@ class Receiver:
     key : bytes, optional
         Pre-shared key: every frame must carry a valid authentication tag.
     clock : callable
-        Monotonic ns clock, used on the link thread (pong send times).
-    parameter : float
-        The channel parameter a peer's HELLO must carry (``k_m`` for ARC, 0 for TDPC).
+        Monotonic ns clock, used on the link thread (pong send times, refusal times).
+    hello : protocol.Hello, optional
+        This site's own HELLO body: a peer's is compared with it (default: a
+        ``role`` site that expects ``n_values`` values and sends as many, parameter 0).
+    role : {"master", "slave"}
+        This site's role.
+    source : str
+        Where this site's config came from (named in the fixes).
+    shared_medium : bool
+        The link is a bus every site of the session hears (zenoh): another site of this
+        site's own role is then a sighting to report, not a peer that answered.
     """
 
     def __init__(self, *, session: int, site_id: int, boot: int, channel: int, n_values: int,
                  sup: SafetySupervisor, outbox: Outbox, max_remote_abs: float, stale_ns: int,
                  delay_profile: Callable[[float], float] | None = None, clock_sync=None, key: bytes | None = None,
-                 clock: Callable[[], int] = time.perf_counter_ns, parameter: float = 0.0) -> None:
+                 clock: Callable[[], int] = time.perf_counter_ns, hello: protocol.Hello | None = None,
+                 role: str = "master", source: str = "the site config", shared_medium: bool = False) -> None:
         self.session = session
         self.site_id = site_id
         self.boot = boot
         self.channel = channel
         self.n_values = n_values
-        self.parameter = float(parameter)
+        self.role = role
+        self.peer_role = "slave" if role == "master" else "master"
+        self.own = hello if hello is not None else protocol.Hello(protocol.ROLE_BITS[role], 0, 0, n_values,
+                                                                  n_values, 0.0)
+        self.parameter = float(self.own.parameter)
+        self.source = source
+        self.shared_medium = shared_medium
+        self.where: Callable[[], str] = lambda: "the link"
+        """Names the peer's address for messages (the daemon sets the link's)."""
+        self.refused = {r: 0 for r in REFUSALS}
         self.peer_mismatch = 0
+        self.last_refusal: Refusal | None = None
+        self._refusal_lock = threading.Lock()
         self.sup = sup
         self.outbox = outbox
         self.max_remote_abs = float(max_remote_abs)
@@ -133,8 +194,20 @@ class Receiver:
         self.dropped = {r: 0 for r in DROP_REASONS}
         self.samples_received = 0
         self.peer_boot: int | None = None
+        """The adopted peer's incarnation (None before the first HELLO)."""
+        self.peer_pairs = 0
+        """The incarnation the adopted peer has adopted, as its newest HELLO or sample said (0: none)."""
         self.peer_restarts = 0
         self.boot_rejected = 0
+        self.intruder_boot = 0
+        """The newest incarnation refused while the peer was live (0: none yet)."""
+        self.heard_boot = 0
+        self.heard_pairs = 0
+        self.heard_ns = 0
+        """The newest sample addressed to another incarnation: its sender, the incarnation it
+        addressed, when it came (link clock)."""
+        self.paired_ns: int | None = None
+        """When the site became paired (None while it is not)."""
         self._last_accepted_ns: int | None = None
         self.offset_ns = 0
         self.offset_valid = False
@@ -157,21 +230,155 @@ class Receiver:
         """A peer has identified itself (HELLO) and has not said goodbye."""
         return self.peer_boot is not None and not self.bye_seen
 
-    def check_hello(self, data: bytes) -> bool:
-        """For a link's handshake: ``data`` is a valid HELLO of this session, channel and key."""
-        frame = self.decoder.check(data)
-        return frame is not None and frame.type == _HELLO and self.mismatch(frame) is None
+    @property
+    def paired(self) -> bool:
+        """The adopted peer has adopted this incarnation too (and has not said goodbye):
+        only then are samples sent to it and its samples used."""
+        return self.peer_boot is not None and not self.bye_seen and self.peer_pairs == self.boot
 
-    def mismatch(self, frame) -> str | None:
-        """Why a HELLO's peer cannot be this site's peer (None: it can)."""
-        pl = frame.payload
-        if len(pl) != 3:
-            return f"a HELLO with {len(pl)} values (a different build or protocol)"
-        if pl[1] != self.n_values:
-            return f"the peer sends {pl[1]:g} values per sample, this site expects {self.n_values} (port counts differ)"
-        if pl[2] != self.parameter:
-            return f"the peer's channel parameter is {pl[2]:g}, this site's {self.parameter:g} (k_m differs)"
+    @property
+    def adopted(self) -> int:
+        """The incarnation this site names as its peer in every frame it sends (0: none)."""
+        b = self.peer_boot
+        return 0 if b is None or self.bye_seen else b
+
+    # --- refusals (link threads) ------------------------------------------------------
+
+    def check_hello(self, data: bytes, origin: str | None = None, *, answer: bool = False,
+                    busy: bool = False) -> str | None:
+        """A link's handshake: judge a connection's first frame. None accepts it;
+        otherwise the refusal's reason (:data:`REFUSALS`), counted and kept with its
+        sentence in :attr:`last_refusal`.
+
+        Parameters
+        ----------
+        data : bytes
+            The first frame.
+        origin : str, optional
+            The peer's address, for the sentence (default :attr:`where`).
+        answer : bool
+            ``data`` answers this site's own HELLO (the connecting side): a peer that
+            names another incarnation as its adopted one is then refused (``paired``).
+        busy : bool
+            The link already has a live peer (the listening side): an otherwise good
+            HELLO is refused (``busy``).
+        """
+        where = origin if origin is not None else self.where()
+        now = self.clock()
+        try:
+            frame = protocol.decode(data, None, 1e6, channel=None, key=self.key)
+        except FrameError as exc:
+            return self._refuse_unreadable(exc, data, where, now)
+        if frame.type != _HELLO:
+            return self._refuse(now, "hello", f"the first frame from {where} is a {frame.type.name}, not a HELLO: "
+                                              "is it a hapbridge site of this version?", frame.boot)
+        why = self.mismatch(frame, where)
+        if why is not None:
+            return self._refuse(now, why[0], why[1], frame.boot)
+        h = frame.payload
+        if busy:
+            mine = f"boot {self.peer_boot:08x}" if self.peer_boot is not None else "another incarnation"
+            return self._refuse(now, "busy", f"refused a second {role_of(h.roles)} site at {where} (boot "
+                                             f"{frame.boot:08x}): the {self.peer_role} site {mine} is paired with "
+                                             "this site and still sending; stop the second one if it is not meant "
+                                             "to run", frame.boot)
+        if answer and frame.peer_boot not in (0, self.boot):
+            return self._refuse(now, "paired", self.paired_elsewhere_text(where, frame.peer_boot), frame.boot)
         return None
+
+    def paired_elsewhere_text(self, where: str, other: int) -> str:
+        """The sentence for a counterpart that has adopted another incarnation ``other``."""
+        return (f"the {self.peer_role} at {where} is paired with another {self.role}, boot {other:08x}; this site "
+                f"stays in the safe state (zero remote force, held position) until that pairing ends (a goodbye, or "
+                f"silence longer than the watchdog, {self.stale_ns * 1e-6:g} ms)")
+
+    def mismatch(self, frame, where: str | None = None) -> tuple[str, str] | None:
+        """Why a HELLO's sender cannot be this site's peer: ``(reason, sentence)``, or None.
+
+        The fields in the order a user would fix them: session, channel, role, port
+        layout, channel parameter, then the agreement digest (what is left).
+        """
+        where = where if where is not None else self.where()
+        h = frame.payload
+        if not isinstance(h, protocol.Hello):
+            return "hello", f"the peer at {where} sent a {frame.type.name} without a HELLO body"
+        src = self.source
+        if frame.session != self.session:
+            s, m = frame.session, self.session
+            return "session", (f"the peer at {where} is in session {s} (0x{s:08x}); this site's session is {m} "
+                               f"(0x{m:08x}): set the same session in {src} and in the peer's config")
+        if frame.channel != self.channel:
+            names = protocol.CHANNEL_NAMES
+            return "channel", (f"the peer at {where} runs the {names.get(frame.channel, frame.channel)} channel, "
+                               f"this site the {names.get(self.channel, self.channel)} channel: both configs need "
+                               f"the same [controller] channel (check {src})")
+        own = self.own
+        if h.roles & own.roles:
+            peer = role_of(h.roles)
+            if self.shared_medium:
+                return "role", (f"another {peer} site (boot {frame.boot:08x}) says HELLO on {where}; this site is "
+                                f"a {role_of(own.roles)} too, and a session has one master site and one slave site: "
+                                f"stop the one that should not run, or check role in {src}")
+            return "role", (f"the peer at {where} is a {peer} site; this site is a {role_of(own.roles)} too: "
+                            f"check role in {src} (one site is the master, the other the slave)")
+        if (h.n_masters, h.n_slaves, h.n_values, h.n_expect) != (own.n_masters, own.n_slaves, own.n_expect,
+                                                                 own.n_values):
+            return "ports", (f"the peer at {where} counts {h.n_masters} master and {h.n_slaves} slave port(s) and "
+                             f"sends {h.n_values} value(s) per sample; this site counts {own.n_masters} and "
+                             f"{own.n_slaves} and expects {own.n_expect}: both configs must describe the same "
+                             f"ports ([[devices]], alpha_v, alpha_f; check {src})")
+        if h.parameter != own.parameter:
+            return "parameter", (f"the peer at {where} has the channel parameter k_m = {h.parameter:g}, this site "
+                                 f"k_m = {own.parameter:g}: set the same controller.k_m on both sites (check {src})")
+        if h.digest != own.digest:
+            return "digest", (f"the peer at {where} agrees on session, role, ports and parameter but its session "
+                              f"agreement differs (digest {h.digest.hex()[:12]}, this site {own.digest.hex()[:12]}): "
+                              "run the same hapbridge version on both PCs")
+        return None
+
+    def _refuse_unreadable(self, exc: FrameError, data, where: str, now: int) -> str:
+        r = exc.reason
+        if r == "version" and len(data) > 2:
+            return self._refuse(now, "version", f"the peer at {where} speaks protocol version {data[2]}; this site "
+                                                f"speaks {protocol.PROTOCOL_VERSION}: install the same hapbridge "
+                                                "version on both PCs")
+        if r == "auth":
+            return self._refuse(now, "auth", f"frames from {where} fail authentication ({exc}): both sites "
+                                             "need the same [link] psk_file, or neither")
+        if r == "magic":
+            return self._refuse(now, "hello", f"the program at {where} is not a hapbridge site (its first bytes are "
+                                              "not a frame): check the address and port in [link]")
+        return self._refuse(now, "hello", f"the first frame from {where} is unreadable ({exc}): run the "
+                                          "same hapbridge version on both PCs")
+
+    def _refuse(self, now_ns: int, reason: str, text: str, boot: int = 0) -> str:
+        """Count and keep one refusal (any thread); the first of each reason is an event."""
+        with self._refusal_lock:
+            self.refused[reason] += 1
+            first = self.refused[reason] == 1
+            if reason in MISMATCHES:
+                self.peer_mismatch += 1
+            self.last_refusal = Refusal(int(now_ns), reason, text, boot)
+        if first:
+            kind = "peer_mismatch" if reason in MISMATCHES else "peer_refused" if reason == "busy" else "peer_elsewhere"
+            self.sup.event(now_ns, kind, text)
+        return reason
+
+    def _rejected(self, data, exc: FrameError, recv_ns: int) -> None:
+        """A frame the decoder refused for a reason that says something about the peer's
+        configuration: a HELLO of another session or channel is judged, so the refusal
+        names the difference; a frame of another version or key is named as such."""
+        if exc.reason in ("session", "channel"):
+            try:
+                frame = protocol.decode(data, None, 1e6, channel=None, key=self.key)
+            except FrameError:
+                return
+            if frame.type == _HELLO:
+                why = self.mismatch(frame)
+                if why is not None:
+                    self._refuse(recv_ns, why[0], why[1], frame.boot)
+            return
+        self._refuse_unreadable(exc, data, self.where(), recv_ns)
 
     # --- link thread ------------------------------------------------------------------
 
@@ -182,14 +389,17 @@ class Receiver:
             first()
         frame = self.decoder.feed(data)
         if frame is None:
+            err = self.decoder.last_error
+            if err is not None and err.reason in _NAMED_REJECTIONS:
+                self._rejected(data, err, recv_ns)
             return
         t = frame.type
         if t == _PING:
             # t3 is taken by the sender thread just before the bytes leave, so
             # the time spent in the outbox is not mistaken for path asymmetry.
-            clock, site_id, boot, key = self.clock, self.site_id, self.boot, self.key
-            self.outbox.put(lambda: protocol.encode(protocol.pong(frame, site_id, 0, recv_ns, clock(), boot=boot),
-                                                    key=key))
+            clock, site_id, boot, key, adopted = self.clock, self.site_id, self.boot, self.key, self.adopted
+            self.outbox.put(lambda: protocol.encode(protocol.pong(frame, site_id, 0, recv_ns, clock(), boot=boot,
+                                                                  peer_boot=adopted), key=key))
             self.pings_answered += 1
         elif t == _PONG:
             if frame.boot != self.peer_boot:
@@ -209,6 +419,12 @@ class Receiver:
         else:
             if t == _SAMPLES:
                 self.samples_received += 1
+            elif t == _HELLO or t == _BYE:
+                why = self.mismatch(frame)
+                if why is not None:
+                    if t == _HELLO:
+                        self._refuse(recv_ns, why[0], why[1], frame.boot)
+                    return
             if len(self.inbox) == self.inbox.maxlen:
                 self.dropped["inbox_full"] += 1
             self.inbox.append((frame, recv_ns))
@@ -216,15 +432,11 @@ class Receiver:
     # --- loop thread ------------------------------------------------------------------
 
     def _hello(self, frame, now_ns: int) -> None:
-        why = self.mismatch(frame)
-        if why is not None:
-            self.peer_mismatch += 1
-            if self.peer_mismatch == 1:
-                self.sup.event(now_ns, "peer_mismatch", f"HELLO refused (boot {frame.boot:08x}): {why}")
-            return
+        """An accepted HELLO (judged on the link thread): adopt, follow or refuse its sender."""
         self.hello_seen = True
         boot = frame.boot
         if boot == self.peer_boot:
+            self.peer_pairs = frame.peer_boot
             if self.bye_seen:  # the same incarnation after a goodbye: it is back
                 self.bye_seen = False
                 self.sup.peer_left = False
@@ -232,15 +444,21 @@ class Receiver:
         quiet = self._last_accepted_ns is None or now_ns - self._last_accepted_ns > self.stale_ns
         if self.peer_boot is not None and not (quiet or self.bye_seen):
             self.boot_rejected += 1
+            self.refused["busy"] += 1
+            self.intruder_boot = boot
             if self.boot_rejected == 1:
-                self.sup.event(now_ns, "peer_refused", f"HELLO of a second incarnation (boot {boot:08x}) while the "
-                                                       f"peer (boot {self.peer_boot:08x}) is still sending")
+                self.sup.event(now_ns, "peer_refused", f"a second {self.peer_role} site (boot {boot:08x}) said "
+                                                       f"HELLO: the {self.peer_role} site boot {self.peer_boot:08x} "
+                                                       "is paired with this site and still sending; stop the second "
+                                                       "one if it is not meant to run")
             return
         if self.peer_boot is not None:
             self.peer_restarts += 1
-            self.sup.event(now_ns, "peer_restart", f"new incarnation of the peer (boot {boot:08x}, was "
-                                                   f"{self.peer_boot:08x}): tracking starts again")
+            self.sup.event(now_ns, "peer_restart", f"boot {boot:08x} (was {self.peer_boot:08x}): tracking starts "
+                                                   "again")
         self.peer_boot = boot
+        self.peer_pairs = frame.peer_boot
+        self._last_accepted_ns = now_ns  # a new peer is live from its HELLO: a third one waits a watchdog time
         self.bye_seen = False
         self.sup.peer_left = False
         self.seq.reset()
@@ -250,6 +468,23 @@ class Receiver:
             self.clock_sync.reset()  # the offset in use stays until a new exchange replaces it
         if self.on_new_peer is not None:
             self.on_new_peer(now_ns)
+
+    def _pairing(self, now_ns: int) -> None:
+        """The pairing may have changed this period: record when it starts or ends."""
+        paired = self.paired
+        if paired == (self.paired_ns is not None):
+            return
+        b = self.peer_boot
+        if paired:
+            self.paired_ns = now_ns
+            self.sup.event(now_ns, "paired", f"{b:08x}")
+            return
+        self.paired_ns = None
+        if not self.bye_seen and b is not None and self.peer_pairs not in (0, self.boot):
+            self.sup.event(now_ns, "unpaired", f"the {self.peer_role} site boot {b:08x} paired with another "
+                                               f"{self.role}, boot {self.peer_pairs:08x}")
+        # otherwise a goodbye (the supervisor's peer_left event says it) or a new incarnation
+        # adopted (its peer_restart event; it pairs in a round trip)
 
     def release(self, now_ns: int) -> tuple[int, float, float, float]:
         """Handle the inbox and release the newest fresh sample that is due at ``now_ns``.
@@ -270,20 +505,34 @@ class Receiver:
         prof = self.delay_profile
         t0 = self.t0_ns
         dropped = self.dropped
+        me = self.boot
+        identity = False  # a frame this period may have changed the pairing
         while inbox:
             frame, recv_ns = inbox.popleft()
             t = frame.type
             if t == _HELLO:
                 self._hello(frame, now_ns)
+                identity = True
                 continue
             if t == _BYE:
                 if frame.boot == self.peer_boot:
                     self.bye_seen = True
                     sup.peer_left = True
+                    identity = True
+                continue
+            if frame.peer_boot != me:  # addressed to another incarnation: its sender is paired elsewhere
+                dropped["not_paired"] += 1
+                self.heard_boot, self.heard_pairs, self.heard_ns = frame.boot, frame.peer_boot, recv_ns
+                if frame.boot == self.peer_boot and self.peer_pairs != frame.peer_boot:
+                    self.peer_pairs = frame.peer_boot
+                    identity = True
                 continue
             if frame.boot != self.peer_boot:
                 dropped["unknown_boot"] += 1
                 continue
+            if self.peer_pairs != me:  # its samples name this site: the pairing is mutual
+                self.peer_pairs = me
+                identity = True
             pl = frame.payload
             if len(pl) != nrem:
                 sup.remote_bad(now_ns, f"sample with {len(pl)} values, expected {nrem}", nonfinite=False)
@@ -312,6 +561,8 @@ class Receiver:
             if len(self.pending) == self.pending.maxlen:
                 dropped["pending_full"] += 1
             self.pending.append((recv_ns + emul, send_local, net, emul, pl))
+        if identity:
+            self._pairing(now_ns)
         fresh = 0
         dn = de = dt = math.nan
         pending = self.pending

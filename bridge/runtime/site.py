@@ -26,9 +26,13 @@ stall of this site's own loop: a fault for the supervisor (safe state, ramps,
 recovery once fresh samples flow again).
 
 Identity: the site draws a random ``boot`` (its incarnation) when it is built;
-every frame carries it. It sends samples only while its peer has identified
-itself with a HELLO (:attr:`Receiver.peer_ready`); it says HELLO at start,
-every second (from the monitor thread) and at once to a new peer.
+every frame carries it, and the incarnation it has adopted as its peer
+(``peer_boot``). It says HELLO at start, every second (from the monitor
+thread) and at once to a new peer; the HELLO (:meth:`Site.hello_body`) names its
+role, the session's ports as it is configured, its channel parameter and the
+digest of what both sites must agree on (:meth:`Site.agreement`). It sends
+samples only while it is paired -- its peer has adopted this incarnation too
+(:attr:`Receiver.paired`) -- and addresses each to that peer.
 """
 
 from __future__ import annotations
@@ -120,10 +124,13 @@ class Site:
             p = cfg.plant
             self.plant = MobileTeamPlant(p.team, dt_s=self.dt_s, substeps=p.substeps, drift_beta=p.drift_beta)
             self.half = ArcSlaveHalf(cfg.controller, self.plant, self.sup, s, self.dt_s)
+        self.hello_body = self._hello_body()
         self.receiver = Receiver(session=cfg.session, site_id=self.site_id, boot=self.boot, channel=self.channel,
                                  n_values=self.half.n_remote, sup=self.sup, outbox=outbox,
                                  max_remote_abs=s.max_remote_abs, stale_ns=watchdog_ns, delay_profile=delay_profile,
-                                 clock_sync=clock_sync, key=key, clock=clock, parameter=self.half.parameter)
+                                 clock_sync=clock_sync, key=key, clock=clock, hello=self.hello_body, role=cfg.role,
+                                 source=str(cfg.source) if cfg.source is not None else "the site config",
+                                 shared_medium=cfg.link.get("kind", "zenoh") == "zenoh")
         self.receiver.on_new_peer = self.hello
         self.columns = [*SITE_COLUMNS, *self.half.columns]
         self.recorder = Recorder(self.columns)
@@ -139,6 +146,7 @@ class Site:
         self.seq_out = 0
         self.ping_seq = 0
         self.shutdown_requested = False
+        self.leaving = False  # the BYE is queued: no HELLO after it
 
     # --- the real-time step ------------------------------------------------------------
 
@@ -171,9 +179,9 @@ class Site:
         half.write(now_ns)
         power = half.power_w
         self.energy_j += power * elapsed * 1e-9
-        if rx.peer_ready and half.send_ok:
+        if rx.paired and half.send_ok:
             self.seq_out = seq = (self.seq_out + 1) % protocol.U32
-            self.outbox.put(self._samples.encode(seq, now_ns, half.sent))
+            self.outbox.put(self._samples.encode(seq, now_ns, half.sent, rx.peer_boot))
         else:
             self.samples_held_back += 1
         cs = rx.clock_sync
@@ -199,19 +207,49 @@ class Site:
         self.ping_seq = seq = (self.ping_seq + 1) % protocol.U32
         session, site_id, clock, boot, key, channel = (self.session, self.site_id, self.clock, self.boot, self.key,
                                                        self.channel)
+        adopted = self.receiver.adopted
         self.outbox.put(lambda: protocol.encode(protocol.ping(session, site_id, 0, seq, clock(), boot=boot,
-                                                              channel=channel), key=key))
+                                                              channel=channel, peer_boot=adopted), key=key))
 
     def hello(self, now_ns: int, bye: bool = False) -> None:
-        """Queue a HELLO (or the BYE of a deliberate stop)."""
+        """Queue a HELLO (or the BYE of a deliberate stop; no HELLO follows a BYE, so a
+        periodic one from the monitor thread cannot undo the goodbye)."""
+        if bye:
+            self.leaving = True
+        elif self.leaving:
+            return
         self.outbox.put(self.hello_bytes(now_ns, bye))
 
-    def hello_bytes(self, now_ns: int, bye: bool = False) -> bytes:
-        """This site's HELLO (or BYE): its ports, values per sample and channel parameter."""
+    def hello_bytes(self, now_ns: int, bye: bool = False, peer_boot: int | None = None) -> bytes:
+        """This site's HELLO (or BYE), naming ``peer_boot`` as its adopted peer (default: the
+        incarnation the receiver has adopted, 0 for none)."""
         t = protocol.MsgType.BYE if bye else protocol.MsgType.HELLO
-        pl = protocol.hello_payload(self.n, len(self.half.sent), self.half.parameter)
-        return protocol.encode(protocol.Frame(t, self.session, self.site_id, 0, 0, now_ns, pl, self.boot,
-                                              self.channel), key=self.key)
+        pb = self.receiver.adopted if peer_boot is None else peer_boot
+        return protocol.encode(protocol.Frame(t, self.session, self.site_id, 0, 0, now_ns, self.hello_body,
+                                              self.boot, self.channel, pb), key=self.key)
+
+    def ports(self) -> tuple[int, int]:
+        """(master ports, slave ports) of the session as this site is configured."""
+        c = self.cfg.controller
+        return (c.n_masters, c.n_slaves) if self.cfg.channel == "tdpc" else (1, 1)
+
+    def agreement(self) -> dict:
+        """What both sites of the session must agree on; its digest travels in every HELLO.
+
+        Two sites whose agreements differ refuse each other. The fields the HELLO also
+        carries one by one (ports, values per direction, parameter) are named when they
+        differ; the digest covers the rest (the N-site session of a later issue adds its
+        weights and port map here).
+        """
+        n_m, n_s = self.ports()
+        sent, expect = len(self.half.sent), self.half.n_remote
+        m2s, s2m = (sent, expect) if self.role == "master" else (expect, sent)
+        return protocol.two_site_agreement(self.cfg.channel, self.half.parameter, n_m, n_s, m2s, s2m)
+
+    def _hello_body(self) -> protocol.Hello:
+        n_m, n_s = self.ports()
+        return protocol.Hello(protocol.ROLE_BITS[self.role], n_m, n_s, len(self.half.sent), self.half.n_remote,
+                              float(self.half.parameter), protocol.agreement_digest(self.agreement()))
 
     def meta(self) -> dict:
         """The run metadata stored with the records (read back by the audit)."""

@@ -13,7 +13,11 @@ Contract (every link, checked by ``tests/bridge_link``)::
                            # thread; must return quickly (hand the frame on)
     link.set_handshake(hello, check)  # optional: a connection-oriented link sends
                            # hello() first and adopts a peer only once its first
-                           # frame passes check(frame) (TCP); others ignore it
+                           # frame passes check(frame, origin, answer=, busy=) (TCP);
+                           # others ignore it
+    link.where()           # the peer's address, for messages ("127.0.0.1:7450")
+    link.diagnosis()       # what the link last tried and how it went (a dict), for
+                           # "why is there no peer"
     link.open()            # may raise LinkError; returns without a peer
     ok = link.send(data)   # never blocks for long; False = dropped (counted)
     link.connected()       # a peer is present now
@@ -73,15 +77,31 @@ class Link:
             raise TypeError(f"handler must be callable, got {fn!r}")
         self._handler = fn
 
-    def set_handshake(self, hello: Callable[[], bytes], check: Callable[[bytes], bool]) -> None:
-        """Identify peers before anything flows: ``hello()`` is this end's first frame on
-        a new connection, ``check(frame)`` says whether a peer's first frame identifies
-        it. Links without connections (zenoh, in-process) keep nothing of it; the site
-        itself waits for the peer's HELLO before it sends samples."""
+    def set_handshake(self, hello: Callable[..., bytes], check: Callable[..., str | None]) -> None:
+        """Identify peers before anything flows.
+
+        ``hello(peer_boot=None)`` is this end's HELLO: the first frame on a new
+        connection, the listener's answer (naming the incarnation it accepts as
+        ``peer_boot``) and what a refused connection is told before it is closed, so
+        that it can name the difference from its side too.
+        ``check(frame, origin, answer=False, busy=False)`` judges a peer's first frame:
+        None accepts it, otherwise the reason it is refused (``"busy"`` when the link
+        has a live peer, see the link). Links without connections (zenoh, in-process)
+        keep nothing of it; the site judges every HELLO itself and waits for the
+        pairing before it sends samples."""
         self._hello, self._check = hello, check
 
-    _hello: Callable[[], bytes] | None = None
-    _check: Callable[[bytes], bool] | None = None
+    _hello: Callable[..., bytes] | None = None
+    _check: Callable[..., str | None] | None = None
+
+    def where(self) -> str:
+        """The peer's address as a user would name it (for messages)."""
+        return f"the {self.kind} link"
+
+    def diagnosis(self) -> dict:
+        """What the link knows about why there is (or is not) a peer: at least
+        ``kind`` and ``connected``; each link adds what it tried and how it went."""
+        return {"kind": self.kind, "connected": bool(self._state == "open" and self.connected())}
 
     def open(self) -> "Link":
         """Open the link (bind/connect/declare). Raises LinkError on failure."""

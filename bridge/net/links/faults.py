@@ -243,6 +243,12 @@ class FaultyLink(Link):
     def connected(self) -> bool:
         return self.inner.connected()
 
+    def where(self) -> str:
+        return self.inner.where()
+
+    def diagnosis(self) -> dict:
+        return self.inner.diagnosis()
+
     @property
     def stats(self) -> dict:
         d = super().stats

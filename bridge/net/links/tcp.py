@@ -8,21 +8,30 @@ unfinished when the peer goes away are counted in ``stats["partial"]``.
 
 One side listens (``listen="127.0.0.1:7450"``; a bare ``":7450"`` or
 ``"7450"`` binds 127.0.0.1: loopback unless you name another address), the
-other connects (``connect="host:port"``) and reconnects with exponential
-back-off (50 ms doubling up to ``reconnect_max_s``).
+other connects (``connect="host:port"``). Every attempt that does not end in a
+lasting connection -- refused, unreachable, refused at the handshake, closed
+within :data:`STABLE_S` -- waits an exponential back-off before the next
+(50 ms doubling up to ``reconnect_max_s``); only a connection that was
+identified and lasted starts again from 50 ms. :meth:`TcpLink.diagnosis` says
+what was tried last and how it went.
 
 Handshake (:meth:`~hapbridge.bridge.net.links.base.Link.set_handshake`): the
 connecting side sends its HELLO first; the listener holds every new connection
 as *pending* -- nothing is sent to it -- until its first frame passes the
-site's check (a HELLO of the right session, channel and key) within
-``handshake_timeout_s``; a connection that stays silent, sends something else,
-or exceeds the pending limit is closed and counted (``handshake_timeout``,
-``handshake_failed``, ``handshake_refused``). An identified connection becomes
-the peer only when there is none, or when the current one has been silent for
-``replace_after_s`` (a restarted peer replaces its dead connection; a stray
-client never displaces a live one: ``handshake_busy``). The listener then
-answers with its own HELLO, and the connecting side in turn treats its
-connection as up only once that answer passed the check.
+site's check (a HELLO of the right session, role, channel, ports and key)
+within ``handshake_timeout_s``; a connection that stays silent, sends
+something else, or exceeds the pending limit is closed and counted
+(``handshake_timeout``, ``handshake_failed``, ``handshake_refused``). An
+identified connection becomes the peer only when there is none, or when the
+current one has been silent for ``replace_after_s`` (a restarted peer replaces
+its dead connection; a stray client never displaces a live one:
+``handshake_busy``). The listener then answers with its own HELLO, naming the
+incarnation it accepted, and the connecting side in turn treats its connection
+as up only once that answer passed the check. A connection refused after a
+HELLO (of any version, with any key) is told the listener's HELLO before it is
+closed, so the refused side names the difference too (two masters, another
+session, the master paired with another slave) and backs off; anything else
+gets nothing.
 
 A reader thread per connection delivers frames; ``send`` writes from the
 caller's thread with ``MSG_DONTWAIT``: a frame that does not fit in the socket
@@ -52,8 +61,28 @@ LENGTH = struct.Struct("<H")
 DEFAULT_PORT = 7450
 DEFAULT_HOST = "127.0.0.1"
 _INITIAL_BACKOFF_S = 0.05
+STABLE_S = 1.0
+"""A connection identified and up this long was a real peer: the next attempt after it
+ends is made at once (any shorter-lived one backs off)."""
+ANSWER_TIMEOUT_S = 0.2
+"""How long the listener tries to tell a refused connection its HELLO."""
 MAX_PENDING = 16
 """Connections at most waiting for their handshake at once; more are closed at once."""
+
+
+def _outcome_of(exc: OSError) -> tuple[str, str]:
+    """(kind, detail) of a failed connect: refused, timeout, unresolved, unreachable or error."""
+    import errno
+
+    if isinstance(exc, ConnectionRefusedError):
+        return "refused", "connection refused"
+    if isinstance(exc, (TimeoutError, socket.timeout)):
+        return "timeout", "no answer within 1 s"
+    if isinstance(exc, socket.gaierror):
+        return "unresolved", f"the host name does not resolve ({exc.strerror or exc})"
+    if exc.errno in (errno.EHOSTUNREACH, errno.ENETUNREACH, errno.EADDRNOTAVAIL):
+        return "unreachable", exc.strerror or str(exc)
+    return "error", exc.strerror or str(exc)
 
 
 def parse_address(key: str, value) -> tuple[str, int]:
@@ -146,6 +175,12 @@ class TcpLink(Link):
         self._threads: list[threading.Thread] = []
         self._readers: list[threading.Thread] = []
         self._conn_cv = threading.Condition()
+        self._peer_where: str | None = None  # the current connection's remote address
+        self._ident_ns: int | None = None  # when the current connection was identified
+        self._attempts = 0
+        self._backoff_s = 0.0
+        self._outcome: tuple[int, str, str, str] | None = None  # (t_ns, kind, detail, origin): the newest
+        self._incoming = 0  # connections the listener accepted
 
     @property
     def address(self) -> tuple[str, int] | None:
@@ -209,6 +244,8 @@ class TcpLink(Link):
                 self._pending = b""
                 self._identified = identified
                 self._last_rx_ns = time.perf_counter_ns()
+                self._ident_ns = self._last_rx_ns if identified else None
+                self._peer_where = self._origin(sock)
         if closing:  # accepted or connected while the link closed: never left open for the peer
             self._shutdown(sock)
             return
@@ -218,6 +255,43 @@ class TcpLink(Link):
                                   name=f"tcp-read-{self.role}", daemon=True)
         self._readers = [r for r in self._readers if r.is_alive()] + [reader]
         reader.start()
+
+    @staticmethod
+    def _origin(sock: socket.socket) -> str:
+        """``host:port`` of the remote end of ``sock`` (``?`` once it is gone)."""
+        try:
+            host, port = sock.getpeername()[:2]
+        except OSError:
+            return "?"
+        return f"[{host}]:{port}" if ":" in host else f"{host}:{port}"
+
+    def _note(self, kind: str, detail: str = "", origin: str = "") -> None:
+        """Keep what the newest attempt or connection came to (for :meth:`diagnosis`)."""
+        self._outcome = (time.perf_counter_ns(), kind, detail, origin)
+
+    def where(self) -> str:
+        if self.connect_addr is not None:
+            host, port = self.connect_addr
+            return f"{host}:{port}"
+        return self._peer_where if self._sock is not None and self._peer_where else self._listen_text()
+
+    def _listen_text(self) -> str:
+        host, port = self._bound or self.listen_addr
+        return f"{host}:{port}"
+
+    def diagnosis(self) -> dict:
+        """``kind``, ``connected``; ``side`` (``connect`` or ``listen``), ``endpoint``,
+        ``attempts`` (connects tried) or ``incoming`` (connections accepted), ``outcome``,
+        ``detail`` and ``origin`` of the newest attempt or connection, ``since_ns`` (when;
+        perf_counter ns), ``retry_s`` (the current back-off of the connecting side)."""
+        d = super().diagnosis()
+        out = self._outcome
+        d.update(side="connect" if self.connect_addr is not None else "listen",
+                 endpoint=self.where() if self.connect_addr is not None else self._listen_text(),
+                 attempts=self._attempts, incoming=self._incoming, retry_s=self._backoff_s,
+                 outcome=out[1] if out else None, detail=out[2] if out else "", origin=out[3] if out else "",
+                 since_ns=out[0] if out else None)
+        return d
 
     @staticmethod
     def _shutdown(sock: socket.socket) -> None:
@@ -285,12 +359,14 @@ class TcpLink(Link):
                             if self._stop.is_set():
                                 return
                             continue
+                        self._incoming += 1
                         if self._check is None:  # no handshake configured: the old behaviour
                             self._adopt(sock)
                             continue
                         if len(pending) >= MAX_PENDING:
                             self._shutdown(sock)
                             self._count("handshake_refused")
+                            self._note("pending_limit", f"more than {MAX_PENDING} connections waiting at once")
                             continue
                         sock.setblocking(False)
                         p = _Pending(sock, time.monotonic() + self.handshake_timeout_s)
@@ -305,11 +381,13 @@ class TcpLink(Link):
                     except OSError:
                         chunk = b""
                     if not chunk:
+                        self._note("closed", "closed before it sent a HELLO", self._origin(p.sock))
                         close_pending(p, "handshake_failed")
                         continue
                     p.buf += chunk
                     frame, broken = self._first_frame(p.buf)
                     if broken:
+                        self._note("not_hapbridge", "sent bytes that are not hapbridge frames", self._origin(p.sock))
                         close_pending(p, "handshake_failed")
                     elif frame is not None:
                         sel.unregister(p.sock)
@@ -317,6 +395,7 @@ class TcpLink(Link):
                         self._handshake_done(p, frame)
                 now = time.monotonic()
                 for p in [p for p in pending.values() if now > p.deadline]:
+                    self._note("silent", f"sent nothing within {self.handshake_timeout_s:g} s", self._origin(p.sock))
                     close_pending(p, "handshake_timeout")
         finally:
             for p in list(pending.values()):
@@ -324,51 +403,78 @@ class TcpLink(Link):
             sel.close()
 
     def _handshake_done(self, p: _Pending, frame: bytes) -> None:
-        """A pending connection sent its first frame: adopt it, or close it and count why."""
-        if not self._check(frame):
-            self._shutdown(p.sock)
-            self._count("handshake_failed")
-            return
-        cur = self._sock
+        """A pending connection sent its first frame: adopt it, or tell it this site's HELLO,
+        close it and count why (a live peer is never displaced: ``busy``)."""
+        origin = self._origin(p.sock)
         silent_s = (time.perf_counter_ns() - self._last_rx_ns) * 1e-9
-        if cur is not None and silent_s < self.replace_after_s:
+        busy = self._sock is not None and silent_s < self.replace_after_s
+        why = self._check(frame, origin, busy=busy)
+        if why is not None:
+            self._count("handshake_busy" if why == "busy" else "handshake_failed")
+            self._note("handshake", why, origin)
+            if frame[:2] == protocol.MAGIC and len(frame) > 3 and frame[3] == protocol.MsgType.HELLO \
+                    and self._hello is not None:  # a site said HELLO (any version, any key): tell it ours,
+                self._answer(p.sock, self._hello())  # so that it can name the difference from its side too
             self._shutdown(p.sock)
-            self._count("handshake_busy")  # a live peer is not displaced
             return
         sock = p.sock
         sock.setblocking(True)
         if self._hello is not None:
             try:
-                msg = self._hello()
+                msg = self._hello(protocol.peek_boot(frame))
                 sock.sendall(LENGTH.pack(len(msg)) + msg)
             except OSError:
                 self._shutdown(sock)
                 self._count("handshake_failed")
                 return
+        self._note("adopted", "", origin)
         self._adopt(sock, leftover=bytes(p.buf))
+
+    @staticmethod
+    def _answer(sock: socket.socket, msg: bytes) -> None:
+        """Best effort: one frame to a connection about to be closed (never waits long)."""
+        try:
+            sock.settimeout(ANSWER_TIMEOUT_S)
+            sock.sendall(LENGTH.pack(len(msg)) + msg)
+        except OSError:
+            pass
 
     def _connect_loop(self) -> None:
         backoff = _INITIAL_BACKOFF_S
         host, port = self.connect_addr
         while not self._stop.is_set():
-            if self._sock is not None:
-                with self._conn_cv:
-                    self._conn_cv.wait_for(lambda: self._sock is None or self._stop.is_set(), timeout=1.0)
-                backoff = _INITIAL_BACKOFF_S
-                continue
+            self._attempts += 1
+            sock = None
             try:
                 sock = socket.create_connection((host, port), timeout=1.0)
                 if self._hello is not None:
                     msg = self._hello()
                     sock.sendall(LENGTH.pack(len(msg)) + msg)
-            except OSError:
-                self._stop.wait(backoff)
-                backoff = min(backoff * 2, self.reconnect_max_s)
+            except OSError as exc:
+                if sock is not None:
+                    self._shutdown(sock)
+                self._note(*_outcome_of(exc), origin=self.where())
+                backoff = self._back_off(backoff)
                 continue
             if self._stop.is_set():
                 self._shutdown(sock)
                 return
             self._adopt(sock, identified=self._check is None)
+            with self._conn_cv:  # until this connection ends
+                while self._sock is sock and not self._stop.is_set():
+                    self._conn_cv.wait(1.0)
+            ident = self._ident_ns
+            if ident is not None and (time.perf_counter_ns() - ident) * 1e-9 >= STABLE_S:
+                backoff = _INITIAL_BACKOFF_S  # it was a real peer: try again at once
+                self._backoff_s = 0.0
+                continue
+            backoff = self._back_off(backoff)
+
+    def _back_off(self, backoff: float) -> float:
+        """Wait ``backoff`` (unless the link closes) and return the next, doubled up to the ceiling."""
+        self._backoff_s = backoff
+        self._stop.wait(backoff)
+        return min(backoff * 2, self.reconnect_max_s)
 
     def _read_loop(self, sock: socket.socket, buf: bytearray) -> None:
         maxlen = self.max_frame_bytes
@@ -387,6 +493,10 @@ class TcpLink(Link):
                 if not chunk:
                     if buf:
                         self._count("partial")
+                    if not self._identified:
+                        self._note("closed", "the listener closed the connection without an answer", self.where())
+                    elif self._peer_where:
+                        self._note("lost", "the connection ended", self._peer_where)
                     self._drop_connection(sock)
                     return
             first = False
@@ -405,6 +515,8 @@ class TcpLink(Link):
                 (n,) = unpack(buf, pos)
                 if n == 0 or n > maxlen:
                     self._count("bad_length")
+                    if not self._identified:
+                        self._note("not_hapbridge", "answers with bytes that are not hapbridge frames", self.where())
                     self._drop_connection(sock)
                     return
                 if size - pos - hdr < n:
@@ -413,11 +525,15 @@ class TcpLink(Link):
                 frame = bytes(buf[start:start + n])
                 if not self._identified:
                     # connecting side: the listener's first frame must identify it
-                    if self._check is not None and not self._check(frame):
-                        self._count("handshake_failed")
+                    why = self._check(frame, self.where(), answer=True) if self._check is not None else None
+                    if why is not None:
+                        self._count("handshake_busy" if why in ("busy", "paired") else "handshake_failed")
+                        self._note("handshake", why, self.where())
                         self._drop_connection(sock)
                         return
                     self._identified = True
+                    self._ident_ns = recv_ns
+                    self._note("adopted", "", self.where())
                 self._deliver(frame, recv_ns)
                 pos = start + n
             if pos:

@@ -6,7 +6,21 @@ digits)::
 
     hapbridge/<ns>/<s>/m2s          master -> slave frames (master publishes)
     hapbridge/<ns>/<s>/s2m          slave -> master frames (slave publishes)
+    hapbridge/<ns>/<s>/hello/<role> HELLO and BYE of each site; every site hears every other
     hapbridge/<ns>/<s>/alive/<role> liveliness token of each site
+
+HELLO and BYE go to the ``hello`` key (the link reads the frame's type byte),
+whether or not a peer is present, and every site subscribes to all of them
+(not its own): two sites of the same role (two masters) hear each other there
+and refuse each other by name, where the sample keys would keep them apart
+without a word. Samples, pings and pongs go to ``m2s`` / ``s2m``.
+
+Diagnosis (:meth:`ZenohLink.diagnosis`): the zenoh links this session has (its
+peers' addresses), whether the peer's token is alive, and the liveliness tokens
+of hapbridge sites of *other* namespaces or sessions that this session can see
+(``hapbridge/*/*/alive/*``): two sites with different ``session`` values never
+hear each other's frames, so that is how a site says "a master site of
+session 3001 is on this network; this site is in session 3000".
 
 The publisher uses priority REAL_TIME, express (no batching) and congestion
 control DROP, so ``send`` never blocks. ``connected()`` is True while the peer
@@ -38,8 +52,14 @@ import re
 import threading
 import time
 
+from hapbridge.bridge.net import protocol
 from hapbridge.bridge.net.links.base import Link
 from hapbridge.errors import ConfigError, LinkError
+
+_ANNOUNCED = frozenset((int(protocol.MsgType.HELLO), int(protocol.MsgType.BYE)))
+"""Frame types published on the session's ``hello`` key."""
+SIGHTINGS_KEY = "hapbridge/*/*/alive/*"
+"""Every hapbridge site's liveliness token, whatever its namespace and session."""
 
 DEFAULT_PEER_ENDPOINT = "tcp/127.0.0.1:7448"
 _ENDPOINT_RE = re.compile(r"^(tcp|udp|tls|quic|ws|unixsock-stream)/\S+$")
@@ -156,12 +176,18 @@ class ZenohLink(Link):
         self.rx_key = f"{prefix}/{'s2m' if role == 'master' else 'm2s'}"
         self.token_key = f"{prefix}/alive/{role}"
         self.peer_token_key = f"{prefix}/alive/{peer}"
+        self.hello_key = f"{prefix}/hello/{role}"
+        self.prefix = prefix
         self._session = None
         self._pub = None
+        self._hello_pub = None
         self._sub = None
+        self._hello_sub = None
         self._token = None
         self._live_sub = None
+        self._sight_sub = None
         self._alive: set[str] = set()
+        self._sightings: set[str] = set()
         self._alive_lock = threading.Lock()
         self._counters.update({"peer_appeared": 0, "peer_lost": 0, "receive_errors": 0})
 
@@ -180,8 +206,13 @@ class ZenohLink(Link):
             s = self._session
             self._pub = s.declare_publisher(self.tx_key, priority=zenoh.Priority.REAL_TIME, express=True,
                                             congestion_control=zenoh.CongestionControl.DROP)
+            self._hello_pub = s.declare_publisher(self.hello_key, priority=zenoh.Priority.REAL_TIME, express=True,
+                                                  congestion_control=zenoh.CongestionControl.DROP)
             self._sub = s.declare_subscriber(self.rx_key, self._on_sample)
+            self._hello_sub = s.declare_subscriber(f"{self.prefix}/hello/*", self._on_sample,
+                                                   allowed_origin=zenoh.Locality.REMOTE)
             self._live_sub = s.liveliness().declare_subscriber(self.peer_token_key, self._on_liveliness, history=True)
+            self._sight_sub = s.liveliness().declare_subscriber(SIGHTINGS_KEY, self._on_sighting, history=True)
             self._token = s.liveliness().declare_token(self.token_key)
         except Exception as exc:
             self._teardown()
@@ -211,7 +242,22 @@ class ZenohLink(Link):
                 self._count("peer_lost")
                 self._alive.discard(key)
 
+    def _on_sighting(self, sample) -> None:
+        import zenoh
+
+        key = str(sample.key_expr)
+        if key.startswith(self.prefix + "/"):
+            return  # this session's own sites: the peer's token is _on_liveliness's
+        with self._alive_lock:
+            if sample.kind == zenoh.SampleKind.PUT:
+                self._sightings.add(key)
+            else:
+                self._sightings.discard(key)
+
     def _send(self, data: bytes) -> bool:
+        if len(data) > 3 and data[3] in _ANNOUNCED:
+            self._hello_pub.put(data)  # heard by every site of the session, peer or not
+            return True
         if not self._alive:
             return False
         self._pub.put(data)
@@ -219,6 +265,45 @@ class ZenohLink(Link):
 
     def connected(self) -> bool:
         return bool(self._alive)
+
+    def _links(self) -> list[str]:
+        """The remote addresses of this session's zenoh links (``tcp/10.0.0.2:7448``)."""
+        s = self._session
+        if s is None:
+            return []
+        try:
+            return sorted(str(link.dst) for link in s.info.links())
+        except Exception:  # noqa: BLE001 - diagnostics must never fail a caller
+            return []
+
+    def where(self) -> str:
+        links = self._links()
+        if links:
+            return ", ".join(links)
+        if self.connect:
+            return ", ".join(self.connect)
+        return ", ".join(self.listen) + " (listening)"
+
+    def diagnosis(self) -> dict:
+        """``kind``, ``connected``; ``mode``, ``listen``, ``connect``, ``prefix`` (this session's
+        key expressions), ``links`` (remote addresses of the zenoh links), ``peer_token``
+        (the peer's liveliness token is alive) and ``others``: ``(namespace, session id,
+        role)`` of every hapbridge site of another namespace or session in sight."""
+        d = super().diagnosis()
+        with self._alive_lock:
+            sightings = sorted(self._sightings)
+            token = bool(self._alive)
+        others = []
+        for key in sightings:
+            parts = key.split("/")  # hapbridge/<ns>/<session>/alive/<role>
+            if len(parts) == 5:
+                try:
+                    others.append((parts[1], int(parts[2], 16), parts[4]))
+                except ValueError:
+                    continue
+        d.update(mode=self.mode, listen=list(self.listen), connect=list(self.connect), prefix=self.prefix,
+                 links=self._links(), peer_token=token, others=others)
+        return d
 
     def peers(self) -> list[str]:
         """zenoh ids of the directly connected peers/routers (diagnostics)."""
@@ -228,7 +313,7 @@ class ZenohLink(Link):
         return [str(z) for z in list(info.peers_zid()) + list(info.routers_zid())]
 
     def _teardown(self) -> None:
-        for name in ("_token", "_live_sub", "_sub", "_pub"):
+        for name in ("_token", "_sight_sub", "_live_sub", "_hello_sub", "_sub", "_hello_pub", "_pub"):
             obj = getattr(self, name)
             setattr(self, name, None)
             if obj is not None:
@@ -244,6 +329,7 @@ class ZenohLink(Link):
             self._session = None
         with self._alive_lock:
             self._alive.clear()
+            self._sightings.clear()
 
     def _close(self) -> None:
         self._teardown()

@@ -24,6 +24,13 @@ finite = st.floats(min_value=-1e6, max_value=1e6, allow_nan=False, allow_infinit
 
 
 @st.composite
+def hellos(draw):
+    blocks = tuple(draw(st.lists(st.tuples(st.integers(1, 255), st.just(0), st.binary(max_size=40)), max_size=3)))
+    return p.Hello(draw(st.sampled_from([1, 2, 3])), draw(u8), draw(u8), draw(st.integers(0, p.MAX_VALUES)),
+                   draw(st.integers(0, p.MAX_VALUES)), draw(finite), draw(st.binary(min_size=16, max_size=16)), blocks)
+
+
+@st.composite
 def frames(draw):
     mtype = draw(st.sampled_from(list(p.MsgType)))
     if mtype is p.MsgType.PING:
@@ -31,51 +38,97 @@ def frames(draw):
     elif mtype is p.MsgType.PONG:
         t2 = draw(ns)
         payload = (draw(ns), t2, draw(st.integers(t2, 2**63 - 1)))
+    elif mtype in (p.MsgType.HELLO, p.MsgType.BYE):
+        payload = draw(hellos())
     else:
         payload = tuple(draw(st.lists(finite, max_size=p.MAX_VALUES)))
     return p.Frame(mtype, draw(u32), draw(u8), draw(u8), draw(u32), draw(ns), payload,
-                   draw(st.integers(1, 2**32 - 1)), draw(st.sampled_from(sorted(p.CHANNELS.values()))))
+                   draw(st.integers(1, 2**32 - 1)), draw(st.sampled_from(sorted(p.CHANNELS.values()))), draw(u32))
 
 
 def build(**kw) -> bytes:
-    """Encode a SAMPLES frame with header fields overridden, re-computing the CRC."""
+    """Encode a SAMPLES frame with header fields overridden, re-computing the CRC
+    (``body`` gives a payload's raw bytes instead of ``payload``)."""
     fields = dict(magic=p.MAGIC, version=p.PROTOCOL_VERSION, type=int(p.MsgType.SAMPLES), session=SESSION,
-                  site=0, port=1, flags=0, channel=0, reserved=b"\0\0\0", seq=7, boot=9, send_ns=1000,
-                  payload=(0.1, -2.0, 0.05), kind="d", tag=b"")
+                  site=0, port=1, flags=0, channel=0, reserved=b"\0\0\0", seq=7, boot=9, peer_boot=5, send_ns=1000,
+                  payload=(0.1, -2.0, 0.05), kind="d", tag=b"", body=None)
     fields.update(kw)
-    n = fields.get("count", len(fields["payload"]))
+    raw = fields["body"]
+    if raw is None:
+        raw = struct.pack(f"<{len(fields['payload'])}{fields['kind']}", *fields["payload"])
+    n = fields.get("count", len(raw) // 8)
     body = p.HEADER.pack(fields["magic"], fields["version"], fields["type"], fields["session"], fields["site"],
                          fields["port"], n, fields["flags"], fields["channel"], fields["reserved"], fields["seq"],
-                         fields["boot"], fields["send_ns"])
-    body += struct.pack(f"<{len(fields['payload'])}{fields['kind']}", *fields["payload"]) + fields["tag"]
+                         fields["boot"], fields["peer_boot"], fields["send_ns"])
+    body += raw + fields["tag"]
     return body + p.CRC.pack(zlib.crc32(body))
+
+
+HELLO = p.Hello(p.ROLE_BITS["slave"], 2, 2, 2, 2, 0.0, p.agreement_digest(p.two_site_agreement("tdpc", 0, 2, 2, 2, 2)))
+
+
+def hello_body(roles=2, reserved=b"\0\0\0", blocks=b"", n_values=2) -> bytes:
+    return p.HELLO_FIXED.pack(roles, 2, 2, n_values, 2, reserved, 0.0, HELLO.digest) + blocks
+
+
+def build_hello(body: bytes, **kw) -> bytes:
+    return build(type=int(p.MsgType.HELLO), body=body, **kw)
 
 
 @settings(max_examples=300, deadline=None)
 @given(frames())
 def test_round_trip_is_exact(frame):
     data = p.encode(frame)
-    assert len(data) == p.HEADER_SIZE + 8 * len(frame.payload) + p.CRC_SIZE
+    if isinstance(frame.payload, p.Hello):
+        assert len(data) == p.HEADER_SIZE + len(p.pack_hello(frame.payload)) + p.CRC_SIZE
+    else:
+        assert len(data) == p.HEADER_SIZE + 8 * len(frame.payload) + p.CRC_SIZE
     back = p.decode(data, session=frame.session)
     assert back == frame
     assert back.type is p.MsgType(frame.type)
     # ints stay ints (exact ns), floats are bit-exact
     assert all(type(a) is type(b) for a, b in zip(back.payload, frame.payload))
+    assert p.peek_boot(data) == frame.boot
 
 
 def test_documented_example_and_layout():
     f = p.Frame(type=p.MsgType.SAMPLES, session=SESSION, site=0, port=1, seq=7, send_ns=123456789,
-                payload=(0.1, -2.0, 0.05), boot=9)
+                payload=(0.1, -2.0, 0.05), boot=9, peer_boot=5)
     data = p.encode(f)
-    assert data[:2] == b"HB" and data[2] == 3 and data[3] == p.MsgType.SAMPLES
+    assert data[:2] == b"HB" and data[2] == 4 and data[3] == p.MsgType.SAMPLES
     assert struct.unpack_from("<I", data, 4)[0] == SESSION
     assert data[11] == 0 and data[12] == p.CHANNELS["tdpc"] and data[13:16] == b"\0\0\0"
-    assert struct.unpack_from("<II", data, 16) == (7, 9)
-    assert struct.unpack_from("<q", data, 24)[0] == 123456789
-    assert struct.unpack_from("<3d", data, 32) == (0.1, -2.0, 0.05)
+    assert struct.unpack_from("<III", data, 16) == (7, 9, 5)
+    assert struct.unpack_from("<q", data, 28)[0] == 123456789
+    assert struct.unpack_from("<3d", data, 36) == (0.1, -2.0, 0.05)
     assert struct.unpack_from("<I", data, len(data) - 4)[0] == zlib.crc32(data[:-4])
     assert data == build(send_ns=123456789)
-    assert len(data) == 60 and p.HEADER_SIZE == 32
+    assert len(data) == 64 and p.HEADER_SIZE == 36 and p.MAX_FRAME_SIZE == 312
+
+
+def test_the_hello_layout_and_its_blocks():
+    """A HELLO's body: 32 bytes (roles, the port layout, values each way, the parameter, the
+    digest), then blocks padded to 8 bytes; an unknown block is kept unless critical."""
+    h = HELLO._replace(blocks=((7, 0, b"abc"),))
+    data = p.encode(p.Frame(p.MsgType.HELLO, SESSION, 1, 0, 0, 99, h, boot=3, peer_boot=4))
+    body = data[p.HEADER_SIZE:-p.CRC_SIZE]
+    assert data[10] == len(body) // 8 == 5  # 4 fixed words and one block word
+    assert body[:5] == bytes([2, 2, 2, 2, 2]) and body[5:8] == b"\0\0\0"
+    assert struct.unpack_from("<d", body, 8)[0] == 0.0 and body[16:32] == HELLO.digest
+    assert body[32:36] == bytes([7, 0, 3, 0]) and body[36:39] == b"abc" and body[39:] == b"\0"
+    back = p.decode(data, session=SESSION)
+    assert back.payload == h and back.peer_boot == 4
+    # the same block marked critical: this build does not know kind 7, so it is refused
+    critical = HELLO._replace(blocks=((7, p.BLOCK_CRITICAL, b"abc"),))
+    with pytest.raises(FrameError) as e:
+        p.decode(p.encode(p.Frame(p.MsgType.HELLO, SESSION, 1, 0, 0, 99, critical, boot=3)), session=SESSION)
+    assert e.value.reason == "hello" and "critical" in str(e.value)
+    # the digest: the same agreement gives the same bytes, any difference others
+    a = p.two_site_agreement("arc", 1.5, 1, 1, 2, 11)
+    assert p.agreement_digest(a) == p.agreement_digest(dict(reversed(list(a.items()))))
+    assert p.agreement_digest(a) != p.agreement_digest({**a, "parameter": 1.5000001})
+    with pytest.raises(FrameError):
+        p.encode(p.Frame(p.MsgType.HELLO, SESSION, 1, 0, 0, 99, (1.0, 2.0), boot=3))  # floats are no HELLO
 
 
 def test_ping_pong_helpers_exact_ns():
@@ -121,6 +174,17 @@ def rejections() -> dict[str, bytes]:
         "range_negative_ts": build(type=int(p.MsgType.PING), payload=(-5,), kind="q"),
         "nonfinite_inf": build(payload=(math.inf,)),
         "length_count": build(count=33, payload=()),
+        "hello_short": build_hello(hello_body()[:24]),
+        "hello_roles": build_hello(hello_body(roles=0)),
+        "hello_roles_bits": build_hello(hello_body(roles=4)),
+        "hello_reserved": build_hello(hello_body(reserved=b"\0\1\0")),
+        "hello_values": build_hello(hello_body(n_values=33)),
+        "hello_block_overrun": build_hello(hello_body(blocks=bytes([9, 0, 200, 0, 0, 0, 0, 0]))),
+        "hello_block_kind0": build_hello(hello_body(blocks=bytes([0, 0, 0, 0, 0, 0, 0, 0]))),
+        "hello_block_flags": build_hello(hello_body(blocks=bytes([9, 2, 0, 0, 0, 0, 0, 0]))),
+        "hello_block_padding": build_hello(hello_body(blocks=bytes([9, 0, 1, 0, 5, 0, 1, 0]))),
+        "hello_block_critical": build_hello(hello_body(blocks=bytes([9, 1, 0, 0, 0, 0, 0, 0]))),
+        "nonfinite_hello": build_hello(p.HELLO_FIXED.pack(2, 2, 2, 2, 2, b"\0\0\0", math.nan, HELLO.digest)),
     }
 
 
@@ -144,7 +208,7 @@ def test_wrong_session_and_version_are_ignored_and_counted_amid_good_frames():
     good = [p.encode(p.Frame(p.MsgType.SAMPLES, SESSION, 1, 0, i, 1000 + i, (float(i),))) for i in range(10)]
     other = p.encode(p.Frame(p.MsgType.SAMPLES, SESSION + 1, 1, 0, 99, 1, (1.0,)))
     future = build(version=p.PROTOCOL_VERSION + 1)
-    v2 = build(version=2)   # the previous version: same header, older HELLO and no ARC payloads
+    v2 = build(version=3)   # the previous version: no peer_boot, a HELLO without the role
     accepted = []
     for i, g in enumerate(good):
         accepted.append(dec.feed(g))
@@ -201,10 +265,14 @@ def test_fuzz_random_and_mutated_frames_never_crash():
         elif t is p.MsgType.PONG:
             a = rng.randrange(2**61)
             payload = (rng.randrange(2**62), a, a + rng.randrange(10**9))
+        elif t in (p.MsgType.HELLO, p.MsgType.BYE):
+            payload = HELLO._replace(roles=rng.choice([1, 2]), blocks=((rng.randrange(1, 256), 0, rng.randbytes(5)),)
+                                     if rng.random() < 0.5 else ())
         else:
             payload = tuple(rng.uniform(-100, 100) for _ in range(rng.randrange(p.MAX_VALUES + 1)))
         seeds.append(p.encode(p.Frame(t, SESSION, rng.randrange(256), rng.randrange(256),
-                                      rng.randrange(2**32), rng.randrange(2**62), payload)))
+                                      rng.randrange(2**32), rng.randrange(2**62), payload, 1 + rng.randrange(2**31),
+                                      0, rng.randrange(2**32))))
     n_total = 100_000
     accepted_valid = 0
     t0 = time.perf_counter()
@@ -239,7 +307,7 @@ def test_fuzz_random_and_mutated_frames_never_crash():
     assert counts["rejected"]["internal"] == 0
     assert set(counts["rejected"]) == set(p.REASONS)
     # the fuzzer really reaches the checks behind the CRC
-    for reason in ("short", "magic", "version", "length", "crc", "type", "session", "nonfinite", "range"):
+    for reason in ("short", "magic", "version", "length", "crc", "type", "session", "nonfinite", "range", "hello"):
         assert counts["rejected"][reason] > 0, (reason, counts)
     assert counts["accepted"] > 0
     print(f"fuzz: {n_total} inputs in {elapsed:.1f} s, {counts}")
@@ -283,14 +351,26 @@ def test_a_version_1_frame_is_refused_by_its_version():
     assert dec.feed(body[:3]) is None and dec.counts["rejected"]["version"] == 2  # said even when cut short
 
 
+def test_a_version_3_hello_is_refused_by_its_version():
+    """Version 3's HELLO (32-byte header, three floats: ports, values, parameter; no role, no
+    peer_boot) would pair two masters: it is refused as 'version', not read."""
+    body = struct.pack("<2sBBIBBBBB3sIIq3d", b"HB", 3, int(p.MsgType.HELLO), SESSION, 0, 0, 3, 0, 0, b"\0\0\0", 0,
+                       7, 1000, 2.0, 2.0, 0.0)
+    v3 = body + p.CRC.pack(zlib.crc32(body))
+    with pytest.raises(FrameError) as e:
+        p.decode(v3, session=SESSION)
+    assert e.value.reason == "version" and "version 3" in str(e.value)
+
+
 @settings(max_examples=100, deadline=None)
 @given(st.lists(finite, min_size=0, max_size=p.MAX_VALUES), u32, ns, st.integers(1, 2**32 - 1),
        st.booleans())
 def test_sample_encoder_writes_the_bytes_encode_writes(values, seq, send_ns, boot, keyed):
     key = KEY if keyed else None
     enc = p.SampleEncoder(SESSION, 1, 0, len(values), boot=boot, channel=1, key=key)
-    ref = p.encode(p.Frame(p.MsgType.SAMPLES, SESSION, 1, 0, seq, send_ns, tuple(values), boot, 1), key=key)
-    assert enc.encode(seq, send_ns, values) == ref
+    peer = boot ^ 0x5A5A5A5A
+    ref = p.encode(p.Frame(p.MsgType.SAMPLES, SESSION, 1, 0, seq, send_ns, tuple(values), boot, 1, peer), key=key)
+    assert enc.encode(seq, send_ns, values, peer) == ref
     if values:
         with pytest.raises(FrameError):
             enc.encode(seq, send_ns, [math.nan] + values[1:])

@@ -276,19 +276,26 @@ def test_stream_split_at_random_points_reassembles_exactly(server, collector, wa
 # --- the handshake: peers identify themselves before anything flows -----------------------
 
 
+HELLO_BODY = p.Hello(p.ROLE_BITS["master"], 1, 1, 1, 1, 0.0)
+
+
 def _hello(boot: int):
-    return lambda: p.encode(p.Frame(p.MsgType.HELLO, 7, 0, 0, 0, 1, (1.0,), boot=boot))
+    def hello(peer_boot=None):
+        return p.encode(p.Frame(p.MsgType.HELLO, 7, 0, 0, 0, 1, HELLO_BODY, boot=boot, peer_boot=peer_boot or 0))
+    return hello
 
 
-def _is_hello(data: bytes) -> bool:
+def _is_hello(data: bytes, origin: str = "", *, answer: bool = False, busy: bool = False) -> str | None:
+    """The sites' check, reduced: a HELLO of session 7 passes unless the link is busy."""
     try:
-        return p.decode(data, session=7).type is p.MsgType.HELLO
+        ok = p.decode(data, session=7).type is p.MsgType.HELLO
     except Exception:  # noqa: BLE001
-        return False
+        ok = False
+    return "busy" if ok and busy else None if ok else "hello"
 
 
-def _identified(link, boot):
-    link.set_handshake(_hello(boot), _is_hello)
+def _identified(link, boot, check=_is_hello):
+    link.set_handshake(_hello(boot), check)
     return link
 
 
@@ -315,7 +322,8 @@ def test_a_peer_is_adopted_after_its_hello_and_a_second_one_does_not_displace_it
     a.set_handler(a_got)
     a.open()
     assert wait_until(lambda: srv.connected() and a.connected())
-    assert _is_hello(a_got.data[0])  # the listener answered with its own HELLO
+    answer = p.decode(a_got.data[0], session=7)  # the listener answered with its own HELLO, naming a's boot
+    assert answer.type is p.MsgType.HELLO and answer.boot == 1 and answer.peer_boot == 2
     b = _identified(connect_to(srv), 3)
     b.open()
     stop = threading.Event()
@@ -362,3 +370,48 @@ def test_a_first_frame_that_is_not_a_hello_closes_the_connection(server, collect
     s.settimeout(2.0)
     assert s.recv(65536) == b""
     assert wait_until(lambda: srv.stats["handshake_failed"] == 1) and got.items == []
+
+
+def test_a_refused_connection_is_told_why_and_backs_off(server, wait_until):
+    """A connection the listener refuses gets the listener's HELLO (so the refused side can
+    name the difference) and is closed; the connecting side then waits a doubling back-off
+    up to reconnect_max_s instead of reconnecting at once (the storm: ~1300 a second)."""
+    srv = _identified(server(), 1, check=lambda data, origin="", **kw: "role")  # refuses everyone
+    srv.open()
+    told = []
+
+    def check(data, origin="", *, answer=False, busy=False):
+        told.append((p.decode(data, session=7), answer))
+        return "role"
+
+    cli = _identified(connect_to(srv, reconnect_max_s=0.4), 2, check=check)
+    cli.open()
+    try:
+        assert wait_until(lambda: srv.stats["handshake_failed"] >= 1)
+        time.sleep(2.0)
+        n = srv.stats["handshake_failed"]
+        d = cli.diagnosis()
+    finally:
+        cli.close()
+    # 50 + 100 + 200 ms, then every 400 ms: about 6 attempts in 2 s; a busy machine makes fewer
+    assert 2 <= n <= 9, n
+    assert told and all(f.type is p.MsgType.HELLO and f.boot == 1 and answer for f, answer in told)
+    assert d["side"] == "connect" and d["outcome"] == "handshake" and d["detail"] == "role"
+    assert d["retry_s"] == 0.4 and d["attempts"] >= n
+    assert cli.stats["connects"] == n and not cli.connected()
+
+
+def test_a_refused_connect_backs_off_and_says_so(free_port):
+    """Nothing listens: every attempt is refused, attempts follow the back-off, and the link
+    says what it tried and how it went."""
+    port = free_port()
+    cli = make_link({"kind": "tcp", "connect": f"127.0.0.1:{port}", "reconnect_max_s": 0.4}, role="slave")
+    cli.open()
+    try:
+        time.sleep(1.5)
+        d = cli.diagnosis()
+    finally:
+        cli.close()
+    assert d["outcome"] == "refused" and d["endpoint"] == f"127.0.0.1:{port}"
+    assert 2 <= d["attempts"] <= 7, d  # 0, 50, 150, 350, 750, 1150 ms ...
+    assert cli.where() == f"127.0.0.1:{port}"

@@ -47,6 +47,13 @@ def make_site(data: dict, clock: FakeClock, *, devices=None, clock_sync=None) ->
     return Site(cfg, devices, Outbox(), delay_profile=profile, clock_sync=clock_sync, clock=clock)
 
 
+def reincarnate(site: Site, boot: int) -> None:
+    """What a restart changes in a site's identity: a new boot everywhere it is named (its
+    frames, its receiver's pairing) and its sequence from 0."""
+    site.boot = site._samples.boot = site.receiver.boot = boot
+    site.seq_out = 0
+
+
 class Wire:
     """One direction: frames from ``src.outbox`` reach ``dst.receiver.on_frame`` ``delay_ns`` later."""
 
@@ -146,6 +153,69 @@ class Pair:
         chunks = self.rows[role] + site.recorder.take()
         self.rows[role] = chunks
         data = np.concatenate(chunks) if chunks else np.zeros((0, len(site.columns)))
+        return data, {c: i for i, c in enumerate(site.columns)}
+
+
+class Bus:
+    """Several sites of one session on one fake clock, on a shared medium as zenoh is: a
+    master's samples reach every slave site, a slave's every master site, and HELLO and BYE
+    every other site, ``delay_ns`` later. Each site says HELLO every ``hello_ms`` (the monitor
+    thread's period in a daemon); ``mute`` a site (it sends nothing: frozen or gone) with
+    :attr:`muted`, ``add`` one at any time (a twin started while the pair runs).
+    """
+
+    def __init__(self, clock: FakeClock | None = None, *, delay_ns: int = 200_000, hello_ms: int = 1000) -> None:
+        self.clock = clock if clock is not None else FakeClock(1_000_000_000)
+        self.delay_ns = delay_ns
+        self.hello_ns = hello_ms * 1_000_000
+        self.sites: dict[str, Site] = {}
+        self.muted: set[str] = set()
+        self.in_flight: deque = deque()
+        self.rows: dict[str, list] = {}
+        self._next_hello: dict[str, int] = {}
+
+    def add(self, name: str, data: dict, **kw) -> Site:
+        data = {**data, "link": {"kind": "zenoh"}}  # what the bus stands for (a site judges peers by it)
+        site = make_site(data, self.clock, **kw)
+        self.sites[name] = site
+        self.rows[name] = []
+        site.hello(self.clock())
+        self._next_hello[name] = self.clock() + self.hello_ns
+        return site
+
+    def step(self, n: int = 1) -> None:
+        for _ in range(n):
+            now = self.clock()
+            while self.in_flight and self.in_flight[0][0] <= now:
+                t, dst, data = self.in_flight.popleft()
+                if dst in self.sites:
+                    self.sites[dst].receiver.on_frame(data, t)
+            for name, site in self.sites.items():
+                if now >= self._next_hello[name]:
+                    site.hello(now)
+                    self._next_hello[name] = now + self.hello_ns
+                site.step(now, 0)
+            for name, site in self.sites.items():
+                q = site.outbox.q
+                while q:
+                    item = q.popleft()
+                    data = item() if callable(item) else item
+                    if name in self.muted:
+                        continue
+                    announce = data[3] in (1, 2)  # HELLO, BYE
+                    for dst, other in self.sites.items():
+                        if dst != name and (announce or other.role != site.role):
+                            self.in_flight.append((now + self.delay_ns, dst, data))
+                self.rows[name].extend(site.recorder.take())
+            self.clock.advance_ns(site.period_ns)
+
+    def records(self, name: str):
+        import numpy as np
+
+        site = self.sites[name]
+        site.recorder.flush_partial()
+        self.rows[name] += site.recorder.take()
+        data = np.concatenate(self.rows[name]) if self.rows[name] else np.zeros((0, len(site.columns)))
         return data, {c: i for i, c in enumerate(site.columns)}
 
 

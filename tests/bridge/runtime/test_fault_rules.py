@@ -16,7 +16,7 @@ from hapbridge.bridge.runtime.safety import Ramp, SafetySupervisor
 from hapbridge.bridge.runtime.stats import SeqTracker
 from hapbridge.sim_devices.point_mass import PointMassDevice
 
-from .harness import Pair, load_template
+from .harness import Pair, load_template, reincarnate
 
 P = 1_000_000
 
@@ -170,8 +170,7 @@ def test_a_restarted_peer_is_adopted_when_the_old_one_is_quiet_and_refused_while
     old = p.slave.boot
     # a second incarnation says HELLO while the real slave is still sending: refused
     intruder = protocol.encode(protocol.Frame(protocol.MsgType.HELLO, p.slave.session, 1, 0, 0, p.clock(),
-                                              protocol.hello_payload(p.slave.n, len(p.slave.half.sent)),
-                                              boot=old ^ 0x5A5A))
+                                              p.slave.hello_body, boot=old ^ 0x5A5A))
     rx.on_frame(intruder, p.clock())
     p.step(50)
     assert rx.peer_boot == old and rx.boot_rejected == 1 and not p.master.sup.safe
@@ -180,9 +179,7 @@ def test_a_restarted_peer_is_adopted_when_the_old_one_is_quiet_and_refused_while
     p.step(300)
     assert p.master.sup.safe
     new_boot = old ^ 0x00FF
-    p.slave.boot = new_boot
-    p.slave._samples.boot = new_boot
-    p.slave.seq_out = 0
+    reincarnate(p.slave, new_boot)
     p.s2m.cut = False
     p.slave.hello(p.clock())
     p.step(200)
@@ -202,21 +199,30 @@ def test_nothing_is_sent_before_the_peer_said_hello():
 
 
 def test_a_hello_of_a_differently_configured_peer_is_refused_and_counted():
-    """Values per sample or channel parameter that differ from this site's expectation (the two
-    configs disagree on port counts or k_m): the peer is never adopted, nothing is sent to it."""
+    """A HELLO whose port layout, channel parameter, role or agreement digest differ from this
+    site's, or of another session: the peer is never adopted, nothing is sent to it, and each
+    refusal is counted by reason with a sentence that names the difference."""
     p = _pair()
     p.step(300)
     rx = p.master.receiver
     real = rx.peer_boot
-    for payload in (protocol.hello_payload(p.slave.n, len(p.slave.half.sent) + 1),   # one more port
-                    protocol.hello_payload(p.slave.n, len(p.slave.half.sent), 10.0),  # another channel parameter
-                    (2.0,)):                                                         # a version-2 HELLO payload
-        bad = protocol.encode(protocol.Frame(protocol.MsgType.HELLO, p.slave.session, 1, 0, 0, p.clock(), payload,
-                                             boot=real ^ 0x1111))
-        rx.on_frame(bad, p.clock())
+    body = p.slave.hello_body
+    bad = {"ports": (body._replace(n_values=body.n_values + 1), p.slave.session),     # one more slave port
+           "parameter": (body._replace(parameter=10.0), p.slave.session),            # another channel parameter
+           "role": (p.master.hello_body, p.slave.session),                           # a second master site
+           "digest": (body._replace(digest=bytes(16)), p.slave.session),             # another build's agreement
+           "session": (body, p.slave.session + 1)}                                   # another session
+    for reason, (hello, session) in bad.items():
+        frame = protocol.encode(protocol.Frame(protocol.MsgType.HELLO, session, 1, 0, 0, p.clock(), hello,
+                                               boot=real ^ 0x1111))
+        rx.on_frame(frame, p.clock())
         p.step(5)
-    assert rx.peer_mismatch == 3 and rx.peer_boot == real and rx.boot_rejected == 0
-    kinds = [k for _, k, _ in p.master.sup.events]
-    assert kinds.count("peer_mismatch") == 1
-    assert not rx.check_hello(protocol.encode(protocol.Frame(protocol.MsgType.HELLO, p.slave.session, 1, 0, 0,
-                                                             p.clock(), (2.0,), boot=5)))
+        assert rx.last_refusal.reason == reason, rx.last_refusal
+        assert rx.check_hello(frame, "127.0.0.1:9") == reason  # the TCP handshake refuses it the same way
+    assert rx.peer_boot == real and rx.boot_rejected == 0 and not p.master.sup.safe
+    assert rx.peer_mismatch == 2 * len(bad) and all(rx.refused[r] == 2 for r in bad)
+    texts = [d for _, k, d in p.master.sup.events if k == "peer_mismatch"]
+    assert len(texts) == len(bad)  # one event per reason
+    assert f"is in session {p.slave.session + 1} " in texts[-1] and f"session is {p.slave.session} " in texts[-1]
+    role = next(t for t in texts if "a master site; this site is a master too" in t or "another master site" in t)
+    assert "check role in" in role

@@ -127,11 +127,12 @@ def test_a_restarted_peer_is_followed_at_once(tmp_path):
     assert used_or_counted >= link["samples_received"]
 
 
-def _forge(session: int, seq: int, value: float, boot: int = 0x1234) -> bytes:
+def _forge(session: int, seq: int, value: float, boot: int = 0x1234, peer_boot: int = 0) -> bytes:
+    """A slave's SAMPLES frame from incarnation ``boot`` addressed to ``peer_boot``."""
     from hapbridge.bridge.net import protocol
 
     return protocol.encode(protocol.Frame(protocol.MsgType.SAMPLES, session, 1, 0, seq, time.perf_counter_ns(),
-                                          (value, value), boot=boot))
+                                          (value, value), boot=boot, peer_boot=peer_boot))
 
 
 def _fresh(data, c, rows) -> int:
@@ -151,17 +152,19 @@ def test_one_forged_frame_does_not_lock_out_the_peer(tmp_path):
     out, m_cfg, _, master, slave = _start(tmp_path, link="zenoh")
     cfg = tomllib.loads(m_cfg.read_text())
     try:
-        t_end = time.monotonic() + 10.0  # the slave's incarnation, as a sniffer of the wire would learn it
-        while not (out / "slave" / "stats.json").is_file() and time.monotonic() < t_end:
+        t_end = time.monotonic() + 10.0  # both incarnations, as a sniffer of the wire would learn them
+        while not all((out / r / "stats.json").is_file() for r in ("master", "slave")) and time.monotonic() < t_end:
             time.sleep(0.1)
         boot = json.loads((out / "slave" / "stats.json").read_text())["boot"]
+        m_boot = json.loads((out / "master" / "stats.json").read_text())["boot"]
         rogue = zenoh.open(build_config(mode="peer", listen=[], connect=cfg["link"]["listen"]))
         try:
             pub = rogue.declare_publisher(f"{key_prefix('demo', cfg['session'])}/s2m")
             time.sleep(0.5)
             t_forged = time.perf_counter_ns()
-            pub.put(_forge(cfg["session"], 2**31 - 1, 77.0, boot=boot))     # the peer's boot, seq far ahead
-            pub.put(_forge(cfg["session"], 2**31 - 1, 77.0, boot=boot ^ 1))  # another incarnation
+            pub.put(_forge(cfg["session"], 2**31 - 1, 77.0, boot=boot, peer_boot=m_boot))  # seq far ahead
+            pub.put(_forge(cfg["session"], 2**31 - 1, 77.0, boot=boot ^ 1, peer_boot=m_boot))  # another incarnation
+            pub.put(_forge(cfg["session"], 2**31 - 1, 77.0, boot=boot))  # the peer's, addressed to no one
             time.sleep(2.0)
         finally:
             rogue.close()
@@ -180,7 +183,8 @@ def test_one_forged_frame_does_not_lock_out_the_peer(tmp_path):
     assert after.sum() > 1000 and _fresh(data, c, after) >= 200
     assert np.mean(data[after, c["safe"]]) < 0.9
     assert np.nanmax(np.abs(data[after, c["f_mc_n[0]"]])) < 20.0  # 77 N x 0.5 + 77 N x 0.5 never arrived
-    assert st["link"]["dropped_reasons"]["seq_jump"] >= 1 and st["link"]["dropped_reasons"]["unknown_boot"] >= 1
+    dropped = st["link"]["dropped_reasons"]
+    assert dropped["seq_jump"] >= 1 and dropped["unknown_boot"] >= 1 and dropped["not_paired"] >= 1
 
 
 def test_stray_tcp_connections_neither_displace_the_peer_nor_receive_samples(tmp_path):
@@ -413,9 +417,11 @@ def test_a_spoofed_liveliness_token_gets_no_samples(tmp_path):
         try:
             token = rogue.liveliness().declare_token(f"{prefix}/alive/slave")
             sub = rogue.declare_subscriber(f"{prefix}/m2s", lambda s: got.append(s.payload.to_bytes()))
+            hello_sub = rogue.declare_subscriber(f"{prefix}/hello/*", lambda s: got.append(s.payload.to_bytes()))
             time.sleep(2.0)
             status = master.status()
             sub.undeclare()
+            hello_sub.undeclare()
             token.undeclare()
         finally:
             rogue.close()

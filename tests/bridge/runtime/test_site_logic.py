@@ -186,13 +186,13 @@ def test_out_of_range_remote_value_is_refused_with_an_event():
 
     # a frame of another incarnation than the peer's is not even looked at
     stranger = protocol.encode(protocol.Frame(protocol.MsgType.SAMPLES, p.slave.cfg.session, 1, 0, 101, p.clock(),
-                                              (5000.0, 0.0), boot=p.slave.boot ^ 1))
+                                              (5000.0, 0.0), boot=p.slave.boot ^ 1, peer_boot=p.master.boot))
     p.master.receiver.on_frame(stranger, p.clock())
     p.step(2)
     assert p.master.receiver.dropped["unknown_boot"] == 1 and p.master.sup.remote_invalid == 0
     # one with the peer's boot (sniffed from the wire) is checked and refused by its value
     bad = protocol.encode(protocol.Frame(protocol.MsgType.SAMPLES, p.slave.cfg.session, 1, 0, 102, p.clock(),
-                                         (5000.0, 0.0), boot=p.slave.boot))
+                                         (5000.0, 0.0), boot=p.slave.boot, peer_boot=p.master.boot))
     p.master.receiver.on_frame(bad, p.clock())
     p.step(5)
     assert p.master.sup.remote_invalid == 1
