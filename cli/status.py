@@ -1,5 +1,7 @@
-"""``hapbridge status``: what a running daemon is doing (role, steps, safe state,
-watchdog trips, peer), read from its control socket.
+"""``hapbridge status``: what a running daemon is doing, read from its control socket:
+its role, its peer -- paired with whom, or why there is none, the sentence its log says
+(:meth:`hapbridge.bridge.runtime.site_log.SiteLog.story`) -- whether it is paired, steps,
+safe state, watchdog trips, its session and boot, the peer's boot, the refusals by reason.
 
 Examples::
 

@@ -130,6 +130,7 @@ REAL_TIME_MODULES = {
     "bridge/runtime/test_arc_faults.py", "bridge/runtime/test_arc_monitor.py", "bridge/runtime/test_arc_two_process.py",
     "bridge/runtime/test_faults.py", "bridge/runtime/test_netns.py", "bridge/net/test_netns.py",
     "bridge/runtime/test_notify.py", "bridge/runtime/test_rerun_sites.py", "bridge/runtime/test_two_process.py",
+    "bridge/runtime/test_misconfigured_sites.py",
     "drivers/falcon/test_daemon_falcon.py", "drivers/force_sensor/test_daemon_force.py",
     "drivers/omni/test_daemon_omni.py", "test_exit_codes.py", "bridge/runtime/test_daemon_signals.py",
     "test_service_unit.py",

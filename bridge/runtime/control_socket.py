@@ -5,7 +5,8 @@ default ``OUT_DIR/control.sock``; permissions 0600). One line per request:
 
 - ``stop`` -> e-stop: zero forces, close devices, flush records and stats, exit 0;
   answers ``ok``;
-- ``status`` -> one JSON line (role, steps, safe, watchdog trips).
+- ``status`` -> one JSON line (role, the peer sentence, paired, steps, safe, watchdog
+  trips, session, boots, refusals: :meth:`hapbridge.bridge.runtime.daemon.Daemon.status`).
 
 Example::
 

@@ -69,6 +69,7 @@ from hapbridge.bridge.runtime.notify import Notifier
 from hapbridge.bridge.runtime.rt_loop import LoopStats, RtLoop
 from hapbridge.bridge.runtime.sender import Outbox, Sender
 from hapbridge.bridge.runtime.site import Site
+from hapbridge.bridge.runtime.site_log import SiteLog
 from hapbridge.bridge.runtime.stats import site_stats
 from hapbridge.drivers import registry
 from hapbridge.errors import ConfigError, DeviceError, HapbridgeError, OutputError, SafetyError
@@ -112,6 +113,7 @@ class Daemon:
         self.sender: Sender | None = None
         self.monitor: Monitor | None = None
         self.control: ControlServer | None = None
+        self.site_log: SiteLog | None = None
         self.loop: RtLoop | None = None
         self.loop_thread: threading.Thread | None = None
         self.loop_stats: LoopStats | None = None
@@ -161,6 +163,7 @@ class Daemon:
         self.link.set_handler(self.site.receiver.on_frame)
         self.link.set_handshake(self._hello_bytes, self.site.receiver.check_hello)
         self.site.receiver.where = self.link.where
+        self.site_log = SiteLog(self.site, self.link)
         cfg.out_dir.mkdir(parents=True, exist_ok=True)
         self.control = ControlServer(cfg.control_socket, self.request_stop, self.status)
         self.monitor = Monitor(self.site, cfg.monitor, cfg.out_dir, meta=self.site.meta(), refresh=self._refresh)
@@ -178,10 +181,15 @@ class Daemon:
         return self.site.hello_bytes(time.perf_counter_ns(), peer_boot=peer_boot)
 
     def status(self) -> dict:
-        """What ``hapbridge status`` shows."""
+        """What ``hapbridge status`` shows: the peer sentence (paired with whom, or why not)
+        is the one the site's log says (:meth:`SiteLog.story`)."""
         site, sup = self.site, self.site.sup
-        return {"role": self.cfg.role, "steps": site.steps, "safe": sup.safe, "watchdog_trips": sup.watchdog_trips,
-                "connected": self.link.connected(), "remote": list(site.receiver.values),
+        rx = site.receiver
+        return {"role": self.cfg.role, "peer": self.site_log.story()[1], "paired": rx.paired,
+                "steps": site.steps, "safe": sup.safe, "watchdog_trips": sup.watchdog_trips,
+                "connected": self.link.connected(), "session": self.cfg.session, "boot": f"{site.boot:08x}",
+                "peer_boot": f"{rx.peer_boot:08x}" if rx.peer_boot is not None else None,
+                "refused": {k: v for k, v in rx.refused.items() if v}, "remote": list(rx.values),
                 "local_energy_j": site.energy_j}
 
     # --- 2. open devices ----------------------------------------------------------------
@@ -202,13 +210,14 @@ class Daemon:
         self._refresh()  # a complete stats.json from the start: a crash or a full disk never leaves none
         self.sender.start()
         self.monitor.start()
+        self.site_log.start()
         self.notifier.ready(self)  # READY=1: devices open and configured; the watchdog thread starts
         t_wait = time.monotonic() + cfg.loop.wait_peer_s
         while not self.stop_event.is_set() and not self.link.connected() and time.monotonic() < t_wait:
             self.stop_event.wait(0.02)
         if not self.link.connected() and cfg.loop.wait_peer_s > 0 and not self.stop_event.is_set():
-            self.warnings.append(f"no peer after {cfg.loop.wait_peer_s:g} s (loop.wait_peer_s); starting in the "
-                                 "safe state")
+            self.warnings.append(f"no peer after {cfg.loop.wait_peer_s:g} s (loop.wait_peer_s): "
+                                 f"{self.site_log.story()[1]}; starting in the safe state")
 
     # --- 4. run -------------------------------------------------------------------------
 
@@ -298,6 +307,8 @@ class Daemon:
             self.sender.finish(1.0)  # everything queued, the goodbye included, is sent first
         if self.monitor is not None:
             self.monitor.finish()
+        if self.site_log is not None:
+            self.site_log.finish()  # the last events (the goodbye, the shutdown) are said too
         if self.link is not None:
             self.link_stats = self.link.stats
             self.link.close()
@@ -377,7 +388,7 @@ class Daemon:
             "resyncs": rx.seq.resyncs, "peer_boot": rx.peer_boot, "peer_restarts": rx.peer_restarts,
             "peer_refused": rx.boot_rejected, "peer_mismatch": rx.peer_mismatch,
             "refused": {k: v for k, v in rx.refused.items() if v}, "paired": rx.paired,
-            "peer_pairs": rx.peer_pairs or None,
+            "peer_pairs": rx.peer_pairs or None, "diagnosis": self.site_log.story()[1] if self.site_log else None,
             "outbox_dropped": site.outbox.dropped,
             "pings_sent": site.ping_seq, "pings_answered": rx.pings_answered, "pongs": rx.pongs,
             "peer_bye": rx.bye_seen, "link_stats": link_stats,

@@ -444,7 +444,8 @@ class Receiver:
         quiet = self._last_accepted_ns is None or now_ns - self._last_accepted_ns > self.stale_ns
         if self.peer_boot is not None and not (quiet or self.bye_seen):
             self.boot_rejected += 1
-            self.refused["busy"] += 1
+            with self._refusal_lock:  # link threads count the other reasons
+                self.refused["busy"] += 1
             self.intruder_boot = boot
             if self.boot_rejected == 1:
                 self.sup.event(now_ns, "peer_refused", f"a second {self.peer_role} site (boot {boot:08x}) said "
