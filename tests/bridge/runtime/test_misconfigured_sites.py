@@ -118,8 +118,11 @@ def test_a_twin_slave_stays_safe_says_why_and_takes_over_only_when_the_slave_is_
             assert np.ptp(data[before, c[f"pos_m[{i}]"]]) < 1e-6
     assert data[:, c["remote_gain"]].max() == 1.0
     assert np.max(np.abs(np.diff(data[:, c["remote_gain"]]))) <= 1.0 / 20.0 + 1e-9  # ramp_ms = 20: no step
-    # said once, in its log; the master named the second slave
-    assert len(_log_lines(twin, "is paired with another slave")) == 1, twin.log_text()
+    # said once in its log (then repeated only at the slow rate: after 10 s, if it lasts that
+    # long on a loaded machine); the master named the second slave
+    said = _log_lines(twin, "is paired with another slave")
+    assert len([line for line in said if "no peer: the master at" in line]) == 1, twin.log_text()
+    assert all("no peer for " in line for line in said[1:]), twin.log_text()
     twin_boot = json.loads((out / "twin" / "stats.json").read_text())["boot"]
     assert any(f"{twin_boot:08x}" in line for line in _log_lines(master, "second slave site")), master.log_text()
     assert _log_lines(master, "a new slave incarnation is adopted")
