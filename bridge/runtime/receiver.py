@@ -208,6 +208,8 @@ class Receiver:
         addressed, when it came (link clock)."""
         self.paired_ns: int | None = None
         """When the site became paired (None while it is not)."""
+        self.paired_boot: int | None = None
+        """The incarnation it is paired with (None while it is not)."""
         self._last_accepted_ns: int | None = None
         self.offset_ns = 0
         self.offset_valid = False
@@ -471,12 +473,14 @@ class Receiver:
             self.on_new_peer(now_ns)
 
     def _pairing(self, now_ns: int) -> None:
-        """The pairing may have changed this period: record when it starts or ends."""
-        paired = self.paired
-        if paired == (self.paired_ns is not None):
-            return
+        """The pairing may have changed this period: record when one starts (with whom: a
+        new incarnation may be paired at once, when it had adopted this site before) or ends."""
         b = self.peer_boot
-        if paired:
+        now_with = b if self.paired else None
+        if now_with == self.paired_boot:
+            return
+        self.paired_boot = now_with
+        if now_with is not None:
             self.paired_ns = now_ns
             self.sup.event(now_ns, "paired", f"{b:08x}")
             return

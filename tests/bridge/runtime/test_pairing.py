@@ -78,6 +78,9 @@ def test_a_twin_slave_stays_safe_and_takes_over_only_when_the_pairing_ends(chann
     n_before = bus.records("twin")[0].shape[0]
     bus.step(2500 if channel == "tdpc" else 3000)  # the watchdog (quiet), the twin's next HELLO, the delay
     assert m.receiver.peer_boot == twin.boot and m.receiver.paired and rx.paired
+    # the master says with whom it is paired now (the twin had adopted it already: paired at once)
+    paired = [d for _, k, d in m.sup.events if k == "paired"]
+    assert paired == [f"{s.boot:08x}", f"{twin.boot:08x}"], paired
     d, c = bus.records("twin")
     assert d[-300:, c["remote_gain"]].min() == 1.0 and d[n_before:, c["fresh_samples"]].sum() > 300
     # it ramped in, it did not step in
