@@ -43,7 +43,7 @@ cannot be read is ``null`` with the reason in ``lag_notes``.
 
 The transient: :data:`DEFAULT_TRANSIENT_S` = 10 s, the offline scenarios'
 ``run.transient_s``. The estimator needs it: in a 25 s two-process run at
-500 ms each way (docs/arc_bridge.md) the errors of [B_e1, B_e2, K_e1, K_e2]
+500 ms each way (docs/arc_bridge.md) the errors of [B_e0, B_e1, K_e0, K_e1]
 were [1.2, 0.36, 2.5, 1.2] at 2 s, [0.49, 0.017, 1.4, 0.029] at 5 s and
 [0.20, 0.0057, 0.86, 0.012] at 10 s (the offline run's are the same within
 its noise), so before 10 s the prediction error is still the estimator's.
@@ -64,12 +64,13 @@ import numpy as np
 
 from hapbridge.analysis.audit import clock_offset, load_pair
 from hapbridge.analysis.lags import lead_beyond_delay, measured_lag_ms, operator_frequencies, probe_band_hz
-from hapbridge.bridge.runtime.arc import STATE_HOLDING, STATE_SPEED_LIMITED, THETA_COLUMNS
+from hapbridge.bridge.runtime.arc import STATE_HOLDING, STATE_SPEED_LIMITED
 from hapbridge.bridge.runtime.recorder import SITE_COLUMNS
 from hapbridge.bridge.runtime.stats import percentiles
 from hapbridge.control.arc.estimator import (
     STATE_FORGETTING_CAPPED,
     STATE_FROZEN,
+    THETA_E_COLUMNS,
     THETA_E_NAMES,
     environment_force,
 )
@@ -177,8 +178,7 @@ def audit_arc_sites(m: dict, s: dict, *, transient_s: float = DEFAULT_TRANSIENT_
     ok = after & np.isfinite(t_f) & np.isfinite(on["f_e"]).all(axis=1)
     beyond = lead_beyond_delay(on["f_hat"], on["f_e"], grid, np.nan_to_num(t_f), ok, dt)
 
-    theta_s = _cols(s, THETA_COLUMNS)
-    theta_r = _cols(m, THETA_COLUMNS)
+    theta_s, theta_r = _cols(s, THETA_E_COLUMNS), _cols(m, THETA_E_COLUMNS)
     obj_err = _norm(_cols(s, _xy("x_o", "m")) - _cols(s, _xy("x_od", "m")))[after_s]
     master_err = _norm(x_m - _cols(m, _xy("x_md", "m")))[after_m]
     result = {

@@ -95,7 +95,7 @@ from typing import Any
 import numpy as np
 
 from hapbridge.bridge.net.links import DEFAULT_LINK
-from hapbridge.bridge.runtime.safety import DELAY_RATE_ACTIONS
+from hapbridge.control import tdpc
 from hapbridge.control.tdpc import MODES, WEIGHT_CONDITIONS, check_weights
 from hapbridge.errors import ConfigError
 from hapbridge.validate import Table, load_toml, matrix_shape
@@ -105,6 +105,13 @@ ROLES = ("master", "slave")
 RERUN_SINKS = ("off", "save", "spawn", "connect", "serve")
 DEFAULT_FORCE_STEP_FRACTION = 0.1
 """The default slew limit per period, as a fraction of a device's applied force limit."""
+ARC_MODES = ("arc", "force-feedback")
+"""``[controller] mode`` of the ARC channel: chapter 7's scheme (the master's target driven by
+the force predicted from the received estimate) or its baseline (driven by the received
+measured force; the master site's mode, the slave site runs the same either way)."""
+DELAY_RATE_ACTIONS = ("warn", "refuse", "safe")
+"""What a site does when the measured delay rate exceeds the observers' bound ``eps``
+(``[safety] on_delay_rate``): an event only, stop the run, or the safe state while it lasts."""
 LINK_TLS_FILES = ("root_ca", "cert", "key")
 """Keys of ``[link.tls]`` that are paths (relative to the config file's folder)."""
 
@@ -175,37 +182,38 @@ class LoopConfig:
 
 @dataclass(frozen=True)
 class ControllerConfig:
-    """The TDPC controller of this site's ports (spec tdpc.md).
+    """The TDPC controller of this site's ports (docs/tdpc.md).
 
     Attributes
     ----------
     mode : str
         ``none`` (Case 0), ``switching`` (3.42, 3.43) or ``conventional`` (3.24, 3.25).
     b_ns_per_m : tuple of float
-        Damping parameter ``b`` of each local port (Ns/m).
+        Damping parameter ``b`` of each local port (Ns/m; default :data:`~hapbridge.control.tdpc.B_NS_PER_M`).
     b_remote_ns_per_m : tuple of float
         ``b`` of each remote port (used by the weight check only).
     eps : float
-        Delay-rate bound ``eps >= |dT/dt|`` of the observers (3.39), (3.40).
+        Delay-rate bound ``eps >= |dT/dt|`` of the observers (3.39), (3.40), ``0 <= eps < 2``.
     alpha_v : ndarray, shape (n_s, n_m)
         Velocity weights (3.30).
     alpha_f : ndarray, shape (n_m, n_s)
         Force weights (3.31).
-    p_n_per_m, d_ns_per_m : float
-        Slave controller gains (slave site only; table 3.1: 370 N/m, 2.5 Ns/m).
+    p_n_per_m, d_ns_per_m : tuple of float, shape (n_s,)
+        Each slave port's controller gains (used on the slave site; default
+        :data:`~hapbridge.control.tdpc.P_N_PER_M`, :data:`~hapbridge.control.tdpc.D_NS_PER_M`: table 3.1).
     weights_condition : {"per-port", "aggregate"}
         The weighting condition the weights must meet: each port's own (default)
         or the thesis' aggregate (3.36), accepted with a warning.
     """
 
-    mode: str
-    b_ns_per_m: tuple[float, ...]
-    b_remote_ns_per_m: tuple[float, ...]
-    eps: float
     alpha_v: np.ndarray
     alpha_f: np.ndarray
-    p_n_per_m: float = 370.0
-    d_ns_per_m: float = 2.5
+    b_ns_per_m: tuple[float, ...]
+    b_remote_ns_per_m: tuple[float, ...]
+    mode: str = tdpc.MODE
+    eps: float = tdpc.EPS
+    p_n_per_m: tuple[float, ...] = ()
+    d_ns_per_m: tuple[float, ...] = ()
     weights_condition: str = "per-port"
     channel = "tdpc"
 
@@ -242,7 +250,7 @@ class ArcControllerConfig:
     estimator: dict | None = None
     slave: dict | None = None
     bases: dict | None = None
-    mode: str = "arc"
+    mode: str = ARC_MODES[0]
     channel = "arc"
     eps = math.inf
     """No delay-rate bound: chapter 7 has no passivity observers (the rate is measured and reported)."""
@@ -482,7 +490,7 @@ def parse_site_config(data: Mapping[str, Any], *, source: Path | None = None,
         loop = dataclasses.replace(loop, duration_s=check_duration("--duration", overrides["duration_s"]))
 
     ct = root.table("controller")
-    arc = ct.raw("mode", "switching") == "arc"
+    arc = ct.raw("mode", ControllerConfig.mode) in ARC_MODES
     plant = None
     if arc and role == "slave":
         plant = _parse_plant(root)
@@ -514,21 +522,7 @@ def parse_site_config(data: Mapping[str, Any], *, source: Path | None = None,
     else:
         controller = _parse_controller(ct, role, len(devices))
 
-    link = root.raw("link", required=True)
-    if not isinstance(link, Mapping):
-        raise ConfigError("link", link, "must be a table (see hapbridge.bridge.net.links)")
-    link = {"kind": DEFAULT_LINK, **link}
-    if isinstance(link.get("tls"), Mapping):
-        tls = dict(link["tls"])
-        for k in LINK_TLS_FILES:
-            v = tls.get(k)
-            if isinstance(v, str) and v:
-                q = Path(v).expanduser()
-                tls[k] = str(q if q.is_absolute() else (base_dir / q).resolve())
-        link["tls"] = tls
-    if isinstance(link.get("psk_file"), str) and link["psk_file"]:
-        q = Path(link["psk_file"]).expanduser()
-        link["psk_file"] = str(q if q.is_absolute() else (base_dir / q).resolve())
+    link = _parse_link(root, base_dir)
 
     delay_t = root.table("delay", required=False)
     wanted = "backward" if role == "master" else "forward"
@@ -572,6 +566,26 @@ def parse_site_config(data: Mapping[str, Any], *, source: Path | None = None,
         control_socket=control_socket, source=source,
         out_dir_key="--out" if overrides.get("out_dir") else "out_dir", plant=plant,
     )
+
+
+def _parse_link(root: Table, base_dir: Path) -> dict:
+    """``[link]`` (checked by the link's own ``from_config``), its files relative to the config's folder."""
+    link = root.raw("link", required=True)
+    if not isinstance(link, Mapping):
+        raise ConfigError("link", link, "must be a table (see hapbridge.bridge.net.links)")
+    link = {"kind": DEFAULT_LINK, **link}
+    if isinstance(link.get("tls"), Mapping):
+        tls = dict(link["tls"])
+        for k in LINK_TLS_FILES:
+            v = tls.get(k)
+            if isinstance(v, str) and v:
+                q = Path(v).expanduser()
+                tls[k] = str(q if q.is_absolute() else (base_dir / q).resolve())
+        link["tls"] = tls
+    if isinstance(link.get("psk_file"), str) and link["psk_file"]:
+        q = Path(link["psk_file"]).expanduser()
+        link["psk_file"] = str(q if q.is_absolute() else (base_dir / q).resolve())
+    return link
 
 
 def make_delay_profile(table: Mapping[str, Any], *, key: str):
@@ -618,13 +632,10 @@ def check_duration(key: str, value: Any) -> float:
 
 def _parse_controller(t: Table, role: str, n_local: int) -> ControllerConfig:
     d = ControllerConfig
-    mode = t.string("mode", "switching", choices=MODES)
+    mode = t.string("mode", d.mode, choices=MODES)
     t.refuse_old("accept_aggregate", f'{t.path}.weights_condition = "aggregate"')
     t.refuse_old("delay_rate_bound", f"{t.path}.eps")
-    eps = t.number("eps", 1.0, nonneg=True)
-    if eps >= 2.0:
-        raise ConfigError(t.key("eps"), eps, "must be < 2: with eps >= 2 both observers are negative for any signal "
-                          "and the PCs never switch off (docs/tdpc.md)")
+    eps = tdpc.check_eps(t.key("eps"), t.raw("eps", d.eps))
     n_s, n_m = weight_shapes(t, role, n_local)
     alpha_v = t.matrix("alpha_v", n_s, n_m, what="n_s rows (slaves) x n_m columns (masters)")
     alpha_f = t.matrix("alpha_f", n_m, n_s, what="n_m rows (masters) x n_s columns (slaves), the transpose shape of alpha_v")
@@ -637,13 +648,14 @@ def _parse_controller(t: Table, role: str, n_local: int) -> ControllerConfig:
                                               f"devices (one [[devices]] per {role} port), {n_local} listed; or "
                                               f"change alpha_v and alpha_f")
     n_remote = n_s if role == "master" else n_m
-    b = tuple(t.per_item("b_ns_per_m", n_local, 2.5, positive=True))
-    b_remote = tuple(t.per_item("b_remote_ns_per_m", n_remote, list(b)[0] if len(set(b)) == 1 else 2.5, positive=True))
-    p = t.number("p_n_per_m", d.p_n_per_m, nonneg=True)
-    dd = t.number("d_ns_per_m", d.d_ns_per_m, nonneg=True)
+    b = tuple(t.per_item("b_ns_per_m", n_local, tdpc.B_NS_PER_M, positive=True))
+    b_remote = tuple(t.per_item("b_remote_ns_per_m", n_remote, b[0] if len(set(b)) == 1 else tdpc.B_NS_PER_M,
+                                positive=True))
+    p = tuple(t.per_item("p_n_per_m", n_s, tdpc.P_N_PER_M, nonneg=True))
+    dd = tuple(t.per_item("d_ns_per_m", n_s, tdpc.D_NS_PER_M, nonneg=True))
     condition = t.string("weights_condition", d.weights_condition, choices=WEIGHT_CONDITIONS)
     t.reject_unknown()
-    cfg = ControllerConfig(mode, b, b_remote, eps, alpha_v, alpha_f, p, dd, condition)
+    cfg = ControllerConfig(alpha_v, alpha_f, b, b_remote, mode, eps, p, dd, condition)
     check_controller_weights(cfg, role, key=t.path)
     return cfg
 
@@ -692,7 +704,7 @@ def _parse_arc_controller(t: Table, role: str, plant: PlantConfig | None) -> Arc
     """``[controller]`` with ``mode = "arc"``: the chapter-7 tables of this site (see the module docstring)."""
     from hapbridge.control.arc import settings
 
-    t.string("mode", choices=["arc"])
+    mode = t.string("mode", choices=ARC_MODES)
     for k in TDPC_KEYS:
         if t.has(k):
             raise ConfigError(t.key(k), t.raw(k), 'is a TDPC key: mode = "arc" runs chapter 7\'s control (k_m, k_f '
@@ -705,11 +717,11 @@ def _parse_arc_controller(t: Table, role: str, plant: PlantConfig | None) -> Arc
             raise ConfigError(t.key(k), t.raw(k), f"belongs to the {other} site's config (the {k} law runs there)")
     k_m, k_f = settings.parse_gains(t)
     if role == "master":
-        cfg = ArcControllerConfig(k_m, k_f, target=settings.parse_target(t), master=settings.parse_master(t))
+        cfg = ArcControllerConfig(k_m, k_f, target=settings.parse_target(t), master=settings.parse_master(t), mode=mode)
     else:
         n = plant.team.n_robots
         cfg = ArcControllerConfig(k_m, k_f, estimator=settings.parse_estimator(t), slave=settings.parse_slave(t, n),
-                                  bases=settings.parse_bases(t, n))
+                                  bases=settings.parse_bases(t, n), mode=mode)
     t.reject_unknown()
     return cfg
 

@@ -18,7 +18,9 @@ A profile is callable, ``profile(t_s) -> delay_s``, vectorised by
 at least this) and its minimum. A delay below zero anywhere is rejected with a
 :class:`~hapbridge.errors.ConfigError`.
 
-The offline runners' delay lines are :mod:`hapbridge.offline.delay_lines`.
+The profile is applied at a receiver (:mod:`hapbridge.bridge.runtime.receiver`): a sample
+received at ``t`` is released to the channel at ``t + T(t)``. The scenario runners use the
+same receivers (:mod:`hapbridge.bridge.runtime.lockstep`).
 """
 
 from __future__ import annotations

@@ -64,6 +64,19 @@ from hapbridge.validate import check_number
 MODES = ("none", "switching", "conventional")
 """Passivity-controller modes of a port."""
 
+# The defaults of a port, stated once (a site config's [controller] and a scenario's read them here)
+MODE = "switching"
+"""The default mode: the division-free switching PCs."""
+B_NS_PER_M = 2.5
+"""The default port damping ``b`` (Ns/m): the slave controller's D gain, for impedance matching (table 3.1)."""
+EPS = 1.0
+"""The default delay-rate bound ``eps`` of the observers (3.39)/(3.40): a site holds a sample
+until the next one is released, a delay growing at rate 1 meanwhile, which ``eps = 1`` covers."""
+P_N_PER_M = 370.0
+"""The default slave-controller P gain (N/m, table 3.1)."""
+D_NS_PER_M = 2.5
+"""The default slave-controller D gain (Ns/m, table 3.1)."""
+
 WEIGHT_CONDITIONS = ("per-port", "aggregate")
 """Which weighting condition a channel's weights must meet: each port's own (the
 sufficient one, the default) or the thesis' sum over the ports (3.36), accepted only
@@ -151,12 +164,25 @@ def weighted_sum(alpha_row: Sequence[float], values: Sequence[float]) -> float:
     return s
 
 
+def check_eps(key: str, eps: float) -> float:
+    """The observers' delay-rate bound: a number in ``[0, 2)`` (with ``eps >= 2`` both observers
+    are negative for any nonzero signal and the PCs never switch off, docs/tdpc.md section 2).
+
+    Raises
+    ------
+    ConfigError
+        Naming ``key``, the value and the rule.
+    """
+    eps = check_number(key, eps, nonneg=True)
+    if not eps < 2.0:
+        raise ConfigError(key, eps, "must be < 2: with eps >= 2 both observers are negative "
+                          "for any nonzero signal and the passivity controllers never switch off (docs/tdpc.md)")
+    return eps
+
+
 def _check_port_params(b: float, eps: float, mode: str, where: str) -> tuple[float, float]:
     b = check_number(f"{where}.b_ns_per_m", b, positive=True)
-    eps = check_number(f"{where}.eps", eps, nonneg=True)
-    if not eps < 2.0:
-        raise ConfigError(f"{where}.eps", eps, "must be < 2: with eps >= 2 both observers are negative "
-                          "for any nonzero signal and the controllers never switch off")
+    eps = check_eps(f"{where}.eps", eps)
     if mode not in MODES:
         raise ConfigError(f"{where}.mode", mode, f"must be one of {list(MODES)}")
     return b, eps
@@ -173,7 +199,7 @@ class MasterPort:
     b_ns_per_m : float
         Damping ``b`` of this port (Ns/m).
     eps : float
-        Delay-rate bound of (3.39); 0 for constant delay.
+        Delay-rate bound of (3.39); 0 for constant delay (default :data:`EPS`).
     mode : {"none", "switching", "conventional"}
 
     Attributes (after :meth:`step`)
@@ -191,7 +217,7 @@ class MasterPort:
     __slots__ = ("b", "eps", "mode", "_c", "_inv2b", "_switching", "_conventional", "f_mc", "f_pc", "f_m", "v_m",
                  "p_obs", "active", "dissipated_j")
 
-    def __init__(self, b_ns_per_m: float = 2.5, eps: float = 0.0, mode: str = "switching") -> None:
+    def __init__(self, b_ns_per_m: float = B_NS_PER_M, eps: float = EPS, mode: str = MODE) -> None:
         self.b, self.eps = _check_port_params(b_ns_per_m, eps, mode, "master")
         self.mode = mode
         self._c = 2.0 - self.eps
@@ -254,7 +280,7 @@ class SlavePort:
     b_ns_per_m : float
         Damping ``b`` of this port (Ns/m).
     eps : float
-        Delay-rate bound of (3.40); 0 for constant delay.
+        Delay-rate bound of (3.40); 0 for constant delay (default :data:`EPS`).
     mode : {"none", "switching", "conventional"}
     p_n_per_m, d_ns_per_m : float
         PD gains K_p (N/m) and K_d (Ns/m) (table 3.1: 370, 2.5).
@@ -279,8 +305,8 @@ class SlavePort:
     __slots__ = ("b", "eps", "mode", "kp", "kd", "gain", "_c", "_inv2b", "_switching", "_conventional", "v_sc", "v_pc",
                  "v_cmd", "x_cmd", "f_tent", "f_s", "p_obs", "active", "dissipated_j")
 
-    def __init__(self, b_ns_per_m: float = 2.5, eps: float = 0.0, mode: str = "switching",
-                 p_n_per_m: float = 370.0, d_ns_per_m: float = 2.5, x_cmd_m: float = 0.0) -> None:
+    def __init__(self, b_ns_per_m: float = B_NS_PER_M, eps: float = EPS, mode: str = MODE,
+                 p_n_per_m: float = P_N_PER_M, d_ns_per_m: float = D_NS_PER_M, x_cmd_m: float = 0.0) -> None:
         self.b, self.eps = _check_port_params(b_ns_per_m, eps, mode, "slave")
         self.mode = mode
         self.kp = check_number("slave.controller.p_n_per_m", p_n_per_m, nonneg=True)
@@ -474,171 +500,3 @@ def check_weights(alpha_v, alpha_f, b_masters, b_slaves, *, tol: float = 1e-9) -
         violations=violations, message=msg,
         alpha_v=tuple(tuple(float(x) for x in r) for r in av), alpha_f=tuple(tuple(float(x) for x in r) for r in af),
     )
-
-
-# --- the whole channel, for all-in-one simulation ------------------------------
-
-
-class Channel:
-    """All ports of an n_m x n_s TDPC channel plus its energy account.
-
-    The caller supplies, each step, the signals the ports see now: the
-    master velocities, the slave states, and the delayed values the channel
-    delivered (delay lines live outside, in :mod:`hapbridge.offline.delay_lines`).
-    Each port is a :class:`MasterPort` / :class:`SlavePort` -- the one copy of
-    the law, the same objects a site daemon steps -- fed with the weighted sums
-    (3.30), (3.31) of what it received.
-
-    Parameters
-    ----------
-    alpha_v : array_like, shape (n_s, n_m)
-    alpha_f : array_like, shape (n_m, n_s)
-    b_masters : float or array_like, shape (n_m,)
-    b_slaves : float or array_like, shape (n_s,)
-    eps : float
-        Delay-rate bound (0 = constant-delay observers).
-    mode : {"none", "switching", "conventional"}
-    p_n_per_m, d_ns_per_m : float or array_like, shape (n_s,)
-        Slave PD gains.
-
-    Attributes (after :meth:`step`)
-    -------------------------------
-    f_mc, f_pc, p_obs_m : list, shape (n_m,)
-        Updated in place (a caller may bind them once).
-    v_sc, v_pc, x_cmd, f_s, p_obs_s, active_s : list, shape (n_s,)
-        Updated in place.
-    f_m, active_m, dissipated_m_j, v_cmd, f_tent, dissipated_s_j : list
-        Read from the ports on demand (properties).
-    power_w : float
-        ``P*`` of this step (3.26).
-    energy_j : float
-        ``E = sum P* dt`` (J), E(0) = 0.
-    """
-
-    def __init__(self, alpha_v, alpha_f, b_masters=2.5, b_slaves=2.5, *, eps: float = 0.0, mode: str = "switching",
-                 p_n_per_m=370.0, d_ns_per_m=2.5) -> None:
-        av = np.asarray(alpha_v, dtype=float)
-        af = np.asarray(alpha_f, dtype=float)
-        if av.ndim != 2 or af.ndim != 2 or af.shape != av.shape[::-1]:
-            raise ConfigError("channel.alpha_f", af.tolist(), f"must be the shape of alpha_v transposed ({av.shape[::-1]})")
-        self.n_s, self.n_m = av.shape
-        n_m, n_s = self.n_m, self.n_s
-        bm = np.broadcast_to(np.asarray(b_masters, dtype=float), (n_m,))
-        bs = np.broadcast_to(np.asarray(b_slaves, dtype=float), (n_s,))
-        kp = np.broadcast_to(np.asarray(p_n_per_m, dtype=float), (n_s,))
-        kd = np.broadcast_to(np.asarray(d_ns_per_m, dtype=float), (n_s,))
-        # the ports validate their parameters (one rule, one message)
-        self.masters = [MasterPort(float(b), eps, mode) for b in bm]
-        self.slaves = [SlavePort(float(bs[j]), eps, mode, float(kp[j]), float(kd[j])) for j in range(n_s)]
-        self.alpha_v, self.alpha_f = av, af
-        self.eps = float(eps)
-        self.mode = mode
-        self._mrows = list(zip(af.tolist(), self.masters))
-        self._srows = list(zip(av.tolist(), self.slaves))
-        self.reset()
-
-    def reset(self, x_s=None) -> None:
-        """Zero every port and the energy account; re-base ``x_cmd`` on ``x_s``."""
-        n_m, n_s = self.n_m, self.n_s
-        x0 = [0.0] * n_s if x_s is None else [float(x) for x in np.broadcast_to(np.asarray(x_s, float), (n_s,))]
-        for port in self.masters:
-            port.reset()
-            port.dissipated_j = 0.0
-        for port, x in zip(self.slaves, x0):
-            port.reset(x)
-            port.dissipated_j = 0.0
-        self.f_mc, self.f_pc, self.p_obs_m = ([0.0] * n_m for _ in range(3))
-        self.v_sc, self.v_pc, self.f_s, self.p_obs_s = ([0.0] * n_s for _ in range(4))
-        self.active_s = [False] * n_s
-        self.x_cmd = x0
-        self.power_w = 0.0
-        self.energy_j = 0.0
-
-    def step(self, v_m, f_s_delayed, x_s, v_s, v_m_delayed, dt: float):
-        """Advance every port by one control step.
-
-        Parameters
-        ----------
-        v_m : sequence, shape (n_m,)
-            Master velocities now (m/s).
-        f_s_delayed : sequence, shape (n_s,) or (n_m, n_s)
-            Slave forces as delivered at the masters, ``f_s,j(t - T_s,ij)`` (N);
-            a vector when every pair has the same delay.
-        x_s, v_s : sequence, shape (n_s,)
-            Slave positions (m) and velocities (m/s) now.
-        v_m_delayed : sequence, shape (n_m,) or (n_s, n_m)
-            Master velocities as delivered at the slaves, ``v_m,i(t - T_m,ji)``.
-        dt : float
-            Control period (s).
-
-        Returns
-        -------
-        f_m : list, shape (n_m,)
-            Displayed master forces (actuator command ``-f_m``).
-        f_s : list, shape (n_s,)
-            Applied slave forces (actuator command ``+f_s``).
-        """
-        power = 0.0
-        f_mc_l, f_pc_l, p_m_l = self.f_mc, self.f_pc, self.p_obs_m
-        f_m_l = []
-        per_pair_f = type(f_s_delayed[0]) is not float and isinstance(f_s_delayed[0], (list, tuple, np.ndarray))
-        i = 0
-        for row, port in self._mrows:
-            fd = f_s_delayed[i] if per_pair_f else f_s_delayed
-            f_mc = 0.0
-            for a, x in zip(row, fd):
-                f_mc += a * x
-            v = v_m[i]
-            fm = port.step(v, f_mc, dt)
-            f_mc_l[i] = f_mc
-            f_pc_l[i] = port.f_pc
-            f_m_l.append(fm)
-            p_m_l[i] = port.p_obs
-            power += v * fm
-            i += 1
-        v_sc_l, v_pc_l, f_s_l, p_s_l, act_s_l, x_cmd = (
-            self.v_sc, self.v_pc, self.f_s, self.p_obs_s, self.active_s, self.x_cmd)
-        per_pair_v = type(v_m_delayed[0]) is not float and isinstance(v_m_delayed[0], (list, tuple, np.ndarray))
-        j = 0
-        for row, port in self._srows:
-            vd = v_m_delayed[j] if per_pair_v else v_m_delayed
-            v_sc = 0.0
-            for a, x in zip(row, vd):
-                v_sc += a * x
-            fs = port.step(v_sc, x_s[j], v_s[j], dt)
-            v_sc_l[j] = v_sc
-            v_pc_l[j] = port.v_pc
-            f_s_l[j] = fs
-            p_s_l[j] = port.p_obs
-            act_s_l[j] = port.active
-            x_cmd[j] = port.x_cmd
-            power -= port.v_cmd * fs
-            j += 1
-        self.power_w = power
-        self.energy_j += power * dt
-        return f_m_l, f_s_l
-
-    # read from the ports when asked (the 1 kHz loops above keep only what runners record)
-    @property
-    def f_m(self) -> list:
-        return [p.f_m for p in self.masters]
-
-    @property
-    def active_m(self) -> list:
-        return [p.active for p in self.masters]
-
-    @property
-    def dissipated_m_j(self) -> list:
-        return [p.dissipated_j for p in self.masters]
-
-    @property
-    def v_cmd(self) -> list:
-        return [p.v_cmd for p in self.slaves]
-
-    @property
-    def f_tent(self) -> list:
-        return [p.f_tent for p in self.slaves]
-
-    @property
-    def dissipated_s_j(self) -> list:
-        return [p.dissipated_j for p in self.slaves]

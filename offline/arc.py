@@ -1,24 +1,41 @@
 """Runner for ``kind = "arc"`` scenarios: adaptive robust control of one master and
 N mobile-manipulator slaves with environment estimation (thesis chapter 7).
 
-``hapbridge sim scenarios/ch7_smms.toml --out out/ch7`` builds
+``hapbridge sim scenarios/ch7_smms.toml --out out/ch7`` turns the scenario into
+the two site configs a pair of daemons would run (:func:`site_configs`) and
+steps those two sites -- the daemon's own :class:`~hapbridge.bridge.runtime.site.Site`
+objects with their ARC halves (:mod:`hapbridge.bridge.runtime.arc`), safety
+supervisors and receivers -- in lock-step on a fake clock
+(:mod:`hapbridge.bridge.runtime.lockstep`):
 
 - the master site: the master device from the registry (``[master]``, the
-  2-DOF ``master-arm`` double on a fake clock), the target impedance (7.40)
-  and the master ARC law (7.42)-(7.46), the force predictor (7.39);
+  2-DOF ``master-arm`` double), the target impedance (7.40), the master ARC
+  law (7.42)-(7.46) and the force predictor (7.39);
 - the link: the master position forward and ``theta_e_hat`` (and, for
-  monitoring, the measured ``F_e``) backward, each through its delay profile
-  (``[delay.forward]``, ``[delay.backward]``, :mod:`hapbridge.bridge.delay`);
+  monitoring, the measured ``F_e``) backward, each released at the receiver
+  one delay of its profile after it was sent (``[delay.forward]``,
+  ``[delay.backward]``, :mod:`hapbridge.bridge.delay`);
 - the slave site: the constrained simulator of N table-6.1 robots holding one
-  object against the environment (7.4), and :class:`~hapbridge.control.arc.team.SlaveTeamARC`;
+  object against the environment (7.4), and
+  :class:`~hapbridge.control.arc.team.SlaveTeamARC`.
 
-runs them at ``run.dt_s`` and writes ``summary.json`` (the contract keys of
-issue 9 and more), PNG figures mirroring figures 7.2-7.8 and ``run.rrd``
-(a blueprint, the scalar series and the 3-D scene). ``--controller
-force-feedback`` runs the baseline: the master's target is driven by the
-delayed **measured** force instead of the predicted one; it is expected to go
-unstable, and the run then stops cleanly and reports ``failed_at_s`` /
-``failure``.
+Nothing of the laws or of the step lives here; this module adds the scenario
+format, the end conditions, the summary and the outputs, read from the two
+sites' records: ``summary.json`` (the contract keys and more), PNG figures
+mirroring figures 7.2-7.8, ``run.rrd`` (a blueprint, the scalar series and the
+3-D scene) and the two site configs (``master.toml``, ``slave.toml``).
+``--controller force-feedback`` runs the baseline: the master's target is
+driven by the delayed **measured** force instead of the predicted one; it is
+expected to go unstable, and the run then stops cleanly and reports
+``failed_at_s`` / ``failure``.
+
+What the sites do that a bare law would not (docs/arc_bridge.md): the
+predicted force ramps in over ``safety.ramp_ms`` once the first estimate
+arrives (before it the target moves on the operator's force alone), the
+slave's reference input is held until the first master position arrives and
+moves at most ``safety.max_reference_speed_m_s``, the target is re-based on
+the master's state at start, and the master law holds its adaptation while
+the device's force limit cuts its command.
 
 Example::
 
@@ -33,22 +50,21 @@ every output.
 
 from __future__ import annotations
 
+import dataclasses
 import math
-import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
 from hapbridge.analysis.lags import lead_beyond_delay, measured_lag_ms, operator_frequencies
+from hapbridge.bridge.config import PlantConfig
 from hapbridge.bridge.delay import DelayProfile, profile_from_table
-from hapbridge.control.arc.estimator import THETA_E_NAMES, environment_force, predict_force
-from hapbridge.control.arc.master import MasterARC, TargetImpedance
+from hapbridge.bridge.runtime.lockstep import Lockstep
+from hapbridge.bridge.runtime.recorder import axes, robot_columns
+from hapbridge.control.arc import settings
+from hapbridge.control.arc.estimator import THETA_E_COLUMNS, THETA_E_NAMES
 from hapbridge.control.arc.settings import (
-    make_master_law,
-    make_target,
-    make_team_laws,
     parse_bases,
     parse_estimator,
     parse_gains,
@@ -56,13 +72,13 @@ from hapbridge.control.arc.settings import (
     parse_slave,
     parse_target,
 )
-from hapbridge.control.graph import DelayedSignals
 from hapbridge.drivers import registry
-from hapbridge.errors import ConfigError, DeviceCommandError, DeviceError
+from hapbridge.errors import ConfigError
 from hapbridge.offline import MAX_STEPS
 from hapbridge.offline.progress import Progress
+from hapbridge.offline.recording import write_site_configs
 from hapbridge.outputs import write_json
-from hapbridge.sim_devices.mobile.team_setup import TeamSetup, build_team_sim, parse_team
+from hapbridge.sim_devices.mobile.team_setup import TeamSetup, parse_team
 from hapbridge.validate import Table, check_number, overridden_choice
 
 MODES = ("arc", "force-feedback")
@@ -85,8 +101,8 @@ class Bounds:
 
 @dataclass
 class ArcScenario:
-    """A validated chapter-7 scenario (SI units). ``controller`` holds the ``[controller]`` table's
-    parameters in the names a site config's ``[controller]`` uses (issue 10)."""
+    """A validated chapter-7 scenario (SI units): the ``[controller]`` tables read as a site
+    config's ``[controller]`` reads them (the same names, :mod:`hapbridge.control.arc.settings`)."""
 
     title: str
     mode: str
@@ -113,6 +129,9 @@ class ArcScenario:
     team: TeamSetup
     """The robots, the object, the environment and the slaves' graph (as an ARC slave site's ``[plant]``)."""
     base_dir: Path | None = None
+    raw: dict = field(default_factory=dict)
+    """The scenario's ``[delay]``, ``[controller]`` and team tables as written (files made absolute):
+    what :func:`site_configs` puts in the two site configs."""
 
 
 def parse_scenario(data: dict, overrides: dict | None = None, *, base_dir: Path | None = None) -> ArcScenario:
@@ -141,13 +160,10 @@ def parse_scenario(data: dict, overrides: dict | None = None, *, base_dir: Path 
     transient = run.number("transient_s", 10.0, nonneg=True)
     pe_window = run.number("pe_window_s", 2.0, positive=True)
     lag_search = run.number("lag_search_s", 2.5, positive=True)
-    substeps = run.integer("substeps", 1, minimum=1, maximum=20)
-    drift_beta = run.number("drift_beta", 0.3, nonneg=True, le=1.0)
+    substeps = run.integer("substeps", PlantConfig.substeps, minimum=1, maximum=20)
+    drift_beta = run.number("drift_beta", PlantConfig.drift_beta, nonneg=True, le=1.0)
     bt = run.table("bounds", required=False)
-    bounds = Bounds(bt.number("master_position_max_m", 0.05, positive=True),
-                    bt.number("object_error_max_m", 0.3, positive=True),
-                    bt.number("force_max_n", 2000.0, positive=True),
-                    bt.number("grasp_drift_max_m", 0.005, positive=True))
+    bounds = Bounds(**{f.name: bt.number(f.name, f.default, positive=True) for f in dataclasses.fields(Bounds)})
     bt.reject_unknown()
     run.reject_unknown()
 
@@ -155,6 +171,7 @@ def parse_scenario(data: dict, overrides: dict | None = None, *, base_dir: Path 
     forward = profile_from_table(dly.table("forward"), base_dir=base_dir)
     backward = profile_from_table(dly.table("backward"), base_dir=base_dir)
     dly.reject_unknown()
+    raw = _resolved({k: data[k] for k in ("delay", "controller", *TEAM_TABLES) if k in data}, base_dir)
 
     team = parse_team(root)
 
@@ -180,82 +197,109 @@ def parse_scenario(data: dict, overrides: dict | None = None, *, base_dir: Path 
                      transient_s=transient, pe_window_s=pe_window, lag_search_s=lag_search, substeps=substeps,
                      drift_beta=drift_beta, bounds=bounds, delay_forward=forward, delay_backward=backward, k_m=k_m,
                      k_f=k_f, target=target, master=master, estimator=estimator, slave=slave, bases=bases,
-                     master_device={"type": dev_type, "options": dev_opts}, team=team, base_dir=base_dir)
+                     master_device={"type": dev_type, "options": _resolved(dev_opts, base_dir)}, team=team,
+                     base_dir=base_dir, raw=raw)
+    _check_master_device(sc)
     return sc
 
 
-# --- building the two sites ------------------------------------------------------
+# --- the two sites the runner steps ------------------------------------------------
+
+NO_LIMIT = 1e12
+"""The runner's device, position, velocity and remote limits (N, N per period, m, m/s): the
+thesis' simulation has none, so none acts (the master device keeps its own force limit,
+``[master.options] max_force_n``, as the double does). The rest of ``[safety]`` (watchdog,
+ramps, recovery, the reference speed limit) is the site config's default, as a daemon runs it."""
+TEAM_TABLES = ("model", "robots", "object", "environment", "graph")
+"""The scenario's tables of the simulated team: the slave site's ``[plant]`` holds them."""
 
 
-def build_master_site(sc: ArcScenario, clock) -> tuple[Any, TargetImpedance, MasterARC]:
-    """The master device (from the registry, on ``clock``), the target (7.40) and the master law (7.44)."""
-    opts = dict(sc.master_device["options"])
-    op = opts.get("operator")
-    if isinstance(op, dict) and isinstance(op.get("file"), str) and sc.base_dir is not None \
-            and not Path(op["file"]).is_absolute():
-        opts["operator"] = {**op, "file": str(sc.base_dir / op["file"])}   # relative to the scenario's folder
+def _resolved(table, base_dir: Path | None):
+    """A copy of a table whose ``file`` entries (at any depth) are absolute paths."""
+    if isinstance(table, list):
+        return [_resolved(v, base_dir) for v in table]
+    if not isinstance(table, dict):
+        return table
+    out = {}
+    for k, v in table.items():
+        if k == "file" and isinstance(v, str) and base_dir is not None and not Path(v).is_absolute():
+            v = str((base_dir / v).resolve())
+        out[k] = _resolved(v, base_dir)
+    return out
+
+
+def _check_master_device(sc: ArcScenario) -> None:
+    """The master device builds from ``[master]`` (its option errors name ``master.options``) and
+    has what the ARC master needs."""
     try:
-        dev = registry.create(sc.master_device["type"], opts, clock=clock)
+        dev = registry.create(sc.master_device["type"], sc.master_device["options"])
     except ConfigError as exc:
         raise ConfigError(exc.key.replace("device", "master.options", 1), exc.value, exc.rule) from None
     if dev.spec.actuated_dof < 2 or dev.spec.sensed_dof < 2 or not dev.spec.has_force_sensor:
         raise ConfigError("master.type", sc.master_device["type"],
                           "the ARC master needs 2 sensed and actuated axes and a measured operator force")
-    return dev, make_target(sc.target, sc.k_f), make_master_law(sc.master)
 
 
-def build_slave_site(sc: ArcScenario):
-    """The simulated robots + object + environment, and the slave laws."""
-    sim, environment = build_team_sim(sc.team, dt_s=sc.dt_s, substeps=sc.substeps, drift_beta=sc.drift_beta)
-    team = make_team_laws(estimator=sc.estimator, slave=sc.slave, bases=sc.bases, k_m=sc.k_m, team=sc.team, dt_s=sc.dt_s)
-    return sim, environment, team
+def site_configs(sc: ArcScenario, *, session: int = 3007) -> tuple[dict, dict]:
+    """The two site configs (TOML tables, ``version = 1``) of a chapter-7 scenario: the master
+    site on the scenario's ``[master]`` device (axes 0 and 1) with ``[controller.target]`` and
+    ``[controller.master]``, the slave site on the scenario's team (``[plant]``) with the
+    estimator, object and base laws; the scenario's ``[delay.forward]`` at the slave and
+    ``[delay.backward]`` at the master, no limits (:data:`NO_LIMIT`), rerun off, and a TCP link on
+    127.0.0.1:7460 (what two daemons would use; the runner joins them in-process).
+
+    Returns
+    -------
+    master, slave : dict
+        Valid input of :func:`~hapbridge.bridge.config.parse_site_config`.
+    """
+    raw = sc.raw
+    ctrl = raw["controller"]
+    common = {k: ctrl[k] for k in ("k_m", "k_f") if k in ctrl}
+    safety = {"max_velocity_m_s": NO_LIMIT, "max_position_m": NO_LIMIT, "max_remote_abs": NO_LIMIT}
+    loop = {"rate_hz": 1.0 / sc.dt_s, "priority": 0}
+    device = {"name": "master", "type": sc.master_device["type"], "axes": [0, 1], "signs": [1.0, 1.0],
+              "max_force_n": NO_LIMIT, "max_force_step_n": NO_LIMIT, "options": sc.master_device["options"]}
+    master = {"version": 1, "role": "master", "session": session, "loop": loop,
+              "controller": {"mode": sc.mode, **common, **{t: ctrl[t] for t in settings.MASTER_TABLES if t in ctrl}},
+              "devices": [device], "link": {"kind": "tcp", "listen": "127.0.0.1:7460"},
+              "delay": {"backward": raw["delay"]["backward"]}, "safety": dict(safety), "monitor": {"rerun": "off"}}
+    plant = {"kind": "mobile-team", "substeps": sc.substeps, "drift_beta": sc.drift_beta,
+             **{t: raw[t] for t in TEAM_TABLES if t in raw}}
+    slave = {"version": 1, "role": "slave", "session": session, "loop": loop,
+             "controller": {"mode": sc.mode, **({"k_m": ctrl["k_m"]} if "k_m" in ctrl else {}),
+                            **{t: ctrl[t] for t in settings.SLAVE_TABLES if t in ctrl}},
+             "plant": plant, "link": {"kind": "tcp", "connect": "127.0.0.1:7460"},
+             "delay": {"forward": raw["delay"]["forward"]}, "safety": dict(safety), "monitor": {"rerun": "off"}}
+    return master, slave
 
 
 # --- the run -----------------------------------------------------------------------
 
 FAST_COLUMNS = ("f_hat_0", "f_hat_1", "f_ref_0", "f_ref_1", "f_e_0", "f_e_1", "f_recv_0", "f_recv_1",
                 "phi_v0", "phi_x0", "phi_v1", "phi_x1")
-"""Signals kept at every step (for lags and the PE check): predicted force at the master
-(N), ``F_e_ref`` of the operator's current motion, the slave's actual ``F_e``, the
-measured force as the master would receive it, and the filtered regressor's free entries."""
-PHASES = ("master", "kinematics", "estimator", "slave_arc_distribution", "bases", "physics")
-
-
-@dataclass
-class Recording:
-    """Decimated series (K samples) of a run."""
-
-    t: list = field(default_factory=list)
-    f_h: list = field(default_factory=list)          # (K, 2) operator force, N
-    x_m: list = field(default_factory=list)          # (K, 2) master position from home, m
-    x_md: list = field(default_factory=list)         # (K, 2) target (7.40)
-    u_m: list = field(default_factory=list)          # (K, 2) master actuator force
-    f_hat: list = field(default_factory=list)        # (K, 2) force the operator is shown (prediction or delayed F_e)
-    f_e: list = field(default_factory=list)          # (K, 2) slave's actual F_e
-    f_ref: list = field(default_factory=list)        # (K, 2) F_e_ref
-    theta_e: list = field(default_factory=list)      # (K, 6)
-    theta_m: list = field(default_factory=list)      # (K, 4)
-    theta_o: list = field(default_factory=list)      # (K, 4)
-    gamma_max: list = field(default_factory=list)    # (K,) lambda_max(Gamma_e)
-    x_o: list = field(default_factory=list)          # (K, 2) object, task axes from rest
-    x_od: list = field(default_factory=list)         # (K, 2)
-    pose: list = field(default_factory=list)         # (K, 4) object pose (simulator truth)
-    q: list = field(default_factory=list)            # (K, N, 5)
-    ee: list = field(default_factory=list)           # (K, N, 3)
-    xp_d: list = field(default_factory=list)         # (K, N, 2)
-    grasp_force: list = field(default_factory=list)  # (K, N, 3) end-effector -> object (measured in the simulator)
-    internal: list = field(default_factory=list)     # (K, 3N)
-    delay_f: list = field(default_factory=list)      # (K,) forward delay now, s
-    delay_b: list = field(default_factory=list)      # (K,)
-
-    def arrays(self) -> dict[str, np.ndarray]:
-        return {k: np.asarray(v, dtype=float) for k, v in self.__dict__.items()}
+"""Signals kept at every step (for lags and the PE check): the force shown at the master (the
+prediction, or the received force in the baseline, N), ``F_e_ref`` of the operator's current
+motion, the slave's actual ``F_e``, the measured force as the master received it, and the
+estimator's filtered regressor's free entries."""
+REC_MASTER = {"f_h": axes("f_h", "n"), "x_m": axes("x_m", "m"), "x_md": axes("x_md", "m"), "u_m": axes("u_m", "n"),
+              "theta_m": ("theta_m0", "theta_m1", "theta_m2", "theta_m3")}
+REC_SLAVE = {"f_e": axes("f_e", "n"), "theta_e": THETA_E_COLUMNS, "theta_o": ("theta_o0", "theta_o1", "theta_o2",
+             "theta_o3"), "gamma_max": ("gamma_max",), "x_o": axes("x_o", "m"), "x_od": axes("x_od", "m"),
+             "pose": ("obj_x_m", "obj_y_m", "obj_z_m", "obj_psi_rad")}
+"""Decimated series -> the site's record columns."""
 
 
 @dataclass
 class RunResult:
     rec: dict
+    """Decimated series (``run.record_hz``; K samples): ``t``, ``f_h``, ``x_m``, ``x_md``, ``u_m``,
+    ``f_hat``, ``f_e``, ``f_ref``, ``theta_e``, ``theta_m``, ``theta_o``, ``gamma_max``, ``x_o``,
+    ``x_od``, ``pose``, ``q`` (K, N, 5), ``ee``, ``xp_d``, ``grasp_force``, ``delay_f``, ``delay_b``."""
     fast: np.ndarray               # (steps, len(FAST_COLUMNS))
+    internal_t: np.ndarray
+    """Times (s) of the internal-force samples (the slave site records it every 10th step)."""
+    internal_n: np.ndarray
     steps: int
     wall_s: float
     cost_ns: dict
@@ -276,10 +320,6 @@ class RunResult:
     master_stop_hits: int
 
 
-def _finite(values) -> bool:
-    return all(math.isfinite(v) for v in values)
-
-
 def _bound_failure(b: Bounds, x_m, x_md, object_error_m: float, force_n: float, drift_m: float) -> str | None:
     """The first bound of ``run.bounds`` the step crosses, in words (None: within bounds)."""
     xm, xd = max(abs(x_m[0]), abs(x_m[1])), max(abs(x_md[0]), abs(x_md[1]))
@@ -298,176 +338,116 @@ def _bound_failure(b: Bounds, x_m, x_md, object_error_m: float, force_n: float, 
     return None
 
 
+class _Watch:
+    """The run's end conditions, checked after every step from the two sites' last record rows
+    and their supervisors: a fault of either site (a device or the plant failed, a law gave a
+    non-finite output), a non-finite state, a bound of ``run.bounds`` crossed."""
+
+    def __init__(self, sc: ArcScenario, pair: Lockstep) -> None:
+        self.sc, self.pair = sc, pair
+        cm = {c: i for i, c in enumerate(pair.master.columns)}
+        cs = {c: i for i, c in enumerate(pair.slave.columns)}
+        self.km = [cm[c] for c in (*axes("x_m", "m"), *axes("x_md", "m"))]
+        self.ks = [cs[c] for c in (*axes("x_o", "m"), *axes("x_od", "m"), "f_cmd_max_n", "grasp_drift_m")]
+        self.failure: str | None = None
+        self.failed_at_s: float | None = None
+
+    def __call__(self, k: int) -> bool:
+        pair, b, t = self.pair, self.sc.bounds, k * self.sc.dt_s
+        for site in (pair.master, pair.slave):
+            if site.sup.device_faults:
+                kind, detail = next((kd, d) for _, kd, d in site.sup.events
+                                    if kd in ("device_fault", "nonfinite_input", "nonfinite_command"))
+                self.failure, self.failed_at_s = f"{site.role} site {kind}: {detail} at t = {t:.3f} s", t
+                return True
+        xm0, xm1, xd0, xd1 = (pair.master.row[i] for i in self.km)
+        xo0, xo1, xod0, xod1, force, drift = (pair.slave.row[i] for i in self.ks)
+        e_o = math.hypot(xo0 - xod0, xo1 - xod1)
+        if not all(map(math.isfinite, (xm0, xm1, xd0, xd1, e_o, force, drift))):
+            failure = "non-finite state"
+        else:
+            failure = _bound_failure(b, (xm0, xm1), (xd0, xd1), e_o, force, drift)
+        if failure is None:
+            return False
+        self.failure, self.failed_at_s = f"{failure} at t = {t + self.sc.dt_s:.3f} s", round(t + self.sc.dt_s, 9)
+        return True
+
+
 def simulate(sc: ArcScenario, *, progress: bool = True) -> RunResult:
-    """Run the two sites in lock step on one virtual clock.
-
-    Each period ``t_k``: the master site reads its device, takes the newest
-    ``theta_e_hat`` (ARC) or measured force (baseline) that has arrived,
-    steps the target (7.40) and the master law (7.44), commands the device and
-    sends ``x_m``; the slave site takes the newest ``x_m(t - T_f)``, steps its
-    laws on its sensors and the simulator, and sends ``theta_e_hat`` and
-    ``F_e`` back. The first failure (a bound of ``run.bounds``, a non-finite
-    value, a refused command) ends the run cleanly.
-    """
-    from hapbridge.sim_devices.clock import FakeClock
-
-    dt = sc.dt_s
-    steps = max(1, int(round(sc.duration_s / dt)))
-    clock = FakeClock()
-    dev, target, master = build_master_site(sc, clock)
-    sim, environment, team = build_slave_site(sc)
-    theta_true = sc.team.theta_e_true()
-    k_m = sc.k_m
-    arc_mode = sc.mode == "arc"
-    grid = np.arange(steps + 1) * dt
-    t_f_all = sc.delay_forward.values(grid).tolist()
-    t_b_all = sc.delay_backward.values(grid).tolist()
-    x_bus = DelayedSignals(1, 2, dt, max(t_f_all) + dt)
-    back_bus = DelayedSignals(1, 8, dt, max(t_b_all) + dt)         # theta_e_hat (6) and F_e (2)
-    lo_e, hi_e = sc.estimator["theta_min"], sc.estimator["theta_max"]
-    b = sc.bounds
-    rec_every = max(1, int(round(1.0 / (sc.record_hz * dt))))
-    rec = Recording()
-    fast: list[tuple] = []
-    cost = dict.fromkeys(PHASES, 0)
-    failed_at = failure = None
-    nonfinite = 0
-    within = True
-    drift_max = 0.0
-    yaw_max = 0.0
-    yaw0 = float(sc.team.object_pose0[3])
-    ns = time.perf_counter_ns
+    """Run the scenario's two sites (:func:`site_configs`) in lock-step on one virtual clock
+    (:class:`~hapbridge.bridge.runtime.lockstep.Lockstep`: the daemon's sites and halves,
+    :mod:`hapbridge.bridge.runtime.arc`) and read the results from their records. The first
+    failure (a fault of either site, a non-finite state, a bound of ``run.bounds``) ends the run
+    cleanly, after the step that showed it."""
+    steps = max(1, int(round(sc.duration_s / sc.dt_s)))
+    pair = Lockstep.from_configs(*site_configs(sc))
+    watch = _Watch(sc, pair)
     bar = Progress(f"arc {sc.mode}", steps) if progress else None
-    dev.open()
-    dev.activate()
-    back_bus.push([[*team.theta_e, 0.0, 0.0]])
-    out = sim.output()
-    k = 0
-    wall0 = time.perf_counter()
     try:
-        for k in range(steps):
-            t = k * dt
-            c0 = ns()
-            # --- master site ------------------------------------------------------------
-            sample = dev.read()
-            x_m = sample.position_m.tolist()
-            v_m = sample.velocity_m_s.tolist()
-            f_h = sample.force_n.tolist()
-            recv = back_bus.read(0, max(t_b_all[k] - dt, 0.0)).tolist()     # newest that has arrived by t
-            theta_recv, f_recv = recv[:6], recv[6:]
-            if arc_mode:
-                env_target = predict_force(theta_recv, target.x, target.v, k_m)      # (7.40) with (7.39)
-            else:
-                env_target = f_recv                                                   # delayed measured force
-            x_md, v_md, a_md = target.step(f_h, env_target, dt)
-            u = master.step(x_m, v_m, f_h, x_md, v_md, a_md, dt)
-            shown = predict_force(theta_recv, x_m, v_m, k_m) if arc_mode else f_recv
-            if not (math.isfinite(u[0]) and math.isfinite(u[1])):
-                nonfinite += 1
-                failure, failed_at = f"master law gave a non-finite force at t = {t:.3f} s", t
-                break
-            dev.command_force(u)
-            x_bus.push([x_m])
-            c1 = ns()
-            # --- slave site ---------------------------------------------------------------
-            x_recv = x_bus.read(0, t_f_all[k]).tolist()
-            f_e = environment.contact_force(out.object_pose, out.object_twist)   # contact force sensor (assumption 5)
-            team.sense(out.q, out.eta)
-            c2 = ns()
-            theta_e = team.estimate(f_e)
-            c3 = ns()
-            team.object_wrench(x_recv, f_e)
-            c4 = ns()
-            team.bases()
-            tau = team.torques()
-            c5 = ns()
-            if not math.isfinite(float(np.add.reduce(tau, axis=None))):
-                nonfinite += 1
-                failure, failed_at = f"slave laws gave a non-finite torque at t = {t:.3f} s", t
-                break
-            out = sim.step(tau)
-            c6 = ns()
-            back_bus.push([[*theta_e, *f_e]])
-            clock.advance(dt)
-            cost["master"] += c1 - c0
-            cost["kinematics"] += c2 - c1
-            cost["estimator"] += c3 - c2
-            cost["slave_arc_distribution"] += c4 - c3
-            cost["bases"] += c5 - c4
-            cost["physics"] += c6 - c5
-            # --- checks and records ---------------------------------------------------------
-            if within:
-                for lo, v, hi in zip(lo_e, theta_e, hi_e):
-                    if not lo <= v <= hi:
-                        within = False
-            f_ref = environment_force(theta_true, (k_m * x_m[0], k_m * x_m[1]), (k_m * v_m[0], k_m * v_m[1]))
-            (pv0, px0, _), (pv1, px1, _) = team.estimator.regressor_f
-            fast.append((*shown, *f_ref, *f_e, *f_recv, pv0, px0, pv1, px1))
-            drift = out.grasp_drift_max_m
-            drift_max = drift if drift > drift_max else drift_max
-            yaw = abs(out.object_pose[3] - yaw0)
-            yaw_max = yaw if yaw > yaw_max else yaw_max
-            xo, xod, w = team.x_o, team.x_od, team.wrench
-            e_o = math.hypot(xo[0] - xod[0], xo[1] - xod[1])
-            worst_f = max(abs(w[0]), abs(w[1]), abs(w[2]), abs(w[3]))
-            record = k % rec_every == 0
-            if record:
-                worst_f = max(worst_f, float(np.abs(team.ee_forces).max()))
-            if not (math.isfinite(e_o) and math.isfinite(worst_f) and math.isfinite(drift)):
-                nonfinite += 1
-                failure = "non-finite state"
-            elif (abs(x_m[0]) > b.master_position_max_m or abs(x_m[1]) > b.master_position_max_m
-                  or abs(x_md[0]) > b.master_position_max_m or abs(x_md[1]) > b.master_position_max_m
-                  or e_o > b.object_error_max_m or worst_f > b.force_max_n or drift > b.grasp_drift_max_m):
-                failure = _bound_failure(b, x_m, x_md, e_o, worst_f, drift)
-            if failure is not None:
-                failure = f"{failure} at t = {t + dt:.3f} s"
-                failed_at = t + dt
-            if record or failure is not None:
-                rec.t.append(t)
-                rec.f_h.append(f_h)
-                rec.x_m.append(x_m)
-                rec.x_md.append(x_md)
-                rec.u_m.append(u)
-                rec.f_hat.append(shown)
-                rec.f_e.append(f_e)
-                rec.f_ref.append(f_ref)
-                rec.theta_e.append(list(theta_e))
-                rec.theta_m.append(master.theta)
-                rec.theta_o.append(team.object_arc.theta)
-                rec.gamma_max.append(team.estimator.covariance_max_eig())
-                rec.x_o.append(xo)
-                rec.x_od.append(xod)
-                rec.pose.append(out.object_pose.tolist())
-                rec.q.append(out.q.tolist())
-                rec.ee.append(out.ee_pos_m.tolist())
-                rec.xp_d.append(team.xp_d.tolist())
-                rec.grasp_force.append(out.grasp_force_n.tolist())
-                rec.internal.append(out.internal_force_n.tolist())
-                rec.delay_f.append(t_f_all[k])
-                rec.delay_b.append(t_b_all[k])
-            if failure is not None:
-                break
-            if bar is not None:
-                bar.update(k + 1)
-    except (DeviceError, DeviceCommandError, np.linalg.LinAlgError, ValueError, ZeroDivisionError) as exc:
-        failure, failed_at = f"{type(exc).__name__} at t = {k * dt:.3f} s: {exc}", k * dt
-        nonfinite += int(isinstance(exc, (np.linalg.LinAlgError, ZeroDivisionError)))
+        run = pair.run(steps, stop=watch, progress=None if bar is None else bar.update)
     finally:
-        dev.close()
-    wall = time.perf_counter() - wall0
+        for dev in pair.master.devices:
+            dev.close()
     if bar is not None:
+        bar.update(steps)
         bar.close()
-    done = k + 1 if failure is None or failed_at > k * dt else k     # steps whose results exist
+    return _result(sc, pair, run, watch)
+
+
+def _result(sc: ArcScenario, pair: Lockstep, run: dict, watch: _Watch) -> RunResult:
+    """The run's results from the two sites' records and their laws' counters."""
+    dm = np.concatenate(run["master"])
+    ds = np.concatenate(run["slave"])
+    cm = {c: i for i, c in enumerate(pair.master.columns)}
+    cs = {c: i for i, c in enumerate(pair.slave.columns)}
+    mh, sh = pair.master.half, pair.slave.half
+    laws, n, dt = sh.laws, sc.team.n_robots, sc.dt_s
+
+    def m(*names):
+        return dm[:, [cm[c] for c in names]]
+
+    def s(*names):
+        return ds[:, [cs[c] for c in names]]
+
+    x_m, v_m = m(*axes("x_m", "m")), m(*axes("v_m", "m_s"))
+    theta_true = np.asarray(sc.team.theta_e_true())
+    f_ref = theta_true[0:2] * sc.k_m * v_m + theta_true[2:4] * sc.k_m * x_m + theta_true[4:6]   # (7.4) at k_m x_m
+    shown = m(*axes("f_recv" if sc.mode == "force-feedback" else "f_hat", "n"))
+    fast = np.column_stack((shown, f_ref, s(*axes("f_e", "n")), m(*axes("f_recv", "n")),
+                            s("phi_v0_m_s", "phi_x0_m", "phi_v1_m_s", "phi_x1_m")))
+    steps = run["steps"]
+    every = max(1, int(round(1.0 / (sc.record_hz * dt))))
+    keep = np.arange(0, steps, every)
+    if watch.failure is not None and keep[-1] != steps - 1:
+        keep = np.append(keep, steps - 1)
+    t = keep * dt
+    rc = robot_columns(n)
+    rec = {"t": t, "f_hat": shown[keep], "f_ref": f_ref[keep], "delay_f": sc.delay_forward.values(t),
+           "delay_b": sc.delay_backward.values(t),
+           "q": s(*rc["q"])[keep].reshape(-1, n, 5), "ee": s(*rc["ee"])[keep].reshape(-1, n, 3),
+           "xp_d": s(*rc["xpd"])[keep].reshape(-1, n, 2), "grasp_force": s(*rc["fgrasp"])[keep].reshape(-1, n, 3)}
+    rec.update({k: m(*cols)[keep] for k, cols in REC_MASTER.items()})
+    rec.update({k: s(*cols)[keep] for k, cols in REC_SLAVE.items()})
+    rec["gamma_max"] = rec["gamma_max"][:, 0]
+    internal = ds[:, cs["internal_force_n"]]
+    has = np.flatnonzero(np.isfinite(internal))
+    lo_e, hi_e = np.asarray(sc.estimator["theta_min"]), np.asarray(sc.estimator["theta_max"])
+    th = s(*THETA_E_COLUMNS)
+    yaw0 = float(sc.team.object_pose0[3])
+    sim_ns = sum(getattr(sh.plant.sim, "timing_ns", {}).values())
     return RunResult(
-        rec=rec.arrays(), fast=np.array(fast, dtype=float).reshape(-1, len(FAST_COLUMNS))[:max(done, 0)], steps=done, wall_s=wall, cost_ns=cost,
-        failed_at_s=None if failed_at is None else round(failed_at, 9), failure=failure, nonfinite_steps=nonfinite,
-        theta_e_within_bounds=within, grasp_drift_max_m=drift_max, master_capped_steps=master.capped_steps,
-        slave_capped_steps=team.object_arc.capped_steps,
-        estimator_capped_steps=team.estimator.forgetting_capped_steps,
-        estimator_frozen_steps=team.estimator.frozen_steps, gamma_max_eig=team.estimator.covariance_max_eig(),
-        theta_e_final=list(team.theta_e), theta_m_final=list(master.theta), theta_o_final=list(team.object_arc.theta),
-        yaw_error_max_rad=yaw_max, master_stop_hits=getattr(dev, "stop_hits", 0))
+        rec=rec, fast=fast, internal_t=has * dt, internal_n=internal[has], steps=steps, wall_s=run["wall_time_s"],
+        cost_ns={"master_site": pair.site_ns[0], "slave_site": pair.site_ns[1], "physics": sim_ns},
+        failed_at_s=watch.failed_at_s, failure=watch.failure,
+        nonfinite_steps=sum(x.sup.nonfinite_commands + x.sup.nonfinite_inputs for x in (pair.master, pair.slave)),
+        theta_e_within_bounds=bool(((th >= lo_e) & (th <= hi_e)).all()),
+        grasp_drift_max_m=float(np.max(ds[:, cs["grasp_drift_m"]], initial=0.0)),
+        master_capped_steps=mh.law.capped_steps, slave_capped_steps=laws.object_arc.capped_steps,
+        estimator_capped_steps=laws.estimator.forgetting_capped_steps, estimator_frozen_steps=laws.estimator.frozen_steps,
+        gamma_max_eig=laws.estimator.covariance_max_eig(), theta_e_final=list(laws.theta_e),
+        theta_m_final=list(mh.law.theta), theta_o_final=list(laws.object_arc.theta),
+        yaw_error_max_rad=float(np.max(np.abs(ds[:, cs["obj_psi_rad"]] - yaw0), initial=0.0)),
+        master_stop_hits=getattr(pair.master.devices[0], "stop_hits", 0))
 
 
 # --- summary -------------------------------------------------------------------------
@@ -497,8 +477,8 @@ def _pe_min_eig(phi: np.ndarray, dt_s: float, window_s: float) -> float | None:
 
 
 def summarize(sc: ArcScenario, res: RunResult) -> dict:
-    """The summary keys of issue 9 (and more). Errors, lags and the PE check use the
-    samples after ``run.transient_s``; they are ``null`` when the run ended before."""
+    """The summary. Errors, lags and the PE check use the samples after ``run.transient_s``;
+    they are ``null`` when the run ended before."""
     r = res.rec
     t = r["t"]
     dt = sc.dt_s
@@ -522,7 +502,7 @@ def summarize(sc: ArcScenario, res: RunResult) -> dict:
     pred_err = np.linalg.norm(f_hat[after_f] - f_ref[after_f], axis=1)
     master_err = np.linalg.norm(r["x_m"] - r["x_md"], axis=1) if t.size else np.zeros(0)
     obj_err = np.linalg.norm(r["x_o"] - r["x_od"], axis=1) if t.size else np.zeros(0)
-    internal = np.linalg.norm(r["internal"], axis=1) if t.size else np.zeros(0)
+    internal = res.internal_n[res.internal_t >= sc.transient_s]
     plat_err = np.linalg.norm(r["q"][:, :, 0:2] - r["xp_d"], axis=2) if t.size else np.zeros((0, n))
     tf = sc.delay_forward.values(t_fast) if t_fast.size else np.zeros(0)
     tb = sc.delay_backward.values(t_fast) if t_fast.size else np.zeros(0)
@@ -557,7 +537,7 @@ def summarize(sc: ArcScenario, res: RunResult) -> dict:
         **lead_beyond_delay(f_hat, f_e, t_fast, tf, after_f, dt),
         "master_error_rms_m": _rms(master_err[after]) if after.any() else None,
         "object_error_rms_m": _rms(obj_err[after]) if after.any() else None,
-        "internal_force_rms_n": _rms(internal[after]) if after.any() else None,
+        "internal_force_rms_n": _rms(internal) if after.any() else None,
         "platform_error_rms_m": [_rms(plat_err[after, i]) for i in range(n)] if after.any() else None,
         "platform_error_max_m": plat_err.max(axis=0).tolist() if t.size else None,
         "pe_min_eig": _pe_min_eig(fast[after_f, 8:12], dt, sc.pe_window_s),
@@ -625,7 +605,6 @@ def run_scenario(data: dict, *, source=None, out_dir, overrides=None) -> dict:
     overrides = overrides or {}
     base_dir = Path(source).resolve().parent if source is not None else None
     sc = parse_scenario(data, overrides, base_dir=base_dir)
-    build_master_site(sc, None)[0].close()  # the master device's options checked before anything is created
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     res = simulate(sc, progress=True)
@@ -637,6 +616,6 @@ def run_scenario(data: dict, *, source=None, out_dir, overrides=None) -> dict:
     if overrides.get("rrd", True) and res.rec["t"].size > 1:
         arc_outputs.save_rrd(sc, res, out_dir / "run.rrd")
         files.append("run.rrd")
-    summary["files"] = files
+    summary["files"] = write_site_configs(out_dir, site_configs(sc), sc.title) + files
     write_json(out_dir / "summary.json", summary)
     return summary

@@ -28,10 +28,6 @@ def figures(sc, res, out_dir: Path) -> list[str]:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    r = res.rec
-    t = r["t"]
-    n = sc.team.n_robots
-    ax_names = _axis_names(sc)
     names: list[str] = []
     fail = res.failed_at_s
 
@@ -45,6 +41,16 @@ def figures(sc, res, out_dir: Path) -> list[str]:
         plt.close(fig)
         names.append(name)
 
+    for draw in (_fig_master, _fig_estimates, _fig_slaves, _fig_adaptation):
+        draw(plt, sc, res, mark, save)
+    return names
+
+
+def _fig_master(plt, sc, res, mark, save) -> None:
+    """Figures 7.2-7.4: the human input, the master's trajectories, the force and its prediction."""
+    r = res.rec
+    t = r["t"]
+    ax_names = _axis_names(sc)
     tag = f" ({sc.mode}, T = {np.mean(r['delay_f']):.2f} s)" if t.size else ""
     # 7.2 the human input
     fig, ax = plt.subplots(1, 2, figsize=(10, 3.2))
@@ -85,6 +91,13 @@ def figures(sc, res, out_dir: Path) -> list[str]:
         ax[0, i].legend(fontsize=7)
     fig.suptitle("contact force and its prediction" + tag)
     save(fig, "fig7_4_force_prediction.png")
+
+
+def _fig_estimates(plt, sc, res, mark, save) -> None:
+    """Figure 7.5: the environment estimates against the truth and the projection's box."""
+    r = res.rec
+    t = r["t"]
+    tag = f" ({sc.mode}, T = {np.mean(r['delay_f']):.2f} s)" if t.size else ""
     # 7.5 estimates
     fig, ax = plt.subplots(3, 2, figsize=(10, 7), sharex=True)
     true = sc.team.theta_e_true()
@@ -102,6 +115,14 @@ def figures(sc, res, out_dir: Path) -> list[str]:
         a.set_xlabel("t (s)")
     fig.suptitle("environment estimates (grey: the box of the projection)" + tag)
     save(fig, "fig7_5_parameter_estimates.png")
+
+
+def _fig_slaves(plt, sc, res, mark, save) -> None:
+    """Figures 7.6-7.8: the forces on the object, the object's trajectory, the platforms' errors."""
+    r = res.rec
+    t = r["t"]
+    n = sc.team.n_robots
+    ax_names = _axis_names(sc)
     # 7.6 forces on the object per end-effector
     fig, ax = plt.subplots(n + 1, 1, figsize=(9, 2.2 * (n + 1)), sharex=True)
     for i in range(n):
@@ -110,7 +131,7 @@ def figures(sc, res, out_dir: Path) -> list[str]:
         ax[i].set_title(f"robot {i}: force of its end-effector on the object (N)")
         ax[i].legend(fontsize=7, ncol=3)
         mark(ax[i])
-    ax[n].plot(t, np.linalg.norm(r["internal"], axis=1))
+    ax[n].plot(res.internal_t, res.internal_n)
     ax[n].set_title("internal force in the object |(I - G+ G) h| (N, measured in the simulator)")
     ax[n].set_xlabel("t (s)")
     mark(ax[n])
@@ -138,6 +159,12 @@ def figures(sc, res, out_dir: Path) -> list[str]:
         mark(ax[i])
     ax[-1].set_xlabel("t (s)")
     save(fig, "fig7_8_platform_errors.png")
+
+
+def _fig_adaptation(plt, sc, res, mark, save) -> None:
+    """The other adaptive laws (master, object) and the estimator's covariance."""
+    r = res.rec
+    t = r["t"]
     # the other adaptive laws and the covariance
     fig, ax = plt.subplots(1, 3, figsize=(13, 3.4))
     for k, lbl in enumerate(("m1", "m2", "I1", "I2")):
@@ -156,7 +183,7 @@ def figures(sc, res, out_dir: Path) -> list[str]:
         a.set_xlabel("t (s)")
         mark(a)
     save(fig, "adaptation.png")
-    return names
+
 
 
 def blueprint(n_robots: int):
@@ -201,8 +228,8 @@ def save_rrd(sc, res, path: Path) -> None:
         series[f"slaves/robot{i}/platform_error"] = np.linalg.norm(r["q"][:, i, 0:2] - r["xp_d"][:, i], axis=1)
         for c, lbl in enumerate("xyz"):
             series[f"slaves/robot{i}/ee_force/{lbl}"] = r["grasp_force"][:, i, c]
-    series["slaves/internal_force"] = np.linalg.norm(r["internal"], axis=1)
     send_series(rec, t, series)
+    send_series(rec, res.internal_t, {"slaves/internal_force": res.internal_n})
     # the 3-D scene (shared with the ARC slave site's live monitor), decimated to rrd_hz
     every = max(1, int(round((1.0 / sc.rrd_hz) / (t[1] - t[0])))) if t.size > 1 else 1
     a0, a1 = ("xyz".index(a) for a in sc.team.task_axes)

@@ -84,3 +84,16 @@ def send_scalar_series(rec, t_s: np.ndarray, series: Mapping[str, np.ndarray]) -
         if ok.any():
             rec.send_columns(entity, indexes=[rr.TimeColumn("t", duration=t_s[ok])],
                              columns=rr.Scalars.columns(scalars=values[ok]))
+
+
+def write_site_configs(out_dir: Path, configs: Sequence[Mapping], title: str) -> list[str]:
+    """``master.toml`` and ``slave.toml`` in ``out_dir``: the two site configs (TOML tables) a run
+    stepped, each under a comment naming the scenario; returns their file names."""
+    import tomli_w
+
+    names = []
+    for role, data in zip(("master", "slave"), configs):
+        (out_dir / f"{role}.toml").write_text(f"# the {role} site of {title or 'a scenario'} (hapbridge sim)\n"
+                                              + tomli_w.dumps(data))
+        names.append(f"{role}.toml")
+    return names

@@ -1,37 +1,46 @@
 """Chapter-3 scenario runner: n masters x m slaves under switching TDPC.
 
 ``hapbridge sim SCENARIO.toml --out DIR`` dispatches here for ``kind = "tdpc"``
-(the default). Every port runs in one process on virtual time:
+(the default). The runner turns the scenario into the two site configs a pair
+of daemons would run (:func:`site_configs`: one point-mass double per port,
+the scenario's ``[controller]`` split by site, its delays at the receivers) and
+steps those two sites -- the daemon's own :class:`~hapbridge.bridge.runtime.site.Site`
+objects with their channel halves (:mod:`hapbridge.bridge.runtime.ports`), safety
+supervisors and receivers -- in lock-step on a fake clock
+(:mod:`hapbridge.bridge.runtime.lockstep`). Nothing of the law or of the step
+lives here; what this module adds is the scenario format, the summary and the
+outputs, all read from the two sites' records:
 
-- plants: :class:`~hapbridge.sim_devices.point_mass.PointMassPlant`, the
-  point-mass double's semi-implicit Euler map with ``plant_substeps`` sub-steps
-  per control period (a 30 kN/m wall on 0.1-0.5 kg needs them: omega*dt ~ 0.25-0.55
-  at 1 kHz); masters are driven by the spring-damper operator, slaves touch
-  the environment;
-- channel: :class:`~hapbridge.control.tdpc.Channel` (weights (3.30), (3.31),
-  observers, PCs, slave PD, energy);
+- plants: :class:`~hapbridge.sim_devices.point_mass.PointMassDevice` doubles, the
+  semi-implicit Euler map with ``plant_substeps`` sub-steps per control period
+  (a 30 kN/m wall on 0.1-0.5 kg needs them: omega*dt ~ 0.25-0.55 at 1 kHz);
+  masters are driven by the spring-damper operator, slaves touch the
+  environment (and carry a force sensor: the contact force ``f_e`` is recorded);
 - velocities: the plant's, or (``velocity_filter_rad_per_s > 0`` in
-  ``[masters]`` / ``[slaves]``) differentiated positions through a first-order
-  low-pass, as in the thesis' experiments; the ports, and so the channel
-  energy, see the filtered velocity;
-- delays: sample-accurate delay lines indexed by the receiver,
-  ``x(t - T(t))`` linearly interpolated between the 1 kHz samples
-  (:func:`~hapbridge.offline.delay_lines.delay_lookup_indices`, the vectorised form
-  of :class:`~hapbridge.offline.delay_lines.DelayLine`). At step k the receiver sees
-  the senders' samples up to k-1, so the effective delay is at least one
-  control period (a zero delay in a file means one sample); before the history
-  starts the first sample is held.
-
-Order within control step k (time ``t_k = k dt``): read every plant state;
-look up the delayed master velocities and slave forces; step the channel;
-store the new samples; apply ``-f_m`` to the masters and ``+f_s`` to the slaves
-for the next period (zero-order hold). A non-finite command is refused the
-way the device interface refuses it: that device gets zero force for the
-period and the event is counted (``nonfinite_values``) and reported on stderr.
+  ``[masters]`` / ``[slaves]``) the doubles' estimate from differentiated
+  positions through a first-order low-pass, as in the thesis' experiments; the
+  ports, and so the channel energy, see that velocity;
+- delays: the bridge's. What a site sends at ``t`` is received at ``t`` (no
+  network) and released to the other site's channel at ``t + T(t)``, with
+  ``T`` the scenario's ``[delay.forward]`` (at the slave) or ``[delay.backward]``
+  (at the master); each period a site uses the newest sample released, and
+  holds it until the next (:mod:`~hapbridge.bridge.runtime.receiver`). A
+  sample sent at step k is used at step k + 1 at the soonest, so the effective
+  delay is ``T`` rounded up to whole periods, at least one.
+- start and faults: the bridge's. Until a site's first sample arrives its
+  remote gain is 0 (the safety supervisor's safe state: the masters feel only
+  their PC damping, the slaves hold), then it ramps in over ``safety.ramp_ms``;
+  a non-finite law output (the conventional baseline's division) is never
+  commanded: the port is faulted, its command ramps out, and it recovers
+  re-based (:meth:`~hapbridge.bridge.runtime.safety.SafetySupervisor.law_bad`),
+  counted in ``nonfinite_commands_refused``. The sites have no force, slew,
+  position or velocity limits (:data:`NO_LIMIT`): the thesis' simulations
+  have none.
 
 Outputs in ``--out DIR``: ``summary.json``, PNG figures like the thesis'
 (positions, forces, each port's PO and dissipation, contact forces, channel
-energy, delays) and ``run.rrd`` (the same signals, batched ``send_columns``).
+energy, delays), ``run.rrd`` (the same signals, batched ``send_columns``) and
+the two site configs the run was (``master.toml``, ``slave.toml``).
 
 Timing in ``summary.json`` (wall-clock seconds of this process):
 ``wall_time_s`` and ``realtime_factor`` (= ``duration_s / wall_time_s``)
@@ -42,11 +51,12 @@ summary, outputs), everything except writing ``summary.json`` itself and the
 interpreter's start-up and imports.
 
 Scenario keys (``version = 1``; unknown keys are refused, by name; the
-``[controller]`` and ``[delay.*]`` tables use the names of a site config)::
+``[controller]`` and ``[delay.*]`` tables use the names and the defaults of a
+site config)::
 
     kind = "tdpc"                    # optional (the default runner)
     title = "..."                    # optional, shown in figures and the summary
-    [run]      duration_s, dt_s (0.001), plant_substeps (10)
+    [run]      duration_s, dt_s (0.001; 5e-5 .. 0.01), plant_substeps (10)
     [controller]  mode ("none" | "switching" | "conventional"),
                b_ns_per_m (scalar, or n_m + n_s values: masters first),
                eps (delay-rate bound, 0 <= eps < 2; must be >= each delay's rate
@@ -54,7 +64,7 @@ Scenario keys (``version = 1``; unknown keys are refused, by name; the
                alpha_v (n_s rows x n_m columns), alpha_f (n_m rows x n_s columns),
                p_n_per_m, d_ns_per_m (slave PD: a number or n_s numbers)
     [delay.forward] / [delay.backward]   see hapbridge.bridge.delay
-    [masters]  count, mass_kg, friction_ns_per_m (0), initial_position_m (0),
+    [masters]  count, mass_kg (0.1), friction_ns_per_m (0), initial_position_m (0),
                velocity_filter_rad_per_s (0 = plant velocity),
                operator (one table for all, or a list of count tables)
     [slaves]   count, mass_kg, friction_ns_per_m, initial_position_m,
@@ -72,11 +82,7 @@ Example::
 
 from __future__ import annotations
 
-import contextlib
-import gc
 import logging
-import math
-import struct
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -84,16 +90,17 @@ from typing import Any, Mapping
 
 import numpy as np
 
+from hapbridge.bridge.config import MAX_RATE_HZ, MIN_RATE_HZ, ControllerConfig
 from hapbridge.bridge.delay import DelayProfile, profile_from_table
+from hapbridge.bridge.runtime.lockstep import Lockstep
+from hapbridge.bridge.runtime.recorder import port_column
+from hapbridge.bridge.runtime.site import Site
 from hapbridge.control import tdpc
-from hapbridge.control.filters import DifferentiatingLowPass
 from hapbridge.errors import ConfigError
-from hapbridge.offline.delay_lines import delay_lookup_indices
 from hapbridge.offline.progress import Progress
-from hapbridge.offline.recording import save_rrd_series
+from hapbridge.offline.recording import save_rrd_series, write_site_configs
 from hapbridge.outputs import write_json
 from hapbridge.sim_devices.models import make_environment, make_operator
-from hapbridge.sim_devices.point_mass import PointMassPlant
 from hapbridge.validate import Table, check_number
 
 log = logging.getLogger(__name__)
@@ -137,6 +144,10 @@ class TdpcScenario:
         (the thesis' experiments, section 3.3.2).
     weights : WeightCheck
     warnings : tuple of str
+    operator_tables : tuple of dict
+        The operators' tables (a trace's file made absolute), for the site configs.
+    delay_tables : dict
+        ``{"forward": table, "backward": table}``, likewise.
     """
 
     n_m: int
@@ -168,6 +179,8 @@ class TdpcScenario:
     filter_s: float = 0.0
     title: str = ""
     warnings: tuple = field(default=())
+    operator_tables: tuple = ()
+    delay_tables: dict = field(default_factory=dict)
 
     @property
     def steps(self) -> int:
@@ -200,95 +213,34 @@ def load_scenario(data: Mapping[str, Any], *, source: str | Path | None = None,
     title = root.string("title", "")
     root.refuse_old("channel", "a [controller] table (mode, b_ns_per_m, eps, weights_condition, alpha_v, alpha_f, "
                                "p_n_per_m, d_ns_per_m) and [delay.forward] / [delay.backward], as in a site config")
-
-    run = root.table("run")
-    duration = run.number("duration_s", positive=True)
-    if overrides.get("duration_s") is not None:
-        duration = check_number("--duration", overrides["duration_s"], positive=True)
-    run.refuse_old("control_dt_s", "run.dt_s")
-    dt = run.number("dt_s", 0.001, positive=True, le=0.1)
-    substeps = run.integer("plant_substeps", 10, minimum=1, maximum=1000)
-    if duration / dt > 5e7:
-        raise ConfigError("run.duration_s", duration, f"gives {duration / dt:.3g} steps; the limit is 5e7")
-    if round(duration / dt) < 1:
-        raise ConfigError("--duration" if overrides.get("duration_s") is not None else "run.duration_s", duration,
-                          f"is shorter than one control step (dt_s = {dt} s)")
-    run.reject_unknown()
-
+    duration, dt, substeps = _parse_run(root.table("run"), overrides)
     masters = root.table("masters")
     n_m = masters.integer("count", minimum=1, maximum=MAX_PORTS)
     slaves = root.table("slaves")
     n_s = slaves.integer("count", minimum=1, maximum=MAX_PORTS)
-
-    ch = root.table("controller")
-    if isinstance(ch.data.get("mode"), str) and ch.data["mode"] in OLD_MODE_NAMES:
-        raise ConfigError(ch.key("mode"), ch.data["mode"], f"is no longer read; use \"{OLD_MODE_NAMES[ch.data['mode']]}\"")
-    controller = ch.string("mode", "switching", choices=list(MODES))
-    if overrides.get("controller") is not None:
-        controller = overrides["controller"]
-        if controller not in MODES:
-            hint = f" (now \"{OLD_MODE_NAMES[controller]}\")" if controller in OLD_MODE_NAMES else ""
-            raise ConfigError("--controller", controller, f"must be one of {list(MODES)}{hint}")
-    b_raw = ch.raw("b_ns_per_m", 2.5)
-    if isinstance(b_raw, (list, tuple)):
-        if len(b_raw) != n_m + n_s:
-            raise ConfigError("controller.b_ns_per_m", b_raw,
-                              f"must be a number or a list of {n_m + n_s} numbers (masters first, then slaves)")
-        b_all = [check_number("controller.b_ns_per_m", b, positive=True) for b in b_raw]
-    else:
-        b_all = [check_number("controller.b_ns_per_m", b_raw, positive=True)] * (n_m + n_s)
-    b_m, b_s = tuple(b_all[:n_m]), tuple(b_all[n_m:])
-    ch.refuse_old("delay_rate_bound", "controller.eps")
-    ch.refuse_old("accept_aggregate", 'controller.weights_condition = "aggregate"')
-    eps = ch.number("eps", 0.0, nonneg=True)
-    if eps >= 2.0:
-        raise ConfigError("controller.eps", eps,
-                          "must be < 2: with eps >= 2 both observers are negative for any nonzero signal "
-                          "and the passivity controllers never switch off")
-    condition = ch.string("weights_condition", "per-port", choices=WEIGHT_CONDITIONS)
-    alpha_v = ch.matrix("alpha_v", n_s, n_m, what="n_slaves rows x n_masters columns")
-    alpha_f = ch.matrix("alpha_f", n_m, n_s, what="n_masters rows x n_slaves columns")
-    for name, a in (("alpha_v", alpha_v), ("alpha_f", alpha_f)):
-        if (a < 0).any():
-            raise ConfigError(f"controller.{name}", a.tolist(), "weights must be >= 0")
-    kp = tuple(ch.per_item("p_n_per_m", n_s, 370.0, nonneg=True))
-    kd = tuple(ch.per_item("d_ns_per_m", n_s, 2.5, nonneg=True))
-    ch.reject_unknown()
+    ctrl = _parse_channel(root.table("controller"), n_m, n_s, overrides)
     delay_t = root.table("delay")
-    fwd = profile_from_table(delay_t.table("forward"), base_dir=base_dir)
-    bwd = profile_from_table(delay_t.table("backward"), base_dir=base_dir)
+    delays = {d: _delay_table(delay_t.table(d), base_dir) for d in ("forward", "backward")}
     delay_t.reject_unknown()
-
-    warnings: list[str] = []
-    if controller != "none":
+    fwd, bwd = delays["forward"][1], delays["backward"][1]
+    if ctrl["controller"] != "none":
         for name, prof in (("forward", fwd), ("backward", bwd)):
-            if prof.max_rate() > eps + 1e-12:
-                raise ConfigError("controller.eps", eps,
+            if prof.max_rate() > ctrl["eps"] + 1e-12:
+                raise ConfigError("controller.eps", ctrl["eps"],
                                   f"must be >= the {name} delay's rate bound {prof.max_rate():.4g} "
                                   "(observers (3.39)/(3.40) need eps >= |dT/dt|)")
-    check = tdpc.check_weights(alpha_v, alpha_f, b_m, b_s)
-    warning = check.enforce(condition)
-    if warning:
-        warnings.append(warning)
-
-    mass_m = tuple(masters.per_item("mass_kg", n_m, 0.1, positive=True))
-    fric_m = tuple(masters.per_item("friction_ns_per_m", n_m, 0.0, nonneg=True))
-    x0_m = tuple(masters.per_item("initial_position_m", n_m, 0.0))
+    check = tdpc.check_weights(ctrl["alpha_v"], ctrl["alpha_f"], ctrl["b_m"], ctrl["b_s"])
+    warning = check.enforce(ctrl["weights_condition"])
+    m = _parse_ports(masters, n_m)
     op_raw = masters.raw("operator", required=True)
     op_cfgs = op_raw if isinstance(op_raw, list) else [op_raw] * n_m
     if len(op_cfgs) != n_m:
         raise ConfigError("masters.operator", op_raw, f"must be one table or a list of {n_m} tables")
     operators = tuple(make_operator(c, base_dir=base_dir, key="masters.operator") for c in op_cfgs)
-    filter_m = masters.number("velocity_filter_rad_per_s", 0.0, nonneg=True)
     masters.reject_unknown()
-
-    mass_s = tuple(slaves.per_item("mass_kg", n_s, 0.1, positive=True))
-    fric_s = tuple(slaves.per_item("friction_ns_per_m", n_s, 0.0, nonneg=True))
-    x0_s = tuple(slaves.per_item("initial_position_m", n_s, 0.0))
     slaves.refuse_old("controller", "controller.p_n_per_m and controller.d_ns_per_m")
-    filter_s = slaves.number("velocity_filter_rad_per_s", 0.0, nonneg=True)
+    sl = _parse_ports(slaves, n_s)
     slaves.reject_unknown()
-
     env_cfg = root.raw("environment", {"kind": "free"})
     if not isinstance(env_cfg, Mapping):
         raise ConfigError("environment", env_cfg, "must be a table (kind = \"free\" or \"wall\")")
@@ -298,15 +250,150 @@ def load_scenario(data: Mapping[str, Any], *, source: str | Path | None = None,
         raise ConfigError("environment.kind", env_cfg["kind"], "must be 'free' or 'wall'")
     make_environment(env_cfg)          # validates (names the key)
     root.reject_unknown()
-
     return TdpcScenario(
-        n_m=n_m, n_s=n_s, duration_s=duration, dt_s=dt, substeps=substeps, controller=controller,
-        b_m=b_m, b_s=b_s, eps=eps, weights_condition=condition, alpha_v=alpha_v, alpha_f=alpha_f,
-        delay_fwd=fwd, delay_bwd=bwd, mass_m=mass_m, mass_s=mass_s, friction_m=fric_m, friction_s=fric_s,
-        x0_m=x0_m, x0_s=x0_s, operators=operators, environment_cfg=env_cfg, kp=kp, kd=kd, weights=check,
-        filter_m=filter_m, filter_s=filter_s,
-        title=title, warnings=tuple(warnings),
+        n_m=n_m, n_s=n_s, duration_s=duration, dt_s=dt, substeps=substeps, controller=ctrl["controller"],
+        b_m=ctrl["b_m"], b_s=ctrl["b_s"], eps=ctrl["eps"], weights_condition=ctrl["weights_condition"],
+        alpha_v=ctrl["alpha_v"], alpha_f=ctrl["alpha_f"], delay_fwd=fwd, delay_bwd=bwd, mass_m=m["mass"],
+        mass_s=sl["mass"], friction_m=m["friction"], friction_s=sl["friction"], x0_m=m["x0"], x0_s=sl["x0"],
+        operators=operators, environment_cfg=env_cfg, kp=ctrl["kp"], kd=ctrl["kd"], weights=check,
+        filter_m=m["filter"], filter_s=sl["filter"], title=title, warnings=(warning,) if warning else (),
+        operator_tables=tuple(_resolved(c, base_dir) for c in op_cfgs),
+        delay_tables={d: t for d, (t, _) in delays.items()},
     )
+
+
+def _parse_run(run: Table, overrides: Mapping[str, Any]) -> tuple[float, float, int]:
+    """``[run]``: the duration (or ``--duration``), the control period and the plant's sub-steps."""
+    duration = run.number("duration_s", positive=True)
+    if overrides.get("duration_s") is not None:
+        duration = check_number("--duration", overrides["duration_s"], positive=True)
+    run.refuse_old("control_dt_s", "run.dt_s")
+    dt = run.number("dt_s", 0.001, positive=True, le=1.0 / MIN_RATE_HZ)
+    if dt < 1.0 / MAX_RATE_HZ:
+        raise ConfigError("run.dt_s", dt, f"must be >= {1.0 / MAX_RATE_HZ:g} s (a site runs at most {MAX_RATE_HZ:g} Hz)")
+    substeps = run.integer("plant_substeps", 10, minimum=1, maximum=1000)
+    if duration / dt > 5e7:
+        raise ConfigError("run.duration_s", duration, f"gives {duration / dt:.3g} steps; the limit is 5e7")
+    if round(duration / dt) < 1:
+        raise ConfigError("--duration" if overrides.get("duration_s") is not None else "run.duration_s", duration,
+                          f"is shorter than one control step (dt_s = {dt} s)")
+    run.reject_unknown()
+    return duration, dt, substeps
+
+
+def _parse_channel(ch: Table, n_m: int, n_s: int, overrides: Mapping[str, Any]) -> dict:
+    """``[controller]``: the names and the defaults of a site config's (one default each, in
+    :mod:`hapbridge.control.tdpc`), with ``b_ns_per_m`` for every port (masters first)."""
+    if isinstance(ch.data.get("mode"), str) and ch.data["mode"] in OLD_MODE_NAMES:
+        raise ConfigError(ch.key("mode"), ch.data["mode"], f"is no longer read; use \"{OLD_MODE_NAMES[ch.data['mode']]}\"")
+    controller = ch.string("mode", ControllerConfig.mode, choices=list(MODES))
+    if overrides.get("controller") is not None:
+        controller = overrides["controller"]
+        if controller not in MODES:
+            hint = f" (now \"{OLD_MODE_NAMES[controller]}\")" if controller in OLD_MODE_NAMES else ""
+            raise ConfigError("--controller", controller, f"must be one of {list(MODES)}{hint}")
+    b_raw = ch.raw("b_ns_per_m", tdpc.B_NS_PER_M)
+    if isinstance(b_raw, (list, tuple)):
+        if len(b_raw) != n_m + n_s:
+            raise ConfigError("controller.b_ns_per_m", b_raw,
+                              f"must be a number or a list of {n_m + n_s} numbers (masters first, then slaves)")
+        b_all = [check_number("controller.b_ns_per_m", b, positive=True) for b in b_raw]
+    else:
+        b_all = [check_number("controller.b_ns_per_m", b_raw, positive=True)] * (n_m + n_s)
+    ch.refuse_old("delay_rate_bound", "controller.eps")
+    ch.refuse_old("accept_aggregate", 'controller.weights_condition = "aggregate"')
+    out = {"controller": controller, "b_m": tuple(b_all[:n_m]), "b_s": tuple(b_all[n_m:]),
+           "eps": tdpc.check_eps("controller.eps", ch.raw("eps", ControllerConfig.eps)),
+           "weights_condition": ch.string("weights_condition", ControllerConfig.weights_condition,
+                                          choices=WEIGHT_CONDITIONS),
+           "alpha_v": ch.matrix("alpha_v", n_s, n_m, what="n_slaves rows x n_masters columns"),
+           "alpha_f": ch.matrix("alpha_f", n_m, n_s, what="n_masters rows x n_slaves columns")}
+    for name in ("alpha_v", "alpha_f"):
+        if (out[name] < 0).any():
+            raise ConfigError(f"controller.{name}", out[name].tolist(), "weights must be >= 0")
+    out["kp"] = tuple(ch.per_item("p_n_per_m", n_s, tdpc.P_N_PER_M, nonneg=True))
+    out["kd"] = tuple(ch.per_item("d_ns_per_m", n_s, tdpc.D_NS_PER_M, nonneg=True))
+    ch.reject_unknown()
+    return out
+
+
+def _parse_ports(t: Table, n: int) -> dict:
+    """``[masters]`` / ``[slaves]``: the point masses (their masses default to table 3.1's 0.1 kg)."""
+    return {"mass": tuple(t.per_item("mass_kg", n, 0.1, positive=True)),
+            "friction": tuple(t.per_item("friction_ns_per_m", n, 0.0, nonneg=True)),
+            "x0": tuple(t.per_item("initial_position_m", n, 0.0)),
+            "filter": t.number("velocity_filter_rad_per_s", 0.0, nonneg=True)}
+
+
+def _delay_table(t: Table, base_dir: Path | None) -> tuple[dict, DelayProfile]:
+    """A ``[delay.*]`` table (a trace's file made absolute) and its profile."""
+    return _resolved(t.data, base_dir), profile_from_table(t, base_dir=base_dir)
+
+
+def _resolved(table: Mapping[str, Any], base_dir: Path | None) -> dict:
+    """A copy of a table whose ``file`` entries (at any depth) are absolute paths."""
+    out = {}
+    for k, v in table.items():
+        if k == "file" and isinstance(v, str) and base_dir is not None and not Path(v).is_absolute():
+            v = str((base_dir / v).resolve())
+        elif isinstance(v, Mapping):
+            v = _resolved(v, base_dir)
+        out[k] = v
+    return out
+
+
+# --- the two sites the runner steps ------------------------------------------------
+
+NO_LIMIT = 1e12
+"""Every safety limit of the runner's sites (force in N, slew in N per period, position in m,
+velocity in m/s, remote values): the thesis' simulations have none, so none acts; the rest of
+``[safety]`` (watchdog, ramps, recovery) is the site config's default, as a daemon runs it."""
+
+
+def _port_device(role: str, i: int, sc: TdpcScenario) -> dict:
+    """``[[devices]]`` entry ``i`` of a site: a 1-DOF point-mass double on the scenario's plant."""
+    master = role == "master"
+    opts = {"mass_kg": (sc.mass_m if master else sc.mass_s)[i],
+            "friction_ns_per_m": (sc.friction_m if master else sc.friction_s)[i],
+            "initial_position_m": (sc.x0_m if master else sc.x0_s)[i],
+            "substeps": sc.substeps, "nominal_rate_hz": 1.0 / sc.dt_s, "max_force_n": NO_LIMIT,
+            "velocity_filter_rad_per_s": sc.filter_m if master else sc.filter_s}
+    if master:
+        opts["operator"] = dict(sc.operator_tables[i])
+    else:
+        opts["force_sensor"] = True          # the contact force f_e, for the records
+        opts["environment"] = dict(sc.environment_cfg)
+    return {"name": f"{role}-{i}", "type": "point-mass", "port": i, "axis": 0, "max_force_n": NO_LIMIT,
+            "max_force_step_n": NO_LIMIT, "options": opts}
+
+
+def site_configs(sc: TdpcScenario, *, session: int = 3001) -> tuple[dict, dict]:
+    """The two site configs (TOML tables, ``version = 1``) of a scenario: one point-mass
+    double per port with the scenario's masses, operators and walls, the scenario's
+    ``[controller]`` split by site, its ``[delay.forward]`` at the slave and
+    ``[delay.backward]`` at the master, no limits (:data:`NO_LIMIT`), rerun off, and a TCP
+    link on 127.0.0.1:7450 (what two daemons would use; the runner joins them in-process).
+
+    Returns
+    -------
+    master, slave : dict
+        Valid input of :func:`~hapbridge.bridge.config.parse_site_config`.
+    """
+    safety = {"max_velocity_m_s": NO_LIMIT, "max_position_m": NO_LIMIT, "max_remote_abs": NO_LIMIT}
+    av, af = sc.alpha_v.tolist(), sc.alpha_f.tolist()
+    out = []
+    for role, n, b, b_remote, direction, link in (
+            ("master", sc.n_m, sc.b_m, sc.b_s, "backward", {"kind": "tcp", "listen": "127.0.0.1:7450"}),
+            ("slave", sc.n_s, sc.b_s, sc.b_m, "forward", {"kind": "tcp", "connect": "127.0.0.1:7450"})):
+        ctrl = {"mode": sc.controller, "eps": sc.eps, "weights_condition": sc.weights_condition, "alpha_v": av,
+                "alpha_f": af, "b_ns_per_m": list(b), "b_remote_ns_per_m": list(b_remote),
+                "p_n_per_m": list(sc.kp), "d_ns_per_m": list(sc.kd)}
+        out.append({"version": 1, "role": role, "session": session,
+                    "loop": {"rate_hz": 1.0 / sc.dt_s, "priority": 0}, "controller": ctrl,
+                    "devices": [_port_device(role, i, sc) for i in range(n)], "link": link,
+                    "delay": {direction: dict(sc.delay_tables[direction])}, "safety": dict(safety),
+                    "monitor": {"rerun": "off"}})
+    return out[0], out[1]
 
 
 @dataclass
@@ -321,27 +408,18 @@ class SimResult:
     nonfinite_commands: int
     substep_loops: int
     first_nonfinite_s: float | None
+    records: dict = field(default_factory=dict)
+    """Per role, ``(rows, column -> index)``: every record of the two sites."""
 
 
 MASTER_SIGNALS = ("x_m", "v_m", "f_m", "f_mc", "f_pc", "p_obs_m", "active_m", "diss_m")
 SLAVE_SIGNALS = ("x_s", "v_s", "f_s", "v_sc", "v_pc", "x_cmd", "p_obs_s", "active_s", "diss_s", "f_e", "f_tent")
-# recorded in the loop (see _record_layout); the rest are derived afterwards from them:
-#   f_m = f_mc + f_pc, diss = cumulative sum of v_m f_pc dt (resp. v_pc f_s dt),
-#   f_tent = f_s + K_d v_pc (exact in every mode: switching f_s = f_tent/(1 + K_d/b)
-#   with v_pc = f_s/b; conventional f_s = f_tent - K_d v_pc; none v_pc = 0), f_e from x_s, v_s,
-#   active_m = (p_obs_m < 0) when there are PCs (exactly the ports' switching rule).
-
-
-def _record_layout(n_m: int, n_s: int) -> list[tuple[str, int]]:
-    """The per-step record row of :func:`simulate`: (signal, width) in order.
-
-    ``x`` and ``v`` are every plant position / port velocity (masters, then
-    slaves); the flags are stored as 0.0 / 1.0; ``active_m`` is not stored
-    (a master PC acts exactly when its observer is negative).
-    """
-    return ([("x", n_m + n_s), ("v", n_m + n_s), ("f_mc", n_m), ("f_pc", n_m), ("p_obs_m", n_m)]
-            + [(key, n_s) for key in ("f_s", "v_sc", "v_pc", "x_cmd", "p_obs_s", "active_s")]
-            + [("energy_j", 1), ("power_w", 1)])
+_FROM_MASTER = {"x_m": "pos_m", "v_m": "vel_m_s", "f_m": "f_m_n", "f_mc": "f_mc_n", "f_pc": "f_pc_n",
+                "p_obs_m": "pobs_w", "active_m": "pc_active", "diss_m": "diss_j"}
+_FROM_SLAVE = {"x_s": "pos_m", "v_s": "vel_m_s", "f_s": "f_s_n", "v_sc": "v_sc_m_s", "v_pc": "v_pc_m_s",
+               "x_cmd": "x_cmd_m", "p_obs_s": "pobs_w", "active_s": "pc_active", "diss_s": "diss_j",
+               "f_e": "fmeas_n"}
+"""Signal -> the site's record column (per port ``column[i]``)."""
 
 
 def _available_memory_bytes() -> int | None:
@@ -356,20 +434,9 @@ def _available_memory_bytes() -> int | None:
     return None
 
 
-@contextlib.contextmanager
-def _gc_paused():
-    """Pause CPython's cyclic garbage collector; restore its state on exit."""
-    was = gc.isenabled()
-    gc.disable()
-    try:
-        yield
-    finally:
-        if was:
-            gc.enable()
-
-
 def simulate(sc: TdpcScenario, *, progress: Progress | None = None) -> SimResult:
-    """Run the scenario on virtual time and record every signal.
+    """Run the scenario's two sites (:func:`site_configs`, :func:`build_sites`) on virtual time
+    and derive every signal from their records.
 
     Parameters
     ----------
@@ -380,159 +447,68 @@ def simulate(sc: TdpcScenario, *, progress: Progress | None = None) -> SimResult
     -------
     SimResult
     """
-    n_m, n_s, dt = sc.n_m, sc.n_s, sc.dt_s
     steps = sc.steps
-    layout = _record_layout(n_m, n_s)
-    width = sum(n for _, n in layout)
-    # peak memory, measured: the record and its transposed copy (16 B per value)
-    # plus ~300 B per step of delay history, lookups and operator references
-    need = steps * (16 * width + 300)
+    pair = Lockstep.from_configs(*site_configs(sc))
+    width = len(pair.master.columns) + len(pair.slave.columns)
+    # peak memory, measured: the records, their joined copy and the signals (~3 copies of 8 B a value)
+    need = steps * 24 * width
     avail = _available_memory_bytes()
     if avail is not None and need > avail:
         raise ConfigError("run.duration_s", sc.duration_s,
                           f"needs about {need / 2**30:.1f} GiB for {steps} steps; "
                           f"{avail / 2**30:.1f} GiB are available")
-    t = np.arange(steps) * dt
-    walls = [make_environment(sc.environment_cfg) for _ in range(n_s)]
-    plant = PointMassPlant(list(sc.mass_m) + list(sc.mass_s), list(sc.operators) + walls, dt, sc.substeps,
-                           friction_ns_per_m=list(sc.friction_m) + list(sc.friction_s),
-                           x0_m=list(sc.x0_m) + list(sc.x0_s), horizon_steps=steps)
-    ch = tdpc.Channel(sc.alpha_v, sc.alpha_f, sc.b_m, sc.b_s, eps=sc.eps, mode=sc.controller,
-                      p_n_per_m=sc.kp, d_ns_per_m=sc.kd)
-    ch.reset(sc.x0_s)
-    delay_fwd = sc.delay_fwd.values(t)
-    delay_bwd = sc.delay_bwd.values(t)
-    fi0_a, fw_a = delay_lookup_indices(t, delay_fwd, dt)
-    bi0, bw = delay_lookup_indices(t, delay_bwd, dt)
-    fi0, fw, bi0, bw = fi0_a.tolist(), fw_a.tolist(), bi0.tolist(), bw.tolist()
-    # What was sent: one list per step (the senders' samples), indexed by the
-    # receivers' delay lookups.
-    h_vm: list[list[float]] = []
-    h_fs: list[list[float]] = []
-    # What is recorded: one row of doubles per step (layout: _record_layout),
-    # packed in place into a preallocated buffer (one C call per step; no
-    # float objects kept alive) and viewed as an array at the end.
-    try:
-        buf = bytearray(8 * width * steps)
-    except MemoryError:
-        raise ConfigError("run.duration_s", sc.duration_s,
-                          f"needs a {8 * width * steps / 2**30:.1f} GiB record ({steps} steps x {width} values); "
-                          "more than this machine can allocate") from None
-    pack = struct.Struct(f"{width}d").pack_into
-    row_bytes = 8 * width
-    off = 0
-    # the scalar channel updates these lists in place (reset() made them), so
-    # they are bound once instead of looked up as attributes every step
-    c_fmc, c_fpc, c_pm = ch.f_mc, ch.f_pc, ch.p_obs_m
-    c_vsc, c_vpc, c_xc, c_ps, c_as = ch.v_sc, ch.v_pc, ch.x_cmd, ch.p_obs_s, ch.active_s
-    xs_all, vs_all = plant.x, plant.v
-    nonfinite = 0
-    first_bad = None
-    isfinite = math.isfinite
-    zero_m = [0.0] * n_m
-    zero_s = [0.0] * n_s
-    step_channel = ch.step
-    step_plant = plant.step
-    filt_m = [DifferentiatingLowPass(sc.filter_m, dt).step for _ in range(n_m)] if sc.filter_m > 0 else None
-    filt_s = [DifferentiatingLowPass(sc.filter_s, dt).step for _ in range(n_s)] if sc.filter_s > 0 else None
-    plant_v = filt_m is None and filt_s is None     # the ports see the plant's velocities
-    # Nothing in the loop forms reference cycles; the cyclic collector is paused
-    # for it (the delay history adds two small lists per step, which it would
-    # rescan again and again; a collection in the middle of a run is pure jitter).
-    with _gc_paused():
-        t0 = time.perf_counter()
-        for k in range(steps):
-            x_s = xs_all[n_m:]
-            v_m = vs_all[:n_m] if filt_m is None else [f(x) for f, x in zip(filt_m, xs_all[:n_m])]
-            v_s = vs_all[n_m:] if filt_s is None else [f(x) for f, x in zip(filt_s, x_s)]
-            if k:
-                i0, w = fi0[k], fw[k]
-                if w == 0.0:
-                    vd = h_vm[i0]
-                else:
-                    vd = [a + w * (b - a) for a, b in zip(h_vm[i0], h_vm[i0 + 1])]
-                i0, w = bi0[k], bw[k]
-                if w == 0.0:
-                    fd = h_fs[i0]
-                else:
-                    fd = [a + w * (b - a) for a, b in zip(h_fs[i0], h_fs[i0 + 1])]
-            else:
-                vd, fd = zero_m, zero_s        # nothing has arrived yet
-            f_m, f_s = step_channel(v_m, fd, x_s, v_s, vd, dt)
-            h_vm.append(v_m)                   # a fresh list every step
-            h_fs.append(f_s[:])                # the channel reuses its list
-            u = [-f for f in f_m] + f_s
-            if not isfinite(sum(u)):
-                # refused like HapticDevice.command_force refuses it: zero force this period
-                for idx, f in enumerate(u):
-                    if not isfinite(f):
-                        u[idx] = 0.0
-                        nonfinite += 1
-                if first_bad is None:
-                    first_bad = k * dt
-            if plant_v:
-                pack(buf, off, *xs_all, *vs_all, *c_fmc, *c_fpc, *c_pm, *f_s, *c_vsc, *c_vpc, *c_xc, *c_ps, *c_as,
-                     ch.energy_j, ch.power_w)
-            else:
-                pack(buf, off, *xs_all, *v_m, *v_s, *c_fmc, *c_fpc, *c_pm, *f_s, *c_vsc, *c_vpc, *c_xc, *c_ps,
-                     *c_as, ch.energy_j, ch.power_w)
-            off += row_bytes
-            step_plant(u)
-            if progress is not None and not k % 1000:
-                progress.update(k)
-        wall_time = time.perf_counter() - t0
-        # freed here, by reference counting: the ~2 lists per step would
-        # otherwise count toward a cyclic collection once the collector is back
-        del h_vm, h_fs
+    run = pair.run(steps, progress=None if progress is None else progress.update)
     if progress is not None:
         progress.update(steps)
         progress.close()
-    # one transposing copy; every signal is then a C-contiguous view of it
-    cols = np.frombuffer(buf, dtype=float).reshape(steps, width).T.copy()
-    del buf
-    signals: dict[str, np.ndarray] = {}
-    col = 0
-    for key, n in layout:
-        block = cols[col:col + n]
-        col += n
-        if key == "x":
-            signals["x_m"], signals["x_s"] = block[:n_m], block[n_m:]
-        elif key == "v":
-            signals["v_m"], signals["v_s"] = block[:n_m], block[n_m:]
-        elif key in ("energy_j", "power_w"):
-            signals[key] = block[0]
-        else:
-            signals[key] = block                     # (n, steps)
-    # a master PC acts exactly when its observer is negative (and there is a PC)
-    pcs_on = sc.controller != "none"
-    signals["active_m"] = ((signals["p_obs_m"] < 0.0) & pcs_on).astype(float)
-    with np.errstate(all="ignore"):
-        signals["f_m"] = signals["f_mc"] + signals["f_pc"]
-        signals["diss_m"] = np.cumsum(signals["v_m"] * signals["f_pc"], axis=1) * dt
-        signals["diss_s"] = np.cumsum(signals["v_pc"] * signals["f_s"], axis=1) * dt
-        signals["f_tent"] = signals["f_s"] + np.asarray(sc.kd)[:, None] * signals["v_pc"]
-    with np.errstate(all="ignore"):
-        signals["f_e"] = np.vstack([_contact_force(w, signals["x_s"][j], signals["v_s"][j])
-                                    for j, w in enumerate(walls)])
-    signals["delay_fwd_s"] = delay_fwd
-    signals["delay_bwd_s"] = delay_bwd
-    # the master position as seen by slave j through the forward delay (for tracking)
-    xm = signals["x_m"]
-    i1 = np.minimum(fi0_a + 1, steps - 1)
-    with np.errstate(all="ignore"):
-        xm_del = xm[:, fi0_a] * (1 - fw_a) + xm[:, i1] * fw_a
-        signals["x_ref_s"] = sc.alpha_v @ xm_del
-    return SimResult(t_s=t, signals=signals, steps=steps, wall_time_s=wall_time, nonfinite_commands=nonfinite,
-                     substep_loops=plant.substep_loops, first_nonfinite_s=first_bad)
+    records = {role: _joined(site, run[role]) for role, site in (("master", pair.master), ("slave", pair.slave))}
+    return SimResult(t_s=np.arange(steps) * sc.dt_s, signals=_signals(sc, records, pair.period_ns), steps=steps,
+                     wall_time_s=run["wall_time_s"],
+                     nonfinite_commands=pair.master.sup.nonfinite_commands + pair.slave.sup.nonfinite_commands,
+                     substep_loops=sum(getattr(d, "substep_loops", 0) for d in pair.master.devices + pair.slave.devices),
+                     first_nonfinite_s=_first_event_s(pair, "nonfinite_command"), records=records)
 
 
-def _contact_force(env, x: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """``f_e`` of a wall (3.29) over recorded samples (vectorised ``Wall.normal_force``)."""
-    if not hasattr(env, "normal_force"):
-        return np.zeros_like(x)
-    pen = x - env.x_w
-    f = env.k * pen + env.b * v
-    return np.where((pen > 0.0) & (f > 0.0), f, 0.0)
+def _joined(site: Site, chunks: list) -> tuple[np.ndarray, dict[str, int]]:
+    rows = np.concatenate(chunks) if chunks else np.zeros((0, len(site.columns)))
+    return rows, {c: i for i, c in enumerate(site.columns)}
+
+
+def _first_event_s(pair: Lockstep, kind: str) -> float | None:
+    """The time (s from the first step) of the first event ``kind`` of either site, or None."""
+    times = [(t - site.t0_ns) * 1e-9 for site in (pair.master, pair.slave) for t, k, _ in site.sup.events
+             if k == kind and site.t0_ns is not None]
+    return min(times) if times else None
+
+
+def _signals(sc: TdpcScenario, records: dict, period_ns: int) -> dict[str, np.ndarray]:
+    """The runner's signals (shape (n_ports, steps) or (steps,)) from the two sites' records."""
+    (dm, cm), (ds, cs) = records["master"], records["slave"]
+    sig: dict[str, np.ndarray] = {}
+    for name, col in _FROM_MASTER.items():
+        sig[name] = np.vstack([dm[:, cm[port_column(col, i)]] for i in range(sc.n_m)])
+    for name, col in _FROM_SLAVE.items():
+        sig[name] = np.vstack([ds[:, cs[port_column(col, j)]] for j in range(sc.n_s)])
+    with np.errstate(all="ignore"):
+        # exact in every mode: switching f_s = f_tent / (1 + K_d/b) with v_pc = f_s/b,
+        # conventional f_s = f_tent - K_d v_pc, none v_pc = 0
+        sig["f_tent"] = sig["f_s"] + np.asarray(sc.kd)[:, None] * sig["v_pc"]
+        sig["energy_j"] = dm[:, cm["energy_j"]] + ds[:, cs["energy_j"]]   # one fake clock: aligned rows
+        sig["power_w"] = dm[:, cm["power_w"]] + ds[:, cs["power_w"]]
+    t = np.arange(dm.shape[0]) * sc.dt_s
+    sig["delay_fwd_s"] = sc.delay_fwd.values(t)
+    sig["delay_bwd_s"] = sc.delay_bwd.values(t)
+    # the master positions the slaves' velocity commands came from: the sample in use at
+    # every slave step was sent its total delay earlier (held between releases; before the
+    # first, the start position)
+    total = ds[:, cs["delay_total_ms"]]
+    fresh = np.isfinite(total)
+    sent = np.where(fresh, np.arange(total.size) - np.rint(total * 1e6 / period_ns), -1).astype(np.int64)
+    sent = np.maximum.accumulate(np.where(fresh, sent, -1))
+    x_m = sig["x_m"]
+    x_sent = np.where(sent >= 0, x_m[:, np.clip(sent, 0, None)], x_m[:, :1])
+    sig["x_ref_s"] = sc.alpha_v @ x_sent
+    return sig
 
 
 def _pc_gain(active: np.ndarray, num: np.ndarray, den: np.ndarray) -> tuple[float | None, float | None]:
@@ -640,7 +616,8 @@ def _summarize(sc: TdpcScenario, res: SimResult) -> dict[str, Any]:
         },
         "delay": {"forward": sc.delay_fwd.describe(), "backward": sc.delay_bwd.describe(),
                   "rate_bound_eps": sc.eps,
-                  "interpolation": "linear between control samples; at least one sample of delay"},
+                  "interpolation": "the newest sample released at the receiver (sent at t, released at t + T(t)), "
+                                   "held between releases; at least one sample of delay"},
         "plant_substep_loops": res.substep_loops,
         "warnings": list(sc.warnings),
     }
@@ -857,6 +834,8 @@ def rrd_blueprint(n_m: int, n_s: int):
     return rrb.Blueprint(rrb.Horizontal(*columns), rrb.TimePanel(timeline="t"), collapse_panels=True)
 
 
+
+
 def run_scenario(data: Mapping[str, Any], *, source: str | Path | None = None, out_dir: str | Path,
                  overrides: Mapping[str, Any] | None = None) -> dict[str, Any]:
     """Validate, simulate, and write ``summary.json``, figures and ``run.rrd`` into ``out_dir``.
@@ -892,7 +871,7 @@ def run_scenario(data: Mapping[str, Any], *, source: str | Path | None = None, o
     summary = summarize(sc, res)
     summary["source"] = str(source) if source is not None else None
     t_out = time.perf_counter()
-    files = []
+    files = write_site_configs(out, site_configs(sc), sc.title)
     if overrides.get("figures", True):
         files += write_figures(out, sc, res)
     if overrides.get("rrd", True):

@@ -9,6 +9,18 @@ integrated by semi-implicit (symplectic) Euler in ``substeps`` sub-steps per
 nominal period, so that a 30 kN/m wall on 0.1 kg (omega*dt ~ 0.55 at 1 kHz)
 stays well resolved (omega*h ~ 0.055 with 10 sub-steps).
 
+Where the sub-step map is linear it is applied in composed form, once per
+period: ``[x, v] <- M [x, v] + N u + R(t)`` with ``M = A^n``, ``N`` and the
+operator's reference term ``R`` summed over the sub-steps (for the models' own
+sine and ramp references in closed form), exact up to floating-point
+rounding. That is the case for free space and a spring-damper operator on
+every axis, and for a wall while the whole period provably stays clear of it
+(both ends clear, no forward turn-around inside: the positions are monotone
+otherwise); a period that starts, ends or may peak in contact, a reference of
+another kind at a step, any other external model, a period of another length
+than the nominal one (a real clock's jitter) or before activation run the
+sub-steps one by one (counted in :attr:`PointMassDevice.substep_loops`).
+
 Time comes from a clock (``perf_counter_ns`` by default, a
 :class:`~hapbridge.sim_devices.clock.FakeClock` in simulations and tests): each
 ``read()`` or ``command_force()`` first integrates the plant up to the clock's
@@ -21,21 +33,31 @@ waits with it.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from hapbridge.control.filters import low_pass_coefficient
 from hapbridge.drivers.base import Clock, DeviceSpec, HapticDevice, Sample, Status, monotonic_ns
 from hapbridge.errors import ConfigError, DeviceDisconnectedError
 from hapbridge.sim_devices.clock import catch_up
-from hapbridge.sim_devices.models import ForceModel, FreeSpace, Ramp, Sine, Step, make_environment, make_operator
+from hapbridge.sim_devices.models import (
+    ForceModel,
+    FreeSpace,
+    Ramp,
+    Sine,
+    SpringDamperOperator,
+    Step,
+    Trace,
+    Wall,
+    make_environment,
+    make_operator,
+)
 from hapbridge.validate import check_boolean, check_integer, check_number
 
-# Reference types whose equal instances give equal samples (frozen dataclasses
-# of numbers): PointMassPlant precomputes one reference term for all equal ones.
-_SHAREABLE_REFERENCES = (Sine, Ramp, Step)
 
 
 class PointMassDevice(HapticDevice):
@@ -59,6 +81,12 @@ class PointMassDevice(HapticDevice):
         Operator or environment acting on the end-effector.
     force_sensor : bool
         When true, samples carry ``external.contact_force`` as measured force.
+    velocity_filter_rad_per_s : float
+        0: samples carry the true velocity. ``w_c > 0``: the velocity a driver would
+        estimate, the backward difference of the positions between two readings through
+        ``w_c / (s + w_c)`` (:func:`~hapbridge.control.filters.low_pass_coefficient` for
+        the time between them; the first reading gives 0), as the thesis' experiments
+        (section 3.3.2) and the Falcon driver do.
     clock : Clock, optional
     """
 
@@ -76,6 +104,7 @@ class PointMassDevice(HapticDevice):
         external: ForceModel | None = None,
         force_sensor: bool = False,
         workspace_radius_m: float = 10.0,
+        velocity_filter_rad_per_s: float = 0.0,
         clock: Clock | None = None,
     ) -> None:
         super().__init__()
@@ -94,19 +123,23 @@ class PointMassDevice(HapticDevice):
         self.mass_kg = float(mass_kg)
         self.friction = float(friction_ns_per_m)
         self.h_s = 1.0 / (nominal_rate_hz * substeps)
-        self.external: ForceModel = external if external is not None else FreeSpace()
+        self.substeps = int(substeps)
+        self.external = external if external is not None else FreeSpace()
         self.clock: Clock = clock or monotonic_ns
         x0 = np.zeros(dof)
         x0[:] = initial_position_m
         self._x0 = x0
-        self.x = x0.copy()
-        self.v = np.zeros(dof)
-        self._u = np.zeros(dof)
+        self._xs, self._vs, self._us = x0.tolist(), [0.0] * dof, [0.0] * dof   # the state in plain floats
         self._t_ns = 0
         self._t0_ns = 0
         self._live = False
         self._connected = True
         self.catch_up_skips = 0
+        self.substep_loops = 0
+        """Periods integrated sub-step by sub-step (contact, a reference with no closed form, jitter)."""
+        self.velocity_filter_rad_per_s = check_number("device.velocity_filter_rad_per_s", velocity_filter_rad_per_s,
+                                                      nonneg=True)
+        self._vf: tuple[int, np.ndarray, np.ndarray] | None = None   # (time, position, filtered velocity)
 
     @classmethod
     def from_config(cls, options: Mapping[str, Any], *, clock: Clock | None = None, base_dir: Path | None = None) -> "PointMassDevice":
@@ -145,24 +178,84 @@ class PointMassDevice(HapticDevice):
                 self.catch_up_skips += 1
                 self._t_ns = now
             return
-        m, c = self.mass_kg, self.friction
         live = self._live
         t = (self._t_ns - self._t0_ns) * 1e-9 if live else 0.0
-        th = h if live else 0.0  # the operator's time stands still until the device is activated
-        # plain floats, axis by axis: a numpy expression on a 1-3 element array costs ~1 us,
-        # which made this loop ~180 us of every 1 ms step (the same operations in the same order)
-        force = self.external.axis_force
-        x, v, u = self.x.tolist(), self.v.tolist(), self._u.tolist()
-        axes = range(len(x))
-        for _ in range(n):
-            f = [force(t, i, x[i], v[i]) for i in axes]
-            for i in axes:
-                vi = v[i] + h * ((u[i] + f[i] - c * v[i]) / m)
-                v[i] = vi
-                x[i] = x[i] + h * vi
-            t += th
-        self.x, self.v = np.array(x), np.array(v)
+        # plain floats, axis by axis, in place: a numpy expression on a 1-3 element array costs ~1 us
+        x, v, u = self._xs, self._vs, self._us
+        plans = self._plans if live and n == self.substeps and abs(h - self.h_s) <= 1e-9 * self.h_s else None
+        if plans is None:
+            self.substep_loops += 1
+            for i in range(len(x)):
+                x[i], v[i] = self._substeps(i, n, h, t, h if live else 0.0, x[i], v[i], u[i])
+        else:
+            looped = False
+            for i, plan in enumerate(plans):
+                xi, vi, ui = x[i], v[i], u[i]
+                m00, m01, m10, m11, n0, n1, ref, wall = plan
+                xn = m00 * xi + m01 * vi + n0 * ui
+                vn = m10 * xi + m11 * vi + n1 * ui
+                if ref:
+                    r0, r1 = ref(t)
+                    xn += r0
+                    vn += r1
+                if ref is False or (wall is not None and (xi > wall or xn > wall or (vi > 0.0 and vn < 0.0))):
+                    xn, vn = self._substeps(i, n, h, t, h, xi, vi, ui)      # in or near contact, or no form
+                    looped = True
+                x[i], v[i] = xn, vn
+            self.substep_loops += looped
         self._t_ns = now
+
+    def _substeps(self, i: int, n: int, h: float, t: float, th: float, x: float, v: float, u: float
+                  ) -> tuple[float, float]:
+        """Axis ``i`` through ``n`` sub-steps of ``h`` from time ``t`` (advancing by ``th`` each)."""
+        m, c, ext = self.mass_kg, self.friction, self._external
+        if type(ext) is Wall and i == ext.axis:       # the same sums as Wall.axis_force, inline
+            xw, kw, bw = ext.x_w, ext.k, ext.b
+            for _ in range(n):
+                f = 0.0
+                pen = x - xw
+                if pen > 0.0:
+                    f = kw * pen + bw * v
+                    if f < 0.0:
+                        f = 0.0
+                v = v + h * ((u - f - c * v) / m)
+                x = x + h * v
+            return x, v
+        force = ext.axis_force
+        for _ in range(n):
+            v = v + h * ((u + force(t, i, x, v) - c * v) / m)
+            x = x + h * v
+            t += th
+        return x, v
+
+    @property
+    def x(self) -> np.ndarray:
+        """Position now (m), shape (dof,)."""
+        return np.array(self._xs)
+
+    @property
+    def v(self) -> np.ndarray:
+        """Velocity now (m/s), shape (dof,)."""
+        return np.array(self._vs)
+
+    @property
+    def external(self) -> ForceModel:
+        """The operator or environment acting on the end-effector."""
+        return self._external
+
+    @external.setter
+    def external(self, model: ForceModel) -> None:
+        self._external = model
+        self._plan_cache: list[tuple] | None | bool = False   # built on first use, for this model
+
+    @property
+    def _plans(self) -> list[tuple] | None:
+        """Per axis, the composed map of one nominal period (built on first use), or None where
+        the external model has no linear form (:meth:`_advance` then steps every sub-step)."""
+        if self._plan_cache is False:
+            self._plan_cache = _period_plans(self._external, len(self._x0), self.mass_kg, self.friction, self.h_s,
+                                             self.substeps)
+        return self._plan_cache
 
     def time_s(self) -> float:
         """The operator's and environment's time (s): since activation, 0 before."""
@@ -173,9 +266,9 @@ class PointMassDevice(HapticDevice):
     def _open(self) -> None:
         self._connected = True
         self._t0_ns = self._t_ns = self.clock()
-        self.x = self._x0.copy()
-        self.v = np.zeros_like(self._x0)
-        self._u = np.zeros_like(self._x0)
+        dof = len(self._x0)
+        self._xs, self._vs, self._us = self._x0.tolist(), [0.0] * dof, [0.0] * dof
+        self._vf = None
 
     def _activate(self) -> None:
         # the operator's or environment's time starts when the device goes live (a site
@@ -189,234 +282,109 @@ class PointMassDevice(HapticDevice):
         self._live = False
 
     def _close(self) -> None:
-        self._u = np.zeros_like(self._x0)
+        self._us = [0.0] * len(self._x0)
 
     def _read(self) -> Sample:
         self._check()
         self._advance()
+        x = np.array(self._xs)
         force = None
         if self.spec.has_force_sensor:
-            force = np.asarray(self.external.contact_force(self.time_s(), self.x, self.v), dtype=float)
+            ext = self._external
+            if type(ext) is Wall:
+                f = [0.0] * len(self._xs)
+                f[ext.axis] = ext.normal_force(self._xs[ext.axis], self._vs[ext.axis])
+                force = np.array(f)
+            else:
+                force = np.asarray(ext.contact_force(self.time_s(), x, np.array(self._vs)), dtype=float)
         return Sample(
-            timestamp_ns=self._t_ns, seq=self._next_seq(), position_m=self.x.copy(), velocity_m_s=self.v.copy(),
+            timestamp_ns=self._t_ns, seq=self._next_seq(), position_m=x,
+            velocity_m_s=np.array(self._vs) if self.velocity_filter_rad_per_s <= 0.0 else self._estimated_velocity(x),
             force_n=force, status=Status.SIMULATED,
         )
+
+    def _estimated_velocity(self, x: np.ndarray) -> np.ndarray:
+        """The filtered difference of the positions (see ``velocity_filter_rad_per_s``)."""
+        t = self._t_ns
+        if self._vf is None:
+            self._vf = (t, x.copy(), np.zeros_like(x))
+        elif t > self._vf[0]:
+            t0, x0, v = self._vf
+            dt_s = (t - t0) * 1e-9
+            a = low_pass_coefficient(self.velocity_filter_rad_per_s, dt_s)
+            self._vf = (t, x.copy(), v + a * ((x - x0) / dt_s - v))
+        return self._vf[2].copy()
 
     def _apply_force(self, force_n: np.ndarray) -> None:
         if self._connected:
             self._advance()
-            self._u = np.array(force_n, dtype=float)
+            self._us = force_n.tolist()
         else:
-            self._u = np.zeros_like(self._x0)
+            self._us = [0.0] * len(self._x0)
             raise DeviceDisconnectedError("point-mass double disconnected")
 
 
-class PointMassPlant:
-    """A batch of independent 1-DOF point masses with the physics of
-    :class:`PointMassDevice` (axis 0), for fast all-in-one simulation.
-
-    Each mass obeys ``m a = u + f_ext(t, x, v) - c v`` with ``u`` held over the
-    control period ``dt_s`` and ``substeps`` semi-implicit Euler sub-steps of
-    ``h = dt_s / substeps`` -- the same discrete map as the device. Where the
-    map is linear it is applied in composed form (``A^n`` and the summed input
-    terms, computed once); it is exact up to floating-point rounding:
-
-    - an operator (:class:`~hapbridge.sim_devices.models.SpringDamperOperator`)
-      is linear; its reference is sampled at every sub-step time once, up
-      front, for ``horizon_steps`` control steps (later steps sample it live);
-      operators with equal gains and equal references (the models' own
-      ``Sine``/``Ramp``/``Step``) share one precomputed term;
-    - free space is linear;
-    - a :class:`~hapbridge.sim_devices.models.Wall` is linear on each side;
-      the composed free map is used only when the whole step provably stays
-      clear of the wall (both ends clear and no forward turn-around inside,
-      the sub-step positions being monotone otherwise); any step that starts,
-      ends or may peak in contact runs the sub-steps one by one.
-
-    Parameters
-    ----------
-    mass_kg : sequence of float, shape (n,)
-    externals : sequence of ForceModel or None, shape (n,)
-    dt_s : float
-        Control period (s).
-    substeps : int
-    friction_ns_per_m : float or sequence, shape (n,)
-    x0_m : float or sequence, shape (n,)
-    horizon_steps : int
-        Control steps for which operator references are precomputed.
-
-    Attributes
-    ----------
-    x, v : list of float, shape (n,)
-        Positions (m) and velocities (m/s) now.
-    k : int
-        Control steps taken; time is ``k * dt_s``.
-    substep_loops : int
-        Steps that ran sub-step by sub-step (contact), for profiling.
-    """
-
-    def __init__(self, mass_kg, externals, dt_s: float, substeps: int = 10, *, friction_ns_per_m=0.0,
-                 x0_m=0.0, horizon_steps: int = 0) -> None:
-        from hapbridge.sim_devices.models import FreeSpace, SpringDamperOperator, Wall
-
-        n = len(mass_kg)
-        if len(externals) != n:
-            raise ConfigError("plant.externals", len(externals), f"must give one model per mass ({n})")
-        check_integer("plant.substeps", substeps, minimum=1)
-        check_number("plant.dt_s", dt_s, positive=True)
-        c_all = np.broadcast_to(np.asarray(friction_ns_per_m, dtype=float), (n,))
-        self.n, self.dt_s, self.substeps = n, float(dt_s), substeps
-        self.h_s = h = dt_s / substeps
-        self.x = [float(v) for v in np.broadcast_to(np.asarray(x0_m, dtype=float), (n,))]
-        self.v = [0.0] * n
-        self.k = 0
-        self.substep_loops = 0
-        self._kind: list[str] = []
-        self._params: list[tuple] = []
-        self._maps: list[tuple] = []
-        self._ref: list[tuple[list, list] | None] = []
-        self.externals = list(externals)
-        ts = None                       # sub-step times of the horizon, shared by every operator
-        ref_cache: dict = {}            # identical operators share one precomputed reference term
-        for i, (m, ext) in enumerate(zip(mass_kg, externals)):
-            check_number("plant.mass_kg", m, positive=True)
-            c = float(c_all[i])
-            if ext is None or isinstance(ext, FreeSpace):
-                kind, k_lin, b_lin = "free", 0.0, 0.0
-            elif isinstance(ext, SpringDamperOperator):
-                if ext.axis != 0:
-                    raise ConfigError("plant.operator.axis", ext.axis, "the 1-DOF plant moves along axis 0")
-                kind, k_lin, b_lin = "operator", ext.k, ext.b
-            elif isinstance(ext, Wall):
-                if ext.axis != 0:
-                    raise ConfigError("plant.environment.axis", ext.axis, "the 1-DOF plant moves along axis 0")
-                kind, k_lin, b_lin = "wall", 0.0, 0.0
-            else:
-                raise ConfigError("plant.externals", type(ext).__name__, "must be FreeSpace, SpringDamperOperator or Wall")
-            self._kind.append(kind)
-            self._params.append((float(m), c, ext))
-            # one sub-step: [x', v'] = A [x, v] + g (u + k_lin * x_h)
-            a11 = 1.0 - h * (b_lin + c) / m
-            A = np.array([[1.0 - h * h * k_lin / m, h * a11], [-h * k_lin / m, a11]])
-            g = np.array([h * h / m, h / m])
-            M = np.eye(2)
-            G = np.zeros((substeps, 2))     # row s: A^(n-1-s) g
-            for s in range(substeps - 1, -1, -1):
-                G[s] = M @ g
-                M = A @ M
-            Nu = G.sum(axis=0)
-            # plain floats: numpy scalars would make every later operation slower
-            self._maps.append((float(M[0, 0]), float(M[0, 1]), float(M[1, 0]), float(M[1, 1]),
-                               float(Nu[0]), float(Nu[1]), G * k_lin))
-            ref = None
-            if kind == "operator" and horizon_steps > 0:
-                gk = G * k_lin
-                # the model's own references are frozen dataclasses of numbers (equal
-                # ones give equal samples); any other reference is keyed by identity
-                rkey = ext.reference if isinstance(ext.reference, _SHAREABLE_REFERENCES) else id(ext.reference)
-                key = (rkey, gk.tobytes())
-                ref = ref_cache.get(key)
-                if ref is None:
-                    if ts is None:
-                        ts = (np.arange(horizon_steps)[:, None] * substeps + np.arange(substeps)[None, :]) * h
-                    xh = _reference_values(ext.reference, ts)
-                    r = xh @ gk                                   # (steps, 2)
-                    ref = ref_cache[key] = (r[:, 0].tolist(), r[:, 1].tolist())    # per step r0, r1
-            self._ref.append(ref)
-        # The per-step form of every mass, split by kind so step() needs no
-        # per-mass dispatch: (index, M00, M01, M10, M11, N0, N1, ...).
-        self._ops = [(i, *self._maps[i][:6], *self._ref[i], len(self._ref[i][0]))
-                     for i, kind in enumerate(self._kind) if kind == "operator" and self._ref[i] is not None]
-        self._ops_live = [i for i, kind in enumerate(self._kind) if kind == "operator" and self._ref[i] is None]
-        self._free = [(i, *self._maps[i][:6]) for i, kind in enumerate(self._kind) if kind == "free"]
-        self._walls = [(i, *self._maps[i][:6], self._params[i][2].x_w)
-                       for i, kind in enumerate(self._kind) if kind == "wall"]
-
-    def _ref_term(self, i: int, k: int) -> tuple[float, float]:
-        ref = self._ref[i]
-        if ref is not None and k < len(ref[0]):
-            return ref[0][k], ref[1][k]
-        ext = self._params[i][2]
-        gk = self._maps[i][6]
-        t0 = k * self.dt_s
-        r0 = r1 = 0.0
-        for s in range(self.substeps):
-            xh = ext.reference(t0 + s * self.h_s)
-            r0 += gk[s, 0] * xh
-            r1 += gk[s, 1] * xh
-        return r0, r1
-
-    def step(self, u) -> None:
-        """Advance every mass by one control period with forces ``u`` (N), shape (n,)."""
-        k = self.k
-        xs, vs = self.x, self.v
-        for i, m00, m01, m10, m11, n0, n1, ref0, ref1, n_ref in self._ops:
-            x, v, ui = xs[i], vs[i], u[i]
-            if k < n_ref:
-                r0 = ref0[k]
-                r1 = ref1[k]
-            else:
-                r0, r1 = self._ref_term(i, k)
-            xs[i] = m00 * x + m01 * v + n0 * ui + r0
-            vs[i] = m10 * x + m11 * v + n1 * ui + r1
-        for i in self._ops_live:
-            m00, m01, m10, m11, n0, n1 = self._maps[i][:6]
-            x, v, ui = xs[i], vs[i], u[i]
-            r0, r1 = self._ref_term(i, k)
-            xs[i] = m00 * x + m01 * v + n0 * ui + r0
-            vs[i] = m10 * x + m11 * v + n1 * ui + r1
-        for i, m00, m01, m10, m11, n0, n1 in self._free:
-            x, v, ui = xs[i], vs[i], u[i]
-            xs[i] = m00 * x + m01 * v + n0 * ui
-            vs[i] = m10 * x + m11 * v + n1 * ui
-        for i, m00, m01, m10, m11, n0, n1, xw in self._walls:
-            x, v, ui = xs[i], vs[i], u[i]
-            xn = m00 * x + m01 * v + n0 * ui
-            vn = m10 * x + m11 * v + n1 * ui
-            if x > xw or xn > xw or (v > 0.0 and vn < 0.0):
-                self._loop(i, ui, k)
-            else:
-                xs[i], vs[i] = xn, vn
-        self.k = k + 1
-
-    def _loop(self, i: int, u: float, k: int) -> None:
-        """Sub-step by sub-step, exactly as :meth:`PointMassDevice._advance`."""
-        self.substep_loops += 1
-        m, c, wall = self._params[i]
-        xw, kw, bw = wall.x_w, wall.k, wall.b
-        h = self.h_s
-        x, v = self.x[i], self.v[i]
-        for _ in range(self.substeps):
-            pen = x - xw
-            f = 0.0
-            if pen > 0.0:
-                f = kw * pen + bw * v
-                if f < 0.0:
-                    f = 0.0
-            a = (u - f - c * v) / m
-            v = v + h * a
-            x = x + h * v
-        self.x[i], self.v[i] = x, v
-
-    def contact_force(self, i: int) -> float:
-        """Contact force ``f_e`` of mass ``i`` now (N, >= 0 pressing; 0 unless a wall)."""
-        if self._kind[i] != "wall":
-            return 0.0
-        return self._params[i][2].normal_force(self.x[i], self.v[i])
+def _period_plans(ext, dof: int, m: float, c: float, h: float, n: int) -> list[tuple] | None:
+    """The composed form of one period of ``n`` sub-steps of ``h`` for each axis: ``(M00, M01,
+    M10, M11, N0, N1, ref, wall)`` with ``ref(t) -> (r0, r1)`` (None: no reference term; False:
+    none in closed form, step it) and ``wall`` the wall's position on its axis (None elsewhere);
+    None for an external model without a linear form."""
+    if isinstance(ext, FreeSpace):
+        lin = [(0.0, 0.0, None, None)] * dof
+    elif isinstance(ext, SpringDamperOperator):
+        lin = [(ext.k, ext.b, ext.reference if a == ext.axis else None, None) for a in range(dof)]
+    elif isinstance(ext, Wall):
+        lin = [(0.0, 0.0, None, ext.x_w if a == ext.axis else None) for a in range(dof)]
+    else:
+        return None
+    plans = []
+    for k_lin, b_lin, reference, wall in lin:
+        a11 = 1.0 - h * (b_lin + c) / m
+        a = np.array([[1.0 - h * h * k_lin / m, h * a11], [-h * k_lin / m, a11]])
+        g = np.array([h * h / m, h / m])
+        mm = np.eye(2)
+        gs = np.zeros((n, 2))           # row s: A^(n-1-s) g, the weight of sub-step s's input
+        for s_ in range(n - 1, -1, -1):
+            gs[s_] = mm @ g
+            mm = a @ mm
+        nu = gs.sum(axis=0)
+        ref = None if reference is None else _reference_term(reference, gs * k_lin, h)
+        plans.append((float(mm[0, 0]), float(mm[0, 1]), float(mm[1, 0]), float(mm[1, 1]), float(nu[0]), float(nu[1]),
+                      ref, wall))
+    return plans
 
 
-def _reference_values(reference, t_s: np.ndarray) -> np.ndarray:
-    """``reference(t)`` over an array of times: vectorised for the model's own
-    reference types (same formulas as their ``__call__``), a loop otherwise."""
-    from hapbridge.sim_devices.models import Ramp, Sine, Step, Trace
-
+def _reference_term(reference, gk: np.ndarray, h: float):
+    """``t -> sum_s gk[s] * x_h(t + s h)`` (the reference's share of one period): closed forms for
+    :class:`Sine` and :class:`Ramp` (two or no trigonometric calls), a sum over the sub-steps for a
+    :class:`Step` or a :class:`Trace`; False for any other reference (the period is stepped)."""
+    s = np.arange(gk.shape[0]) * h
     if isinstance(reference, Sine):
-        return reference.amplitude_m * np.sin(reference.omega_rad_per_s * t_s)
+        w, amp = reference.omega_rad_per_s, reference.amplitude_m
+        cs = amp * (gk * np.cos(w * s)[:, None]).sum(axis=0)
+        sn = amp * (gk * np.sin(w * s)[:, None]).sum(axis=0)
+        c0, c1, s0, s1 = float(cs[0]), float(cs[1]), float(sn[0]), float(sn[1])
+
+        def sine(t: float) -> tuple[float, float]:
+            a, b = math.sin(w * t), math.cos(w * t)
+            return c0 * a + s0 * b, c1 * a + s1 * b
+
+        return sine
     if isinstance(reference, Ramp):
-        return reference.slope_m_per_s * t_s
-    if isinstance(reference, Step):
-        return np.where(t_s >= reference.at_s, reference.value_m, 0.0)
-    if isinstance(reference, Trace):
-        return np.interp(t_s, reference.t, reference.x)
-    flat = np.array([reference(float(t)) for t in np.asarray(t_s).ravel()], dtype=float)
-    return flat.reshape(np.shape(t_s))
+        k = reference.slope_m_per_s
+        g0, g1 = (float(x) for x in k * gk.sum(axis=0))
+        d0, d1 = (float(x) for x in k * (gk * s[:, None]).sum(axis=0))
+        return lambda t: (g0 * t + d0, g1 * t + d1)
+    if isinstance(reference, (Step, Trace)):
+        rows = [(float(a), float(b), float(ds)) for (a, b), ds in zip(gk, s)]
+
+        def summed(t: float) -> tuple[float, float]:
+            r0 = r1 = 0.0
+            for a, b, ds in rows:
+                xh = reference(t + ds)
+                r0 += a * xh
+                r1 += b * xh
+            return r0, r1
+
+        return summed
+    return False

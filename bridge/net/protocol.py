@@ -32,7 +32,7 @@ Payloads (SAMPLES, in :data:`LAYOUTS` order, SI units)::
     tdpc  master -> slave  v_m,i of every master port (m/s)
     tdpc  slave -> master  f_s,j of every slave port (N)
     arc   master -> slave  x_m (2, m): the master position on its two axes
-    arc   slave -> master  theta_e_hat (6: B_e1, B_e2, K_e1, K_e2, C_e1, C_e2), the
+    arc   slave -> master  theta_e_hat (6: B_e0, B_e1, K_e0, K_e1, C_e0, C_e1), the
                            estimator state bits, F_e (2, N) and x_o (2, m) for
                            monitoring only (the master law never reads them)
 
@@ -107,6 +107,7 @@ from collections.abc import Mapping
 from enum import IntEnum
 from typing import NamedTuple
 
+from hapbridge.control.arc.estimator import THETA_E_COLUMNS
 from hapbridge.errors import FrameError
 
 MAGIC = b"HB"
@@ -119,8 +120,7 @@ CHANNELS = {"tdpc": 0, "arc": 1}
 CHANNEL_NAMES = {v: k for k, v in CHANNELS.items()}
 ARC_MASTER_VALUES = ("x_m0_m", "x_m1_m")
 """An ARC master site's SAMPLES payload."""
-ARC_SLAVE_VALUES = ("B_e1", "B_e2", "K_e1", "K_e2", "C_e1", "C_e2", "estimator_state", "f_e0_n", "f_e1_n",
-                    "x_o0_m", "x_o1_m")
+ARC_SLAVE_VALUES = (*THETA_E_COLUMNS, "estimator_state", "f_e0_n", "f_e1_n", "x_o0_m", "x_o1_m")
 """An ARC slave site's SAMPLES payload (theta_e_hat, its state bits, then monitoring only)."""
 LAYOUTS = {("tdpc", "master"): "v_m_s per master port", ("tdpc", "slave"): "f_n per slave port",
            ("arc", "master"): ARC_MASTER_VALUES, ("arc", "slave"): ARC_SLAVE_VALUES}

@@ -46,8 +46,23 @@ FSENS_NONE = 0.0
 FSENS_MISSING = -1.0
 """Values of the ``fsens`` record column: a valid reading, no sensor, sensor attached but missing."""
 
+DEVICE_COLUMNS = ("pos_m", "vel_m_s", "cmd_n", "dev_gain", "slew_limited", "fmeas_n", "fsens")
+"""A port's device columns (:meth:`DeviceIO.record`): channel-axis position (m) and velocity
+(m/s), actuator command on the channel axis after gains, clamp and slew limit (N), the
+port's fault-ramp gain (0..1), whether the slew limit cut this step's command (0/1),
+measured contact force (N, 0.0 unless ``fsens`` is 1) and the force-sensor flag (1 valid,
+0 none, -1 missing)."""
+
 _SENSOR_MISSING = int(Status.SENSOR_MISSING)
+_N_COLUMNS = len(DEVICE_COLUMNS)
 NAN = math.nan
+
+
+def device_ports(cfg, devices, sup: SafetySupervisor) -> list[DeviceIO]:
+    """One :class:`DeviceIO` per device of site config ``cfg``, in port order, with its safety limits."""
+    s = cfg.safety
+    return [DeviceIO(i, d, dev, sup, max_position_m=s.max_position_m, max_velocity_m_s=s.max_velocity_m_s)
+            for i, (d, dev) in enumerate(zip(cfg.devices, devices))]
 
 
 class DeviceIO:
@@ -277,6 +292,11 @@ class DeviceIO:
                 self.applied = [applied[a] * sg for a, sg in zip(self.axes, self.signs)]
         except DeviceError as exc:
             self.sup.device_bad(self.index, now_ns, f"command failed: {type(exc).__name__}: {exc}", nonfinite=False)
+
+    def record(self, row: list, k: int) -> None:
+        """This period's :data:`DEVICE_COLUMNS` into ``row`` from index ``k`` on."""
+        row[k:k + _N_COLUMNS] = (self.x_m, self.v_m_s, self.applied_n, self.dev_gain, self.slew_limited, self.fmeas_n,
+                                 self.fsens)
 
     def zero(self) -> None:
         """Command zero force if active (e-stop, shutdown); never raises."""

@@ -62,12 +62,14 @@ class MobileTeamPlant:
     dt_s : float
         The loop period (one physics step per period).
     substeps : int
+        Physics sub-steps per period.
     drift_beta : float
+        The simulator's grasp drift correction (the defaults of both: :class:`~hapbridge.bridge.config.PlantConfig`).
     """
 
     kind = "mobile-team"
 
-    def __init__(self, team: TeamSetup, *, dt_s: float, substeps: int = 1, drift_beta: float = 0.3) -> None:
+    def __init__(self, team: TeamSetup, *, dt_s: float, substeps: int, drift_beta: float) -> None:
         self.team = team
         self.dt_s = float(dt_s)
         self.sim, self.environment = build_team_sim(team, dt_s=dt_s, substeps=substeps, drift_beta=drift_beta)

@@ -8,16 +8,15 @@ and returns it to the free pool. With no free chunk the loop drops rows
 (counted in ``dropped_rows``) instead of allocating.
 
 Column names carry their unit and never change unit with the site's role:
-site columns (:data:`SITE_COLUMNS`) first, then per port ``name[i]`` with the
-device columns (:data:`DEVICE_COLUMNS`) and the channel half's own columns
-(e.g. ``f_mc_n[0]`` on a master site, ``v_sc_m_s[0]`` on a slave site). Ports
-are numbered from 0 everywhere.
+site columns (:data:`SITE_COLUMNS`) first, then the channel half's (per port
+``name[i]``: the device columns, :data:`~hapbridge.bridge.runtime.device_io.DEVICE_COLUMNS`,
+and the half's own, e.g. ``f_mc_n[0]`` on a master site, ``v_sc_m_s[0]`` on a
+slave site). Ports are numbered from 0 everywhere.
 """
 
 from __future__ import annotations
 
 import struct
-import threading
 from collections import deque
 from collections.abc import Sequence
 
@@ -37,25 +36,23 @@ excluded), safe state (0/1), local channel power (W) and its integral (J), the l
 measured ``|dT/dt|`` of the total delay (dimensionless; NaN before the first estimate),
 the clock offset estimate (remote - local, us) and its uncertainty (NaN while none)."""
 
-DEVICE_COLUMNS = ("pos_m", "vel_m_s", "cmd_n", "dev_gain", "slew_limited", "fmeas_n", "fsens")
-"""Per port: channel-axis position (m) and velocity (m/s), actuator command on the channel
-axis after gains, clamp and slew limit (N), the port's fault-ramp gain (0..1), whether the
-slew limit cut this step's command (0/1), measured contact force (N, 0.0 unless ``fsens``
-is 1) and the force-sensor flag (1 valid, 0 none, -1 missing)."""
-
 
 def port_column(name: str, i: int) -> str:
     """``name[i]``: the column of port ``i``."""
     return f"{name}[{i}]"
 
 
-def record_columns(n_ports: int, channel_columns: Sequence[str]) -> list[str]:
-    """All columns of a site with ``n_ports`` ports and its channel half's per-port columns."""
-    cols = list(SITE_COLUMNS)
-    for i in range(n_ports):
-        cols += [port_column(c, i) for c in DEVICE_COLUMNS]
-        cols += [port_column(c, i) for c in channel_columns]
-    return cols
+def axes(stem: str, unit: str) -> tuple[str, str]:
+    """The two task-axis columns ``<stem>0_<unit>``, ``<stem>1_<unit>`` (the ARC channel's)."""
+    return f"{stem}0_{unit}", f"{stem}1_{unit}"
+
+
+def robot_columns(n: int) -> dict[str, list[str]]:
+    """An ARC slave site's per-robot columns, robot-major: ``q`` (5 each), ``ee``, ``xpd``, ``fgrasp``."""
+    return {"q": [f"q{i}_{c}" for i in range(n) for c in ("x_m", "y_m", "theta_rad", "q1_rad", "q2_rad")],
+            "ee": [f"ee{i}_{c}_m" for i in range(n) for c in "xyz"],
+            "xpd": [f"xpd{i}_{c}_m" for i in range(n) for c in "xy"],
+            "fgrasp": [f"fgrasp{i}_{c}_n" for i in range(n) for c in "xyz"]}
 
 
 class Recorder:
@@ -80,7 +77,6 @@ class Recorder:
         self.current: bytearray | None = self.free.popleft()
         self.row = 0
         self.dropped_rows = 0
-        self.lock = threading.Lock()
 
     def write(self, values) -> None:
         """Append one row (a sequence of ``len(columns)`` floats)."""

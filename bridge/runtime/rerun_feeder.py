@@ -6,13 +6,15 @@ sending a record chunk (~15 ms of calls per 500-row ARC slave chunk, single
 calls into rerun took up to ~2 ms); with rerun off the same
 pair's slave held p99 79 us. With rerun here (``bench.run arc-loop``, 2 x 60 s):
 slave period error p99 1493 -> 625 us, overruns 2.67 -> 0.30 %. :class:`FeederSink` has the interface of
-:class:`~hapbridge.bridge.runtime.monitor.RerunSink` and forwards everything to
+:class:`~hapbridge.bridge.runtime.rerun_sink.RerunSink` and forwards everything to
 a child process (``python -m hapbridge.bridge.runtime.rerun_feeder``) that runs
 the real sink: the site's process only pickles each chunk (a copy of ~0.4 MB)
 and writes it to a pipe, from a thread of its own, so a slow or hung child can
 hold nothing back. Past :data:`BACKLOG` chunks waiting for the pipe the oldest
-are left out of rerun (counted in :attr:`FeederSink.skipped`), never out of the
-records file, which the monitor writes before it hands a chunk on.
+are left out of rerun (counted in :attr:`FeederSink.skipped`, the site's
+``loop.rerun_chunks_skipped``), never out of the records file, which the
+monitor writes before it hands a chunk on: this is the one place where rerun
+may fall behind.
 
 The child ignores SIGINT and SIGTERM (a Ctrl-C in a terminal reaches the whole
 process group: the daemon decides when monitoring ends) and ends at the end of
@@ -45,7 +47,8 @@ from hapbridge.realtime import setup_thread
 log = logging.getLogger(__name__)
 
 BACKLOG = 4
-"""Chunks that may wait for the pipe before the oldest is left out of rerun."""
+"""Record chunks (500 steps each) that may wait for the pipe before the oldest is left out of
+rerun: on a starved machine the live view skips ahead instead of holding anything back."""
 
 START_TIMEOUT_S = 60.0
 """How long the child may take to import rerun and open its sinks."""
@@ -56,8 +59,8 @@ told to stop; after that it is killed (a hung child must not hold up the daemon'
 
 
 class _Given:
-    """A blueprint built before the layout crossed to the child (a channel half's
-    ``blueprint`` is a bound method of an object that does not pickle)."""
+    """A blueprint built before the layout crossed to the child (a layout's ``blueprint``
+    may be any callable, a lambda among them, which does not pickle)."""
 
     def __init__(self, blueprint) -> None:
         self.blueprint = blueprint
@@ -231,7 +234,7 @@ def _serve() -> int:
         header = pickle.load(source)
     except Exception:  # noqa: BLE001 - the parent failed to send it (and says why) or died
         return 1
-    from hapbridge.bridge.runtime.monitor import RerunSink
+    from hapbridge.bridge.runtime.rerun_sink import RerunSink
 
     try:
         sink = RerunSink(header["cfg"], header["layout"], header["columns"], Path(header["rrd_path"]),

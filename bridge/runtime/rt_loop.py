@@ -74,8 +74,9 @@ class RtLoop:
         Monotonic ns clock (``time.perf_counter_ns``).
     wait : callable, optional
         ``wait(deadline_ns)``; default the hybrid wait on ``clock``.
-    spin_ns : int
-        Spin window of the hybrid wait.
+    spin_ns : int, optional
+        Spin window of the hybrid wait (needed without ``wait``; a site's is
+        :meth:`~hapbridge.bridge.config.LoopConfig.spin_ns`).
     max_steps : int, optional
         Stop after this many steps.
     stop : threading.Event, optional
@@ -83,14 +84,16 @@ class RtLoop:
     """
 
     def __init__(self, period_ns: int, step: StepFn, *, clock: Callable[[], int] = time.perf_counter_ns,
-                 wait: Callable[[int], None] | None = None, spin_ns: int = 50_000,
+                 wait: Callable[[int], None] | None = None, spin_ns: int | None = None,
                  max_steps: int | None = None, stop: threading.Event | None = None) -> None:
         if period_ns <= 0:
             raise ValueError("period_ns must be > 0")
+        if wait is None and spin_ns is None:
+            raise ValueError("the hybrid wait needs spin_ns (or give wait)")
         self.period_ns = int(period_ns)
         self.step = step
         self.clock = clock
-        self.spin_ns = int(spin_ns)
+        self.spin_ns = int(spin_ns or 0)
         self.wait = wait if wait is not None else (
             lambda d: wait_until_ns(d, self.spin_ns, self.clock, yield_gil=False))
         self.max_steps = max_steps

@@ -1,5 +1,5 @@
-"""The safety supervisor of one site: force clamps, the remote-sample watchdog,
-device-input faults, the delay-rate policy, e-stop, and the ramps between them.
+"""The safety supervisor of one site: the remote-sample watchdog, device and law faults,
+the delay-rate policy, e-stop, the ramps between them and the counts of clamped commands.
 
 Safe state: remote signals are treated as absent. The supervisor does
 not replace the controller; it scales the *remote inputs* of every port by a
@@ -24,14 +24,10 @@ tested in loop periods on a fake clock. Events are ``(t_ns, kind, detail)``.
 from __future__ import annotations
 
 import math
+from typing import TYPE_CHECKING
 
-import numpy as np
-
-from hapbridge.drivers.base import clamp_force
-
-DELAY_RATE_ACTIONS = ("warn", "refuse", "safe")
-"""What a site does when the measured delay rate exceeds the observers' bound ``eps``:
-an event only, stop the run, or the safe state while it lasts."""
+if TYPE_CHECKING:
+    from hapbridge.bridge.config import SafetyConfig
 
 
 class Ramp:
@@ -82,17 +78,15 @@ class SafetySupervisor:
     ----------
     n_ports : int
         Local ports (devices).
-    watchdog_ns : int
-        The remote sample in use older than this (by its send time) -> safe state.
-    ramp_ns : int
-        Ramp time of every transition.
-    recover_samples : int
-        Consecutive good device readings that end a device fault.
+    safety : SafetyConfig
+        The site's ``[safety]`` table: ``watchdog_ms`` (the remote sample in use older
+        than this, by its send time -> safe state), ``ramp_ms`` (every transition),
+        ``recover_samples`` (consecutive good readings that end a device fault) and
+        ``on_delay_rate`` (:data:`~hapbridge.bridge.config.DELAY_RATE_ACTIONS`: what a
+        measured ``|dT/dt|`` above ``eps`` does; ``refuse`` sets :attr:`stop_reason`).
     eps : float
-        The observers' delay-rate bound (``eps >= |dT/dt|``, (3.39)/(3.40)).
-    on_delay_rate : {"warn", "refuse", "safe"}
-        The policy when a measured ``|dT/dt|`` exceeds ``eps``
-        (:data:`DELAY_RATE_ACTIONS`); ``refuse`` sets :attr:`stop_reason`.
+        The observers' delay-rate bound (``eps >= |dT/dt|``, (3.39)/(3.40); inf where the
+        channel has none).
     period_ns : int, optional
         The loop period: every ramp moves by at most one period's worth per
         update (see :class:`Ramp`).
@@ -107,14 +101,11 @@ class SafetySupervisor:
     the timeout.
     """
 
-    def __init__(self, n_ports: int, watchdog_ns: int, ramp_ns: int, recover_samples: int = 50, *,
-                 eps: float = 1.0, on_delay_rate: str = "warn", period_ns: int | None = None,
+    def __init__(self, n_ports: int, safety: SafetyConfig, *, eps: float, period_ns: int | None = None,
                  max_events: int = 10000) -> None:
-        if on_delay_rate not in DELAY_RATE_ACTIONS:
-            raise ValueError(f"on_delay_rate {on_delay_rate!r} must be one of {DELAY_RATE_ACTIONS}")
-        self.watchdog_ns = int(watchdog_ns)
-        self.ramp_ns = int(ramp_ns)
-        self.recover_samples = int(recover_samples)
+        self.watchdog_ns = int(safety.watchdog_ms * 1e6)
+        self.ramp_ns = ramp_ns = int(safety.ramp_ms * 1e6)
+        self.recover_samples = int(safety.recover_samples)
         self.remote = Ramp(ramp_ns, 0.0, period_ns)  # starts safe: nothing received yet
         self.devices = [Ramp(ramp_ns, 1.0, period_ns) for _ in range(n_ports)]
         self.loop_stalls = 0
@@ -129,13 +120,14 @@ class SafetySupervisor:
         self.estopped = False
         self.peer_left = False  # the remote site sent BYE: its silence is not a fault
         self.eps = float(eps)
-        self.on_delay_rate = on_delay_rate
+        self.on_delay_rate = safety.on_delay_rate
         self.rate_exceeded = False
         self.forced_safe = False  # delay rate above eps with on_delay_rate = "safe"
         self.stop_reason: str | None = None  # set when a rule refuses to go on (the daemon stops)
         self.watchdog_trips = 0
         self.device_faults = 0
         self.nonfinite_inputs = 0
+        self.nonfinite_commands = 0  # law outputs that were not finite (never commanded)
         self.remote_invalid = 0
         self.force_clamps = 0
         self.force_slew_limited = 0  # commands the slew limit cut
@@ -242,13 +234,22 @@ class SafetySupervisor:
 
     def device_bad(self, port: int, now_ns: int, detail: str, *, nonfinite: bool) -> None:
         """The reading of ``port`` is unusable (non-finite, out of range, gone)."""
-        self._good[port] = 0
         if nonfinite:
             self.nonfinite_inputs += 1
+        self._fault(port, now_ns, "nonfinite_input" if nonfinite else "device_fault", detail)
+
+    def law_bad(self, port: int, now_ns: int, detail: str) -> None:
+        """A law gave ``port`` a non-finite command: it is never commanded; the port is faulted as
+        for a bad reading (its command ramps out from the last good one) and recovers the same way."""
+        self.nonfinite_commands += 1
+        self._fault(port, now_ns, "nonfinite_command", detail)
+
+    def _fault(self, port: int, now_ns: int, kind: str, detail: str) -> None:
+        self._good[port] = 0
         if not self.faulted[port]:
             self.faulted[port] = True
             self.device_faults += 1
-            self.event(now_ns, "nonfinite_input" if nonfinite else "device_fault", f"port {port}: {detail}")
+            self.event(now_ns, kind, f"port {port}: {detail}")
         self.devices[port].update(now_ns)  # time before the change ramps toward the old target
         self.devices[port].target = 0.0
 
@@ -296,20 +297,12 @@ class SafetySupervisor:
             self.estopped = True
             self.event(now_ns, "estop", reason)
 
-    # --- clamps -----------------------------------------------------------------------
-
-    def clamp(self, force_n: np.ndarray, limit_n: float) -> np.ndarray:
-        """Clamp a force vector to ``limit_n`` (direction kept), counting clamps."""
-        out, clamped = clamp_force(force_n, limit_n)
-        if clamped:
-            self.force_clamps += 1
-        return out
-
     def summary(self, t0_ns: int = 0) -> dict:
         """The ``safety`` block of stats.json (event times in s since ``t0_ns``)."""
         return {
             "watchdog_trips": self.watchdog_trips,
             "nonfinite_inputs": self.nonfinite_inputs,
+            "nonfinite_commands": self.nonfinite_commands,
             "device_faults": self.device_faults,
             "remote_invalid": self.remote_invalid,
             "force_clamps": self.force_clamps,

@@ -1,13 +1,16 @@
 """One site's control step, one loop period at a time.
 
-A :class:`Site` owns this site's devices (:class:`~hapbridge.bridge.runtime.device_io.DeviceIO`)
-or plant (:mod:`hapbridge.bridge.runtime.plant`), its half of the channel
-(TDPC: :mod:`hapbridge.bridge.runtime.ports`; ARC: :mod:`hapbridge.bridge.runtime.arc`;
-both behind the channel-half interface of :mod:`~hapbridge.bridge.runtime.ports`), the safety
-supervisor, the receive side (:class:`~hapbridge.bridge.runtime.receiver.Receiver`,
-fed by the link thread) and the send side (an
-:class:`~hapbridge.bridge.runtime.sender.Outbox` drained by the sender thread).
-Everything it shares with other threads goes through bounded buffers.
+A :class:`Site` owns this site's devices and its half of the channel (a
+:class:`~hapbridge.bridge.runtime.channel.ChannelHalf` made by
+:func:`~hapbridge.bridge.runtime.channel.make_half` for the config's channel
+and role: the TDPC ports of :mod:`~hapbridge.bridge.runtime.ports`, the ARC
+halves of :mod:`~hapbridge.bridge.runtime.arc`; the site never asks which),
+the safety supervisor, the receive side
+(:class:`~hapbridge.bridge.runtime.receiver.Receiver`, fed by the link thread)
+and the send side (an :class:`~hapbridge.bridge.runtime.sender.Outbox`
+drained by the sender thread). Everything it shares with other threads goes
+through bounded buffers. The daemon steps it on the wall clock, ``hapbridge
+sim`` and the tests on a fake one (:mod:`~hapbridge.bridge.runtime.lockstep`).
 
 :meth:`Site.step` runs in three phases, as ros2_control's read / update /
 write (the order is the same for every device, so several devices see one
@@ -44,8 +47,7 @@ from collections.abc import Callable, Sequence
 
 from hapbridge.bridge.config import SiteConfig
 from hapbridge.bridge.net import protocol
-from hapbridge.bridge.runtime.device_io import DeviceIO
-from hapbridge.bridge.runtime.ports import make_tdpc_half
+from hapbridge.bridge.runtime.channel import ChannelHalf, make_half
 from hapbridge.bridge.runtime.receiver import Receiver
 from hapbridge.bridge.runtime.recorder import SITE_COLUMNS, Recorder
 from hapbridge.bridge.runtime.safety import SafetySupervisor
@@ -103,38 +105,26 @@ class Site:
         self.outbox = outbox
         self.clock = clock
         s = cfg.safety
-        watchdog_ns = int(s.watchdog_ms * 1e6)
-        self.sup = SafetySupervisor(n, watchdog_ns, int(s.ramp_ms * 1e6), s.recover_samples,
-                                    eps=cfg.controller.eps, on_delay_rate=s.on_delay_rate, period_ns=self.period_ns)
+        self.sup = SafetySupervisor(n, s, eps=cfg.controller.eps, period_ns=self.period_ns)
         self.devices = list(devices)
-        self.io = [DeviceIO(i, d, dev, self.sup, max_position_m=s.max_position_m, max_velocity_m_s=s.max_velocity_m_s)
-                   for i, (d, dev) in enumerate(zip(cfg.devices, self.devices))]
-        self.plant = None
-        if cfg.channel == "tdpc":
-            self.half = make_tdpc_half(cfg.controller, cfg.role, self.io)
-        elif cfg.role == "master":
-            from hapbridge.bridge.runtime.arc import ArcMasterHalf
-
-            self.half = ArcMasterHalf(cfg.controller, self.io[0], self.sup, device_type=cfg.devices[0].type,
-                                      max_step_ns=self.max_step_ns)
-        else:
-            from hapbridge.bridge.runtime.arc import ArcSlaveHalf
-            from hapbridge.bridge.runtime.plant import MobileTeamPlant
-
-            p = cfg.plant
-            self.plant = MobileTeamPlant(p.team, dt_s=self.dt_s, substeps=p.substeps, drift_beta=p.drift_beta)
-            self.half = ArcSlaveHalf(cfg.controller, self.plant, self.sup, s, self.dt_s)
+        self.half: ChannelHalf = make_half(cfg, self.devices, self.sup)
+        self.plant = getattr(self.half, "plant", None)
+        """The simulated plant where the half drives one (the start-up checks time its step)."""
+        self.io = self.half.io
+        """The local device ports (their limits go into the report)."""
         self.hello_body = self._hello_body()
         self.receiver = Receiver(session=cfg.session, site_id=self.site_id, boot=self.boot, channel=self.channel,
                                  n_values=self.half.n_remote, sup=self.sup, outbox=outbox,
-                                 max_remote_abs=s.max_remote_abs, stale_ns=watchdog_ns, delay_profile=delay_profile,
-                                 clock_sync=clock_sync, key=key, clock=clock, hello=self.hello_body, role=cfg.role,
+                                 max_remote_abs=s.max_remote_abs, stale_ns=self.sup.watchdog_ns,
+                                 delay_profile=delay_profile, clock_sync=clock_sync, key=key, clock=clock,
+                                 hello=self.hello_body, role=cfg.role,
                                  source=str(cfg.source) if cfg.source is not None else "the site config",
                                  shared_medium=cfg.link.get("kind", "zenoh") == "zenoh")
         self.receiver.on_new_peer = self.hello
         self.columns = [*SITE_COLUMNS, *self.half.columns]
         self.recorder = Recorder(self.columns)
-        self._row = [0.0] * len(self.columns)
+        self.row = [0.0] * len(self.columns)
+        """The last step's record row (reused every step)."""
         self._samples = protocol.SampleEncoder(cfg.session, self.site_id, 0, len(self.half.sent), boot=self.boot,
                                                channel=self.channel, key=key)
         self.prev_ns: int | None = None
@@ -174,7 +164,7 @@ class Site:
         # 2. compute
         g = sup.update(now_ns)
         remote = rx.values
-        half.compute(remote, g, dt)
+        half.compute(now_ns, remote, g, dt)
         # 3. write, send, record
         half.write(now_ns)
         power = half.power_w
@@ -186,11 +176,11 @@ class Site:
             self.samples_held_back += 1
         cs = rx.clock_sync
         unc = cs.uncertainty_ns if (cs is not None and rx.offset_valid) else None
-        row = self._row
+        row = self.row
         row[0:_N_SITE] = (float(now_ns), late_ns * 1e-3, dt * 1e3, g, float(fresh), dn, de, dtot,
                           rx.held_age_ms(now_ns), float(sup.safe), power, self.energy_j, rx.rate_abs,
                           rx.offset_ns * 1e-3 if rx.offset_valid else NAN, unc * 1e-3 if unc is not None else NAN)
-        half.record(row, _N_SITE, remote)
+        half.record(row, _N_SITE)
         self.recorder.write(row)
         self.steps += 1
 
@@ -230,8 +220,7 @@ class Site:
 
     def ports(self) -> tuple[int, int]:
         """(master ports, slave ports) of the session as this site is configured."""
-        c = self.cfg.controller
-        return (c.n_masters, c.n_slaves) if self.cfg.channel == "tdpc" else (1, 1)
+        return self.half.session_ports
 
     def agreement(self) -> dict:
         """What both sites of the session must agree on; its digest travels in every HELLO.
@@ -242,8 +231,7 @@ class Site:
         weights and port map here).
         """
         n_m, n_s = self.ports()
-        sent, expect = len(self.half.sent), self.half.n_remote
-        m2s, s2m = (sent, expect) if self.role == "master" else (expect, sent)
+        m2s, s2m = self.half.sample_values
         return protocol.two_site_agreement(self.cfg.channel, self.half.parameter, n_m, n_s, m2s, s2m)
 
     def _hello_body(self) -> protocol.Hello:

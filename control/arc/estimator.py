@@ -4,8 +4,9 @@ Environment (7.4), per task axis ``a`` (two axes)::
 
     F_e,a = B_e,a x_o,a_dot + K_e,a x_o,a + C_e,a = theta_e,a^T phi_e,a,   phi_e,a = [x_o,a_dot, x_o,a, 1]
 
-with the parameter vector ordered as spec/arc.md does,
-``theta_e = [B_e1, B_e2, K_e1, K_e2, C_e1, C_e2]`` (:data:`THETA_E_NAMES`).
+with the parameter vector ordered dampings, stiffnesses, offsets,
+``theta_e = [B_e0, B_e1, K_e0, K_e1, C_e0, C_e1]`` (:data:`THETA_E_NAMES`; axes numbered
+from 0, the thesis' ``[B_e1, B_e2, K_e1, K_e2, C_e1, C_e2]``, docs/arc.md).
 
 Estimator (:class:`EnvironmentEstimator`): both sides filtered by
 ``H_f = 1 / (gamma_f s + 1)^2`` (7.33), prediction error
@@ -54,10 +55,14 @@ from hapbridge.control.arc.projection import project_componentwise, project_gamm
 from hapbridge.control.filters import CriticalLowPass2
 from hapbridge.errors import ConfigError
 
-__all__ = ["THETA_E_NAMES", "STATE_FROZEN", "STATE_FORGETTING_CAPPED", "environment_force", "predict_force", "lambda_max_sym", "EnvironmentEstimator"]
+__all__ = ["THETA_E_NAMES", "THETA_E_COLUMNS", "THETA_E_UNITS", "STATE_FROZEN", "STATE_FORGETTING_CAPPED", "environment_force", "predict_force", "lambda_max_sym", "EnvironmentEstimator"]
 
-THETA_E_NAMES = ("B_e1", "B_e2", "K_e1", "K_e2", "C_e1", "C_e2")
-"""Order of ``theta_e`` (spec/arc.md): dampings (N s/m), stiffnesses (N/m), offsets (N)."""
+THETA_E_NAMES = ("B_e0", "B_e1", "K_e0", "K_e1", "C_e0", "C_e1")
+"""Order of ``theta_e``: dampings (N s/m), stiffnesses (N/m), offsets (N), each on task axis 0
+then 1 (numbered from 0 like every axis of the package; the thesis' ``B_e1, B_e2, ...``, docs/arc.md)."""
+THETA_E_UNITS = ("ns_per_m", "ns_per_m", "n_per_m", "n_per_m", "n", "n")
+THETA_E_COLUMNS = tuple(f"theta_{n}_{u}" for n, u in zip(THETA_E_NAMES, THETA_E_UNITS))
+"""``theta_e`` with its units: the record columns and the sample values of the ARC channel."""
 N_AXES = 2
 SIGNS = ("corrected", "printed")
 COVARIANCE_RULES = ("corrected", "printed")
@@ -74,7 +79,7 @@ def environment_force(theta_e: Sequence[float], x_m: Sequence[float], xdot_mps: 
     Parameters
     ----------
     theta_e : sequence of float, shape (6,)
-        ``[B_e1, B_e2, K_e1, K_e2, C_e1, C_e2]`` (N s/m, N/m, N).
+        ``[B_e0, B_e1, K_e0, K_e1, C_e0, C_e1]`` (N s/m, N/m, N).
     x_m, xdot_mps : sequence of float, shape (2,)
         Object position (m, from the environment's rest point) and velocity (m/s).
 
@@ -139,7 +144,7 @@ class EnvironmentEstimator:
     Parameters
     ----------
     theta0 : sequence of float, shape (6,)
-        Initial estimate ``[B_e1, B_e2, K_e1, K_e2, C_e1, C_e2]``.
+        Initial estimate ``[B_e0, B_e1, K_e0, K_e1, C_e0, C_e1]``.
     lower, upper : sequence of float, shape (6,)
         Box (7.29); ``lower_i == upper_i`` fixes a parameter (the ``C_e`` of
         section 7.3).
@@ -191,7 +196,7 @@ class EnvironmentEstimator:
                  covariance_rule: str = "corrected", projection: str = "gamma") -> None:
         for key, v in (("theta_initial", theta0), ("theta_min", lower), ("theta_max", upper)):
             if len(v) != 3 * N_AXES or not all(math.isfinite(float(x)) for x in v):
-                raise ConfigError(key, list(v), "must be 6 finite numbers [B_e1, B_e2, K_e1, K_e2, C_e1, C_e2]")
+                raise ConfigError(key, list(v), "must be 6 finite numbers [B_e0, B_e1, K_e0, K_e1, C_e0, C_e1]")
         for i, (lo, hi, t) in enumerate(zip(lower, upper, theta0)):
             if lo > hi:
                 raise ConfigError("theta_min", list(lower), f"entry {i} ({THETA_E_NAMES[i]}) exceeds theta_max")

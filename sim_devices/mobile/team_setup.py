@@ -110,7 +110,7 @@ class TeamSetup:
         return int(self.q0.shape[0])
 
     def theta_e_true(self) -> list[float]:
-        """The environment's true ``theta_e = [B_e1, B_e2, K_e1, K_e2, C_e1, C_e2]``."""
+        """The environment's true ``theta_e = [B_e0, B_e1, K_e0, K_e1, C_e0, C_e1]``."""
         e = self.environment
         return [*e["damping_ns_per_m"], *e["stiffness_n_per_m"], *e["offset_n"]]
 

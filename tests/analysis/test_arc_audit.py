@@ -16,7 +16,7 @@ import pytest
 
 from hapbridge.analysis.arc_audit import audit_arc
 from hapbridge.analysis.audit import audit
-from hapbridge.bridge.runtime.arc import THETA_COLUMNS
+from hapbridge.control.arc.estimator import THETA_E_COLUMNS as THETA_COLUMNS
 from hapbridge.control.arc.estimator import environment_force
 from hapbridge.errors import ConfigError
 

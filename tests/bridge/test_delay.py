@@ -7,7 +7,6 @@ import pytest
 
 from hapbridge.bridge import delay
 from hapbridge.errors import ConfigError
-from hapbridge.offline import delay_lines
 from hapbridge.validate import Table
 
 THESIS_TM = {"kind": "sines", "offset_s": 0.15, "terms": [[0.02, 8.0], [0.06, 7.0], [0.07, 5.0]]}
@@ -57,49 +56,3 @@ def test_trace_with_negative_delay_is_rejected(tmp_path):
     f.write_text("0,0.1\n1,-0.01\n")
     with pytest.raises(ConfigError, match=">= 0"):
         delay.make_profile({"kind": "trace", "file": str(f)})
-
-
-def test_delay_line_interpolates_and_holds():
-    dl = delay_lines.DelayLine(8, initial=7.0)
-    assert dl.at(1.0) == 7.0
-    for k in range(5):
-        dl.push(0.1 * k, float(k * k))
-    assert dl.at(-1.0) == 0.0                  # first value held before history
-    assert dl.at(0.15) == pytest.approx(2.5)   # between 1 and 4
-    assert dl.at(10.0) == 16.0                 # newest held
-    assert dl.delayed(0.4, 0.1) == pytest.approx(9.0)
-    assert not dl.push(0.0, 99.0) and dl.dropped == 1
-    for k in range(5, 20):                     # wrap the ring
-        dl.push(0.1 * k, float(k * k))
-    assert len(dl) == 8
-    assert dl.at(0.1 * 15.5) == pytest.approx((225 + 256) / 2)
-    assert dl.at(0.0) == 144.0                 # oldest kept sample (k = 12)
-
-
-def test_delay_line_nonuniform_vectors():
-    dl = delay_lines.DelayLine(16, width=2)
-    ts = [0.0, 0.001, 0.0035, 0.004, 0.009]
-    for t in ts:
-        dl.push(t, [t, -2 * t])
-    for q in np.linspace(0, 0.009, 37):
-        np.testing.assert_allclose(dl.at(q), [q, -2 * q], atol=1e-15)
-
-
-def test_vectorised_lookup_matches_delay_line():
-    dt = 0.001
-    n = 2000
-    t = np.arange(n) * dt
-    prof = delay.make_profile(THESIS_TS)
-    x = np.sin(7 * t) + 0.3 * t
-    i0, w = delay_lines.delay_lookup_indices(t, prof.values(t), dt)
-    dl = delay_lines.DelayLine(n)
-    for k in range(n):
-        # at step k the receiver holds samples 0..k-1
-        got = dl.delayed(t[k], prof(t[k])) if k else dl.at(0.0)
-        want = (1 - w[k]) * x[i0[k]] + w[k] * x[min(i0[k] + 1, n - 1)] if k else x[0]
-        if k:
-            assert got == pytest.approx(want, abs=1e-12)
-        dl.push(t[k], x[k])
-    # integer-sample constant delays are exact
-    i0, w = delay_lines.delay_lookup_indices(t, np.full(n, 0.5), dt)
-    assert np.all(w == 0) and i0[1000] == 500 and i0[10] == 0

@@ -29,8 +29,8 @@ def test_sim_ends_with_the_verdict_the_figures_by_name_and_the_view_command(tmp_
     verdict, wrote, opens = _tail(capsys.readouterr().out)
     assert verdict.startswith("verdict: PASS: passive (E(t) min 0 J >= -1e-09 J); bounded"), verdict
     assert "master 0 ends at 0.965 m, 96 % of the 1 m position limit" in verdict
-    assert wrote == f"wrote {out}: summary.json, positions.png, forces.png, observers.png, contact.png, energy.png, " \
-                    "run.rrd"
+    assert wrote == f"wrote {out}: summary.json, master.toml, slave.toml, positions.png, forces.png, observers.png, " \
+                    "contact.png, energy.png, run.rrd"
     assert opens == f"open the recording: hapbridge view {out}"
 
 

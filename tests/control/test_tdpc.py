@@ -138,62 +138,92 @@ def test_check_weights_unequal_b_and_shapes():
         tdpc.check_weights([[0.5, 0.5]], [[0.5], [0.5]], [2.5, 2.5], [2.5, 2.5])
 
 
-def _random_channel_run(rng, n_m, n_s, mode, steps=400, delay_steps=7):
+def _halves(av, af, mode, eps=0.0):
+    """The two TDPC halves of a channel, their port laws called directly (no devices)."""
+    from hapbridge.bridge.config import ControllerConfig
+    from hapbridge.bridge.runtime.ports import TdpcMasterHalf, TdpcSlaveHalf
+
+    n_s, n_m = np.shape(av)
+
+    def ctrl(n_local, n_remote):
+        return ControllerConfig(np.asarray(av), np.asarray(af), (2.5,) * n_local, (2.5,) * n_remote, mode, eps,
+                                (tdpc.P_N_PER_M,) * n_s, (tdpc.D_NS_PER_M,) * n_s)
+
+    return TdpcMasterHalf(ctrl(n_m, n_s), [None] * n_m, None), TdpcSlaveHalf(ctrl(n_s, n_m), [None] * n_s, None)
+
+
+def _weights(rng, n_m, n_s):
     av = rng.uniform(0, 1, (n_s, n_m))
     af = rng.uniform(0, 1, (n_m, n_s))
     av /= np.sqrt(n_m * (av ** 2).sum(axis=0, keepdims=True))  # column sums -> per-port value 1
     af /= np.sqrt(n_s * (af ** 2).sum(axis=0, keepdims=True))
-    ch = tdpc.Channel(av, af, 2.5, 2.5, eps=0.0, mode=mode)
+    return av, af
+
+
+def _random_channel_run(rng, n_m, n_s, mode, steps=400, delay_steps=7):
+    """Both halves on arbitrary port signals, each receiving the other's sample ``delay_steps``
+    late; returns the channel energy (both sites' local power summed), f_m, f_s and the halves."""
+    av, af = _weights(rng, n_m, n_s)
+    master, slave = _halves(av, af, mode)
     vm_hist = rng.normal(0, 0.3, (steps, n_m))
     xs = rng.normal(0, 0.05, (steps, n_s))
     vs = rng.normal(0, 0.3, (steps, n_s))
     fs_hist = np.zeros((steps, n_s))
-    energy = []
-    out_m = []
+    fm_hist = np.zeros((steps, n_m))
+    energy, e = [], 0.0
     for k in range(steps):
         kd = k - delay_steps
-        fd = fs_hist[kd] if kd >= 0 else np.zeros(n_s)
-        vd = vm_hist[kd] if kd >= 0 else np.zeros(n_m)
-        f_m, f_s = ch.step(list(vm_hist[k]), list(fd), list(xs[k]), list(vs[k]), list(vd), 0.001)
-        fs_hist[k] = f_s
-        out_m.append(np.array(f_m, dtype=float))
-        energy.append(ch.energy_j)
-    return np.array(energy), np.array(out_m), fs_hist, ch
+        fd = list(fs_hist[kd]) if kd >= 0 else [0.0] * n_s
+        vd = list(vm_hist[kd]) if kd >= 0 else [0.0] * n_m
+        master.power_w = slave.power_w = 0.0
+        for i in range(n_m):
+            fm_hist[k, i] = -master.port_law(i, 0.0, float(vm_hist[k, i]), fd, 1.0, 0.001)
+        for j in range(n_s):
+            fs_hist[k, j] = slave.port_law(j, float(xs[k, j]), float(vs[k, j]), vd, 1.0, 0.001)
+        e += (master.power_w + slave.power_w) * 0.001
+        energy.append(e)
+    return np.array(energy), fm_hist, fs_hist, (master, slave)
 
 
 @pytest.mark.parametrize("n_m,n_s", [(1, 1), (2, 3), (4, 2)])
-def test_channel_is_its_ports_fed_with_the_weighted_sums(n_m, n_s):
-    """One copy of the law: the channel's outputs are the ports' own, exactly, and
-    the ports' observers are the formulas (3.39), (3.40)."""
+def test_the_halves_are_their_ports_fed_with_the_weighted_sums(n_m, n_s):
+    """One copy of the law: the halves' outputs are the ports' own, exactly, fed with
+    (3.30), (3.31), what they send is v_m and f_s, their power is (3.26), and the ports'
+    observers are the formulas (3.39), (3.40)."""
     for mode in tdpc.MODES:
+        e, fm_hist, fs_hist, (mh, sh) = _random_channel_run(np.random.default_rng(3), n_m, n_s, mode, steps=300,
+                                                            delay_steps=5)
         rng = np.random.default_rng(3)
-        e, fm_hist, fs_hist, ch = _random_channel_run(rng, n_m, n_s, mode, steps=300, delay_steps=5)
-        rng = np.random.default_rng(3)
-        av = rng.uniform(0, 1, (n_s, n_m))
-        af = rng.uniform(0, 1, (n_m, n_s))
-        av /= np.sqrt(n_m * (av ** 2).sum(axis=0, keepdims=True))
-        af /= np.sqrt(n_s * (af ** 2).sum(axis=0, keepdims=True))
+        av, af = _weights(rng, n_m, n_s)
         vm_hist = rng.normal(0, 0.3, (300, n_m))
         xs = rng.normal(0, 0.05, (300, n_s))
         vs = rng.normal(0, 0.3, (300, n_s))
         masters = [tdpc.MasterPort(2.5, 0.0, mode) for _ in range(n_m)]
         slaves = [tdpc.SlavePort(2.5, 0.0, mode) for _ in range(n_s)]
         fs_own = np.zeros((300, n_s))
+        e_own = 0.0
         for k in range(300):
             fd = fs_own[k - 5] if k >= 5 else np.zeros(n_s)
             vd = vm_hist[k - 5] if k >= 5 else np.zeros(n_m)
+            power = 0.0
             for i, port in enumerate(masters):
-                f_mc = tdpc.weighted_sum(list(af[i]), list(fd))
-                assert port.step(vm_hist[k, i], f_mc, 0.001) == fm_hist[k, i]
+                f_mc = float(np.dot(af[i], fd))
+                f_m = port.step(vm_hist[k, i], f_mc, 0.001)
+                assert f_m == pytest.approx(fm_hist[k, i], rel=1e-12, abs=1e-15)
                 assert port.p_obs == pytest.approx(tdpc.master_observer(vm_hist[k, i], f_mc, 2.5), rel=1e-9, abs=1e-12)
+                power += vm_hist[k, i] * f_m
             for j, port in enumerate(slaves):
-                v_sc = tdpc.weighted_sum(list(av[j]), list(vd))
+                v_sc = float(np.dot(av[j], vd))
                 fs_own[k, j] = port.step(v_sc, xs[k, j], vs[k, j], 0.001)
                 # observed with the applied force (switching) or the tentative one (conventional, none)
                 f_obs = port.f_s if mode == "switching" else port.f_tent
                 assert port.p_obs == pytest.approx(tdpc.slave_observer(v_sc, f_obs, 2.5), rel=1e-9, abs=1e-12)
-        np.testing.assert_array_equal(fs_own, fs_hist)
-        assert [p.dissipated_j for p in slaves] == list(ch.dissipated_s_j)
+                power -= port.v_cmd * fs_own[k, j]
+            e_own += power * 0.001
+        np.testing.assert_allclose(fs_own, fs_hist, rtol=1e-12, atol=1e-15)
+        assert mh.sent == list(vm_hist[-1]) and sh.sent == list(fs_hist[-1])
+        assert e[-1] == pytest.approx(e_own, rel=1e-9, abs=1e-12)
+        assert [p.dissipated_j for p in slaves] == pytest.approx([p.dissipated_j for p in sh.ports], rel=1e-12)
 
 
 @pytest.mark.parametrize("n_m,n_s", [(1, 1), (2, 2), (3, 2), (4, 4)])
@@ -216,25 +246,6 @@ def test_master_feels_damping_when_returned_force_is_small(v_m, f_mc, b):
     lhs, rhs = abs(f_mc + b * v_m), math.sqrt(2) * b * abs(v_m)
     if abs(lhs - rhs) > 1e-9 * (1 + rhs + abs(f_mc)):
         assert mp.active == (lhs < rhs)
-
-
-def test_per_pair_delayed_inputs_match_shared_delay():
-    rng = np.random.default_rng(7)
-    n_m, n_s = 2, 3
-    av = [[0.3, 0.3], [0.4, 0.4], [0.5, 0.5]]
-    af = [[0.3, 0.3, 0.4], [0.4, 0.5, 0.5]]
-    a = tdpc.Channel(av, af, eps=1.0)
-    b = tdpc.Channel(av, af, eps=1.0)
-    for _ in range(50):
-        vm, fd, xs, vs, vd = (rng.normal(size=n) for n in (n_m, n_s, n_s, n_s, n_m))
-        fa = a.step(list(vm), list(fd), list(xs), list(vs), list(vd), 0.001)
-        fb = b.step(list(vm), [list(fd)] * n_m, list(xs), list(vs), [list(vd)] * n_s, 0.001)
-        np.testing.assert_allclose(np.concatenate(fa), np.concatenate(fb), rtol=1e-12)
-    assert a.energy_j == pytest.approx(b.energy_j, rel=1e-12)
-    # a per-pair matrix really is per pair: slave 1 sees master 2 zeroed
-    c = tdpc.Channel([[0.5, 0.5]], [[1.0], [1.0]], mode="none")
-    c.step([0.0, 0.0], [[0.0], [0.0]], [0.0], [0.0], [[1.0, 0.0]], 0.001)
-    assert c.v_sc[0] == pytest.approx(0.5)
 
 
 def test_reset_rebases_x_cmd_and_keeps_dissipation():

@@ -50,11 +50,11 @@ def test_prediction_leads_the_slaves_actual_force_by_about_the_delay(arc):
 
 
 def test_estimates_end_near_the_truth_within_the_stated_tolerance(arc):
-    """After 8 s (docs/arc.md: 30 s reach B_e within 0.1 %, K_e1 within 1 %, K_e2 within 0.03 %)."""
+    """After 8 s (docs/arc.md: 30 s reach B_e within 0.1 %, K_e0 within 1 %, K_e1 within 0.03 %; axes from 0)."""
     _, _, s = arc
     err = dict(zip(s["theta_e_names"], s["theta_e_error_final"]))
-    assert err["B_e1"] < 1.0 and err["B_e2"] < 0.1 and err["K_e1"] < 3.0 and err["K_e2"] < 0.1
-    assert err["C_e1"] == err["C_e2"] == 0.0                       # known (box [0, 0])
+    assert err["B_e0"] < 1.0 and err["B_e1"] < 0.1 and err["K_e0"] < 3.0 and err["K_e1"] < 0.1
+    assert err["C_e0"] == err["C_e1"] == 0.0                       # known (box [0, 0])
     assert s["theta_e_within_bounds"]
     assert s["pe_min_eig"] > 1e-5                                   # the excitation is persistent (7.38)
 
@@ -100,9 +100,14 @@ def test_a_run_writes_the_figures_and_a_recording_with_blueprint_and_scene(tmp_p
                  "fig7_8_platform_errors.png", "run.rrd"):
         assert (tmp_path / name).stat().st_size > 1000, name
     assert (tmp_path / "summary.json").exists() and s["files"][-1] == "run.rrd"
+    # the two site configs the run stepped, readable as a daemon reads them
+    from hapbridge.bridge.config import load_site_config
+
+    cfgs = {r: load_site_config(tmp_path / f"{r}.toml") for r in ("master", "slave")}
+    assert cfgs["master"].channel == cfgs["slave"].channel == "arc" and cfgs["slave"].plant.team.n_robots == 3
     rrd = (tmp_path / "run.rrd").read_bytes()
     # the blueprint's view names and the entity paths (rerun stores these strings literally)
     for text in (b"slaves and object", b"human input F_h (N)", b"/world/bases", b"force/axis0/F_e_hat",
-                 b"slaves/robot0/platform_error", b"estimate/0_B_e1/hat"):
+                 b"slaves/robot0/platform_error", b"estimate/0_B_e0/hat"):
         assert text in rrd, text
     assert b"robot3" not in rrd and b"axis2" not in rrd                  # numbered from 0

@@ -14,7 +14,8 @@ from hapbridge import cli
 from hapbridge.control import tdpc
 from hapbridge.offline import tdpc as sim_tdpc
 from hapbridge.sim_devices.models import FreeSpace, Wall
-from hapbridge.sim_devices.point_mass import PointMassPlant
+from hapbridge.sim_devices.clock import FakeClock
+from hapbridge.sim_devices.point_mass import PointMassDevice
 from hapbridge.validate import load_toml
 
 SCENARIOS = Path(__file__).resolve().parents[2] / "scenarios"
@@ -234,19 +235,31 @@ def test_identities_in_shipped_varying_delay_case():
 # --- closed forms ----------------------------------------------------------------
 
 
+def _double(mass_kg, external, clock, x0=0.0):
+    dev = PointMassDevice(mass_kg=mass_kg, external=external, substeps=10, initial_position_m=x0, clock=clock)
+    dev.open()
+    dev.activate()
+    return dev
+
+
 def test_wall_equilibrium_force_closed_form():
     # A slave PD holding x_cmd beyond a wall settles where K_p (x_cmd - x) = K_w (x - x_w):
     # f_e = K_p K_w (x_cmd - x_w) / (K_p + K_w).
     kp, kd, kw, x_w, d = 370.0, 2.5, 30000.0, 0.04, 0.01
     sp = tdpc.SlavePort(2.5, 0.0, "none", kp, kd)
     sp.reset(x_w + d)
-    plant = PointMassPlant([0.5], [Wall(x_w, kw, 0.0)], 0.001, 10, x0_m=x_w)
+    clock = FakeClock()
+    wall = Wall(x_w, kw, 0.0)
+    dev = _double(0.5, wall, clock, x0=x_w)
     for _ in range(20000):
-        f = sp.step(0.0, plant.x[0], plant.v[0], 0.001)
-        plant.step([f])
+        smp = dev.read()
+        f = sp.step(0.0, float(smp.position_m[0]), float(smp.velocity_m_s[0]), 0.001)
+        dev.command_force([f])
+        clock.advance(0.001)
+    x = float(dev.read().position_m[0])
     want = kp * kw * d / (kp + kw)
-    assert plant.contact_force(0) == pytest.approx(want, rel=1e-6)
-    assert plant.x[0] == pytest.approx((kp * (x_w + d) + kw * x_w) / (kp + kw), abs=1e-9)
+    assert wall.normal_force(x, 0.0) == pytest.approx(want, rel=1e-6)
+    assert x == pytest.approx((kp * (x_w + d) + kw * x_w) / (kp + kw), abs=1e-9)
     assert f == pytest.approx(want, rel=1e-6)
 
 
@@ -255,14 +268,18 @@ def test_pd_step_response_without_delay():
     kp, kd, m, xc, dt = 370.0, 2.5, 0.5, 0.01, 0.001
     sp = tdpc.SlavePort(2.5, 0.0, "none", kp, kd)
     sp.reset(xc)
-    plant = PointMassPlant([m], [FreeSpace()], dt, 10)
+    clock = FakeClock()
+    dev = _double(m, FreeSpace(), clock)
     wn = math.sqrt(kp / m)
     z = kd / (2 * math.sqrt(kp * m))
     wd = wn * math.sqrt(1 - z * z)
     xs = []
     for k in range(3000):
-        xs.append(plant.x[0])
-        plant.step([sp.step(0.0, plant.x[0], plant.v[0], dt)])
+        smp = dev.read()
+        x, v = float(smp.position_m[0]), float(smp.velocity_m_s[0])
+        xs.append(x)
+        dev.command_force([sp.step(0.0, x, v, dt)])
+        clock.advance(dt)
     t = np.arange(3000) * dt
     closed = xc * (1 - np.exp(-z * wn * t) * (np.cos(wd * t) + z * wn / wd * np.sin(wd * t)))
     xs = np.array(xs)
@@ -315,57 +332,44 @@ def test_out_dir_that_cannot_be_created_is_exit_2(tmp_path, capsys):
 
 
 @pytest.mark.parametrize("controller", ["switching", "conventional", "none"])
-def test_recorded_signals_equal_a_plain_step_by_step_replay(controller):
-    """simulate() records (or derives) exactly what the channel and the plant
-    held at every step: replay the same loop naively and compare bit for bit."""
-    from hapbridge.offline.delay_lines import delay_lookup_indices
-
+def test_the_signals_are_the_two_sites_records(controller):
+    """simulate() reads every signal from the two sites' records (one row per step, one
+    fake clock) and derives the rest by their definitions: f_m = f_mc + f_pc, the
+    dissipations and the channel energy are the running sums of their powers, the
+    tracking reference is the master position the slave's sample in use was sent from."""
     sc = sim_tdpc.load_scenario(_data("table3_4_case2"), overrides={"duration_s": 1.2, "controller": controller})
     res = sim_tdpc.simulate(sc)
-    n_m, n_s, dt, steps = sc.n_m, sc.n_s, sc.dt_s, sc.steps
-    t = np.arange(steps) * dt
-    walls = [Wall(0.04, 30000.0, 0.0) for _ in range(n_s)]
-    plant = PointMassPlant(list(sc.mass_m) + list(sc.mass_s), list(sc.operators) + walls, dt, sc.substeps,
-                           friction_ns_per_m=list(sc.friction_m) + list(sc.friction_s),
-                           x0_m=list(sc.x0_m) + list(sc.x0_s), horizon_steps=steps)
-    ch = tdpc.Channel(sc.alpha_v, sc.alpha_f, sc.b_m, sc.b_s, eps=sc.eps, mode=controller,
-                      p_n_per_m=sc.kp, d_ns_per_m=sc.kd)
-    fi, fw = delay_lookup_indices(t, sc.delay_fwd.values(t), dt)
-    bi, bw = delay_lookup_indices(t, sc.delay_bwd.values(t), dt)
-    keys = ("f_mc", "f_pc", "p_obs_m", "active_m", "f_s", "v_sc", "v_pc", "x_cmd", "p_obs_s", "active_s")
-    rec = {k: [] for k in keys + ("x", "v", "energy_j")}
-    h_vm, h_fs = [], []
-    for k in range(steps):
-        x, v = list(plant.x), list(plant.v)
-        if k:
-            # x(t - T) between the samples i0 and i0 + 1 (w > 0 only when i0 + 1 < k)
-            vd = [h_vm[fi[k]][i] + fw[k] * (h_vm[fi[k] + 1][i] - h_vm[fi[k]][i]) if fw[k] else h_vm[fi[k]][i]
-                  for i in range(n_m)]
-            fd = [h_fs[bi[k]][j] + bw[k] * (h_fs[bi[k] + 1][j] - h_fs[bi[k]][j]) if bw[k] else h_fs[bi[k]][j]
-                  for j in range(n_s)]
-        else:
-            vd, fd = [0.0] * n_m, [0.0] * n_s
-        f_m, f_s = ch.step(v[:n_m], fd, x[n_m:], v[n_m:], vd, dt)
-        h_vm.append(v[:n_m])
-        h_fs.append(list(f_s))
-        for key in keys:
-            rec[key].append([float(a) for a in getattr(ch, key)])
-        rec["x"].append(x)
-        rec["v"].append(v)
-        rec["energy_j"].append(ch.energy_j)
-        plant.step([-f for f in f_m] + list(f_s))
-    for key in keys:
-        np.testing.assert_array_equal(res.signals[key], np.array(rec[key]).T, err_msg=key)
-    x, v = np.array(rec["x"]).T, np.array(rec["v"]).T
-    np.testing.assert_array_equal(res.signals["x_m"], x[:n_m])
-    np.testing.assert_array_equal(res.signals["x_s"], x[n_m:])
-    np.testing.assert_array_equal(res.signals["v_m"], v[:n_m])
-    np.testing.assert_array_equal(res.signals["v_s"], v[n_m:])
-    np.testing.assert_array_equal(res.signals["energy_j"], rec["energy_j"])
+    s, dt = res.signals, sc.dt_s
+    (dm, cm), (ds, cs) = res.records["master"], res.records["slave"]
+    assert dm.shape[0] == ds.shape[0] == sc.steps
+    np.testing.assert_array_equal(dm[:, cm["t_ns"]], ds[:, cs["t_ns"]])          # aligned rows
+    for i in range(sc.n_m):
+        np.testing.assert_array_equal(s["x_m"][i], dm[:, cm[f"pos_m[{i}]"]])
+        np.testing.assert_array_equal(s["f_mc"][i], dm[:, cm[f"f_mc_n[{i}]"]])
+        ok = np.isfinite(s["f_m"][i])
+        np.testing.assert_allclose(s["f_m"][i][ok], (s["f_mc"][i] + s["f_pc"][i])[ok], rtol=1e-12, atol=1e-15)
+        np.testing.assert_allclose(s["diss_m"][i], np.cumsum(s["v_m"][i] * s["f_pc"][i]) * dt, rtol=1e-9, atol=1e-12)
+    for j in range(sc.n_s):
+        np.testing.assert_array_equal(s["x_s"][j], ds[:, cs[f"pos_m[{j}]"]])
+        np.testing.assert_allclose(s["diss_s"][j], np.cumsum(s["v_pc"][j] * s["f_s"][j]) * dt, rtol=1e-9, atol=1e-12)
+        # the contact force the slave's sensor read is the wall's on the recorded motion
+        wall = Wall(0.04, 30000.0, 0.0)
+        want = [wall.normal_force(x, v) for x, v in zip(s["x_s"][j], s["v_s"][j])]
+        np.testing.assert_allclose(s["f_e"][j], want, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(s["energy_j"], np.cumsum(s["power_w"]) * dt, rtol=1e-9, atol=1e-12)
+    # the slaves' reference: the master positions of the sample in use. The master's sample j
+    # is received at its send time and released T(t_j) later (whole ns), at a step, one at the soonest
+    j = np.arange(sc.steps)
+    period_ns = round(dt * 1e9)
+    emul_ns = (sc.delay_fwd.values(j * dt) * 1e9).astype(np.int64)
+    release = np.maximum(j + 1, j + -(-emul_ns // period_ns))
+    in_use = np.searchsorted(release, j, side="right") - 1          # the newest released by step k
+    k = np.flatnonzero(in_use >= 0)
+    np.testing.assert_array_equal(s["x_ref_s"][:, k], sc.alpha_v @ s["x_m"][:, in_use[k]])
     if controller == "none":
-        assert not res.signals["active_m"].any() and not res.signals["active_s"].any()
+        assert not s["active_m"].any() and not s["active_s"].any()
     else:
-        assert res.signals["active_m"].any() and res.signals["active_s"].any()
+        assert s["active_m"].any() and s["active_s"].any()
 
 
 def test_decimate_minmax_keeps_extremes_order_and_short_series():

@@ -24,6 +24,7 @@ from pathlib import Path
 
 from hapbridge.bridge.config import make_delay_profile, parse_site_config
 from hapbridge.bridge.launch import CONFIG_DIR
+from hapbridge.bridge.runtime import lockstep
 from hapbridge.bridge.runtime.sender import Outbox
 from hapbridge.bridge.runtime.site import Site
 from hapbridge.drivers import registry
@@ -54,61 +55,50 @@ def reincarnate(site: Site, boot: int) -> None:
     site.seq_out = 0
 
 
-class Wire:
-    """One direction: frames from ``src.outbox`` reach ``dst.receiver.on_frame`` ``delay_ns`` later."""
+class Wire(lockstep.Wire):
+    """One direction of :class:`~hapbridge.bridge.runtime.lockstep.Wire` that may also drop,
+    duplicate or swap sample frames (a seeded generator, faults on samples only, so the
+    counters are exact) or be cut."""
 
     def __init__(self, src: Site, dst: Site, clock: FakeClock, delay_ns: int = 200_000, *, loss=0.0,
                  duplicate=0.0, reorder=0.0, seed=1) -> None:
-        self.src, self.dst, self.clock, self.delay_ns = src, dst, clock, delay_ns
+        super().__init__(src, dst, clock, delay_ns)
         self.rng = random.Random(seed)
         self.loss, self.duplicate, self.reorder = loss, duplicate, reorder
-        self.in_flight: deque = deque()
         self.held = None
         self.cut = False
         self.injected = {"lost": 0, "duplicated": 0, "reordered": 0, "samples_sent": 0}
 
-    def enqueue(self) -> None:
-        """Take what the source sent this period (scheduled ``delay_ns`` after now)."""
-        now = self.clock()
-        q = self.src.outbox.q
-        while q:
-            item = q.popleft()
-            data = item() if callable(item) else item
-            if self.cut:
-                continue
-            is_sample = data[3] == 3  # MsgType.SAMPLES
-            if not is_sample:  # faults only on samples, so the counters are exact
-                self.in_flight.append((now + self.delay_ns, data))
-                continue
-            self.injected["samples_sent"] += 1
-            if self.rng.random() < self.loss:
-                self.injected["lost"] += 1
-                continue
-            group = [data]
-            if self.rng.random() < self.duplicate:
-                self.injected["duplicated"] += 1
-                group.append(data)
-            if self.held is None and self.rng.random() < self.reorder:
-                self.held = group
-                continue
-            for d in group:
-                self.in_flight.append((now + self.delay_ns, d))
-            if self.held is not None:
-                self.injected["reordered"] += 1
-                for d in self.held:
-                    self.in_flight.append((now + self.delay_ns, d))
-                self.held = None
-
-    def deliver(self) -> None:
-        """Hand over the frames that are due."""
-        now = self.clock()
-        while self.in_flight and self.in_flight[0][0] <= now:
-            t, d = self.in_flight.popleft()
-            self.dst.receiver.on_frame(d, t)
+    def transmit(self, at_ns: int, data: bytes) -> None:
+        if self.cut:
+            return
+        if data[3] != 3:  # not MsgType.SAMPLES: faults only on samples, so the counters are exact
+            self.in_flight.append((at_ns, data))
+            return
+        self.injected["samples_sent"] += 1
+        if self.rng.random() < self.loss:
+            self.injected["lost"] += 1
+            return
+        group = [data]
+        if self.rng.random() < self.duplicate:
+            self.injected["duplicated"] += 1
+            group.append(data)
+        if self.held is None and self.rng.random() < self.reorder:
+            self.held = group
+            return
+        for d in group:
+            self.in_flight.append((at_ns, d))
+        if self.held is not None:
+            self.injected["reordered"] += 1
+            for d in self.held:
+                self.in_flight.append((at_ns, d))
+            self.held = None
 
 
 class Pair:
-    """A master site and a slave site on one fake clock.
+    """A master site and a slave site on one fake clock
+    (:class:`~hapbridge.bridge.runtime.lockstep.Lockstep`; unless ``prime``, the HELLOs are not
+    exchanged before the first step, as two daemons that start together).
 
     Every step takes the sites' record chunks into :attr:`rows` (see :meth:`records`),
     unless ``take_records`` is false: then they wait in the recorders for a monitor.
@@ -116,31 +106,26 @@ class Pair:
 
     def __init__(self, master_data: dict, slave_data: dict, *, net_delay_ns: int = 200_000, wire_kw=None,
                  master_devices=None, slave_devices=None, clock: FakeClock | None = None,
-                 take_records: bool = True) -> None:
+                 take_records: bool = True, prime: bool = False) -> None:
         self.clock = clock if clock is not None else FakeClock(1_000_000_000)
         self.master = make_site(master_data, self.clock, devices=master_devices)
         self.slave = make_site(slave_data, self.clock, devices=slave_devices)
         kw = wire_kw or {}
         self.m2s = Wire(self.master, self.slave, self.clock, net_delay_ns, **kw.get("m2s", {}))
         self.s2m = Wire(self.slave, self.master, self.clock, net_delay_ns, **kw.get("s2m", {}))
+        self.lockstep = lockstep.Lockstep(self.master, self.slave, self.clock, m2s=self.m2s, s2m=self.s2m,
+                                          prime=prime)
         self.period_ns = self.master.period_ns
-        self.k = 0
         self.rows = {"master": [], "slave": []}
         self.take_records = take_records
-        for site in (self.master, self.slave):  # what the daemon does before its loop starts
-            site.hello(self.clock())
+
+    @property
+    def k(self) -> int:
+        return self.lockstep.k
 
     def step(self, n: int = 1) -> None:
         for _ in range(n):
-            self.m2s.deliver()
-            self.s2m.deliver()
-            now = self.clock()
-            self.master.step(now, 0)
-            self.slave.step(now, 0)
-            self.m2s.enqueue()
-            self.s2m.enqueue()
-            self.k += 1
-            self.clock.advance_ns(self.period_ns)
+            self.lockstep.step()
             if self.take_records:
                 for role, site in (("master", self.master), ("slave", self.slave)):
                     self.rows[role].extend(site.recorder.take())

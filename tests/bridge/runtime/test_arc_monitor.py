@@ -8,7 +8,9 @@ import pytest
 
 from hapbridge.analysis.records import load_records
 from hapbridge.bridge.config import MonitorConfig
-from hapbridge.bridge.runtime.monitor import Monitor, RerunSink
+from hapbridge.bridge.runtime import rerun_layout
+from hapbridge.bridge.runtime.monitor import Monitor
+from hapbridge.bridge.runtime.rerun_sink import RerunSink
 
 from ...rrd_contents import blueprint_view_names, entity_paths, scalars, temporal_rows
 from .harness import delayed_pair
@@ -57,19 +59,19 @@ def _check_layout(site, other, channel: str) -> None:
     views shows series the layout of the site it belongs to sends."""
     import rerun.blueprint as rrb
 
-    layout = site.half.rerun_layout()
+    layout = rerun_layout.for_site(site)
     assert layout.role == site.role
     bp = layout.blueprint()
     assert isinstance(bp.root_container, rrb.Tabs)
     assert [t.name for t in bp.root_container.contents] == ["master site", "slave site"]
-    assert {v.name for v in _views(bp)} == {v.name for v in _views(other.half.rerun_layout().blueprint())}
+    assert {v.name for v in _views(bp)} == {v.name for v in _views(rerun_layout.for_site(other).blueprint())}
     for tab in bp.root_container.contents:
         role = tab.name.split()[0]
         owner = site if role == site.role else other
         views = _views(tab)
         assert len(views) >= 6
-        sent = _declared(owner.half.rerun_layout())
-        scene_root = getattr(owner.half.rerun_layout().scene, "root", None)
+        sent = _declared(rerun_layout.for_site(owner))
+        scene_root = getattr(rerun_layout.for_site(owner).scene, "root", None)
         for v in views:
             assert v.origin.startswith(f"/{role}/"), v.origin
             if isinstance(v.contents, list):
@@ -100,7 +102,7 @@ def test_an_arc_pair_records_the_series_the_scene_and_the_blueprint(arc_run):
     for site in (p.master, p.slave):
         rrd = out[site.role] / "run.rrd"
         got = entity_paths(rrd)
-        assert _declared(site.half.rerun_layout()) <= got, sorted(_declared(site.half.rerun_layout()) - got)
+        assert _declared(rerun_layout.for_site(site)) <= got, sorted(_declared(rerun_layout.for_site(site)) - got)
     master, slave = entity_paths(out["master"] / "run.rrd"), entity_paths(out["slave"] / "run.rrd")
     for want in ("/master/position/x_md0_m", "/master/position/x_m1_m", "/master/operator/f_h0_n",
                  "/master/force/f_hat0_n", "/master/force/f_env1_n", "/master/force/f_recv0_n",
@@ -122,10 +124,10 @@ def test_an_arc_pair_records_the_series_the_scene_and_the_blueprint(arc_run):
     # each file holds its site's blueprint
     for site in (p.master, p.slave):
         names = blueprint_view_names(out[site.role] / "run.rrd")
-        assert names == {v.name for v in _views(site.half.rerun_blueprint())}, names
+        assert names == {v.name for v in _views(rerun_layout.for_site(site).blueprint())}, names
     assert "team, object, grasp and environment forces" in blueprint_view_names(out["slave"] / "run.rrd")
     # the truth line is the simulated theta_e
-    t, v = scalars(out["slave"] / "run.rrd", "/slave/theta_e/true/theta_K_e1_n_per_m")
+    t, v = scalars(out["slave"] / "run.rrd", "/slave/theta_e/true/theta_K_e0_n_per_m")
     assert t.size and np.all(v == p.slave.half.meta["theta_e_true"][2])
 
 
@@ -145,7 +147,7 @@ def test_nan_and_masked_steps_are_gaps_never_zeros(arc_run):
     t_rec = (d[:, col["t_ns"]] - d[0, col["t_ns"]]) * 1e-9
     first = np.flatnonzero(np.isfinite(d[:, col["remote_age_ms"]]))[0]
     assert first > 0
-    t, v = scalars(out["master"] / "run.rrd", "/master/theta_e/theta_K_e1_n_per_m")
+    t, v = scalars(out["master"] / "run.rrd", "/master/theta_e/theta_K_e0_n_per_m")
     assert t[0] == pytest.approx(t_rec[first], abs=1e-9) and t.size == d.shape[0] - first
     assert np.all(v != 0.0)
 
@@ -158,7 +160,7 @@ def test_the_operator_force_is_sent_only_where_its_sensor_flag_is_valid(arc_run,
     d, col, _ = load_records(out["master"])
     chunk = d[:500].copy()
     chunk[200:300, col["fsens"]] = -1.0
-    sink = RerunSink(MonitorConfig(rerun="save"), site.half.rerun_layout(), site.columns, tmp_path / "run.rrd")
+    sink = RerunSink(MonitorConfig(rerun="save"), rerun_layout.for_site(site), site.columns, tmp_path / "run.rrd")
     sink.t0_ns = float(chunk[0, col["t_ns"]])
     sink.log_chunk(chunk)
     sink.close()
@@ -198,7 +200,7 @@ def test_two_arc_daemons_write_their_rrd_with_every_series(tmp_path):
         st = json.loads((tmp_path / site.role / "stats.json").read_text())
         assert not any("rerun" in w for w in st["warnings"]), st["warnings"]
         got = entity_paths(tmp_path / site.role / "run.rrd")
-        assert _declared(site.half.rerun_layout()) <= got, sorted(_declared(site.half.rerun_layout()) - got)
+        assert _declared(rerun_layout.for_site(site)) <= got, sorted(_declared(rerun_layout.for_site(site)) - got)
     rows = temporal_rows(tmp_path / "slave" / "run.rrd")
     assert rows["/slave/world/bases"] >= 25
 

@@ -9,7 +9,7 @@ import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from hapbridge.bridge.config import DeviceConfig
+from hapbridge.bridge.config import DeviceConfig, SafetyConfig
 from hapbridge.bridge.net import protocol
 from hapbridge.bridge.runtime.device_io import DeviceIO
 from hapbridge.bridge.runtime.safety import Ramp, SafetySupervisor
@@ -69,7 +69,7 @@ def test_a_ramp_never_moves_more_than_one_period_per_update_however_long_the_gap
 
 
 def test_a_loop_stall_is_a_fault_then_recovers_with_a_ramp():
-    sup = SafetySupervisor(1, 100 * P, 20 * P, period_ns=P)
+    sup = SafetySupervisor(1, SafetyConfig(watchdog_ms=100, ramp_ms=20), eps=1.0, period_ns=P)
     t = 0
     for _ in range(50):  # fresh samples every period: gain ramps to 1
         sup.remote_fresh(t)
@@ -94,7 +94,7 @@ def test_a_loop_stall_is_a_fault_then_recovers_with_a_ramp():
 
 
 def test_shutdown_ramps_every_gain_out_and_nothing_ramps_back_in():
-    sup = SafetySupervisor(2, 100 * P, 20 * P, recover_samples=2, period_ns=P)
+    sup = SafetySupervisor(2, SafetyConfig(watchdog_ms=100, ramp_ms=20, recover_samples=2), eps=1.0, period_ns=P)
     t = 0
     for _ in range(30):
         sup.remote_fresh(t)
@@ -121,7 +121,7 @@ def test_no_command_sequence_moves_a_device_more_than_the_slew_limit_per_period(
     dev = PointMassDevice(dof=dof, mass_kg=0.1, max_force_n=100.0)
     dev.open()
     dev.activate()
-    sup = SafetySupervisor(1, 100 * P, 20 * P, period_ns=P)
+    sup = SafetySupervisor(1, SafetyConfig(watchdog_ms=100, ramp_ms=20), eps=1.0, period_ns=P)
     io = DeviceIO(0, DeviceConfig("d", "point-mass", 0, max_force_n=10.0, max_force_step_n=0.7), dev, sup,
                   max_position_m=1.0, max_velocity_m_s=5.0)
     prev = np.zeros(dof)

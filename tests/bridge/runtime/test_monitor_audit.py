@@ -9,7 +9,8 @@ import pytest
 
 from hapbridge.analysis.records import load_records
 from hapbridge.bridge.config import MonitorConfig
-from hapbridge.bridge.runtime.monitor import Monitor, RerunSink
+from hapbridge.bridge.runtime.monitor import Monitor
+from hapbridge.bridge.runtime.rerun_sink import RerunSink
 from hapbridge.bridge.runtime.rerun_layout import RerunLayout
 
 from .harness import delayed_pair
@@ -51,38 +52,35 @@ def test_monitor_writes_an_rrd_with_every_series(tmp_path):
         assert want in paths, sorted(paths)
 
 
-def test_a_slow_rerun_never_holds_the_records_back(tmp_path):
-    """rerun taking a whole chunk's time per chunk (a starved monitor thread): the steps the
-    loop makes meanwhile reach records.arrow before the next chunk goes to rerun, a rerun
-    backlog beyond RERUN_BACKLOG is skipped in rerun and counted, and no record is lost."""
-    from hapbridge.analysis.records import load_records
-    from hapbridge.bridge.runtime import monitor as monitor_mod
+def test_a_stalled_rerun_never_holds_the_records_back(tmp_path):
+    """The site's rerun process stopped (SIGSTOP: it takes nothing): every drain still writes
+    every filled chunk to records.arrow, the feeder's backlog -- the one place where rerun may
+    fall behind -- keeps at most its BACKLOG chunks and counts the rest as skipped (in
+    ``loop.rerun_chunks_skipped``), and nothing is lost from the records."""
+    import os
+    import signal
+
+    from hapbridge.bridge.runtime import rerun_feeder
     from hapbridge.bridge.runtime.recorder import CHUNK_STEPS
 
     p = _run_pair(steps=10)
     site = p.master
     mon = _monitor(site, MonitorConfig(rerun="save", batch_ms=50.0), tmp_path)
-    behind = []  # at each rerun chunk: loop steps made minus rows already in the file
-
-    def slow_log_chunk(data):
-        behind.append(site.steps - mon.writer.rows)
-        for _ in range(4 * CHUNK_STEPS if len(behind) == 1 else CHUNK_STEPS):  # the loop runs on
-            site.step(p.clock(), 0)
-            p.clock.advance_ns(MS)
-
-    for _ in range(CHUNK_STEPS + 1):
-        site.step(p.clock(), 0)
-        p.clock.advance_ns(MS)
-    mon.sink.log_chunk = slow_log_chunk
-    for _ in range(4):  # rerun slower than the loop
-        mon.drain()
-    assert len(behind) >= 6 and max(behind) <= 2 * CHUNK_STEPS, behind
-    del mon.sink.log_chunk  # the loop stops
+    os.kill(mon.sink.proc.pid, signal.SIGSTOP)
+    try:
+        for _ in range(12):
+            for _ in range(CHUNK_STEPS):
+                site.step(p.clock(), 0)
+                p.clock.advance_ns(MS)
+            mon.drain()
+            assert mon.writer.rows == site.steps // CHUNK_STEPS * CHUNK_STEPS     # the file kept up
+        assert rerun_feeder.BACKLOG - 1 <= 12 - mon.rerun_chunks_skipped <= rerun_feeder.BACKLOG + 1
+    finally:
+        os.kill(mon.sink.proc.pid, signal.SIGCONT)
     site.recorder.flush_partial()
     mon.finish()
     rows, _, _ = load_records(tmp_path)
     assert rows.shape[0] == site.steps and site.recorder.dropped_rows == 0
-    assert mon.rerun_chunks_skipped >= 1 and monitor_mod.RERUN_BACKLOG >= 1
 
 
 def _listening(port: int) -> set[str]:

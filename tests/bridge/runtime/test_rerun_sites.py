@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 
 from hapbridge.bridge.config import MonitorConfig
-from hapbridge.bridge.runtime.monitor import APP_ID, RerunSink, recording_id
-from hapbridge.bridge.runtime.ports import tdpc_blueprint
+from hapbridge.bridge.runtime.rerun_sink import APP_ID, RerunSink, recording_id
+from hapbridge.bridge.runtime.rerun_layout import tdpc_blueprint
 from hapbridge.bridge.runtime.rerun_feeder import FeederSink
 from hapbridge.bridge.runtime.rerun_layout import Constant, RerunLayout, Series
 

@@ -7,11 +7,18 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from hapbridge.bridge.config import SafetyConfig
 from hapbridge.bridge.runtime.rt_loop import RtLoop
 from hapbridge.bridge.runtime.safety import Ramp, SafetySupervisor, limit_for
 from hapbridge.sim_devices.clock import FakeClock
 
 P = 1_000_000
+
+
+def _sup(n: int, *, watchdog_ms: float, ramp_ms: float, recover_samples: int = 50, period_ns=None) -> SafetySupervisor:
+    """A supervisor with these ``[safety]`` settings (the others: the config's defaults)."""
+    return SafetySupervisor(n, SafetyConfig(watchdog_ms=watchdog_ms, ramp_ms=ramp_ms, recover_samples=recover_samples),
+                            eps=1.0, period_ns=period_ns)
 
 
 def _loop(clock, work_ns, n):
@@ -115,7 +122,7 @@ def test_ramp_never_steps(targets, dts):
 
 
 def test_watchdog_trips_in_the_first_period_past_the_timeout():
-    sup = SafetySupervisor(1, watchdog_ns=100 * P, ramp_ns=20 * P)
+    sup = _sup(1, watchdog_ms=100, ramp_ms=20)
     t = 0
     for k in range(50):  # fresh samples every period
         sup.remote_fresh(t)
@@ -144,14 +151,14 @@ def test_watchdog_trips_in_the_first_period_past_the_timeout():
 
 
 def test_no_trip_before_the_first_sample_but_safe():
-    sup = SafetySupervisor(1, watchdog_ns=10 * P, ramp_ns=P)
+    sup = _sup(1, watchdog_ms=10, ramp_ms=1)
     for k in range(100):
         assert sup.update(k * P) == 0.0
     assert sup.watchdog_trips == 0 and sup.safe
 
 
 def test_peer_goodbye_is_not_counted_as_a_watchdog_trip():
-    sup = SafetySupervisor(1, watchdog_ns=10 * P, ramp_ns=P)
+    sup = _sup(1, watchdog_ms=10, ramp_ms=1)
     sup.remote_fresh(0)
     sup.update(0)
     sup.peer_left = True
@@ -162,7 +169,7 @@ def test_peer_goodbye_is_not_counted_as_a_watchdog_trip():
 
 
 def test_device_fault_and_recovery_after_good_readings():
-    sup = SafetySupervisor(2, watchdog_ns=10 * P, ramp_ns=4 * P, recover_samples=5)
+    sup = _sup(2, watchdog_ms=10, ramp_ms=4, recover_samples=5)
     sup.device_bad(1, 0, "nan", nonfinite=True)
     assert sup.faulted == [False, True] and sup.nonfinite_inputs == 1
     gains = [sup.device_gain(1, k * P) for k in range(6)]
@@ -175,8 +182,24 @@ def test_device_fault_and_recovery_after_good_readings():
 def test_force_limit_is_min_of_config_and_spec_and_clamps_are_counted():
     assert limit_for(5.0, 8.5) == 5.0
     assert limit_for(12.0, 8.5) == 8.5
-    sup = SafetySupervisor(1, P, P)
-    out = sup.clamp(np.array([3.0, 4.0]), 2.5)
-    assert np.linalg.norm(out) == pytest.approx(2.5) and sup.force_clamps == 1
-    sup.clamp(np.array([1.0, 0.0]), 2.5)
-    assert sup.force_clamps == 1
+    from hapbridge.bridge.config import DeviceConfig
+    from hapbridge.bridge.runtime.device_io import DeviceIO
+    from hapbridge.sim_devices.point_mass import PointMassDevice
+
+    dev = PointMassDevice(dof=2, max_force_n=8.5)
+    dev.open()
+    dev.activate()
+    sup = _sup(1, watchdog_ms=1, ramp_ms=1)
+    io = DeviceIO(0, DeviceConfig("d", "point-mass", 0, max_force_n=12.0, max_force_step_n=100.0), dev, sup,
+                  max_position_m=1.0, max_velocity_m_s=5.0)
+    assert io.limit_n == 8.5
+    io.read(0)
+    io.set_command(30.0)                 # beyond the limit on the channel axis: clamped, counted
+    io.write(0)
+    assert io.applied_n == pytest.approx(8.5) and io.clamped and sup.force_clamps == 1
+    io.read(P)
+    io.set_command(2.0)                  # within it: untouched, not counted
+    io.write(P)
+    assert io.applied_n == pytest.approx(2.0) and not io.clamped and sup.force_clamps == 1
+
+

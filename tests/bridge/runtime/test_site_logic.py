@@ -271,7 +271,7 @@ def test_channel_on_a_chosen_axis_of_3dof_devices_and_other_axes_held():
     for site in (p.master, p.slave):
         for dev, cfg in zip(site.devices, site.cfg.devices):
             others = [a for a in range(3) if a != cfg.axis]
-            start = np.array(site.io[cfg.port].hold_x)
+            start = np.array(site.half.io[cfg.port].hold_x)
             assert np.abs(dev.x[others] - start[others]).max() < 2e-3  # held near where they started
     ds, cs = p.records("slave")
     # channel position = sign * z: the slaves moved toward -z while the masters moved +y
