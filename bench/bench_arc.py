@@ -10,9 +10,9 @@
    sensors), estimator, slave ARC + distribution, bases (null space and
    consensus), physics (constrained simulator step) -- and the loop overhead
    (delay lines, checks, records). Target: real-time factor >= 5.
-2. The slave-side step as issue 10's site loop will run it, per period:
+2. The slave-side step as the ARC slave site runs it, per period:
    :meth:`SlaveTeamARC.step` alone and with the physics step, over
-   ``steps`` consecutive periods; p50 / p99 / max. Issue 10 needs it well
+   ``steps`` consecutive periods; p50 / p99 / max. The site needs it well
    under 1 ms.
 3. The chapter-6 loop (``scenarios/ch6_scenario1.toml``) in the same process,
    as the reference for the machine's state: the machine is shared, and its

@@ -25,7 +25,7 @@ alternating round by round so that both see the same machine load:
    kinematics and object state; estimator; object law + distribution; bases;
    torques), link receive / send, recording, and the rest of the site step.
 
-Targets (issue "ARC across the bridge", on this 2-core machine): slave period
+Targets (on this 2-core machine): slave period
 error p99 <= 300 us and overruns <= 0.5 % of the steps. The load average is
 saved with every number; the machine is shared, so only numbers of one run
 are compared with each other. Nothing here is asserted in the test suite.

@@ -1,12 +1,12 @@
-"""The bridge under real faults: issue 11's eight defects, measured again after the fixes.
+"""The bridge under real faults: the eight defects of the fault report, measured again after the fixes.
 
-Each scenario is the one the issue describes, on the shipped TDPC sim configs
+Each scenario is the one the report describes, on the shipped TDPC sim configs
 (``configs/sim_*.toml`` through :func:`hapbridge.bridge.launch.site_configs`:
 2 point-mass ports per site, switching TDPC, rerun ``save`` as shipped, watchdog
 100 ms) with the two sites as two daemon processes on loopback, and measures
-the figure the issue gave. Every result carries the issue's own figure as a
+the figure the report gave. Every result carries the report's own figure as a
 literal quote (``reported_before_fix``: never recomputed here), the figure
-measured now (``after``), a few ``checks`` taken from the issue's "must
+measured now (``after``), a few ``checks`` taken from the report's "must
 deliver" list, and the machine load (``uptime``) at the start and end of the
 scenario: the machine has 2 cores shared with other work, so timing figures
 mean little without it.
@@ -42,14 +42,14 @@ mean little without it.
 7. ``second_daemon``: a second master with the same ``--out`` while the first
    runs: the first one's records.arrow and run.rrd rows against its steps; a
    failed start (port in use, bad duration) into a fresh folder.
-8. ``validators``: every input of the issue's item 8, through ``hapbridge run``
+8. ``validators``: every input of the report's item 8, through ``hapbridge run``
    / ``sim`` in a fresh process: exit code, error-line length, "Traceback";
    SIGTERM at the slowest allowed rate (100 Hz).
 
 ``--quick`` runs only TCP in 1 and 3 (no zenoh), only the 150 ms slave stall,
 kills the slave after 3 s in 2, and stops the crash run after 10 s.
 
-At the end a table per defect: the issue's figure (excerpts of the quote, word
+At the end a table per defect: the report's figure (excerpts of the quote, word
 for word), the figure measured now, the checks that do not hold, the checks
 that could not be measured here (None: a full-disk test without mount
 namespaces, for instance) and the load averages; the same rows are in the
@@ -129,7 +129,7 @@ BEFORE = {
                   "by `run` (refused by `sim`); `out_dir = 123` with `--out` is accepted silently; the per-port "
                   "weight message repeats its first clause.",
 }
-"""Issue 11's figures, quoted literally: what a tester measured before the fixes."""
+"""The fault report's figures, quoted literally: what a tester measured before the fixes."""
 
 BEFORE_FIGURES = {
     "stall": ("`cmd0` goes from 1.25 N to -10 N and then +10 N in consecutive steps",
@@ -724,7 +724,7 @@ def forged_frame(tmp: Path, quick: bool) -> dict:
 
 
 STRAYS, STRAY_EVERY_S = 1000, 0.002
-"""The issue's barrage: a connect every 2 ms for 2 s."""
+"""The report's barrage: a connect every 2 ms for 2 s."""
 
 
 def stray_tcp(tmp: Path, quick: bool) -> dict:
@@ -902,7 +902,7 @@ def crash(tmp: Path, quick: bool) -> dict:
                         "shipped configs), once with rerun off",
             "after": {"rerun_save": shipped, "rerun_off": without,
                       "reference": f"before the fix the in-memory records grew {OLD_RECORDS_MB_PER_MIN:.1f} MB per "
-                                   "minute per site (37 columns x 8 B x 1 kHz; the issue's ~1.1 GB per hour); "
+                                   "minute per site (37 columns x 8 B x 1 kHz; the report's ~1.1 GB per hour); "
                                    "today's bounded parts still page in as they fill: 3 delay rings of 600 000 "
                                    "float64 (1.4 MB/min for 10 min, 14.4 MB in all)"},
             "checks": checks}
@@ -1100,7 +1100,7 @@ def validators(tmp: Path, quick: bool) -> dict:
         "the weight message says its first clause once": not wm_repeated,
         "SIGTERM honoured within 1 s at 100 Hz": slow["seconds_to_exit"] is not None and slow["seconds_to_exit"] < 1.0,
     }
-    return {"scenario": "each input of the issue's item 8 through `hapbridge run` (or `sim`) in a fresh process, "
+    return {"scenario": "each input of the report's item 8 through `hapbridge run` (or `sim`) in a fresh process, "
                         "with --out; the shipped sim_master.toml otherwise (TCP listen on port 0); SIGTERM at "
                         "loop.rate_hz = 100",
             "after": results, "checks": checks}
@@ -1237,7 +1237,7 @@ def _load_averages(uptime: str) -> str:
 
 
 def table_rows(results: dict) -> list[dict]:
-    """Defect, before (the issue's words), after (measured), checks, load: one row per scenario run."""
+    """Defect, before (the report's words), after (measured), checks, load: one row per scenario run."""
     rows = []
     for name, res in results.items():
         assert all(x in BEFORE[name] for x in BEFORE_FIGURES[name]), name
@@ -1258,7 +1258,7 @@ def table_rows(results: dict) -> list[dict]:
 
 
 def print_table(rows: list[dict]) -> None:
-    print("   before (issue 11, quoted) / after (measured here); load averages (1, 5, 15 min) at the start -> end "
+    print("   before (the fault report, quoted) / after (measured here); load averages (1, 5, 15 min) at the start -> end "
           "of each scenario, 2 cores shared", flush=True)
     for r in rows:
         print(f"   {r['defect']}", flush=True)

@@ -19,7 +19,7 @@
    <= watchdog + 2 ms), and the time from that sample's sending until the
    remote force it displays is zero (watchdog + ramp + a period).
 
-Targets (issue: on this 2-core machine, both sites): period error p99 <= 100 us,
+Targets (on this 2-core machine, both sites): period error p99 <= 100 us,
 max <= 2 ms.
 
 Run: ``python -m bench.run loop`` (``--quick`` for the short version).

@@ -10,7 +10,7 @@ frame, record row. The baseline is the tree before the restructuring
 there in its own process; the two run alternately, several rounds, so both see
 the same machine load.
 
-Target (issue: site step without the double's physics <= 50 us p50 for 2
+Target: site step without the double's physics <= 50 us p50 for 2
 ports on this 2-core machine).
 
 Run: ``python -m bench.run site`` (``--quick`` for fewer steps).

@@ -23,6 +23,7 @@ graph that is not strongly connected and a singular grasp are
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from dataclasses import dataclass, field
@@ -112,22 +113,9 @@ def _vector(t: Table, name: str, n: int, default: Any = ...) -> np.ndarray:
     return np.array([check_number(t.key(name), x) for x in v])
 
 
-def parse_scenario(data: dict, overrides: dict | None = None) -> MobileScenario:
-    """Validate a ``kind = "mobile"`` scenario table; apply CLI overrides.
-
-    Raises
-    ------
-    ConfigError
-        Naming the dotted key, the value and the rule.
-    """
-    overrides = overrides or {}
-    root = Table(data)
-    root.string("kind", choices=["mobile"])
-    root.integer("version", 1, minimum=1, maximum=1)
-    title = root.string("title", "")
-    chapter = root.integer("chapter", minimum=5, maximum=6)
-
-    run = root.table("run")
+def _parse_run(run: Table, overrides: dict) -> tuple:
+    """``[run]``: duration (or ``--duration``), period, sampling rates, the simulator's settings,
+    the transients and the snapshot times."""
     duration = run.number("duration_s", positive=True)
     if overrides.get("duration_s") is not None:
         duration = check_number("--duration", overrides["duration_s"], positive=True)
@@ -148,6 +136,27 @@ def parse_scenario(data: dict, overrides: dict | None = None) -> MobileScenario:
     snaps = tuple(check_number(run.key("snapshot_times_s"), s, nonneg=True) for s in snaps)
     run.refuse_old("controller", "controller.mode")
     run.reject_unknown()
+    return (duration, dt, record_hz, rrd_hz, substeps, drift_beta, baumgarte, transient, sliding_transient,
+            m_hat_period, snaps)
+
+
+def parse_scenario(data: dict, overrides: dict | None = None) -> MobileScenario:
+    """Validate a ``kind = "mobile"`` scenario table; apply CLI overrides.
+
+    Raises
+    ------
+    ConfigError
+        Naming the dotted key, the value and the rule.
+    """
+    overrides = overrides or {}
+    root = Table(data)
+    root.string("kind", choices=["mobile"])
+    root.integer("version", 1, minimum=1, maximum=1)
+    title = root.string("title", "")
+    chapter = root.integer("chapter", minimum=5, maximum=6)
+
+    (duration, dt, record_hz, rrd_hz, substeps, drift_beta, baumgarte, transient, sliding_transient, m_hat_period,
+     snaps) = _parse_run(root.table("run"), overrides)
     root.refuse_old("backstepping", "the gains in the [controller] table (with mode = \"backstepping\")")
     root.refuse_old("cooperative", "the gains in the [controller] table (with mode = \"cooperative\")")
     ctrl = root.table("controller", required=False)
@@ -210,57 +219,56 @@ def parse_scenario(data: dict, overrides: dict | None = None) -> MobileScenario:
                         m_hat_period_s=m_hat_period)
 
     if chapter == 5:
-        bt = ctrl
-        d = BacksteppingGains
-        sc.backstepping = BacksteppingGains(
-            damping=bt.number("damping", d.damping, nonneg=True),
-            kinematic_gain=bt.number("kinematic_gain", d.kinematic_gain, positive=True),
-            k1=bt.number("k1", d.k1, positive=True),
-            gamma=bt.number("gamma", d.gamma, positive=True),
-            eta_c_filter_s=bt.number("eta_c_filter_s", d.eta_c_filter_s, nonneg=True),
-            heading_gain_per_s=bt.number("heading_gain_per_s", d.heading_gain_per_s, nonneg=True))   # 0 = printed law
-        mc = bt.raw("max_correction_mps", 1.0)
-        sc.max_correction_mps = None if mc is False else check_number(bt.key("max_correction_mps"), mc, positive=True)
-        bt.reject_unknown()
-        if "graph" in data:
-            raise ConfigError("graph", data["graph"], "is a chapter-6 table; not allowed with chapter = 5")
+        _parse_backstepping(sc, ctrl, data)
     else:
-        ct = ctrl
-        d = CooperativeGains
-        sc.cooperative = CooperativeGains(
-            k=ct.number("k", d.k, positive=True),
-            gamma=ct.number("gamma", d.gamma, positive=True),
-            k_a=ct.number("k_a", d.k_a, positive=True),
-            k_b=ct.number("k_b", d.k_b, nonneg=True),
-            k_bp=ct.number("k_bp", d.k_bp, nonneg=True),
-            k_null=ct.number("k_null", d.k_null, positive=True),
-            sync_gain=ct.number("sync_gain", d.sync_gain, nonneg=True),
-            ref_filter_s=ct.number("ref_filter_s", d.ref_filter_s, nonneg=True),
-            force_filter_s=ct.number("force_filter_s", d.force_filter_s, nonneg=True))
-        ct.reject_unknown()
-        gt = root.table("graph")
-        if isinstance(gt.data.get("delay_s"), list):  # per-edge delays T_ij (s), N x N
-            delay = gt.matrix("delay_s", n, n, what="per-edge delays T_ij (s), or one number")
-            if np.any(delay < 0):
-                raise ConfigError("graph.delay_s", delay.tolist(), "delays must be >= 0")
-        else:
-            delay = gt.number("delay_s", nonneg=True)
-        if gt.has("laplacian") == gt.has("weights"):
-            raise ConfigError("graph", sorted(gt.data), "give exactly one of 'laplacian' or 'weights'")
-        if gt.has("laplacian"):
-            mat = gt.matrix("laplacian", n, n, what="N x N Laplacian, L = D - W")
-            sc.graph = graph_from_laplacian(mat, delay_s=delay, key="graph")
-        else:
-            mat = gt.matrix("weights", n, n, what="N x N adjacency, w_ij > 0 when i hears j")
-            sc.graph = make_graph(mat, delay_s=delay, key="graph")
-        if gt.has("in_degree"):
-            deg = gt.raw("in_degree")
-            sc.graph = make_graph(sc.graph.weights, delay_s=delay, in_degree=deg, key="graph")
-        gt.reject_unknown()
-        if "backstepping" in data:
-            raise ConfigError("backstepping", data["backstepping"], "is a chapter-5 table; not allowed with chapter = 6")
+        _parse_cooperative(sc, ctrl, root.table("graph"), data)
     root.reject_unknown()
     return sc
+
+
+def _gains(cls, t: Table, *, positive: tuple[str, ...]):
+    """A gains dataclass from ``t``: one number per field, the field's default where the key is
+    absent, > 0 for the fields in ``positive`` and >= 0 for the others."""
+    return cls(**{f.name: t.number(f.name, f.default, **({"positive": True} if f.name in positive else {"nonneg": True}))
+                  for f in dataclasses.fields(cls)})
+
+
+def _parse_backstepping(sc: MobileScenario, bt: Table, data: dict) -> None:
+    """Chapter 5's ``[controller]`` gains (:class:`BacksteppingGains`)."""
+    # heading_gain_per_s = 0: the printed law
+    sc.backstepping = _gains(BacksteppingGains, bt, positive=("kinematic_gain", "k1", "gamma"))
+    mc = bt.raw("max_correction_mps", 1.0)
+    sc.max_correction_mps = None if mc is False else check_number(bt.key("max_correction_mps"), mc, positive=True)
+    bt.reject_unknown()
+    if "graph" in data:
+        raise ConfigError("graph", data["graph"], "is a chapter-6 table; not allowed with chapter = 5")
+
+
+def _parse_cooperative(sc: MobileScenario, ct: Table, gt: Table, data: dict) -> None:
+    """Chapter 6's ``[controller]`` gains (:class:`CooperativeGains`) and the team's ``[graph]``."""
+    n = sc.n_robots
+    sc.cooperative = _gains(CooperativeGains, ct, positive=("k", "gamma", "k_a", "k_null"))
+    ct.reject_unknown()
+    if isinstance(gt.data.get("delay_s"), list):  # per-edge delays T_ij (s), N x N
+        delay = gt.matrix("delay_s", n, n, what="per-edge delays T_ij (s), or one number")
+        if np.any(delay < 0):
+            raise ConfigError("graph.delay_s", delay.tolist(), "delays must be >= 0")
+    else:
+        delay = gt.number("delay_s", nonneg=True)
+    if gt.has("laplacian") == gt.has("weights"):
+        raise ConfigError("graph", sorted(gt.data), "give exactly one of 'laplacian' or 'weights'")
+    if gt.has("laplacian"):
+        mat = gt.matrix("laplacian", n, n, what="N x N Laplacian, L = D - W")
+        sc.graph = graph_from_laplacian(mat, delay_s=delay, key="graph")
+    else:
+        mat = gt.matrix("weights", n, n, what="N x N adjacency, w_ij > 0 when i hears j")
+        sc.graph = make_graph(mat, delay_s=delay, key="graph")
+    if gt.has("in_degree"):
+        deg = gt.raw("in_degree")
+        sc.graph = make_graph(sc.graph.weights, delay_s=delay, in_degree=deg, key="graph")
+    gt.reject_unknown()
+    if "backstepping" in data:
+        raise ConfigError("backstepping", data["backstepping"], "is a chapter-5 table; not allowed with chapter = 6")
 
 
 # --- desired motion ------------------------------------------------------------
@@ -332,14 +340,171 @@ def _wrong_estimate(params: MobileManipulatorParams, scale: float) -> MobileMani
     return params.with_inertia_scale(scale)
 
 
+class _Chapter5:
+    """One period of chapter 5's backstepping controllers, robot by robot (each tracks its own
+    end-effector path; the estimates are per robot)."""
+
+    slide_dim = 4
+
+    def __init__(self, sc: MobileScenario, model: MobileManipulatorModel, wrong_models, box, e_inv) -> None:
+        self.sc, self.model, self.e_inv = sc, model, e_inv
+        self.heading_gain = sc.backstepping.heading_gain_per_s
+        self.ctrls = [BacksteppingController(w.parameters(), sc.backstepping, bounds=box) for w in wrong_models]
+
+    def estimates(self) -> np.ndarray:
+        """Current parameter estimates, shape (N, p)."""
+        return np.array([c.p_hat for c in self.ctrls])
+
+    def ee_desired(self, pos1: np.ndarray) -> np.ndarray:
+        return pos1 + self.sc.ee_offsets_m
+
+    def step(self, k: int, sim, pos, vel, acc, taus: np.ndarray, cost: dict, perf) -> tuple:
+        """The torques of every robot into ``taus``; returns (sliding vectors, reference velocities)."""
+        sc, model = self.sc, self.model
+        n, dt = sc.n_robots, sc.dt_s
+        slide = np.zeros((n, self.slide_dim))
+        eta_ref = np.zeros((n, 4))
+        for i, s in enumerate(sim.sensors()):
+            t0 = perf()
+            q, eta = s.q, s.eta
+            delta = model.task_jacobian(q)
+            p = model.ee_position(q)
+            t1 = perf()
+            target = kinematic_target(vel[0:2], pos + sc.ee_offsets_m[i], vel, p,
+                                      sc.backstepping.kinematic_gain, sc.max_correction_mps)
+            model_time = [0.0]
+
+            def regressor(xi, xi_dot, q=q, model_time=model_time):
+                r0 = perf()
+                y = model.regressor(q, xi, xi_dot)
+                model_time[0] += perf() - r0
+                return y
+
+            omega_c = (heading_rate_target(vel[0:2], acc[0:2], float(q[2]), self.heading_gain)
+                       if self.heading_gain > 0 else None)
+            tau_bar = self.ctrls[i].step(delta=delta, target=target, eta=eta, regressor=regressor, dt_s=dt,
+                                         omega_target=omega_c)
+            taus[i] = self.e_inv @ tau_bar
+            t2 = perf()
+            cost["model_s"] += (t1 - t0) + model_time[0]
+            cost["controller_s"] += (t2 - t1) - model_time[0]
+            slide[i] = self.ctrls[i].eta_e
+            eta_ref[i] = self.ctrls[i].eta_c
+        return slide, eta_ref
+
+
+class _Chapter6:
+    """One period of chapter 6's cooperative team: every sliding vector first (pushed to the
+    delayed graph), then every torque, all robots batched."""
+
+    slide_dim = 3
+
+    def __init__(self, sc: MobileScenario, model: MobileManipulatorModel, wrong_models, box, e_inv) -> None:
+        n, dt = sc.n_robots, sc.dt_s
+        self.sc, self.model, self.wrong_models = sc, model, wrong_models
+        self.team = CooperativeTeam(np.array([w.parameters() for w in wrong_models]), sc.cooperative, bounds=box)
+        max_delay = sc.graph.max_delay_s()
+        self.ex_bus = DelayedSignals(n, 3, dt, max_delay)
+        self.vp_bus = DelayedSignals(n, 2, dt, max_delay)
+        self.consensus = sc.controller == "cooperative-consensus"
+        self.m_hat_every = max(1, int(round(sc.m_hat_period_s / dt)))
+        self.m_hat_all = np.zeros((n, 4, 4))
+        self.m_hat_inv_all = np.zeros((n, 4, 4))
+        self.team_model = TeamModel(sc.params, n)             # the same known geometry, batched
+        self.sync = DelayedConsensus(sc.graph)
+        self.zeros_n2 = np.zeros((n, 2))
+        offsets_obj = sc.ee_offsets_m.mean(axis=0)
+        grasp_pts = sc.ee_offsets_m - offsets_obj
+        self.ee_d_offsets = offsets_obj + grasp_pts           # X_ma^d = X_o^d + sigma_i
+        g_pinv = np.linalg.pinv(grasp_matrix(grasp_pts))      # G^* of (6.51), constant: the desired yaw is 0
+        # G^* h_o^d with h_o^d = [m_o a_x, m_o a_y, m_o (a_z + g), I_o * 0] (desired yaw 0)
+        self.g_pinv_acc = g_pinv[:, 0:3] * sc.object_mass_kg
+        self.e_inv_t = np.ascontiguousarray(e_inv.T)
+        self.gravity = sc.params.gravity_mps2
+
+    def estimates(self) -> np.ndarray:
+        """Current parameter estimates, shape (N, p)."""
+        return self.team.theta_hat
+
+    def ee_desired(self, pos1: np.ndarray) -> np.ndarray:
+        return pos1 + self.ee_d_offsets
+
+    def step(self, k: int, sim, pos, vel, acc, taus: np.ndarray, cost: dict, perf) -> tuple:
+        """The torques of every robot into ``taus``; returns (sliding vectors, reference velocities)."""
+        sc, model, team, n, dt = self.sc, self.model, self.team, self.sc.n_robots, self.sc.dt_s
+        t0 = perf()
+        sensed = sim.team_sensors()                  # every robot's RobotSensors, stacked
+        q_all, eta_all = sensed.q, sensed.eta
+        x_all, j_all, jp_all = self.team_model.kinematics(q_all)   # closed forms (A.3), all robots
+        if k % self.m_hat_every == 0:  # the inertia estimate weights J_o; it changes slowly
+            for i, q in enumerate(q_all):
+                hq = model.H(q)
+                self.m_hat_all[i] = hq.T @ self.wrong_models[i].mass_matrix(q) @ hq
+            self.m_hat_inv_all[:] = np.linalg.inv(self.m_hat_all)
+        t1 = perf()
+        cost["model_s"] += t1 - t0
+        # load distribution h^d = G^+ h_o^d (6.51), h_o^d = M_o X_o_dd^d + C_o (6.49)
+        h_d_all = (self.g_pinv_acc @ (acc[0], acc[1], acc[2] + self.gravity)).reshape(n, 3)
+        h_all = -sensed.ee_force_n                    # force EE -> object
+        slide = team.sliding(eta=eta_all, j=j_all, x_ma=x_all, x_ma_d=pos + self.ee_d_offsets,
+                             x_ma_d_dot=vel, h=h_all, h_d=h_d_all, dt_s=dt)
+        self.ex_bus.push(slide)
+        tau_sm = self.sync(slide, self.ex_bus)                  # (6.23) for every agent
+        if self.consensus:
+            # sum_j (w_ij/d_i) X_pj_dot(t - T_d): (6.44) as a reference velocity, which the
+            # null-space loop tracks with gain k_null (the "- X_pi_dot" of (6.44))
+            self.vp_bus.push(np.matmul(jp_all, eta_all[:, :, None])[:, :, 0])
+            vp_ref = self.sync(self.zeros_n2, self.vp_bus)
+        else:
+            vp_ref = platform_tracking_velocity(vel[0:2], pos[0:2] + sc.platform_offsets_m,
+                                                q_all[:, 0:2], sc.cooperative.k_bp)
+        mt = [0.0]
+
+        def regressor(xi, xi_dot, mt=mt, q_all=q_all):
+            r0 = perf()
+            y = self.team_model.regressor(q_all, xi, xi_dot)
+            mt[0] += perf() - r0
+            return y
+
+        tau_bar = team.torque(eta=eta_all, j=j_all, jp=jp_all, m_hat=self.m_hat_all, m_hat_inv=self.m_hat_inv_all,
+                              h_d=h_d_all, vp_ref=vp_ref, tau_sm=tau_sm, regressor=regressor, dt_s=dt)
+        np.matmul(tau_bar, self.e_inv_t, out=taus)
+        t2 = perf()
+        cost["model_s"] += mt[0]
+        cost["controller_s"] += (t2 - t1) - mt[0]
+        return slide, team.eta_r_prev                 # a new array every step (never written again)
+
+
+def _record(rec: Recording, sc: MobileScenario, law, out, taus, slide, eta_ref, th, theta_true) -> None:
+    """One decimated sample of the run (after the step: the simulator's state at ``out.t_s``)."""
+    rec.t.append(out.t_s)
+    rec.q.append(out.q.copy())
+    rec.eta.append(out.eta.copy())
+    rec.ee.append(out.ee_pos_m.copy())
+    pos1, vel1, _ = thesis_trajectory(out.t_s, sc.traj_start_m, sc.traj_z_m)
+    rec.ee_d.append(law.ee_desired(pos1))
+    rec.base_d.append(pos1[0:2] + sc.platform_offsets_m)
+    rec.base_vel_d.append(vel1[0:2])
+    rec.obj.append(out.object_pose.copy())
+    rec.obj_d.append(pos1 + sc.ee_offsets_m.mean(axis=0))
+    rec.grasp_force.append(out.grasp_force_n.copy())
+    rec.internal.append(out.internal_force_n.copy())
+    rec.tau.append(taus.copy())
+    rec.sliding.append(slide)
+    rec.eta_ref.append(eta_ref)
+    rec.theta_err.append(np.linalg.norm(th - theta_true, axis=1) / np.linalg.norm(theta_true))
+    rec.theta_norm.append(np.linalg.norm(th, axis=1))
+
+
 def simulate(sc: MobileScenario, *, progress: bool = True) -> RunResult:
     """Run the closed loop of a validated scenario.
 
     Each period: read every robot's sensors, evaluate the controller's model
     (Jacobians, regressor), compute every agent's torque (chapter 6: first all
     sliding vectors, which are then pushed to the delayed graph, then the
-    torques), and step the constrained simulator. Wall time is split into
-    model evaluation, control law and simulator step (constraint solve).
+    torques; :class:`_Chapter5`, :class:`_Chapter6`), and step the constrained
+    simulator. Wall time is split into model evaluation, control law and
+    simulator step (constraint solve).
     """
     from hapbridge.sim_devices.mobile import MobileSim, ObjectSetup, RobotSetup
 
@@ -353,132 +518,29 @@ def simulate(sc: MobileScenario, *, progress: bool = True) -> RunResult:
     theta_true = model.parameters()
     e_inv = np.linalg.inv(model.E_bar())
     wrong_models = [MobileManipulatorModel(_wrong_estimate(sc.params, s)) for s in sc.estimate_scale]
-    lower, upper = parameter_box(theta_true, rel=sc.bound_rel)
     # the box is centred on the true values only to size it; its width (bound_rel) is
     # what matters: estimates start far from the truth and are never told it.
-    offsets_obj = sc.ee_offsets_m.mean(axis=0)
-    grasp_pts = sc.ee_offsets_m - offsets_obj
-    g_pinv = np.linalg.pinv(grasp_matrix(grasp_pts))  # G^* of (6.51), constant: the desired yaw is 0
-    gravity = sc.params.gravity_mps2
-
-    if sc.chapter == 5:
-        heading_gain = sc.backstepping.heading_gain_per_s
-        ctrls = [BacksteppingController(w.parameters(), sc.backstepping, bounds=(lower, upper)) for w in wrong_models]
-    else:
-        team = CooperativeTeam(np.array([w.parameters() for w in wrong_models]), sc.cooperative,
-                               bounds=(lower, upper))
-        max_delay = sc.graph.max_delay_s()
-        ex_bus = DelayedSignals(n, 3, dt, max_delay)
-        vp_bus = DelayedSignals(n, 2, dt, max_delay)
-        consensus = sc.controller == "cooperative-consensus"
-        m_hat_every = max(1, int(round(sc.m_hat_period_s / dt)))
-        m_hat_all = np.zeros((n, 4, 4))
-        m_hat_inv_all = np.zeros((n, 4, 4))
-        team_model = TeamModel(sc.params, n)             # the same known geometry, batched
-        sync = DelayedConsensus(sc.graph)
-        zeros_n2 = np.zeros((n, 2))
-        ee_d_offsets = offsets_obj + grasp_pts           # X_ma^d = X_o^d + sigma_i
-        # G^* h_o^d with h_o^d = [m_o a_x, m_o a_y, m_o (a_z + g), I_o * 0] (desired yaw 0)
-        g_pinv_acc = g_pinv[:, 0:3] * sc.object_mass_kg
-        e_inv_t = np.ascontiguousarray(e_inv.T)
-
+    box = parameter_box(theta_true, rel=sc.bound_rel)
+    law = (_Chapter5 if sc.chapter == 5 else _Chapter6)(sc, model, wrong_models, box, e_inv)
     steps = int(round(sc.duration_s / dt))
     rec_every = max(1, int(round(1.0 / (sc.record_hz * dt))))
     rec = Recording()
     cost = {"model_s": 0.0, "controller_s": 0.0, "constraint_solve_s": 0.0}
-    viol_max = 0.0
-    nonhol_max = 0.0
+    viol_max = nonhol_max = 0.0
     nonfinite = 0
-    slide_dim = 4 if sc.chapter == 5 else 3
     slide_max = [0.0] * n                            # per robot, Python floats (cheaper per step)
-
-    def estimates() -> np.ndarray:
-        """Current parameter estimates, shape (N, p)."""
-        return np.array([c.p_hat for c in ctrls]) if sc.chapter == 5 else team.theta_hat
-
-    theta_norm_max = np.linalg.norm(estimates(), axis=1)
+    theta_norm_max = np.linalg.norm(law.estimates(), axis=1)
     taus = np.zeros((n, 4))
     bar = Progress(f"mobile ch{sc.chapter} {sc.controller}", steps) if progress else None
     stopped = None
     perf = time.perf_counter
     total = np.add.reduce                             # a.sum() without its Python wrapper (axis=None)
     wall0 = perf()
-    out = sim.output()
     for k in range(steps):
         t = k * dt
         pos, vel, acc = thesis_trajectory(t, sc.traj_start_m, sc.traj_z_m)
         try:
-            if sc.chapter == 5:
-                slide = np.zeros((n, slide_dim))
-                eta_ref = np.zeros((n, 4))
-                for i, s in enumerate(sim.sensors()):
-                    t0 = perf()
-                    q, eta = s.q, s.eta
-                    delta = model.task_jacobian(q)
-                    p = model.ee_position(q)
-                    t1 = perf()
-                    target = kinematic_target(vel[0:2], pos + sc.ee_offsets_m[i], vel, p,
-                                              sc.backstepping.kinematic_gain, sc.max_correction_mps)
-                    model_time = [0.0]
-
-                    def regressor(xi, xi_dot, q=q, model_time=model_time):
-                        r0 = perf()
-                        y = model.regressor(q, xi, xi_dot)
-                        model_time[0] += perf() - r0
-                        return y
-
-                    omega_c = (heading_rate_target(vel[0:2], acc[0:2], float(q[2]), heading_gain)
-                               if heading_gain > 0 else None)
-                    tau_bar = ctrls[i].step(delta=delta, target=target, eta=eta, regressor=regressor, dt_s=dt,
-                                            omega_target=omega_c)
-                    taus[i] = e_inv @ tau_bar
-                    t2 = perf()
-                    cost["model_s"] += (t1 - t0) + model_time[0]
-                    cost["controller_s"] += (t2 - t1) - model_time[0]
-                    slide[i] = ctrls[i].eta_e
-                    eta_ref[i] = ctrls[i].eta_c
-            else:
-                t0 = perf()
-                sensed = sim.team_sensors()                  # every robot's RobotSensors, stacked
-                q_all, eta_all = sensed.q, sensed.eta
-                x_all, j_all, jp_all = team_model.kinematics(q_all)   # closed forms (A.3), all robots
-                if k % m_hat_every == 0:  # the inertia estimate weights J_o; it changes slowly
-                    for i, q in enumerate(q_all):
-                        hq = model.H(q)
-                        m_hat_all[i] = hq.T @ wrong_models[i].mass_matrix(q) @ hq
-                    m_hat_inv_all[:] = np.linalg.inv(m_hat_all)
-                t1 = perf()
-                cost["model_s"] += t1 - t0
-                # load distribution h^d = G^+ h_o^d (6.51), h_o^d = M_o X_o_dd^d + C_o (6.49)
-                h_d_all = (g_pinv_acc @ (acc[0], acc[1], acc[2] + gravity)).reshape(n, 3)
-                h_all = -sensed.ee_force_n                    # force EE -> object
-                slide = team.sliding(eta=eta_all, j=j_all, x_ma=x_all, x_ma_d=pos + ee_d_offsets,
-                                     x_ma_d_dot=vel, h=h_all, h_d=h_d_all, dt_s=dt)
-                ex_bus.push(slide)
-                tau_sm = sync(slide, ex_bus)                  # (6.23) for every agent
-                if consensus:
-                    # sum_j (w_ij/d_i) X_pj_dot(t - T_d): (6.44) as a reference velocity, which the
-                    # null-space loop tracks with gain k_null (the "- X_pi_dot" of (6.44))
-                    vp_bus.push(np.matmul(jp_all, eta_all[:, :, None])[:, :, 0])
-                    vp_ref = sync(zeros_n2, vp_bus)
-                else:
-                    vp_ref = platform_tracking_velocity(vel[0:2], pos[0:2] + sc.platform_offsets_m,
-                                                        q_all[:, 0:2], sc.cooperative.k_bp)
-                mt = [0.0]
-
-                def regressor(xi, xi_dot, mt=mt, q_all=q_all):
-                    r0 = perf()
-                    y = team_model.regressor(q_all, xi, xi_dot)
-                    mt[0] += perf() - r0
-                    return y
-
-                tau_bar = team.torque(eta=eta_all, j=j_all, jp=jp_all, m_hat=m_hat_all, m_hat_inv=m_hat_inv_all,
-                                      h_d=h_d_all, vp_ref=vp_ref, tau_sm=tau_sm, regressor=regressor, dt_s=dt)
-                np.matmul(tau_bar, e_inv_t, out=taus)
-                t2 = perf()
-                cost["model_s"] += mt[0]
-                cost["controller_s"] += (t2 - t1) - mt[0]
-                eta_ref = team.eta_r_prev                     # a new array every step (never written again)
+            slide, eta_ref = law.step(k, sim, pos, vel, acc, taus, cost, perf)
         except np.linalg.LinAlgError as exc:
             stopped = f"controller failed at t = {t:.3f} s: {exc}"
             nonfinite += 1
@@ -504,28 +566,9 @@ def simulate(sc: MobileScenario, *, progress: bool = True) -> RunResult:
         if t >= sc.sliding_transient_s:
             slide_max = [max(m, math.hypot(*row)) for m, row in zip(slide_max, slide.tolist())]
         if k % rec_every == 0:  # estimates are checked at the recording rate (they move slowly)
-            th = estimates()
+            th = law.estimates()
             theta_norm_max = np.maximum(theta_norm_max, np.linalg.norm(th, axis=1))
-            rec.t.append(out.t_s)
-            rec.q.append(out.q.copy())
-            rec.eta.append(out.eta.copy())
-            rec.ee.append(out.ee_pos_m.copy())
-            pos1, vel1, _ = thesis_trajectory(out.t_s, sc.traj_start_m, sc.traj_z_m)
-            if sc.chapter == 5:
-                rec.ee_d.append(pos1 + sc.ee_offsets_m)
-            else:
-                rec.ee_d.append(pos1 + offsets_obj + grasp_pts)
-            rec.base_d.append(pos1[0:2] + sc.platform_offsets_m)
-            rec.base_vel_d.append(vel1[0:2])
-            rec.obj.append(out.object_pose.copy())
-            rec.obj_d.append(pos1 + offsets_obj)
-            rec.grasp_force.append(out.grasp_force_n.copy())
-            rec.internal.append(out.internal_force_n.copy())
-            rec.tau.append(taus.copy())
-            rec.sliding.append(slide)
-            rec.eta_ref.append(eta_ref)
-            rec.theta_err.append(np.linalg.norm(th - theta_true, axis=1) / np.linalg.norm(theta_true))
-            rec.theta_norm.append(np.linalg.norm(th, axis=1))
+            _record(rec, sc, law, out, taus, slide, eta_ref, th, theta_true)
         if bar is not None:
             bar.update(k + 1)
     wall = perf() - wall0
@@ -638,118 +681,7 @@ def _figures(sc: MobileScenario, res: RunResult, out_dir: Path) -> list[str]:
         plt.close(fig)
         names.append(name)
 
-    axes_lbl = ("x", "y", "z")
-    if sc.chapter == 5:
-        fig, ax = plt.subplots(2, n, figsize=(10, 6), squeeze=False)
-        for i in range(n):
-            for c in range(3):
-                ax[0, i].plot(t, r["ee"][:, i, c], label=f"{axes_lbl[c]}_EE")
-                ax[0, i].plot(t, r["ee_d"][:, i, c], "--", label=f"{axes_lbl[c]}_EE,d")
-                ax[1, i].plot(t, r["ee_d"][:, i, c] - r["ee"][:, i, c], label=f"e_{axes_lbl[c]}")
-            ax[0, i].set_title(f"robot {i}: end-effector (m)")
-            ax[1, i].set_title(f"robot {i}: end-effector error (m)")
-            ax[0, i].legend(fontsize=7)
-            ax[1, i].legend(fontsize=7)
-            ax[1, i].set_xlabel("t (s)")
-        save(fig, "fig5_2_ee_positions_errors.png")
-        fig, ax = plt.subplots(2, n, figsize=(10, 6), squeeze=False)
-        for i in range(n):
-            th = r["q"][:, i, 2]
-            v = r["eta"][:, i, 0]
-            for c, (lbl, f) in enumerate((("x_dot", np.cos), ("y_dot", np.sin))):
-                ax[c, i].plot(t, v * f(th), label=lbl)
-                ax[c, i].plot(t, r["base_vel_d"][:, c], "--", label=lbl + ",d")
-                ax[c, i].set_title(f"robot {i}: base {lbl} (m/s)")
-                ax[c, i].legend(fontsize=7)
-            ax[1, i].set_xlabel("t (s)")
-        save(fig, "fig5_3_base_velocities.png")
-        fig, ax = plt.subplots(2, 2, figsize=(10, 6))
-        for i in range(n):
-            ax[0, i].plot(t, r["q"][:, i, 3], label="theta_1")
-            ax[0, i].plot(t, r["q"][:, i, 4], label="theta_2")
-            ax[0, i].set_title(f"robot {i}: joint angles (rad)")
-            ax[0, i].legend(fontsize=7)
-        ax[1, 0].plot(r["obj"][:, 0], r["obj"][:, 1], label="object")
-        ax[1, 0].plot(r["obj_d"][:, 0], r["obj_d"][:, 1], "--", label="desired")
-        ax[1, 0].set_title("object path (m)")
-        ax[1, 0].set_aspect("equal", adjustable="datalim")
-        ax[1, 0].legend(fontsize=7)
-        ax[1, 1].plot(t, np.linalg.norm(r["internal"], axis=1))
-        ax[1, 1].set_title("internal force |(I - G+G) h| (N)")
-        ax[1, 1].set_xlabel("t (s)")
-        save(fig, "fig5_4_joints_object_internal_force.png")
-        fig, ax = plt.subplots(3, n, figsize=(10, 8), squeeze=False)
-        lbl = ("v", "omega", "th1_dot", "th2_dot")
-        for i in range(n):
-            for c in range(4):
-                ax[0, i].plot(t, r["eta"][:, i, c], label=lbl[c])
-                ax[1, i].plot(t, r["eta_ref"][:, i, c], label=lbl[c] + ",c")
-                ax[2, i].plot(t, r["sliding"][:, i, c], label="e_" + lbl[c])
-            ax[0, i].set_title(f"robot {i}: eta")
-            ax[1, i].set_title(f"robot {i}: eta_c")
-            ax[2, i].set_title(f"robot {i}: eta - eta_c")
-            for a in ax[:, i]:
-                a.legend(fontsize=6)
-            ax[2, i].set_xlabel("t (s)")
-        save(fig, "fig5_5_velocities.png")
-    else:
-        tag = "6_5" if sc.graph.max_delay_s() <= 0.5 else "6_10"
-        fig, ax = plt.subplots(n, 2, figsize=(10, 2.6 * n), squeeze=False)
-        for i in range(n):
-            for c in range(3):
-                ax[i, 0].plot(t, r["ee"][:, i, c] - r["ee_d"][:, i, c], label=f"e_{axes_lbl[c]}")
-            for c, l in enumerate(("tau_R", "tau_L", "tau_1", "tau_2")):
-                ax[i, 1].plot(t, r["tau"][:, i, c], label=l)
-            ax[i, 0].set_title(f"agent {i}: end-effector error (m)")
-            ax[i, 1].set_title(f"agent {i}: actuator torques (N m)")
-            ax[i, 0].legend(fontsize=7)
-            ax[i, 1].legend(fontsize=7)
-        save(fig, f"fig{tag}_ee_errors_torques.png")
-        tag2 = "6_6" if tag == "6_5" else "6_11"
-        fig, ax = plt.subplots(n, 2, figsize=(10, 2.6 * n), squeeze=False)
-        for i in range(n):
-            for c in range(2):
-                ax[i, 0].plot(t, r["q"][:, i, c] - r["base_d"][:, i, c], label=f"e_p{axes_lbl[c]}")
-            for c in range(3):
-                ax[i, 1].plot(t, r["sliding"][:, i, c], label=f"e_x,{axes_lbl[c]}")
-            ax[i, 0].set_title(f"agent {i}: platform position error (m)")
-            ax[i, 1].set_title(f"agent {i}: sliding vector e_x (m/s)")
-            ax[i, 0].legend(fontsize=7)
-            ax[i, 1].legend(fontsize=7)
-        save(fig, f"fig{tag2}_platform_sliding.png")
-        tag3 = "6_7" if tag == "6_5" else "6_12"
-        fig, ax = plt.subplots(2, 2, figsize=(10, 6))
-        first = t <= 5.0
-        for i in range(min(n, 3)):
-            a = ax.flat[i]
-            for c in range(3):
-                a.plot(t[first], r["sliding"][first, i, c], label=f"e_x,{axes_lbl[c]}")
-            a.set_title(f"agent {i}: sliding vector, first 5 s (m/s)")
-            a.legend(fontsize=7)
-        a = ax.flat[3]
-        for c in range(3):
-            a.plot(t, r["obj"][:, c] - r["obj_d"][:, c], label=f"e_o,{axes_lbl[c]}")
-        a.set_title("object tracking error (m)")
-        a.legend(fontsize=7)
-        save(fig, f"fig{tag3}_sliding_object.png")
-        tag4 = ("6_8", "6_9") if tag == "6_5" else ("6_13", "6_14")
-        for ts, tg in zip(sc.snapshot_times_s[:2], tag4):
-            if ts > t[-1]:
-                continue
-            kk = int(np.argmin(np.abs(t - ts)))
-            fig, a = plt.subplots(figsize=(5, 5))
-            ee = r["ee"][kk]
-            a.fill(ee[:, 0], ee[:, 1], alpha=0.3, label="object (grasp polygon)")
-            a.plot(ee[:, 0], ee[:, 1], "o", label="end-effectors")
-            a.plot(r["ee_d"][kk][:, 0], r["ee_d"][kk][:, 1], "x", label="desired")
-            a.plot(r["q"][kk, :, 0], r["q"][kk, :, 1], "s", label="platforms")
-            for i in range(n):
-                a.plot([r["q"][kk, i, 0], ee[i, 0]], [r["q"][kk, i, 1], ee[i, 1]], "k-", lw=0.8)
-                a.annotate(str(i), ee[i, 0:2])
-            a.set_aspect("equal", adjustable="datalim")
-            a.set_title(f"end-effector positions (m) at {t[kk]:.1f} s")
-            a.legend(fontsize=7)
-            save(fig, f"fig{tg}_formation_{ts:g}s.png")
+    (_figures_ch5 if sc.chapter == 5 else _figures_ch6)(plt, r, t, n, sc, save)
     fig, ax = plt.subplots(figsize=(6, 3.5))
     for i in range(n):
         ax.plot(t, r["theta_err"][:, i], label=f"robot {i}")
@@ -758,6 +690,131 @@ def _figures(sc: MobileScenario, res: RunResult, out_dir: Path) -> list[str]:
     ax.legend(fontsize=7)
     save(fig, "parameter_estimates.png")
     return names
+
+
+
+
+AXES = ("x", "y", "z")
+
+
+def _figures_ch5(plt, r: dict, t: np.ndarray, n: int, sc: MobileScenario, save) -> None:
+    """Figures 5.2-5.5: end-effectors, base velocities, joints, object, internal force, velocities."""
+    axes_lbl = AXES
+    fig, ax = plt.subplots(2, n, figsize=(10, 6), squeeze=False)
+    for i in range(n):
+        for c in range(3):
+            ax[0, i].plot(t, r["ee"][:, i, c], label=f"{axes_lbl[c]}_EE")
+            ax[0, i].plot(t, r["ee_d"][:, i, c], "--", label=f"{axes_lbl[c]}_EE,d")
+            ax[1, i].plot(t, r["ee_d"][:, i, c] - r["ee"][:, i, c], label=f"e_{axes_lbl[c]}")
+        ax[0, i].set_title(f"robot {i}: end-effector (m)")
+        ax[1, i].set_title(f"robot {i}: end-effector error (m)")
+        ax[0, i].legend(fontsize=7)
+        ax[1, i].legend(fontsize=7)
+        ax[1, i].set_xlabel("t (s)")
+    save(fig, "fig5_2_ee_positions_errors.png")
+    fig, ax = plt.subplots(2, n, figsize=(10, 6), squeeze=False)
+    for i in range(n):
+        th = r["q"][:, i, 2]
+        v = r["eta"][:, i, 0]
+        for c, (lbl, f) in enumerate((("x_dot", np.cos), ("y_dot", np.sin))):
+            ax[c, i].plot(t, v * f(th), label=lbl)
+            ax[c, i].plot(t, r["base_vel_d"][:, c], "--", label=lbl + ",d")
+            ax[c, i].set_title(f"robot {i}: base {lbl} (m/s)")
+            ax[c, i].legend(fontsize=7)
+        ax[1, i].set_xlabel("t (s)")
+    save(fig, "fig5_3_base_velocities.png")
+    fig, ax = plt.subplots(2, 2, figsize=(10, 6))
+    for i in range(n):
+        ax[0, i].plot(t, r["q"][:, i, 3], label="theta_1")
+        ax[0, i].plot(t, r["q"][:, i, 4], label="theta_2")
+        ax[0, i].set_title(f"robot {i}: joint angles (rad)")
+        ax[0, i].legend(fontsize=7)
+    ax[1, 0].plot(r["obj"][:, 0], r["obj"][:, 1], label="object")
+    ax[1, 0].plot(r["obj_d"][:, 0], r["obj_d"][:, 1], "--", label="desired")
+    ax[1, 0].set_title("object path (m)")
+    ax[1, 0].set_aspect("equal", adjustable="datalim")
+    ax[1, 0].legend(fontsize=7)
+    ax[1, 1].plot(t, np.linalg.norm(r["internal"], axis=1))
+    ax[1, 1].set_title("internal force |(I - G+G) h| (N)")
+    ax[1, 1].set_xlabel("t (s)")
+    save(fig, "fig5_4_joints_object_internal_force.png")
+    fig, ax = plt.subplots(3, n, figsize=(10, 8), squeeze=False)
+    lbl = ("v", "omega", "th1_dot", "th2_dot")
+    for i in range(n):
+        for c in range(4):
+            ax[0, i].plot(t, r["eta"][:, i, c], label=lbl[c])
+            ax[1, i].plot(t, r["eta_ref"][:, i, c], label=lbl[c] + ",c")
+            ax[2, i].plot(t, r["sliding"][:, i, c], label="e_" + lbl[c])
+        ax[0, i].set_title(f"robot {i}: eta")
+        ax[1, i].set_title(f"robot {i}: eta_c")
+        ax[2, i].set_title(f"robot {i}: eta - eta_c")
+        for a in ax[:, i]:
+            a.legend(fontsize=6)
+        ax[2, i].set_xlabel("t (s)")
+    save(fig, "fig5_5_velocities.png")
+
+
+def _figures_ch6(plt, r: dict, t: np.ndarray, n: int, sc: MobileScenario, save) -> None:
+    """Figures 6.5-6.14: end-effector errors and torques, platforms and sliding vectors, the
+    object's error, the formation at the snapshot times."""
+    axes_lbl = AXES
+    tag = "6_5" if sc.graph.max_delay_s() <= 0.5 else "6_10"
+    fig, ax = plt.subplots(n, 2, figsize=(10, 2.6 * n), squeeze=False)
+    for i in range(n):
+        for c in range(3):
+            ax[i, 0].plot(t, r["ee"][:, i, c] - r["ee_d"][:, i, c], label=f"e_{axes_lbl[c]}")
+        for c, l in enumerate(("tau_R", "tau_L", "tau_1", "tau_2")):
+            ax[i, 1].plot(t, r["tau"][:, i, c], label=l)
+        ax[i, 0].set_title(f"agent {i}: end-effector error (m)")
+        ax[i, 1].set_title(f"agent {i}: actuator torques (N m)")
+        ax[i, 0].legend(fontsize=7)
+        ax[i, 1].legend(fontsize=7)
+    save(fig, f"fig{tag}_ee_errors_torques.png")
+    tag2 = "6_6" if tag == "6_5" else "6_11"
+    fig, ax = plt.subplots(n, 2, figsize=(10, 2.6 * n), squeeze=False)
+    for i in range(n):
+        for c in range(2):
+            ax[i, 0].plot(t, r["q"][:, i, c] - r["base_d"][:, i, c], label=f"e_p{axes_lbl[c]}")
+        for c in range(3):
+            ax[i, 1].plot(t, r["sliding"][:, i, c], label=f"e_x,{axes_lbl[c]}")
+        ax[i, 0].set_title(f"agent {i}: platform position error (m)")
+        ax[i, 1].set_title(f"agent {i}: sliding vector e_x (m/s)")
+        ax[i, 0].legend(fontsize=7)
+        ax[i, 1].legend(fontsize=7)
+    save(fig, f"fig{tag2}_platform_sliding.png")
+    tag3 = "6_7" if tag == "6_5" else "6_12"
+    fig, ax = plt.subplots(2, 2, figsize=(10, 6))
+    first = t <= 5.0
+    for i in range(min(n, 3)):
+        a = ax.flat[i]
+        for c in range(3):
+            a.plot(t[first], r["sliding"][first, i, c], label=f"e_x,{axes_lbl[c]}")
+        a.set_title(f"agent {i}: sliding vector, first 5 s (m/s)")
+        a.legend(fontsize=7)
+    a = ax.flat[3]
+    for c in range(3):
+        a.plot(t, r["obj"][:, c] - r["obj_d"][:, c], label=f"e_o,{axes_lbl[c]}")
+    a.set_title("object tracking error (m)")
+    a.legend(fontsize=7)
+    save(fig, f"fig{tag3}_sliding_object.png")
+    tag4 = ("6_8", "6_9") if tag == "6_5" else ("6_13", "6_14")
+    for ts, tg in zip(sc.snapshot_times_s[:2], tag4):
+        if ts > t[-1]:
+            continue
+        kk = int(np.argmin(np.abs(t - ts)))
+        fig, a = plt.subplots(figsize=(5, 5))
+        ee = r["ee"][kk]
+        a.fill(ee[:, 0], ee[:, 1], alpha=0.3, label="object (grasp polygon)")
+        a.plot(ee[:, 0], ee[:, 1], "o", label="end-effectors")
+        a.plot(r["ee_d"][kk][:, 0], r["ee_d"][kk][:, 1], "x", label="desired")
+        a.plot(r["q"][kk, :, 0], r["q"][kk, :, 1], "s", label="platforms")
+        for i in range(n):
+            a.plot([r["q"][kk, i, 0], ee[i, 0]], [r["q"][kk, i, 1], ee[i, 1]], "k-", lw=0.8)
+            a.annotate(str(i), ee[i, 0:2])
+        a.set_aspect("equal", adjustable="datalim")
+        a.set_title(f"end-effector positions (m) at {t[kk]:.1f} s")
+        a.legend(fontsize=7)
+        save(fig, f"fig{tg}_formation_{ts:g}s.png")
 
 
 def _quat_z(yaw: np.ndarray) -> np.ndarray:

@@ -65,3 +65,47 @@ def test_no_relative_imports_in_the_package():
            for f in ([ROOT / f"{layer}.py"] if (ROOT / f"{layer}.py").is_file() else (ROOT / layer).rglob("*.py"))
            for n in ast.walk(ast.parse(f.read_text())) if isinstance(n, ast.ImportFrom) and n.level > 0]
     assert not rel, rel
+
+
+MAX_FUNCTION_LINES = 100
+
+
+def test_no_function_outside_the_tests_is_longer_than_100_lines():
+    """A function past a screenful is several steps that want names of their own."""
+    long = []
+    files = [f for layer in (*ALLOWED, "bench") for f in
+             ([ROOT / f"{layer}.py"] if (ROOT / f"{layer}.py").is_file() else sorted((ROOT / layer).rglob("*.py")))]
+    for path in files:
+        rel = path.relative_to(ROOT)
+        for node in ast.walk(ast.parse(path.read_text(), str(path))):
+            if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                n = node.end_lineno - node.lineno + 1
+                if n > MAX_FUNCTION_LINES:
+                    long.append(f"{rel}:{node.lineno} {node.name}: {n} lines")
+    assert not long, "\n".join(long)
+
+
+def _imported_modules(path: Path) -> set[str]:
+    """The ``hapbridge.*`` modules a module imports anywhere (inside functions too), as dotted names."""
+    out = set()
+    for node in ast.walk(ast.parse(path.read_text(), str(path))):
+        if isinstance(node, ast.ImportFrom) and node.module and node.level == 0 and node.module.startswith("hapbridge."):
+            out.add(node.module)
+            out.update(f"{node.module}.{a.name}" for a in node.names)
+        elif isinstance(node, ast.Import):
+            out.update(a.name for a in node.names if a.name.startswith("hapbridge."))
+    return out
+
+
+def test_no_two_modules_import_each_other():
+    """Within a layer the imports go one way too (a module importing one that imports it back,
+    even inside a function, is one concept split in two files)."""
+    modules = {}
+    for layer in ALLOWED:
+        files = [ROOT / f"{layer}.py"] if (ROOT / f"{layer}.py").is_file() else sorted((ROOT / layer).rglob("*.py"))
+        for f in files:
+            name = "hapbridge." + ".".join(f.relative_to(ROOT).with_suffix("").parts)
+            modules[name.removesuffix(".__init__")] = f
+    deps = {m: {d for d in _imported_modules(f) if d in modules and d != m} for m, f in modules.items()}
+    pairs = sorted({tuple(sorted((a, b))) for a, ds in deps.items() for b in ds if a in deps.get(b, ())})
+    assert not pairs, pairs

@@ -74,9 +74,10 @@ from hapbridge.errors import FrameError, HapbridgeError
 DELAY_RING = 600_000
 """Delay samples kept for the summaries (~10 min at 1 kHz)."""
 
-DROP_REASONS = ("unknown_boot", "not_paired", "stale", "seq_jump", "inbox_full", "pending_full")
-"""Why a received sample was not used (besides duplicates, reordering, too old and
-the supervisor's invalid values), each counted in :attr:`Receiver.dropped`:
+DROP_REASONS = ("unknown_boot", "not_paired", "stale", "inbox_full", "pending_full")
+"""Why a received sample was not used (besides duplicates, reordering, too old and held
+jumps, which :class:`~hapbridge.bridge.runtime.stats.SeqTracker` counts, and the
+supervisor's invalid values), each counted in :attr:`Receiver.dropped`:
 ``unknown_boot`` from an incarnation this site has not adopted; ``not_paired``
 addressed to another incarnation than this site's (its sender is paired elsewhere)."""
 
@@ -472,6 +473,14 @@ class Receiver:
         if self.on_new_peer is not None:
             self.on_new_peer(now_ns)
 
+    def _bye(self, frame) -> bool:
+        """A BYE: True when it is the adopted peer's (it has left: the pairing ends)."""
+        if frame.boot != self.peer_boot:
+            return False
+        self.bye_seen = True
+        self.sup.peer_left = True
+        return True
+
     def _pairing(self, now_ns: int) -> None:
         """The pairing may have changed this period: record when one starts (with whom: a
         new incarnation may be paired at once, when it had adopted this site before) or ends."""
@@ -520,10 +529,7 @@ class Receiver:
                 identity = True
                 continue
             if t == _BYE:
-                if frame.boot == self.peer_boot:
-                    self.bye_seen = True
-                    sup.peer_left = True
-                    identity = True
+                identity = self._bye(frame) or identity
                 continue
             if frame.peer_boot != me:  # addressed to another incarnation: its sender is paired elsewhere
                 dropped["not_paired"] += 1

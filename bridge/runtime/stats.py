@@ -160,10 +160,6 @@ class SeqTracker:
             if self._cand_age > 4 * self.confirm:  # the real stream went on without it: forget it
                 self._cand = None
 
-    def as_dict(self) -> dict:
-        return {"accepted": self.accepted, "duplicates": self.duplicates, "reordered": self.reordered,
-                "lost": self.lost, "too_old": self.too_old, "seq_jumps": self.seq_jumps, "resyncs": self.resyncs}
-
 
 class DelayRate:
     """Rate of change of the total delay, ``dT/dt``, from block means.

@@ -9,7 +9,7 @@ on the object (world frame, 3 per slave; the arm turns it into torques with
 ``[f_x, f_y, f_z, m_z]``).
 
 (7.60) with the weighted pseudo-inverse, including the inverse the printed
-formula omits (spec/arc.md)::
+formula omits (docs/arc.md)::
 
     [u_s1 .. u_sn] = A_s^+ u_S + F_int,   A_s^+ = Q^-1 A_s^T (A_s Q^-1 A_s^T)^-1,   A_s F_int = 0
 

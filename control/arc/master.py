@@ -210,7 +210,7 @@ class MasterARC:
 
         e_m = x_m - x_md,  s_m = e_m_dot + k_m1 e_m,  x_r_d = x_md_d - k_m1 e_m,  x_r_dd = x_md_dd - k_m1 e_m_dot
         u_mc = phi_m^T theta_m_hat - F_hc + u_f - K_p s_m                                      (7.44)
-        theta_m_hat_dot = P(-Gamma_m phi_m s_m)                 (sign-corrected (7.44), spec/arc.md)
+        theta_m_hat_dot = P(-Gamma_m phi_m s_m)                 (sign-corrected (7.44), docs/arc.md)
         u_f = -k s_m,  k = min(h^2 / (4 sigma_m), k_max),  h = ||phi_m|| ||theta_max - theta_min||  (7.46)
 
     With ``theta_tilde = theta_hat - theta`` the closed loop is (7.45)

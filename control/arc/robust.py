@@ -6,7 +6,7 @@ Both laws leave the closed loop ``M s_dot + C s = -K s + u + phi^T theta_tilde``
     (a) s^T (u + phi^T theta_tilde) <= sigma,     (b) s^T u <= 0.
 
 The standard choice is the damping ``u = -k s`` with ``k = h^2 / (4 sigma)``
-and ``h >= ||phi|| ||theta_max - theta_min||`` (spec/arc.md): then
+and ``h >= ||phi|| ||theta_max - theta_min||`` (docs/arc.md): then
 ``s^T phi^T theta_tilde <= |s| h`` for every ``theta`` in the box and
 ``-k |s|^2 + h |s| <= h^2 / (4 k) = sigma``, so (a) holds; (b) holds for any
 ``k >= 0``.

@@ -16,8 +16,9 @@ position ``x_m(t - T)``::
 
 The stages are separate methods (:meth:`sense`, :meth:`estimate`,
 :meth:`object_wrench`, :meth:`bases`, :meth:`torques`) so that a caller can
-time them; :meth:`step` runs them in order. Issue 10's site loop steps this
-class once per period; nothing here keeps a run history.
+time them; :meth:`step` runs them in order. The ARC slave site
+(:mod:`hapbridge.bridge.runtime.arc`) steps this class once per period; nothing
+here keeps a run history.
 
 Pure math (Pinocchio only for the controller's inertia estimate): no I/O, no clocks.
 """

@@ -328,7 +328,44 @@ class MobileSim:
         self.gravity_mps2 = g
         self.has_object = obj is not None
 
-        # --- one Pinocchio model for the whole team -------------------------
+        model, q0, nu0 = self._team_model(robots, obj)
+        self._grasps(model, q0, obj, n)
+        self.model = model
+        self.data = model.createData()
+        # Pinocchio 4.1's crba returns the full symmetric matrix; older versions
+        # filled only the upper triangle. Check once instead of symmetrising each step.
+        m_check = pin.crba(model, self.data, q0)
+        self._symmetrise = not np.array_equal(m_check, m_check.T)
+
+        self._work_arrays(obj, n)
+        w = 0.0 if baumgarte_omega_rps is None else float(baumgarte_omega_rps)
+        self._kp, self._kd = w * w, 2.0 * w
+        self._beta = None if baumgarte_omega_rps is not None else float(drift_beta)
+
+        self.q = q0.copy()
+        self.nu = np.concatenate(nu0)
+        self.t_s = 0.0
+        self._zeros_n3 = np.zeros((n, 3))
+        self._zeros_n3.flags.writeable = False
+        self._zeros4 = np.zeros(4)
+        self._zeros4.flags.writeable = False
+        self._last_lam = np.zeros(self.nc)
+        self._last_nu_dot = np.zeros(self.nnu)
+        self._last_ext = self._zeros4
+        self._last_nh = np.zeros(n)
+        self.timing_ns = {"model": 0, "solve": 0, "integrate": 0, "outputs": 0}
+        self._sensors_for: StepOutput | None = None
+        self._sensors: list[RobotSensors] = []
+        self._team_sensors: TeamSensors | None = None
+        if self.has_object:
+            self._project_velocity()
+        else:
+            self._evaluate()
+        self._output = self._make_output()
+
+    def _team_model(self, robots: list, obj):
+        """One Pinocchio model for the whole team (and the object's four joints): the model, the
+        initial configuration and velocities."""
         model = pin.Model()
         model.name = "mobile_team"
         self._idx: list[RobotIndices] = [add_mobile_manipulator(model, r.params, f"r{i}_") for i, r in enumerate(robots)]
@@ -348,13 +385,18 @@ class MobileSim:
             self.object_mass_kg, self.object_inertia_kgm2 = m_o, i_o
             q0 = np.concatenate([q0, pose0])
             nu0.append(np.zeros(4))
-        model.gravity = pin.Motion(np.array([0.0, 0.0, -g]), np.zeros(3))
+            self._jpsi = jpsi
+        model.gravity = pin.Motion(np.array([0.0, 0.0, -self.gravity_mps2]), np.zeros(3))
         self._ee_frames = [ix.ee_frame for ix in self._idx]
+        return model, q0, nu0
 
+    def _grasps(self, model, q0: np.ndarray, obj, n: int) -> None:
+        """The grasp points (given, or from the initial end-effector positions) and their frames."""
         # grasp points from the initial end-effector positions; the frames on
         # the object are for cross-checks and viewers (the step uses closed forms)
         self.grasp_frames: list[int] = []
         if obj is not None:
+            pose0 = q0[self._iq_obj:]
             data = model.createData()
             pin.framesForwardKinematics(model, data, q0)
             ee0 = np.array([data.oMf[f].translation for f in self._ee_frames])
@@ -374,17 +416,14 @@ class MobileSim:
             self.grasp_points_m.flags.writeable = False
             for i in range(n):
                 self.grasp_frames.append(model.addFrame(pin.Frame(
-                    f"grasp{i}", jpsi, pin.SE3(np.eye(3), grasp[i].copy()), pin.FrameType.OP_FRAME)))
+                    f"grasp{i}", self._jpsi, pin.SE3(np.eye(3), grasp[i].copy()), pin.FrameType.OP_FRAME)))
         else:
             self.grasp_points_m = np.zeros((0, 3))
-        self.model = model
-        self.data = model.createData()
-        # Pinocchio 4.1's crba returns the full symmetric matrix; older versions
-        # filled only the upper triangle. Check once instead of symmetrising each step.
-        m_check = pin.crba(model, self.data, q0)
-        self._symmetrise = not np.array_equal(m_check, m_check.T)
 
-        # --- preallocated work arrays --------------------------------------
+    def _work_arrays(self, obj, n: int) -> None:
+        """The step's preallocated work arrays: H, the wheel maps, the KKT system and its LU, the
+        scatter indices of the closed-form kinematics."""
+        model = self.model
         self.nq = model.nq
         self.nnu = NETA * n + (4 if obj is not None else 0)
         self.nc = 3 * n if obj is not None else 0
@@ -432,35 +471,11 @@ class MobileSim:
         if obj is not None:
             for i in range(n):
                 self._jc[3 * i:3 * i + 3, nr:nr + 3] = -np.eye(3)
-            self._grasp_list = [tuple(float(v) for v in row) for row in grasp]
+            self._grasp_list = [tuple(float(v) for v in row) for row in self.grasp_points_m]
         self._ev: dict[str, np.ndarray] = {}
         # a tiny compliance eps = 1e-10 (m/s^2)/N in the constraint rows keeps the KKT
         # regular at arm singularities (lam changes by eps * lam, i.e. nothing measurable)
         self._kkt[self.nnu:, self.nnu:] = -1e-10 * np.eye(self.nc)
-        w = 0.0 if baumgarte_omega_rps is None else float(baumgarte_omega_rps)
-        self._kp, self._kd = w * w, 2.0 * w
-        self._beta = None if baumgarte_omega_rps is not None else float(drift_beta)
-
-        self.q = q0.copy()
-        self.nu = np.concatenate(nu0)
-        self.t_s = 0.0
-        self._zeros_n3 = np.zeros((n, 3))
-        self._zeros_n3.flags.writeable = False
-        self._zeros4 = np.zeros(4)
-        self._zeros4.flags.writeable = False
-        self._last_lam = np.zeros(self.nc)
-        self._last_nu_dot = np.zeros(self.nnu)
-        self._last_ext = self._zeros4
-        self._last_nh = np.zeros(n)
-        self.timing_ns = {"model": 0, "solve": 0, "integrate": 0, "outputs": 0}
-        self._sensors_for: StepOutput | None = None
-        self._sensors: list[RobotSensors] = []
-        self._team_sensors: TeamSensors | None = None
-        if self.has_object:
-            self._project_velocity()
-        else:
-            self._evaluate()
-        self._output = self._make_output()
 
     # --- model evaluation ----------------------------------------------------
 

@@ -7,7 +7,7 @@ process), ``tcp`` (length-prefixed frames over one TCP connection) and
 ``zenoh`` (default; pub/sub with liveliness). ``faults.FaultyLink`` wraps any
 of them.
 
-Contract (every link, checked by ``tests/bridge_link``)::
+Contract (every link, checked by ``tests/bridge/net/``: test_tcp.py, test_zenoh.py, test_inproc_faults.py)::
 
     link.set_handler(fn)   # fn(data: bytes, recv_ns: int); called on a link
                            # thread; must return quickly (hand the frame on)
