@@ -4,12 +4,10 @@
 
 1. The offline run of the shipped ``scenarios/ch7_smms.toml`` (one master,
    three mobile manipulators + object, estimator; no figures or recording):
-   real-time factor and wall time per step split into the phases of
-   :func:`hapbridge.offline.arc.simulate` -- master site (device read,
-   target, master law, command), kinematics (robots and object from the
-   sensors), estimator, slave ARC + distribution, bases (null space and
-   consensus), physics (constrained simulator step) -- and the loop overhead
-   (delay lines, checks, records). Target: real-time factor >= 5.
+   real-time factor and wall time per step split into the master site's step,
+   the slave site's (laws, plant, receiver, records) and, within it, the
+   physics (the constrained simulator step) -- and the loop overhead (the
+   in-process wires, the end checks). Target: real-time factor >= 5.
 2. The slave-side step as the ARC slave site runs it, per period:
    :meth:`SlaveTeamARC.step` alone and with the physics step, over
    ``steps`` consecutive periods; p50 / p99 / max. The site needs it well
@@ -38,7 +36,7 @@ CH6 = ROOT / "scenarios" / "ch6_scenario1.toml"
 
 
 def _offline(duration_s: float) -> dict:
-    sc = arc.parse_scenario(load_toml(SCENARIO), {"duration_s": duration_s})
+    sc = arc.parse_scenario(load_toml(SCENARIO), {"duration_s": duration_s}, base_dir=SCENARIO.parent)
     cpu0 = time.process_time()
     res = arc.simulate(sc, progress=False)
     cpu = time.process_time() - cpu0
@@ -60,18 +58,18 @@ def _offline(duration_s: float) -> dict:
 
 def _slave_steps(steps: int) -> dict:
     """The slave site alone, period by period (laws, then laws + physics), after a 0.5 s warm-up."""
-    sc = arc.parse_scenario(load_toml(SCENARIO), {"duration_s": 1.0})
-    sim, environment, team = arc.build_slave_site(sc)
-    out = sim.output()
+    sc = arc.parse_scenario(load_toml(SCENARIO), {"duration_s": 1.0}, base_dir=SCENARIO.parent)
+    half = arc.Lockstep.from_configs(*arc.site_configs(sc)).slave.half      # the slave site's half, alone
+    plant, team = half.plant, half.laws
     ns = time.perf_counter_ns
     laws, both = [], []
     for k in range(500 + steps):
         x_m = [0.002 * np.sin(np.pi * k * 1e-3), 0.01 * np.sin(np.pi * k * 1e-3)]
         t0 = ns()
-        f_e = environment.contact_force(out.object_pose, out.object_twist)
-        tau = team.step(out.q, out.eta, f_e, x_m)
+        rd = plant.read()
+        plant.command(team.step(rd.q, rd.eta, rd.f_e_n, x_m))
         t1 = ns()
-        out = sim.step(tau)
+        plant.advance()
         t2 = ns()
         if k >= 500:
             laws.append(t1 - t0)

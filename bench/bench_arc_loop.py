@@ -43,6 +43,7 @@ from pathlib import Path
 
 import numpy as np
 
+from bench.baseline import export_tree
 from bench.bench_loop import _bare_loop, _bare_result, _overlaps
 from hapbridge.analysis.records import load_records
 from hapbridge.bridge import launch
@@ -62,14 +63,7 @@ def _load() -> list[float]:
 
 def _export_baseline(tmp: Path) -> Path:
     """``BASELINE`` as an importable ``hapbridge`` package folder (nothing checked out in the repo)."""
-    tree = tmp / "baseline"
-    tree.mkdir()
-    archive = subprocess.run(["git", "-C", str(REPO), "archive", BASELINE], check=True, capture_output=True).stdout
-    subprocess.run(["tar", "-x", "-C", str(tree)], input=archive, check=True)
-    pkgs = tmp / "pkgs"
-    pkgs.mkdir()
-    (pkgs / "hapbridge").symlink_to(tree)
-    return pkgs
+    return export_tree(BASELINE, tmp)
 
 
 def _late_causes(folder: Path, bare_late_ns: np.ndarray, threshold_us: float) -> dict:

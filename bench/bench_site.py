@@ -6,8 +6,8 @@ per step the bench measures the whole ``Site.step`` and the time spent inside
 the doubles' physics (``PointMassDevice._advance``, wrapped), so "step without
 physics" is what the site itself costs: device interface, channel, supervisor,
 frame, record row. The baseline is the tree before the restructuring
-(:data:`BASELINE`), checked out as a detached git worktree and imported from
-there in its own process; the two run alternately, several rounds, so both see
+(:data:`BASELINE`), exported with ``git archive`` and imported from there in its
+own process; the two run alternately, several rounds, so both see
 the same machine load.
 
 Target: site step without the double's physics <= 50 us p50 for 2
@@ -27,9 +27,11 @@ from pathlib import Path
 
 import numpy as np
 
-REPO = Path(__file__).resolve().parent.parent
-BASELINE = "ef7c022"
-"""The last commit before the layout restructuring."""
+from bench.baseline import export_tree
+
+BASELINE = os.environ.get("HAPBRIDGE_BENCH_BASELINE", "ef7c022")
+"""The tree compared with this one: by default the last commit before the layout
+restructuring (``HAPBRIDGE_BENCH_BASELINE=<commit>`` compares with another)."""
 
 _MEASURE = r'''
 import json, sys, time, tomllib
@@ -96,18 +98,11 @@ def run(quick: bool) -> dict:
     steps = 3000 if quick else 20000
     rounds = 2 if quick else 4
     with tempfile.TemporaryDirectory(prefix="hb-bench-site-") as tmp:
-        tree = Path(tmp) / "tree"
-        subprocess.run(["git", "-C", str(REPO), "worktree", "add", "-q", "--detach", str(tree), BASELINE], check=True)
-        try:
-            pkgs = Path(tmp) / "pkgs"
-            pkgs.mkdir()
-            (pkgs / "hapbridge").symlink_to(tree)
-            results = {"baseline": [], "this_tree": []}
-            for _ in range(rounds):
-                results["baseline"].append(_run_one(str(pkgs), steps))
-                results["this_tree"].append(_run_one(None, steps))
-        finally:
-            subprocess.run(["git", "-C", str(REPO), "worktree", "remove", "--force", str(tree)], check=False)
+        pkgs = str(export_tree(BASELINE, Path(tmp)))
+        results = {"baseline": [], "this_tree": []}
+        for _ in range(rounds):
+            results["baseline"].append(_run_one(pkgs, steps))
+            results["this_tree"].append(_run_one(None, steps))
     summary = {}
     for name, rs in results.items():
         summary[name] = {key: {q: float(np.median([r[key][q] for r in rs])) for q in rs[0][key]} for key in rs[0]}

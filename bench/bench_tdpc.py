@@ -1,9 +1,10 @@
 """TDPC step cost and the real-time factor of the chapter-3 runner.
 
-- Step cost (µs per control step: weighted channel + every PO + every PC +
-  slave PD + energy account) of :class:`hapbridge.control.tdpc.Channel` for
-  1x1, 2x2, 2x3, 8x8 and 32x32, scalar-Python and vectorised-numpy paths side
-  by side (random but fixed inputs, switching mode, varying-delay observers).
+- Law cost (µs per control step: the weighted sums (3.30)/(3.31), every PO,
+  every PC, the slave PDs and the local powers) of the two TDPC channel halves'
+  port laws (:mod:`hapbridge.bridge.runtime.ports`, without their devices) for
+  1x1, 2x2, 2x3, 8x8 and 32x32 (random but fixed inputs, switching mode,
+  varying-delay observers).
 - Real-time factor (simulated seconds per wall-clock second) of
   ``scenarios/table3_4_case2.toml`` (2 masters, 3 slaves, 20 s at 1 kHz,
   10 plant sub-steps), three figures side by side:
@@ -25,8 +26,9 @@
   ``hapbridge sim --no-figures --no-rrd`` process (interpreter start-up and
   imports included) for the user's view.
 
-Targets on the 2-core machine: 2x2 step <= 10 µs; the whole run without
-outputs >= 100x real time.
+Targets on the 2-core machine: 2x2 laws <= 10 µs; the whole run without
+outputs >= 100x real time (not met since ``hapbridge sim`` runs the two sites'
+devices, receivers and records: ``bench.run sim`` compares it with the tree before).
 
 Run: ``python -m bench.run tdpc`` (``--quick`` for a smoke check).
 """
@@ -56,21 +58,33 @@ def _weights(n_rows: int, n_cols: int, rng) -> np.ndarray:
     return w / np.sqrt(n_cols * (w ** 2).sum(axis=0, keepdims=True))
 
 
-def step_cost_us(n_m: int, n_s: int, vectorised: bool, steps: int, repeats: int = 5) -> float:
-    """Best-of-``repeats`` mean cost of one :meth:`Channel.step` (µs)."""
+def step_cost_us(n_m: int, n_s: int, steps: int, repeats: int = 5) -> float:
+    """Best-of-``repeats`` mean cost of one period of both halves' port laws (µs)."""
+    from hapbridge.bridge.config import ControllerConfig
+    from hapbridge.bridge.runtime.ports import TdpcMasterHalf, TdpcSlaveHalf
+
     rng = np.random.default_rng(n_m * 100 + n_s)
-    ch = tdpc.Channel(_weights(n_s, n_m, rng), _weights(n_m, n_s, rng), 2.5, 2.5, eps=1.0, mode="switching",
-                      vectorised=vectorised)
-    conv = (lambda a: np.asarray(a)) if vectorised else (lambda a: [float(x) for x in a])
-    inputs = [(conv(rng.normal(0, 0.3, n_m)), conv(rng.normal(0, 2, n_s)), conv(rng.normal(0, 0.05, n_s)),
-               conv(rng.normal(0, 0.3, n_s)), conv(rng.normal(0, 0.3, n_m))) for _ in range(64)]
+    av, af = _weights(n_s, n_m, rng), _weights(n_m, n_s, rng)
+
+    def ctrl(n_local, n_remote):
+        return ControllerConfig(av, af, (2.5,) * n_local, (2.5,) * n_remote, "switching", 1.0,
+                                (tdpc.P_N_PER_M,) * n_s, (tdpc.D_NS_PER_M,) * n_s)
+
+    master, slave = TdpcMasterHalf(ctrl(n_m, n_s), [None] * n_m, None), TdpcSlaveHalf(ctrl(n_s, n_m), [None] * n_s, None)
+    inputs = [([float(x) for x in rng.normal(0, 0.3, n_m)], [float(x) for x in rng.normal(0, 2, n_s)],
+               [float(x) for x in rng.normal(0, 0.05, n_s)], [float(x) for x in rng.normal(0, 0.3, n_s)],
+               [float(x) for x in rng.normal(0, 0.3, n_m)]) for _ in range(64)]
     best = float("inf")
-    step = ch.step
+    m_law, s_law = master.port_law, slave.port_law
     for _ in range(repeats):
         t0 = time.perf_counter()
         for k in range(steps):
             vm, fd, xs, vs, vd = inputs[k & 63]
-            step(vm, fd, xs, vs, vd, 0.001)
+            master.power_w = slave.power_w = 0.0
+            for i in range(n_m):
+                m_law(i, 0.0, vm[i], fd, 1.0, 0.001)
+            for j in range(n_s):
+                s_law(j, xs[j], vs[j], vd, 1.0, 0.001)
         best = min(best, (time.perf_counter() - t0) / steps)
     return best * 1e6
 
@@ -144,11 +158,9 @@ def run(quick: bool) -> dict:
     steps = 2000 if quick else 20000
     costs = {}
     for n_m, n_s in SIZES:
-        py = step_cost_us(n_m, n_s, False, steps if n_m * n_s <= 64 else steps // 10)
-        np_ = step_cost_us(n_m, n_s, True, steps)
-        costs[f"{n_m}x{n_s}"] = {"scalar_us": round(py, 3), "numpy_us": round(np_, 3),
-                                 "default_path": "numpy" if n_m * n_s >= tdpc.VECTORISE_FROM_PAIRS else "scalar"}
-        print(f"   {n_m}x{n_s}: scalar {py:8.2f} us   numpy {np_:8.2f} us", flush=True)
+        py = step_cost_us(n_m, n_s, steps if n_m * n_s <= 64 else steps // 10)
+        costs[f"{n_m}x{n_s}"] = {"scalar_us": round(py, 3)}
+        print(f"   {n_m}x{n_s}: both halves' port laws {py:8.2f} us", flush=True)
     duration = 4.0 if quick else 20.0
     rt_bare = realtime(duration, outputs=False, repeats=3 if quick else 5)
     rt_out = realtime(duration, outputs=True, repeats=1 if quick else 3)

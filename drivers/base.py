@@ -151,9 +151,9 @@ class Sample:
 
 def all_finite(a: np.ndarray) -> bool:
     """True when every entry of ``a`` is finite (small arrays checked as Python floats:
-    ~0.1 us instead of ~1.5 us for ``np.isfinite(a).all()`` on the 1 kHz path)."""
+    ~0.3 us instead of ~1.5 us for ``np.isfinite(a).all()`` on the 1 kHz path)."""
     if a.size <= 16:
-        return all(map(math.isfinite, a.ravel().tolist()))
+        return all(map(math.isfinite, a.tolist() if a.ndim == 1 else a.ravel().tolist()))
     return bool(np.isfinite(a).all())
 
 
@@ -369,17 +369,22 @@ class HapticDevice:
             self.counters.refused += 1
             raise DeviceStateError(f"command_force() needs an active device; it is {self._state.value}")
         try:
-            f = np.asarray(force_n, dtype=float).reshape(-1)
+            f = np.array(force_n, dtype=float)
         except (TypeError, ValueError):
             self.counters.refused += 1
             raise DeviceCommandError(f"force must be {self.spec.actuated_dof} numbers; got {force_n!r:.200}") from None
+        if f.ndim != 1:
+            f = f.reshape(-1)
         if f.shape != (self.spec.actuated_dof,):
             self.counters.refused += 1
             raise DeviceCommandError(f"force must have shape ({self.spec.actuated_dof},); got {f.shape}")
-        if not all_finite(f):
+        values = f.tolist()
+        if not all(map(math.isfinite, values)):
             self.counters.refused += 1
-            raise DeviceCommandError(f"force must be finite; got {f.tolist()}")
-        applied, clamped = clamp_force(f, self.spec.max_force_n)
+            raise DeviceCommandError(f"force must be finite; got {values}")
+        limit = self.spec.max_force_n
+        clamped = math.sqrt(sum(x * x for x in values)) > limit      # clamp_force's rule, on the floats
+        applied = clamp_force(f, limit)[0] if clamped else f
         self._apply_force(applied)
         self._last_force = applied
         self.counters.commands += 1

@@ -317,7 +317,8 @@ class PointMassDevice(HapticDevice):
 
     def _apply_force(self, force_n: np.ndarray) -> None:
         if self._connected:
-            self._advance()
+            if self.clock() != self._t_ns:       # (a read this period has integrated up to now already)
+                self._advance()
             self._us = force_n.tolist()
         else:
             self._us = [0.0] * len(self._x0)

@@ -370,7 +370,7 @@ class ArcSlaveHalf:
         f_e = rd.f_e_n if rd is not None else (NAN, NAN)
         th_o = laws.object_arc.theta
         w = laws.wrench
-        f_cmd = max(abs(w[0]), abs(w[1]), abs(w[2]), abs(w[3]), float(np.abs(laws.ee_forces).max()))
+        f_cmd = max(abs(w[0]), abs(w[1]), abs(w[2]), abs(w[3]), *map(abs, laws.ee_forces.ravel().tolist()))
         (pv0, px0, _), (pv1, px1, _) = laws.estimator.regressor_f
         vals = [remote[0], remote[1], *self.x_in, *laws.x_od, *laws.xdot_od, *laws.x_o, *laws.xdot_o, *f_e,
                 *laws.theta_e, float(self.state), laws.estimator.covariance_max_eig(), *laws.u_s,

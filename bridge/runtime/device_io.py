@@ -277,9 +277,6 @@ class DeviceIO:
 
     def write(self, now_ns: int) -> None:
         """Command this period's force (when the device is active)."""
-        self.applied_n = 0.0
-        if len(self.applied) > 1:
-            self.applied = [0.0] * len(self.axes)
         dev = self.dev
         try:
             if dev.is_active:
@@ -289,9 +286,15 @@ class DeviceIO:
                 applied = res.applied_n.tolist()
                 self.last_cmd = applied
                 self.applied_n = applied[self.axis] * self.sign
-                self.applied = [applied[a] * sg for a, sg in zip(self.axes, self.signs)]
+                if len(self.axes) == 1:
+                    self.applied = [self.applied_n]
+                else:
+                    self.applied = [applied[a] * sg for a, sg in zip(self.axes, self.signs)]
+                return
         except DeviceError as exc:
             self.sup.device_bad(self.index, now_ns, f"command failed: {type(exc).__name__}: {exc}", nonfinite=False)
+        self.applied_n = 0.0
+        self.applied = [0.0] * len(self.axes)
 
     def record(self, row: list, k: int) -> None:
         """This period's :data:`DEVICE_COLUMNS` into ``row`` from index ``k`` on."""

@@ -67,7 +67,7 @@ class RerunSink:
     ----------
     cfg : MonitorConfig
     layout : RerunLayout
-        What to send (the channel half's ``rerun_layout()``).
+        What to send (:func:`~hapbridge.bridge.runtime.rerun_layout.for_site` of the site).
     columns : list of str
         Record column names (the site's ``columns``).
     rrd_path : Path

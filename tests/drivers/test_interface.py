@@ -187,10 +187,24 @@ def test_double_stall_does_not_integrate_forever():
     assert dev.catch_up_skips == 1
 
 
+class _NanForce:
+    """An external force model that returns NaN."""
+
+    def axis_force(self, t_s, axis, x_m, v_m):
+        return float("nan")
+
+    def force(self, t_s, x_m, v_m):
+        return np.full(len(x_m), np.nan)
+
+    def contact_force(self, t_s, x_m, v_m):
+        return np.zeros(len(x_m))
+
+
 def test_nonfinite_sample_is_refused():
     clock = FakeClock()
     dev = PointMassDevice(clock=clock)
     with dev:
-        dev.x[0] = float("nan")
+        dev.external = _NanForce()      # an environment model gone bad: the state turns NaN
+        clock.advance(0.001)
         with pytest.raises(errors.DeviceDataError):
             dev.read()
