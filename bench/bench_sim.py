@@ -34,8 +34,8 @@ import numpy as np
 from bench.baseline import export_tree
 from bench.bench_site import _run_one as site_step
 
-BASELINE = os.environ.get("HAPBRIDGE_BENCH_BASELINE", "9714968")
-"""Today's main before the channel halves."""
+BASELINE = os.environ.get("HAPBRIDGE_BENCH_BASELINE", "579b42b")
+"""main before the channel halves (the pairing of protocol version 4 included)."""
 SCENARIOS = {"table3_4_case2": 20.0, "ch7_smms": 30.0}
 """Scenario -> its full duration (s)."""
 
