@@ -3,8 +3,9 @@
 A scenario is run by ``hapbridge sim`` (which writes the two site configs it stepped,
 ``master.toml`` and ``slave.toml``); the same two files are then read as a daemon reads them
 and run as two sites in one process on a fake clock (the test harness: devices from the
-registry, the receivers with the configs' emulated delays, every frame encoded, moved as bytes
-with no network delay and decoded, the HELLOs exchanged before the first step). Every per-step
+registry, the receivers with the configs' emulated delays, every frame encoded, sent as bytes
+through the in-process link -- delivered on its own thread -- with no network delay and
+decoded, the HELLOs exchanged before the first step). Every per-step
 record of both sites -- the commands to every device, what each site sent, every law's output
 and state -- must agree to 1e-12 (relative), the NaN of a held value at the same steps.
 """
@@ -30,9 +31,13 @@ SCENARIOS = Path(__file__).resolve().parents[2] / "scenarios"
 def _daemons(out: Path, steps: int) -> dict:
     """The two written site configs as two sites on a fake clock; their records per role."""
     data = {r: tomllib.loads((out / f"{r}.toml").read_text()) for r in ("master", "slave")}
-    p = Pair(data["master"], data["slave"], net_delay_ns=0, prime=True)
-    p.step(steps)
-    return {r: p.records(r) for r in ("master", "slave")}
+    p = Pair(data["master"], data["slave"], net_delay_ns=0, prime=True, link=True)
+    try:
+        p.step(steps)
+        assert p.m2s.sent > steps // 2 and p.s2m.sent > steps // 2           # the samples went through the link
+        return {r: p.records(r) for r in ("master", "slave")}
+    finally:
+        p.close()
 
 
 def _same(sim: dict, daemons: dict, commands: dict) -> None:

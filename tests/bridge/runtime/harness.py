@@ -17,6 +17,7 @@ import random
 import signal
 import subprocess
 import sys
+import threading
 import time
 import tomllib
 from collections import deque
@@ -24,6 +25,7 @@ from pathlib import Path
 
 from hapbridge.bridge.config import make_delay_profile, parse_site_config
 from hapbridge.bridge.launch import CONFIG_DIR
+from hapbridge.bridge.net.links import inproc
 from hapbridge.bridge.runtime import lockstep
 from hapbridge.bridge.runtime.sender import Outbox
 from hapbridge.bridge.runtime.site import Site
@@ -95,24 +97,68 @@ class Wire(lockstep.Wire):
             self.held = None
 
 
+class LinkWire(lockstep.Wire):
+    """One direction through a real in-process link (:mod:`hapbridge.bridge.net.links.inproc`:
+    the bytes copied into the other end's bounded queue and delivered on that end's own thread,
+    as a daemon's link delivers them). Each period waits (on a condition, no sleep) until the
+    frames it sent have been delivered; they reach the receiver ``delay_ns`` after they were sent,
+    on the fake clock."""
+
+    def __init__(self, src: Site, dst: Site, clock: FakeClock, delay_ns: int, tx, rx) -> None:
+        super().__init__(src, dst, clock, delay_ns)
+        self.tx = tx
+        self.cv = threading.Condition()
+        self.sent = self.delivered = 0
+        self._at = 0
+        rx.set_handler(self._on_bytes)
+
+    def _on_bytes(self, data: bytes, recv_ns: int) -> None:      # the link's thread
+        with self.cv:
+            self.in_flight.append((self._at, data))
+            self.delivered += 1
+            self.cv.notify_all()
+
+    def transmit(self, at_ns: int, data: bytes) -> None:
+        self._at = at_ns
+        if not self.tx.send(data):
+            raise AssertionError("the in-process link dropped a frame")
+        self.sent += 1
+
+    def enqueue(self) -> None:
+        super().enqueue()
+        with self.cv:
+            if not self.cv.wait_for(lambda: self.delivered == self.sent, timeout=30.0):
+                raise AssertionError(f"the in-process link delivered {self.delivered} of {self.sent} frames")
+
+
 class Pair:
     """A master site and a slave site on one fake clock
     (:class:`~hapbridge.bridge.runtime.lockstep.Lockstep`; unless ``prime``, the HELLOs are not
     exchanged before the first step, as two daemons that start together).
 
     Every step takes the sites' record chunks into :attr:`rows` (see :meth:`records`),
-    unless ``take_records`` is false: then they wait in the recorders for a monitor.
+    unless ``take_records`` is false: then they wait in the recorders for a monitor. With
+    ``link = True`` the frames go through a real in-process link (:class:`LinkWire`; no faults);
+    :meth:`close` closes it.
     """
 
     def __init__(self, master_data: dict, slave_data: dict, *, net_delay_ns: int = 200_000, wire_kw=None,
                  master_devices=None, slave_devices=None, clock: FakeClock | None = None,
-                 take_records: bool = True, prime: bool = False) -> None:
+                 take_records: bool = True, prime: bool = False, link: bool = False) -> None:
         self.clock = clock if clock is not None else FakeClock(1_000_000_000)
         self.master = make_site(master_data, self.clock, devices=master_devices)
         self.slave = make_site(slave_data, self.clock, devices=slave_devices)
         kw = wire_kw or {}
-        self.m2s = Wire(self.master, self.slave, self.clock, net_delay_ns, **kw.get("m2s", {}))
-        self.s2m = Wire(self.slave, self.master, self.clock, net_delay_ns, **kw.get("s2m", {}))
+        self.links = ()
+        if link:
+            a, b = self.links = inproc.pair()
+            a.open()
+            b.open()
+            self.m2s = LinkWire(self.master, self.slave, self.clock, net_delay_ns, a, b)
+            self.s2m = LinkWire(self.slave, self.master, self.clock, net_delay_ns, b, a)
+        else:
+            self.m2s = Wire(self.master, self.slave, self.clock, net_delay_ns, **kw.get("m2s", {}))
+            self.s2m = Wire(self.slave, self.master, self.clock, net_delay_ns, **kw.get("s2m", {}))
         self.lockstep = lockstep.Lockstep(self.master, self.slave, self.clock, m2s=self.m2s, s2m=self.s2m,
                                           prime=prime)
         self.period_ns = self.master.period_ns
@@ -122,6 +168,11 @@ class Pair:
     @property
     def k(self) -> int:
         return self.lockstep.k
+
+    def close(self) -> None:
+        """Close the in-process link (when there is one) and join its threads."""
+        for end in self.links:
+            end.close()
 
     def step(self, n: int = 1) -> None:
         for _ in range(n):
