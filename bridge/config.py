@@ -545,12 +545,13 @@ def parse_site_config(data: Mapping[str, Any], *, source: Path | None = None,
     safety = _parse_safety(root.table("safety", required=False))
     monitor = _parse_monitor(root.table("monitor", required=False))
 
-    out_file = root.string("out_dir", f"out/{role}")
+    out_file = root.string("out_dir", f"out/{role}")   # read first: a key the file sets is known even when overridden
     out_raw = overrides.get("out_dir") or out_file
     out_dir = Path(out_raw)
     if not out_dir.is_absolute() and overrides.get("out_dir") is None:
         out_dir = (Path.cwd() / out_dir)
-    sock_raw = overrides.get("control_socket") or root.string("control_socket", "")
+    sock_file = root.string("control_socket", "")
+    sock_raw = overrides.get("control_socket") or sock_file
     control_socket = Path(sock_raw) if sock_raw else out_dir / "control.sock"
     if len(str(control_socket)) > 100:
         raise ConfigError("control_socket", str(control_socket), "unix socket paths must be shorter than 100 characters")

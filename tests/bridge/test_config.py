@@ -153,6 +153,20 @@ def test_overrides_are_checked_too(tmp_path, capsys):
     assert not (tmp_path / "o").exists()  # refused before anything was created
 
 
+def test_flags_override_keys_the_file_also_sets(tmp_path):
+    """``--control-socket`` and ``--out`` (the systemd unit passes both) override a config
+    that sets ``control_socket`` and ``out_dir`` itself; the file's keys are still known."""
+    data = load_template("master")
+    data["control_socket"] = str(tmp_path / "file.sock")
+    data["out_dir"] = str(tmp_path / "file-out")
+    path = tmp_path / "site.toml"
+    path.write_text(tomli_w.dumps(data))
+    cfg = load_site_config(path, overrides={"control_socket": str(tmp_path / "flag.sock"),
+                                            "out_dir": str(tmp_path / "flag-out")})
+    assert cfg.control_socket == tmp_path / "flag.sock" and cfg.out_dir == tmp_path / "flag-out"
+    assert load_site_config(path).control_socket == tmp_path / "file.sock"
+
+
 @pytest.mark.parametrize("command", ["run", "sim"])
 def test_a_config_that_is_not_utf8_text_exits_2(tmp_path, capsys, command):
     path = tmp_path / "latin1.toml"
