@@ -42,6 +42,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from hapbridge.analysis.audit import ENERGY_TOL_J
+from hapbridge.bridge.config import DeviceConfig, SafetyConfig
 
 OVERRUN_FRACTION_MAX = 0.01
 """Overruns above 1 % of a site's steps are worth reading (the demo has a few per 10 000)."""
@@ -57,9 +58,9 @@ PREDICTION_LAG_MAX_MS = 5.0
 within 5 loop periods (it is ~0 by design; the link delay is 500 ms)."""
 CONSTRAINT_VIOLATION_MAX = 1e-6
 """Mobile scenarios: the grasp constraints held to within this (the solver's own error)."""
-DEFAULT_MAX_POSITION_M = 1.0
+DEFAULT_MAX_POSITION_M = SafetyConfig.max_position_m
 """``safety.max_position_m``'s default, what a site would apply to a scenario's devices."""
-DEFAULT_MAX_FORCE_N = 10.0
+DEFAULT_MAX_FORCE_N = DeviceConfig.max_force_n
 """``devices[].max_force_n``'s default."""
 
 
